@@ -1,0 +1,528 @@
+"""Figures of one run (counterparts of Figs. 9-30 of Truc et al., Symmetry 2022) and a comparison figure.
+
+``run_figures(series, title, out_dir, prefix)`` writes, for one run (``series``: the dict of NumPy
+arrays of a rollout, see ``SERIES_KEYS``), these PNG files into ``out_dir``:
+
+==============================  =====================================================  ==============
+file                            shows                                                  paper figures
+==============================  =====================================================  ==============
+``{prefix}_torques.png``        (a) control torque tau_c, (b) actuator torque tau_a    9, 13, 14
+                                (after the fault), one row per joint, N m
+``{prefix}_path.png``           (a) end-effector path in the x0-y0 plane, desired vs   10-12
+                                actual, points O, A, B; (b) e_p = |p_d - p|, log, m
+``{prefix}_position.png``       (a) p_x, p_y desired and actual, m; (b) errors         15-17
+                                e_x, e_y = desired - actual, m; (c) |e_x|, |e_y|, log
+``{prefix}_velocity.png``       same for the end-effector velocity, m/s                18-20
+``{prefix}_acceleration.png``   same for the end-effector acceleration, m/s^2          21-23
+                                (desired drawn on top of the possibly chattering
+                                actual curve)
+``{prefix}_orientation.png``    vectors n and o of the end effector drawn as arrows    24-27
+                                along the path, desired vs actual, (a) n, (b) o
+``{prefix}_angle.png``          (a) angles of n (phi = q1+q2+q3) and of o (phi+pi/2),  28-30
+                                desired and actual, rad; (b) e_n = wrap(phi_d - phi),
+                                rad; (c) |e_n|, log
+``{prefix}_adaptation.png``     adaptive switching gains z_hat, one row per joint,     (none)
+                                rad/s^2
+==============================  =====================================================  ==============
+
+``comparison_figure(runs, out_path)`` overlays e_p(t) and |e_n(t)| (both log scale) of several runs.
+
+Every PNG is written atomically (``asmc_jax.io.atomic_path``). Errors are desired minus actual.
+Dotted vertical lines mark the trajectory's phases (phase 1 to 3 s, hold to 4 s, phase 2 to 10 s).
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+
+from asmc_jax.io import atomic_path  # noqa: E402
+
+DPI = 120
+
+#: key -> number of columns (None: a 1-D array), all of length N
+SERIES_KEYS: dict[str, int | None] = {
+    "t": None,
+    "q": 3, "q_des": 3, "qd": 3, "qd_des": 3, "qdd": 3, "qdd_des": 3,
+    "p": 2, "p_des": 2, "v": 2, "v_des": 2, "acc": 2, "acc_des": 2,
+    "phi": None, "phi_des": None,
+    "tau_c": 3, "tau_a": 3, "z_hat": 3,
+}
+#: keys that ``run_figures`` draws
+RUN_KEYS = ("t", "p", "p_des", "v", "v_des", "acc", "acc_des", "phi", "phi_des", "tau_c", "tau_a", "z_hat")
+#: keys that ``comparison_figure`` needs per run
+COMPARISON_KEYS = ("t", "p", "p_des", "phi", "phi_des")
+
+#: the trajectory's points (base frame, m) and phase boundaries (s)
+POINTS = {"O": (0.4, 0.0), "A": (0.36, 0.0), "B": (0.0, 0.36)}
+PHASE_TIMES = (3.0, 4.0)
+
+JOINT_COLORS = ("tab:blue", "tab:orange", "tab:green")
+AXIS_COLORS = ("tab:blue", "tab:red")  # x, y: actual curves (light) and errors
+DES_COLORS = ("navy", "darkred")  # x, y: desired curves (dark, dashed, drawn on top)
+DES_STYLE = dict(color="black", linestyle="--", linewidth=1.2)
+N_ARROWS = 25
+LOG_FLOOR_DECADES = 7  # a log panel shows at most this many decades below its maximum
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# input
+# ----------------------------------------------------------------------------------------------------------------
+
+def _validated(series: dict, keys, what: str = "series") -> dict[str, np.ndarray]:
+    """Float arrays of ``keys`` from ``series``; ValueError naming a missing key or a bad shape."""
+    if not hasattr(series, "keys"):
+        raise ValueError(f"{what}: expected a dict of arrays, got {type(series).__name__}")
+    missing = [k for k in keys if k not in series]
+    if missing:
+        raise ValueError(f"{what}: missing key(s) {', '.join(repr(k) for k in missing)}")
+    out = {k: np.asarray(series[k], dtype=np.float64) for k in keys}
+    n = out["t"].shape[0] if out["t"].ndim == 1 else None
+    if n is None or n < 2:
+        raise ValueError(f"{what}: key 't' must be a 1-D array of at least 2 samples, got shape {out['t'].shape}")
+    for k in keys:
+        cols = SERIES_KEYS.get(k)
+        want = (n,) if cols is None else (n, cols)
+        if out[k].shape != want:
+            raise ValueError(f"{what}: key {k!r} has shape {out[k].shape}, expected {want}")
+    return out
+
+
+def wrap_angle(x):
+    """Wrap to (-pi, pi]."""
+    x = np.asarray(x, dtype=np.float64)
+    return np.pi - np.mod(np.pi - x, 2.0 * np.pi)
+
+
+def position_error(s: dict) -> np.ndarray:
+    """e_p = |p_des - p| per sample, m."""
+    return np.linalg.norm(s["p_des"] - s["p"], axis=1)
+
+
+def orientation_error(s: dict) -> np.ndarray:
+    """e_n = wrap(phi_des - phi) to (-pi, pi] per sample, rad."""
+    return wrap_angle(s["phi_des"] - s["phi"])
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# drawing helpers
+# ----------------------------------------------------------------------------------------------------------------
+
+def _umask() -> int:
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask
+
+
+def _save(fig, path: Path) -> Path:
+    try:
+        with atomic_path(path, suffix=".png") as tmp:
+            fig.savefig(tmp, format="png", dpi=DPI)
+            os.chmod(tmp, 0o666 & ~_umask())  # mkstemp makes 0600 files; give the PNG ordinary permissions
+    finally:
+        plt.close(fig)
+    return path
+
+
+def _phases(ax, t):
+    for tp in PHASE_TIMES:
+        if t[0] < tp < t[-1]:
+            ax.axvline(tp, color="0.55", linestyle=":", linewidth=0.9, zorder=0)
+
+
+def _time_axis(ax, t, ylabel: str):
+    # samples are t_k = k dt, k < N: end the axis at N dt (10 s, not 9.999 s)
+    ax.set_xlim(t[0], t[-1] + (t[-1] - t[0]) / max(len(t) - 1, 1))
+    ax.set_ylabel(ylabel)
+    ax.grid(True, alpha=0.35)
+    ax.grid(True, which="minor", alpha=0.12)
+    _phases(ax, t)
+
+
+def _positive(x):
+    """x with non-positive and non-finite values masked (for log axes)."""
+    x = np.asarray(x, dtype=np.float64)
+    return np.where(np.isfinite(x) & (x > 0), x, np.nan)
+
+
+def _log_limits(ax, *arrays):
+    """Log y-limits covering the data, at most LOG_FLOOR_DECADES decades below the maximum."""
+    vals = np.concatenate([np.ravel(_positive(a)) for a in arrays])
+    vals = vals[np.isfinite(vals)]
+    if vals.size == 0:
+        ax.set_ylim(1e-12, 1.0)
+        ax.text(0.5, 0.5, "error identically zero", transform=ax.transAxes, ha="center", va="center", color="0.4")
+        return
+    hi = vals.max()
+    lo = max(vals.min(), hi * 10.0 ** -LOG_FLOOR_DECADES)
+    if hi <= lo * 1.0001:
+        lo, hi = hi / 10.0, hi * 10.0
+    ax.set_ylim(lo / 1.5, hi * 2.0)
+
+
+def _annotate_max(ax, t, y, unit: str, color="black", fmt="{:.2e}"):
+    """Mark the maximum of y (an error magnitude) with a dot and its value."""
+    y = np.asarray(y, dtype=np.float64)
+    if not np.isfinite(y).any():
+        return
+    i = int(np.nanargmax(y))
+    if not y[i] > 0:
+        return
+    ax.plot(t[i], y[i], "o", color=color, markersize=4, zorder=5)
+    right = (t[i] - t[0]) > 0.7 * (t[-1] - t[0])  # near the right edge: put the label on the left
+    ax.annotate(f"max {fmt.format(y[i])} {unit}\nat t = {t[i]:.2f} s", (t[i], y[i]), xytext=(-8 if right else 8, -4),
+                textcoords="offset points", fontsize=8, va="top", ha="right" if right else "left", color=color,
+                bbox=dict(boxstyle="round,pad=0.2", fc="white", ec="0.7", alpha=0.85))
+
+
+def _robust_ylim(ax, actual, desired, q=0.5):
+    """Clip the y-range to the bulk of a noisy actual signal (percentiles q, 100-q) and the whole desired one.
+
+    Returns True if some actual samples fall outside (they are then off the plot)."""
+    a = np.asarray(actual)[np.isfinite(actual)]
+    d = np.asarray(desired)[np.isfinite(desired)]
+    if a.size == 0 or d.size == 0:
+        return False
+    lo = min(np.percentile(a, q), d.min())
+    hi = max(np.percentile(a, 100 - q), d.max())
+    pad = 0.08 * (hi - lo if hi > lo else max(abs(hi), 1e-12))
+    lo, hi = lo - pad, hi + pad
+    if a.min() >= lo and a.max() <= hi:
+        return False
+    ax.set_ylim(lo, hi)
+    return True
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# per-run figures
+# ----------------------------------------------------------------------------------------------------------------
+
+def _fig_torques(s, title, path):
+    t = s["t"]
+    fig, axes = plt.subplots(3, 2, figsize=(12, 8), sharex=True, sharey="row", layout="constrained")
+    for col, (key, name) in enumerate((("tau_c", "(a) control torque $\\tau_c$"),
+                                       ("tau_a", "(b) actuator torque $\\tau_a$ (after fault)"))):
+        for j in range(3):
+            ax = axes[j, col]
+            ax.plot(t, s[key][:, j], color=JOINT_COLORS[j], linewidth=0.9, label=f"joint {j + 1}")
+            _time_axis(ax, t, f"$\\tau_{{{j + 1}}}$ (N·m)")
+            ax.legend(loc="upper right", fontsize=8)
+            if j == 0:
+                ax.set_title(name)
+        axes[2, col].set_xlabel("time t (s)")
+    for j in range(3):
+        axes[j, 1].tick_params(labelleft=True)
+    fig.suptitle(f"{title}: joint torques (cf. Figs. 9, 13, 14)")
+    return _save(fig, path)
+
+
+def _draw_points(ax):
+    for name, (x, y) in POINTS.items():
+        ax.plot(x, y, "o", color="black", markersize=5, zorder=6)
+        off = {"O": (6, 6), "A": (-14, 6), "B": (6, 4)}[name]
+        ax.annotate(name, (x, y), xytext=off, textcoords="offset points", fontsize=11, fontweight="bold")
+
+
+def _path_limits(ax, s, margin=0.05):
+    pts = np.vstack([s["p"], s["p_des"], np.array(list(POINTS.values()))])
+    pts = pts[np.isfinite(pts).all(axis=1)]
+    lo, hi = pts.min(axis=0) - margin, pts.max(axis=0) + margin
+    ax.set_xlim(lo[0], hi[0])
+    ax.set_ylim(lo[1], hi[1])
+
+
+def _path_zoom(ax0, s, t, ep):
+    """Inset (upper right of the path panel): the paths around the sample of largest e_p, in mm."""
+    if not np.isfinite(ep).any() or not np.nanmax(ep) > 0:
+        return
+    i = int(np.nanargmax(ep))
+    c = s["p_des"][i]
+    half = 4.0 * ep[i] * 1e3  # mm
+    axins = ax0.inset_axes([0.56, 0.50, 0.42, 0.42])
+    near = np.abs(t - t[i]) <= 1.5  # a window in time keeps other passes through the same place out
+    d_act = (s["p"][near] - c) * 1e3
+    d_des = (s["p_des"][near] - c) * 1e3
+    axins.plot(d_act[:, 0], d_act[:, 1], color="tab:red", linewidth=2.0, alpha=0.75)
+    axins.plot(d_des[:, 0], d_des[:, 1], **DES_STYLE)
+    da = (s["p"][i] - c) * 1e3
+    axins.plot([0.0, da[0]], [0.0, da[1]], color="tab:purple", linewidth=1.2)
+    axins.plot([0.0], [0.0], "o", color="black", markersize=3)
+    axins.plot([da[0]], [da[1]], "o", color="tab:red", markersize=3)
+    axins.set_xlim(-half, half)
+    axins.set_ylim(-half, half)
+    axins.set_aspect("equal", adjustable="box")
+    axins.grid(True, alpha=0.3)
+    axins.tick_params(labelsize=7)
+    axins.set_xlabel("$\\Delta x_0$ (mm)", fontsize=8, labelpad=1)
+    axins.set_ylabel("$\\Delta y_0$ (mm)", fontsize=8, labelpad=1)
+    axins.set_title(f"zoom at max $e_p$ = {ep[i]:.2e} m (t = {t[i]:.2f} s)", fontsize=8)
+
+
+def _fig_path(s, title, path):
+    t = s["t"]
+    ep = position_error(s)
+    fig, (ax0, ax1) = plt.subplots(1, 2, figsize=(13, 5.8), width_ratios=[1, 1.35], layout="constrained")
+    ax0.plot(s["p"][:, 0], s["p"][:, 1], color="tab:red", linewidth=2.6, alpha=0.75, label="actual")
+    ax0.plot(s["p_des"][:, 0], s["p_des"][:, 1], **DES_STYLE, label="desired")
+    _draw_points(ax0)
+    _path_limits(ax0, s)
+    ax0.set_aspect("equal", adjustable="box")
+    ax0.set_xlabel("$x_0$ (m)")
+    ax0.set_ylabel("$y_0$ (m)")
+    ax0.set_title("(a) end-effector path")
+    ax0.grid(True, alpha=0.35)
+    ax0.legend(loc="lower left")
+    _path_zoom(ax0, s, t, ep)
+
+    ax1.semilogy(t, _positive(ep), color="tab:red", linewidth=0.9, label="$e_p = |p_d - p|$")
+    _log_limits(ax1, ep)
+    _time_axis(ax1, t, "$e_p$ (m, log scale)")
+    _annotate_max(ax1, t, ep, "m", color="tab:red")
+    ax1.set_xlabel("time t (s)")
+    ax1.set_title("(b) position error magnitude")
+    ax1.legend(loc="lower right")
+    fig.suptitle(f"{title}: end-effector path (cf. Figs. 10-12)")
+    return _save(fig, path)
+
+
+def _fig_cartesian(s, title, path, key, qty, unit, figs, noisy=False):
+    """Three panels: values desired/actual, signed errors, |errors| on a log scale."""
+    t = s["t"]
+    act, des = s[key], s[key + "_des"]
+    err = des - act
+    fig, (ax0, ax1, ax2) = plt.subplots(3, 1, figsize=(11, 10), sharex=True, height_ratios=[1.2, 1, 1],
+                                        layout="constrained")
+    clipped = False
+    for i, c in enumerate("xy"):
+        col = AXIS_COLORS[i]
+        lw, alpha = (0.7, 0.55) if noisy else (2.2, 0.6)
+        ax0.plot(t, act[:, i], color=col, linewidth=lw, alpha=alpha, label=f"${qty}_{c}$ actual")
+    for i, c in enumerate("xy"):
+        ax0.plot(t, des[:, i], color=DES_COLORS[i], linestyle="--", linewidth=1.4, zorder=4,
+                 label=f"${qty}_{c}$ desired")
+    if noisy:
+        clipped = _robust_ylim(ax0, act, des)
+    _time_axis(ax0, t, f"${qty}$ ({unit})")
+    ax0.set_title(f"(a) {'end-effector ' + {'p': 'position', 'v': 'velocity', 'a': 'acceleration'}[qty]}, "
+                  "desired and actual" + ("  [y-range clipped to 99% of actual samples]" if clipped else ""))
+    ax0.legend(loc="best", ncol=2, fontsize=9, framealpha=0.9)
+
+    for i, c in enumerate("xy"):
+        ax1.plot(t, err[:, i], color=AXIS_COLORS[i], linewidth=0.8, label=f"$e_{{{qty},{c}}}$")
+    ax1.axhline(0.0, color="0.3", linewidth=0.6)
+    clipped_err = noisy and _robust_ylim(ax1, err, np.zeros(1))
+    _time_axis(ax1, t, f"error ({unit})")
+    ax1.set_title("(b) tracking error, desired - actual"
+                  + ("  [y-range clipped to 99% of samples; see (c) for the peaks]" if clipped_err else ""))
+    ax1.legend(loc="upper right", ncol=2, fontsize=9)
+    ax1.ticklabel_format(axis="y", style="sci", scilimits=(-2, 3))
+
+    for i, c in enumerate("xy"):
+        ax2.semilogy(t, _positive(np.abs(err[:, i])), color=AXIS_COLORS[i], linewidth=0.7, alpha=0.85,
+                     label=f"$|e_{{{qty},{c}}}|$")
+    _log_limits(ax2, np.abs(err))
+    _annotate_max(ax2, t, np.linalg.norm(err, axis=1), unit)
+    _time_axis(ax2, t, f"|error| ({unit}, log scale)")
+    ax2.set_title("(c) tracking error magnitude (log scale; dot: max of the norm)")
+    ax2.legend(loc="lower right", ncol=2, fontsize=9)
+    ax2.set_xlabel("time t (s)")
+    fig.suptitle(f"{title}: end-effector {path.stem.rsplit('_', 1)[-1]} (cf. Figs. {figs})")
+    return _save(fig, path)
+
+
+def _subsample(s, length: float, k: int = N_ARROWS) -> np.ndarray:
+    """About k sample indices evenly spaced in a measure of progress: path length plus turning.
+
+    Evenly in time would stack arrows at A (hold phase) and on the short segment OA; the turning term
+    (2 arrow lengths per radian of phi_des) keeps several arrows where the end effector turns in place."""
+    dp = np.linalg.norm(np.diff(s["p_des"], axis=0), axis=1)
+    dphi = np.abs(wrap_angle(np.diff(s["phi_des"])))
+    prog = np.concatenate([[0.0], np.cumsum(np.nan_to_num(dp + 2.0 * length * dphi))])
+    if not prog[-1] > 0:
+        return np.unique(np.linspace(0, len(prog) - 1, k).round().astype(int))
+    idx = np.searchsorted(prog, np.linspace(0.0, prog[-1], k))
+    return np.unique(np.clip(idx, 0, len(prog) - 1))
+
+
+def _quiver_pair(ax, s, idx, off, length, name, width, label=True):
+    """Desired (wide, grey) and actual (thin, red) arrows of the vector at angle phi + off."""
+    kw = dict(angles="xy", scale_units="xy", scale=1.0 / length)
+    p, pd = s["p"][idx], s["p_des"][idx]
+    phi, phid = s["phi"][idx], s["phi_des"][idx]
+    ax.quiver(pd[:, 0], pd[:, 1], np.cos(phid + off), np.sin(phid + off), color="black", width=2 * width,
+              alpha=0.35, zorder=2, label=f"${name}$ desired" if label else None, **kw)
+    ax.quiver(p[:, 0], p[:, 1], np.cos(phi + off), np.sin(phi + off), color="tab:red", width=width,
+              zorder=3, label=f"${name}$ actual" if label else None, **kw)
+
+
+def _limits_with_arrows(ax, pts, pad, ratio=None):
+    """Limits around pts (+ pad); with ratio, widened to height/width = ratio in data units (fills the box)."""
+    pts = pts[np.isfinite(pts).all(axis=1)]
+    lo, hi = pts.min(axis=0) - pad, pts.max(axis=0) + pad
+    if ratio is not None:
+        mid, w, h = (lo + hi) / 2.0, hi[0] - lo[0], hi[1] - lo[1]
+        w, h = max(w, h / ratio), max(h, w * ratio)
+        lo, hi = mid - np.array([w, h]) / 2.0, mid + np.array([w, h]) / 2.0
+    ax.set_xlim(lo[0], hi[0])
+    ax.set_ylim(lo[1], hi[1])
+
+
+def _fig_orientation(s, title, path):
+    t = s["t"]
+    pts = np.vstack([s["p"], s["p_des"]])
+    pts = pts[np.isfinite(pts).all(axis=1)]
+    span = float(np.ptp(pts, axis=0).max()) if len(pts) else 0.4
+    length = 0.07 * max(span, 0.05)  # arrow length, m
+    idx = _subsample(s, length)
+    phase1 = np.flatnonzero(t <= PHASE_TIMES[0])  # the turn near O-A, enlarged in a lower panel
+    zoom = len(phase1) >= 2
+    if zoom:
+        fig, axes = plt.subplots(2, 2, figsize=(14, 10.5), height_ratios=[3, 1.25], layout="constrained")
+        main, lower = axes[0], axes[1]
+    else:
+        fig, main = plt.subplots(1, 2, figsize=(14, 7.4), layout="constrained")
+        lower = (None, None)
+    for k, (name, off, tag) in enumerate((("n", 0.0, "a"), ("o", np.pi / 2, "b"))):
+        ax = main[k]
+        ax.plot(s["p_des"][:, 0], s["p_des"][:, 1], color="0.6", linewidth=1.0, zorder=1, label="desired path")
+        _quiver_pair(ax, s, idx, off, length, name, 0.0035)
+        _draw_points(ax)
+        _limits_with_arrows(ax, pts, 1.6 * length)
+        ax.set_aspect("equal", adjustable="box")
+        ax.set_xlabel("$x_0$ (m)")
+        ax.set_ylabel("$y_0$ (m)")
+        ax.grid(True, alpha=0.35)
+        ax.legend(loc="upper right", fontsize=9)
+        ang = "$\\varphi$" if name == "n" else "$\\varphi + \\pi/2$"
+        ax.set_title(f"({tag}) vector ${name}$, angle {ang}: {len(idx)} samples along the path "
+                     f"(arrows {length * 100:.1f} cm)", fontsize=11)
+        if zoom:
+            axz = lower[k]
+            sub = phase1[np.unique(np.linspace(0, len(phase1) - 1, 12).round().astype(int))]
+            small = length / 3.0
+            axz.plot(s["p_des"][phase1, 0], s["p_des"][phase1, 1], color="0.6", linewidth=1.0, zorder=1,
+                     label="desired path")
+            axz.plot(s["p"][phase1, 0], s["p"][phase1, 1], color="tab:red", linewidth=0.8, alpha=0.6, zorder=1,
+                     label="actual path")
+            _quiver_pair(axz, s, sub, off, small, name, 0.004)
+            tips = np.vstack([s["p"][phase1], s["p_des"][phase1]])
+            _limits_with_arrows(axz, tips, 1.3 * small)
+            axz.set_aspect("equal", adjustable="box")
+            axz.grid(True, alpha=0.3)
+            axz.set_xlabel("$x_0$ (m)")
+            axz.set_ylabel("$y_0$ (m)")
+            axz.legend(loc="center left", bbox_to_anchor=(1.01, 0.5), fontsize=8)
+            axz.set_title(f"({tag}') phase 1 (0-{PHASE_TIMES[0]:g} s, O to A) enlarged: {len(sub)} samples "
+                          f"evenly in time (arrows {small * 100:.1f} cm)", fontsize=10)
+    fig.suptitle(f"{title}: end-effector orientation vectors n, o along the path (cf. Figs. 24-27)")
+    return _save(fig, path)
+
+
+def _fig_angle(s, title, path):
+    t = s["t"]
+    en = orientation_error(s)
+    fig, (ax0, ax1, ax2) = plt.subplots(3, 1, figsize=(11, 10), sharex=True, height_ratios=[1.2, 1, 1],
+                                        layout="constrained")
+    for name, off, col in (("n", 0.0, "tab:blue"), ("o", np.pi / 2, "tab:red")):
+        sym = "\\varphi" if name == "n" else "\\varphi + \\pi/2"
+        ax0.plot(t, s["phi"] + off, color=col, linewidth=2.2, alpha=0.6, label=f"angle of ${name}$ (${sym}$) actual")
+        ax0.plot(t, s["phi_des"] + off, color=col, linestyle="--", linewidth=1.3, zorder=4,
+                 label=f"angle of ${name}$ desired")
+    _time_axis(ax0, t, "angle (rad)")
+    ax0.set_title("(a) angles of the end-effector vectors n and o, desired and actual")
+    ax0.legend(loc="center right", ncol=2, fontsize=9)
+
+    ax1.plot(t, en, color="tab:purple", linewidth=0.8, label="$e_n = \\mathrm{wrap}(\\varphi_d - \\varphi)$")
+    ax1.axhline(0.0, color="0.3", linewidth=0.6)
+    _time_axis(ax1, t, "$e_n$ (rad)")
+    ax1.set_title("(b) orientation error, desired - actual (same for n and o)")
+    ax1.legend(loc="upper right", fontsize=9)
+    ax1.ticklabel_format(axis="y", style="sci", scilimits=(-2, 3))
+
+    ax2.semilogy(t, _positive(np.abs(en)), color="tab:purple", linewidth=0.7, label="$|e_n|$")
+    _log_limits(ax2, np.abs(en))
+    _annotate_max(ax2, t, np.abs(en), "rad", color="tab:purple")
+    _time_axis(ax2, t, "$|e_n|$ (rad, log scale)")
+    ax2.set_title("(c) orientation error magnitude (log scale)")
+    ax2.legend(loc="lower right", fontsize=9)
+    ax2.set_xlabel("time t (s)")
+    fig.suptitle(f"{title}: end-effector orientation angle (cf. Figs. 28-30)")
+    return _save(fig, path)
+
+
+def _fig_adaptation(s, title, path):
+    t = s["t"]
+    fig, axes = plt.subplots(3, 1, figsize=(11, 8), sharex=True, layout="constrained")
+    for j, ax in enumerate(axes):
+        ax.plot(t, s["z_hat"][:, j], color=JOINT_COLORS[j], linewidth=1.0, label=f"$\\hat z_{{{j + 1}}}$ (joint {j + 1})")
+        _time_axis(ax, t, f"$\\hat z_{{{j + 1}}}$ (rad/s²)")
+        ax.legend(loc="lower right", fontsize=9)
+        ax.ticklabel_format(axis="y", style="sci", scilimits=(-2, 3))
+    axes[-1].set_xlabel("time t (s)")
+    axes[0].set_title("adaptive switching gains $\\hat z$ per joint")
+    fig.suptitle(f"{title}: gain adaptation (not in the paper)")
+    return _save(fig, path)
+
+
+def run_figures(series: dict, title: str, out_dir, prefix: str) -> list[Path]:
+    """Write the figures of one run (see the module docstring) into ``out_dir``; return their paths.
+
+    ``series``: dict of arrays (``SERIES_KEYS``; those of ``RUN_KEYS`` are required), ``title`` names the run
+    in every figure title (e.g. "case2 (mjx)"), ``prefix`` starts every file name.
+    Raises ValueError naming a missing key or a wrongly shaped array.
+    """
+    s = _validated(series, RUN_KEYS)
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    f = lambda name: out / f"{prefix}_{name}.png"  # noqa: E731
+    return [
+        _fig_torques(s, title, f("torques")),
+        _fig_path(s, title, f("path")),
+        _fig_cartesian(s, title, f("position"), "p", "p", "m", "15-17"),
+        _fig_cartesian(s, title, f("velocity"), "v", "v", "m/s", "18-20"),
+        _fig_cartesian(s, title, f("acceleration"), "acc", "a", "m/s²", "21-23", noisy=True),
+        _fig_orientation(s, title, f("orientation")),
+        _fig_angle(s, title, f("angle")),
+        _fig_adaptation(s, title, f("adaptation")),
+    ]
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# comparison
+# ----------------------------------------------------------------------------------------------------------------
+
+def comparison_figure(runs: dict[str, dict], out_path, title: str = "comparison of runs") -> Path:
+    """Overlay e_p(t) and |e_n(t)| (log scales) of several runs, one line per run name; write ``out_path``."""
+    if not runs:
+        raise ValueError("comparison_figure: no runs given")
+    data = {name: _validated(r, COMPARISON_KEYS, what=f"run {name!r}") for name, r in runs.items()}
+    fig, (ax0, ax1) = plt.subplots(2, 1, figsize=(11, 8), sharex=True, layout="constrained")
+    cmap = plt.get_cmap("tab10")
+    eps, ens = [], []
+    t_lo, t_hi = np.inf, -np.inf
+    for k, (name, s) in enumerate(data.items()):
+        t = s["t"]
+        t_lo, t_hi = min(t_lo, t[0]), max(t_hi, t[-1])
+        ep, en = position_error(s), np.abs(orientation_error(s))
+        eps.append(ep)
+        ens.append(en)
+        col = cmap(k % 10)
+        ax0.semilogy(t, _positive(ep), color=col, linewidth=0.9, label=f"{name} (max {np.nanmax(ep):.2e} m)")
+        ax1.semilogy(t, _positive(en), color=col, linewidth=0.9, label=f"{name} (max {np.nanmax(en):.2e} rad)")
+    tt = np.array([t_lo, t_hi])
+    for ax, arrs, lab, what in ((ax0, eps, "$e_p = |p_d - p|$ (m, log scale)", "(a) position error"),
+                                (ax1, ens, "$|e_n|$ (rad, log scale)", "(b) orientation error")):
+        _log_limits(ax, *arrs)
+        _time_axis(ax, tt, lab)
+        ax.set_title(what)
+        ax.legend(loc="best", fontsize=9)
+    ax1.set_xlabel("time t (s)")
+    fig.suptitle(title)
+    return _save(fig, Path(out_path))

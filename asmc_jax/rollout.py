@@ -1,0 +1,254 @@
+"""Closed-loop rollout: ASMC + MJX plant, one pure step scanned over time.
+
+``control_step(params, carry, x) -> (carry, record)`` is the single step function: the controller
+samples the plant at t_k = k T_c, its torque is held for ``physics_substeps`` MJX steps (zero-order
+hold), and the run's metrics are reduced on the fly (``asmc_jax.metrics``). ``rollout`` is a
+``jax.lax.scan`` of it; nothing here is jit-compiled or vmapped: that happens at the call site (see
+``simulate``, the host-side driver, which vmaps over scenarios, jit-compiles, and scans in time chunks
+so it can show progress).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+
+from asmc_jax import dynamics, metrics, plants
+from asmc_jax.controller import ControllerState, Gains, Reference, asmc_step, init_state
+from asmc_jax.robot import RobotParams, quiet_import
+from asmc_jax.trajectory import TrajectoryConfig, reference_table
+
+with quiet_import():
+    from mujoco import mjx
+
+
+@dataclasses.dataclass(frozen=True)
+class SimConfig:
+    """Time grid and physics of a rollout (static: changing it recompiles).
+
+    Attributes:
+      horizon: simulated time, s.
+      control_period: controller sample period T_c, s (zero-order hold).
+      physics_substeps: physics steps per control period; the physics timestep is T_c / substeps.
+      integrator: MuJoCo integrator, "rk4", "euler" (semi-implicit, implicit in damping) or
+        "implicitfast".
+      friction: "explicit", or "implicit" (linearly implicit through dof_damping; euler and implicitfast
+        only, see ``asmc_jax.plants``). The friction force is held over each physics step.
+
+    Defaults from the timestep-convergence check (``asmc convergence``, README): RK4 with 2 substeps
+    (0.5 ms) under a 1 ms control period. Halving the physics timestep moves every metric of the
+    paper's three cases by less than 1% in float64. Euler at 1 ms leaves case 1's errors ~15x too large
+    (first order), and RK4 at 1 ms lets the stiff friction chatter (tau_tv x18 in cases 2, 3).
+      max_joint_angle: |q| beyond this (rad) counts as diverged.
+      max_joint_speed: |qdot| beyond this (rad/s) counts as diverged.
+      settle_time: start of the ep_max_after_1s window, s.
+      phase2_window: (start, end) of the en_max_phase2 window (line AB of the default trajectory), s.
+    """
+
+    horizon: float = 10.0
+    control_period: float = 1e-3
+    physics_substeps: int = 2
+    integrator: str = "rk4"
+    friction: str = "explicit"
+    max_joint_angle: float = 100.0
+    max_joint_speed: float = 100.0
+    settle_time: float = 1.0
+    phase2_window: tuple[float, float] = (4.0, 10.0)
+
+    def __post_init__(self):
+        for name in ("horizon", "control_period", "max_joint_angle", "max_joint_speed"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value) or value <= 0:
+                raise ValueError(f"sim.{name}: must be a finite number > 0, got {value!r}")
+        if isinstance(self.physics_substeps, bool) or not isinstance(self.physics_substeps, int) or self.physics_substeps < 1:
+            raise ValueError(f"sim.physics_substeps: must be an integer >= 1, got {self.physics_substeps!r}")
+        if self.integrator not in plants.INTEGRATORS:
+            raise ValueError(f"sim.integrator: must be one of {sorted(plants.INTEGRATORS)}, got {self.integrator!r}")
+        if self.friction not in plants.FRICTION_MODES:
+            raise ValueError(f"sim.friction: must be one of {list(plants.FRICTION_MODES)}, got {self.friction!r}")
+        if self.friction == "implicit" and self.integrator == "rk4":
+            raise ValueError("sim.friction: 'implicit' needs integrator 'euler' or 'implicitfast' (rk4 treats damping explicitly)")
+        steps = self.horizon / self.control_period
+        if abs(steps - round(steps)) > 1e-6 * max(1.0, steps):
+            raise ValueError(f"sim.horizon: must be a whole number of control periods ({self.control_period} s), got {self.horizon}")
+
+    @property
+    def n_steps(self) -> int:
+        """Number of control samples."""
+        return int(round(self.horizon / self.control_period))
+
+    @property
+    def physics_timestep(self) -> float:
+        return self.control_period / self.physics_substeps
+
+    def times(self) -> np.ndarray:
+        return np.arange(self.n_steps) * self.control_period
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class RefSample:
+    """Desired trajectory at one control sample (rows of the reference table)."""
+
+    t: jax.Array
+    q: jax.Array
+    qd: jax.Array
+    qdd: jax.Array
+    p: jax.Array
+    v: jax.Array
+    acc: jax.Array
+    phi: jax.Array
+
+
+def make_reference(traj: TrajectoryConfig, sim: SimConfig, dtype=jnp.float32) -> RefSample:
+    """The reference table on the control grid, shape (n_steps, ...), built in float64 then cast."""
+    times = sim.times()
+    table = reference_table(traj, times)
+    return RefSample(
+        t=jnp.asarray(times, dtype), q=jnp.asarray(table["q_des"], dtype), qd=jnp.asarray(table["qd_des"], dtype),
+        qdd=jnp.asarray(table["qdd_des"], dtype), p=jnp.asarray(table["p_des"], dtype),
+        v=jnp.asarray(table["v_des"], dtype), acc=jnp.asarray(table["acc_des"], dtype),
+        phi=jnp.asarray(table["phi_des"], dtype),
+    )
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class Params:
+    """Everything a rollout reads (traced): plant model and parameters, gains, nominal model."""
+
+    model: Any  # mjx.Model, unbatched
+    plant: plants.PlantParams
+    gains: Gains
+    nominal: RobotParams
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class Carry:
+    data: Any  # mjx.Data
+    ctrl: ControllerState
+    acc: metrics.Accumulator
+
+
+def ee_kinematics(nominal: RobotParams, q, qd, qdd):
+    """End-effector position (m), velocity (m/s) and acceleration (m/s^2) in the plane, each (2,).
+
+    The plant's geometry is the nominal one (scenarios perturb mass properties only).
+    """
+    pos = lambda qq: dynamics.end_effector(nominal, qq)
+    vel_fn = lambda qq, qqd: jax.jvp(pos, (qq,), (qqd,))
+    (p, v), (_, a) = jax.jvp(vel_fn, (q, qd), (qd, qdd))
+    return p, v, a
+
+
+def control_step(params: Params, sim: SimConfig, carry: Carry, x: RefSample, record: bool = False):
+    """One control period: measure, command, hold for the physics substeps, reduce metrics."""
+    data = carry.data
+    q, qd = data.qpos, data.qvel
+    ref = Reference(q=x.q, qd=x.qd, qdd=x.qdd)
+    tau_c, ctrl = asmc_step(params.gains, params.nominal, carry.ctrl, q, qd, ref, sim.control_period)
+    tau_a = plants.actuator_torque(params.plant, tau_c, x.t)
+
+    def substep(d, _):
+        return plants.mjx_substep(params.model, params.plant.friction, d, tau_a, sim.friction), None
+
+    data_next, _ = jax.lax.scan(substep, data, None, length=sim.physics_substeps)
+    qdd_mean = (data_next.qvel - qd) / sim.control_period
+    p, v, a = ee_kinematics(params.nominal, q, qd, qdd_mean)
+    sample = metrics.Sample(t=x.t, q=q, qd=qd, tau_c=tau_c, p=p, v=v, a=a, phi=jnp.sum(q))
+    acc = metrics.update(carry.acc, sample, x, sim)
+    out = None
+    if record:
+        out = dict(t=x.t, q=q, qd=qd, qdd=qdd_mean, q_des=x.q, qd_des=x.qd, qdd_des=x.qdd, p=p, p_des=x.p, v=v,
+                   v_des=x.v, acc=a, acc_des=x.acc, phi=jnp.sum(q), phi_des=x.phi, tau_c=tau_c, tau_a=tau_a,
+                   z_hat=carry.ctrl.z_hat)
+    return Carry(data=data_next, ctrl=ctrl, acc=acc), out
+
+
+def init_carry(model: mjx.Model, dtype=jnp.float32) -> Carry:
+    """Rest at q = qdot = 0 (point O), z_hat = 0, empty metrics."""
+    with quiet_import():
+        data = mjx.make_data(model, impl="jax")
+    return Carry(data=data, ctrl=init_state(dtype), acc=metrics.init(dtype))
+
+
+def rollout(params: Params, sim: SimConfig, carry: Carry, ref: RefSample, record: bool = False):
+    """Scan ``control_step`` over the reference rows ``ref`` (leading axis: time)."""
+    params = dataclasses.replace(params, model=plants.perturb(params.model, params.plant))
+    step = lambda c, x: control_step(params, sim, c, x, record)
+    return jax.lax.scan(step, carry, ref)
+
+
+def _chunk_length(n_steps: int, target: int) -> int:
+    """Largest divisor of ``n_steps`` not above ``target`` (the time-chunk length of ``simulate``)."""
+    for k in range(min(target, n_steps), 0, -1):
+        if n_steps % k == 0:
+            return k
+    return n_steps
+
+
+def simulate(
+    mj_model: mujoco.MjModel,
+    plant_batch: plants.PlantParams,
+    gains: Gains,
+    sim: SimConfig,
+    traj: TrajectoryConfig | None = None,
+    nominal: RobotParams | None = None,
+    record: bool = False,
+    chunk_seconds: float = 1.0,
+    progress=None,
+    dtype=jnp.float32,
+):
+    """Host-side driver: run a batch of plants (leading axis of ``plant_batch``) in MJX.
+
+    One ``jit(vmap(rollout))`` over scenarios, called on successive time chunks of about
+    ``chunk_seconds`` (one compilation; the carry is threaded between chunks) so that ``progress``, a
+    callable taking the number of control steps just done, can report.
+
+    Returns:
+      (metrics, series): metrics a dict of NumPy arrays with a leading batch axis; series None, or when
+      ``record`` a dict of NumPy arrays (batch, n_steps, ...).
+    """
+    from asmc_jax.robot import NOMINAL
+
+    traj = traj or TrajectoryConfig()
+    nominal = (nominal or NOMINAL).astype(dtype)
+    model = put_configured(mj_model, sim)
+    ref = make_reference(traj, sim, dtype)
+    plant_batch = jax.tree_util.tree_map(lambda x: jnp.asarray(x, dtype), plant_batch)
+    batch = plant_batch.lam.shape[0]
+    params = Params(model=model, plant=plant_batch, gains=gains, nominal=nominal)
+    in_axes = Params(model=None, plant=0, gains=None, nominal=None)
+    carry = jax.vmap(lambda _: init_carry(model, dtype))(jnp.arange(batch))
+
+    def chunk(params, carry, ref_chunk):
+        return rollout(params, sim, carry, ref_chunk, record)
+
+    run = jax.jit(jax.vmap(chunk, in_axes=(in_axes, 0, None)))
+    k = _chunk_length(sim.n_steps, max(1, int(round(chunk_seconds / sim.control_period))))
+    pieces = []
+    for start in range(0, sim.n_steps, k):
+        ref_chunk = jax.tree_util.tree_map(lambda x: x[start:start + k], ref)
+        carry, out = run(params, carry, ref_chunk)
+        jax.block_until_ready(carry.acc.n)
+        if record:
+            pieces.append(jax.tree_util.tree_map(np.asarray, out))
+        if progress is not None:
+            progress(k)
+    result = {k_: np.asarray(v) for k_, v in metrics.finalize(carry.acc, sim).items()}
+    series = None
+    if record:
+        series = {name: np.concatenate([p[name] for p in pieces], axis=1) for name in pieces[0]}
+    return result, series
+
+
+def put_configured(mj_model: mujoco.MjModel, sim: SimConfig) -> mjx.Model:
+    """MJX model with the timestep and integrator of ``sim``."""
+    return plants.put_model(plants.configure(mj_model, sim.physics_timestep, sim.integrator))
