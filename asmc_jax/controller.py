@@ -22,6 +22,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from asmc_jax.errors import InputError
+
 from asmc_jax import dynamics
 from asmc_jax.robot import RobotParams
 
@@ -60,24 +62,27 @@ class Gains:
         return out
 
 
-def make_gains(b, h, psi, sigma, saturation: str = "sat", dtype=jnp.float32, where: str = "gains") -> Gains:
-    """Build and check gains: each a positive finite scalar or 3-vector; ``saturation`` a known name."""
+def make_gains(b, h, psi, sigma, saturation: str = "sat", dtype=np.float64, where: str = "gains") -> Gains:
+    """Build and check gains: each a positive finite scalar or 3-vector; ``saturation`` a known name.
+
+    The arrays are NumPy (host side, float64 by default); the rollout casts them to its dtype.
+    """
     if saturation not in SATURATIONS:
-        raise ValueError(f"{where}.saturation: must be one of {sorted(SATURATIONS)}, got {saturation!r}")
+        raise InputError(f"{where}.saturation: must be one of {sorted(SATURATIONS)}, got {saturation!r}")
     values = {}
     for name, value in zip(GAIN_FIELDS, (b, h, psi, sigma)):
         arr = np.asarray(value, dtype=np.float64)
         if arr.ndim == 0:
             arr = np.full(3, float(arr))
         if arr.shape != (3,):
-            raise ValueError(f"{where}.{name}: must be a number or a list of 3 numbers, got shape {arr.shape}")
+            raise InputError(f"{where}.{name}: must be a number or a list of 3 numbers, got shape {arr.shape}")
         if not np.all(np.isfinite(arr)) or np.any(arr <= 0):
-            raise ValueError(f"{where}.{name}: every entry must be finite and > 0, got {arr.tolist()}")
-        values[name] = jnp.asarray(arr, dtype)
+            raise InputError(f"{where}.{name}: every entry must be finite and > 0, got {arr.tolist()}")
+        values[name] = np.asarray(arr, dtype)
     return Gains(**values, saturation=saturation)
 
 
-def paper_gains(saturation: str = "sat", dtype=jnp.float32) -> Gains:
+def paper_gains(saturation: str = "sat", dtype=np.float64) -> Gains:
     """The paper's gains (Section 5): b = 15, h = 0.1, psi = 60, sigma = 1 on every joint."""
     return make_gains(15.0, 0.1, 60.0, 1.0, saturation, dtype)
 
@@ -137,3 +142,41 @@ def asmc_step(
     tau_c = m_hat @ accel + dynamics.bias_forces(nominal, q, qd)
     z_next = state.z_hat + dt * gains.psi * s * switch
     return tau_c, ControllerState(z_hat=z_next)
+
+
+GAINS_KEYS = GAIN_FIELDS + ("saturation",)
+
+
+def gains_from_json(obj, where: str = "gains", dtype=np.float64) -> Gains:
+    """Gains from ``{"b": [3], "h": [3], "psi": [3], "sigma": [3], "saturation": "sat" | "tanh"}``."""
+    if not isinstance(obj, dict):
+        raise InputError(f"{where}: must be a JSON object with keys {list(GAINS_KEYS)}")
+    unknown = sorted(set(obj) - set(GAINS_KEYS))
+    if unknown:
+        raise InputError(f"{where}: unknown field(s) {unknown}; allowed: {list(GAINS_KEYS)}")
+    missing = [k for k in GAIN_FIELDS if k not in obj]
+    if missing:
+        raise InputError(f"{where}: missing field(s) {missing}")
+    for k in GAIN_FIELDS:
+        v = obj[k]
+        ok = isinstance(v, list) and len(v) == 3 and all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in v)
+        if not ok:
+            raise InputError(f"{where}.{k}: must be a list of 3 numbers, got {v!r}")
+    return make_gains(obj["b"], obj["h"], obj["psi"], obj["sigma"], obj.get("saturation", "sat"), dtype, where)
+
+
+def load_gains(source, dtype=np.float64) -> Gains:
+    """Gains from a JSON file, or the paper's (hard sat) for the name ``paper``."""
+    import json
+    from pathlib import Path
+
+    if str(source) == "paper":
+        return paper_gains("sat", dtype)
+    path = Path(source)
+    if not path.is_file():
+        raise InputError(f"gains: file {str(path)!r} not found (or use 'paper')")
+    try:
+        obj = json.loads(path.read_text())
+    except json.JSONDecodeError as exc:
+        raise InputError(f"gains: {path} is not valid JSON: {exc}") from None
+    return gains_from_json(obj, f"gains {path.name}", dtype)

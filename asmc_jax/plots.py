@@ -9,15 +9,19 @@ file                            shows                                           
 ``{prefix}_torques.png``        (a) control torque tau_c, (b) actuator torque tau_a    9, 13, 14
                                 (after the fault), one row per joint, N m
 ``{prefix}_path.png``           (a) end-effector path in the x0-y0 plane, desired vs   10-12
-                                actual, points O, A, B; (b) e_p = |p_d - p|, log, m
+                                actual, points O, A, B, inset: zoom (mm) around the
+                                largest e_p; (b) e_p = |p_d - p|, log, m
 ``{prefix}_position.png``       (a) p_x, p_y desired and actual, m; (b) errors         15-17
                                 e_x, e_y = desired - actual, m; (c) |e_x|, |e_y|, log
 ``{prefix}_velocity.png``       same for the end-effector velocity, m/s                18-20
 ``{prefix}_acceleration.png``   same for the end-effector acceleration, m/s^2          21-23
                                 (desired drawn on top of the possibly chattering
-                                actual curve)
+                                actual curve; y-range clipped to 99 % of the actual
+                                samples when spikes would flatten the rest)
 ``{prefix}_orientation.png``    vectors n and o of the end effector drawn as arrows    24-27
-                                along the path, desired vs actual, (a) n, (b) o
+                                along the path (~25, spaced by path length + turning),
+                                desired vs actual, (a) n, (b) o; (a'), (b') phase 1
+                                (O to A, where phi turns) enlarged
 ``{prefix}_angle.png``          (a) angles of n (phi = q1+q2+q3) and of o (phi+pi/2),  28-30
                                 desired and actual, rad; (b) e_n = wrap(phi_d - phi),
                                 rad; (c) |e_n|, log
@@ -69,7 +73,7 @@ AXIS_COLORS = ("tab:blue", "tab:red")  # x, y: actual curves (light) and errors
 DES_COLORS = ("navy", "darkred")  # x, y: desired curves (dark, dashed, drawn on top)
 DES_STYLE = dict(color="black", linestyle="--", linewidth=1.2)
 N_ARROWS = 25
-LOG_FLOOR_DECADES = 7  # a log panel shows at most this many decades below its maximum
+LOG_FLOOR_DECADES = 6  # a log panel shows at most this many decades below its maximum
 
 
 # ----------------------------------------------------------------------------------------------------------------
@@ -115,17 +119,11 @@ def orientation_error(s: dict) -> np.ndarray:
 # drawing helpers
 # ----------------------------------------------------------------------------------------------------------------
 
-def _umask() -> int:
-    mask = os.umask(0)
-    os.umask(mask)
-    return mask
-
-
 def _save(fig, path: Path) -> Path:
     try:
         with atomic_path(path, suffix=".png") as tmp:
             fig.savefig(tmp, format="png", dpi=DPI)
-            os.chmod(tmp, 0o666 & ~_umask())  # mkstemp makes 0600 files; give the PNG ordinary permissions
+            os.chmod(tmp, 0o644)  # mkstemp makes 0600 files; give the PNG ordinary permissions
     finally:
         plt.close(fig)
     return path
@@ -137,9 +135,14 @@ def _phases(ax, t):
             ax.axvline(tp, color="0.55", linestyle=":", linewidth=0.9, zorder=0)
 
 
-def _time_axis(ax, t, ylabel: str):
-    # samples are t_k = k dt, k < N: end the axis at N dt (10 s, not 9.999 s)
-    ax.set_xlim(t[0], t[-1] + (t[-1] - t[0]) / max(len(t) - 1, 1))
+def _t_end(t) -> float:
+    """End of the horizon: samples are t_k = t_0 + k dt, k < N, so N dt (10 s, not 9.999 s)."""
+    end = t[0] + len(t) * (t[-1] - t[0]) / max(len(t) - 1, 1)
+    return float(np.round(end, 6))  # rounded: float32 times give 9.9999995
+
+
+def _time_axis(ax, t, ylabel: str, t_end: float | None = None):
+    ax.set_xlim(t[0], _t_end(t) if t_end is None else t_end)
     ax.set_ylabel(ylabel)
     ax.grid(True, alpha=0.35)
     ax.grid(True, which="minor", alpha=0.12)
@@ -244,7 +247,7 @@ def _path_zoom(ax0, s, t, ep):
         return
     i = int(np.nanargmax(ep))
     c = s["p_des"][i]
-    half = 4.0 * ep[i] * 1e3  # mm
+    half = 2.5 * ep[i] * 1e3  # mm
     axins = ax0.inset_axes([0.56, 0.50, 0.42, 0.42])
     near = np.abs(t - t[i]) <= 1.5  # a window in time keeps other passes through the same place out
     d_act = (s["p"][near] - c) * 1e3
@@ -262,7 +265,7 @@ def _path_zoom(ax0, s, t, ep):
     axins.tick_params(labelsize=7)
     axins.set_xlabel("$\\Delta x_0$ (mm)", fontsize=8, labelpad=1)
     axins.set_ylabel("$\\Delta y_0$ (mm)", fontsize=8, labelpad=1)
-    axins.set_title(f"zoom at max $e_p$ = {ep[i]:.2e} m (t = {t[i]:.2f} s)", fontsize=8)
+    axins.set_title(f"zoom at max $e_p$ (t = {t[i]:.2f} s), mm", fontsize=8)
 
 
 def _fig_path(s, title, path):
@@ -362,16 +365,21 @@ def _quiver_pair(ax, s, idx, off, length, name, width, label=True):
               zorder=3, label=f"${name}$ actual" if label else None, **kw)
 
 
-def _limits_with_arrows(ax, pts, pad, ratio=None):
-    """Limits around pts (+ pad); with ratio, widened to height/width = ratio in data units (fills the box)."""
+def _bounds(pts, pad):
     pts = pts[np.isfinite(pts).all(axis=1)]
-    lo, hi = pts.min(axis=0) - pad, pts.max(axis=0) + pad
-    if ratio is not None:
-        mid, w, h = (lo + hi) / 2.0, hi[0] - lo[0], hi[1] - lo[1]
-        w, h = max(w, h / ratio), max(h, w * ratio)
-        lo, hi = mid - np.array([w, h]) / 2.0, mid + np.array([w, h]) / 2.0
-    ax.set_xlim(lo[0], hi[0])
-    ax.set_ylim(lo[1], hi[1])
+    if len(pts) == 0:
+        return np.array([-1.0, -1.0]), np.array([1.0, 1.0])
+    return pts.min(axis=0) - pad, pts.max(axis=0) + pad
+
+
+def _arrow_tips(s, idx, length):
+    """Bases and tips of the n and o arrows (desired and actual) at samples idx."""
+    out = [s["p"][idx], s["p_des"][idx]]
+    for off in (0.0, np.pi / 2):
+        for pk, fk in (("p", "phi"), ("p_des", "phi_des")):
+            ang = s[fk][idx] + off
+            out.append(s[pk][idx] + length * np.stack([np.cos(ang), np.sin(ang)], axis=1))
+    return np.vstack(out)
 
 
 def _fig_orientation(s, title, path):
@@ -381,46 +389,53 @@ def _fig_orientation(s, title, path):
     span = float(np.ptp(pts, axis=0).max()) if len(pts) else 0.4
     length = 0.07 * max(span, 0.05)  # arrow length, m
     idx = _subsample(s, length)
-    phase1 = np.flatnonzero(t <= PHASE_TIMES[0])  # the turn near O-A, enlarged in a lower panel
+    lo, hi = _bounds(np.vstack([pts, _arrow_tips(s, idx, length)]), 0.4 * length)
+    ratio_main = (hi[1] - lo[1]) / (hi[0] - lo[0])
+
+    phase1 = np.flatnonzero(t <= PHASE_TIMES[0])  # the turn near O-A, enlarged in a lower row
     zoom = len(phase1) >= 2
+    col_w = 6.0  # inches per panel column
     if zoom:
-        fig, axes = plt.subplots(2, 2, figsize=(14, 10.5), height_ratios=[3, 1.25], layout="constrained")
+        sub = phase1[np.unique(np.linspace(0, len(phase1) - 1, 12).round().astype(int))]
+        small = length / 3.0
+        zlo, zhi = _bounds(np.vstack([s["p"][phase1], s["p_des"][phase1], _arrow_tips(s, sub, small)]),
+                           0.3 * small)
+        ratio_zoom = float(np.clip((zhi[1] - zlo[1]) / (zhi[0] - zlo[0]), 0.2, 1.5))
+        fig, axes = plt.subplots(2, 2, figsize=(2 * col_w + 1.2, col_w * (ratio_main + ratio_zoom) + 2.6),
+                                 height_ratios=[ratio_main, ratio_zoom], layout="constrained")
         main, lower = axes[0], axes[1]
     else:
-        fig, main = plt.subplots(1, 2, figsize=(14, 7.4), layout="constrained")
-        lower = (None, None)
+        fig, main = plt.subplots(1, 2, figsize=(2 * col_w + 1.2, col_w * ratio_main + 1.6), layout="constrained")
     for k, (name, off, tag) in enumerate((("n", 0.0, "a"), ("o", np.pi / 2, "b"))):
         ax = main[k]
         ax.plot(s["p_des"][:, 0], s["p_des"][:, 1], color="0.6", linewidth=1.0, zorder=1, label="desired path")
         _quiver_pair(ax, s, idx, off, length, name, 0.0035)
         _draw_points(ax)
-        _limits_with_arrows(ax, pts, 1.6 * length)
+        ax.set_xlim(lo[0], hi[0])
+        ax.set_ylim(lo[1], hi[1])
         ax.set_aspect("equal", adjustable="box")
         ax.set_xlabel("$x_0$ (m)")
         ax.set_ylabel("$y_0$ (m)")
         ax.grid(True, alpha=0.35)
         ax.legend(loc="upper right", fontsize=9)
         ang = "$\\varphi$" if name == "n" else "$\\varphi + \\pi/2$"
-        ax.set_title(f"({tag}) vector ${name}$, angle {ang}: {len(idx)} samples along the path "
-                     f"(arrows {length * 100:.1f} cm)", fontsize=11)
+        ax.set_title(f"({tag}) vector ${name}$ (angle {ang}), {len(idx)} samples along the path, "
+                     f"arrows {length * 100:.1f} cm", fontsize=10)
         if zoom:
             axz = lower[k]
-            sub = phase1[np.unique(np.linspace(0, len(phase1) - 1, 12).round().astype(int))]
-            small = length / 3.0
-            axz.plot(s["p_des"][phase1, 0], s["p_des"][phase1, 1], color="0.6", linewidth=1.0, zorder=1,
-                     label="desired path")
+            axz.plot(s["p_des"][phase1, 0], s["p_des"][phase1, 1], color="0.6", linewidth=1.0, zorder=1)
             axz.plot(s["p"][phase1, 0], s["p"][phase1, 1], color="tab:red", linewidth=0.8, alpha=0.6, zorder=1,
                      label="actual path")
-            _quiver_pair(axz, s, sub, off, small, name, 0.004)
-            tips = np.vstack([s["p"][phase1], s["p_des"][phase1]])
-            _limits_with_arrows(axz, tips, 1.3 * small)
+            _quiver_pair(axz, s, sub, off, small, name, 0.004, label=False)
+            axz.set_xlim(zlo[0], zhi[0])
+            axz.set_ylim(zlo[1], zhi[1])
             axz.set_aspect("equal", adjustable="box")
             axz.grid(True, alpha=0.3)
             axz.set_xlabel("$x_0$ (m)")
             axz.set_ylabel("$y_0$ (m)")
-            axz.legend(loc="center left", bbox_to_anchor=(1.01, 0.5), fontsize=8)
-            axz.set_title(f"({tag}') phase 1 (0-{PHASE_TIMES[0]:g} s, O to A) enlarged: {len(sub)} samples "
-                          f"evenly in time (arrows {small * 100:.1f} cm)", fontsize=10)
+            axz.legend(loc="lower left", fontsize=8)
+            axz.set_title(f"({tag}') phase 1 (0-{PHASE_TIMES[0]:g} s, O to A) enlarged, {len(sub)} samples "
+                          f"evenly in time, arrows {small * 100:.1f} cm", fontsize=10)
     fig.suptitle(f"{title}: end-effector orientation vectors n, o along the path (cf. Figs. 24-27)")
     return _save(fig, path)
 
@@ -506,21 +521,21 @@ def comparison_figure(runs: dict[str, dict], out_path, title: str = "comparison 
     fig, (ax0, ax1) = plt.subplots(2, 1, figsize=(11, 8), sharex=True, layout="constrained")
     cmap = plt.get_cmap("tab10")
     eps, ens = [], []
-    t_lo, t_hi = np.inf, -np.inf
+    t_lo, t_end = np.inf, -np.inf
     for k, (name, s) in enumerate(data.items()):
         t = s["t"]
-        t_lo, t_hi = min(t_lo, t[0]), max(t_hi, t[-1])
+        t_lo, t_end = min(t_lo, t[0]), max(t_end, _t_end(t))
         ep, en = position_error(s), np.abs(orientation_error(s))
         eps.append(ep)
         ens.append(en)
         col = cmap(k % 10)
         ax0.semilogy(t, _positive(ep), color=col, linewidth=0.9, label=f"{name} (max {np.nanmax(ep):.2e} m)")
         ax1.semilogy(t, _positive(en), color=col, linewidth=0.9, label=f"{name} (max {np.nanmax(en):.2e} rad)")
-    tt = np.array([t_lo, t_hi])
+    tt = np.array([t_lo, t_end])
     for ax, arrs, lab, what in ((ax0, eps, "$e_p = |p_d - p|$ (m, log scale)", "(a) position error"),
                                 (ax1, ens, "$|e_n|$ (rad, log scale)", "(b) orientation error")):
         _log_limits(ax, *arrs)
-        _time_axis(ax, tt, lab)
+        _time_axis(ax, tt, lab, t_end=t_end)
         ax.set_title(what)
         ax.legend(loc="best", fontsize=9)
     ax1.set_xlabel("time t (s)")

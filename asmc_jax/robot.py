@@ -24,6 +24,8 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 
+from asmc_jax.errors import InputError
+
 #: Default robot model, ``mjcf/serpent1.xml`` at the project root.
 DEFAULT_MJCF = Path(__file__).resolve().parents[1] / "mjcf" / "serpent1.xml"
 
@@ -33,7 +35,7 @@ JOINTS = ("joint1", "joint2", "joint3")
 N_JOINTS = 3
 
 
-class ModelError(ValueError):
+class ModelError(InputError):
     """A robot model file is missing or does not describe the Serpent 1 structure."""
 
 

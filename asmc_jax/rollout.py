@@ -19,6 +19,8 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 
+from asmc_jax.errors import InputError
+
 from asmc_jax import dynamics, metrics, plants
 from asmc_jax.controller import ControllerState, Gains, Reference, asmc_step, init_state
 from asmc_jax.robot import RobotParams, quiet_import
@@ -65,18 +67,18 @@ class SimConfig:
         for name in ("horizon", "control_period", "max_joint_angle", "max_joint_speed"):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value) or value <= 0:
-                raise ValueError(f"sim.{name}: must be a finite number > 0, got {value!r}")
+                raise InputError(f"sim.{name}: must be a finite number > 0, got {value!r}")
         if isinstance(self.physics_substeps, bool) or not isinstance(self.physics_substeps, int) or self.physics_substeps < 1:
-            raise ValueError(f"sim.physics_substeps: must be an integer >= 1, got {self.physics_substeps!r}")
+            raise InputError(f"sim.physics_substeps: must be an integer >= 1, got {self.physics_substeps!r}")
         if self.integrator not in plants.INTEGRATORS:
-            raise ValueError(f"sim.integrator: must be one of {sorted(plants.INTEGRATORS)}, got {self.integrator!r}")
+            raise InputError(f"sim.integrator: must be one of {sorted(plants.INTEGRATORS)}, got {self.integrator!r}")
         if self.friction not in plants.FRICTION_MODES:
-            raise ValueError(f"sim.friction: must be one of {list(plants.FRICTION_MODES)}, got {self.friction!r}")
+            raise InputError(f"sim.friction: must be one of {list(plants.FRICTION_MODES)}, got {self.friction!r}")
         if self.friction == "implicit" and self.integrator == "rk4":
-            raise ValueError("sim.friction: 'implicit' needs integrator 'euler' or 'implicitfast' (rk4 treats damping explicitly)")
+            raise InputError("sim.friction: 'implicit' needs integrator 'euler' or 'implicitfast' (rk4 treats damping explicitly)")
         steps = self.horizon / self.control_period
         if abs(steps - round(steps)) > 1e-6 * max(1.0, steps):
-            raise ValueError(f"sim.horizon: must be a whole number of control periods ({self.control_period} s), got {self.horizon}")
+            raise InputError(f"sim.horizon: must be a whole number of control periods ({self.control_period} s), got {self.horizon}")
 
     @property
     def n_steps(self) -> int:
@@ -224,6 +226,7 @@ def simulate(
     ref = make_reference(traj, sim, dtype)
     plant_batch = jax.tree_util.tree_map(lambda x: jnp.asarray(x, dtype), plant_batch)
     batch = plant_batch.lam.shape[0]
+    gains = jax.tree_util.tree_map(lambda x: jnp.asarray(x, dtype), gains)
     params = Params(model=model, plant=plant_batch, gains=gains, nominal=nominal)
     in_axes = Params(model=None, plant=0, gains=None, nominal=None)
     carry = jax.vmap(lambda _: init_carry(model, dtype))(jnp.arange(batch))
@@ -232,6 +235,10 @@ def simulate(
         return rollout(params, sim, carry, ref_chunk, record)
 
     run = jax.jit(jax.vmap(chunk, in_axes=(in_axes, 0, None)))
+    # Commit every input to the device, as the outputs are: otherwise the second chunk sees committed
+    # arrays where the first saw uncommitted ones, and compiles again.
+    device = jax.devices()[0]
+    params, carry, ref = jax.device_put((params, carry, ref), device)
     k = _chunk_length(sim.n_steps, max(1, int(round(chunk_seconds / sim.control_period))))
     pieces = []
     for start in range(0, sim.n_steps, k):

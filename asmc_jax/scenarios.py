@@ -23,12 +23,14 @@ from pathlib import Path
 
 import numpy as np
 
+from asmc_jax.errors import InputError
+
 VECTOR_FIELDS = ("lambda", "mass_scale", "com_scale", "inertia_scale")
 SCALAR_FIELDS = ("friction_scale", "fault_time")
 ALL_FIELDS = ("name",) + VECTOR_FIELDS + SCALAR_FIELDS
 
 
-class ScenarioError(ValueError):
+class ScenarioError(InputError):
     """A scenario or scenario file is malformed; the message names the scenario and the field."""
 
 

@@ -33,6 +33,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from asmc_jax.errors import InputError
+
 from asmc_jax.robot import NOMINAL
 
 
@@ -59,24 +61,24 @@ class TrajectoryConfig:
         for name in ("phase1_accel", "phase2_accel", "singular_window"):
             value = getattr(self, name)
             if not (math.isfinite(value) and value > 0):
-                raise ValueError(f"trajectory.{name}: must be a finite time > 0 s, got {value}")
+                raise InputError(f"trajectory.{name}: must be a finite time > 0 s, got {value}")
         for name in ("phase1_start", "phase1_cruise", "phase2_cruise"):
             value = getattr(self, name)
             if not (math.isfinite(value) and value >= 0):
-                raise ValueError(f"trajectory.{name}: must be a finite time >= 0 s, got {value}")
+                raise InputError(f"trajectory.{name}: must be a finite time >= 0 s, got {value}")
         if not 0 < self.jerk_fraction <= 0.5:
-            raise ValueError(f"trajectory.jerk_fraction: must be in (0, 0.5], got {self.jerk_fraction}")
+            raise InputError(f"trajectory.jerk_fraction: must be in (0, 0.5], got {self.jerk_fraction}")
         if self.phase2_start < self.phase1_end:
-            raise ValueError(
+            raise InputError(
                 f"trajectory.phase2_start: must be >= the end of phase 1 ({self.phase1_end} s), got {self.phase2_start}"
             )
         if self.elbow not in (1, -1):
-            raise ValueError(f"trajectory.elbow: must be +1 or -1, got {self.elbow}")
+            raise InputError(f"trajectory.elbow: must be +1 or -1, got {self.elbow}")
         a1, a2 = float(NOMINAL.a[0]), float(NOMINAL.a[1])
         for name in ("point_o", "point_a", "point_b"):
             r = math.hypot(*getattr(self, name))
             if not abs(a1 - a2) < r <= a1 + a2 + 1e-12:
-                raise ValueError(f"trajectory.{name}: distance {r:.4f} m from the base is outside the workspace "
+                raise InputError(f"trajectory.{name}: distance {r:.4f} m from the base is outside the workspace "
                                  f"({abs(a1 - a2):.2f}, {a1 + a2:.2f}] m")
 
     @property

@@ -1,0 +1,90 @@
+"""``asmc convergence``: does halving the physics timestep move the metrics? (float64 and float32)
+
+Runs the paper's three cases with the given ``SimConfig`` and with twice its physics substeps (the
+timestep halved, control period unchanged), first in float64, where only the time discretisation
+differs, then in float32 (the GPU default), to show what single precision adds. Writes
+``convergence.json`` and ``convergence.md``; a relative change of 5% or more fails the check.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from asmc_jax import metrics as mt
+from asmc_jax import plants, rollout, scenarios
+from asmc_jax.controller import paper_gains
+from asmc_jax.io import write_json_atomic, write_text_atomic
+
+TOLERANCE = 0.05
+#: Below this a metric is at round-off level and its relative change is not judged (absolute floor).
+FLOOR = {"ep_max": 1e-9, "ep_max_after_1s": 1e-9, "en_max": 1e-8, "en_max_phase2": 1e-8, "ev_rms": 1e-9,
+         "ea_rms": 1e-8, "iae_p": 1e-10, "tau_rms": 1e-9, "tau_tv": 1e-9}
+
+
+def _run(model, sim, dtype):
+    cases = scenarios.paper_cases()
+    np_dtype = np.float64 if dtype == jnp.float64 else np.float32
+    batch = plants.stack([plants.plant_params(model, s, np_dtype) for s in cases])
+    result, _ = rollout.simulate(model, batch, paper_gains("sat"), sim, dtype=dtype)
+    return {c.name: {k: float(result[k][i]) for k in mt.METRICS} for i, c in enumerate(cases)}
+
+
+def rel_change(a: float, b: float, floor: float) -> float:
+    return abs(b - a) / max(abs(a), floor)
+
+
+def convergence(out_dir: Path, model, sim: rollout.SimConfig, log=print) -> dict:
+    halved = dataclasses.replace(sim, physics_substeps=2 * sim.physics_substeps)
+    runs = {}
+    for label, dtype in (("float64", jnp.float64), ("float32", jnp.float32)):
+        for key, cfg in (("base", sim), ("halved", halved)):
+            log(f"convergence: {label}, physics timestep {cfg.physics_timestep * 1e3:g} ms ...")
+            t0 = time.perf_counter()
+            with jax.enable_x64(dtype == jnp.float64):
+                runs[(label, key)] = _run(model, cfg, dtype)
+            log(f"  {time.perf_counter() - t0:.1f} s")
+    rows, worst = [], 0.0
+    for case in runs[("float64", "base")]:
+        for m in mt.METRICS:
+            b64, h64 = runs[("float64", "base")][case][m], runs[("float64", "halved")][case][m]
+            b32, h32 = runs[("float32", "base")][case][m], runs[("float32", "halved")][case][m]
+            r64 = rel_change(b64, h64, FLOOR[m])
+            r32 = rel_change(b32, h32, FLOOR[m])
+            prec = rel_change(b64, b32, FLOOR[m])
+            worst = max(worst, r64)
+            rows.append(dict(case=case, metric=m, base_f64=b64, halved_f64=h64, change_f64=r64, base_f32=b32,
+                             halved_f32=h32, change_f32=r32, f32_vs_f64=prec))
+    passed = worst < TOLERANCE
+    content = {"sim": dataclasses.asdict(sim), "physics_timestep": sim.physics_timestep,
+               "halved_timestep": halved.physics_timestep, "tolerance": TOLERANCE, "passed_float64": passed,
+               "worst_change_float64": worst, "rows": rows}
+    out_dir = Path(out_dir)
+    write_json_atomic(out_dir / "convergence.json", content)
+    write_text_atomic(out_dir / "convergence.md", markdown(content))
+    log(f"convergence: worst relative change in float64 {worst:.2%} ({'pass' if passed else 'FAIL'}, "
+        f"tolerance {TOLERANCE:.0%}); wrote {out_dir}/convergence.md")
+    return content
+
+
+def markdown(c: dict) -> str:
+    lines = [
+        f"# Timestep convergence: {c['sim']['integrator']}, physics {c['physics_timestep'] * 1e3:g} ms vs "
+        f"{c['halved_timestep'] * 1e3:g} ms, control {c['sim']['control_period'] * 1e3:g} ms",
+        "",
+        f"Worst relative change in float64: {c['worst_change_float64']:.2%} "
+        f"({'pass' if c['passed_float64'] else 'FAIL'} at {c['tolerance']:.0%}).",
+        "",
+        "| case | metric | f64 base | f64 halved | change f64 | f32 base | f32 halved | change f32 | f32 vs f64 |",
+        "|---|---|---|---|---|---|---|---|---|",
+    ]
+    for r in c["rows"]:
+        lines.append(f"| {r['case']} | {r['metric']} | {r['base_f64']:.4g} | {r['halved_f64']:.4g} | "
+                     f"{r['change_f64']:.2%} | {r['base_f32']:.4g} | {r['halved_f32']:.4g} | {r['change_f32']:.2%} | "
+                     f"{r['f32_vs_f64']:.2%} |")
+    return "\n".join(lines) + "\n"
