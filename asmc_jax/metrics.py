@@ -7,6 +7,7 @@ Per control sample t_k:
 
 Reported (``METRIC_UNITS``):
   ep_max, ep_max_after_1s   max e_p over the whole run and over t >= ``SimConfig.settle_time`` (1 s)
+                            (a window the run does not reach reports 0)
   en_max, en_max_phase2     max |e_n| over the run and over ``SimConfig.phase2_window`` (4-10 s: line AB)
   ev_rms, ea_rms            RMS over time of e_v and e_a (peaks are not used: the largest acceleration
                             error sits in the first sample, the breakaway from rest against the stiff
@@ -32,8 +33,9 @@ METRIC_UNITS = {
 METRICS = tuple(METRIC_UNITS)
 
 def wrap_angle(x):
-    """Wrap to (-pi, pi]."""
-    return jnp.pi - jnp.mod(jnp.pi - x, 2 * jnp.pi)
+    """Wrap to (-pi, pi]; exact (no round-off) for |x| < pi, which matters in float32 for tiny errors."""
+    w = x - 2 * jnp.pi * jnp.round(x / (2 * jnp.pi))
+    return jnp.where(w <= -jnp.pi, w + 2 * jnp.pi, w)
 
 
 @jax.tree_util.register_dataclass
@@ -118,14 +120,14 @@ def from_series(series: dict, sim) -> dict:
     """The same metrics computed in NumPy from a recorded time series (an independent check)."""
     t = np.asarray(series["t"], np.float64)
     ep = np.linalg.norm(series["p_des"] - series["p"], axis=-1)
-    en = np.abs(np.angle(np.exp(1j * (series["phi_des"] - series["phi"]))))
+    en = np.abs(np.angle(np.exp(1j * (np.asarray(series["phi_des"], np.float64) - series["phi"]))))
     ev = np.linalg.norm(series["v_des"] - series["v"], axis=-1)
     ea = np.linalg.norm(series["acc_des"] - series["acc"], axis=-1)
     tau = np.asarray(series["tau_c"], np.float64)
     phase2 = (t >= sim.phase2_window[0] - 1e-9) & (t <= sim.phase2_window[1] + 1e-9)
     return {
-        "ep_max": ep.max(), "ep_max_after_1s": ep[t >= sim.settle_time - 1e-9].max(), "en_max": en.max(),
-        "en_max_phase2": en[phase2].max() if phase2.any() else 0.0, "ev_rms": np.sqrt(np.mean(ev**2)),
+        "ep_max": ep.max(), "ep_max_after_1s": np.max(ep[t >= sim.settle_time - 1e-9], initial=0.0), "en_max": en.max(),
+        "en_max_phase2": np.max(en[phase2], initial=0.0), "ev_rms": np.sqrt(np.mean(ev**2)),
         "ea_rms": np.sqrt(np.mean(ea**2)),
         "iae_p": ep.sum() * sim.control_period, "tau_rms": np.sqrt(np.mean(np.sum(tau**2, axis=-1))),
         "tau_tv": np.abs(np.diff(tau, axis=0)).sum(),

@@ -37,7 +37,6 @@ Dotted vertical lines mark the trajectory's phases (phase 1 to 3 s, hold to 4 s,
 
 from __future__ import annotations
 
-import os
 from pathlib import Path
 
 import matplotlib
@@ -123,7 +122,6 @@ def _save(fig, path: Path) -> Path:
     try:
         with atomic_path(path, suffix=".png") as tmp:
             fig.savefig(tmp, format="png", dpi=DPI)
-            os.chmod(tmp, 0o644)  # mkstemp makes 0600 files; give the PNG ordinary permissions
     finally:
         plt.close(fig)
     return path

@@ -1,0 +1,79 @@
+"""The command line end to end: asmc reproduce, and one-line errors before anything is compiled."""
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from asmc_jax import cli
+
+
+def test_reproduce_end_to_end(tmp_path):
+    """The real command in a fresh process, on a 1.2 s horizon: files, schema, clean stdout."""
+    out = tmp_path / "paper"
+    proc = subprocess.run([sys.executable, "-m", "asmc_jax.cli", "reproduce", "--out", str(out), "--horizon", "1.2",
+                           "--precision", "float32"], capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, proc.stderr
+    assert proc.stdout == ""  # logs and progress go to stderr; nothing stray (e.g. MJX's Warp notice) on stdout
+    content = json.loads((out / "metrics.json").read_text())
+    assert content["gains"] == {"b": [15.0] * 3, "h": [0.1] * 3, "psi": [60.0] * 3, "sigma": [1.0] * 3, "saturation": "sat"}
+    assert [r["name"] for r in content["runs"]] == ["case1", "case2", "case3"]
+    for rec in content["runs"]:
+        assert rec["engine"] == "mjx" and rec["diverged"] is False
+        for key in ("ep_max", "ep_max_after_1s", "en_max", "en_max_phase2", "iae_p", "tau_rms", "tau_tv"):
+            assert isinstance(rec[key], float) and rec[key] >= 0
+    with np.load(out / "case2_mjx.npz") as z:
+        for key in ("t", "q", "qd", "q_des", "qd_des", "qdd_des", "p", "p_des", "tau_c", "tau_a", "z_hat"):
+            assert key in z.files
+        assert z["q"].shape == (1200, 3) and z["p"].shape == (1200, 2)
+        np.testing.assert_allclose(z["tau_a"], 0.9 * z["tau_c"], rtol=1e-5, atol=1e-9)
+    report = (out / "report.md").read_text()
+    assert "| case2 | mjx | ep_max (m) |" in report and "ratio" in report
+    figs = sorted(p.name for p in (out / "figures").glob("*.png"))
+    assert "case3_mjx_torques.png" in figs and "errors_mjx.png" in figs and len(figs) == 25
+    assert not list(out.rglob("*.tmp"))
+
+
+def _run(argv, capsys):
+    code = cli.main(argv)
+    captured = capsys.readouterr()
+    return code, captured.err
+
+
+@pytest.mark.parametrize("argv,match", [
+    (["--horizon", "-1"], "sim.horizon: must be a finite number > 0"),
+    (["--control-period", "0"], "sim.control_period: must be a finite number > 0"),
+    (["--substeps", "0"], "sim.physics_substeps: must be an integer >= 1"),
+    (["--model", "nowhere.xml"], "model: file 'nowhere.xml' not found"),
+])
+def test_bad_options(tmp_path, capsys, argv, match):
+    code, err = _run(["reproduce", "--out", str(tmp_path / "o")] + argv, capsys)
+    assert code == 2
+    assert err.startswith("asmc: error: ") and match in err and err.count("\n") == 1 and "Traceback" not in err
+    assert not (tmp_path / "o").exists()
+
+
+def test_malformed_model(tmp_path, capsys):
+    bad = tmp_path / "bad.xml"
+    bad.write_text("<mujoco><worldbody><body><joint type='hinge'/></worldbody></mujoco>")
+    code, err = _run(["reproduce", "--out", str(tmp_path / "o"), "--model", str(bad)], capsys)
+    assert code == 2 and "is not valid MJCF" in err and err.count("\n") == 1
+    two = tmp_path / "two.xml"
+    two.write_text("<mujoco><worldbody><body><joint name='joint1' type='hinge' axis='0 0 1'/>"
+                   "<geom size='0.1' mass='1'/></body></worldbody></mujoco>")
+    code, err = _run(["reproduce", "--out", str(tmp_path / "o"), "--model", str(two)], capsys)
+    assert code == 2 and "expected 3 degrees of freedom" in err
+
+
+def test_bad_scenario_and_gains_files(tmp_path, capsys):
+    s = tmp_path / "s.json"
+    s.write_text(json.dumps([{"name": "weak", "lambda": [0.5, 1.5, 0.5]}]))
+    code, err = _run(["reproduce", "--out", str(tmp_path / "o"), "--scenarios", str(s)], capsys)
+    assert code == 2 and "scenario 'weak': field 'lambda' must lie in (0, 1]" in err
+    g = tmp_path / "g.json"
+    g.write_text(json.dumps({"b": [15, 15, 15], "h": [0.1, 0.1, 0.1], "psi": [60, 60, 60], "sigma": [1, 0, 1]}))
+    code, err = _run(["reproduce", "--out", str(tmp_path / "o"), "--gains", str(g)], capsys)
+    assert code == 2 and "sigma: every entry must be finite and > 0" in err
+    assert not (tmp_path / "o").exists()

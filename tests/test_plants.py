@@ -1,0 +1,81 @@
+"""Plant perturbations and the fault, checked against the analytic model with scaled parameters."""
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+import pytest
+
+from asmc_jax import dynamics, plants, robot
+from asmc_jax.robot import quiet_import
+from asmc_jax.scenarios import Scenario
+
+with quiet_import():
+    from mujoco import mjx
+
+SCEN = Scenario("p", lam=(0.9, 0.6, 0.3), mass_scale=(1.2, 0.8, 1.1), com_scale=(0.9, 1.15, 1.05),
+                inertia_scale=(1.1, 0.85, 1.2), friction_scale=0.5, fault_time=0.25)
+
+
+def scaled_nominal(s: Scenario) -> robot.RobotParams:
+    n = robot.NOMINAL
+    return dataclasses.replace(n, mass=n.mass * np.asarray(s.mass_scale), com=n.com * np.asarray(s.com_scale)[:, None],
+                               inertia=n.inertia * np.asarray(s.inertia_scale)[:, None, None])
+
+
+def test_perturbed_mujoco_mass_matrix_matches_scaled_analytic(mj_model):
+    pp = plants.plant_params(mj_model, SCEN, np.float64)
+    m = plants.perturb_mujoco(mj_model, pp)
+    d = mujoco.MjData(m)
+    rng = np.random.default_rng(0)
+    with jax.enable_x64(True):
+        for _ in range(5):
+            q = rng.uniform(-3, 3, 3)
+            d.qpos[:] = q
+            mujoco.mj_forward(m, d)
+            full = np.zeros((3, 3))
+            mujoco.mj_fullM(m, d, full)
+            np.testing.assert_allclose(np.asarray(dynamics.mass_matrix(scaled_nominal(SCEN), jnp.asarray(q))), full, rtol=1e-9)
+    # The loaded model itself is untouched.
+    np.testing.assert_array_equal(mj_model.body_mass, robot.load_model().body_mass)
+
+
+def test_perturbed_mjx_mass_matrix_matches_scaled_analytic(mj_model):
+    with jax.enable_x64(True):
+        pp = plants.plant_params(mj_model, SCEN, np.float64)
+        mx = plants.perturb(plants.put_model(mj_model), jax.tree_util.tree_map(jnp.asarray, pp))
+        with quiet_import():
+            d = mjx.make_data(mx, impl="jax")
+        q = jnp.array([0.3, -1.1, 2.0])
+        d = mjx.forward(mx, d.replace(qpos=q))
+        full = np.asarray(mjx.full_m(mx, d))
+        np.testing.assert_allclose(np.asarray(dynamics.mass_matrix(scaled_nominal(SCEN), q)), full, rtol=1e-9)
+
+
+def test_only_link_bodies_change(mj_model):
+    pp = plants.plant_params(mj_model, SCEN, np.float64)
+    ids = robot.body_ids(mj_model)
+    others = np.setdiff1d(np.arange(mj_model.nbody), ids)
+    np.testing.assert_array_equal(pp.body_mass[others], mj_model.body_mass[others])
+    np.testing.assert_allclose(pp.body_mass[ids], mj_model.body_mass[ids] * np.array(SCEN.mass_scale))
+    np.testing.assert_allclose(pp.friction.tau_c, np.array([29e-3, 20e-3, 9e-3]) * 0.5)
+    np.testing.assert_allclose(pp.friction.w_brk, 0.01)
+
+
+def test_fault_applies_from_fault_time(mj_model):
+    pp = jax.tree_util.tree_map(jnp.asarray, plants.plant_params(mj_model, SCEN))
+    tau = jnp.array([1.0, -2.0, 0.5])
+    np.testing.assert_allclose(np.asarray(plants.actuator_torque(pp, tau, 0.1)), tau)
+    np.testing.assert_allclose(np.asarray(plants.actuator_torque(pp, tau, 0.25)), np.array([0.9, -1.2, 0.15]), rtol=1e-6)
+
+
+def test_implicit_friction_force_is_exact(mj_model):
+    """The implicit mode only moves the linear part into dof_damping: the net force is still -tau_f."""
+    from asmc_jax import friction as fr
+
+    w = np.array([0.004, -0.3, 1e-5])
+    qfrc, damping = plants.friction_forces(fr.TABLE2, w, "implicit", xp=np)
+    np.testing.assert_allclose(qfrc - damping * w, -fr.friction_torque(fr.TABLE2, w, xp=np), rtol=1e-12, atol=1e-15)
+    assert np.all(damping >= 0)

@@ -1,0 +1,60 @@
+"""Scenario files: round trip, paper cases, and the error messages."""
+
+import json
+
+import pytest
+
+from asmc_jax import scenarios as sc
+from asmc_jax.errors import InputError
+
+
+def test_paper_cases():
+    c1, c2, c3 = sc.paper_cases()
+    assert (c1.lam, c1.friction_scale, c1.mass_scale) == ((1.0,) * 3, 0.0, (1.0,) * 3)
+    assert c2.lam == (0.9,) * 3 and c3.lam == (0.5,) * 3
+    for c in (c2, c3):
+        assert c.mass_scale == c.com_scale == c.inertia_scale == (1.1,) * 3 and c.friction_scale == 1.0
+    assert [s.name for s in sc.load_scenarios("paper")] == ["case1", "case2", "case3"]
+
+
+def test_round_trip_and_defaults(tmp_path):
+    path = tmp_path / "s.json"
+    path.write_text(json.dumps([{"name": "a", "lambda": [0.7, 1, 0.3]}, {"name": "b", "friction_scale": 0}]))
+    a, b = sc.load_scenarios(path)
+    assert a.lam == (0.7, 1.0, 0.3) and a.mass_scale == (1.0,) * 3 and a.friction_scale == 1.0 and a.fault_time == 0.0
+    assert b.lam == (1.0,) * 3 and b.friction_scale == 0.0
+    out = tmp_path / "out.json"
+    sc.save_scenarios([a, b], out)
+    assert sc.load_scenarios(out) == [a, b]
+
+
+@pytest.mark.parametrize("obj,match", [
+    ({"name": "x", "lambda": [0.5, 0.5, 0.0]}, r"scenario 'x': field 'lambda' must lie in \(0, 1\]"),
+    ({"name": "x", "lambda": [0.5, 1.2, 0.5]}, r"'lambda' must lie in \(0, 1\]"),
+    ({"name": "x", "lambda": [0.5, 0.5]}, r"'lambda' must be a list of 3 numbers"),
+    ({"name": "x", "mass_scale": [1, 0, 1]}, r"'mass_scale' must be > 0"),
+    ({"name": "x", "inertia_scale": [1, 1, float("nan")]}, r"'inertia_scale' must hold 3 finite numbers"),
+    ({"name": "x", "friction_scale": -0.5}, r"'friction_scale' must be >= 0"),
+    ({"name": "x", "friction_scale": "high"}, r"'friction_scale' must be a finite number"),
+    ({"name": "x", "fault_time": -1}, r"'fault_time' must be >= 0"),
+    ({"name": "x", "lamda": [1, 1, 1]}, r"scenario 'x': unknown field\(s\) \['lamda'\]"),
+])
+def test_bad_scenarios_name_scenario_and_field(tmp_path, obj, match):
+    path = tmp_path / "bad.json"
+    path.write_text(json.dumps([obj]).replace("NaN", "NaN"))
+    with pytest.raises(InputError, match=match):
+        sc.load_scenarios(path)
+
+
+def test_bad_files(tmp_path):
+    with pytest.raises(InputError, match="not found"):
+        sc.load_scenarios(tmp_path / "missing.json")
+    (tmp_path / "a.json").write_text("[{")
+    with pytest.raises(InputError, match="not valid JSON"):
+        sc.load_scenarios(tmp_path / "a.json")
+    (tmp_path / "b.json").write_text("[]")
+    with pytest.raises(InputError, match="non-empty JSON list"):
+        sc.load_scenarios(tmp_path / "b.json")
+    (tmp_path / "c.json").write_text('[{"name": "a"}, {"name": "a"}]')
+    with pytest.raises(InputError, match="unique"):
+        sc.load_scenarios(tmp_path / "c.json")
