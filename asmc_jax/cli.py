@@ -1,4 +1,4 @@
-"""Command line: ``asmc reproduce``, ``asmc convergence``.
+"""Command line: ``asmc reproduce``, ``asmc validate``, ``asmc convergence``.
 
 Bad input (a missing or malformed model, scenario or gains file, a value out of range) ends the command
 with a one-line ``asmc: error: ...`` naming the field and the allowed range, exit code 2, before
@@ -50,6 +50,16 @@ def build_parser() -> argparse.ArgumentParser:
                           "CPU it costs no time) or float32 (the GPU default)")
     _add_sim_args(rep)
 
+    val = sub.add_parser("validate", help="any gains on any scenarios in MJX and/or standard C MuJoCo, with agreement")
+    val.add_argument("--gains", default="paper", help="gains JSON file, or 'paper' (default)")
+    val.add_argument("--scenarios", default="paper", help="scenario JSON file, or 'paper' (default: the three cases)")
+    val.add_argument("--engine", choices=("mujoco", "mjx", "both"), default="both", help="plant engine(s) (default both)")
+    val.add_argument("--out", required=True, help="output folder")
+    val.add_argument("--precision", choices=("float64", "float32"), default="float64",
+                     help="MJX precision (C MuJoCo is always float64); default float64")
+    val.add_argument("--save-series", action="store_true", help="also write <name>_<engine>.npz time series")
+    _add_sim_args(val)
+
     conv = sub.add_parser("convergence", help="timestep-convergence check of the paper's cases (float64 and float32)")
     conv.add_argument("--out", default="runs/convergence", help="output folder (default runs/convergence)")
     _add_sim_args(conv)
@@ -70,6 +80,20 @@ def cmd_reproduce(args) -> int:
     return 0
 
 
+def cmd_validate(args) -> int:
+    from asmc_jax import controller, robot, scenarios
+
+    sim = _sim_from_args(args)
+    model = robot.load_model(args.model)
+    cases = scenarios.load_scenarios(args.scenarios)
+    gains = controller.load_gains(args.gains)
+    from sweeps.validate import validate
+
+    validate(Path(args.out), model, cases, gains, sim, engine=args.engine, precision=args.precision,
+             save_series=args.save_series, log=_log)
+    return 0
+
+
 def cmd_convergence(args) -> int:
     from asmc_jax import robot
 
@@ -85,7 +109,7 @@ def _log(msg: str) -> None:
     print(msg, file=sys.stderr, flush=True)
 
 
-COMMANDS = {"reproduce": cmd_reproduce, "convergence": cmd_convergence}
+COMMANDS = {"reproduce": cmd_reproduce, "validate": cmd_validate, "convergence": cmd_convergence}
 
 
 def main(argv=None) -> int:

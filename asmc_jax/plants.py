@@ -109,10 +109,10 @@ def perturb(model: mjx.Model, plant: PlantParams) -> mjx.Model:
     return model.replace(body_mass=plant.body_mass, body_ipos=plant.body_ipos, body_inertia=plant.body_inertia)
 
 
-def actuator_torque(plant: PlantParams, tau_c, t):
-    """tau_a = Lambda(t) tau_c of eq. (2), N m; Lambda = I before ``fault_time``."""
-    lam = jnp.where(t >= plant.fault_time, plant.lam, jnp.ones_like(plant.lam))
-    return lam * tau_c
+def actuator_torque(lam, fault_time, tau_c, t):
+    """tau_a = Lambda(t) tau_c of eq. (2), N m; Lambda = diag(lam) from ``fault_time`` (s) on, I before."""
+    lam_t = jnp.where(t >= fault_time, lam, jnp.ones_like(lam))
+    return lam_t * tau_c
 
 
 def friction_forces(friction: fr.FrictionParams, qvel, mode: str, xp=jnp):

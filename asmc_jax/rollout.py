@@ -156,7 +156,7 @@ def control_step(params: Params, sim: SimConfig, carry: Carry, x: RefSample, rec
     q, qd = data.qpos, data.qvel
     ref = Reference(q=x.q, qd=x.qd, qdd=x.qdd)
     tau_c, ctrl = asmc_step(params.gains, params.nominal, carry.ctrl, q, qd, ref, sim.control_period)
-    tau_a = plants.actuator_torque(params.plant, tau_c, x.t)
+    tau_a = plants.actuator_torque(params.plant.lam, params.plant.fault_time, tau_c, x.t)
 
     def substep(d, _):
         return plants.mjx_substep(params.model, params.plant.friction, d, tau_a, sim.friction), None

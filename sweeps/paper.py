@@ -1,26 +1,24 @@
 """``asmc reproduce``: the paper's simulation study (Section 5) with MuJoCo MJX as the plant.
 
-Runs the scenarios (default: the paper's three cases) in one vmapped, jit-compiled MJX rollout and
-writes, into the output folder:
+Runs the scenarios (default: the paper's three cases) in one vmapped, jit-compiled MJX rollout, and
+again in standard C MuJoCo with the same controller code, and writes, into the output folder:
   metrics.json            gains, simulation settings and one record per run and engine
   <name>_<engine>.npz     the time series of each run
   report.md               our metrics beside the paper's, with their ratio
-  figures/*.png           counterparts of the paper's Figs. 9-30 for each run
+  figures/*.png           counterparts of the paper's Figs. 9-30 for each run (MJX), and errors.png
+                          (e_p and e_n of every run in both engines)
 Every file is written atomically.
 """
 
 from __future__ import annotations
 
 import dataclasses
-import time
 from pathlib import Path
 
-import numpy as np
-
 from asmc_jax import metrics as mt
-from asmc_jax import plants, rollout
+from asmc_jax import rollout
 from asmc_jax.controller import Gains
-from asmc_jax.io import write_json_atomic, write_npz_atomic, write_text_atomic
+from asmc_jax.io import write_json_atomic, write_text_atomic
 from asmc_jax.scenarios import Scenario
 
 #: The paper's reported numbers (Section 5.1, 5.3). None: not reported.
@@ -32,30 +30,14 @@ PAPER = {
 #: Target of issue 2: each reproduced number at most this multiple of the paper's.
 TARGET_RATIO = 3.0
 
-#: Time-series keys written to <name>_<engine>.npz (the first row is the documented minimum).
-SERIES_KEYS = ("t", "q", "qd", "q_des", "qd_des", "qdd_des", "p", "p_des", "tau_c", "tau_a", "z_hat",
-               "qdd", "v", "v_des", "acc", "acc_des", "phi", "phi_des")
-
-
-def run_records(names, engine: str, result: dict) -> list[dict]:
-    """metrics.json run records from a batch of metrics (leading axis: run)."""
-    out = []
-    for i, name in enumerate(names):
-        rec = {"name": name, "engine": engine}
-        rec.update({k: float(result[k][i]) for k in mt.METRICS})
-        rec["diverged"] = bool(result["diverged"][i])
-        out.append(rec)
-    return out
-
-
 def sim_json(sim: rollout.SimConfig) -> dict:
     d = dataclasses.asdict(sim)
     d["physics_timestep"] = sim.physics_timestep
     return d
 
 
-def report_markdown(records: list[dict], gains: Gains, sim: rollout.SimConfig, wall_s: float,
-                    precision: str = "float64") -> str:
+def report_markdown(records: list[dict], gains: Gains, sim: rollout.SimConfig, walls: dict,
+                    precision: str = "float64", cross: list[dict] | None = None) -> str:
     """report.md: our metrics beside the paper's, with ratios and the factor-3 target."""
     lines = [
         "# Paper reproduction: Truc et al. 2022, Section 5, with MuJoCo MJX as the plant",
@@ -63,8 +45,8 @@ def report_markdown(records: list[dict], gains: Gains, sim: rollout.SimConfig, w
         f"Gains: b = {gains.to_json()['b']}, h = {gains.to_json()['h']}, psi = {gains.to_json()['psi']}, "
         f"sigma = {gains.to_json()['sigma']}, saturation `{gains.saturation}`.",
         f"Control period {sim.control_period * 1e3:g} ms (zero-order hold), physics {sim.integrator} at "
-        f"{sim.physics_timestep * 1e3:g} ms, horizon {sim.horizon:g} s, {precision}. MJX wall time {wall_s:.1f} s "
-        "(compilation included).",
+        f"{sim.physics_timestep * 1e3:g} ms, horizon {sim.horizon:g} s; MJX in {precision}, C MuJoCo in float64. "
+        "Wall time: " + ", ".join(f"{e} {w:.1f} s" for e, w in walls.items()) + " (compilation included).",
         "",
         "## Against the paper",
         "",
@@ -89,6 +71,15 @@ def report_markdown(records: list[dict], gains: Gains, sim: rollout.SimConfig, w
     for rec in records:
         lines.append(f"| {rec['name']} | {rec['engine']} | " + " | ".join(f"{rec[k]:.3g}" for k in mt.METRICS)
                      + f" | {rec['diverged']} |")
+    if cross:
+        lines += ["", "## MJX against C MuJoCo", "",
+                  "q_maxdiff: max over time and joints of |q_mjx - q_mujoco|; then the largest relative difference "
+                  "of any metric. Required: q_maxdiff <= 1e-4 rad and every metric within 5%.", "",
+                  "| run | q_maxdiff (rad) | worst metric | its relative difference | agrees |", "|---|---|---|---|---|"]
+        for c in cross:
+            worst = max(mt.METRICS, key=lambda k: c[f"{k}_rel_diff"])
+            lines.append(f"| {c['name']} | {c['q_maxdiff']:.3g} | {worst} | {c[f'{worst}_rel_diff']:.2e} | "
+                         f"{'yes' if c['agrees'] else '**no**'} |")
     lines += ["", NOTES]
     return "\n".join(lines) + "\n"
 
@@ -110,12 +101,6 @@ NOTES = """## Reading the comparison
 """
 
 
-def write_run(out_dir: Path, name: str, engine: str, series: dict, index: int) -> Path:
-    path = out_dir / f"{name}_{engine}.npz"
-    write_npz_atomic(path, **{k: np.asarray(series[k][index]) for k in SERIES_KEYS})
-    return path
-
-
 def reproduce(
     out_dir: Path,
     mj_model,
@@ -125,43 +110,36 @@ def reproduce(
     figures: bool = True,
     log=print,
     precision: str = "float64",
+    engines=("mjx", "mujoco"),
 ) -> dict:
-    """Run the scenarios in MJX, write every result file, return the metrics.json content."""
-    import jax
-    import jax.numpy as jnp
+    """Run the scenarios in MJX and C MuJoCo, write every result file, return the metrics.json content."""
     from tqdm import tqdm
 
-    dtype = {"float64": jnp.float64, "float32": jnp.float32}[precision]
+    from sweeps import validate as va
 
     out_dir = Path(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
-    plant_batch = plants.stack([plants.plant_params(mj_model, s, np.dtype(precision)) for s in scenarios])
     names = [s.name for s in scenarios]
-    log(f"MJX ({precision}): {len(scenarios)} runs x {sim.horizon:g} s ({sim.n_steps} control steps, "
-        f"{sim.physics_substeps} {sim.integrator} substeps each); compiling...")
-    start = time.perf_counter()
-    with jax.enable_x64(precision == "float64"), tqdm(total=sim.n_steps, unit="step", desc="mjx rollout",
-                                                      leave=False) as bar:
-        result, series = rollout.simulate(mj_model, plant_batch, gains, sim, record=True, progress=bar.update,
-                                          dtype=dtype)
-    wall = time.perf_counter() - start
-    log(f"MJX: done in {wall:.1f} s (compilation included)")
-    records = run_records(names, "mjx", result)
-    for i, name in enumerate(names):
-        write_run(out_dir, name, "mjx", series, i)
+    records, cross, series, walls = va.evaluate(mj_model, scenarios, gains, sim, engines, precision, True, log)
+    for engine in engines:
+        va.write_series(out_dir, names, engine, series[engine])
     content = {"gains": gains.to_json(), "sim": sim_json(sim), "precision": precision,
-               "scenarios": [s.to_json() for s in scenarios], "runs": records}
+               "scenarios": [s.to_json() for s in scenarios], "runs": records, "wall_s": walls}
+    if cross is not None:
+        content["cross_engine"] = cross
     write_json_atomic(out_dir / "metrics.json", content)
-    write_text_atomic(out_dir / "report.md", report_markdown(records, gains, sim, wall, precision))
+    write_text_atomic(out_dir / "report.md", report_markdown(records, gains, sim, walls, precision, cross))
     if figures:
         from asmc_jax import plots
 
         fig_dir = out_dir / "figures"
         runs = {}
-        for i, name in enumerate(tqdm(names, desc="figures", leave=False)):
-            one = {k: v[i] for k, v in series.items()}
-            plots.run_figures(one, f"{name} (mjx)", fig_dir, f"{name}_mjx")
-            runs[f"{name} (mjx)"] = one
-        plots.comparison_figure(runs, fig_dir / "errors_mjx.png")
-    log(f"wrote {out_dir}/metrics.json, report.md, {len(names)} time series" + (", figures/" if figures else ""))
+        for engine in engines:
+            for i, name in enumerate(tqdm(names, desc=f"figures ({engine})", leave=False)):
+                one = {k: v[i] for k, v in series[engine].items()}
+                runs[f"{name} ({engine})"] = one
+                if engine == "mjx":
+                    plots.run_figures(one, f"{name} (mjx)", fig_dir, f"{name}_mjx")
+        plots.comparison_figure(runs, fig_dir / "errors.png", title="position and orientation errors, both engines")
+    log(f"wrote {out_dir}/metrics.json, report.md, {len(names) * len(engines)} time series"
+        + (", figures/" if figures else ""))
     return content

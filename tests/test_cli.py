@@ -13,26 +13,29 @@ from asmc_jax import cli
 def test_reproduce_end_to_end(tmp_path):
     """The real command in a fresh process, on a 1.2 s horizon: files, schema, clean stdout."""
     out = tmp_path / "paper"
-    proc = subprocess.run([sys.executable, "-m", "asmc_jax.cli", "reproduce", "--out", str(out), "--horizon", "1.2",
-                           "--precision", "float32"], capture_output=True, text=True, timeout=600)
+    proc = subprocess.run([sys.executable, "-m", "asmc_jax.cli", "reproduce", "--out", str(out), "--horizon", "1.2"],
+                          capture_output=True, text=True, timeout=600)
     assert proc.returncode == 0, proc.stderr
     assert proc.stdout == ""  # logs and progress go to stderr; nothing stray (e.g. MJX's Warp notice) on stdout
     content = json.loads((out / "metrics.json").read_text())
     assert content["gains"] == {"b": [15.0] * 3, "h": [0.1] * 3, "psi": [60.0] * 3, "sigma": [1.0] * 3, "saturation": "sat"}
-    assert [r["name"] for r in content["runs"]] == ["case1", "case2", "case3"]
+    assert [(r["name"], r["engine"]) for r in content["runs"]] == [
+        (c, e) for e in ("mjx", "mujoco") for c in ("case1", "case2", "case3")]
+    assert all(c["agrees"] for c in content["cross_engine"])
     for rec in content["runs"]:
-        assert rec["engine"] == "mjx" and rec["diverged"] is False
+        assert rec["diverged"] is False
         for key in ("ep_max", "ep_max_after_1s", "en_max", "en_max_phase2", "iae_p", "tau_rms", "tau_tv"):
             assert isinstance(rec[key], float) and rec[key] >= 0
     with np.load(out / "case2_mjx.npz") as z:
         for key in ("t", "q", "qd", "q_des", "qd_des", "qdd_des", "p", "p_des", "tau_c", "tau_a", "z_hat"):
             assert key in z.files
         assert z["q"].shape == (1200, 3) and z["p"].shape == (1200, 2)
-        np.testing.assert_allclose(z["tau_a"], 0.9 * z["tau_c"], rtol=1e-5, atol=1e-9)
+        np.testing.assert_allclose(z["tau_a"], 0.9 * z["tau_c"], rtol=1e-12, atol=1e-15)
     report = (out / "report.md").read_text()
     assert "| case2 | mjx | ep_max (m) |" in report and "ratio" in report
     figs = sorted(p.name for p in (out / "figures").glob("*.png"))
-    assert "case3_mjx_torques.png" in figs and "errors_mjx.png" in figs and len(figs) == 25
+    assert "case3_mjx_torques.png" in figs and "errors.png" in figs and len(figs) == 25
+    assert (out / "case1_mujoco.npz").is_file()
     assert not list(out.rglob("*.tmp"))
 
 
@@ -77,3 +80,28 @@ def test_bad_scenario_and_gains_files(tmp_path, capsys):
     code, err = _run(["reproduce", "--out", str(tmp_path / "o"), "--gains", str(g)], capsys)
     assert code == 2 and "sigma: every entry must be finite and > 0" in err
     assert not (tmp_path / "o").exists()
+
+
+def test_validate_end_to_end(tmp_path, capsys):
+    scen = tmp_path / "s.json"
+    scen.write_text(json.dumps([{"name": "weak2", "lambda": [1, 0.4, 1]}, {"name": "late", "lambda": [0.6] * 3,
+                                                                          "fault_time": 0.1, "friction_scale": 0}]))
+    gains = tmp_path / "g.json"
+    gains.write_text(json.dumps({"b": [10, 12, 15], "h": [0.1, 0.1, 0.2], "psi": [50, 60, 70], "sigma": [1, 1, 2],
+                                 "saturation": "tanh"}))
+    out = tmp_path / "v"
+    code = cli.main(["validate", "--gains", str(gains), "--scenarios", str(scen), "--engine", "both", "--out", str(out),
+                     "--horizon", "0.3"])
+    assert code == 0
+    content = json.loads((out / "metrics.json").read_text())
+    assert content["gains"]["saturation"] == "tanh" and content["gains"]["b"] == [10.0, 12.0, 15.0]
+    assert [(r["name"], r["engine"]) for r in content["runs"]] == [("weak2", "mjx"), ("late", "mjx"),
+                                                                    ("weak2", "mujoco"), ("late", "mujoco")]
+    assert [c["name"] for c in content["cross_engine"]] == ["weak2", "late"]
+    for c in content["cross_engine"]:
+        assert c["q_maxdiff"] < 2e-5 and c["agrees"] is True and "tau_tv_rel_diff" in c
+    assert content["agreement"]["all_agree"] is True
+    code = cli.main(["validate", "--engine", "mujoco", "--out", str(tmp_path / "c"), "--horizon", "0.1"])
+    assert code == 0
+    content = json.loads((tmp_path / "c" / "metrics.json").read_text())
+    assert {r["engine"] for r in content["runs"]} == {"mujoco"} and "cross_engine" not in content

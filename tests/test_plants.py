@@ -67,8 +67,9 @@ def test_only_link_bodies_change(mj_model):
 def test_fault_applies_from_fault_time(mj_model):
     pp = jax.tree_util.tree_map(jnp.asarray, plants.plant_params(mj_model, SCEN))
     tau = jnp.array([1.0, -2.0, 0.5])
-    np.testing.assert_allclose(np.asarray(plants.actuator_torque(pp, tau, 0.1)), tau)
-    np.testing.assert_allclose(np.asarray(plants.actuator_torque(pp, tau, 0.25)), np.array([0.9, -1.2, 0.15]), rtol=1e-6)
+    np.testing.assert_allclose(np.asarray(plants.actuator_torque(pp.lam, pp.fault_time, tau, 0.1)), tau)
+    np.testing.assert_allclose(np.asarray(plants.actuator_torque(pp.lam, pp.fault_time, tau, 0.25)),
+                               np.array([0.9, -1.2, 0.15]), rtol=1e-6)
 
 
 def test_implicit_friction_force_is_exact(mj_model):

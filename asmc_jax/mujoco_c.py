@@ -1,0 +1,120 @@
+"""Standard C MuJoCo as the plant (``mujoco.MjModel`` / ``MjData`` / ``mj_step``), same controller code.
+
+The host loop below drives C MuJoCo with exactly the functions the MJX rollout uses: one jit-compiled
+call per control sample runs ``controller.asmc_step`` and ``plants.actuator_torque``; the friction is
+``plants.friction_forces`` with NumPy as the array module; the reference table, the model
+perturbation (``plants.plant_params``) and the metrics definitions are shared. Metrics are reduced from
+the recorded time series by ``metrics.from_series`` (tested equal to the MJX on-the-fly reduction).
+
+C MuJoCo computes in float64; the controller is compiled in float64 too (``jax.enable_x64``).
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+
+from asmc_jax import metrics, plants
+from asmc_jax.controller import ControllerState, Gains, Reference, asmc_step
+from asmc_jax.robot import NOMINAL, RobotParams
+from asmc_jax.rollout import ee_kinematics
+from asmc_jax.trajectory import TrajectoryConfig, reference_table
+
+
+def _controller_sample(gains, nominal, lam, fault_time, z_hat, q, qd, ref_row, t, dt):
+    ref = Reference(q=ref_row[0], qd=ref_row[1], qdd=ref_row[2])
+    tau_c, state = asmc_step(gains, nominal, ControllerState(z_hat=z_hat), q, qd, ref, dt)
+    return tau_c, plants.actuator_torque(lam, fault_time, tau_c, t), state.z_hat
+
+
+def simulate(
+    mj_model: mujoco.MjModel,
+    plant_batch: plants.PlantParams,
+    gains: Gains,
+    sim,
+    traj: TrajectoryConfig | None = None,
+    nominal: RobotParams | None = None,
+    record: bool = False,
+    progress=None,
+):
+    """Run a batch of plants (leading axis of ``plant_batch``) in C MuJoCo, in lockstep.
+
+    Same arguments and return value as ``asmc_jax.rollout.simulate``: (metrics, series), metrics a dict
+    of NumPy arrays with a leading batch axis, series None or a dict of (batch, n_steps, ...) arrays.
+    Every control sample makes one jit-compiled, vmapped controller call for the whole batch (the
+    per-call overhead of JAX, ~0.2 ms, is paid once per sample, not once per scenario), then steps each
+    scenario's own ``MjData``. ``progress`` is called with the number of control steps just done.
+    A scenario whose state MuJoCo finds non-finite (it would reset it) is marked diverged, its series
+    filled with NaN from there on, and no longer stepped.
+    """
+    traj = traj or TrajectoryConfig()
+    table = reference_table(traj, sim.times())
+    batch = np.asarray(plant_batch.lam).shape[0]
+    plant_list = [jax.tree_util.tree_map(lambda x: np.asarray(x, np.float64)[i], plant_batch) for i in range(batch)]
+    models = [plants.configure(plants.perturb_mujoco(mj_model, p), sim.physics_timestep, sim.integrator)
+              for p in plant_list]
+    datas = [mujoco.MjData(m) for m in models]
+    friction = jax.tree_util.tree_map(lambda x: np.asarray(x, np.float64), plant_batch.friction)  # (batch, 3) each
+    n, dt = sim.n_steps, sim.control_period
+    times = sim.times()
+    ref_rows = np.stack([table["q_des"], table["qd_des"], table["qdd_des"]], axis=1)  # (n, 3, 3)
+    shape = (batch, n, 3)
+    q_s, qd_s, tau_c_s, tau_a_s, z_s, qd_next = (np.full(shape, np.nan) for _ in range(6))
+    alive = np.ones(batch, bool)
+    bad = (mujoco.mjtWarning.mjWARN_BADQPOS, mujoco.mjtWarning.mjWARN_BADQVEL, mujoco.mjtWarning.mjWARN_BADQACC)
+    with jax.enable_x64(True):
+        nominal64 = (nominal or NOMINAL).astype(jnp.float64)
+        gains64 = jax.tree_util.tree_map(lambda x: jnp.asarray(x, jnp.float64), gains)
+        lam = jnp.asarray(plant_batch.lam, jnp.float64)
+        fault_time = jnp.asarray(plant_batch.fault_time, jnp.float64)
+        step_fn = jax.jit(jax.vmap(_controller_sample, in_axes=(None, None, 0, 0, 0, 0, 0, None, None, None)))
+        z_hat = jnp.zeros((batch, 3), jnp.float64)
+        for k in range(n):
+            q = np.stack([d.qpos for d in datas])
+            qd = np.stack([d.qvel for d in datas])
+            tau_c, tau_a, z_next = step_fn(gains64, nominal64, lam, fault_time, z_hat, q, qd, ref_rows[k], times[k], dt)
+            tau_a = np.asarray(tau_a)
+            for i in np.flatnonzero(alive):
+                datas[i].ctrl[:] = tau_a[i]
+            for _ in range(sim.physics_substeps):
+                qvel = np.stack([d.qvel for d in datas])
+                qfrc, damping = plants.friction_forces(friction, qvel, sim.friction, xp=np)
+                for i in np.flatnonzero(alive):
+                    datas[i].qfrc_applied[:] = qfrc[i]
+                    if sim.friction == "implicit":
+                        models[i].dof_damping[:] = damping[i]
+                    mujoco.mj_step(models[i], datas[i])
+            for i in np.flatnonzero(alive):
+                if any(datas[i].warning[w].number for w in bad):
+                    alive[i] = False  # MuJoCo reset this state; keep NaN from here on
+            q_s[alive, k], qd_s[alive, k] = q[alive], qd[alive]
+            tau_c_s[alive, k], tau_a_s[alive, k] = np.asarray(tau_c)[alive], tau_a[alive]
+            z_s[alive, k] = np.asarray(z_hat)[alive]
+            qd_next[alive, k] = np.stack([d.qvel for d in datas])[alive]
+            z_hat = z_next
+            if progress is not None:
+                progress(1)
+        qdd = (qd_next - qd_s) / dt
+        ee = jax.vmap(jax.vmap(lambda a, b, c: ee_kinematics(nominal64, a, b, c)))
+        p, v, a = (np.asarray(x) for x in ee(jnp.asarray(q_s), jnp.asarray(qd_s), jnp.asarray(qdd)))
+    tile = lambda x: np.broadcast_to(x, (batch,) + x.shape)
+    series = dict(t=tile(times), q=q_s, qd=qd_s, qdd=qdd, q_des=tile(table["q_des"]), qd_des=tile(table["qd_des"]),
+                  qdd_des=tile(table["qdd_des"]), p=p, p_des=tile(table["p_des"]), v=v, v_des=tile(table["v_des"]),
+                  acc=a, acc_des=tile(table["acc_des"]), phi=q_s.sum(axis=-1), phi_des=tile(table["phi_des"]),
+                  tau_c=tau_c_s, tau_a=tau_a_s, z_hat=z_s)
+    results = []
+    for i in range(batch):
+        one = {key: val[i] for key, val in series.items()}
+        m = metrics.from_series(one, sim)
+        m["diverged"] = _diverged(one, sim)
+        results.append(m)
+    out = {key: np.asarray([r[key] for r in results]) for key in results[0]}
+    return out, (series if record else None)
+
+
+def _diverged(series: dict, sim) -> bool:
+    finite = all(np.all(np.isfinite(series[k])) for k in ("q", "qd", "tau_c"))
+    bounded = np.all(np.abs(series["q"]) <= sim.max_joint_angle) and np.all(np.abs(series["qd"]) <= sim.max_joint_speed)
+    return bool(not (finite and bounded))

@@ -1,0 +1,129 @@
+"""``asmc validate``: any gains on any scenarios, in MJX, in standard C MuJoCo, or both side by side.
+
+Writes ``DIR/metrics.json`` in the schema of ``asmc reproduce`` (one record per scenario and engine)
+and, with both engines, a ``cross_engine`` list: per scenario ``q_maxdiff`` (max over time and joints of
+|q_mjx - q_mujoco|, rad) and the relative difference of every metric, |mjx - mujoco| / |mujoco|.
+"""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from asmc_jax import metrics as mt
+from asmc_jax import mujoco_c, plants, rollout
+from asmc_jax.controller import Gains
+from asmc_jax.io import write_json_atomic, write_npz_atomic
+from asmc_jax.scenarios import Scenario
+
+ENGINES = ("mjx", "mujoco")
+#: Agreement required between the engines (issue 3): joint angles and relative metric differences.
+Q_MAXDIFF_TOL = 1e-4
+METRIC_REL_TOL = 0.05
+#: Metrics below these are round-off level; their relative difference is taken against the floor.
+METRIC_FLOOR = {"ep_max": 1e-9, "ep_max_after_1s": 1e-9, "en_max": 1e-8, "en_max_phase2": 1e-8, "ev_rms": 1e-9,
+                "ea_rms": 1e-8, "iae_p": 1e-10, "tau_rms": 1e-9, "tau_tv": 1e-9}
+SERIES_KEYS = ("t", "q", "qd", "q_des", "qd_des", "qdd_des", "p", "p_des", "tau_c", "tau_a", "z_hat",
+               "qdd", "v", "v_des", "acc", "acc_des", "phi", "phi_des")
+
+
+def run_records(names, engine: str, result: dict) -> list[dict]:
+    """metrics.json run records from a batch of metrics (leading axis: run)."""
+    out = []
+    for i, name in enumerate(names):
+        rec = {"name": name, "engine": engine}
+        rec.update({k: float(result[k][i]) for k in mt.METRICS})
+        rec["diverged"] = bool(result["diverged"][i])
+        out.append(rec)
+    return out
+
+
+def run_engine(engine: str, mj_model, scenarios: list[Scenario], gains: Gains, sim: rollout.SimConfig,
+               precision: str = "float64", record: bool = False, log=print):
+    """(metrics, series, wall seconds) of the scenarios in one engine, with a progress bar."""
+    from tqdm import tqdm
+
+    if engine not in ENGINES:
+        raise ValueError(f"engine must be one of {ENGINES}")
+    n = len(scenarios)
+    start = time.perf_counter()
+    if engine == "mjx":
+        dtype = {"float64": jnp.float64, "float32": jnp.float32}[precision]
+        batch = plants.stack([plants.plant_params(mj_model, s, np.dtype(precision)) for s in scenarios])
+        log(f"mjx ({precision}): {n} runs x {sim.horizon:g} s, one vmapped rollout; compiling...")
+        with jax.enable_x64(precision == "float64"), tqdm(total=sim.n_steps, unit="step", desc="mjx", leave=False) as bar:
+            result, series = rollout.simulate(mj_model, batch, gains, sim, record=record, progress=bar.update,
+                                              dtype=dtype)
+    else:
+        batch = plants.stack([plants.plant_params(mj_model, s, np.float64) for s in scenarios])
+        log(f"mujoco (C, float64): {n} runs x {sim.horizon:g} s in lockstep")
+        with tqdm(total=sim.n_steps, unit="step", desc="mujoco", leave=False) as bar:
+            result, series = mujoco_c.simulate(mj_model, batch, gains, sim, record=record, progress=bar.update)
+    wall = time.perf_counter() - start
+    log(f"{engine}: {n} runs in {wall:.1f} s ({n * sim.n_steps * sim.physics_substeps / wall:,.0f} physics steps/s)")
+    return result, series, wall
+
+
+def cross_engine(names, mjx_result, mjx_series, c_result, c_series) -> list[dict]:
+    out = []
+    for i, name in enumerate(names):
+        diff = np.abs(np.asarray(mjx_series["q"][i], np.float64) - c_series["q"][i])
+        rec = {"name": name, "q_maxdiff": float(np.nanmax(diff)) if np.isfinite(diff).any() else float("nan")}
+        for k in mt.METRICS:
+            a, b = float(mjx_result[k][i]), float(c_result[k][i])
+            rec[f"{k}_rel_diff"] = abs(a - b) / max(abs(b), METRIC_FLOOR[k])
+        rec["agrees"] = bool(rec["q_maxdiff"] <= Q_MAXDIFF_TOL
+                             and all(rec[f"{k}_rel_diff"] <= METRIC_REL_TOL for k in mt.METRICS))
+        out.append(rec)
+    return out
+
+
+def evaluate(mj_model, scenarios, gains, sim, engines, precision="float64", keep_series=False, log=print):
+    """Run ``engines``; return (records, cross_engine or None, series by engine, wall by engine)."""
+    names = [s.name for s in scenarios]
+    both = len(engines) == 2
+    records, series, walls, results = [], {}, {}, {}
+    for engine in engines:
+        res, ser, wall = run_engine(engine, mj_model, scenarios, gains, sim, precision, record=both or keep_series, log=log)
+        records += run_records(names, engine, res)
+        results[engine], series[engine], walls[engine] = res, ser, wall
+    cross = None
+    if both:
+        cross = cross_engine(names, results["mjx"], series["mjx"], results["mujoco"], series["mujoco"])
+    return records, cross, series, walls
+
+
+def write_series(out_dir: Path, names, engine: str, series: dict) -> None:
+    for i, name in enumerate(names):
+        write_npz_atomic(out_dir / f"{name}_{engine}.npz", **{k: np.asarray(series[k][i]) for k in SERIES_KEYS})
+
+
+def validate(out_dir: Path, mj_model, scenarios: list[Scenario], gains: Gains, sim: rollout.SimConfig,
+             engine: str = "both", precision: str = "float64", save_series: bool = False, log=print) -> dict:
+    from sweeps.paper import sim_json
+
+    engines = ENGINES if engine == "both" else (engine,)
+    records, cross, series, walls = evaluate(mj_model, scenarios, gains, sim, engines, precision, save_series, log)
+    out_dir = Path(out_dir)
+    content = {"gains": gains.to_json(), "sim": sim_json(sim), "precision": precision,
+               "scenarios": [s.to_json() for s in scenarios], "runs": records,
+               "wall_s": walls}
+    if cross is not None:
+        content["cross_engine"] = cross
+        content["agreement"] = {"q_maxdiff_tol_rad": Q_MAXDIFF_TOL, "metric_rel_tol": METRIC_REL_TOL,
+                                "all_agree": all(c["agrees"] for c in cross),
+                                "worst_q_maxdiff": max(c["q_maxdiff"] for c in cross)}
+    if save_series:
+        for eng in engines:
+            write_series(out_dir, [s.name for s in scenarios], eng, series[eng])
+    write_json_atomic(out_dir / "metrics.json", content)
+    log(f"wrote {out_dir}/metrics.json ({len(records)} records)")
+    if cross is not None:
+        agree = content["agreement"]
+        log(f"engines agree on {sum(c['agrees'] for c in cross)}/{len(cross)} scenarios; worst q_maxdiff "
+            f"{agree['worst_q_maxdiff']:.3g} rad (tolerance {Q_MAXDIFF_TOL:g} rad, metrics {METRIC_REL_TOL:.0%})")
+    return content

@@ -1,0 +1,49 @@
+"""Standard C MuJoCo driven by the same controller code, against the MJX rollout (issue 3)."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from asmc_jax import controller, metrics, mujoco_c, plants, rollout, scenarios
+from asmc_jax.scenarios import Scenario
+
+BATCH = scenarios.paper_cases() + [Scenario("late", lam=(0.7, 0.5, 0.9), mass_scale=(0.9, 1.1, 1.0),
+                                            friction_scale=2.0, fault_time=0.15)]
+
+
+@pytest.mark.parametrize("sim", [rollout.SimConfig(horizon=0.4),
+                                 rollout.SimConfig(horizon=0.4, integrator="euler", physics_substeps=1, friction="implicit")],
+                         ids=["rk4", "euler-implicit-friction"])
+def test_mjx_float64_matches_c_mujoco(mj_model, sim):
+    pb = plants.stack([plants.plant_params(mj_model, s, np.float64) for s in BATCH])
+    gains = controller.paper_gains()
+    c_res, c_ser = mujoco_c.simulate(mj_model, pb, gains, sim, record=True)
+    with jax.enable_x64(True):
+        x_res, x_ser = rollout.simulate(mj_model, pb, gains, sim, record=True, dtype=jnp.float64)
+    # The paper's cases agree to round-off. In the extra scenario (friction x2, mixed faults), round-off
+    # differences of ~1e-12 rad are amplified at stick-slip transitions of the stiff Coulomb friction, to
+    # a few 1e-6 rad; the issue's tolerance is 1e-4 rad and 5% on metrics.
+    np.testing.assert_allclose(x_ser["q"][:3], c_ser["q"][:3], rtol=0, atol=1e-10)
+    np.testing.assert_allclose(x_ser["tau_c"][:3], c_ser["tau_c"][:3], rtol=1e-8, atol=1e-10)
+    np.testing.assert_allclose(x_ser["q"], c_ser["q"], rtol=0, atol=2e-5)
+    for k in metrics.METRICS:
+        np.testing.assert_allclose(x_res[k][:3], c_res[k][:3], rtol=1e-6, atol=1e-12, err_msg=k)
+        np.testing.assert_allclose(x_res[k], c_res[k], rtol=1e-2, atol=1e-12, err_msg=k)
+    assert not c_res["diverged"].any()
+
+
+def test_mjx_float32_within_issue_tolerance(mj_model):
+    sim = rollout.SimConfig(horizon=0.4)
+    pb32 = plants.stack([plants.plant_params(mj_model, s) for s in BATCH])
+    pb64 = plants.stack([plants.plant_params(mj_model, s, np.float64) for s in BATCH])
+    _, c_ser = mujoco_c.simulate(mj_model, pb64, controller.paper_gains(), sim, record=True)
+    _, x_ser = rollout.simulate(mj_model, pb32, controller.paper_gains(), sim, record=True)
+    assert np.abs(x_ser["q"] - c_ser["q"]).max() <= 1e-4
+
+
+def test_c_engine_flags_divergence(mj_model):
+    sim = rollout.SimConfig(horizon=2.0, control_period=0.05, physics_substeps=10)
+    pb = plants.stack([plants.plant_params(mj_model, s, np.float64) for s in scenarios.paper_cases()[:1]])
+    res, ser = mujoco_c.simulate(mj_model, pb, controller.make_gains(400.0, 0.1, 60.0, 1.0), sim, record=True)
+    assert res["diverged"].all()
