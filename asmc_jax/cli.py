@@ -1,4 +1,4 @@
-"""Command line: ``asmc reproduce``, ``asmc validate``, ``asmc convergence``.
+"""Command line: ``asmc reproduce``, ``asmc validate``, ``asmc scenarios``, ``asmc convergence``.
 
 Bad input (a missing or malformed model, scenario or gains file, a value out of range) ends the command
 with a one-line ``asmc: error: ...`` naming the field and the allowed range, exit code 2, before
@@ -60,6 +60,19 @@ def build_parser() -> argparse.ArgumentParser:
     val.add_argument("--save-series", action="store_true", help="also write <name>_<engine>.npz time series")
     _add_sim_args(val)
 
+    smp = sub.add_parser("scenarios", help="write N random scenarios (seeded) to a scenario file")
+    smp.add_argument("--n", type=int, required=True, help="number of scenarios")
+    smp.add_argument("--seed", type=int, default=0, help="PRNG seed (default 0)")
+    smp.add_argument("--out", required=True, help="scenario JSON file to write")
+    smp.add_argument("--prefix", default="s", help="scenario name prefix (default 's': s0, s1, ...)")
+    smp.add_argument("--lam-lo", type=float, default=0.3, help="lambda_i ~ U[lam_lo, 1] (default 0.3)")
+    smp.add_argument("--scale-range", type=float, nargs=2, default=(0.8, 1.2), metavar=("LO", "HI"),
+                     help="mass/com/inertia scales ~ U[LO, HI] per link (default 0.8 1.2)")
+    smp.add_argument("--friction-range", type=float, nargs=2, default=(0.0, 2.0), metavar=("LO", "HI"),
+                     help="friction_scale ~ U[LO, HI] (default 0 2)")
+    smp.add_argument("--fault-time-range", type=float, nargs=2, default=(0.0, 0.0), metavar=("LO", "HI"),
+                     help="fault_time ~ U[LO, HI] s (default 0 0: faults from the start)")
+
     conv = sub.add_parser("convergence", help="timestep-convergence check of the paper's cases (float64 and float32)")
     conv.add_argument("--out", default="runs/convergence", help="output folder (default runs/convergence)")
     _add_sim_args(conv)
@@ -94,6 +107,20 @@ def cmd_validate(args) -> int:
     return 0
 
 
+def cmd_scenarios(args) -> int:
+    import jax
+
+    from asmc_jax import scenarios
+
+    cfg = scenarios.SamplingConfig(lam_lo=args.lam_lo, scale_range=tuple(args.scale_range),
+                                   friction_range=tuple(args.friction_range),
+                                   fault_time_range=tuple(args.fault_time_range))
+    drawn = scenarios.sample(jax.random.key(args.seed), args.n, cfg, args.prefix)
+    scenarios.save_scenarios(drawn, args.out)
+    _log(f"wrote {len(drawn)} scenarios to {args.out} (seed {args.seed})")
+    return 0
+
+
 def cmd_convergence(args) -> int:
     from asmc_jax import robot
 
@@ -109,7 +136,8 @@ def _log(msg: str) -> None:
     print(msg, file=sys.stderr, flush=True)
 
 
-COMMANDS = {"reproduce": cmd_reproduce, "validate": cmd_validate, "convergence": cmd_convergence}
+COMMANDS = {"reproduce": cmd_reproduce, "validate": cmd_validate, "scenarios": cmd_scenarios,
+            "convergence": cmd_convergence}
 
 
 def main(argv=None) -> int:

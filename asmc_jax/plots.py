@@ -511,8 +511,13 @@ def run_figures(series: dict, title: str, out_dir, prefix: str) -> list[Path]:
 # comparison
 # ----------------------------------------------------------------------------------------------------------------
 
-def comparison_figure(runs: dict[str, dict], out_path, title: str = "comparison of runs") -> Path:
-    """Overlay e_p(t) and |e_n(t)| (log scales) of several runs, one line per run name; write ``out_path``."""
+def comparison_figure(runs: dict[str, dict], out_path, title: str = "comparison of runs",
+                      styles: dict[str, dict] | None = None) -> Path:
+    """Overlay e_p(t) and |e_n(t)| (log scales) of several runs, one line per run name; write ``out_path``.
+
+    ``styles`` optionally maps a run name to matplotlib line properties (e.g. color, linestyle), so that
+    runs meant to coincide (one case in two engines) can share a colour and differ in dash.
+    """
     if not runs:
         raise ValueError("comparison_figure: no runs given")
     data = {name: _validated(r, COMPARISON_KEYS, what=f"run {name!r}") for name, r in runs.items()}
@@ -526,9 +531,9 @@ def comparison_figure(runs: dict[str, dict], out_path, title: str = "comparison 
         ep, en = position_error(s), np.abs(orientation_error(s))
         eps.append(ep)
         ens.append(en)
-        col = cmap(k % 10)
-        ax0.semilogy(t, _positive(ep), color=col, linewidth=0.9, label=f"{name} (max {np.nanmax(ep):.2e} m)")
-        ax1.semilogy(t, _positive(en), color=col, linewidth=0.9, label=f"{name} (max {np.nanmax(en):.2e} rad)")
+        style = {"color": cmap(k % 10), "linewidth": 0.9, **((styles or {}).get(name, {}))}
+        ax0.semilogy(t, _positive(ep), label=f"{name} (max {np.nanmax(ep):.2e} m)", **style)
+        ax1.semilogy(t, _positive(en), label=f"{name} (max {np.nanmax(en):.2e} rad)", **style)
     tt = np.array([t_lo, t_end])
     for ax, arrs, lab, what in ((ax0, eps, "$e_p = |p_d - p|$ (m, log scale)", "(a) position error"),
                                 (ax1, ens, "$|e_n|$ (rad, log scale)", "(b) orientation error")):

@@ -147,3 +147,70 @@ def save_scenarios(scenarios: list[Scenario], path: str | Path) -> None:
     from asmc_jax.io import write_json_atomic
 
     write_json_atomic(path, [s.to_json() for s in scenarios])
+
+
+@dataclasses.dataclass(frozen=True)
+class SamplingConfig:
+    """Distribution of random scenarios (uniform, independent per joint or link).
+
+    Attributes:
+      lam_lo: lambda_i ~ U[lam_lo, 1] per joint, lam_lo in (0, 1].
+      scale_range: mass, com and inertia scales ~ U[lo, hi] per link, 0 < lo <= hi.
+      friction_range: friction_scale ~ U[lo, hi], 0 <= lo <= hi.
+      fault_time_range: fault_time ~ U[lo, hi] s, 0 <= lo <= hi (default: faults from the start).
+    """
+
+    lam_lo: float = 0.3
+    scale_range: tuple[float, float] = (0.8, 1.2)
+    friction_range: tuple[float, float] = (0.0, 2.0)
+    fault_time_range: tuple[float, float] = (0.0, 0.0)
+
+    def __post_init__(self):
+        if _bad_number(self.lam_lo) or not 0.0 < self.lam_lo <= 1.0:
+            raise ScenarioError(f"sampling.lam_lo: must lie in (0, 1], got {self.lam_lo!r}")
+        for name, lo_min in (("scale_range", None), ("friction_range", 0.0), ("fault_time_range", 0.0)):
+            rng = getattr(self, name)
+            if not isinstance(rng, (tuple, list)) or len(rng) != 2 or any(_bad_number(x) for x in rng):
+                raise ScenarioError(f"sampling.{name}: must be two finite numbers [lo, hi], got {rng!r}")
+            lo, hi = rng
+            if lo > hi or (lo_min is None and lo <= 0) or (lo_min is not None and lo < lo_min):
+                bound = "0 < lo <= hi" if lo_min is None else "0 <= lo <= hi"
+                raise ScenarioError(f"sampling.{name}: must satisfy {bound}, got [{lo}, {hi}]")
+
+
+def sample(key, n: int, cfg: SamplingConfig = SamplingConfig(), prefix: str = "s") -> list[Scenario]:
+    """``n`` scenarios drawn from ``cfg`` with the JAX PRNG key ``key`` (reproducible; no hidden state).
+
+    Scenario i is drawn from ``fold_in(key, i)``, so the first k scenarios of a larger draw are the same
+    k scenarios whatever n is.
+    """
+    import jax
+
+    if isinstance(n, bool) or not isinstance(n, int) or n < 1:
+        raise ScenarioError(f"sampling: n must be an integer >= 1, got {n!r}")
+
+    def one(k):
+        k_lam, k_m, k_c, k_i, k_f, k_t = jax.random.split(k, 6)
+        lo, hi = cfg.scale_range
+        return dict(
+            lam=jax.random.uniform(k_lam, (3,), minval=cfg.lam_lo, maxval=1.0),
+            mass_scale=jax.random.uniform(k_m, (3,), minval=lo, maxval=hi),
+            com_scale=jax.random.uniform(k_c, (3,), minval=lo, maxval=hi),
+            inertia_scale=jax.random.uniform(k_i, (3,), minval=lo, maxval=hi),
+            friction_scale=jax.random.uniform(k_f, (), minval=cfg.friction_range[0], maxval=cfg.friction_range[1]),
+            fault_time=jax.random.uniform(k_t, (), minval=cfg.fault_time_range[0], maxval=cfg.fault_time_range[1]),
+        )
+
+    with jax.enable_x64(True):
+        keys = jax.vmap(lambda i: jax.random.fold_in(key, i))(np.arange(n))
+        draws = jax.tree_util.tree_map(np.asarray, jax.vmap(one)(keys))
+    out = []
+    for i in range(n):
+        lam = np.clip(draws["lam"][i], np.nextafter(0.0, 1.0), 1.0)  # U[lo, 1) stays in (0, 1]
+        out.append(Scenario(
+            name=f"{prefix}{i}", lam=tuple(float(x) for x in lam),
+            mass_scale=tuple(float(x) for x in draws["mass_scale"][i]),
+            com_scale=tuple(float(x) for x in draws["com_scale"][i]),
+            inertia_scale=tuple(float(x) for x in draws["inertia_scale"][i]),
+            friction_scale=float(draws["friction_scale"][i]), fault_time=float(draws["fault_time"][i])))
+    return out

@@ -93,7 +93,9 @@ NOTES = """## Reading the comparison
 * **The first second is friction.** In cases 2 and 3 the largest e_p sits near 0.3-0.4 s: the robot
   starts at rest and the required joint torques are of the order of the Table 2 breakaway torques
   (10-30 mN m), so joints 2 and 3 stick until the adaptive gains z_hat have grown. Without friction,
-  case 2's ep_max drops about tenfold. From 1 s on, the errors match the paper closely.
+  case 2's ep_max drops more than tenfold (to about 1.6e-4 m). This start-up stiction is why case 2's
+  ep_max lands at about 3.1x the paper's, just outside the factor-3 target; the model is not adjusted to
+  hit it. From 1 s on, the errors match the paper closely (case 2: 4.5e-4 m against 4.6e-4 m).
 * **Choices the paper leaves open** (all in `asmc_jax.trajectory.TrajectoryConfig` and
   `asmc_jax.scenarios`): the jerk fraction of the trapezoidal acceleration (1/3), phase 2 split in thirds
   (2 s each), the elbow branch (q2 >= 0), +10% on masses, centre-of-mass offsets (measured from each
@@ -132,14 +134,18 @@ def reproduce(
         from asmc_jax import plots
 
         fig_dir = out_dir / "figures"
-        runs = {}
+        runs, styles = {}, {}
+        cmap = {name: f"C{i % 10}" for i, name in enumerate(names)}
         for engine in engines:
             for i, name in enumerate(tqdm(names, desc=f"figures ({engine})", leave=False)):
                 one = {k: v[i] for k, v in series[engine].items()}
                 runs[f"{name} ({engine})"] = one
+                styles[f"{name} ({engine})"] = ({"color": cmap[name], "linewidth": 2.2, "alpha": 0.45} if engine == "mjx"
+                                               else {"color": cmap[name], "linewidth": 0.9, "linestyle": "--"})
                 if engine == "mjx":
                     plots.run_figures(one, f"{name} (mjx)", fig_dir, f"{name}_mjx")
-        plots.comparison_figure(runs, fig_dir / "errors.png", title="position and orientation errors, both engines")
+        plots.comparison_figure(runs, fig_dir / "errors.png", styles=styles,
+                                title="position and orientation errors: MJX (wide, light) and C MuJoCo (dashed)")
     log(f"wrote {out_dir}/metrics.json, report.md, {len(names) * len(engines)} time series"
         + (", figures/" if figures else ""))
     return content

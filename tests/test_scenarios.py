@@ -58,3 +58,25 @@ def test_bad_files(tmp_path):
     (tmp_path / "c.json").write_text('[{"name": "a"}, {"name": "a"}]')
     with pytest.raises(InputError, match="unique"):
         sc.load_scenarios(tmp_path / "c.json")
+
+
+def test_sampling_is_seeded_and_in_range():
+    import jax
+
+    cfg = sc.SamplingConfig(lam_lo=0.4, scale_range=(0.85, 1.15), friction_range=(0.5, 2.0), fault_time_range=(0.0, 3.0))
+    a = sc.sample(jax.random.key(7), 200, cfg)
+    assert sc.sample(jax.random.key(7), 10, cfg) == a[:10]  # prefix-stable: scenario i depends on (key, i) only
+    assert sc.sample(jax.random.key(8), 10, cfg) != a[:10]
+    lam = [x for s in a for x in s.lam]
+    assert 0.4 <= min(lam) and max(lam) <= 1.0 and max(lam) - min(lam) > 0.5
+    assert all(0.85 <= x <= 1.15 for s in a for x in s.mass_scale + s.com_scale + s.inertia_scale)
+    assert all(0.5 <= s.friction_scale <= 2.0 and 0.0 <= s.fault_time <= 3.0 for s in a)
+    assert len({s.name for s in a}) == 200
+
+
+@pytest.mark.parametrize("kwargs,match", [(dict(lam_lo=0.0), "lam_lo"), (dict(scale_range=(1.2, 0.8)), "scale_range"),
+                                          (dict(scale_range=(0.0, 1.0)), "scale_range"),
+                                          (dict(friction_range=(-1.0, 1.0)), "friction_range")])
+def test_bad_sampling_config(kwargs, match):
+    with pytest.raises(InputError, match=f"sampling.{match}"):
+        sc.SamplingConfig(**kwargs)
