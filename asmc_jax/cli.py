@@ -29,6 +29,24 @@ def _add_sim_args(p: argparse.ArgumentParser):
                    help=f"explicit | implicit (euler/implicitfast only; default {d.friction})")
 
 
+def _add_sampling_args(p: argparse.ArgumentParser):
+    p.add_argument("--lam-lo", type=float, default=0.3, help="lambda_i ~ U[lam_lo, 1] (default 0.3)")
+    p.add_argument("--scale-range", type=float, nargs=2, default=(0.8, 1.2), metavar=("LO", "HI"),
+                   help="mass/com/inertia scales ~ U[LO, HI] per link (default 0.8 1.2)")
+    p.add_argument("--friction-range", type=float, nargs=2, default=(0.0, 2.0), metavar=("LO", "HI"),
+                   help="friction_scale ~ U[LO, HI] (default 0 2)")
+    p.add_argument("--fault-time-range", type=float, nargs=2, default=(0.0, 0.0), metavar=("LO", "HI"),
+                   help="fault_time ~ U[LO, HI] s (default 0 0: faults from the start)")
+
+
+def _sampling_from_args(args):
+    from asmc_jax import scenarios
+
+    return scenarios.SamplingConfig(lam_lo=args.lam_lo, scale_range=tuple(args.scale_range),
+                                    friction_range=tuple(args.friction_range),
+                                    fault_time_range=tuple(args.fault_time_range))
+
+
 def _sim_from_args(args):
     from asmc_jax.rollout import SimConfig
 
@@ -60,18 +78,33 @@ def build_parser() -> argparse.ArgumentParser:
     val.add_argument("--save-series", action="store_true", help="also write <name>_<engine>.npz time series")
     _add_sim_args(val)
 
+    sw = sub.add_parser("sweep", help="Monte Carlo sweep over faults and plant perturbations (MJX, chunked, resumable)")
+    sw.add_argument("--out", required=True, help="output folder")
+    sw.add_argument("--n", type=int, default=None, help="number of sampled scenarios (default 1000; not with --scenarios)")
+    sw.add_argument("--seed", type=int, default=0, help="PRNG seed of the sampled scenarios (default 0)")
+    sw.add_argument("--scenarios", default=None, help="scenario JSON file to run instead of sampling")
+    sw.add_argument("--gains", default="paper", help="gains JSON file, or 'paper' (default)")
+    sw.add_argument("--chunk-size", type=int, default=None, help="scenarios per compiled chunk (default: fitted to the devices)")
+    sw.add_argument("--resume", action="store_true", help="continue an interrupted sweep in --out")
+    sw.add_argument("--precision", choices=("float32", "float64"), default="float32", help="default float32")
+    sw.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
+    _add_sampling_args(sw)
+    _add_sim_args(sw)
+
+    bn = sub.add_parser("bench", help="throughput: MJX closed loop, C MuJoCo closed loop, mujoco.rollout, gradients")
+    bn.add_argument("--batch", type=int, default=1024, help="MJX batch size (default 1024)")
+    bn.add_argument("--steps", type=int, default=1000, help="control steps per rollout (default 1000 = 1 s)")
+    bn.add_argument("--grad-batch", type=int, default=None, help="batch of the gradient measurement (default min(batch, 256))")
+    bn.add_argument("--c-batch", type=int, default=None, help="batch of the C MuJoCo closed loop (default min(batch, 16))")
+    bn.add_argument("--out", required=True, help="JSON file to write")
+    _add_sim_args(bn)
+
     smp = sub.add_parser("scenarios", help="write N random scenarios (seeded) to a scenario file")
     smp.add_argument("--n", type=int, required=True, help="number of scenarios")
     smp.add_argument("--seed", type=int, default=0, help="PRNG seed (default 0)")
     smp.add_argument("--out", required=True, help="scenario JSON file to write")
     smp.add_argument("--prefix", default="s", help="scenario name prefix (default 's': s0, s1, ...)")
-    smp.add_argument("--lam-lo", type=float, default=0.3, help="lambda_i ~ U[lam_lo, 1] (default 0.3)")
-    smp.add_argument("--scale-range", type=float, nargs=2, default=(0.8, 1.2), metavar=("LO", "HI"),
-                     help="mass/com/inertia scales ~ U[LO, HI] per link (default 0.8 1.2)")
-    smp.add_argument("--friction-range", type=float, nargs=2, default=(0.0, 2.0), metavar=("LO", "HI"),
-                     help="friction_scale ~ U[LO, HI] (default 0 2)")
-    smp.add_argument("--fault-time-range", type=float, nargs=2, default=(0.0, 0.0), metavar=("LO", "HI"),
-                     help="fault_time ~ U[LO, HI] s (default 0 0: faults from the start)")
+    _add_sampling_args(smp)
 
     conv = sub.add_parser("convergence", help="timestep-convergence check of the paper's cases (float64 and float32)")
     conv.add_argument("--out", default="runs/convergence", help="output folder (default runs/convergence)")
@@ -112,12 +145,70 @@ def cmd_scenarios(args) -> int:
 
     from asmc_jax import scenarios
 
-    cfg = scenarios.SamplingConfig(lam_lo=args.lam_lo, scale_range=tuple(args.scale_range),
-                                   friction_range=tuple(args.friction_range),
-                                   fault_time_range=tuple(args.fault_time_range))
+    cfg = _sampling_from_args(args)
     drawn = scenarios.sample(jax.random.key(args.seed), args.n, cfg, args.prefix)
     scenarios.save_scenarios(drawn, args.out)
     _log(f"wrote {len(drawn)} scenarios to {args.out} (seed {args.seed})")
+    return 0
+
+
+def cmd_sweep(args) -> int:
+    import dataclasses
+    import json
+
+    from asmc_jax import controller, robot, scenarios
+    from sweeps import monte_carlo as mc
+    from sweeps.paper import sim_json
+
+    sim = _sim_from_args(args)
+    model_path = Path(args.model) if args.model else robot.DEFAULT_MJCF
+    model = robot.load_model(model_path)
+    gains = controller.load_gains(args.gains)
+    from_file = None
+    if args.scenarios is not None:
+        if args.n is not None:
+            raise InputError("sweep: give either --n (sampled scenarios) or --scenarios FILE, not both")
+        from_file = scenarios.load_scenarios(args.scenarios)
+        n, sampling, file_hash = len(from_file), None, (mc.file_sha256(args.scenarios) if args.scenarios != "paper" else "paper")
+    else:
+        n = 1000 if args.n is None else args.n
+        if n < 1:
+            raise InputError(f"sweep.n: must be an integer >= 1, got {n}")
+        sampling, file_hash = dataclasses.asdict(_sampling_from_args(args)), None
+    chunk = args.chunk_size
+    manifest = Path(args.out) / "sweep.json"
+    if chunk is None and args.resume and manifest.exists():
+        chunk = json.loads(manifest.read_text()).get("chunk_size")
+    if chunk is None:
+        import jax.numpy as jnp
+
+        from asmc_jax.batch import auto_chunk_size
+
+        chunk = auto_chunk_size(n, model, sim, dtype=jnp.float32 if args.precision == "float32" else jnp.float64)
+    import jax
+
+    n_dev = len(jax.devices())
+    if chunk < 1 or chunk % n_dev:
+        raise InputError(f"sweep.chunk_size: must be a positive multiple of the device count ({n_dev}), got {chunk}")
+    spec = mc.SweepSpec(n=n, seed=args.seed, sampling=sampling, scenario_file_sha256=file_hash,
+                        gains=gains.to_json(), sim=sim_json(sim), chunk_size=int(chunk), precision=args.precision,
+                        model_sha256=mc.file_sha256(model_path))
+    mc.run_sweep(Path(args.out), spec, model, gains, sim, from_file, resume=args.resume, figures=not args.no_figures,
+                 log=_log)
+    return 0
+
+
+def cmd_bench(args) -> int:
+    from asmc_jax import robot
+    from sweeps.bench import bench
+
+    for name in ("batch", "steps", "grad_batch", "c_batch"):
+        value = getattr(args, name)
+        if value is not None and value < 1:
+            raise InputError(f"bench.{name}: must be an integer >= 1, got {value}")
+    sim = _sim_from_args(args)
+    model = robot.load_model(args.model)
+    bench(args.out, model, args.batch, args.steps, sim, args.c_batch, args.grad_batch, log=_log)
     return 0
 
 
@@ -136,7 +227,8 @@ def _log(msg: str) -> None:
     print(msg, file=sys.stderr, flush=True)
 
 
-COMMANDS = {"reproduce": cmd_reproduce, "validate": cmd_validate, "scenarios": cmd_scenarios,
+COMMANDS = {"reproduce": cmd_reproduce, "validate": cmd_validate, "sweep": cmd_sweep, "bench": cmd_bench,
+            "scenarios": cmd_scenarios,
             "convergence": cmd_convergence}
 
 

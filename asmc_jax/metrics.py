@@ -16,6 +16,9 @@ Reported (``METRIC_UNITS``):
   tau_rms                   sqrt(mean over time of |tau_c|^2), N m (|.| the norm over the three joints)
   tau_tv                    chattering: total variation of tau_c, sum_k sum_j |tau_c,j(t_k) - tau_c,j(t_k-1)|, N m
   diverged                  a state became non-finite or left the sane bounds of ``SimConfig``
+
+The accumulator also keeps ise_p (integral of e_p^2 dt, m^2 s) and the integral of |tau_c|^2 dt for
+differentiable losses; every norm is a ``safe_norm`` so gradients stay finite where an error is 0.
 """
 
 from __future__ import annotations
@@ -61,6 +64,7 @@ class Accumulator:
     ev_sq: jax.Array
     ea_sq: jax.Array
     iae_p: jax.Array
+    ise_p: jax.Array
     tau_sq: jax.Array
     tau_tv: jax.Array
     tau_prev: jax.Array
@@ -70,7 +74,14 @@ class Accumulator:
 
 def init(dtype=jnp.float32) -> Accumulator:
     z = jnp.zeros((), dtype)
-    return Accumulator(z, z, z, z, z, z, z, z, z, jnp.zeros(3, dtype), jnp.zeros((), jnp.int32), jnp.zeros((), bool))
+    return Accumulator(z, z, z, z, z, z, z, z, z, z, jnp.zeros(3, dtype), jnp.zeros((), jnp.int32), jnp.zeros((), bool))
+
+
+def safe_norm(x):
+    """Euclidean norm with a finite gradient at 0 (the "double where"): errors start exactly at zero."""
+    sq = jnp.sum(x**2)
+    pos = sq > 0
+    return jnp.where(pos, jnp.sqrt(jnp.where(pos, sq, 1.0)), 0.0)
 
 
 def _max(a, b):
@@ -81,10 +92,10 @@ def _max(a, b):
 def update(acc: Accumulator, s: Sample, ref, sim) -> Accumulator:
     """Fold one control sample into the running metrics."""
     dt = sim.control_period
-    ep = jnp.linalg.norm(ref.p - s.p)
+    ep = safe_norm(ref.p - s.p)
     en = jnp.abs(wrap_angle(ref.phi - s.phi))
-    ev = jnp.linalg.norm(ref.v - s.v)
-    ea = jnp.linalg.norm(ref.acc - s.a)
+    ev = safe_norm(ref.v - s.v)
+    ea = safe_norm(ref.acc - s.a)
     zero = jnp.zeros_like(ep)
     in_phase2 = (s.t >= sim.phase2_window[0] - 1e-9) & (s.t <= sim.phase2_window[1] + 1e-9)
     finite = jnp.all(jnp.isfinite(s.q)) & jnp.all(jnp.isfinite(s.qd)) & jnp.all(jnp.isfinite(s.tau_c))
@@ -98,6 +109,7 @@ def update(acc: Accumulator, s: Sample, ref, sim) -> Accumulator:
         ev_sq=acc.ev_sq + ev**2,
         ea_sq=acc.ea_sq + ea**2,
         iae_p=acc.iae_p + ep * dt,
+        ise_p=acc.ise_p + jnp.sum((ref.p - s.p) ** 2) * dt,
         tau_sq=acc.tau_sq + jnp.sum(s.tau_c**2) * dt,
         tau_tv=acc.tau_tv + tv,
         tau_prev=s.tau_c,

@@ -57,6 +57,8 @@ def simulate(
               for p in plant_list]
     datas = [mujoco.MjData(m) for m in models]
     friction = jax.tree_util.tree_map(lambda x: np.asarray(x, np.float64), plant_batch.friction)  # (batch, 3) each
+    friction_rows = [jax.tree_util.tree_map(lambda x: x[i], friction) for i in range(batch)]
+    scratch = np.zeros((3, 3))
     n, dt = sim.n_steps, sim.control_period
     times = sim.times()
     ref_rows = np.stack([table["q_des"], table["qd_des"], table["qdd_des"]], axis=1)  # (n, 3, 3)
@@ -79,6 +81,11 @@ def simulate(
             for i in np.flatnonzero(alive):
                 datas[i].ctrl[:] = tau_a[i]
             for _ in range(sim.physics_substeps):
+                if sim.friction == "split":
+                    for i in np.flatnonzero(alive):
+                        mujoco.mj_step(models[i], datas[i])
+                        plants.mujoco_friction_split(models[i], datas[i], friction_rows[i], scratch)
+                    continue
                 qvel = np.stack([d.qvel for d in datas])
                 qfrc, damping = plants.friction_forces(friction, qvel, sim.friction, xp=np)
                 for i in np.flatnonzero(alive):

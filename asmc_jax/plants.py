@@ -7,15 +7,18 @@ so one compiled rollout serves every scenario); ``perturb_mujoco`` writes them i
 
 One physics substep (every plant):
   tau_a = Lambda(t) tau_c                       (eq. 2; Lambda = I before ``fault_time``)
-  qfrc  = -tau_f(qdot)                          (Table 2 friction as a generalized force)
-  ctrl  = tau_a, then the engine's step.
+  ctrl  = tau_a, the engine's step, and -tau_f(qdot), the Table 2 friction as a generalized force,
+  integrated as below.
 
 Friction integration. The Coulomb term tau_C tanh(w / w_Coul) has a slope of up to tau_C / w_Coul
-= 29 N m s/rad (w_Coul = 0.001 rad/s): stiff against the small inertia of joint 3. With
-``friction="implicit"`` (default) the slope D = max(d tau_f / dw, 0) at the current velocity is put in
-the model's ``dof_damping`` and D w is added back to the applied force, so the net force is still
-exactly -tau_f(w) but MuJoCo's Euler integrator treats its linear part implicitly (linearly implicit
-Euler). ``friction="explicit"`` applies -tau_f(w) as it is. ``asmc convergence`` measures both.
+= 29 N m s/rad (w_Coul = 0.001 rad/s): stiff against the small inertia of joint 3; max eig(M^-1 D) is
+about 1e4 /s, so friction applied explicitly is linearly unstable above a 0.2 ms step. Modes:
+``split`` (default): the engine's step of the rigid body without friction, then a linearly implicit
+Euler step of the friction alone, (M + dt D) dv = -dt tau_f(v) with D = max(d tau_f / dw, 0), M at the
+new configuration (``friction_velocity_step``); stable at any step and first order in it.
+``explicit``: -tau_f(w) as an applied force held over the step. ``implicit``: D goes into the model's
+``dof_damping`` and D w is added back to the applied force, so the net force is still -tau_f(w) but
+MuJoCo's Euler (or implicitfast) integrator treats its linear part implicitly.
 """
 
 from __future__ import annotations
@@ -35,7 +38,7 @@ from asmc_jax.scenarios import Scenario
 with quiet_import():
     from mujoco import mjx
 
-FRICTION_MODES = ("implicit", "explicit")
+FRICTION_MODES = ("split", "explicit", "implicit")
 
 
 @jax.tree_util.register_dataclass
@@ -62,18 +65,28 @@ class PlantParams:
 
 def plant_params(model: mujoco.MjModel, scenario: Scenario, dtype=np.float32) -> PlantParams:
     """The scenario's plant arrays for ``model`` (NumPy, host side)."""
+    return jax.tree_util.tree_map(lambda x: x[0], plant_batch(model, [scenario], dtype))
+
+
+def plant_batch(model: mujoco.MjModel, scenarios: list[Scenario], dtype=np.float32) -> PlantParams:
+    """The plant arrays of a list of scenarios, leading axis the scenario (NumPy, vectorised)."""
     ids = body_ids(model)
-    mass = np.array(model.body_mass, np.float64)
-    ipos = np.array(model.body_ipos, np.float64)
-    inertia = np.array(model.body_inertia, np.float64)
-    mass[ids] *= np.asarray(scenario.mass_scale)
-    ipos[ids] *= np.asarray(scenario.com_scale)[:, None]
-    inertia[ids] *= np.asarray(scenario.inertia_scale)[:, None]
-    friction = fr.TABLE2.scaled(scenario.friction_scale)
-    cast = lambda x: np.asarray(x, dtype)
+    cols = {k: np.array([getattr(s, k) for s in scenarios], np.float64)
+            for k in ("lam", "mass_scale", "com_scale", "inertia_scale", "friction_scale", "fault_time")}
+    b = len(scenarios)
+    mass = np.tile(np.array(model.body_mass, np.float64), (b, 1))
+    ipos = np.tile(np.array(model.body_ipos, np.float64), (b, 1, 1))
+    inertia = np.tile(np.array(model.body_inertia, np.float64), (b, 1, 1))
+    mass[:, ids] *= cols["mass_scale"]
+    ipos[:, ids] *= cols["com_scale"][:, :, None]
+    inertia[:, ids] *= cols["inertia_scale"][:, :, None]
+    scale = cols["friction_scale"][:, None]
+    friction = fr.FrictionParams(*(np.broadcast_to(np.asarray(x), (b, 3)) for x in
+                                   (fr.TABLE2.tau_brk * scale, fr.TABLE2.w_brk, fr.TABLE2.tau_c * scale, fr.TABLE2.k_v * scale)))
+    cast = lambda x: np.ascontiguousarray(x, dtype)
     return PlantParams(
         body_mass=cast(mass), body_ipos=cast(ipos), body_inertia=cast(inertia),
-        lam=cast(scenario.lam), fault_time=cast(scenario.fault_time),
+        lam=cast(cols["lam"]), fault_time=cast(cols["fault_time"]),
         friction=jax.tree_util.tree_map(cast, friction),
     )
 
@@ -124,12 +137,47 @@ def friction_forces(friction: fr.FrictionParams, qvel, mode: str, xp=jnp):
     return -tau_f + damping * qvel, damping
 
 
+def friction_velocity_step(mass_matrix, friction: fr.FrictionParams, qvel, dt, xp=jnp):
+    """Linearly implicit Euler step of the friction alone: dv with (M + dt D) dv = -dt tau_f(v), D = max(tau_f', 0).
+
+    Stable for any dt (the tangent map is (I + dt M^-1 D)^-1, a contraction), which the stiff Coulomb term
+    needs: max eig(M^-1 D) is about 1e4 /s here, so explicit friction is linearly unstable above 0.2 ms.
+    ``mass_matrix`` (..., 3, 3), ``qvel`` (..., 3); returns dv (..., 3), rad/s.
+    """
+    tau_f = fr.friction_torque(friction, qvel, xp)
+    damping = xp.maximum(fr.friction_slope(friction, qvel, xp), 0.0)
+    lhs = mass_matrix + dt * damping[..., :, None] * xp.eye(3)
+    return xp.linalg.solve(lhs, -dt * tau_f[..., None])[..., 0]
+
+
 def mjx_substep(model: mjx.Model, friction: fr.FrictionParams, data: mjx.Data, tau_a, mode: str) -> mjx.Data:
-    """One MJX physics step under actuator torque ``tau_a`` (N m) and joint friction."""
+    """One MJX physics step under actuator torque ``tau_a`` (N m) and joint friction.
+
+    ``split``: the engine's step of the rigid body (no friction), then ``friction_velocity_step`` with the
+    mass matrix at the new configuration; the velocity change also moves q by dt dv (first-order splitting).
+    """
+    if mode == "split":
+        data = mjx.step(model, data.replace(ctrl=tau_a, qfrc_applied=jnp.zeros_like(data.qvel)))
+        pos = mjx.crb(model, mjx.com_pos(model, mjx.kinematics(model, data)))
+        dt = model.opt.timestep
+        dv = friction_velocity_step(mjx.full_m(model, pos), friction, data.qvel, dt)
+        return data.replace(qvel=data.qvel + dv, qpos=data.qpos + dt * dv)
     qfrc, damping = friction_forces(friction, data.qvel, mode)
     model = model.replace(dof_damping=damping)
     data = data.replace(ctrl=tau_a, qfrc_applied=qfrc)
     return mjx.step(model, data)
+
+
+def mujoco_friction_split(model: mujoco.MjModel, data: mujoco.MjData, friction_row: fr.FrictionParams, scratch):
+    """The C MuJoCo counterpart of the ``split`` friction step, after ``mj_step`` (in place)."""
+    mujoco.mj_kinematics(model, data)
+    mujoco.mj_comPos(model, data)
+    mujoco.mj_crb(model, data)
+    mujoco.mj_fullM(model, data, scratch)
+    dt = model.opt.timestep
+    dv = friction_velocity_step(scratch, friction_row, data.qvel.copy(), dt, xp=np)
+    data.qvel[:] += dv
+    data.qpos[:] += dt * dv
 
 
 def perturb_mujoco(model: mujoco.MjModel, plant: PlantParams) -> mujoco.MjModel:

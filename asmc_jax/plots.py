@@ -544,3 +544,115 @@ def comparison_figure(runs: dict[str, dict], out_path, title: str = "comparison 
     ax1.set_xlabel("time t (s)")
     fig.suptitle(title)
     return _save(fig, Path(out_path))
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# Monte Carlo sweeps
+# ----------------------------------------------------------------------------------------------------------------
+
+def _finite_ok(cols):
+    return ~np.asarray(cols["diverged"], bool) & np.isfinite(cols["ep_max_after_1s"])
+
+
+def _binned(x, y, edges):
+    """Per-bin p50, p90 and max of y over x; NaN where a bin is empty."""
+    idx = np.digitize(x, edges) - 1
+    out = np.full((3, len(edges) - 1), np.nan)
+    for b in range(len(edges) - 1):
+        v = y[idx == b]
+        if v.size:
+            out[:, b] = np.percentile(v, 50), np.percentile(v, 90), v.max()
+    return out
+
+
+def sweep_figures(cols: dict, out_dir) -> list[Path]:
+    """Figures of a Monte Carlo sweep (``cols``: the columns of results.parquet).
+
+    ``sweep_ep_distribution.png``: histogram of ep_max_after_1s (log bins) with p50, p90, p99.
+    ``sweep_envelope.png``: (a) median ep_max_after_1s over a (lambda1, lambda2) grid; (b) ep_max_after_1s
+    against min(lambda) with per-bin p50, p90 and max: the fault-tolerance envelope.
+    ``sweep_fault_time.png``: ep_max_after_1s and iae_p against fault_time (when fault times vary).
+    Diverged scenarios are left out of the plots and counted in the titles.
+    """
+    out_dir = Path(out_dir)
+    ok = _finite_ok(cols)
+    n_div = int((~np.asarray(cols["diverged"], bool)).size - ok.sum())
+    ep = np.asarray(cols["ep_max_after_1s"])[ok]
+    paths = []
+    if ep.size == 0:
+        return paths
+    tag = f"{ok.sum()} scenarios" + (f", {n_div} diverged or non-finite (not shown)" if n_div else "")
+
+    fig, ax = plt.subplots(figsize=(9, 5), layout="constrained")
+    lo, hi = max(ep.min(), 1e-12), max(ep.max(), 1e-12) * 1.0001
+    bins = np.geomspace(lo, hi, 60) if hi > lo * 1.01 else 30
+    ax.hist(ep, bins=bins, color="C0", alpha=0.8)
+    if hi > lo * 1.01:
+        ax.set_xscale("log")
+    for p, ls in zip((50, 90, 99), ("-", "--", ":")):
+        v = np.percentile(ep, p)
+        ax.axvline(v, color="black", linestyle=ls, linewidth=1, label=f"p{p} = {v:.3g} m")
+    ax.set_xlabel("ep_max_after_1s: max position error from 1 s on (m)")
+    ax.set_ylabel("scenarios")
+    ax.set_title(f"distribution of the position error ({tag})")
+    ax.legend()
+    ax.grid(alpha=0.3)
+    paths.append(_save(fig, out_dir / "sweep_ep_distribution.png"))
+
+    lam = np.stack([np.asarray(cols[f"lambda{j}"])[ok] for j in (1, 2, 3)], axis=1)
+    fig, (a0, a1) = plt.subplots(1, 2, figsize=(13, 5.2), layout="constrained")
+    edges = np.linspace(lam.min(), 1.0, 13)
+    grid = np.full((len(edges) - 1, len(edges) - 1), np.nan)
+    i1 = np.clip(np.digitize(lam[:, 0], edges) - 1, 0, len(edges) - 2)
+    i2 = np.clip(np.digitize(lam[:, 1], edges) - 1, 0, len(edges) - 2)
+    for a in range(len(edges) - 1):
+        for b in range(len(edges) - 1):
+            v = ep[(i1 == a) & (i2 == b)]
+            if v.size:
+                grid[b, a] = np.median(v)
+    from matplotlib.colors import LogNorm
+
+    finite = grid[np.isfinite(grid)]
+    norm = LogNorm(vmin=max(finite.min(), 1e-12), vmax=max(finite.max(), 1e-12) * 1.0001) if finite.size else None
+    im = a0.pcolormesh(edges, edges, grid, norm=norm, cmap="viridis", shading="flat")
+    fig.colorbar(im, ax=a0, label="median ep_max_after_1s (m)")
+    a0.set_xlabel(r"$\lambda_1$ (joint 1 torque fraction)")
+    a0.set_ylabel(r"$\lambda_2$ (joint 2 torque fraction)")
+    a0.set_title(r"(a) median error over ($\lambda_1$, $\lambda_2$), other inputs marginalised")
+    lmin = lam.min(axis=1)
+    a1.scatter(lmin, ep, s=4, alpha=0.25, color="C0", label="scenarios", rasterized=True)
+    e = np.linspace(lmin.min(), 1.0, 15)
+    stats = _binned(lmin, ep, e)
+    mid = 0.5 * (e[1:] + e[:-1])
+    for row, name, ls in zip(stats, ("p50", "p90", "max"), ("-", "--", ":")):
+        a1.plot(mid, row, color="black", linestyle=ls, label=name)
+    a1.set_yscale("log")
+    a1.set_xlabel(r"min$_i\ \lambda_i$ (weakest actuator's torque fraction)")
+    a1.set_ylabel("ep_max_after_1s (m)")
+    a1.set_title("(b) fault-tolerance envelope")
+    a1.legend()
+    for ax in (a0, a1):
+        ax.grid(alpha=0.3)
+    fig.suptitle(f"ASMC under torque degradation ({tag})")
+    paths.append(_save(fig, out_dir / "sweep_envelope.png"))
+
+    ft = np.asarray(cols["fault_time"])[ok]
+    if np.ptp(ft) > 0:
+        fig, axes = plt.subplots(1, 2, figsize=(13, 4.8), layout="constrained")
+        for ax, key, unit in zip(axes, ("ep_max_after_1s", "iae_p"), ("m", "m s")):
+            y = np.asarray(cols[key])[ok]
+            ax.scatter(ft, y, s=4, alpha=0.3, c=lmin, cmap="plasma", rasterized=True)
+            eb = np.linspace(ft.min(), ft.max(), 15)
+            st = _binned(ft, y, eb)
+            ax.plot(0.5 * (eb[1:] + eb[:-1]), st[0], color="black", label="p50")
+            ax.plot(0.5 * (eb[1:] + eb[:-1]), st[1], color="black", linestyle="--", label="p90")
+            ax.set_yscale("log")
+            ax.set_xlabel("fault_time (s): when the torque loss starts")
+            ax.set_ylabel(f"{key} ({unit})")
+            ax.grid(alpha=0.3)
+            ax.legend()
+        sm = plt.cm.ScalarMappable(cmap="plasma", norm=plt.Normalize(lmin.min(), lmin.max()))
+        fig.colorbar(sm, ax=axes, label=r"min$_i\ \lambda_i$")
+        fig.suptitle(f"abrupt faults: metrics against the fault time ({tag})")
+        paths.append(_save(fig, out_dir / "sweep_fault_time.png"))
+    return paths

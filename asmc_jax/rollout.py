@@ -40,13 +40,18 @@ class SimConfig:
       physics_substeps: physics steps per control period; the physics timestep is T_c / substeps.
       integrator: MuJoCo integrator, "rk4", "euler" (semi-implicit, implicit in damping) or
         "implicitfast".
-      friction: "explicit", or "implicit" (linearly implicit through dof_damping; euler and implicitfast
-        only, see ``asmc_jax.plants``). The friction force is held over each physics step.
+      friction: how the joint friction enters each physics step (``asmc_jax.plants``):
+        "split" (default): the engine's step of the rigid body, then a linearly implicit Euler step of
+        the friction alone; stable for any timestep, so the tangent dynamics (and gradients) stay
+        bounded at stick. "explicit": -tau_f(qdot) held over the step as an applied force; linearly
+        unstable at stick above 0.2 ms (max eig(M^-1 D) ~ 1e4 /s), where it turns into a small numerical
+        limit cycle whose gradients explode. "implicit": through dof_damping (euler, implicitfast only).
 
     Defaults from the timestep-convergence check (``asmc convergence``, README): RK4 with 2 substeps
-    (0.5 ms) under a 1 ms control period. Halving the physics timestep moves every metric of the
-    paper's three cases by less than 1% in float64. Euler at 1 ms leaves case 1's errors ~15x too large
-    (first order), and RK4 at 1 ms lets the stiff friction chatter (tau_tv x18 in cases 2, 3).
+    (0.5 ms) under a 1 ms control period, split friction. Halving the physics timestep moves every metric
+    of the paper's three cases by at most 3.1% in float64. Euler at 1 ms leaves case 1's errors ~15x
+    too large (first order); at 1 ms the split friction's first-order error moves tau_tv and ea_rms by
+    28% and 60%.
       max_joint_angle: |q| beyond this (rad) counts as diverged.
       max_joint_speed: |qdot| beyond this (rad/s) counts as diverged.
       settle_time: start of the ep_max_after_1s window, s.
@@ -57,7 +62,7 @@ class SimConfig:
     control_period: float = 1e-3
     physics_substeps: int = 2
     integrator: str = "rk4"
-    friction: str = "explicit"
+    friction: str = "split"
     max_joint_angle: float = 100.0
     max_joint_speed: float = 100.0
     settle_time: float = 1.0
@@ -181,10 +186,17 @@ def init_carry(model: mjx.Model, dtype=jnp.float32) -> Carry:
     return Carry(data=data, ctrl=init_state(dtype), acc=metrics.init(dtype))
 
 
-def rollout(params: Params, sim: SimConfig, carry: Carry, ref: RefSample, record: bool = False):
-    """Scan ``control_step`` over the reference rows ``ref`` (leading axis: time)."""
+def rollout(params: Params, sim: SimConfig, carry: Carry, ref: RefSample, record: bool = False, remat: bool = False):
+    """Scan ``control_step`` over the reference rows ``ref`` (leading axis: time).
+
+    ``remat``: wrap each control step in ``jax.checkpoint``, so that reverse-mode gradients store only
+    the carry per step and recompute the step's internals (memory linear in the horizon at a small
+    constant, about 1.5x the compute).
+    """
     params = dataclasses.replace(params, model=plants.perturb(params.model, params.plant))
     step = lambda c, x: control_step(params, sim, c, x, record)
+    if remat:
+        step = jax.checkpoint(step)
     return jax.lax.scan(step, carry, ref)
 
 

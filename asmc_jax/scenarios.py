@@ -178,11 +178,11 @@ class SamplingConfig:
                 raise ScenarioError(f"sampling.{name}: must satisfy {bound}, got [{lo}, {hi}]")
 
 
-def sample(key, n: int, cfg: SamplingConfig = SamplingConfig(), prefix: str = "s") -> list[Scenario]:
-    """``n`` scenarios drawn from ``cfg`` with the JAX PRNG key ``key`` (reproducible; no hidden state).
+def sample(key, n: int, cfg: SamplingConfig = SamplingConfig(), prefix: str = "s", start: int = 0) -> list[Scenario]:
+    """Scenarios ``start`` .. ``start + n - 1`` drawn from ``cfg`` with the JAX PRNG key ``key``.
 
-    Scenario i is drawn from ``fold_in(key, i)``, so the first k scenarios of a larger draw are the same
-    k scenarios whatever n is.
+    Scenario i is drawn from ``fold_in(key, i)`` alone (reproducible, no hidden state), so any slice of
+    a sweep can be drawn on its own and equals the same slice of a larger draw.
     """
     import jax
 
@@ -202,13 +202,13 @@ def sample(key, n: int, cfg: SamplingConfig = SamplingConfig(), prefix: str = "s
         )
 
     with jax.enable_x64(True):
-        keys = jax.vmap(lambda i: jax.random.fold_in(key, i))(np.arange(n))
+        keys = jax.vmap(lambda i: jax.random.fold_in(key, i))(np.arange(start, start + n))
         draws = jax.tree_util.tree_map(np.asarray, jax.vmap(one)(keys))
     out = []
     for i in range(n):
         lam = np.clip(draws["lam"][i], np.nextafter(0.0, 1.0), 1.0)  # U[lo, 1) stays in (0, 1]
         out.append(Scenario(
-            name=f"{prefix}{i}", lam=tuple(float(x) for x in lam),
+            name=f"{prefix}{start + i}", lam=tuple(float(x) for x in lam),
             mass_scale=tuple(float(x) for x in draws["mass_scale"][i]),
             com_scale=tuple(float(x) for x in draws["com_scale"][i]),
             inertia_scale=tuple(float(x) for x in draws["inertia_scale"][i]),

@@ -53,13 +53,13 @@ def run_engine(engine: str, mj_model, scenarios: list[Scenario], gains: Gains, s
     start = time.perf_counter()
     if engine == "mjx":
         dtype = {"float64": jnp.float64, "float32": jnp.float32}[precision]
-        batch = plants.stack([plants.plant_params(mj_model, s, np.dtype(precision)) for s in scenarios])
+        batch = plants.plant_batch(mj_model, scenarios, np.dtype(precision))
         log(f"mjx ({precision}): {n} runs x {sim.horizon:g} s, one vmapped rollout; compiling...")
         with jax.enable_x64(precision == "float64"), tqdm(total=sim.n_steps, unit="step", desc="mjx", leave=False) as bar:
             result, series = rollout.simulate(mj_model, batch, gains, sim, record=record, progress=bar.update,
                                               dtype=dtype)
     else:
-        batch = plants.stack([plants.plant_params(mj_model, s, np.float64) for s in scenarios])
+        batch = plants.plant_batch(mj_model, scenarios, np.float64)
         log(f"mujoco (C, float64): {n} runs x {sim.horizon:g} s in lockstep")
         with tqdm(total=sim.n_steps, unit="step", desc="mujoco", leave=False) as bar:
             result, series = mujoco_c.simulate(mj_model, batch, gains, sim, record=record, progress=bar.update)

@@ -13,8 +13,9 @@ BATCH = scenarios.paper_cases() + [Scenario("late", lam=(0.7, 0.5, 0.9), mass_sc
 
 
 @pytest.mark.parametrize("sim", [rollout.SimConfig(horizon=0.4),
+                                 rollout.SimConfig(horizon=0.4, friction="explicit"),
                                  rollout.SimConfig(horizon=0.4, integrator="euler", physics_substeps=1, friction="implicit")],
-                         ids=["rk4", "euler-implicit-friction"])
+                         ids=["rk4-split", "rk4-explicit", "euler-implicit-friction"])
 def test_mjx_float64_matches_c_mujoco(mj_model, sim):
     pb = plants.stack([plants.plant_params(mj_model, s, np.float64) for s in BATCH])
     gains = controller.paper_gains()

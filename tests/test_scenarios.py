@@ -80,3 +80,10 @@ def test_sampling_is_seeded_and_in_range():
 def test_bad_sampling_config(kwargs, match):
     with pytest.raises(InputError, match=f"sampling.{match}"):
         sc.SamplingConfig(**kwargs)
+
+
+def test_sampling_slices_equal_the_full_draw():
+    import jax
+
+    full = sc.sample(jax.random.key(3), 12)
+    assert sc.sample(jax.random.key(3), 5, start=7) == full[7:]

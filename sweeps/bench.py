@@ -1,0 +1,136 @@
+"""``asmc bench``: closed-loop throughput of MJX against the C engine, side by side in one run.
+
+Physics steps per second, summed over the batch (one physics step = one MuJoCo step at the physics
+timestep; the default RK4 with 2 substeps makes 2 per 1 ms control sample):
+
+  mjx_closed_loop_steps_per_s           ASMC + friction + fault in MJX, ``batch`` scenarios, compiled once
+  mujoco_closed_loop_steps_per_s        the same controller driving C MuJoCo (host loop, one thread)
+  mujoco_rollout_open_loop_steps_per_s  ``mujoco.rollout`` on all threads, open loop: the C engine's ceiling
+  grad_steps_per_s                      value and gradient of a tracking loss (integral of e_p^2) with
+                                        respect to the gains, through the MJX rollout (tanh saturation)
+"""
+
+from __future__ import annotations
+
+import os
+import time
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+
+from asmc_jax import controller, plants, scenarios
+from asmc_jax.batch import BatchRunner
+from asmc_jax.io import write_json_atomic
+from asmc_jax.robot import NOMINAL
+from asmc_jax.rollout import Params, SimConfig, init_carry, make_reference, put_configured, rollout
+from asmc_jax.trajectory import TrajectoryConfig
+
+
+def _plants(mj_model, batch: int, dtype):
+    drawn = scenarios.sample(jax.random.key(0), batch)
+    return plants.plant_batch(mj_model, drawn, dtype)
+
+
+def _timed(fn, repeats: int = 2):
+    """(first-call seconds, best of ``repeats`` later calls)."""
+    t0 = time.perf_counter()
+    jax.block_until_ready(fn())
+    first = time.perf_counter() - t0
+    best = float("inf")
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        jax.block_until_ready(fn())
+        best = min(best, time.perf_counter() - t0)
+    return first, best
+
+
+def bench_mjx(mj_model, sim, batch):
+    runner = BatchRunner(mj_model, controller.paper_gains(), sim, batch)
+    pb = _plants(mj_model, batch, np.float32)
+    first, best = _timed(lambda: runner(pb)["ep_max"])
+    return batch * sim.n_steps * sim.physics_substeps / best, first
+
+
+def bench_grad(mj_model, sim, batch):
+    model = put_configured(mj_model, sim)
+    ref = make_reference(TrajectoryConfig(), sim)
+    carry0 = init_carry(model)
+    pb = jax.tree_util.tree_map(jnp.asarray, _plants(mj_model, batch, np.float32))
+    nominal = NOMINAL.astype(jnp.float32)
+    gains = jax.tree_util.tree_map(lambda x: jnp.asarray(x, jnp.float32), controller.paper_gains("tanh"))
+
+    def loss(g):
+        def one(plant):
+            carry, _ = rollout(Params(model, plant, g, nominal), sim, carry0, ref, remat=True)
+            return carry.acc.ise_p
+
+        return jnp.mean(jax.vmap(one)(pb))
+
+    fn = jax.jit(jax.value_and_grad(loss))
+    first, best = _timed(lambda: fn(gains))
+    value, grad = fn(gains)
+    finite = bool(np.isfinite(float(value)) and all(np.all(np.isfinite(np.asarray(x))) for x in jax.tree_util.tree_leaves(grad)))
+    return batch * sim.n_steps * sim.physics_substeps / best, first, finite
+
+
+def bench_mujoco_closed(mj_model, sim, batch):
+    from asmc_jax import mujoco_c
+
+    pb = _plants(mj_model, batch, np.float64)
+    mujoco_c.simulate(mj_model, pb, controller.paper_gains(), SimConfig(horizon=0.01))  # compile the controller
+    t0 = time.perf_counter()
+    mujoco_c.simulate(mj_model, pb, controller.paper_gains(), sim)
+    return batch * sim.n_steps * sim.physics_substeps / (time.perf_counter() - t0)
+
+
+def bench_rollout_open(mj_model, sim, batch):
+    from mujoco import rollout as mj_rollout
+
+    model = plants.configure(mj_model, sim.physics_timestep, sim.integrator)
+    nthread = os.cpu_count() or 1
+    datas = [mujoco.MjData(model) for _ in range(nthread)]
+    data = mujoco.MjData(model)
+    spec = mujoco.mjtState.mjSTATE_FULLPHYSICS
+    state0 = np.zeros(mujoco.mj_stateSize(model, spec))
+    mujoco.mj_getState(model, data, state0, spec)
+    nstep = sim.n_steps * sim.physics_substeps
+    rng = np.random.default_rng(0)
+    control = rng.normal(scale=0.05, size=(batch, nstep, model.nu))
+    initial = np.tile(state0, (batch, 1))
+    mj_rollout.rollout(model, datas, initial, control[:, :10])  # warm the thread pool
+    t0 = time.perf_counter()
+    mj_rollout.rollout(model, datas, initial, control)
+    return batch * nstep / (time.perf_counter() - t0), nthread
+
+
+def bench(out_path, mj_model, batch: int, steps: int, sim: SimConfig, c_batch: int | None = None,
+          grad_batch: int | None = None, log=print) -> dict:
+    """Run every measurement; write and return the JSON record."""
+    sim = SimConfig(**{**sim.__dict__, "horizon": steps * sim.control_period})
+    c_batch = c_batch or min(batch, 16)
+    grad_batch = grad_batch or min(batch, 256)
+    dev = jax.devices()[0]
+    log(f"bench: {batch} scenarios x {steps} control steps ({sim.physics_substeps} {sim.integrator} substeps) on {dev.device_kind}")
+    mjx_rate, mjx_compile = bench_mjx(mj_model, sim, batch)
+    log(f"  mjx closed loop: {mjx_rate:,.0f} physics steps/s (compile + first run {mjx_compile:.1f} s)")
+    grad_rate, grad_compile, grad_finite = bench_grad(mj_model, sim, grad_batch)
+    log(f"  grad ({grad_batch} scenarios): {grad_rate:,.0f} physics steps/s (compile + first {grad_compile:.1f} s), finite: {grad_finite}")
+    c_rate = bench_mujoco_closed(mj_model, sim, c_batch)
+    log(f"  mujoco closed loop ({c_batch} scenarios, one thread): {c_rate:,.0f} physics steps/s")
+    r_batch = min(batch, 256)
+    r_rate, nthread = bench_rollout_open(mj_model, sim, r_batch)
+    log(f"  mujoco.rollout open loop ({r_batch} scenarios, {nthread} threads): {r_rate:,.0f} physics steps/s")
+    record = {
+        "device": f"{dev.platform}: {dev.device_kind}", "n_devices": len(jax.devices()), "batch": batch, "steps": steps,
+        "physics_substeps": sim.physics_substeps, "integrator": sim.integrator, "control_period_s": sim.control_period,
+        "mjx_closed_loop_steps_per_s": mjx_rate, "mjx_compile_and_first_run_s": mjx_compile,
+        "mujoco_closed_loop_steps_per_s": c_rate, "mujoco_closed_loop_batch": c_batch,
+        "mujoco_rollout_open_loop_steps_per_s": r_rate, "mujoco_rollout_threads": nthread, "mujoco_rollout_batch": r_batch,
+        "grad_steps_per_s": grad_rate, "grad_batch": grad_batch, "grad_finite": grad_finite,
+        "mjx_over_rollout_ceiling": mjx_rate / r_rate,
+    }
+    write_json_atomic(out_path, record)
+    log(f"wrote {out_path}")
+    return record

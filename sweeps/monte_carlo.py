@@ -1,0 +1,190 @@
+"""``asmc sweep``: Monte Carlo robustness sweep over faults and plant perturbations, in MJX.
+
+Scenarios are drawn from the seed (scenario i from ``fold_in(key(seed), i)``) or read from a scenario
+file, and run in chunks by ``asmc_jax.batch.BatchRunner`` (one compiled, vmapped rollout per chunk,
+sharded over all visible devices). Output folder:
+
+  sweep.json               the sweep's configuration (the fingerprint a --resume must match)
+  chunks/chunk_NNNNNN.parquet   per-scenario inputs and metrics, one file per finished chunk (atomic)
+  results.parquet          all chunks, in scenario order (written at the end)
+  summary.json             p50, p90, p99 and max of every metric, the divergence count, the worst scenarios
+  figures/*.png            distribution of ep_max_after_1s, the fault-tolerance envelope, metrics vs fault_time
+
+A killed sweep loses at most the chunk in flight; ``--resume`` runs only the missing chunks. Every chunk
+has the same shape and its scenarios depend only on (seed, index), so an interrupted and resumed sweep
+gives exactly the results of an uninterrupted one.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+
+from asmc_jax import metrics as mt
+from asmc_jax.errors import InputError
+from asmc_jax.io import atomic_path, write_json_atomic
+from asmc_jax.scenarios import SamplingConfig, Scenario, sample
+
+INPUT_COLUMNS = ("lam", "mass_scale", "com_scale", "inertia_scale")
+WORST_COUNT = 10
+PERCENTILES = (50, 90, 99)
+
+
+@dataclasses.dataclass(frozen=True)
+class SweepSpec:
+    """What defines a sweep's results (its fingerprint): the same spec gives the same results."""
+
+    n: int
+    seed: int
+    sampling: dict | None  # SamplingConfig fields, or None with a scenario file
+    scenario_file_sha256: str | None
+    gains: dict
+    sim: dict
+    chunk_size: int
+    precision: str
+    model_sha256: str
+
+    def to_json(self) -> dict:
+        return dataclasses.asdict(self)
+
+
+def file_sha256(path) -> str:
+    return hashlib.sha256(Path(path).read_bytes()).hexdigest()
+
+
+def scenario_slice(spec: SweepSpec, scenarios_from_file, start: int, stop: int) -> list[Scenario]:
+    if scenarios_from_file is not None:
+        return scenarios_from_file[start:stop]
+    import jax
+
+    return sample(jax.random.key(spec.seed), stop - start, SamplingConfig(**spec.sampling), start=start)
+
+
+def chunk_table(scenarios: list[Scenario], start: int, result: dict) -> dict[str, np.ndarray]:
+    """Columns of one chunk: index, name, inputs (one column per joint/link), metrics, diverged."""
+    cols = {"index": np.arange(start, start + len(scenarios), dtype=np.int64),
+            "name": np.array([s.name for s in scenarios], dtype=object)}
+    for key in INPUT_COLUMNS:
+        vals = np.array([getattr(s, key) for s in scenarios], np.float64)
+        label = "lambda" if key == "lam" else key
+        for j in range(3):
+            cols[f"{label}{j + 1}"] = vals[:, j]
+    cols["friction_scale"] = np.array([s.friction_scale for s in scenarios], np.float64)
+    cols["fault_time"] = np.array([s.fault_time for s in scenarios], np.float64)
+    for key in mt.METRICS:
+        cols[key] = np.asarray(result[key], np.float64)
+    cols["diverged"] = np.asarray(result["diverged"], bool)
+    return cols
+
+
+def write_parquet_atomic(path: Path, cols: dict[str, np.ndarray]) -> None:
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    table = pa.table({k: pa.array(list(v) if v.dtype == object else v) for k, v in cols.items()})
+    with atomic_path(path, suffix=".parquet") as tmp:
+        pq.write_table(table, tmp)
+
+
+def read_parquet(path: Path) -> dict[str, np.ndarray]:
+    import pyarrow.parquet as pq
+
+    table = pq.read_table(path)
+    return {name: table.column(name).to_numpy(zero_copy_only=False) for name in table.column_names}
+
+
+def summarize(cols: dict[str, np.ndarray]) -> dict:
+    """Percentiles over the scenarios that did not diverge, the divergence count, the worst scenarios."""
+    ok = ~cols["diverged"]
+    summary = {"n": int(len(ok)), "diverged": int((~ok).sum()), "metrics": {}}
+    for key in mt.METRICS:
+        vals = cols[key][ok & np.isfinite(cols[key])]
+        entry = {"unit": mt.METRIC_UNITS[key]}
+        if vals.size:
+            entry.update({f"p{p}": float(np.percentile(vals, p)) for p in PERCENTILES})
+            entry["max"] = float(vals.max())
+        summary["metrics"][key] = entry
+    score = np.where(ok, cols["ep_max_after_1s"], np.inf)
+    worst = np.argsort(-score, kind="stable")[:WORST_COUNT]
+    inputs = [k for k in cols if k not in mt.METRICS and k not in ("index", "diverged")]
+    summary["worst_by_ep_max_after_1s"] = [
+        {**{k: (cols[k][i].item() if hasattr(cols[k][i], "item") else cols[k][i]) for k in inputs},
+         "index": int(cols["index"][i]), "ep_max_after_1s": float(cols["ep_max_after_1s"][i]),
+         "diverged": bool(cols["diverged"][i])} for i in worst]
+    return summary
+
+
+def _check_resume(out_dir: Path, spec: SweepSpec, resume: bool) -> None:
+    manifest = out_dir / "sweep.json"
+    if manifest.exists():
+        old = json.loads(manifest.read_text())
+        if not resume:
+            raise InputError(f"sweep: {out_dir} already holds a sweep; pass --resume to continue it, or choose a new --out")
+        if old != spec.to_json():
+            diff = sorted(k for k in spec.to_json() if old.get(k) != spec.to_json()[k])
+            raise InputError(f"sweep --resume: {out_dir} was made with another configuration (differs in {diff}); "
+                             "refusing to mix results")
+    elif resume and out_dir.exists() and any(out_dir.iterdir()):
+        raise InputError(f"sweep --resume: {out_dir} holds no sweep.json; nothing to resume")
+
+
+def run_sweep(out_dir: Path, spec: SweepSpec, mj_model, gains, sim, scenarios_from_file=None, resume: bool = False,
+              figures: bool = True, log=print, stop_after_chunks: int | None = None) -> dict | None:
+    """Run (or resume) a sweep; returns the summary, or None when stopped early by ``stop_after_chunks``."""
+    import jax
+    import jax.numpy as jnp
+    from tqdm import tqdm
+
+    from asmc_jax.batch import BatchRunner
+
+    out_dir = Path(out_dir)
+    _check_resume(out_dir, spec, resume)
+    chunk_dir = out_dir / "chunks"
+    chunk_dir.mkdir(parents=True, exist_ok=True)
+    write_json_atomic(out_dir / "sweep.json", spec.to_json())
+    k = spec.chunk_size
+    n_chunks = -(-spec.n // k)
+    path = lambda c: chunk_dir / f"chunk_{c:06d}.parquet"
+    todo = [c for c in range(n_chunks) if not path(c).exists()]
+    done_count = sum(min(k, spec.n - c * k) for c in range(n_chunks) if c not in todo)
+    devices = jax.devices()
+    log(f"sweep: {spec.n} scenarios x {sim.horizon:g} s in {n_chunks} chunks of {k} on {len(devices)} "
+        f"{devices[0].platform} device(s); {len(todo)} chunk(s) to run")
+    if todo:
+        dtype = {"float32": jnp.float32, "float64": jnp.float64}[spec.precision]
+        with jax.enable_x64(spec.precision == "float64"):
+            runner = BatchRunner(mj_model, gains, sim, k, dtype=dtype)
+            from asmc_jax import plants
+
+            with tqdm(total=spec.n, initial=done_count, unit="scenario", desc="sweep", smoothing=0.1) as bar:
+                for count, c in enumerate(todo):
+                    start, stop = c * k, min(spec.n, (c + 1) * k)
+                    chunk = scenario_slice(spec, scenarios_from_file, start, stop)
+                    result = runner(plants.plant_batch(mj_model, chunk, np.dtype(spec.precision)))
+                    write_parquet_atomic(path(c), chunk_table(chunk, start, result))
+                    bar.update(stop - start)
+                    if stop_after_chunks is not None and count + 1 >= stop_after_chunks:
+                        return None
+    return finish(out_dir, n_chunks, figures, log)
+
+
+def finish(out_dir: Path, n_chunks: int, figures: bool, log=print) -> dict:
+    parts = [read_parquet(out_dir / "chunks" / f"chunk_{c:06d}.parquet") for c in range(n_chunks)]
+    cols = {key: np.concatenate([p[key] for p in parts]) for key in parts[0]}
+    write_parquet_atomic(out_dir / "results.parquet", cols)
+    summary = summarize(cols)
+    write_json_atomic(out_dir / "summary.json", summary)
+    if figures:
+        from asmc_jax import plots
+
+        plots.sweep_figures(cols, out_dir / "figures")
+    ep = summary["metrics"]["ep_max_after_1s"]
+    log(f"sweep: {summary['n']} scenarios, {summary['diverged']} diverged; ep_max_after_1s p50 "
+        f"{ep.get('p50', float('nan')):.3g} m, p99 {ep.get('p99', float('nan')):.3g} m; wrote {out_dir}/results.parquet, "
+        "summary.json" + (", figures/" if figures else ""))
+    return summary
