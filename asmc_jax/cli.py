@@ -88,6 +88,7 @@ def build_parser() -> argparse.ArgumentParser:
     sw.add_argument("--resume", action="store_true", help="continue an interrupted sweep in --out")
     sw.add_argument("--precision", choices=("float32", "float64"), default="float32", help="default float32")
     sw.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
+    sw.add_argument("--format", choices=("parquet", "npz"), default="parquet", help="results file format (default parquet)")
     _add_sampling_args(sw)
     _add_sim_args(sw)
 
@@ -192,7 +193,7 @@ def cmd_sweep(args) -> int:
         raise InputError(f"sweep.chunk_size: must be a positive multiple of the device count ({n_dev}), got {chunk}")
     spec = mc.SweepSpec(n=n, seed=args.seed, sampling=sampling, scenario_file_sha256=file_hash,
                         gains=gains.to_json(), sim=sim_json(sim), chunk_size=int(chunk), precision=args.precision,
-                        model_sha256=mc.file_sha256(model_path))
+                        model_sha256=mc.file_sha256(model_path), format=args.format)
     mc.run_sweep(Path(args.out), spec, model, gains, sim, from_file, resume=args.resume, figures=not args.no_figures,
                  log=_log)
     return 0

@@ -6,7 +6,8 @@ sharded over all visible devices). Output folder:
 
   sweep.json               the sweep's configuration (the fingerprint a --resume must match)
   chunks/chunk_NNNNNN.parquet   per-scenario inputs and metrics, one file per finished chunk (atomic)
-  results.parquet          all chunks, in scenario order (written at the end)
+  results.parquet          all chunks, in scenario order (written at the end); ``--format npz`` writes
+                           .npz files instead (no pyarrow needed)
   summary.json             p50, p90, p99 and max of every metric, the divergence count, the worst scenarios
   figures/*.png            distribution of ep_max_after_1s, the fault-tolerance envelope, metrics vs fault_time
 
@@ -48,6 +49,7 @@ class SweepSpec:
     chunk_size: int
     precision: str
     model_sha256: str
+    format: str = "parquet"
 
     def to_json(self) -> dict:
         return dataclasses.asdict(self)
@@ -82,7 +84,16 @@ def chunk_table(scenarios: list[Scenario], start: int, result: dict) -> dict[str
     return cols
 
 
-def write_parquet_atomic(path: Path, cols: dict[str, np.ndarray]) -> None:
+FORMATS = ("parquet", "npz")
+
+
+def write_table(path: Path, cols: dict[str, np.ndarray]) -> None:
+    """Write columns atomically as Parquet (pyarrow) or .npz, by the file's suffix."""
+    if path.suffix == ".npz":
+        from asmc_jax.io import write_npz_atomic
+
+        write_npz_atomic(path, **{k: (v.astype(str) if v.dtype == object else v) for k, v in cols.items()})
+        return
     import pyarrow as pa
     import pyarrow.parquet as pq
 
@@ -91,7 +102,10 @@ def write_parquet_atomic(path: Path, cols: dict[str, np.ndarray]) -> None:
         pq.write_table(table, tmp)
 
 
-def read_parquet(path: Path) -> dict[str, np.ndarray]:
+def read_table(path: Path) -> dict[str, np.ndarray]:
+    if path.suffix == ".npz":
+        with np.load(path) as z:
+            return {k: z[k] for k in z.files}
     import pyarrow.parquet as pq
 
     table = pq.read_table(path)
@@ -125,8 +139,9 @@ def _check_resume(out_dir: Path, spec: SweepSpec, resume: bool) -> None:
         old = json.loads(manifest.read_text())
         if not resume:
             raise InputError(f"sweep: {out_dir} already holds a sweep; pass --resume to continue it, or choose a new --out")
-        if old != spec.to_json():
-            diff = sorted(k for k in spec.to_json() if old.get(k) != spec.to_json()[k])
+        new = json.loads(json.dumps(spec.to_json()))  # as it reads back (tuples become lists)
+        if old != new:
+            diff = sorted(k for k in new if old.get(k) != new[k])
             raise InputError(f"sweep --resume: {out_dir} was made with another configuration (differs in {diff}); "
                              "refusing to mix results")
     elif resume and out_dir.exists() and any(out_dir.iterdir()):
@@ -149,7 +164,7 @@ def run_sweep(out_dir: Path, spec: SweepSpec, mj_model, gains, sim, scenarios_fr
     write_json_atomic(out_dir / "sweep.json", spec.to_json())
     k = spec.chunk_size
     n_chunks = -(-spec.n // k)
-    path = lambda c: chunk_dir / f"chunk_{c:06d}.parquet"
+    path = lambda c: chunk_dir / f"chunk_{c:06d}.{spec.format}"
     todo = [c for c in range(n_chunks) if not path(c).exists()]
     done_count = sum(min(k, spec.n - c * k) for c in range(n_chunks) if c not in todo)
     devices = jax.devices()
@@ -166,17 +181,17 @@ def run_sweep(out_dir: Path, spec: SweepSpec, mj_model, gains, sim, scenarios_fr
                     start, stop = c * k, min(spec.n, (c + 1) * k)
                     chunk = scenario_slice(spec, scenarios_from_file, start, stop)
                     result = runner(plants.plant_batch(mj_model, chunk, np.dtype(spec.precision)))
-                    write_parquet_atomic(path(c), chunk_table(chunk, start, result))
+                    write_table(path(c), chunk_table(chunk, start, result))
                     bar.update(stop - start)
                     if stop_after_chunks is not None and count + 1 >= stop_after_chunks:
                         return None
-    return finish(out_dir, n_chunks, figures, log)
+    return finish(out_dir, n_chunks, figures, log, spec.format)
 
 
-def finish(out_dir: Path, n_chunks: int, figures: bool, log=print) -> dict:
-    parts = [read_parquet(out_dir / "chunks" / f"chunk_{c:06d}.parquet") for c in range(n_chunks)]
+def finish(out_dir: Path, n_chunks: int, figures: bool, log=print, fmt: str = "parquet") -> dict:
+    parts = [read_table(out_dir / "chunks" / f"chunk_{c:06d}.{fmt}") for c in range(n_chunks)]
     cols = {key: np.concatenate([p[key] for p in parts]) for key in parts[0]}
-    write_parquet_atomic(out_dir / "results.parquet", cols)
+    write_table(out_dir / f"results.{fmt}", cols)
     summary = summarize(cols)
     write_json_atomic(out_dir / "summary.json", summary)
     if figures:
@@ -185,6 +200,6 @@ def finish(out_dir: Path, n_chunks: int, figures: bool, log=print) -> dict:
         plots.sweep_figures(cols, out_dir / "figures")
     ep = summary["metrics"]["ep_max_after_1s"]
     log(f"sweep: {summary['n']} scenarios, {summary['diverged']} diverged; ep_max_after_1s p50 "
-        f"{ep.get('p50', float('nan')):.3g} m, p99 {ep.get('p99', float('nan')):.3g} m; wrote {out_dir}/results.parquet, "
+        f"{ep.get('p50', float('nan')):.3g} m, p99 {ep.get('p99', float('nan')):.3g} m; wrote {out_dir}/results.{fmt}, "
         "summary.json" + (", figures/" if figures else ""))
     return summary

@@ -1,0 +1,105 @@
+"""asmc sweep: resume equals uninterrupted (even after a kill), sharding over CPU devices, batched == single."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from asmc_jax import cli, controller, plants, rollout, scenarios
+from sweeps import monte_carlo as mc
+
+ARGS = ["--horizon", "0.3", "--n", "24", "--seed", "5", "--chunk-size", "8", "--fault-time-range", "0", "0.2",
+        "--no-figures"]
+
+
+def _results(out):
+    return mc.read_table(Path(out) / "results.parquet")
+
+
+@pytest.fixture(scope="module")
+def uninterrupted(tmp_path_factory):
+    out = tmp_path_factory.mktemp("sweep") / "full"
+    assert cli.main(["sweep", "--out", str(out)] + ARGS) == 0
+    return out
+
+
+def test_outputs(uninterrupted):
+    cols = _results(uninterrupted)
+    assert list(cols["index"]) == list(range(24))
+    assert {"lambda1", "mass_scale3", "friction_scale", "fault_time", "ep_max_after_1s", "tau_tv", "diverged"} <= set(cols)
+    summary = json.loads((uninterrupted / "summary.json").read_text())
+    assert summary["n"] == 24 and summary["diverged"] == 0
+    m = summary["metrics"]["iae_p"]
+    assert m["p50"] <= m["p90"] <= m["p99"] <= m["max"] == pytest.approx(cols["iae_p"].max())
+    assert len(summary["worst_by_ep_max_after_1s"]) == 10
+    # The inputs are the seeded draw.
+    import jax
+
+    drawn = scenarios.sample(jax.random.key(5), 24, scenarios.SamplingConfig(fault_time_range=(0.0, 0.2)))
+    np.testing.assert_allclose(cols["lambda2"], [s.lam[1] for s in drawn])
+
+
+def test_batched_scenario_matches_its_single_run(uninterrupted, mj_model):
+    import jax
+
+    cols = _results(uninterrupted)
+    s = scenarios.sample(jax.random.key(5), 1, scenarios.SamplingConfig(fault_time_range=(0.0, 0.2)), start=13)[0]
+    single, _ = rollout.simulate(mj_model, plants.plant_batch(mj_model, [s]), controller.paper_gains(),
+                                 rollout.SimConfig(horizon=0.3))
+    for k in ("ep_max", "iae_p", "tau_tv", "en_max"):
+        assert cols[k][13] == pytest.approx(float(single[k][0]), rel=1e-5), k
+
+
+def test_killed_sweep_resumes_to_identical_results(uninterrupted, tmp_path):
+    out = tmp_path / "killed"
+    cmd = [sys.executable, "-m", "asmc_jax.cli", "sweep", "--out", str(out)] + ARGS
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
+    chunk_dir = out / "chunks"
+    deadline = time.time() + 300
+    while time.time() < deadline and not (chunk_dir.exists() and any(chunk_dir.glob("chunk_*.parquet"))):
+        time.sleep(0.05)
+    os.killpg(proc.pid, signal.SIGKILL)
+    proc.wait()
+    done = sorted(p.name for p in chunk_dir.glob("chunk_*.parquet"))
+    assert 1 <= len(done) < 3, done  # killed mid-sweep
+    assert not (out / "results.parquet").exists()
+    assert cli.main(["sweep", "--out", str(out), "--resume"] + ARGS) == 0
+    a, b = _results(uninterrupted), _results(out)
+    for key in a:
+        np.testing.assert_array_equal(a[key], b[key], err_msg=key)
+
+
+def test_resume_refuses_another_config(uninterrupted, capsys):
+    other_seed = [("6" if prev == "--seed" else a) for prev, a in zip([None] + ARGS[:-1], ARGS)]
+    code = cli.main(["sweep", "--out", str(uninterrupted), "--resume"] + other_seed)
+    err = capsys.readouterr().err
+    assert code == 2 and "made with another configuration" in err and "seed" in err
+    code = cli.main(["sweep", "--out", str(uninterrupted)] + ARGS)
+    assert code == 2 and "pass --resume" in capsys.readouterr().err
+
+
+def test_sharding_over_four_cpu_devices_gives_the_same_results(uninterrupted, tmp_path):
+    out = tmp_path / "sharded"
+    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=4")
+    proc = subprocess.run([sys.executable, "-m", "asmc_jax.cli", "sweep", "--out", str(out)] + ARGS,
+                          env=env, capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, proc.stderr
+    assert "on 4 cpu device(s)" in proc.stderr
+    a, b = _results(uninterrupted), _results(out)
+    for key in ("ep_max", "ep_max_after_1s", "iae_p", "tau_tv", "en_max", "tau_rms"):
+        np.testing.assert_allclose(a[key], b[key], rtol=1e-6, err_msg=key)
+
+
+def test_bad_sweep_input(tmp_path, capsys):
+    assert cli.main(["sweep", "--out", str(tmp_path / "a"), "--n", "0"]) == 2
+    assert "sweep.n" in capsys.readouterr().err
+    assert cli.main(["sweep", "--out", str(tmp_path / "a"), "--n", "5", "--lam-lo", "1.5"]) == 2
+    assert "sampling.lam_lo" in capsys.readouterr().err
+    assert cli.main(["sweep", "--out", str(tmp_path / "a"), "--n", "5", "--scenarios", "paper"]) == 2
+    assert "not both" in capsys.readouterr().err
