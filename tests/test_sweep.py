@@ -84,16 +84,23 @@ def test_resume_refuses_another_config(uninterrupted, capsys):
     assert code == 2 and "pass --resume" in capsys.readouterr().err
 
 
-def test_sharding_over_four_cpu_devices_gives_the_same_results(uninterrupted, tmp_path):
-    out = tmp_path / "sharded"
-    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=4")
-    proc = subprocess.run([sys.executable, "-m", "asmc_jax.cli", "sweep", "--out", str(out)] + ARGS,
-                          env=env, capture_output=True, text=True, timeout=600)
-    assert proc.returncode == 0, proc.stderr
-    assert "on 4 cpu device(s)" in proc.stderr
-    a, b = _results(uninterrupted), _results(out)
+def test_sharding_over_four_cpu_devices_gives_the_same_results(tmp_path):
+    """The same sweep on 1 and on 4 (forced) CPU devices agrees to round-off (float64).
+
+    Mild faults only: with strong faults (lambda ~ 0.3) the sampled sliding mode chatters and round-off
+    differences between batch layouts (different vectorisation) grow to ~1e-4 relative within 0.3 s;
+    that is the closed loop's sensitivity, not the sharding. (Resume keeps the layout: bitwise equal.)"""
+    outs = {}
+    for n_dev in (1, 4):
+        out = tmp_path / f"dev{n_dev}"
+        env = dict(os.environ, XLA_FLAGS=f"--xla_force_host_platform_device_count={n_dev}")
+        proc = subprocess.run([sys.executable, "-m", "asmc_jax.cli", "sweep", "--out", str(out), "--precision", "float64"]
+                              + ARGS, env=env, capture_output=True, text=True, timeout=600)
+        assert proc.returncode == 0, proc.stderr
+        assert f"on {n_dev} cpu device(s)" in proc.stderr
+        outs[n_dev] = _results(out)
     for key in ("ep_max", "ep_max_after_1s", "iae_p", "tau_tv", "en_max", "tau_rms"):
-        np.testing.assert_allclose(a[key], b[key], rtol=1e-6, err_msg=key)
+        np.testing.assert_allclose(outs[1][key], outs[4][key], rtol=1e-9, err_msg=key)
 
 
 def test_bad_sweep_input(tmp_path, capsys):
