@@ -94,8 +94,8 @@ def test_sharding_over_four_cpu_devices_gives_the_same_results(tmp_path):
     for n_dev in (1, 4):
         out = tmp_path / f"dev{n_dev}"
         env = dict(os.environ, XLA_FLAGS=f"--xla_force_host_platform_device_count={n_dev}")
-        proc = subprocess.run([sys.executable, "-m", "asmc_jax.cli", "sweep", "--out", str(out), "--precision", "float64"]
-                              + ARGS, env=env, capture_output=True, text=True, timeout=600)
+        proc = subprocess.run([sys.executable, "-m", "asmc_jax.cli", "sweep", "--out", str(out), "--precision", "float64",
+                               "--lam-lo", "0.9", "--friction-range", "0", "0.5"] + ARGS, env=env, capture_output=True, text=True, timeout=600)
         assert proc.returncode == 0, proc.stderr
         assert f"on {n_dev} cpu device(s)" in proc.stderr
         outs[n_dev] = _results(out)
