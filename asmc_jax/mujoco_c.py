@@ -29,6 +29,10 @@ def _controller_sample(gains, nominal, lam, fault_time, z_hat, q, qd, ref_row, t
     return tau_c, plants.actuator_torque(lam, fault_time, tau_c, t), state.z_hat
 
 
+#: The controller sample for a whole batch, compiled once per process (per shapes and dtypes).
+_BATCH_STEP = jax.jit(jax.vmap(_controller_sample, in_axes=(None, None, 0, 0, 0, 0, 0, None, None, None)))
+
+
 def simulate(
     mj_model: mujoco.MjModel,
     plant_batch: plants.PlantParams,
@@ -57,8 +61,6 @@ def simulate(
               for p in plant_list]
     datas = [mujoco.MjData(m) for m in models]
     friction = jax.tree_util.tree_map(lambda x: np.asarray(x, np.float64), plant_batch.friction)  # (batch, 3) each
-    friction_rows = [jax.tree_util.tree_map(lambda x: x[i], friction) for i in range(batch)]
-    scratch = np.zeros((3, 3))
     n, dt = sim.n_steps, sim.control_period
     times = sim.times()
     ref_rows = np.stack([table["q_des"], table["qd_des"], table["qdd_des"]], axis=1)  # (n, 3, 3)
@@ -71,7 +73,7 @@ def simulate(
         gains64 = jax.tree_util.tree_map(lambda x: jnp.asarray(x, jnp.float64), gains)
         lam = jnp.asarray(plant_batch.lam, jnp.float64)
         fault_time = jnp.asarray(plant_batch.fault_time, jnp.float64)
-        step_fn = jax.jit(jax.vmap(_controller_sample, in_axes=(None, None, 0, 0, 0, 0, 0, None, None, None)))
+        step_fn = _BATCH_STEP
         z_hat = jnp.zeros((batch, 3), jnp.float64)
         for k in range(n):
             q = np.stack([d.qpos for d in datas])
@@ -82,9 +84,8 @@ def simulate(
                 datas[i].ctrl[:] = tau_a[i]
             for _ in range(sim.physics_substeps):
                 if sim.friction == "split":
-                    for i in np.flatnonzero(alive):
-                        mujoco.mj_step(models[i], datas[i])
-                        plants.mujoco_friction_split(models[i], datas[i], friction_rows[i], scratch)
+                    if alive.any():
+                        plants.mujoco_split_step(models, datas, friction, alive)
                     continue
                 qvel = np.stack([d.qvel for d in datas])
                 qfrc, damping = plants.friction_forces(friction, qvel, sim.friction, xp=np)

@@ -168,16 +168,28 @@ def mjx_substep(model: mjx.Model, friction: fr.FrictionParams, data: mjx.Data, t
     return mjx.step(model, data)
 
 
-def mujoco_friction_split(model: mujoco.MjModel, data: mujoco.MjData, friction_row: fr.FrictionParams, scratch):
-    """The C MuJoCo counterpart of the ``split`` friction step, after ``mj_step`` (in place)."""
-    mujoco.mj_kinematics(model, data)
-    mujoco.mj_comPos(model, data)
-    mujoco.mj_crb(model, data)
-    mujoco.mj_fullM(model, data, scratch)
-    dt = model.opt.timestep
-    dv = friction_velocity_step(scratch, friction_row, data.qvel.copy(), dt, xp=np)
-    data.qvel[:] += dv
-    data.qpos[:] += dt * dv
+def mujoco_split_step(models, datas, friction: fr.FrictionParams, active) -> None:
+    """The C MuJoCo counterpart of one ``split`` physics step for a batch, in place.
+
+    ``mj_step`` of each active scenario's rigid body, its mass matrix at the new configuration, then one
+    batched ``friction_velocity_step`` (``friction`` holds (batch, 3) arrays).
+    """
+    idx = np.flatnonzero(active)
+    mass = np.zeros((len(idx), 3, 3))
+    for row, i in enumerate(idx):
+        m, d = models[i], datas[i]
+        mujoco.mj_step(m, d)
+        mujoco.mj_kinematics(m, d)
+        mujoco.mj_comPos(m, d)
+        mujoco.mj_crb(m, d)
+        mujoco.mj_fullM(m, d, mass[row])
+    qvel = np.stack([datas[i].qvel for i in idx])
+    rows = jax.tree_util.tree_map(lambda x: x[idx], friction)
+    dt = models[idx[0]].opt.timestep if len(idx) else 0.0
+    dv = friction_velocity_step(mass, rows, qvel, dt, xp=np)
+    for row, i in enumerate(idx):
+        datas[i].qvel[:] += dv[row]
+        datas[i].qpos[:] += dt * dv[row]
 
 
 def perturb_mujoco(model: mujoco.MjModel, plant: PlantParams) -> mujoco.MjModel:

@@ -27,6 +27,7 @@ float64 and cast afterwards.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 
 import jax
@@ -163,6 +164,20 @@ def joint_reference(cfg: TrajectoryConfig, a, t):
     return q, qd, qdd
 
 
+@functools.lru_cache(maxsize=8)
+def _table_fn(cfg: TrajectoryConfig):
+    """Compiled (joint, task) reference on a time vector, cached per configuration (hashable, frozen)."""
+
+    def task(t):
+        p, phi = task_reference(cfg, t)
+        return jnp.concatenate([p, phi[None]])
+
+    def table(a, t):
+        return jax.vmap(lambda tt: joint_reference(cfg, a, tt))(t), jax.vmap(lambda tt: _derivatives(task, tt))(t)
+
+    return jax.jit(table)
+
+
 def reference_table(cfg: TrajectoryConfig, times: np.ndarray) -> dict[str, np.ndarray]:
     """Reference on a time grid, computed in float64 (see the module docstring).
 
@@ -171,14 +186,7 @@ def reference_table(cfg: TrajectoryConfig, times: np.ndarray) -> dict[str, np.nd
     """
     times = np.asarray(times, np.float64)
     with jax.enable_x64(True):
-        a = jnp.asarray(NOMINAL.a, jnp.float64)
-        tt = jnp.asarray(times)
-        q, qd, qdd = jax.jit(jax.vmap(lambda t: joint_reference(cfg, a, t)))(tt)
-        def task(t):
-            p, phi = task_reference(cfg, t)
-            return jnp.concatenate([p, phi[None]])
-
-        x, xd, xdd = jax.jit(jax.vmap(lambda t: _derivatives(task, t)))(tt)
+        (q, qd, qdd), (x, xd, xdd) = _table_fn(cfg)(jnp.asarray(NOMINAL.a, jnp.float64), jnp.asarray(times))
         out = dict(q_des=q, qd_des=qd, qdd_des=qdd, p_des=x[:, :2], v_des=xd[:, :2], acc_des=xdd[:, :2],
                    phi_des=x[:, 2])
         return {k: np.asarray(v, np.float64) for k, v in out.items()}

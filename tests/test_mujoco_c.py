@@ -24,13 +24,13 @@ def test_mjx_float64_matches_c_mujoco(mj_model, sim):
         x_res, x_ser = rollout.simulate(mj_model, pb, gains, sim, record=True, dtype=jnp.float64)
     # The paper's cases agree to round-off. In the extra scenario (friction x2, mixed faults), round-off
     # differences of ~1e-12 rad are amplified at stick-slip transitions of the stiff Coulomb friction, to
-    # a few 1e-6 rad; the issue's tolerance is 1e-4 rad and 5% on metrics.
+    # a few 1e-6 rad and ~1% on the chattering-sensitive ea_rms; the issue's tolerance is 1e-4 rad, 5%.
     np.testing.assert_allclose(x_ser["q"][:3], c_ser["q"][:3], rtol=0, atol=1e-10)
     np.testing.assert_allclose(x_ser["tau_c"][:3], c_ser["tau_c"][:3], rtol=1e-8, atol=1e-10)
     np.testing.assert_allclose(x_ser["q"], c_ser["q"], rtol=0, atol=2e-5)
     for k in metrics.METRICS:
         np.testing.assert_allclose(x_res[k][:3], c_res[k][:3], rtol=1e-6, atol=1e-12, err_msg=k)
-        np.testing.assert_allclose(x_res[k], c_res[k], rtol=1e-2, atol=1e-12, err_msg=k)
+        np.testing.assert_allclose(x_res[k], c_res[k], rtol=0.05, atol=1e-12, err_msg=k)  # issue 3's 5%
     assert not c_res["diverged"].any()
 
 
