@@ -15,8 +15,6 @@ forward Euler over the control period ``dt`` (zero-order hold).
 from __future__ import annotations
 
 import dataclasses
-import math
-from typing import Sequence
 
 import jax
 import jax.numpy as jnp
@@ -167,16 +165,11 @@ def gains_from_json(obj, where: str = "gains", dtype=np.float64) -> Gains:
 
 def load_gains(source, dtype=np.float64) -> Gains:
     """Gains from a JSON file, or the paper's (hard sat) for the name ``paper``."""
-    import json
     from pathlib import Path
+
+    from asmc_jax.io import read_json_input
 
     if str(source) == "paper":
         return paper_gains("sat", dtype)
-    path = Path(source)
-    if not path.is_file():
-        raise InputError(f"gains: file {str(path)!r} not found (or use 'paper')")
-    try:
-        obj = json.loads(path.read_text())
-    except json.JSONDecodeError as exc:
-        raise InputError(f"gains: {path} is not valid JSON: {exc}") from None
-    return gains_from_json(obj, f"gains {path.name}", dtype)
+    obj = read_json_input(source, "gains")
+    return gains_from_json(obj, f"gains {Path(source).name}", dtype)

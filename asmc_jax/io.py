@@ -63,3 +63,17 @@ def write_text_atomic(path: str | Path, text: str) -> None:
 def write_npz_atomic(path: str | Path, **arrays) -> None:
     with atomic_path(path) as tmp, open(tmp, "wb") as f:  # a file object: savez would append ".npz" to a name
         np.savez_compressed(f, **arrays)
+
+
+def read_json_input(path: str | Path, what: str, error=None):
+    """Parse a JSON input file; a missing file or bad JSON raises ``error`` (an InputError) naming ``what``."""
+    from asmc_jax.errors import InputError
+
+    error = error or InputError
+    path = Path(path)
+    if not path.is_file():
+        raise error(f"{what}: file {str(path)!r} not found (or use 'paper')")
+    try:
+        return json.loads(path.read_text())
+    except json.JSONDecodeError as exc:
+        raise error(f"{what}: {path} is not valid JSON: {exc}") from None

@@ -17,7 +17,6 @@ Meaning of the scales, per link i (applied to the loaded MuJoCo model by ``asmc_
 from __future__ import annotations
 
 import dataclasses
-import json
 import math
 from pathlib import Path
 
@@ -126,13 +125,10 @@ def load_scenarios(source: str | Path) -> list[Scenario]:
     """Scenarios from a JSON file, or the paper's three cases for the name ``paper``."""
     if str(source) == "paper":
         return paper_cases()
+    from asmc_jax.io import read_json_input
+
     path = Path(source)
-    if not path.is_file():
-        raise ScenarioError(f"scenarios: file {str(path)!r} not found (or use 'paper')")
-    try:
-        data = json.loads(path.read_text())
-    except json.JSONDecodeError as exc:
-        raise ScenarioError(f"scenarios: {path} is not valid JSON: {exc}") from None
+    data = read_json_input(path, "scenarios", ScenarioError)
     if not isinstance(data, list) or not data:
         raise ScenarioError(f"scenarios: {path} must hold a non-empty JSON list of scenario objects")
     scenarios = [Scenario.from_json(obj, i) for i, obj in enumerate(data)]

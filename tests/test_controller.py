@@ -35,7 +35,6 @@ def test_sliding_dynamics_on_exact_plant(saturation):
                                   np.asarray(tau - dynamics.bias_forces(nominal, q, qd)))
             s, edot = ct.sliding_variable(gains, q, qd, ref)
             sdot = gains.b * edot + ref.qdd - qdd
-            sat = np.clip if saturation == "sat" else None
             switch = np.clip(np.asarray(s) / gains.h, -1, 1) if saturation == "sat" else np.tanh(np.asarray(s) / gains.h)
             np.testing.assert_allclose(sdot, -(np.asarray(state.z_hat) + gains.sigma) * switch, rtol=1e-9, atol=1e-9)
 

@@ -6,7 +6,6 @@ import jax
 import jax.numpy as jnp
 import mujoco
 import numpy as np
-import pytest
 
 from asmc_jax import dynamics, plants, robot
 from asmc_jax.robot import quiet_import

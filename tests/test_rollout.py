@@ -1,8 +1,6 @@
 """Closed-loop rollouts in MJX: bounds, batching, metrics against an independent NumPy reduction."""
 
-import dataclasses
 
-import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
