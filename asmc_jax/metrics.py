@@ -35,6 +35,16 @@ METRIC_UNITS = {
 }
 METRICS = tuple(METRIC_UNITS)
 
+#: Round-off level of each metric: a relative change is taken against at least this magnitude, so
+#: comparisons of metrics that are essentially zero are not judged on noise.
+ROUNDOFF_FLOOR = {"ep_max": 1e-9, "ep_max_after_1s": 1e-9, "en_max": 1e-8, "en_max_phase2": 1e-8, "ev_rms": 1e-9,
+                  "ea_rms": 1e-8, "iae_p": 1e-10, "tau_rms": 1e-9, "tau_tv": 1e-9}
+
+
+def relative_change(reference: float, value: float, metric: str) -> float:
+    """|value - reference| / max(|reference|, ROUNDOFF_FLOOR[metric])."""
+    return abs(value - reference) / max(abs(reference), ROUNDOFF_FLOOR[metric])
+
 def wrap_angle(x):
     """Wrap to (-pi, pi]; exact (no round-off) for |x| < pi, which matters in float32 for tiny errors."""
     w = x - 2 * jnp.pi * jnp.round(x / (2 * jnp.pi))

@@ -91,11 +91,6 @@ def plant_batch(model: mujoco.MjModel, scenarios: list[Scenario], dtype=np.float
     )
 
 
-def stack(plants: list[PlantParams]) -> PlantParams:
-    """Stack plants along a new leading batch axis."""
-    return jax.tree_util.tree_map(lambda *xs: np.stack(xs), *plants)
-
-
 def configure(model: mujoco.MjModel, timestep: float, integrator: str) -> mujoco.MjModel:
     """A copy of ``model`` with the physics timestep (s) and integrator set."""
     out = copy.deepcopy(model)

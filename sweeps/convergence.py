@@ -22,21 +22,14 @@ from asmc_jax.controller import paper_gains
 from asmc_jax.io import write_json_atomic, write_text_atomic
 
 TOLERANCE = 0.05
-#: Below this a metric is at round-off level and its relative change is not judged (absolute floor).
-FLOOR = {"ep_max": 1e-9, "ep_max_after_1s": 1e-9, "en_max": 1e-8, "en_max_phase2": 1e-8, "ev_rms": 1e-9,
-         "ea_rms": 1e-8, "iae_p": 1e-10, "tau_rms": 1e-9, "tau_tv": 1e-9}
 
 
 def _run(model, sim, dtype):
     cases = scenarios.paper_cases()
     np_dtype = np.float64 if dtype == jnp.float64 else np.float32
-    batch = plants.stack([plants.plant_params(model, s, np_dtype) for s in cases])
+    batch = plants.plant_batch(model, cases, np_dtype)
     result, _ = rollout.simulate(model, batch, paper_gains("sat"), sim, dtype=dtype)
     return {c.name: {k: float(result[k][i]) for k in mt.METRICS} for i, c in enumerate(cases)}
-
-
-def rel_change(a: float, b: float, floor: float) -> float:
-    return abs(b - a) / max(abs(a), floor)
 
 
 def convergence(out_dir: Path, model, sim: rollout.SimConfig, log=print) -> dict:
@@ -54,9 +47,9 @@ def convergence(out_dir: Path, model, sim: rollout.SimConfig, log=print) -> dict
         for m in mt.METRICS:
             b64, h64 = runs[("float64", "base")][case][m], runs[("float64", "halved")][case][m]
             b32, h32 = runs[("float32", "base")][case][m], runs[("float32", "halved")][case][m]
-            r64 = rel_change(b64, h64, FLOOR[m])
-            r32 = rel_change(b32, h32, FLOOR[m])
-            prec = rel_change(b64, b32, FLOOR[m])
+            r64 = mt.relative_change(b64, h64, m)
+            r32 = mt.relative_change(b32, h32, m)
+            prec = mt.relative_change(b64, b32, m)
             worst = max(worst, r64)
             rows.append(dict(case=case, metric=m, base_f64=b64, halved_f64=h64, change_f64=r64, base_f32=b32,
                              halved_f32=h32, change_f32=r32, f32_vs_f64=prec))

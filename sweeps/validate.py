@@ -24,9 +24,6 @@ ENGINES = ("mjx", "mujoco")
 #: Agreement required between the engines (issue 3): joint angles and relative metric differences.
 Q_MAXDIFF_TOL = 1e-4
 METRIC_REL_TOL = 0.05
-#: Metrics below these are round-off level; their relative difference is taken against the floor.
-METRIC_FLOOR = {"ep_max": 1e-9, "ep_max_after_1s": 1e-9, "en_max": 1e-8, "en_max_phase2": 1e-8, "ev_rms": 1e-9,
-                "ea_rms": 1e-8, "iae_p": 1e-10, "tau_rms": 1e-9, "tau_tv": 1e-9}
 SERIES_KEYS = ("t", "q", "qd", "q_des", "qd_des", "qdd_des", "p", "p_des", "tau_c", "tau_a", "z_hat",
                "qdd", "v", "v_des", "acc", "acc_des", "phi", "phi_des")
 
@@ -75,7 +72,7 @@ def cross_engine(names, mjx_result, mjx_series, c_result, c_series) -> list[dict
         rec = {"name": name, "q_maxdiff": float(np.nanmax(diff)) if np.isfinite(diff).any() else float("nan")}
         for k in mt.METRICS:
             a, b = float(mjx_result[k][i]), float(c_result[k][i])
-            rec[f"{k}_rel_diff"] = abs(a - b) / max(abs(b), METRIC_FLOOR[k])
+            rec[f"{k}_rel_diff"] = mt.relative_change(b, a, k)
         rec["agrees"] = bool(rec["q_maxdiff"] <= Q_MAXDIFF_TOL
                              and all(rec[f"{k}_rel_diff"] <= METRIC_REL_TOL for k in mt.METRICS))
         out.append(rec)

@@ -17,7 +17,7 @@ BATCH = scenarios.paper_cases() + [Scenario("late", lam=(0.7, 0.5, 0.9), mass_sc
                                  rollout.SimConfig(horizon=0.4, integrator="euler", physics_substeps=1, friction="implicit")],
                          ids=["rk4-split", "rk4-explicit", "euler-implicit-friction"])
 def test_mjx_float64_matches_c_mujoco(mj_model, sim):
-    pb = plants.stack([plants.plant_params(mj_model, s, np.float64) for s in BATCH])
+    pb = plants.plant_batch(mj_model, BATCH, np.float64)
     gains = controller.paper_gains()
     c_res, c_ser = mujoco_c.simulate(mj_model, pb, gains, sim, record=True)
     with jax.enable_x64(True):
@@ -36,8 +36,8 @@ def test_mjx_float64_matches_c_mujoco(mj_model, sim):
 
 def test_mjx_float32_within_issue_tolerance(mj_model):
     sim = rollout.SimConfig(horizon=0.4)
-    pb32 = plants.stack([plants.plant_params(mj_model, s) for s in BATCH])
-    pb64 = plants.stack([plants.plant_params(mj_model, s, np.float64) for s in BATCH])
+    pb32 = plants.plant_batch(mj_model, BATCH)
+    pb64 = plants.plant_batch(mj_model, BATCH, np.float64)
     _, c_ser = mujoco_c.simulate(mj_model, pb64, controller.paper_gains(), sim, record=True)
     _, x_ser = rollout.simulate(mj_model, pb32, controller.paper_gains(), sim, record=True)
     assert np.abs(x_ser["q"] - c_ser["q"]).max() <= 1e-4
@@ -45,6 +45,6 @@ def test_mjx_float32_within_issue_tolerance(mj_model):
 
 def test_c_engine_flags_divergence(mj_model):
     sim = rollout.SimConfig(horizon=2.0, control_period=0.05, physics_substeps=10)
-    pb = plants.stack([plants.plant_params(mj_model, s, np.float64) for s in scenarios.paper_cases()[:1]])
+    pb = plants.plant_batch(mj_model, scenarios.paper_cases()[:1], np.float64)
     res, ser = mujoco_c.simulate(mj_model, pb, controller.make_gains(400.0, 0.1, 60.0, 1.0), sim, record=True)
     assert res["diverged"].all()

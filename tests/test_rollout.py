@@ -17,14 +17,14 @@ def short_batch(mj_model):
     c1, c2, c3 = scenarios.paper_cases()
     late = Scenario("late", lam=(0.6, 0.6, 0.6), fault_time=0.2)
     batch = [c1, c2, c3, late]
-    pb = plants.stack([plants.plant_params(mj_model, s) for s in batch])
+    pb = plants.plant_batch(mj_model, batch)
     res, series = rollout.simulate(mj_model, pb, controller.paper_gains(), SHORT, record=True, chunk_seconds=0.2)
     return batch, res, series
 
 
 def test_case1_closed_loop_bound(mj_model):
     """Case 1 over the full 10 s stays below the paper's own errors (1.1e-5 m, 4.1e-5 rad)."""
-    pb = plants.stack([plants.plant_params(mj_model, scenarios.paper_cases()[0])])
+    pb = plants.plant_batch(mj_model, scenarios.paper_cases()[:1])
     res, _ = rollout.simulate(mj_model, pb, controller.paper_gains(), rollout.SimConfig())
     assert not res["diverged"][0]
     assert res["ep_max"][0] < 1.1e-5
@@ -57,7 +57,7 @@ def test_records(short_batch):
 
 def test_batched_run_matches_single(mj_model, short_batch):
     batch, res, _ = short_batch
-    pb = plants.stack([plants.plant_params(mj_model, batch[2])])
+    pb = plants.plant_batch(mj_model, [batch[2]])
     single, _ = rollout.simulate(mj_model, pb, controller.paper_gains(), SHORT, chunk_seconds=0.2)
     for k in metrics.METRICS:
         assert single[k][0] == pytest.approx(res[k][2], rel=1e-5, abs=1e-12), k
@@ -66,7 +66,7 @@ def test_batched_run_matches_single(mj_model, short_batch):
 def test_divergence_is_a_flag_not_a_crash(mj_model):
     """An unstable sampled loop (50 ms period, stiff gains) is flagged; the batch's other run is unaffected."""
     sim = rollout.SimConfig(horizon=2.0, control_period=0.05, physics_substeps=10)
-    pb = plants.stack([plants.plant_params(mj_model, s) for s in scenarios.paper_cases()[:1] * 2])
+    pb = plants.plant_batch(mj_model, scenarios.paper_cases()[:1] * 2)
     stiff = controller.make_gains(400.0, 0.1, 60.0, 1.0)
     res, _ = rollout.simulate(mj_model, pb, stiff, sim)
     assert res["diverged"].all()
