@@ -74,6 +74,11 @@ class BatchRunner:
 
     def __call__(self, plant_chunk: plants.PlantParams) -> dict[str, np.ndarray]:
         """Metrics of up to ``chunk_size`` plants (leading axis), as NumPy arrays of that length."""
+        return self.submit(plant_chunk).result()
+
+    def submit(self, plant_chunk: plants.PlantParams) -> "PendingChunk":
+        """Start a chunk on the devices and return at once (JAX dispatch is asynchronous), so the host can
+        prepare the next chunk, or write the last one, while this one runs; ``.result()`` waits for it."""
         n = np.asarray(plant_chunk.lam).shape[0]
         if not 0 < n <= self.chunk_size:
             raise ValueError(f"a chunk holds 1 to {self.chunk_size} plants, got {n}")
@@ -87,8 +92,18 @@ class BatchRunner:
             return x
 
         plant = jax.device_put(jax.tree_util.tree_map(prep, plant_chunk), self.batch_sharding)
-        out = self._fn(self._consts, plant, self._carry0, self._ref)
-        return {k: np.asarray(v)[:n] for k, v in out.items()}
+        return PendingChunk(self._fn(self._consts, plant, self._carry0, self._ref), n)
+
+
+@dataclasses.dataclass
+class PendingChunk:
+    """A chunk in flight: device arrays of metrics for ``n`` plants (padding dropped by ``result``)."""
+
+    out: dict
+    n: int
+
+    def result(self) -> dict[str, np.ndarray]:
+        return {k: np.asarray(v)[:self.n] for k, v in self.out.items()}
 
 
 def carry_bytes_per_scenario(mj_model: mujoco.MjModel, sim: SimConfig, dtype=jnp.float32) -> int:

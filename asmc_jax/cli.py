@@ -93,10 +93,12 @@ def build_parser() -> argparse.ArgumentParser:
     _add_sim_args(sw)
 
     bn = sub.add_parser("bench", help="throughput: MJX closed loop, C MuJoCo closed loop, mujoco.rollout, gradients")
-    bn.add_argument("--batch", type=int, default=1024, help="MJX batch size (default 1024)")
+    bn.add_argument("--batch", type=int, nargs="+", default=[1024],
+                    help="MJX batch size, or several: each is measured and the best reported (default 1024)")
     bn.add_argument("--steps", type=int, default=1000, help="control steps per rollout (default 1000 = 1 s)")
     bn.add_argument("--grad-batch", type=int, default=None, help="batch of the gradient measurement (default min(batch, 256))")
     bn.add_argument("--c-batch", type=int, default=None, help="batch of the C MuJoCo closed loop (default min(batch, 16))")
+    bn.add_argument("--mjx-only", action="store_true", help="measure only the MJX closed loop (e.g. to compare XLA flags)")
     bn.add_argument("--out", required=True, help="JSON file to write")
     _add_sim_args(bn)
 
@@ -205,11 +207,13 @@ def cmd_bench(args) -> int:
 
     for name in ("batch", "steps", "grad_batch", "c_batch"):
         value = getattr(args, name)
-        if value is not None and value < 1:
-            raise InputError(f"bench.{name}: must be an integer >= 1, got {value}")
+        for v in (value if isinstance(value, list) else [value]):
+            if v is not None and v < 1:
+                raise InputError(f"bench.{name}: must be an integer >= 1, got {v}")
     sim = _sim_from_args(args)
     model = robot.load_model(args.model)
-    bench(args.out, model, args.batch, args.steps, sim, args.c_batch, args.grad_batch, log=_log)
+    bench(args.out, model, args.batch, args.steps, sim, args.c_batch, args.grad_batch, log=_log,
+          mjx_only=args.mjx_only)
     return 0
 
 

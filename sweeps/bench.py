@@ -105,16 +105,38 @@ def bench_rollout_open(mj_model, sim, batch):
     return batch * nstep / (time.perf_counter() - t0), nthread
 
 
-def bench(out_path, mj_model, batch: int, steps: int, sim: SimConfig, c_batch: int | None = None,
-          grad_batch: int | None = None, log=print) -> dict:
-    """Run every measurement; write and return the JSON record."""
+def bench(out_path, mj_model, batch, steps: int, sim: SimConfig, c_batch: int | None = None,
+          grad_batch: int | None = None, log=print, mjx_only: bool = False) -> dict:
+    """Run every measurement; write and return the JSON record.
+
+    ``batch``: an MJX batch size, or a list of them: the MJX closed loop is measured at each (one
+    compilation per size) and reported at the best, with every size's figure in ``mjx_by_batch``.
+    ``mjx_only``: measure the MJX closed loop alone (e.g. to compare XLA flags); the other fields are null.
+    """
+    batches = [int(b) for b in np.atleast_1d(batch)]
     sim = SimConfig(**{**sim.__dict__, "horizon": steps * sim.control_period})
+    dev = jax.devices()[0]
+    log(f"bench: batch {batches} x {steps} control steps ({sim.physics_substeps} {sim.integrator} substeps) on {dev.device_kind}")
+    by_batch = {}
+    for b in batches:
+        rate, compile_s = bench_mjx(mj_model, sim, b)
+        by_batch[b] = {"steps_per_s": rate, "compile_and_first_run_s": compile_s}
+        log(f"  mjx closed loop, batch {b}: {rate:,.0f} physics steps/s (compile + first run {compile_s:.1f} s)")
+    batch = max(by_batch, key=lambda b: by_batch[b]["steps_per_s"])
+    mjx_rate, mjx_compile = by_batch[batch]["steps_per_s"], by_batch[batch]["compile_and_first_run_s"]
     c_batch = c_batch or min(batch, 16)
     grad_batch = grad_batch or min(batch, 256)
-    dev = jax.devices()[0]
-    log(f"bench: {batch} scenarios x {steps} control steps ({sim.physics_substeps} {sim.integrator} substeps) on {dev.device_kind}")
-    mjx_rate, mjx_compile = bench_mjx(mj_model, sim, batch)
-    log(f"  mjx closed loop: {mjx_rate:,.0f} physics steps/s (compile + first run {mjx_compile:.1f} s)")
+    if mjx_only:
+        record = {"device": f"{dev.platform}: {dev.device_kind}", "n_devices": len(jax.devices()), "batch": batch,
+                  "steps": steps, "physics_substeps": sim.physics_substeps, "integrator": sim.integrator,
+                  "control_period_s": sim.control_period, "mjx_closed_loop_steps_per_s": mjx_rate,
+                  "mjx_compile_and_first_run_s": mjx_compile, "mujoco_closed_loop_steps_per_s": None,
+                  "mujoco_rollout_open_loop_steps_per_s": None, "grad_steps_per_s": None,
+                  "mjx_by_batch": {str(b): v for b, v in by_batch.items()},
+                  "xla_flags": os.environ.get("XLA_FLAGS", "")}
+        write_json_atomic(out_path, record)
+        log(f"wrote {out_path}")
+        return record
     grad_rate, grad_compile, grad_finite = bench_grad(mj_model, sim, grad_batch)
     log(f"  grad ({grad_batch} scenarios): {grad_rate:,.0f} physics steps/s (compile + first {grad_compile:.1f} s), finite: {grad_finite}")
     c_rate = bench_mujoco_closed(mj_model, sim, c_batch)
@@ -130,6 +152,8 @@ def bench(out_path, mj_model, batch: int, steps: int, sim: SimConfig, c_batch: i
         "mujoco_rollout_open_loop_steps_per_s": r_rate, "mujoco_rollout_threads": nthread, "mujoco_rollout_batch": r_batch,
         "grad_steps_per_s": grad_rate, "grad_batch": grad_batch, "grad_finite": grad_finite,
         "mjx_over_rollout_ceiling": mjx_rate / r_rate,
+        "mjx_by_batch": {str(b): v for b, v in by_batch.items()},
+        "xla_flags": os.environ.get("XLA_FLAGS", ""),
     }
     write_json_atomic(out_path, record)
     log(f"wrote {out_path}")

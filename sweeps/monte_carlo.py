@@ -9,6 +9,8 @@ sharded over all visible devices). Output folder:
   results.parquet          all chunks, in scenario order (written at the end); ``--format npz`` writes
                            .npz files instead (no pyarrow needed)
   summary.json             p50, p90, p99 and max of every metric, the divergence count, the worst scenarios
+  resources.json           wall time of the run (compilation included), scenarios/s, peak host RSS and peak
+                           device memory (where the backend reports it)
   figures/*.png            distribution of ep_max_after_1s, the fault-tolerance envelope, metrics vs fault_time
 
 A killed sweep loses at most the chunk in flight; ``--resume`` runs only the missing chunks. Every chunk
@@ -21,6 +23,7 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import json
+import time
 from pathlib import Path
 
 import numpy as np
@@ -175,16 +178,49 @@ def run_sweep(out_dir: Path, spec: SweepSpec, mj_model, gains, sim, scenarios_fr
             runner = BatchRunner(mj_model, gains, sim, k, dtype=dtype)
             from asmc_jax import plants
 
+            def prepare(c):
+                start, stop = c * k, min(spec.n, (c + 1) * k)
+                chunk = scenario_slice(spec, scenarios_from_file, start, stop)
+                return c, start, chunk, plants.plant_batch(mj_model, chunk, np.dtype(spec.precision))
+
+            # Pipelined: chunk c+1 is drawn and converted on the host while chunk c runs on the devices.
+            t0 = time.perf_counter()
             with tqdm(total=spec.n, initial=done_count, unit="scenario", desc="sweep", smoothing=0.1) as bar:
-                for count, c in enumerate(todo):
-                    start, stop = c * k, min(spec.n, (c + 1) * k)
-                    chunk = scenario_slice(spec, scenarios_from_file, start, stop)
-                    result = runner(plants.plant_batch(mj_model, chunk, np.dtype(spec.precision)))
-                    write_table(path(c), chunk_table(chunk, start, result))
-                    bar.update(stop - start)
+                nxt = prepare(todo[0])
+                for count in range(len(todo)):
+                    c, start, chunk, plant = nxt
+                    pending = runner.submit(plant)
+                    nxt = prepare(todo[count + 1]) if count + 1 < len(todo) else None
+                    write_table(path(c), chunk_table(chunk, start, pending.result()))
+                    bar.update(len(chunk))
                     if stop_after_chunks is not None and count + 1 >= stop_after_chunks:
                         return None
+            run_s = time.perf_counter() - t0
+            resources = {"run_seconds": run_s, "scenarios_run": spec.n - done_count,
+                         "scenarios_per_s": (spec.n - done_count) / run_s, **peak_memory(devices)}
+            write_json_atomic(out_dir / "resources.json", resources)
+            log(f"sweep: ran {spec.n - done_count} scenarios in {run_s:.1f} s ({resources['scenarios_per_s']:,.0f}/s, "
+                "compilation included); peak host RSS "
+                f"{resources['peak_host_rss_bytes'] / 2**20:,.0f} MiB")
     return finish(out_dir, n_chunks, figures, log, spec.format)
+
+
+def peak_memory(devices) -> dict:
+    """Peak resident memory of this process (bytes) and the devices' peak in-use bytes where reported."""
+    import resource
+
+    out = {"peak_host_rss_bytes": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024}
+    peaks = []
+    for d in devices:
+        try:
+            stats = d.memory_stats() or {}
+        except Exception:  # not every backend reports memory
+            stats = {}
+        if "peak_bytes_in_use" in stats:
+            peaks.append(int(stats["peak_bytes_in_use"]))
+    if peaks:
+        out["peak_device_bytes"] = max(peaks)
+    return out
 
 
 def finish(out_dir: Path, n_chunks: int, figures: bool, log=print, fmt: str = "parquet") -> dict:
