@@ -9,8 +9,8 @@ sharded over all visible devices). Output folder:
   results.parquet          all chunks, in scenario order (written at the end); ``--format npz`` writes
                            .npz files instead (no pyarrow needed)
   summary.json             p50, p90, p99 and max of every metric, the divergence count, the worst scenarios
-  resources.json           wall time of the run (compilation included), scenarios/s, peak host RSS and peak
-                           device memory (where the backend reports it)
+  resources.json           wall time of the run (compilation included), scenarios/s, seconds per chunk (the
+                           first includes compilation), peak host RSS and peak device memory (where reported)
   figures/*.png            distribution of ep_max_after_1s, the fault-tolerance envelope, metrics vs fault_time
 
 A killed sweep loses at most the chunk in flight; ``--resume`` runs only the missing chunks. Every chunk
@@ -187,17 +187,21 @@ def run_sweep(out_dir: Path, spec: SweepSpec, mj_model, gains, sim, scenarios_fr
             t0 = time.perf_counter()
             with tqdm(total=spec.n, initial=done_count, unit="scenario", desc="sweep", smoothing=0.1) as bar:
                 nxt = prepare(todo[0])
+                chunk_seconds, t_chunk = [], time.perf_counter()
                 for count in range(len(todo)):
                     c, start, chunk, plant = nxt
                     pending = runner.submit(plant)
                     nxt = prepare(todo[count + 1]) if count + 1 < len(todo) else None
                     write_table(path(c), chunk_table(chunk, start, pending.result()))
+                    chunk_seconds.append(time.perf_counter() - t_chunk)
+                    t_chunk = time.perf_counter()
                     bar.update(len(chunk))
                     if stop_after_chunks is not None and count + 1 >= stop_after_chunks:
                         return None
             run_s = time.perf_counter() - t0
             resources = {"run_seconds": run_s, "scenarios_run": spec.n - done_count,
-                         "scenarios_per_s": (spec.n - done_count) / run_s, **peak_memory(devices)}
+                         "scenarios_per_s": (spec.n - done_count) / run_s,
+                         "chunk_seconds": chunk_seconds, **peak_memory(devices)}
             write_json_atomic(out_dir / "resources.json", resources)
             log(f"sweep: ran {spec.n - done_count} scenarios in {run_s:.1f} s ({resources['scenarios_per_s']:,.0f}/s, "
                 "compilation included); peak host RSS "
