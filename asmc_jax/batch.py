@@ -50,7 +50,9 @@ class BatchRunner:
 
     def __init__(self, mj_model: mujoco.MjModel, gains: Gains, sim: SimConfig, chunk_size: int,
                  traj: TrajectoryConfig | None = None, nominal: RobotParams | None = None, dtype=jnp.float32,
-                 devices=None):
+                 devices=None, delay_buffer: int = 0):
+        """``delay_buffer``: the least delay-buffer length of the carry (the largest ``delay_steps`` of all the
+        chunks to come, so that every chunk has the same shapes and nothing recompiles)."""
         self.devices = list(devices or jax.devices())
         n_dev = len(self.devices)
         if chunk_size < 1 or chunk_size % n_dev:
@@ -67,7 +69,8 @@ class BatchRunner:
             nominal=(nominal or NOMINAL).astype(dtype),
         )
         self._consts = jax.device_put(consts, rep)
-        self._carry0 = jax.device_put(init_carry(model, dtype), rep)
+        self._rep, self._model, self.delay_buffer = rep, model, int(delay_buffer)
+        self._carry0 = {}
         self._ref = jax.device_put(make_reference(traj, sim, dtype), rep)
         self._fn = jax.jit(lambda c, plant, carry0, ref: _run_chunk(
             Params(model=c["model"], plant=plant, gains=c["gains"], nominal=c["nominal"]), carry0, ref, sim))
@@ -81,14 +84,30 @@ class BatchRunner:
         np_dtype = np.dtype(jnp.dtype(self.dtype).name)
 
         def prep(x):
-            x = np.asarray(x, np_dtype)
+            x = np.asarray(x)
+            x = x.astype(np_dtype) if np.issubdtype(x.dtype, np.floating) else x
             if pad:
                 x = np.concatenate([x, np.repeat(x[-1:], pad, axis=0)])
             return x
 
-        plant = jax.device_put(jax.tree_util.tree_map(prep, plant_chunk), self.batch_sharding)
-        out = self._fn(self._consts, plant, self._carry0, self._ref)
+        host = jax.tree_util.tree_map(prep, plant_chunk)
+        plant = jax.device_put(host, self.batch_sharding)
+        out = self._fn(self._consts, plant, self._initial_carry(host), self._ref)
         return {k: np.asarray(v)[:n] for k, v in out.items()}
+
+
+    def _initial_carry(self, plant):
+        """The carry at rest (replicated), cached by its interface shape."""
+        iface = plant.interface
+        length = None if iface is None else max(self.delay_buffer, int(np.max(iface.delay_steps)))
+        if length not in self._carry0:
+            carry = init_carry(self._model, self.dtype)
+            if iface is not None:
+                from asmc_jax import interface as itf
+
+                carry = dataclasses.replace(carry, iface=itf.init_state(length, self.dtype))
+            self._carry0[length] = jax.device_put(carry, self._rep)
+        return self._carry0[length]
 
 
 def carry_bytes_per_scenario(mj_model: mujoco.MjModel, sim: SimConfig, dtype=jnp.float32) -> int:

@@ -1,7 +1,10 @@
 """Standard C MuJoCo as the plant (``mujoco.MjModel`` / ``MjData`` / ``mj_step``), same controller code.
 
 The host loop below drives C MuJoCo with exactly the functions the MJX rollout uses: one jit-compiled
-call per control sample runs ``controller.asmc_step`` and ``plants.actuator_torque``; the friction is
+call per control sample runs ``controller.step`` and ``plants.actuator_torque`` (ideal plants), or
+``rollout.controller_sample`` (encoder, noise from the same keys, velocity estimate, controller, delay,
+torque limit) for plants with an interface profile, whose current-loop lag and fault then run per physics
+substep as ``interface.lag_substep`` and ``plants.actuator_torque`` in NumPy; the friction is
 ``plants.friction_forces`` with NumPy as the array module; the reference table, the model
 perturbation (``plants.plant_params``) and the metrics definitions are shared. Metrics are reduced from
 the recorded time series by ``metrics.from_series`` (tested equal to the MJX on-the-fly reduction).
@@ -16,21 +19,30 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 
-from asmc_jax import metrics, plants
-from asmc_jax.controller import ControllerState, Gains, Reference, asmc_step
+from asmc_jax import controller, metrics, plants
+from asmc_jax import interface as itf
+from asmc_jax.controller import ControllerState, Gains, Reference
 from asmc_jax.robot import NOMINAL, RobotParams
-from asmc_jax.rollout import ee_kinematics
+from asmc_jax.rollout import controller_sample, ee_kinematics
 from asmc_jax.trajectory import TrajectoryConfig, reference_table
 
 
 def _controller_sample(gains, nominal, lam, fault_time, z_hat, q, qd, ref_row, t, dt):
     ref = Reference(q=ref_row[0], qd=ref_row[1], qdd=ref_row[2])
-    tau_c, state = asmc_step(gains, nominal, ControllerState(z_hat=z_hat), q, qd, ref, dt)
+    tau_c, state = controller.step(gains, nominal, ControllerState(z_hat=z_hat), q, qd, ref, dt)
     return tau_c, plants.actuator_torque(lam, fault_time, tau_c, t), state.z_hat
+
+
+def _interface_sample(gains, nominal, iface, istate, z_hat, q, qd, ref_row, dt):
+    ref = Reference(q=ref_row[0], qd=ref_row[1], qdd=ref_row[2])
+    tau_c, tau_cmd, ctrl, istate, q_meas, qd_seen = controller_sample(
+        gains, nominal, iface, istate, ControllerState(z_hat=z_hat), q, qd, ref, dt)
+    return tau_c, tau_cmd, ctrl.z_hat, istate, q_meas, qd_seen
 
 
 #: The controller sample for a whole batch, compiled once per process (per shapes and dtypes).
 _BATCH_STEP = jax.jit(jax.vmap(_controller_sample, in_axes=(None, None, 0, 0, 0, 0, 0, None, None, None)))
+_IFACE_STEP = jax.jit(jax.vmap(_interface_sample, in_axes=(None, None, 0, 0, 0, 0, 0, None, None)))
 
 
 def simulate(
@@ -56,7 +68,7 @@ def simulate(
     traj = traj or TrajectoryConfig()
     table = reference_table(traj, sim.times())
     batch = np.asarray(plant_batch.lam).shape[0]
-    plant_list = [jax.tree_util.tree_map(lambda x: np.asarray(x, np.float64)[i], plant_batch) for i in range(batch)]
+    plant_list = [jax.tree_util.tree_map(lambda x: np.asarray(x)[i], plant_batch) for i in range(batch)]
     models = [plants.configure(plants.perturb_mujoco(mj_model, p), sim.physics_timestep, sim.integrator)
               for p in plant_list]
     datas = [mujoco.MjData(m) for m in models]
@@ -65,24 +77,46 @@ def simulate(
     times = sim.times()
     ref_rows = np.stack([table["q_des"], table["qd_des"], table["qdd_des"]], axis=1)  # (n, 3, 3)
     shape = (batch, n, 3)
-    q_s, qd_s, tau_c_s, tau_a_s, z_s, qd_next = (np.full(shape, np.nan) for _ in range(6))
+    q_s, qd_s, tau_c_s, tau_a_s, z_s, qd_next, qm_s, qdm_s, tcmd_s = (np.full(shape, np.nan) for _ in range(9))
     alive = np.ones(batch, bool)
     bad = (mujoco.mjtWarning.mjWARN_BADQPOS, mujoco.mjtWarning.mjWARN_BADQVEL, mujoco.mjtWarning.mjWARN_BADQACC)
+    lam_np = np.asarray(plant_batch.lam, np.float64)
+    ft_np = np.asarray(plant_batch.fault_time, np.float64)
     with jax.enable_x64(True):
         nominal64 = (nominal or NOMINAL).astype(jnp.float64)
         gains64 = jax.tree_util.tree_map(lambda x: jnp.asarray(x, jnp.float64), gains)
         lam = jnp.asarray(plant_batch.lam, jnp.float64)
         fault_time = jnp.asarray(plant_batch.fault_time, jnp.float64)
-        step_fn = _BATCH_STEP
         z_hat = jnp.zeros((batch, 3), jnp.float64)
+        iface = plant_batch.interface
+        if iface is not None:
+            iface = plants.cast_floats(iface, jnp.float64)
+            istate = jax.vmap(lambda _: itf.init_state(itf.buffer_length(plant_batch.interface), jnp.float64))(
+                jnp.arange(batch))
+            beta, gamma = (np.asarray(x)[:, None] for x in itf.lag_coefficients(iface.time_constant, sim.physics_timestep))
+            tau_m = np.zeros((batch, 3))
         for k in range(n):
             q = np.stack([d.qpos for d in datas])
             qd = np.stack([d.qvel for d in datas])
-            tau_c, tau_a, z_next = step_fn(gains64, nominal64, lam, fault_time, z_hat, q, qd, ref_rows[k], times[k], dt)
-            tau_a = np.asarray(tau_a)
-            for i in np.flatnonzero(alive):
-                datas[i].ctrl[:] = tau_a[i]
+            if iface is None:
+                tau_c, tau_a, z_next = _BATCH_STEP(gains64, nominal64, lam, fault_time, z_hat, q, qd, ref_rows[k],
+                                                   times[k], dt)
+                tau_a = np.asarray(tau_a)
+                tau_cmd, q_meas, qd_seen = tau_c, q, qd
+            else:
+                tau_c, tau_cmd, z_next, istate, q_meas, qd_seen = _IFACE_STEP(
+                    gains64, nominal64, iface, istate, z_hat, q, qd, ref_rows[k], dt)
+                tau_cmd_np, total = np.asarray(tau_cmd), np.zeros((batch, 3))
             for _ in range(sim.physics_substeps):
+                if iface is not None:  # the current loop's exact lag, then the fault, as in the MJX substep
+                    mean, tau_m = itf.lag_substep(tau_m, tau_cmd_np, beta, gamma)
+                    applied = plants.actuator_torque(lam_np, ft_np, mean, times[k], xp=np)
+                    total += applied
+                    for i in np.flatnonzero(alive):
+                        datas[i].ctrl[:] = applied[i]
+                else:
+                    for i in np.flatnonzero(alive):
+                        datas[i].ctrl[:] = tau_a[i]
                 if sim.friction == "split":
                     if alive.any():
                         plants.mujoco_split_step(models, datas, friction, alive)
@@ -94,11 +128,15 @@ def simulate(
                     if sim.friction == "implicit":
                         models[i].dof_damping[:] = damping[i]
                     mujoco.mj_step(models[i], datas[i])
+            if iface is not None:
+                tau_a = total / sim.physics_substeps
             for i in np.flatnonzero(alive):
                 if any(datas[i].warning[w].number for w in bad):
                     alive[i] = False  # MuJoCo reset this state; keep NaN from here on
             q_s[alive, k], qd_s[alive, k] = q[alive], qd[alive]
             tau_c_s[alive, k], tau_a_s[alive, k] = np.asarray(tau_c)[alive], tau_a[alive]
+            qm_s[alive, k], qdm_s[alive, k] = np.asarray(q_meas)[alive], np.asarray(qd_seen)[alive]
+            tcmd_s[alive, k] = np.asarray(tau_cmd)[alive]
             z_s[alive, k] = np.asarray(z_hat)[alive]
             qd_next[alive, k] = np.stack([d.qvel for d in datas])[alive]
             z_hat = z_next
@@ -111,7 +149,7 @@ def simulate(
     series = dict(t=tile(times), q=q_s, qd=qd_s, qdd=qdd, q_des=tile(table["q_des"]), qd_des=tile(table["qd_des"]),
                   qdd_des=tile(table["qdd_des"]), p=p, p_des=tile(table["p_des"]), v=v, v_des=tile(table["v_des"]),
                   acc=a, acc_des=tile(table["acc_des"]), phi=q_s.sum(axis=-1), phi_des=tile(table["phi_des"]),
-                  tau_c=tau_c_s, tau_a=tau_a_s, z_hat=z_s)
+                  tau_c=tau_c_s, tau_a=tau_a_s, z_hat=z_s, q_meas=qm_s, qd_meas=qdm_s, tau_cmd=tcmd_s)
     results = []
     for i in range(batch):
         one = {key: val[i] for key, val in series.items()}

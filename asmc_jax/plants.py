@@ -5,7 +5,8 @@ batch (``PlantParams``: body masses, centres of mass, inertias, fault, friction)
 MuJoCo model is batched. ``perturb`` writes those arrays into an ``mjx.Model`` with ``.replace`` (traced,
 so one compiled rollout serves every scenario); ``perturb_mujoco`` writes them into a C ``MjModel``.
 
-One physics substep (every plant):
+One physics substep (every plant; with an interface profile, tau_c is the delayed, limited and lagged
+command of ``asmc_jax.interface``):
   tau_a = Lambda(t) tau_c                       (eq. 2; Lambda = I before ``fault_time``)
   ctrl  = tau_a, the engine's step, and -tau_f(qdot), the Table 2 friction as a generalized force,
   integrated as below.
@@ -32,6 +33,7 @@ import mujoco
 import numpy as np
 
 from asmc_jax import friction as fr
+from asmc_jax import interface as itf
 from asmc_jax.robot import body_ids, quiet_import
 from asmc_jax.scenarios import Scenario
 
@@ -53,6 +55,8 @@ class PlantParams:
       lam: (3,) torque fault of eq. (2), in (0, 1].
       fault_time: () time from which ``lam`` applies (1 before), s.
       friction: Table 2 friction scaled by the scenario's ``friction_scale``.
+      interface: the traced interface profile (``asmc_jax.interface.InterfaceParams``), or None when every
+        plant of the batch is ideal (no interface stage is traced: the paper's set-up, bitwise as before).
     """
 
     body_mass: jax.Array
@@ -61,6 +65,16 @@ class PlantParams:
     lam: jax.Array
     fault_time: jax.Array
     friction: fr.FrictionParams
+    interface: itf.InterfaceParams | None = None
+
+
+def cast_floats(tree, dtype, xp=jnp):
+    """``tree`` with its floating-point leaves cast to ``dtype`` (integer leaves, e.g. PRNG keys, kept)."""
+    def cast(x):
+        x = xp.asarray(x)
+        return xp.asarray(x, dtype) if np.issubdtype(x.dtype, np.floating) else x
+
+    return jax.tree_util.tree_map(cast, tree)
 
 
 def plant_params(model: mujoco.MjModel, scenario: Scenario, dtype=np.float32) -> PlantParams:
@@ -84,10 +98,14 @@ def plant_batch(model: mujoco.MjModel, scenarios: list[Scenario], dtype=np.float
     friction = fr.FrictionParams(*(np.broadcast_to(np.asarray(x), (b, 3)) for x in
                                    (fr.TABLE2.tau_brk * scale, fr.TABLE2.w_brk, fr.TABLE2.tau_c * scale, fr.TABLE2.k_v * scale)))
     cast = lambda x: np.ascontiguousarray(x, dtype)
+    values = [s.interface_values() for s in scenarios]
+    iface = None
+    if not all(itf.is_ideal(v) for v in values):
+        iface = itf.params_batch(values, [s.noise_seed for s in scenarios], dtype)
     return PlantParams(
         body_mass=cast(mass), body_ipos=cast(ipos), body_inertia=cast(inertia),
         lam=cast(cols["lam"]), fault_time=cast(cols["fault_time"]),
-        friction=jax.tree_util.tree_map(cast, friction),
+        friction=jax.tree_util.tree_map(cast, friction), interface=iface,
     )
 
 
@@ -117,9 +135,9 @@ def perturb(model: mjx.Model, plant: PlantParams) -> mjx.Model:
     return model.replace(body_mass=plant.body_mass, body_ipos=plant.body_ipos, body_inertia=plant.body_inertia)
 
 
-def actuator_torque(lam, fault_time, tau_c, t):
+def actuator_torque(lam, fault_time, tau_c, t, xp=jnp):
     """tau_a = Lambda(t) tau_c of eq. (2), N m; Lambda = diag(lam) from ``fault_time`` (s) on, I before."""
-    lam_t = jnp.where(t >= fault_time, lam, jnp.ones_like(lam))
+    lam_t = xp.where(xp.expand_dims(t >= fault_time, -1), lam, xp.ones_like(lam))  # fault_time (...,), lam (..., 3)
     return lam_t * tau_c
 
 

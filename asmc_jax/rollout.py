@@ -1,4 +1,5 @@
-"""Closed-loop rollout: ASMC + MJX plant, one pure step scanned over time.
+"""Closed-loop rollout: controller (ASMC or a baseline) + interface profile + MJX plant, one pure step
+scanned over time.
 
 ``control_step(params, carry, x) -> (carry, record)`` is the single step function: the controller
 samples the plant at t_k = k T_c, its torque is held for ``physics_substeps`` MJX steps (zero-order
@@ -21,8 +22,9 @@ import numpy as np
 
 from asmc_jax.errors import InputError
 
-from asmc_jax import dynamics, metrics, plants
-from asmc_jax.controller import ControllerState, Gains, Reference, asmc_step, init_state
+from asmc_jax import controller, dynamics, metrics, plants
+from asmc_jax import interface as itf
+from asmc_jax.controller import ControllerState, Gains, Reference, init_state
 from asmc_jax.robot import RobotParams, quiet_import
 from asmc_jax.trajectory import TrajectoryConfig, reference_table
 
@@ -139,9 +141,12 @@ class Params:
 @jax.tree_util.register_dataclass
 @dataclasses.dataclass(frozen=True)
 class Carry:
+    """data: mjx.Data; ctrl: controller state; acc: metrics; iface: interface state, None for ideal plants."""
+
     data: Any  # mjx.Data
     ctrl: ControllerState
     acc: metrics.Accumulator
+    iface: itf.InterfaceState | None = None
 
 
 def ee_kinematics(nominal: RobotParams, q, qd, qdd):
@@ -155,18 +160,59 @@ def ee_kinematics(nominal: RobotParams, q, qd, qdd):
     return p, v, a
 
 
+def controller_sample(gains, nominal: RobotParams, iface: itf.InterfaceParams, istate: itf.InterfaceState,
+                      ctrl: ControllerState, q, qd, ref: Reference, period):
+    """The controller's side of one sample with an interface profile (the same in MJX and C MuJoCo).
+
+    Measure q (encoder, noise), estimate qdot, run the controller on what it sees, delay and limit its
+    torque. Returns (tau_c, tau_cmd, ctrl, istate, q_meas, qd_seen); the lag (``interface.lag_substep``)
+    and the fault act per physics substep.
+    """
+    q_meas, qd_seen, istate = itf.controller_inputs(iface, istate, q, qd, period)
+    tau_c, ctrl = controller.step(gains, nominal, ctrl, q_meas, qd_seen, ref, period)
+    tau_cmd, istate = itf.command(iface, istate, tau_c)
+    return tau_c, tau_cmd, ctrl, istate, q_meas, qd_seen
+
+
 def control_step(params: Params, sim: SimConfig, carry: Carry, x: RefSample, record: bool = False):
-    """One control period: measure, command, hold for the physics substeps, reduce metrics."""
+    """One control period: measure, command, hold for the physics substeps, reduce metrics.
+
+    Ideal plants (``params.plant.interface`` None): the controller sees the true q, qdot and its torque
+    reaches the plant at once. Otherwise the stages of ``asmc_jax.interface`` run in between; the metrics
+    are always those of the true motion.
+    """
     data = carry.data
     q, qd = data.qpos, data.qvel
     ref = Reference(q=x.q, qd=x.qd, qdd=x.qdd)
-    tau_c, ctrl = asmc_step(params.gains, params.nominal, carry.ctrl, q, qd, ref, sim.control_period)
-    tau_a = plants.actuator_torque(params.plant.lam, params.plant.fault_time, tau_c, x.t)
+    iface = params.plant.interface
+    istate = carry.iface
+    if iface is None:
+        tau_c, ctrl = controller.step(params.gains, params.nominal, carry.ctrl, q, qd, ref, sim.control_period)
+        tau_a = plants.actuator_torque(params.plant.lam, params.plant.fault_time, tau_c, x.t)
 
-    def substep(d, _):
-        return plants.mjx_substep(params.model, params.plant.friction, d, tau_a, sim.friction), None
+        def substep(d, _):
+            return plants.mjx_substep(params.model, params.plant.friction, d, tau_a, sim.friction), None
 
-    data_next, _ = jax.lax.scan(substep, data, None, length=sim.physics_substeps)
+        data_next, _ = jax.lax.scan(substep, data, None, length=sim.physics_substeps)
+        q_meas, qd_seen, tau_cmd = q, qd, tau_c
+    else:
+        if istate is None:
+            raise ValueError("control_step: a plant with an interface profile needs init_carry(model, dtype, plant)")
+        tau_c, tau_cmd, ctrl, istate, q_meas, qd_seen = controller_sample(
+            params.gains, params.nominal, iface, istate, carry.ctrl, q, qd, ref, sim.control_period)
+        beta, gamma = itf.lag_coefficients(iface.time_constant, sim.physics_timestep)
+
+        def substep(c, _):
+            d, tau_m, total = c
+            mean, end = itf.lag_substep(tau_m, tau_cmd, beta, gamma)
+            applied = plants.actuator_torque(params.plant.lam, params.plant.fault_time, mean, x.t)
+            d = plants.mjx_substep(params.model, params.plant.friction, d, applied, sim.friction)
+            return (d, end, total + applied), None
+
+        (data_next, tau_m, total), _ = jax.lax.scan(substep, (data, istate.tau_m, jnp.zeros_like(tau_c)), None,
+                                                    length=sim.physics_substeps)
+        tau_a = total / sim.physics_substeps
+        istate = dataclasses.replace(istate, tau_m=tau_m)
     qdd_mean = (data_next.qvel - qd) / sim.control_period
     p, v, a = ee_kinematics(params.nominal, q, qd, qdd_mean)
     sample = metrics.Sample(t=x.t, q=q, qd=qd, tau_c=tau_c, p=p, v=v, a=a, phi=jnp.sum(q))
@@ -175,15 +221,22 @@ def control_step(params: Params, sim: SimConfig, carry: Carry, x: RefSample, rec
     if record:
         out = dict(t=x.t, q=q, qd=qd, qdd=qdd_mean, q_des=x.q, qd_des=x.qd, qdd_des=x.qdd, p=p, p_des=x.p, v=v,
                    v_des=x.v, acc=a, acc_des=x.acc, phi=jnp.sum(q), phi_des=x.phi, tau_c=tau_c, tau_a=tau_a,
-                   z_hat=carry.ctrl.z_hat)
-    return Carry(data=data_next, ctrl=ctrl, acc=acc), out
+                   z_hat=carry.ctrl.z_hat, q_meas=q_meas, qd_meas=qd_seen, tau_cmd=tau_cmd)
+    return Carry(data=data_next, ctrl=ctrl, acc=acc, iface=istate), out
 
 
-def init_carry(model: mjx.Model, dtype=jnp.float32) -> Carry:
-    """Rest at q = qdot = 0 (point O), z_hat = 0, empty metrics."""
+def init_carry(model: mjx.Model, dtype=jnp.float32, plant: plants.PlantParams | None = None) -> Carry:
+    """Rest at q = qdot = 0 (point O), z_hat = 0, empty metrics.
+
+    ``plant`` (host arrays, batched or not): where it has an interface profile, the carry gets its state,
+    with a delay buffer as long as the plant's (batch's) largest ``delay_steps``.
+    """
     with quiet_import():
         data = mjx.make_data(model, impl="jax")
-    return Carry(data=data, ctrl=init_state(dtype), acc=metrics.init(dtype))
+    iface = None
+    if plant is not None and plant.interface is not None:
+        iface = itf.init_state(itf.buffer_length(plant.interface), dtype)
+    return Carry(data=data, ctrl=init_state(dtype), acc=metrics.init(dtype), iface=iface)
 
 
 def rollout(params: Params, sim: SimConfig, carry: Carry, ref: RefSample, record: bool = False, remat: bool = False):
@@ -236,12 +289,13 @@ def simulate(
     nominal = (nominal or NOMINAL).astype(dtype)
     model = put_configured(mj_model, sim)
     ref = make_reference(traj, sim, dtype)
-    plant_batch = jax.tree_util.tree_map(lambda x: jnp.asarray(x, dtype), plant_batch)
+    host_plant = plant_batch
+    plant_batch = plants.cast_floats(plant_batch, dtype)
     batch = plant_batch.lam.shape[0]
     gains = jax.tree_util.tree_map(lambda x: jnp.asarray(x, dtype), gains)
     params = Params(model=model, plant=plant_batch, gains=gains, nominal=nominal)
     in_axes = Params(model=None, plant=0, gains=None, nominal=None)
-    carry = jax.vmap(lambda _: init_carry(model, dtype))(jnp.arange(batch))
+    carry = jax.vmap(lambda _: init_carry(model, dtype, host_plant))(jnp.arange(batch))
 
     def chunk(params, carry, ref_chunk):
         return rollout(params, sim, carry, ref_chunk, record)

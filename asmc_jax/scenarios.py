@@ -12,6 +12,13 @@ Meaning of the scales, per link i (applied to the loaded MuJoCo model by ``asmc_
   inertia_scale  the inertia tensor about the centre of mass, I -> s I;
   friction_scale every Table 2 torque (tau_brk, tau_C, k_v) of every joint, times s.
 ``lambda`` is the per-joint torque fault of eq. (2), tau_a = Lambda tau_c, lambda_i in (0, 1].
+
+Interface profile (``asmc_jax.interface``): ``"profile": "ideal" | "realistic"`` (default ideal: the
+paper's assumptions) and any field overriding it: ``control_period`` (s), ``delay_steps`` (samples),
+``encoder_counts`` (per revolution), ``noise_std`` (rad), ``velocity_cutoff_hz`` (Hz), ``torque_limit``
+([3] N m), ``actuator_time_constant`` (s); ``null`` switches a stage off. ``seed`` (integer in [0, 2^32))
+draws the measurement noise; by default it is the CRC-32 of the scenario's name, so a scenario is
+reproducible on its own and differently named scenarios draw independent noise.
 """
 
 from __future__ import annotations
@@ -22,11 +29,13 @@ from pathlib import Path
 
 import numpy as np
 
+from asmc_jax import interface
 from asmc_jax.errors import InputError
 
 VECTOR_FIELDS = ("lambda", "mass_scale", "com_scale", "inertia_scale")
 SCALAR_FIELDS = ("friction_scale", "fault_time")
-ALL_FIELDS = ("name",) + VECTOR_FIELDS + SCALAR_FIELDS
+INTERFACE_FIELDS = ("profile",) + interface.FIELDS + ("seed",)
+ALL_FIELDS = ("name",) + VECTOR_FIELDS + SCALAR_FIELDS + INTERFACE_FIELDS
 
 
 class ScenarioError(InputError):
@@ -35,7 +44,11 @@ class ScenarioError(InputError):
 
 @dataclasses.dataclass(frozen=True)
 class Scenario:
-    """One plant: fault lambda (3,), scales (3,) per link, friction scale, fault time (s)."""
+    """One plant: fault lambda (3,), scales (3,) per link, friction scale, fault time (s), interface profile.
+
+    ``overrides``: the interface fields set explicitly (a dict on input, kept as sorted (field, value)
+    pairs); ``seed``: None for the name's CRC-32 (``interface.name_seed``).
+    """
 
     name: str = "nominal"
     lam: tuple[float, float, float] = (1.0, 1.0, 1.0)
@@ -44,6 +57,9 @@ class Scenario:
     inertia_scale: tuple[float, float, float] = (1.0, 1.0, 1.0)
     friction_scale: float = 1.0
     fault_time: float = 0.0
+    profile: str = "ideal"
+    overrides: tuple = ()
+    seed: int | None = None
 
     def __post_init__(self):
         where = f"scenario {self.name!r}"
@@ -65,11 +81,44 @@ class Scenario:
             raise ScenarioError(f"{where}: field 'fault_time' must be >= 0 s, got {ft}")
         object.__setattr__(self, "friction_scale", fs)
         object.__setattr__(self, "fault_time", ft)
+        try:
+            interface.check_profile(self.profile, where)
+            items = dict(self.overrides)
+            unknown = sorted(set(items) - set(interface.FIELDS))
+            if unknown:
+                raise ScenarioError(f"{where}: unknown interface field(s) {unknown}; allowed: {list(interface.FIELDS)}")
+            checked = tuple(sorted((k, interface.check_field(k, v, where)) for k, v in items.items()))
+            if self.seed is not None:
+                object.__setattr__(self, "seed", interface.check_seed(self.seed, where))
+        except ScenarioError:
+            raise
+        except InputError as exc:
+            raise ScenarioError(str(exc)) from None
+        object.__setattr__(self, "overrides", checked)
+
+    def interface_values(self) -> dict:
+        """The resolved interface profile (``asmc_jax.interface.PROFILES`` with the overrides)."""
+        return interface.resolve(self.profile, dict(self.overrides))
+
+    @property
+    def noise_seed(self) -> int:
+        return interface.name_seed(self.name) if self.seed is None else self.seed
+
+    def with_interface(self, profile: str | None = None, **overrides) -> "Scenario":
+        """A copy with another profile and/or more overrides (``None`` values switch a stage off)."""
+        merged = dict(self.overrides) if profile is None else {}
+        merged.update(overrides)
+        return dataclasses.replace(self, profile=self.profile if profile is None else profile, overrides=merged)
 
     def to_json(self) -> dict:
-        return {"name": self.name, "lambda": list(self.lam), "mass_scale": list(self.mass_scale),
-                "com_scale": list(self.com_scale), "inertia_scale": list(self.inertia_scale),
-                "friction_scale": self.friction_scale, "fault_time": self.fault_time}
+        out = {"name": self.name, "lambda": list(self.lam), "mass_scale": list(self.mass_scale),
+               "com_scale": list(self.com_scale), "inertia_scale": list(self.inertia_scale),
+               "friction_scale": self.friction_scale, "fault_time": self.fault_time, "profile": self.profile}
+        for k, v in self.overrides:
+            out[k] = list(v) if isinstance(v, tuple) else v
+        if self.seed is not None:
+            out["seed"] = self.seed
+        return out
 
     @classmethod
     def from_json(cls, obj, index: int = 0) -> "Scenario":
@@ -80,9 +129,10 @@ class Scenario:
         if unknown:
             raise ScenarioError(f"scenario {name!r}: unknown field(s) {unknown}; allowed: {list(ALL_FIELDS)}")
         kwargs = {"name": name}
-        for key in VECTOR_FIELDS + SCALAR_FIELDS:
+        for key in VECTOR_FIELDS + SCALAR_FIELDS + ("profile", "seed"):
             if key in obj:
                 kwargs["lam" if key == "lambda" else key] = obj[key]
+        kwargs["overrides"] = {k: obj[k] for k in interface.FIELDS if k in obj}
         return cls(**kwargs)
 
 
@@ -174,19 +224,23 @@ class SamplingConfig:
                 raise ScenarioError(f"sampling.{name}: must satisfy {bound}, got [{lo}, {hi}]")
 
 
-def sample(key, n: int, cfg: SamplingConfig = SamplingConfig(), prefix: str = "s", start: int = 0) -> list[Scenario]:
+def sample(key, n: int, cfg: SamplingConfig = SamplingConfig(), prefix: str = "s", start: int = 0,
+           profile: str = "ideal") -> list[Scenario]:
     """Scenarios ``start`` .. ``start + n - 1`` drawn from ``cfg`` with the JAX PRNG key ``key``.
+
+    Each gets the interface ``profile`` and its own noise ``seed``, a 32-bit draw from its own key.
 
     Scenario i is drawn from ``fold_in(key, i)`` alone (reproducible, no hidden state), so any slice of
     a sweep can be drawn on its own and equals the same slice of a larger draw.
     """
     import jax
+    import jax.numpy as jnp
 
     if isinstance(n, bool) or not isinstance(n, int) or n < 1:
         raise ScenarioError(f"sampling: n must be an integer >= 1, got {n!r}")
 
     def one(k):
-        k_lam, k_m, k_c, k_i, k_f, k_t = jax.random.split(k, 6)
+        k_lam, k_m, k_c, k_i, k_f, k_t, k_s = jax.random.split(k, 7)
         lo, hi = cfg.scale_range
         return dict(
             lam=jax.random.uniform(k_lam, (3,), minval=cfg.lam_lo, maxval=1.0),
@@ -195,6 +249,7 @@ def sample(key, n: int, cfg: SamplingConfig = SamplingConfig(), prefix: str = "s
             inertia_scale=jax.random.uniform(k_i, (3,), minval=lo, maxval=hi),
             friction_scale=jax.random.uniform(k_f, (), minval=cfg.friction_range[0], maxval=cfg.friction_range[1]),
             fault_time=jax.random.uniform(k_t, (), minval=cfg.fault_time_range[0], maxval=cfg.fault_time_range[1]),
+            seed=jax.random.bits(k_s, (), jnp.uint32),
         )
 
     with jax.enable_x64(True):
@@ -208,5 +263,6 @@ def sample(key, n: int, cfg: SamplingConfig = SamplingConfig(), prefix: str = "s
             mass_scale=tuple(float(x) for x in draws["mass_scale"][i]),
             com_scale=tuple(float(x) for x in draws["com_scale"][i]),
             inertia_scale=tuple(float(x) for x in draws["inertia_scale"][i]),
-            friction_scale=float(draws["friction_scale"][i]), fault_time=float(draws["fault_time"][i])))
+            friction_scale=float(draws["friction_scale"][i]), fault_time=float(draws["fault_time"][i]),
+            profile=profile, seed=int(draws["seed"][i])))
     return out
