@@ -1,4 +1,11 @@
-"""Command line: ``asmc reproduce``, ``asmc validate``, ``asmc scenarios``, ``asmc convergence``.
+"""Command line: ``asmc reproduce``, ``asmc validate``, ``asmc sweep``, ``asmc envelope``, ``asmc bench``,
+``asmc scenarios``, ``asmc convergence``.
+
+``--profile ideal|realistic`` (validate, sweep) runs every scenario under that interface profile, its own
+field overrides still applying; without it each scenario keeps its own (ideal unless it names one).
+``reproduce --profile realistic`` runs the cases ideal and realistic side by side, plus the ablation.
+``--controller asmc|smc|ctc`` picks the controller; ``--gains paper`` then means its default gains, and a
+gains file naming another controller is an error.
 
 Bad input (a missing or malformed model, scenario or gains file, a value out of range) ends the command
 with a one-line ``asmc: error: ...`` naming the field and the allowed range, exit code 2, before
@@ -39,6 +46,30 @@ def _add_sampling_args(p: argparse.ArgumentParser):
                    help="fault_time ~ U[LO, HI] s (default 0 0: faults from the start)")
 
 
+def _add_interface_args(p: argparse.ArgumentParser, what: str = "scenario"):
+    p.add_argument("--profile", default=None,
+                   help=f"interface profile ideal | realistic for every {what} (its own field overrides still apply; "
+                        "default: each scenario's own profile, ideal unless it names one)")
+    p.add_argument("--controller", default=None,
+                   help="asmc | smc | ctc (default: the controller the gains file names, asmc for 'paper'); "
+                        "with --gains paper, that controller's default gains")
+
+
+def _gains_from_args(args):
+    from asmc_jax import controller
+
+    return controller.load_gains(args.gains, controller=args.controller)
+
+
+def _with_profile(cases, profile):
+    from asmc_jax import interface
+
+    if profile is None:
+        return cases
+    interface.check_profile(profile, "--profile")
+    return [c.with_interface(profile) for c in cases]
+
+
 def _sampling_from_args(args):
     from asmc_jax import scenarios
 
@@ -66,6 +97,10 @@ def build_parser() -> argparse.ArgumentParser:
     rep.add_argument("--precision", choices=("float64", "float32"), default="float64",
                      help="float64 (default: case 1's sub-micrometre errors sit at float32 round-off, and on a "
                           "CPU it costs no time) or float32 (the GPU default)")
+    rep.add_argument("--profile", default=None,
+                     help="'realistic': also run the cases under the realistic interface profile (both engines) beside "
+                          "the ideal ones, and the ablation (each imperfection alone, MJX); default: ideal only")
+    rep.add_argument("--controller", default=None, help="asmc | smc | ctc (default: the gains file's; asmc for 'paper')")
     _add_sim_args(rep)
 
     val = sub.add_parser("validate", help="any gains on any scenarios in MJX and/or standard C MuJoCo, with agreement")
@@ -76,6 +111,7 @@ def build_parser() -> argparse.ArgumentParser:
     val.add_argument("--precision", choices=("float64", "float32"), default="float64",
                      help="MJX precision (C MuJoCo is always float64); default float64")
     val.add_argument("--save-series", action="store_true", help="also write <name>_<engine>.npz time series")
+    _add_interface_args(val)
     _add_sim_args(val)
 
     sw = sub.add_parser("sweep", help="Monte Carlo sweep over faults and plant perturbations (MJX, chunked, resumable)")
@@ -89,8 +125,20 @@ def build_parser() -> argparse.ArgumentParser:
     sw.add_argument("--precision", choices=("float32", "float64"), default="float32", help="default float32")
     sw.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
     sw.add_argument("--format", choices=("parquet", "npz"), default="parquet", help="results file format (default parquet)")
+    _add_interface_args(sw, "sampled or file scenario")
     _add_sampling_args(sw)
     _add_sim_args(sw)
+
+    env = sub.add_parser("envelope", help="fault-tolerance envelope of ASMC, SMC and CTC, ideal and realistic (MJX)")
+    env.add_argument("--out", required=True, help="output folder")
+    env.add_argument("--n", type=int, default=256, help="number of sampled scenarios (default 256)")
+    env.add_argument("--seed", type=int, default=0, help="PRNG seed of the sampled scenarios (default 0)")
+    env.add_argument("--controllers", default="asmc,smc,ctc", help="comma-separated (default asmc,smc,ctc)")
+    env.add_argument("--profiles", default="ideal,realistic", help="comma-separated (default ideal,realistic)")
+    env.add_argument("--chunk-size", type=int, default=None, help="scenarios per compiled chunk (default: fitted)")
+    env.add_argument("--precision", choices=("float32", "float64"), default="float32", help="default float32")
+    _add_sampling_args(env)
+    _add_sim_args(env)
 
     bn = sub.add_parser("bench", help="throughput: MJX closed loop, C MuJoCo closed loop, mujoco.rollout, gradients")
     bn.add_argument("--batch", type=int, default=1024, help="MJX batch size (default 1024)")
@@ -98,6 +146,9 @@ def build_parser() -> argparse.ArgumentParser:
     bn.add_argument("--grad-batch", type=int, default=None, help="batch of the gradient measurement (default min(batch, 256))")
     bn.add_argument("--c-batch", type=int, default=None, help="batch of the C MuJoCo closed loop (default min(batch, 16))")
     bn.add_argument("--out", required=True, help="JSON file to write")
+    bn.add_argument("--profile", default="ideal",
+                    help="interface profile of the MJX closed loop: ideal | realistic | both (both: each measured in "
+                         "the same process, with the cost of realistic against ideal; default ideal)")
     _add_sim_args(bn)
 
     smp = sub.add_parser("scenarios", help="write N random scenarios (seeded) to a scenario file")
@@ -116,24 +167,32 @@ def build_parser() -> argparse.ArgumentParser:
 def cmd_reproduce(args) -> int:
     from asmc_jax import controller, robot, scenarios
 
+    from asmc_jax import interface
+
     sim = _sim_from_args(args)
+    if args.profile is not None:
+        interface.check_profile(args.profile, "--profile")
     model = robot.load_model(args.model)
     cases = scenarios.load_scenarios(args.scenarios)
-    gains = controller.load_gains(args.gains)
+    gains = _gains_from_args(args)
+    sim = interface.resolve_sim(sim, cases)
     from sweeps.paper import reproduce
 
     reproduce(Path(args.out), model, cases, gains, sim, figures=not args.no_figures, log=_log,
-              precision=args.precision)
+              precision=args.precision, profile=args.profile)
     return 0
 
 
 def cmd_validate(args) -> int:
     from asmc_jax import controller, robot, scenarios
 
+    from asmc_jax import interface
+
     sim = _sim_from_args(args)
     model = robot.load_model(args.model)
-    cases = scenarios.load_scenarios(args.scenarios)
-    gains = controller.load_gains(args.gains)
+    cases = _with_profile(scenarios.load_scenarios(args.scenarios), args.profile)
+    gains = _gains_from_args(args)
+    sim = interface.resolve_sim(sim, cases)
     from sweeps.validate import validate
 
     validate(Path(args.out), model, cases, gains, sim, engine=args.engine, precision=args.precision,
@@ -161,15 +220,20 @@ def cmd_sweep(args) -> int:
     from sweeps import monte_carlo as mc
     from sweeps.paper import sim_json
 
+    from asmc_jax import interface
+
     sim = _sim_from_args(args)
+    if args.profile is not None:
+        interface.check_profile(args.profile, "--profile")
     model_path = Path(args.model) if args.model else robot.DEFAULT_MJCF
     model = robot.load_model(model_path)
-    gains = controller.load_gains(args.gains)
+    gains = _gains_from_args(args)
     from_file = None
     if args.scenarios is not None:
         if args.n is not None:
             raise InputError("sweep: give either --n (sampled scenarios) or --scenarios FILE, not both")
-        from_file = scenarios.load_scenarios(args.scenarios)
+        from_file = _with_profile(scenarios.load_scenarios(args.scenarios), args.profile)
+        sim = interface.resolve_sim(sim, from_file)
         n, sampling, file_hash = len(from_file), None, (mc.file_sha256(args.scenarios) if args.scenarios != "paper" else "paper")
     else:
         n = 1000 if args.n is None else args.n
@@ -193,7 +257,7 @@ def cmd_sweep(args) -> int:
         raise InputError(f"sweep.chunk_size: must be a positive multiple of the device count ({n_dev}), got {chunk}")
     spec = mc.SweepSpec(n=n, seed=args.seed, sampling=sampling, scenario_file_sha256=file_hash,
                         gains=gains.to_json(), sim=sim_json(sim), chunk_size=int(chunk), precision=args.precision,
-                        model_sha256=mc.file_sha256(model_path), format=args.format)
+                        model_sha256=mc.file_sha256(model_path), format=args.format, profile=args.profile or "ideal")
     mc.run_sweep(Path(args.out), spec, model, gains, sim, from_file, resume=args.resume, figures=not args.no_figures,
                  log=_log)
     return 0
@@ -207,9 +271,33 @@ def cmd_bench(args) -> int:
         value = getattr(args, name)
         if value is not None and value < 1:
             raise InputError(f"bench.{name}: must be an integer >= 1, got {value}")
+    if args.profile not in ("ideal", "realistic", "both"):
+        raise InputError(f"bench.profile: must be one of ['both', 'ideal', 'realistic'], got {args.profile!r}")
     sim = _sim_from_args(args)
     model = robot.load_model(args.model)
-    bench(args.out, model, args.batch, args.steps, sim, args.c_batch, args.grad_batch, log=_log)
+    bench(args.out, model, args.batch, args.steps, sim, args.c_batch, args.grad_batch, log=_log, profile=args.profile)
+    return 0
+
+
+def cmd_envelope(args) -> int:
+    import jax.numpy as jnp
+
+    from asmc_jax import controller, interface, robot
+    from sweeps.envelope import envelope
+
+    if args.n < 1:
+        raise InputError(f"envelope.n: must be an integer >= 1, got {args.n}")
+    names = [c for c in args.controllers.split(",") if c]
+    for c in names:
+        if c not in controller.CONTROLLERS:
+            raise InputError(f"envelope.controllers: each must be one of {sorted(controller.CONTROLLERS)}, got {c!r}")
+    profiles = [interface.check_profile(p, "envelope.profiles") for p in args.profiles.split(",") if p]
+    sim = _sim_from_args(args)
+    model = robot.load_model(args.model)
+    if args.chunk_size is not None and args.chunk_size < 1:
+        raise InputError(f"envelope.chunk_size: must be an integer >= 1, got {args.chunk_size}")
+    envelope(Path(args.out), model, args.n, args.seed, _sampling_from_args(args), sim, names, profiles,
+             chunk_size=args.chunk_size, precision=args.precision, log=_log)
     return 0
 
 
@@ -229,6 +317,7 @@ def _log(msg: str) -> None:
 
 
 COMMANDS = {"reproduce": cmd_reproduce, "validate": cmd_validate, "sweep": cmd_sweep, "bench": cmd_bench,
+            "envelope": cmd_envelope,
             "scenarios": cmd_scenarios,
             "convergence": cmd_convergence}
 

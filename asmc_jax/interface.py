@@ -65,11 +65,11 @@ PROFILES = {
     # The paper's assumptions: every stage is the identity.
     "ideal": dict(control_period=None, delay_steps=0, encoder_counts=None, noise_std=0.0, velocity_cutoff_hz=None,
                   torque_limit=None, actuator_time_constant=None),
-    # A typical industrial cell: 1 kHz control, one sample of computation delay, 17-bit encoders with one
+    # A typical industrial cell: the simulation's control period (1 ms by default), one sample of computation delay, 17-bit encoders with one
     # count of read-out noise (std), velocity by differencing and a 100 Hz low-pass (a decade and a half
     # above the closed loop's b = 15 rad/s = 2.4 Hz, a fifth of the 500 Hz Nyquist rate), servo torque
     # limits and a 0.5 ms current loop.
-    "realistic": dict(control_period=1e-3, delay_steps=1, encoder_counts=REALISTIC_COUNTS,
+    "realistic": dict(control_period=None, delay_steps=1, encoder_counts=REALISTIC_COUNTS,
                       noise_std=2 * math.pi / REALISTIC_COUNTS, velocity_cutoff_hz=100.0,
                       torque_limit=REALISTIC_TORQUE_LIMIT, actuator_time_constant=0.5e-3),
 }

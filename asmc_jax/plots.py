@@ -656,3 +656,41 @@ def sweep_figures(cols: dict, out_dir) -> list[Path]:
         fig.suptitle(f"abrupt faults: metrics against the fault time ({tag})")
         paths.append(_save(fig, out_dir / "sweep_fault_time.png"))
     return paths
+
+
+def envelope_comparison_figure(curves: dict, out_path, title: str = "fault-tolerance envelope") -> Path:
+    """ep_max_after_1s against min(lambda), one curve per (controller, profile): binned p50 (solid) and p90
+    (dashed), ideal in one panel and realistic in the other.
+
+    ``curves``: {(controller, profile): {"lam_min": (n,), "ep_max_after_1s": (n,), "diverged": (n,)}}.
+    Diverged scenarios are left out and counted in the legend.
+    """
+    profiles = sorted({p for _, p in curves}, key=lambda p: (p != "ideal", p))
+    fig, axes = plt.subplots(1, len(profiles), figsize=(6.5 * len(profiles), 5), layout="constrained", squeeze=False,
+                             sharey=True)
+    lmins = np.concatenate([np.asarray(c["lam_min"]) for c in curves.values()])
+    edges = np.linspace(lmins.min(), 1.0, 11) if lmins.size and lmins.min() < 1.0 else np.array([0.0, 1.0])
+    mid = 0.5 * (edges[1:] + edges[:-1])
+    colors = {"asmc": "C0", "smc": "C1", "ctc": "C2"}
+    for ax, prof in zip(axes[0], profiles):
+        for (ctrl, p), c in curves.items():
+            if p != prof:
+                continue
+            ok = ~np.asarray(c["diverged"], bool) & np.isfinite(c["ep_max_after_1s"])
+            x, y = np.asarray(c["lam_min"])[ok], np.asarray(c["ep_max_after_1s"])[ok]
+            color = colors.get(ctrl, None)
+            n_div = int((~ok).sum())
+            if x.size:
+                ax.scatter(x, y, s=3, alpha=0.15, color=color, rasterized=True)
+                st = _binned(x, y, edges)
+                label = ctrl.upper() + (f" ({n_div} diverged)" if n_div else "")
+                ax.plot(mid, st[0], color=color, linewidth=2, label=f"{label} p50")
+                ax.plot(mid, st[1], color=color, linestyle="--", linewidth=1.2, label=f"{ctrl.upper()} p90")
+        ax.set_yscale("log")
+        ax.set_xlabel(r"min$_i\ \lambda_i$ (weakest actuator's torque fraction)")
+        ax.set_title(f"{prof} interface profile")
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=8)
+    axes[0][0].set_ylabel("ep_max_after_1s (m)")
+    fig.suptitle(title)
+    return _save(fig, Path(out_path))

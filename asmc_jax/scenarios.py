@@ -105,8 +105,8 @@ class Scenario:
         return interface.name_seed(self.name) if self.seed is None else self.seed
 
     def with_interface(self, profile: str | None = None, **overrides) -> "Scenario":
-        """A copy with another profile and/or more overrides (``None`` values switch a stage off)."""
-        merged = dict(self.overrides) if profile is None else {}
+        """A copy with another profile and/or more overrides (its own overrides kept; ``None`` switches a stage off)."""
+        merged = dict(self.overrides)
         merged.update(overrides)
         return dataclasses.replace(self, profile=self.profile if profile is None else profile, overrides=merged)
 

@@ -28,8 +28,8 @@ from asmc_jax.rollout import Params, SimConfig, init_carry, make_reference, put_
 from asmc_jax.trajectory import TrajectoryConfig
 
 
-def _plants(mj_model, batch: int, dtype):
-    drawn = scenarios.sample(jax.random.key(0), batch)
+def _plants(mj_model, batch: int, dtype, profile: str = "ideal"):
+    drawn = scenarios.sample(jax.random.key(0), batch, profile=profile)
     return plants.plant_batch(mj_model, drawn, dtype)
 
 
@@ -46,9 +46,9 @@ def _timed(fn, repeats: int = 2):
     return first, best
 
 
-def bench_mjx(mj_model, sim, batch):
+def bench_mjx(mj_model, sim, batch, profile: str = "ideal"):
     runner = BatchRunner(mj_model, controller.paper_gains(), sim, batch)
-    pb = _plants(mj_model, batch, np.float32)
+    pb = _plants(mj_model, batch, np.float32, profile)
     first, best = _timed(lambda: runner(pb)["ep_max"])
     return batch * sim.n_steps * sim.physics_substeps / best, first
 
@@ -106,15 +106,22 @@ def bench_rollout_open(mj_model, sim, batch):
 
 
 def bench(out_path, mj_model, batch: int, steps: int, sim: SimConfig, c_batch: int | None = None,
-          grad_batch: int | None = None, log=print) -> dict:
-    """Run every measurement; write and return the JSON record."""
+          grad_batch: int | None = None, log=print, profile: str = "ideal") -> dict:
+    """Run every measurement; write and return the JSON record.
+
+    ``profile``: the interface profile of the MJX closed loop, or "both" (ideal and realistic measured in
+    this process, with ``realistic_cost`` = 1 - realistic / ideal steps per second).
+    """
     sim = SimConfig(**{**sim.__dict__, "horizon": steps * sim.control_period})
     c_batch = c_batch or min(batch, 16)
     grad_batch = grad_batch or min(batch, 256)
     dev = jax.devices()[0]
     log(f"bench: {batch} scenarios x {steps} control steps ({sim.physics_substeps} {sim.integrator} substeps) on {dev.device_kind}")
-    mjx_rate, mjx_compile = bench_mjx(mj_model, sim, batch)
-    log(f"  mjx closed loop: {mjx_rate:,.0f} physics steps/s (compile + first run {mjx_compile:.1f} s)")
+    rates = {}
+    for prof in (("ideal", "realistic") if profile == "both" else (profile,)):
+        rates[prof] = bench_mjx(mj_model, sim, batch, prof)
+        log(f"  mjx closed loop ({prof}): {rates[prof][0]:,.0f} physics steps/s (compile + first run {rates[prof][1]:.1f} s)")
+    mjx_rate, mjx_compile = rates[profile if profile != "both" else "ideal"]
     grad_rate, grad_compile, grad_finite = bench_grad(mj_model, sim, grad_batch)
     log(f"  grad ({grad_batch} scenarios): {grad_rate:,.0f} physics steps/s (compile + first {grad_compile:.1f} s), finite: {grad_finite}")
     c_rate = bench_mujoco_closed(mj_model, sim, c_batch)
@@ -129,8 +136,12 @@ def bench(out_path, mj_model, batch: int, steps: int, sim: SimConfig, c_batch: i
         "mujoco_closed_loop_steps_per_s": c_rate, "mujoco_closed_loop_batch": c_batch,
         "mujoco_rollout_open_loop_steps_per_s": r_rate, "mujoco_rollout_threads": nthread, "mujoco_rollout_batch": r_batch,
         "grad_steps_per_s": grad_rate, "grad_batch": grad_batch, "grad_finite": grad_finite,
-        "mjx_over_rollout_ceiling": mjx_rate / r_rate,
+        "mjx_over_rollout_ceiling": mjx_rate / r_rate, "profile": profile,
     }
+    if profile == "both":
+        record["mjx_realistic_steps_per_s"] = rates["realistic"][0]
+        record["realistic_cost"] = 1.0 - rates["realistic"][0] / rates["ideal"][0]
+        log(f"  cost of the realistic profile: {record['realistic_cost']:.1%} fewer steps/s than ideal")
     write_json_atomic(out_path, record)
     log(f"wrote {out_path}")
     return record

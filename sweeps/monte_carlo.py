@@ -49,6 +49,7 @@ class SweepSpec:
     precision: str
     model_sha256: str
     format: str = "parquet"
+    profile: str = "ideal"  # interface profile of the sampled scenarios (or, with a file, forced on them)
 
     def to_json(self) -> dict:
         return dataclasses.asdict(self)
@@ -63,7 +64,8 @@ def scenario_slice(spec: SweepSpec, scenarios_from_file, start: int, stop: int) 
         return scenarios_from_file[start:stop]
     import jax
 
-    return sample(jax.random.key(spec.seed), stop - start, SamplingConfig(**spec.sampling), start=start)
+    return sample(jax.random.key(spec.seed), stop - start, SamplingConfig(**spec.sampling), start=start,
+                  profile=spec.profile)
 
 
 def chunk_table(scenarios: list[Scenario], start: int, result: dict) -> dict[str, np.ndarray]:
@@ -77,6 +79,7 @@ def chunk_table(scenarios: list[Scenario], start: int, result: dict) -> dict[str
             cols[f"{label}{j + 1}"] = vals[:, j]
     cols["friction_scale"] = np.array([s.friction_scale for s in scenarios], np.float64)
     cols["fault_time"] = np.array([s.fault_time for s in scenarios], np.float64)
+    cols["seed"] = np.array([s.noise_seed for s in scenarios], np.int64)
     for key in mt.METRICS:
         cols[key] = np.asarray(result[key], np.float64)
     cols["diverged"] = np.asarray(result["diverged"], bool)
@@ -172,7 +175,13 @@ def run_sweep(out_dir: Path, spec: SweepSpec, mj_model, gains, sim, scenarios_fr
     if todo:
         dtype = {"float32": jnp.float32, "float64": jnp.float64}[spec.precision]
         with jax.enable_x64(spec.precision == "float64"):
-            runner = BatchRunner(mj_model, gains, sim, k, dtype=dtype)
+            if scenarios_from_file is not None:
+                delay = max(s.interface_values()["delay_steps"] for s in scenarios_from_file)
+            else:
+                from asmc_jax.interface import PROFILES
+
+                delay = PROFILES[spec.profile]["delay_steps"]
+            runner = BatchRunner(mj_model, gains, sim, k, dtype=dtype, delay_buffer=delay)
             from asmc_jax import plants
 
             with tqdm(total=spec.n, initial=done_count, unit="scenario", desc="sweep", smoothing=0.1) as bar:

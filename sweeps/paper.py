@@ -7,6 +7,10 @@ again in standard C MuJoCo with the same controller code, and writes, into the o
   report.md               our metrics beside the paper's, with their ratio
   figures/*.png           counterparts of the paper's Figs. 9-30 for each run (MJX), and errors.png
                           (e_p and e_n of every run in both engines)
+With ``profile="realistic"`` (``asmc reproduce --profile realistic``) the cases run again under the
+realistic interface profile in both engines (``<name>_realistic_<engine>.npz``), beside the ideal ones in
+report.md, and an ablation runs in MJX: each imperfection of the profile alone on each case, in one
+vmapped rollout, with its cost against the ideal run in ep_max_after_1s, iae_p and tau_tv.
 Every file is written atomically.
 """
 
@@ -15,6 +19,9 @@ from __future__ import annotations
 import dataclasses
 from pathlib import Path
 
+import numpy as np
+
+from asmc_jax import interface
 from asmc_jax import metrics as mt
 from asmc_jax import rollout
 from asmc_jax.controller import Gains
@@ -36,14 +43,77 @@ def sim_json(sim: rollout.SimConfig) -> dict:
     return d
 
 
+#: The ablation of the realistic profile: each imperfection alone (name, the overrides on the ideal profile).
+_R = interface.PROFILES["realistic"]
+ABLATION = (
+    ("quantisation", dict(encoder_counts=_R["encoder_counts"])),
+    ("noise", dict(noise_std=_R["noise_std"])),
+    ("velocity filter", dict(velocity_cutoff_hz=_R["velocity_cutoff_hz"])),
+    ("delay", dict(delay_steps=_R["delay_steps"])),
+    ("torque limit", dict(torque_limit=_R["torque_limit"])),
+    ("lag", dict(actuator_time_constant=_R["actuator_time_constant"])),
+)
+ABLATION_METRICS = ("ep_max_after_1s", "iae_p", "tau_tv")
+
+
+def ablation_cases(scenarios: list[Scenario]) -> list[Scenario]:
+    """Each imperfection alone on each scenario (ideal profile plus one override), named ``<case>+<name>``."""
+    return [dataclasses.replace(s, name=f"{s.name}+{name.replace(' ', '_')}", profile="ideal", overrides=over)
+            for name, over in ABLATION for s in scenarios]
+
+
+def torque_usage(series: dict, scenarios: list[Scenario]) -> list[float]:
+    """max over time and joints of |tau_c| / tau_max per run (inf limit: 0); > 1 means the limit clipped."""
+    out = []
+    for i, s in enumerate(scenarios):
+        lim = s.interface_values()["torque_limit"]
+        peak = np.nanmax(np.abs(np.asarray(series["tau_c"][i])), axis=0)
+        out.append(0.0 if lim is None else float(np.max(peak / np.asarray(lim))))
+    return out
+
+
+def profile_markdown(ideal: list[dict], real: list[dict], usage: list[float], ablation: dict | None) -> list[str]:
+    keys = ("ep_max", "ep_max_after_1s", "en_max", "iae_p", "tau_rms", "tau_tv")
+    r = interface.PROFILES["realistic"]
+    lines = ["", "## Ideal against realistic interface profile", "",
+             f"Realistic: delay {r['delay_steps']} sample, {r['encoder_counts']} counts/rev, noise std "
+             f"{r['noise_std']:.3g} rad, velocity low-pass {r['velocity_cutoff_hz']:g} Hz, torque limit "
+             f"{list(r['torque_limit'])} N m, current-loop lag {r['actuator_time_constant'] * 1e3:g} ms. "
+             "torque use: max over time and joints of |tau_c| / limit (<= 1: the limit never clipped).", "",
+             "| run | profile | engine | " + " | ".join(f"{k} ({mt.METRIC_UNITS[k]})" for k in keys)
+             + " | torque use | diverged |", "|---" * (len(keys) + 5) + "|"]
+    n = len(usage)
+    for prof, recs in (("ideal", ideal), ("realistic", real)):
+        for j, rec in enumerate(recs):
+            use = f"{usage[j % n]:.2f}" if prof == "realistic" else "-"
+            lines.append(f"| {rec['name']} | {prof} | {rec['engine']} | " + " | ".join(f"{rec[k]:.3g}" for k in keys)
+                         + f" | {use} | {rec['diverged']} |")
+    if ablation:
+        lines += ["", "## Ablation: each imperfection alone (MJX)", "",
+                  "Cost = metric with that imperfection alone / metric of the ideal run (1: no cost).", "",
+                  "| run | imperfection | " + " | ".join(f"{k} ({mt.METRIC_UNITS[k]})" for k in ABLATION_METRICS)
+                  + " | " + " | ".join(f"cost {k}" for k in ABLATION_METRICS) + " | diverged |",
+                  "|---" * (2 * len(ABLATION_METRICS) + 3) + "|"]
+        base = {rec["name"]: rec for rec in ideal if rec["engine"] == "mjx"}
+        for name, rec, imp in ablation["rows"]:
+            b = base[name]
+            lines.append(f"| {name} | {imp} | " + " | ".join(f"{rec[k]:.3g}" for k in ABLATION_METRICS) + " | "
+                         + " | ".join(f"{rec[k] / max(b[k], mt.ROUNDOFF_FLOOR[k]):.3g}" for k in ABLATION_METRICS)
+                         + f" | {rec['diverged']} |")
+    return lines
+
+
 def report_markdown(records: list[dict], gains: Gains, sim: rollout.SimConfig, walls: dict,
-                    precision: str = "float64", cross: list[dict] | None = None) -> str:
+                    precision: str = "float64", cross: list[dict] | None = None, extra: list[str] | None = None) -> str:
     """report.md: our metrics beside the paper's, with ratios and the factor-3 target."""
+    gj = gains.to_json()
+    desc = (f"Controller `{gj['controller']}`: " + ", ".join(f"{k} = {v}" for k, v in gj.items()
+                                                           if k not in ("controller", "saturation"))
+            + (f", saturation `{gj['saturation']}`." if "saturation" in gj else "."))
     lines = [
         "# Paper reproduction: Truc et al. 2022, Section 5, with MuJoCo MJX as the plant",
         "",
-        f"Gains: b = {gains.to_json()['b']}, h = {gains.to_json()['h']}, psi = {gains.to_json()['psi']}, "
-        f"sigma = {gains.to_json()['sigma']}, saturation `{gains.saturation}`.",
+        desc,
         f"Control period {sim.control_period * 1e3:g} ms (zero-order hold), physics {sim.integrator} at "
         f"{sim.physics_timestep * 1e3:g} ms, horizon {sim.horizon:g} s; MJX in {precision}, C MuJoCo in float64. "
         "Wall time: " + ", ".join(f"{e} {w:.1f} s" for e, w in walls.items()) + " (compilation included).",
@@ -80,6 +150,7 @@ def report_markdown(records: list[dict], gains: Gains, sim: rollout.SimConfig, w
             worst = max(mt.METRICS, key=lambda k: c[f"{k}_rel_diff"])
             lines.append(f"| {c['name']} | {c['q_maxdiff']:.3g} | {worst} | {c[f'{worst}_rel_diff']:.2e} | "
                          f"{'yes' if c['agrees'] else '**no**'} |")
+    lines += extra or []
     lines += ["", NOTES]
     return "\n".join(lines) + "\n"
 
@@ -113,8 +184,12 @@ def reproduce(
     log=print,
     precision: str = "float64",
     engines=("mjx", "mujoco"),
+    profile: str | None = None,
 ) -> dict:
-    """Run the scenarios in MJX and C MuJoCo, write every result file, return the metrics.json content."""
+    """Run the scenarios in MJX and C MuJoCo, write every result file, return the metrics.json content.
+
+    ``profile="realistic"``: also the realistic runs and the ablation (module docstring).
+    """
     from tqdm import tqdm
 
     from sweeps import validate as va
@@ -128,8 +203,11 @@ def reproduce(
                "scenarios": [s.to_json() for s in scenarios], "runs": records, "wall_s": walls}
     if cross is not None:
         content["cross_engine"] = cross
+    extra = None
+    if profile == "realistic":
+        extra = _realistic(out_dir, mj_model, scenarios, gains, sim, engines, precision, log, content, records)
     write_json_atomic(out_dir / "metrics.json", content)
-    write_text_atomic(out_dir / "report.md", report_markdown(records, gains, sim, walls, precision, cross))
+    write_text_atomic(out_dir / "report.md", report_markdown(records, gains, sim, walls, precision, cross, extra))
     if figures:
         from asmc_jax import plots
 
@@ -149,3 +227,51 @@ def reproduce(
     log(f"wrote {out_dir}/metrics.json, report.md, {len(names) * len(engines)} time series"
         + (", figures/" if figures else ""))
     return content
+
+
+def _realistic(out_dir, mj_model, scenarios, gains, sim, engines, precision, log, content, ideal_records):
+    """The realistic runs (both engines) and the ablation (MJX); fills ``content``, returns report lines."""
+    import time
+
+    import jax
+    import jax.numpy as jnp
+
+    from asmc_jax import plants
+    from sweeps import validate as va
+
+    real = [s.with_interface("realistic") for s in scenarios]
+    log("realistic interface profile:")
+    records, cross, series, walls = va.evaluate(mj_model, real, gains, sim, engines, precision, True, log)
+    for engine in engines:
+        va.write_series(out_dir, [f"{s.name}_realistic" for s in real], engine, series[engine])
+    for rec in records:
+        rec["profile"] = "realistic"
+    usage = torque_usage(series["mjx"], real)
+    abl = ablation_cases(scenarios)
+    log(f"ablation: {len(abl)} runs (each imperfection alone) in one vmapped MJX rollout; compiling...")
+    dtype = {"float64": jnp.float64, "float32": jnp.float32}[precision]
+    start = time.perf_counter()
+    with jax.enable_x64(precision == "float64"):
+        res, _ = rollout.simulate(mj_model, plants.plant_batch(mj_model, abl, np.dtype(precision)), gains, sim,
+                                  dtype=dtype)
+    abl_wall = time.perf_counter() - start
+    abl_records = va.run_records([s.name for s in abl], "mjx", res)
+    n = len(scenarios)
+    rows = [(scenarios[i % n].name, rec, ABLATION[i // n][0]) for i, rec in enumerate(abl_records)]
+    content["realistic"] = {
+        "profile": {k: v for k, v in interface.PROFILES["realistic"].items()},
+        "scenarios": [s.to_json() for s in real], "runs": records, "cross_engine": cross, "wall_s": walls,
+        "torque_use": dict(zip([s.name for s in real], usage)),
+        "targets": {"none_diverged": not any(r["diverged"] for r in records), "no_limit_exceeded": max(usage) <= 1.0},
+    }
+    content["ablation"] = {"scenarios": [s.to_json() for s in abl],
+                           "runs": [dict(rec, imperfection=imp, case=name) for name, rec, imp in rows],
+                           "wall_s": abl_wall}
+    lines = profile_markdown([r for r in ideal_records], records, usage, {"rows": rows})
+    if cross:
+        lines += ["", "MJX against C MuJoCo, realistic profile (same seeds, same noise): "
+                  + ", ".join(f"{c['name']} q_maxdiff {c['q_maxdiff']:.2g} rad" for c in cross) + "."]
+    t = content["realistic"]["targets"]
+    lines += ["", f"Targets (paper's gains, realistic profile): none diverged: {'yes' if t['none_diverged'] else '**no**'}; "
+              f"no torque limit exceeded: {'yes' if t['no_limit_exceeded'] else '**no**'} (largest use {max(usage):.2f})."]
+    return lines

@@ -18,7 +18,7 @@ def test_reproduce_end_to_end(tmp_path):
     assert proc.returncode == 0, proc.stderr
     assert proc.stdout == ""  # logs and progress go to stderr; nothing stray (e.g. MJX's Warp notice) on stdout
     content = json.loads((out / "metrics.json").read_text())
-    assert content["gains"] == {"b": [15.0] * 3, "h": [0.1] * 3, "psi": [60.0] * 3, "sigma": [1.0] * 3, "saturation": "sat"}
+    assert content["gains"] == {"controller": "asmc", "b": [15.0] * 3, "h": [0.1] * 3, "psi": [60.0] * 3, "sigma": [1.0] * 3, "saturation": "sat"}
     assert [(r["name"], r["engine"]) for r in content["runs"]] == [
         (c, e) for e in ("mjx", "mujoco") for c in ("case1", "case2", "case3")]
     assert all(c["agrees"] for c in content["cross_engine"])

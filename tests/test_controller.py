@@ -54,7 +54,7 @@ def test_adaptation_law():
 
 def test_paper_gains_and_json_round_trip(tmp_path):
     g = ct.paper_gains()
-    assert g.to_json() == {"b": [15.0] * 3, "h": [0.1] * 3, "psi": [60.0] * 3, "sigma": [1.0] * 3, "saturation": "sat"}
+    assert g.to_json() == {"controller": "asmc", "b": [15.0] * 3, "h": [0.1] * 3, "psi": [60.0] * 3, "sigma": [1.0] * 3, "saturation": "sat"}
     path = tmp_path / "g.json"
     path.write_text(json.dumps(dict(g.to_json(), saturation="tanh")))
     back = ct.load_gains(path)

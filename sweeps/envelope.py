@@ -1,0 +1,110 @@
+"""``asmc envelope``: the fault-tolerance envelope of ASMC, SMC and CTC side by side, ideal and realistic.
+
+The same ``n`` sampled scenarios (``scenarios.sample`` from the seed, each with its own noise seed) run
+under every controller's default gains (``controller.default_gains``) and every interface profile, in
+MJX through ``BatchRunner``: one compiled rollout per controller, the profiles of the same scenarios in
+one batch (ideal rows run the interface's identity stages). Output folder:
+
+  results.npz        per run: controller, profile, index, lambda1..3, lam_min, every metric, diverged
+  summary.json       per (controller, profile): binned p50 / p90 of ep_max_after_1s against min(lambda),
+                     overall p50 / p90 / max, the divergence count
+  envelope.png       ep_max_after_1s against min(lambda), one curve per controller, ideal | realistic
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+
+import numpy as np
+
+from asmc_jax import metrics as mt
+from asmc_jax.io import write_json_atomic, write_npz_atomic
+
+N_BINS = 10
+
+
+def binned_envelope(lam_min, ep, diverged, lo: float, n_bins: int = N_BINS) -> dict:
+    """Per-bin p50 and p90 of ``ep`` over ``lam_min`` in [lo, 1] (non-diverged runs; None where empty)."""
+    edges = np.linspace(lo, 1.0, n_bins + 1)
+    ok = ~np.asarray(diverged, bool) & np.isfinite(ep)
+    idx = np.clip(np.digitize(lam_min, edges) - 1, 0, n_bins - 1)
+    p50, p90, count = [], [], []
+    for b in range(n_bins):
+        v = np.asarray(ep)[ok & (idx == b)]
+        count.append(int(v.size))
+        p50.append(float(np.percentile(v, 50)) if v.size else None)
+        p90.append(float(np.percentile(v, 90)) if v.size else None)
+    return {"edges": edges.tolist(), "p50": p50, "p90": p90, "count": count}
+
+
+def envelope(out_dir: Path, mj_model, n: int, seed: int, sampling, sim, controllers, profiles, chunk_size=None,
+             precision: str = "float32", log=print) -> dict:
+    import jax
+    import jax.numpy as jnp
+    from tqdm import tqdm
+
+    from asmc_jax import controller, plants
+    from asmc_jax.batch import BatchRunner, auto_chunk_size
+    from asmc_jax.interface import PROFILES
+    from asmc_jax.scenarios import sample
+
+    out_dir = Path(out_dir)
+    drawn = sample(jax.random.key(seed), n, sampling)
+    runs = [dataclasses.replace(s, profile=p) for p in profiles for s in drawn]
+    total = len(runs)
+    dtype = {"float32": jnp.float32, "float64": jnp.float64}[precision]
+    k = chunk_size or auto_chunk_size(total, mj_model, sim, dtype=dtype)
+    n_dev = len(jax.devices())
+    k = int(np.ceil(k / n_dev) * n_dev)
+    delay = max(PROFILES[p]["delay_steps"] for p in profiles)
+    lam = np.array([s.lam for s in runs])
+    cols = {key: [] for key in ("controller", "profile", "index")}
+    results = {key: [] for key in mt.METRICS + ("diverged",)}
+    log(f"envelope: {n} scenarios x {len(profiles)} profiles x {len(controllers)} controllers, {sim.horizon:g} s "
+        f"each, chunks of {k}")
+    with jax.enable_x64(precision == "float64"), tqdm(total=total * len(controllers), unit="run", desc="envelope") as bar:
+        for name in controllers:
+            gains = controller.default_gains(name)
+            runner = BatchRunner(mj_model, gains, sim, k, dtype=dtype, delay_buffer=delay)
+            for start in range(0, total, k):
+                chunk = runs[start:start + k]
+                res = runner(plants.plant_batch(mj_model, chunk, np.dtype(precision)))
+                for key in results:
+                    results[key].append(np.asarray(res[key]))
+                bar.update(len(chunk))
+            cols["controller"] += [name] * total
+            cols["profile"] += [s.profile for s in runs]
+            cols["index"] += [i % n for i in range(total)]
+    table = {key: np.concatenate(v) for key, v in results.items()}
+    table.update({key: np.asarray(v) for key, v in cols.items()})
+    lam_all = np.tile(lam, (len(controllers), 1))
+    for j in range(3):
+        table[f"lambda{j + 1}"] = lam_all[:, j]
+    table["lam_min"] = lam_all.min(axis=1)
+    write_npz_atomic(out_dir / "results.npz", **table)
+    summary = {"n": n, "seed": seed, "sampling": dataclasses.asdict(sampling), "controllers": {}, "precision": precision,
+               "horizon_s": sim.horizon}
+    curves = {}
+    lo = float(min(sampling.lam_lo, table["lam_min"].min()))
+    for name in controllers:
+        summary["controllers"][name] = {"gains": controller.default_gains(name).to_json(), "profiles": {}}
+        for prof in profiles:
+            sel = (table["controller"] == name) & (table["profile"] == prof)
+            ep, div = table["ep_max_after_1s"][sel], table["diverged"][sel]
+            ok = ~div & np.isfinite(ep)
+            entry = {"diverged": int(div.sum()),
+                     "binned_ep_max_after_1s": binned_envelope(table["lam_min"][sel], ep, div, lo)}
+            if ok.any():
+                entry.update({f"p{p}": float(np.percentile(ep[ok], p)) for p in (50, 90)}, max=float(ep[ok].max()))
+            summary["controllers"][name]["profiles"][prof] = entry
+            curves[(name, prof)] = {"lam_min": table["lam_min"][sel], "ep_max_after_1s": ep, "diverged": div}
+            log(f"  {name:4s} {prof:9s}: ep_max_after_1s p50 {entry.get('p50', float('nan')):.3g} m, "
+                f"p90 {entry.get('p90', float('nan')):.3g} m, {entry['diverged']} diverged")
+    write_json_atomic(out_dir / "summary.json", summary)
+    from asmc_jax import plots
+
+    plots.envelope_comparison_figure(curves, out_dir / "envelope.png",
+                                     title=f"fault-tolerance envelope, {n} sampled plants, default gains of each controller")
+    log(f"wrote {out_dir}/results.npz, summary.json, envelope.png")
+    return summary

@@ -1,0 +1,238 @@
+"""The interface profile: each stage against its closed form, bad input, and the stages in closed loop
+(MJX and C MuJoCo, one compiled rollout each) including the ideal profile's bitwise reproduction."""
+
+import json
+import math
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from asmc_jax import controller, interface, mujoco_c, plants, rollout, scenarios
+from asmc_jax.errors import InputError
+from asmc_jax.scenarios import Scenario, ScenarioError
+
+REAL = interface.PROFILES["realistic"]
+
+
+def _params(**over):
+    """InterfaceParams (float64) of one plant: the ideal profile with ``over``."""
+    values = interface.resolve("ideal", over)
+    with jax.enable_x64(True):
+        p = interface.params_batch([values], [7], np.float64)
+        return jax.tree_util.tree_map(lambda x: jnp.asarray(x[0]), p)
+
+
+def test_measured_positions_lie_on_the_encoder_grid():
+    with jax.enable_x64(True):
+        p = _params(encoder_counts=2**17)
+        q = np.random.default_rng(0).uniform(-4, 4, (1000, 3))
+        qm = np.asarray(jax.vmap(lambda x: interface.measure(p, 0, x))(jnp.asarray(q)))
+    step = 2 * math.pi / 2**17
+    counts = np.rint(q / step)
+    np.testing.assert_array_equal(qm, counts * step)  # exact multiples of 2 pi / N
+    assert np.abs(qm - q).max() <= step / 2 * (1 + 1e-9)
+
+
+def test_noise_is_seeded_per_sample_and_per_scenario():
+    with jax.enable_x64(True):
+        p = _params(noise_std=1e-3)
+        q = jnp.zeros(3)
+        a, b = interface.measure(p, 5, q), interface.measure(p, 5, q)
+        c = interface.measure(p, 6, q)
+        draws = np.asarray(jax.vmap(lambda k: interface.measure(p, k, q))(jnp.arange(4000)))
+        other = dict(zip(("encoder_step", "noise_std"), (0.0, 1e-3)))
+        p2 = jax.tree_util.tree_map(jnp.asarray, jax.tree_util.tree_map(
+            lambda x: x[0], interface.params_batch([interface.resolve("ideal", {"noise_std": 1e-3})], [8], np.float64)))
+        d = interface.measure(p2, 5, q)
+    np.testing.assert_array_equal(a, b)
+    assert not np.any(np.asarray(a) == np.asarray(c)) and not np.any(np.asarray(a) == np.asarray(d))
+    assert np.std(draws) == pytest.approx(1e-3, rel=0.05) and abs(np.mean(draws)) < 1e-4
+    assert other  # fields named as in InterfaceParams
+
+
+def test_lowpass_step_response():
+    """Positions rising 1 rad/s from k = 0: the difference is 0 at k = 0, then 1; qd_hat_k = 1 - (1 - alpha)^k."""
+    period, fc = 1e-3, 100.0
+    with jax.enable_x64(True):
+        p = _params(velocity_cutoff_hz=fc)
+        state = interface.init_state(0, jnp.float64)
+        out = []
+        for k in range(30):
+            q = jnp.full(3, k * period)
+            seen, q_prev, qd_hat = interface.estimate_velocity(p, state, q, jnp.full(3, 99.0), period)
+            state = interface.InterfaceState(k=state.k + 1, q_prev=q_prev, qd_hat=qd_hat, buffer=state.buffer,
+                                             tau_m=state.tau_m)
+            out.append(float(seen[0]))
+    alpha = 1 - math.exp(-2 * math.pi * fc * period)
+    expected = [0.0] + [1 - (1 - alpha) ** k for k in range(1, 30)]
+    np.testing.assert_allclose(out, expected, rtol=1e-9, atol=1e-12)
+
+
+def test_lag_step_response():
+    """A unit step of the command from rest: tau_m(t) = 1 - exp(-t / T) at substep ends; the torque applied
+    over a substep is the exact mean 1 - (T/dt)(exp(-t0/T) - exp(-t1/T))."""
+    tc, dt = 0.5e-3, 0.25e-3
+    beta, gamma = (float(x) for x in interface.lag_coefficients(np.float64(tc), dt, xp=np))
+    tau, ends, means = 0.0, [], []
+    for _ in range(12):
+        mean, tau = interface.lag_substep(tau, 1.0, beta, gamma)
+        ends.append(tau)
+        means.append(mean)
+    t = dt * np.arange(1, 13)
+    np.testing.assert_allclose(ends, 1 - np.exp(-t / tc), rtol=1e-12)
+    np.testing.assert_allclose(means, 1 - (tc / dt) * (np.exp(-(t - dt) / tc) - np.exp(-t / tc)), rtol=1e-12)
+    assert interface.lag_coefficients(np.float64(0.0), dt, xp=np) == (0.0, 0.0)  # no lag: the command itself
+
+
+def test_delay_buffer():
+    """A step in the command at sample 3 comes out exactly d samples later; d = 0 passes through."""
+    for d, length in ((0, 0), (1, 1), (2, 3), (3, 3)):
+        p = _params(delay_steps=d)
+        buf = jnp.zeros((length, 3))
+        out = []
+        for k in range(8):
+            tau_c = jnp.full(3, 1.0 if k >= 3 else 0.0)
+            y, buf = interface.delay(p, buf, tau_c)
+            out.append(float(y[0]))
+        assert out == [1.0 if k >= 3 + d else 0.0 for k in range(8)], d
+
+
+def test_limit_and_ideal_identities():
+    with jax.enable_x64(True):
+        p = _params(torque_limit=[0.5, 0.2, 0.1])
+        tau = jnp.asarray(np.random.default_rng(1).normal(scale=3, size=(500, 3)))
+        clipped = np.asarray(interface.limit(p, tau))
+        assert np.all(np.abs(clipped) <= [0.5, 0.2, 0.1]) and np.abs(clipped).max(axis=0).tolist() == [0.5, 0.2, 0.1]
+        # Every stage of an ideal row (inside a batch with interface parameters) is the identity, bitwise.
+        ideal = _params()
+        q = jnp.asarray(np.random.default_rng(2).normal(size=3))
+        qd = jnp.asarray(np.random.default_rng(3).normal(size=3))
+        state = interface.init_state(2, jnp.float64)
+        q_m, qd_s, state = interface.controller_inputs(ideal, state, q, qd, 1e-3)
+        cmd, _ = interface.command(ideal, state, tau[0])
+        beta, gamma = interface.lag_coefficients(ideal.time_constant, 5e-4)
+        mean, end = interface.lag_substep(jnp.zeros(3), cmd, beta, gamma)
+    for a, b in ((q_m, q), (qd_s, qd), (cmd, tau[0]), (mean, tau[0]), (end, tau[0])):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+
+
+@pytest.mark.parametrize("field,value,match", [
+    ("noise_std", -1e-5, "'noise_std' must be >= 0"), ("control_period", 0.0, "'control_period' must be > 0"),
+    ("actuator_time_constant", -1e-3, "'actuator_time_constant' must be > 0"),
+    ("velocity_cutoff_hz", 0, "'velocity_cutoff_hz' must be > 0"), ("delay_steps", -1, "'delay_steps' must be >= 0"),
+    ("delay_steps", 1.5, "'delay_steps' must be an integer"), ("encoder_counts", 1, "'encoder_counts' must be >= 2"),
+    ("torque_limit", [1.0, 0.0, 1.0], "'torque_limit' must be > 0"), ("torque_limit", [1, 2], "'torque_limit' must be a number or a list of 3"),
+    ("profile", "lab", "'profile' must be one of ['ideal', 'realistic']"), ("seed", -3, "'seed' must be an integer"),
+])
+def test_bad_interface_fields(field, value, match):
+    import re
+
+    with pytest.raises(ScenarioError, match=re.escape(match)) as info:
+        Scenario.from_json({"name": "bad", field: value})
+    assert "scenario 'bad'" in str(info.value) and "\n" not in str(info.value)
+
+
+def test_scenario_json_round_trip_and_seeds():
+    s = Scenario.from_json({"name": "r", "profile": "realistic", "delay_steps": 2, "torque_limit": [1, 2, 3],
+                            "velocity_cutoff_hz": None, "seed": 11})
+    assert Scenario.from_json(json.loads(json.dumps(s.to_json()))) == s
+    v = s.interface_values()
+    assert v["delay_steps"] == 2 and v["torque_limit"] == (1.0, 2.0, 3.0) and v["velocity_cutoff_hz"] is None
+    assert v["encoder_counts"] == REAL["encoder_counts"] and s.noise_seed == 11
+    plain = Scenario("x")
+    assert Scenario.from_json(plain.to_json()) == plain and interface.is_ideal(plain.interface_values())
+    assert plain.noise_seed == Scenario("x").noise_seed != Scenario("y").noise_seed
+    drawn = scenarios.sample(jax.random.key(3), 4, profile="realistic")
+    again = scenarios.sample(jax.random.key(3), 2, start=2, profile="realistic")
+    assert len({d.seed for d in drawn}) == 4 and [d.seed for d in drawn[2:]] == [a.seed for a in again]
+    assert all(d.profile == "realistic" for d in drawn)
+
+
+def test_control_period_is_one_per_run():
+    sim = rollout.SimConfig(horizon=0.1)
+    assert interface.resolve_sim(sim, [Scenario("a")]) is sim
+    two = interface.resolve_sim(sim, [Scenario("a", overrides={"control_period": 2e-3}), Scenario("b")])
+    assert two.control_period == 2e-3
+    with pytest.raises(InputError, match="'control_period' differs"):
+        interface.resolve_sim(sim, [Scenario("a", overrides={"control_period": 2e-3}),
+                                    Scenario("b", overrides={"control_period": 1e-3})])
+
+
+# ---------------------------------------------------------------------------------------------------
+# Closed loop: one float64 MJX rollout and one C MuJoCo run of the same mixed batch.
+
+SIM = rollout.SimConfig(horizon=0.3)
+C1, C2, C3 = scenarios.paper_cases()
+LIMIT = (0.3, 0.05, 0.02)
+MIXED = [
+    C1, C2, C3,                                                     # ideal rows inside an interface batch
+    C3.with_interface("realistic"), C2.with_interface("realistic"),
+    Scenario("grid", friction_scale=1.0, profile="realistic", overrides={"noise_std": 0.0}),
+    Scenario("delay2", lam=(0.8,) * 3, overrides={"delay_steps": 2}),
+    Scenario("clip", lam=(0.7,) * 3, profile="realistic", overrides={"torque_limit": LIMIT}),
+]
+
+
+@pytest.fixture(scope="module")
+def closed_loop(mj_model):
+    pb = plants.plant_batch(mj_model, MIXED, np.float64)
+    gains = controller.paper_gains()
+    with jax.enable_x64(True):
+        x_res, x_ser = rollout.simulate(mj_model, pb, gains, SIM, record=True, dtype=jnp.float64)
+    c_res, c_ser = mujoco_c.simulate(mj_model, pb, gains, SIM, record=True)
+    return x_res, x_ser, c_res, c_ser
+
+
+def test_ideal_profile_reproduces_earlier_results_bitwise(mj_model, closed_loop):
+    """float64 metrics of the paper's cases (0.3 s) as computed before the interface existed
+    (tests/data, CPU XLA, float.hex): the ideal batch, which traces no interface stage, reproduces them
+    bitwise, and so do ideal rows inside a batch that has interface parameters."""
+    base = json.loads((Path(__file__).parent / "data" / "ideal_paper_0p3s_float64.json").read_text())
+    pb = plants.plant_batch(mj_model, [C1, C2, C3], np.float64)
+    assert pb.interface is None
+    with jax.enable_x64(True):
+        res, ser = rollout.simulate(mj_model, pb, controller.paper_gains(), SIM, record=True, dtype=jnp.float64)
+    x_res, x_ser, _, _ = closed_loop
+    for name, r, s in (("ideal batch", res, ser), ("mixed batch", {k: v[:3] for k, v in x_res.items()},
+                                                    {"q": x_ser["q"][:3]})):
+        for k, want in base.items():
+            got = s["q"][:, -1].ravel() if k == "q_last" else r[k]
+            assert [float(x).hex() for x in got] == want, (name, k)
+
+
+def test_interface_in_closed_loop(closed_loop):
+    x_res, x_ser, _, _ = closed_loop
+    assert not x_res["diverged"].any()
+    # Noise-free realistic encoder: measured positions on the grid.
+    step = 2 * math.pi / REAL["encoder_counts"]
+    qm = x_ser["q_meas"][5]
+    np.testing.assert_array_equal(qm, np.rint(qm / step) * step)
+    assert np.abs(qm - x_ser["q"][5]).max() <= step / 2 * (1 + 1e-9)
+    # The controller never sees the true qdot under the realistic profile.
+    assert not np.any(x_ser["qd_meas"][3, 1:] == x_ser["qd"][3, 1:])
+    # Delay 2, no lag, no limit: the torque reaching the plant is lambda tau_c two samples earlier.
+    tau_c, tau_a = x_ser["tau_c"][6], x_ser["tau_a"][6]
+    np.testing.assert_array_equal(tau_a[:2], 0.0)
+    np.testing.assert_allclose(tau_a[2:], 0.8 * tau_c[:-2], rtol=1e-14, atol=0)
+    # Torque limit: the command clips, the actuator (before the fault: tau_a / lambda) never exceeds it.
+    assert np.any(np.abs(x_ser["tau_c"][7]) > LIMIT)
+    assert np.all(np.abs(x_ser["tau_a"][7] / 0.7) <= np.asarray(LIMIT) * (1 + 1e-12))
+    assert np.all(np.abs(x_ser["tau_cmd"][7]) <= LIMIT)
+
+
+#: Stated MJX (float64) vs C MuJoCo agreement under the realistic profile (README): the same seeds draw the
+#: same noise, the engines' states differ by round-off, and an encoder reading flips a count only where a
+#: position sits within round-off of a half-count boundary.
+REALISTIC_Q_TOL = 1e-9
+
+
+def test_mjx_matches_c_mujoco_under_realistic(closed_loop):
+    x_res, x_ser, c_res, c_ser = closed_loop
+    assert not c_res["diverged"].any()
+    np.testing.assert_allclose(x_ser["q"], c_ser["q"], rtol=0, atol=REALISTIC_Q_TOL)
+    np.testing.assert_array_equal(x_ser["q_meas"][3:], c_ser["q_meas"][3:])  # same noise, same counts
+    for k in ("ep_max", "iae_p", "tau_tv", "tau_rms"):
+        np.testing.assert_allclose(x_res[k], c_res[k], rtol=1e-6, err_msg=k)
