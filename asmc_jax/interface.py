@@ -61,17 +61,20 @@ REALISTIC_TORQUE_LIMIT = (3.7, 0.92, 0.25)
 #: no gear ratio is modelled): Delta = 4.79e-5 rad.
 REALISTIC_COUNTS = 2**17
 
+#: White measurement noise of the ablation's "noise" run and a common opt-in: one count (std), rad.
+ONE_COUNT_NOISE = 2 * math.pi / REALISTIC_COUNTS
+
 PROFILES = {
     # The paper's assumptions: every stage is the identity.
     "ideal": dict(control_period=None, delay_steps=0, encoder_counts=None, noise_std=0.0, velocity_cutoff_hz=None,
                   torque_limit=None, actuator_time_constant=None),
-    # A typical industrial cell: the simulation's control period (1 ms by default), one sample of computation delay, 17-bit encoders with one
-    # count of read-out noise (std), velocity by differencing and a 100 Hz low-pass (a decade and a half
-    # above the closed loop's b = 15 rad/s = 2.4 Hz, a fifth of the 500 Hz Nyquist rate), servo torque
-    # limits and a 0.5 ms current loop.
-    "realistic": dict(control_period=None, delay_steps=1, encoder_counts=REALISTIC_COUNTS,
-                      noise_std=2 * math.pi / REALISTIC_COUNTS, velocity_cutoff_hz=100.0,
-                      torque_limit=REALISTIC_TORQUE_LIMIT, actuator_time_constant=0.5e-3),
+    # A typical industrial cell: the simulation's control period (1 ms by default), one sample of computation
+    # delay, 17-bit encoders (noise optional, as in the issue: 0 here; ``ONE_COUNT_NOISE`` is the
+    # ablation's), velocity by differencing and a 100 Hz low-pass (a decade and a half above the closed
+    # loop's b = 15 rad/s = 2.4 Hz, a fifth of the 500 Hz Nyquist rate), servo torque limits
+    # (``REALISTIC_TORQUE_LIMIT``) and a 0.5 ms current loop.
+    "realistic": dict(control_period=None, delay_steps=1, encoder_counts=REALISTIC_COUNTS, noise_std=0.0,
+                      velocity_cutoff_hz=100.0, torque_limit=REALISTIC_TORQUE_LIMIT, actuator_time_constant=0.5e-3),
 }
 
 

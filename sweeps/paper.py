@@ -47,7 +47,7 @@ def sim_json(sim: rollout.SimConfig) -> dict:
 _R = interface.PROFILES["realistic"]
 ABLATION = (
     ("quantisation", dict(encoder_counts=_R["encoder_counts"])),
-    ("noise", dict(noise_std=_R["noise_std"])),
+    ("noise", dict(noise_std=interface.ONE_COUNT_NOISE)),  # the realistic profile has none: one count (std)
     ("velocity filter", dict(velocity_cutoff_hz=_R["velocity_cutoff_hz"])),
     ("delay", dict(delay_steps=_R["delay_steps"])),
     ("torque limit", dict(torque_limit=_R["torque_limit"])),
@@ -77,7 +77,7 @@ def profile_markdown(ideal: list[dict], real: list[dict], usage: list[float], ab
     r = interface.PROFILES["realistic"]
     lines = ["", "## Ideal against realistic interface profile", "",
              f"Realistic: delay {r['delay_steps']} sample, {r['encoder_counts']} counts/rev, noise std "
-             f"{r['noise_std']:.3g} rad, velocity low-pass {r['velocity_cutoff_hz']:g} Hz, torque limit "
+             f"{r['noise_std']:.3g} rad (the ablation's noise run: one count, {interface.ONE_COUNT_NOISE:.3g} rad), velocity low-pass {r['velocity_cutoff_hz']:g} Hz, torque limit "
              f"{list(r['torque_limit'])} N m, current-loop lag {r['actuator_time_constant'] * 1e3:g} ms. "
              "torque use: max over time and joints of |tau_c| / limit (<= 1: the limit never clipped).", "",
              "| run | profile | engine | " + " | ".join(f"{k} ({mt.METRIC_UNITS[k]})" for k in keys)

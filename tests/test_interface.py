@@ -169,7 +169,7 @@ C1, C2, C3 = scenarios.paper_cases()
 LIMIT = (0.3, 0.05, 0.02)
 MIXED = [
     C1, C2, C3,                                                     # ideal rows inside an interface batch
-    C3.with_interface("realistic"), C2.with_interface("realistic"),
+    C3.with_interface("realistic"), C2.with_interface("realistic", noise_std=interface.ONE_COUNT_NOISE),
     Scenario("grid", friction_scale=1.0, profile="realistic", overrides={"noise_std": 0.0}),
     Scenario("delay2", lam=(0.8,) * 3, overrides={"delay_steps": 2}),
     Scenario("clip", lam=(0.7,) * 3, profile="realistic", overrides={"torque_limit": LIMIT}),
@@ -189,18 +189,19 @@ def closed_loop(mj_model):
 def test_ideal_profile_reproduces_earlier_results_bitwise(mj_model, closed_loop):
     """float64 metrics of the paper's cases (0.3 s) as computed before the interface existed
     (tests/data, CPU XLA, float.hex): the ideal batch, which traces no interface stage, reproduces them
-    bitwise, and so do ideal rows inside a batch that has interface parameters."""
+    bitwise. Ideal rows inside a batch that has interface parameters (identity stages, another batch
+    size) agree to round-off (a few ulp: XLA vectorises the batch differently)."""
     base = json.loads((Path(__file__).parent / "data" / "ideal_paper_0p3s_float64.json").read_text())
     pb = plants.plant_batch(mj_model, [C1, C2, C3], np.float64)
     assert pb.interface is None
     with jax.enable_x64(True):
         res, ser = rollout.simulate(mj_model, pb, controller.paper_gains(), SIM, record=True, dtype=jnp.float64)
     x_res, x_ser, _, _ = closed_loop
-    for name, r, s in (("ideal batch", res, ser), ("mixed batch", {k: v[:3] for k, v in x_res.items()},
-                                                    {"q": x_ser["q"][:3]})):
-        for k, want in base.items():
-            got = s["q"][:, -1].ravel() if k == "q_last" else r[k]
-            assert [float(x).hex() for x in got] == want, (name, k)
+    for k, want in base.items():
+        got = ser["q"][:, -1].ravel() if k == "q_last" else res[k]
+        assert [float(x).hex() for x in got] == want, k
+        mixed = x_ser["q"][:3, -1].ravel() if k == "q_last" else x_res[k][:3]
+        np.testing.assert_allclose(mixed, [float.fromhex(x) for x in want], rtol=1e-12, atol=1e-15, err_msg=k)
 
 
 def test_interface_in_closed_loop(closed_loop):
@@ -211,8 +212,16 @@ def test_interface_in_closed_loop(closed_loop):
     qm = x_ser["q_meas"][5]
     np.testing.assert_array_equal(qm, np.rint(qm / step) * step)
     assert np.abs(qm - x_ser["q"][5]).max() <= step / 2 * (1 + 1e-9)
-    # The controller never sees the true qdot under the realistic profile.
-    assert not np.any(x_ser["qd_meas"][3, 1:] == x_ser["qd"][3, 1:])
+    # The controller never sees the true qdot: what it sees is the low-passed difference of the readings.
+    alpha = 1 - math.exp(-2 * math.pi * REAL["velocity_cutoff_hz"] * SIM.control_period)
+    for i in (3, 4):
+        qm, est = x_ser["q_meas"][i], np.zeros(3)
+        expected = [est.copy()]
+        for k in range(1, qm.shape[0]):
+            est = est + alpha * ((qm[k] - qm[k - 1]) / SIM.control_period - est)
+            expected.append(est.copy())
+        np.testing.assert_allclose(x_ser["qd_meas"][i], expected, rtol=1e-9, atol=1e-12)
+        assert np.abs(x_ser["qd_meas"][i] - x_ser["qd"][i]).max() > 1e-3
     # Delay 2, no lag, no limit: the torque reaching the plant is lambda tau_c two samples earlier.
     tau_c, tau_a = x_ser["tau_c"][6], x_ser["tau_a"][6]
     np.testing.assert_array_equal(tau_a[:2], 0.0)
@@ -233,6 +242,8 @@ def test_mjx_matches_c_mujoco_under_realistic(closed_loop):
     x_res, x_ser, c_res, c_ser = closed_loop
     assert not c_res["diverged"].any()
     np.testing.assert_allclose(x_ser["q"], c_ser["q"], rtol=0, atol=REALISTIC_Q_TOL)
-    np.testing.assert_array_equal(x_ser["q_meas"][3:], c_ser["q_meas"][3:])  # same noise, same counts
+    np.testing.assert_array_equal(x_ser["q_meas"][[3, 5, 7]], c_ser["q_meas"][[3, 5, 7]])  # same encoder counts
+    np.testing.assert_allclose(x_ser["q_meas"], c_ser["q_meas"], rtol=0, atol=1e-12)  # same noise (row 4)
+    assert np.abs(x_ser["q_meas"][4] - x_ser["q"][4]).max() > 1e-5
     for k in ("ep_max", "iae_p", "tau_tv", "tau_rms"):
         np.testing.assert_allclose(x_res[k], c_res[k], rtol=1e-6, err_msg=k)
