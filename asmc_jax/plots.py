@@ -686,7 +686,8 @@ def envelope_comparison_figure(curves: dict, out_path, title: str = "fault-toler
                 label = ctrl.upper() + (f" ({n_div} diverged)" if n_div else "")
                 ax.plot(mid, st[0], color=color, linewidth=2, label=f"{label} p50")
                 ax.plot(mid, st[1], color=color, linestyle="--", linewidth=1.2, label=f"{ctrl.upper()} p90")
-        ax.set_yscale("log")
+        if any(np.any(np.asarray(c["ep_max_after_1s"]) > 0) for (_, p), c in curves.items() if p == prof):
+            ax.set_yscale("log")
         ax.set_xlabel(r"min$_i\ \lambda_i$ (weakest actuator's torque fraction)")
         ax.set_title(f"{prof} interface profile")
         ax.grid(alpha=0.3)

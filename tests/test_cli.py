@@ -105,3 +105,39 @@ def test_validate_end_to_end(tmp_path, capsys):
     assert code == 0
     content = json.loads((tmp_path / "c" / "metrics.json").read_text())
     assert {r["engine"] for r in content["runs"]} == {"mujoco"} and "cross_engine" not in content
+
+
+@pytest.mark.parametrize("argv,match", [
+    (["validate", "--profile", "lab"], "--profile: field 'profile' must be one of ['ideal', 'realistic']"),
+    (["validate", "--controller", "pid"], "controller: must be one of ['asmc', 'ctc', 'smc']"),
+    (["sweep", "--profile", "lab", "--n", "2"], "field 'profile' must be one of"),
+    (["envelope", "--controllers", "asmc,pid"], "envelope.controllers: each must be one of"),
+    (["reproduce", "--profile", "noisy"], "field 'profile' must be one of"),
+])
+def test_bad_profile_and_controller(tmp_path, capsys, argv, match):
+    code, err = _run(argv + ["--out", str(tmp_path / "o")], capsys)
+    assert code == 2 and match in err and err.count("\n") == 1, err
+    assert not (tmp_path / "o").exists()
+
+
+def test_gains_file_controller_mismatch(tmp_path, capsys):
+    g = tmp_path / "ctc.json"
+    g.write_text(json.dumps({"controller": "ctc", "kp": [225] * 3, "kd": [30] * 3}))
+    code, err = _run(["validate", "--gains", str(g), "--controller", "smc", "--out", str(tmp_path / "o")], capsys)
+    assert code == 2 and "field 'controller' is 'ctc'" in err and "--controller smc" in err
+
+
+def test_envelope_end_to_end(tmp_path):
+    """CTC on 3 sampled plants, ideal and realistic in one batch, 0.05 s: files, curves, one compile."""
+    out = tmp_path / "env"
+    assert cli.main(["envelope", "--out", str(out), "--n", "3", "--controllers", "ctc", "--horizon", "0.05",
+                     "--chunk-size", "6"]) == 0
+    summary = json.loads((out / "summary.json").read_text())
+    prof = summary["controllers"]["ctc"]["profiles"]
+    assert set(prof) == {"ideal", "realistic"} and all(p["diverged"] == 0 for p in prof.values())
+    assert summary["controllers"]["ctc"]["gains"] == {"controller": "ctc", "kp": [225.0] * 3, "kd": [30.0] * 3}
+    with np.load(out / "results.npz") as z:
+        assert list(z["profile"]) == ["ideal"] * 3 + ["realistic"] * 3 and z["lam_min"].shape == (6,)
+        # The same plants under the two profiles: the interface changes the errors.
+        assert np.all(z["ep_max"][:3] != z["ep_max"][3:])
+    assert (out / "envelope.png").is_file()

@@ -82,3 +82,47 @@ def test_gains_are_a_pytree_with_static_saturation():
     leaves, treedef = jax.tree_util.tree_flatten(g)
     assert len(leaves) == 4
     assert jax.tree_util.tree_unflatten(treedef, leaves).saturation == "tanh"
+
+
+def test_baseline_controllers_and_gains_files(tmp_path):
+    """SMC: the ASMC law with z_hat frozen at 0; CTC: M (qdd_d + Kd edot + Kp e) + C qdot + G; gains files
+    name their controller, and a mismatch with the asked-for controller is an error naming the field."""
+    import jax
+
+    from asmc_jax import dynamics
+    from asmc_jax.errors import InputError
+
+    with jax.enable_x64(True):
+        nominal = robot.NOMINAL.astype(jnp.float64)
+        q, qd = jnp.array([0.3, -0.5, 0.2]), jnp.array([0.1, 0.4, -0.2])
+        ref = ct.Reference(q=jnp.array([0.31, -0.45, 0.1]), qd=jnp.array([0.0, 0.5, -0.1]), qdd=jnp.array([1.0, -2.0, 0.5]))
+        smc = ct.default_gains("smc")
+        tau, nxt = ct.step(smc, nominal, ct.init_state(jnp.float64), q, qd, ref, 1e-3)
+        assert np.all(np.asarray(nxt.z_hat) == 0)
+        s = smc.b * (ref.q - q) + (ref.qd - qd)
+        acc = smc.b * (ref.qd - qd) + ref.qdd + smc.sigma * np.clip(s / smc.h, -1, 1)
+        expected = dynamics.mass_matrix(nominal, q) @ acc + dynamics.bias_forces(nominal, q, qd)
+        np.testing.assert_allclose(tau, expected, rtol=1e-12)
+        ctc = ct.default_gains("ctc")
+        np.testing.assert_array_equal(ctc.kp, 225.0)
+        np.testing.assert_array_equal(ctc.kd, 30.0)
+        tau, _ = ct.step(ctc, nominal, ct.init_state(jnp.float64), q, qd, ref, 1e-3)
+        acc = ref.qdd + 30.0 * (ref.qd - qd) + 225.0 * (ref.q - q)
+        np.testing.assert_allclose(tau, dynamics.mass_matrix(nominal, q) @ acc + dynamics.bias_forces(nominal, q, qd),
+                                   rtol=1e-12)
+    for g in (ct.default_gains("smc"), ct.default_gains("ctc"), ct.paper_gains()):
+        path = tmp_path / f"{g.controller}.json"
+        path.write_text(json.dumps(g.to_json()))
+        back = ct.load_gains(path, controller=g.controller)
+        assert back.controller == g.controller and back.to_json() == g.to_json()
+    old = tmp_path / "old.json"
+    old.write_text(json.dumps({"b": [15] * 3, "h": [0.1] * 3, "psi": [60] * 3, "sigma": [1] * 3}))
+    assert ct.load_gains(old).controller == "asmc"
+    with pytest.raises(InputError, match="field 'controller' is 'asmc'"):
+        ct.load_gains(old, controller="ctc")
+    with pytest.raises(InputError, match="controller: must be one of"):
+        ct.load_gains("paper", controller="pid")
+    bad = tmp_path / "bad.json"
+    bad.write_text(json.dumps({"controller": "ctc", "kp": [1, 1, 1], "kd": [1, -1, 1]}))
+    with pytest.raises(InputError, match="kd: every entry must be finite and > 0"):
+        ct.load_gains(bad)
