@@ -28,8 +28,8 @@ from asmc_jax.rollout import Params, SimConfig, init_carry, make_reference, put_
 from asmc_jax.trajectory import TrajectoryConfig
 
 
-def _plants(mj_model, batch: int, dtype):
-    drawn = scenarios.sample(jax.random.key(0), batch)
+def _plants(mj_model, batch: int, dtype, profile: str = "ideal"):
+    drawn = scenarios.sample(jax.random.key(0), batch, profile=profile)
     return plants.plant_batch(mj_model, drawn, dtype)
 
 
@@ -46,9 +46,9 @@ def _timed(fn, repeats: int = 2):
     return first, best
 
 
-def bench_mjx(mj_model, sim, batch):
+def bench_mjx(mj_model, sim, batch, profile: str = "ideal"):
     runner = BatchRunner(mj_model, controller.paper_gains(), sim, batch)
-    pb = _plants(mj_model, batch, np.float32)
+    pb = _plants(mj_model, batch, np.float32, profile)
     first, best = _timed(lambda: runner(pb)["ep_max"])
     return batch * sim.n_steps * sim.physics_substeps / best, first
 
@@ -106,34 +106,44 @@ def bench_rollout_open(mj_model, sim, batch):
 
 
 def bench(out_path, mj_model, batch, steps: int, sim: SimConfig, c_batch: int | None = None,
-          grad_batch: int | None = None, log=print, mjx_only: bool = False) -> dict:
+          grad_batch: int | None = None, log=print, profile: str = "ideal", mjx_only: bool = False) -> dict:
     """Run every measurement; write and return the JSON record.
 
     ``batch``: an MJX batch size, or a list of them: the MJX closed loop is measured at each (one
     compilation per size) and reported at the best, with every size's figure in ``mjx_by_batch``.
+    ``profile``: the interface profile of the MJX closed loop, or "both" (ideal at every batch size, then
+    realistic at the best, in this process, with ``realistic_cost`` = 1 - realistic / ideal steps per second).
     ``mjx_only``: measure the MJX closed loop alone (e.g. to compare XLA flags); the other fields are null.
     """
     batches = [int(b) for b in np.atleast_1d(batch)]
     sim = SimConfig(**{**sim.__dict__, "horizon": steps * sim.control_period})
     dev = jax.devices()[0]
     log(f"bench: batch {batches} x {steps} control steps ({sim.physics_substeps} {sim.integrator} substeps) on {dev.device_kind}")
+    first = "realistic" if profile == "realistic" else "ideal"
     by_batch = {}
     for b in batches:
-        rate, compile_s = bench_mjx(mj_model, sim, b)
+        rate, compile_s = bench_mjx(mj_model, sim, b, first)
         by_batch[b] = {"steps_per_s": rate, "compile_and_first_run_s": compile_s}
-        log(f"  mjx closed loop, batch {b}: {rate:,.0f} physics steps/s (compile + first run {compile_s:.1f} s)")
+        log(f"  mjx closed loop ({first}), batch {b}: {rate:,.0f} physics steps/s (compile + first run {compile_s:.1f} s)")
     batch = max(by_batch, key=lambda b: by_batch[b]["steps_per_s"])
     mjx_rate, mjx_compile = by_batch[batch]["steps_per_s"], by_batch[batch]["compile_and_first_run_s"]
+    rates = {first: (mjx_rate, mjx_compile)}
+    if profile == "both":
+        rates["realistic"] = bench_mjx(mj_model, sim, batch, "realistic")
+        log(f"  mjx closed loop (realistic), batch {batch}: {rates['realistic'][0]:,.0f} physics steps/s")
     c_batch = c_batch or min(batch, 16)
     grad_batch = grad_batch or min(batch, 256)
+    record = {"device": f"{dev.platform}: {dev.device_kind}", "n_devices": len(jax.devices()), "batch": batch,
+              "steps": steps, "physics_substeps": sim.physics_substeps, "integrator": sim.integrator,
+              "control_period_s": sim.control_period, "profile": profile, "mjx_closed_loop_steps_per_s": mjx_rate,
+              "mjx_compile_and_first_run_s": mjx_compile, "mjx_by_batch": {str(b): v for b, v in by_batch.items()},
+              "xla_flags": os.environ.get("XLA_FLAGS", "")}
+    if profile == "both":
+        record["mjx_realistic_steps_per_s"] = rates["realistic"][0]
+        record["realistic_cost"] = 1.0 - rates["realistic"][0] / rates["ideal"][0]
+        log(f"  cost of the realistic profile: {record['realistic_cost']:.1%} fewer steps/s than ideal")
     if mjx_only:
-        record = {"device": f"{dev.platform}: {dev.device_kind}", "n_devices": len(jax.devices()), "batch": batch,
-                  "steps": steps, "physics_substeps": sim.physics_substeps, "integrator": sim.integrator,
-                  "control_period_s": sim.control_period, "mjx_closed_loop_steps_per_s": mjx_rate,
-                  "mjx_compile_and_first_run_s": mjx_compile, "mujoco_closed_loop_steps_per_s": None,
-                  "mujoco_rollout_open_loop_steps_per_s": None, "grad_steps_per_s": None,
-                  "mjx_by_batch": {str(b): v for b, v in by_batch.items()},
-                  "xla_flags": os.environ.get("XLA_FLAGS", "")}
+        record.update(mujoco_closed_loop_steps_per_s=None, mujoco_rollout_open_loop_steps_per_s=None, grad_steps_per_s=None)
         write_json_atomic(out_path, record)
         log(f"wrote {out_path}")
         return record
@@ -144,17 +154,12 @@ def bench(out_path, mj_model, batch, steps: int, sim: SimConfig, c_batch: int | 
     r_batch = min(batch, 256)
     r_rate, nthread = bench_rollout_open(mj_model, sim, r_batch)
     log(f"  mujoco.rollout open loop ({r_batch} scenarios, {nthread} threads): {r_rate:,.0f} physics steps/s")
-    record = {
-        "device": f"{dev.platform}: {dev.device_kind}", "n_devices": len(jax.devices()), "batch": batch, "steps": steps,
-        "physics_substeps": sim.physics_substeps, "integrator": sim.integrator, "control_period_s": sim.control_period,
-        "mjx_closed_loop_steps_per_s": mjx_rate, "mjx_compile_and_first_run_s": mjx_compile,
+    record.update({
         "mujoco_closed_loop_steps_per_s": c_rate, "mujoco_closed_loop_batch": c_batch,
         "mujoco_rollout_open_loop_steps_per_s": r_rate, "mujoco_rollout_threads": nthread, "mujoco_rollout_batch": r_batch,
         "grad_steps_per_s": grad_rate, "grad_batch": grad_batch, "grad_finite": grad_finite,
         "mjx_over_rollout_ceiling": mjx_rate / r_rate,
-        "mjx_by_batch": {str(b): v for b, v in by_batch.items()},
-        "xla_flags": os.environ.get("XLA_FLAGS", ""),
-    }
+    })
     write_json_atomic(out_path, record)
     log(f"wrote {out_path}")
     return record
