@@ -284,7 +284,6 @@ def cmd_bench(args) -> int:
 
 
 def cmd_envelope(args) -> int:
-
     from asmc_jax import controller, interface, robot
     from sweeps.envelope import envelope
 
