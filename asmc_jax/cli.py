@@ -1,4 +1,5 @@
-"""Command line: ``asmc reproduce``, ``asmc validate``, ``asmc scenarios``, ``asmc convergence``.
+"""Command line: ``asmc reproduce``, ``validate``, ``scenarios``, ``sweep``, ``bench``, ``convergence``,
+``tune``, ``tune-cmaes`` and ``tune-report``.
 
 Bad input (a missing or malformed model, scenario or gains file, a value out of range) ends the command
 with a one-line ``asmc: error: ...`` naming the field and the allowed range, exit code 2, before
@@ -106,6 +107,36 @@ def build_parser() -> argparse.ArgumentParser:
     smp.add_argument("--out", required=True, help="scenario JSON file to write")
     smp.add_argument("--prefix", default="s", help="scenario name prefix (default 's': s0, s1, ...)")
     _add_sampling_args(smp)
+
+    tn = sub.add_parser("tune", help="gradient-based gain tuning through the MJX rollout (Adam on log-gains)")
+    tn.add_argument("--config", default=None, help="tuning config JSON (default: tuning/configs/realistic.json)")
+    tn.add_argument("--out", required=True, help="output folder: gains.json, history.json, loss.png")
+    tn.add_argument("--seed", type=int, default=None, help="override the config's seed")
+    tn.add_argument("--iterations", type=int, default=None, help="override the config's iterations")
+    tn.add_argument("--no-figures", action="store_true", help="skip loss.png")
+    tn.add_argument("--estimate-memory", action="store_true",
+                    help="only compile one train step and print XLA's memory analysis (JSON) to stdout")
+    tn.add_argument("--model", default=None, help="MJCF file of the robot (default: mjcf/serpent1.xml)")
+
+    cm = sub.add_parser("tune-cmaes", help="gradient-free baseline: CMA-ES on the same loss and training batch")
+    cm.add_argument("--config", default=None, help="tuning config JSON (default: tuning/configs/realistic.json)")
+    cm.add_argument("--out", required=True, help="output folder: cmaes.json, gains.json, loss_vs_rollouts.png")
+    cm.add_argument("--generations", type=int, default=60, help="CMA-ES generations (default 60)")
+    cm.add_argument("--popsize", type=int, default=None, help="candidates per generation (default cma's, 11 for 12 gains)")
+    cm.add_argument("--sigma0", type=float, default=0.3, help="initial step size in log-gain units (default 0.3)")
+    cm.add_argument("--compare", default=None, help="an 'asmc tune' output folder to plot against (same config)")
+    cm.add_argument("--seed", type=int, default=None, help="override the config's seed")
+    cm.add_argument("--model", default=None, help="MJCF file of the robot (default: mjcf/serpent1.xml)")
+
+    tr = sub.add_parser("tune-report", help="tuned gains against the paper's on held-out scenarios in C MuJoCo")
+    tr.add_argument("--gains", action="append", required=True, metavar="[LABEL=]FILE",
+                    help="tuned gains JSON (repeatable; LABEL defaults to the file's parent folder or stem)")
+    tr.add_argument("--out", required=True, help="output folder: report.md, report.json, heldout.png")
+    tr.add_argument("--n", type=int, default=64, help="held-out scenarios (default 64)")
+    tr.add_argument("--seed", type=int, default=2024, help="PRNG seed of the held-out scenarios (default 2024)")
+    tr.add_argument("--profile", choices=("realistic", "ideal"), default="realistic", help="interface profile (default realistic)")
+    tr.add_argument("--horizon", type=float, default=10.0, help="simulated time, s (default 10)")
+    tr.add_argument("--model", default=None, help="MJCF file of the robot (default: mjcf/serpent1.xml)")
 
     conv = sub.add_parser("convergence", help="timestep-convergence check of the paper's cases (float64 and float32)")
     conv.add_argument("--out", default="runs/convergence", help="output folder (default runs/convergence)")
@@ -224,12 +255,82 @@ def cmd_convergence(args) -> int:
     return 0
 
 
+def _tune_config(args):
+    import dataclasses
+
+    from asmc_jax import tuning
+
+    path = args.config or str(Path(__file__).resolve().parent.parent / "tuning" / "configs" / "realistic.json")
+    cfg = tuning.load_config(path)
+    over = {}
+    if getattr(args, "seed", None) is not None:
+        over["seed"] = args.seed
+    if getattr(args, "iterations", None) is not None:
+        over["iterations"] = args.iterations
+    return dataclasses.replace(cfg, **over) if over else cfg
+
+
+def cmd_tune(args) -> int:
+    from asmc_jax import robot
+
+    cfg = _tune_config(args)
+    model = robot.load_model(args.model)
+    from tuning import tune
+
+    if args.estimate_memory:
+        import json
+
+        print(json.dumps(tune.memory_estimate(cfg, model)))
+        return 0
+    tune.run(cfg, model, Path(args.out), log=_log, command=" ".join(["asmc"] + sys.argv[1:]),
+             figures=not args.no_figures)
+    return 0
+
+
+def cmd_tune_cmaes(args) -> int:
+    from asmc_jax import robot
+
+    cfg = _tune_config(args)
+    if args.generations < 1:
+        raise InputError(f"tune-cmaes.generations: must be an integer >= 1, got {args.generations}")
+    if args.popsize is not None and args.popsize < 2:
+        raise InputError(f"tune-cmaes.popsize: must be an integer >= 2, got {args.popsize}")
+    if not args.sigma0 > 0:
+        raise InputError(f"tune-cmaes.sigma0: must be > 0, got {args.sigma0}")
+    model = robot.load_model(args.model)
+    from tuning import cmaes
+
+    cmaes.run(cfg, model, Path(args.out), args.generations, args.popsize, args.sigma0,
+              compare=Path(args.compare) if args.compare else None, log=_log,
+              command=" ".join(["asmc"] + sys.argv[1:]))
+    return 0
+
+
+def cmd_tune_report(args) -> int:
+    from asmc_jax import controller, robot
+
+    if args.n < 1:
+        raise InputError(f"tune-report.n: must be an integer >= 1, got {args.n}")
+    gains = {}
+    for item in args.gains:
+        label, _, path = item.rpartition("=")
+        p = Path(path)
+        label = label or (p.parent.name if p.name == "gains.json" else p.stem)
+        gains[label] = controller.load_gains(path)
+    model = robot.load_model(args.model)
+    from tuning import report
+
+    report.run(Path(args.out), model, gains, n=args.n, seed=args.seed, profile=args.profile, horizon=args.horizon,
+               log=_log)
+    return 0
+
+
 def _log(msg: str) -> None:
     print(msg, file=sys.stderr, flush=True)
 
 
 COMMANDS = {"reproduce": cmd_reproduce, "validate": cmd_validate, "sweep": cmd_sweep, "bench": cmd_bench,
-            "scenarios": cmd_scenarios,
+            "scenarios": cmd_scenarios, "tune": cmd_tune, "tune-cmaes": cmd_tune_cmaes, "tune-report": cmd_tune_report,
             "convergence": cmd_convergence}
 
 

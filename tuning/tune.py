@@ -1,0 +1,269 @@
+"""``asmc tune``: gradient-based gain tuning through the MJX rollout (Adam on log-gains, optax).
+
+Writes into ``--out``:
+  gains.json     the final gains, in the gains format of ``asmc validate`` (tanh saturation)
+  history.json   the config, the normalisation, and per iteration: loss, gradient norm, diverged count,
+                 gains (and the validation loss where evaluated); the outcome (finished / non-finite
+                 stop), the pinned-gain and validation-rise checks, timings
+  loss.png       training and validation loss against iteration
+
+Reproducible from the config's seed: the scenarios, noise seeds and the optimisation are deterministic
+(tested: the same config twice gives the same history, timings aside).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import math
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+
+from asmc_jax import tuning as tn
+from asmc_jax.controller import paper_gains
+from asmc_jax.io import write_json_atomic
+
+#: Relative tolerance of "the validation loss does not rise over the last fifth".
+VAL_RISE_TOL = 1e-3
+
+
+def make_optimizer(lr: float, clip: float) -> optax.GradientTransformation:
+    return optax.chain(optax.clip_by_global_norm(clip), optax.adam(lr))
+
+
+@functools.partial(jax.jit, static_argnames=("spec",))
+def eval_fn(theta, data, spec):
+    """Forward loss of a batch (jit-compiled once per batch shape and spec)."""
+    return tn.evaluate(theta, data, spec)
+
+
+@functools.partial(jax.jit, static_argnames=("spec", "lr", "clip"))
+def train_step(theta, opt_state, data, lo, hi, spec, lr, clip):
+    """(theta, opt_state) -> (theta', opt_state', loss at theta, |grad| at theta, aux)."""
+    loss, grad, aux = tn.loss_and_grad(theta, data, spec)
+    opt = make_optimizer(lr, clip)
+    updates, opt_state = opt.update(grad, opt_state, theta)
+    theta_next = jnp.clip(optax.apply_updates(theta, updates), lo, hi)
+    return theta_next, opt_state, loss, optax.global_norm(grad), aux
+
+
+@dataclasses.dataclass
+class Problem:
+    """A prepared tuning problem: spec, training and validation data (normalised), theta0, box."""
+
+    cfg: tn.TuneConfig
+    spec: tn.LossSpec
+    dtype: object
+    train: tn.LossData
+    val: tn.LossData
+    theta0: np.ndarray
+    space: tn.GainSpace
+    norm: np.ndarray
+    train_names: list
+    val_names: list
+
+
+def prepare(cfg: tn.TuneConfig, mj_model, log=print) -> Problem:
+    """Sample and profile the batches, build the data, normalise at the paper's gains (one forward run)."""
+    spec = tn.LossSpec.from_config(cfg)
+    dtype = tn.DTYPES[cfg.dtype]
+    key = jax.random.key(cfg.seed)
+    train_sc = tn.apply_profile(tn.sample_batch(jax.random.fold_in(key, 0), cfg.n_train, cfg, "train"),
+                                cfg.profile, tn.noise_seeds(cfg.seed, 0, cfg.n_train))
+    val_sc = tn.apply_profile(tn.sample_batch(jax.random.fold_in(key, 1), cfg.n_val, cfg, "val"),
+                              cfg.profile, tn.noise_seeds(cfg.seed, 1, cfg.n_val))
+    weights = (cfg.w_e, cfg.w_tau, cfg.w_c)
+    # Commit every input to the device, as the outputs are: otherwise the second call sees committed
+    # arrays where the first saw uncommitted ones, and compiles again (as in rollout.simulate).
+    device = jax.devices()[0]
+    train = jax.device_put(tn.make_loss_data(mj_model, train_sc, spec, dtype, weights), device)
+    val = jax.device_put(tn.make_loss_data(mj_model, val_sc, spec, dtype, weights), device)
+    theta_paper = jax.device_put(jnp.asarray(tn.theta_from_gains(paper_gains("tanh")), dtype), device)
+    log(f"tune: normalising at the paper's gains on {cfg.n_train} training scenarios x {cfg.horizon:g} s "
+        f"(compiling the forward rollout)...")
+    ref = eval_fn(theta_paper, train, spec)
+    terms, bad = np.asarray(ref["terms"], np.float64), np.asarray(ref["bad"])
+    if bad.all():
+        raise RuntimeError("tune: every training scenario diverges under the paper's gains; cannot normalise")
+    norm = terms[~bad].mean(axis=0)
+    norm = np.where(norm > 0, norm, 1.0)
+    norm_dev = jax.device_put(jnp.asarray(norm, dtype), device)
+    train = dataclasses.replace(train, norm=norm_dev)
+    val = dataclasses.replace(val, norm=norm_dev)
+    theta0 = tn.theta_from_gains(cfg.initial_gains)
+    return Problem(cfg, spec, dtype, train, val, theta0, cfg.space(), norm, [s.name for s in train_sc],
+                   [s.name for s in val_sc])
+
+
+def git_commit() -> str | None:
+    try:
+        out = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True, timeout=10,
+                             cwd=Path(__file__).resolve().parent)
+        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], capture_output=True,
+                               text=True, timeout=10, cwd=Path(__file__).resolve().parent)
+        if out.returncode == 0:
+            return out.stdout.strip() + ("-dirty" if dirty.stdout.strip() else "")
+    except (OSError, subprocess.SubprocessError):
+        pass
+    return None
+
+
+def val_rise(history: list[dict], iterations: int) -> dict:
+    """Item 6: does the validation loss rise over the last fifth of the iterations?
+
+    Compares the last validation loss with the one at the latest evaluation at or before 80% of the
+    iterations (both finite); rises when last > that * (1 + VAL_RISE_TOL).
+    """
+    pts = [(h["iteration"], h["val_loss"]) for h in history if h.get("val_loss") is not None]
+    start = 0.8 * iterations
+    before = [p for p in pts if p[0] <= start]
+    if not before or not pts or pts[-1][0] <= before[-1][0]:
+        return {"checked": False, "rises": None}
+    (i0, v0), (i1, v1) = before[-1], pts[-1]
+    return {"checked": True, "from_iteration": i0, "to_iteration": i1, "val_loss_from": v0, "val_loss_to": v1,
+            "rises": bool(v1 > v0 * (1 + VAL_RISE_TOL))}
+
+
+def _finite(*xs) -> bool:
+    return all(math.isfinite(float(x)) for x in xs)
+
+
+def run(cfg: tn.TuneConfig, mj_model, out_dir, log=print, problem: Problem | None = None, command=None,
+        figures: bool = True) -> dict:
+    """The tuning loop; returns (and writes) the history record."""
+    from tqdm import tqdm
+
+    out_dir = Path(out_dir)
+    t_start = time.perf_counter()
+    prob = problem or prepare(cfg, mj_model, log)
+    spec, dtype = prob.spec, prob.dtype
+    device = jax.devices()[0]
+    lo, hi = jax.device_put((jnp.asarray(prob.space.lo, dtype), jnp.asarray(prob.space.hi, dtype)), device)
+    theta = jax.device_put(prob.space.project(jnp.asarray(prob.theta0, dtype)), device)
+    opt_state = jax.device_put(make_optimizer(cfg.lr, cfg.clip).init(theta), device)
+    record = {
+        "config": cfg.to_json(), "command": command, "commit": git_commit(),
+        "device": f"{device.platform}: {device.device_kind}", "n_train": cfg.n_train, "n_val": cfg.n_val,
+        "norm": {"ise_p_m2s": float(prob.norm[0]), "tau_sq_N2m2s": float(prob.norm[1]), "tau_tv_Nm": float(prob.norm[2])},
+        "chunk_steps": spec.chunk_steps, "rollouts_per_iteration": cfg.n_train,
+        "rollout_cost_note": "one value-and-gradient rollout per training scenario per iteration counts as one rollout",
+        "history": [],
+    }
+    history = record["history"]
+    good_theta = np.asarray(theta, np.float64)
+    stopped = None
+    t_loop = time.perf_counter()
+    first_step_s = None
+    val_loss = float(eval_fn(theta, prob.val, spec)["loss"])
+    with tqdm(total=cfg.iterations, unit="it", desc="tune", file=sys.stderr) as bar:
+        for it in range(cfg.iterations):
+            t0 = time.perf_counter()
+            theta_next, opt_state, loss, gnorm, aux = train_step(theta, opt_state, prob.train, lo, hi, spec,
+                                                                 cfg.lr, cfg.clip)
+            loss, gnorm = float(loss), float(gnorm)
+            if first_step_s is None:
+                first_step_s = time.perf_counter() - t0
+            entry = {"iteration": it, "rollouts": it * cfg.n_train, "loss": loss, "grad_norm": gnorm,
+                     "n_diverged": int(np.asarray(aux["bad"]).sum()), "gains": tn.gains_json(np.asarray(theta))}
+            if it % cfg.val_every == 0:
+                entry["val_loss"] = val_loss if it == 0 else float(eval_fn(theta, prob.val, spec)["loss"])
+            if not _finite(loss, gnorm):
+                entry["loss"] = None if not math.isfinite(loss) else loss
+                history.append(entry)
+                stopped = it
+                log(f"tune: loss or gradient non-finite at iteration {it}; stopping with the last good gains "
+                    f"(iteration {max(it - 1, 0)})")
+                break
+            history.append(entry)
+            good_theta = np.asarray(theta, np.float64)
+            theta = theta_next
+            bar.set_postfix(loss=f"{loss:.4g}", grad=f"{gnorm:.3g}", diverged=entry["n_diverged"])
+            bar.update(1)
+    loop_s = time.perf_counter() - t_loop
+    if stopped is None:
+        final = eval_fn(theta, prob.train, spec)
+        final_loss = float(final["loss"])
+        if _finite(final_loss):
+            good_theta = np.asarray(theta, np.float64)
+            history.append({"iteration": cfg.iterations, "rollouts": cfg.iterations * cfg.n_train, "loss": final_loss,
+                            "grad_norm": None, "n_diverged": int(np.asarray(final["bad"]).sum()),
+                            "gains": tn.gains_json(good_theta),
+                            "val_loss": float(eval_fn(theta, prob.val, spec)["loss"])})
+        else:
+            stopped = cfg.iterations
+            log(f"tune: loss non-finite after the last update (iteration {cfg.iterations}); keeping the last good gains")
+    pinned = prob.space.pinned(good_theta)
+    record.update({
+        "outcome": "finished" if stopped is None else "non-finite",
+        "stopped_at_iteration": stopped,
+        "final_gains": tn.gains_json(good_theta),
+        "pinned": pinned, "any_pinned": any(x is not None for v in pinned.values() for x in v),
+        "val_check": val_rise(history, cfg.iterations),
+        "timing_s": {"total": time.perf_counter() - t_start, "loop": loop_s,
+                     "first_iteration_with_compile": first_step_s,
+                     "per_iteration_after_first": (loop_s - (first_step_s or 0)) / max(1, len(history) - 2)},
+    })
+    write_json_atomic(out_dir / "gains.json", record["final_gains"])
+    write_json_atomic(out_dir / "history.json", record)
+    if figures:
+        loss_figure(record, out_dir / "loss.png")
+    losses = [h["loss"] for h in history if h["loss"] is not None]
+    log(f"tune: {record['outcome']}; loss {losses[0]:.4g} -> {losses[-1]:.4g} over {len(history)} evaluations; "
+        f"pinned: {record['any_pinned']}; validation rises over the last fifth: {record['val_check'].get('rises')}")
+    log(f"wrote {out_dir}/gains.json, history.json" + (", loss.png" if figures else ""))
+    return record
+
+
+def loss_figure(record: dict, path) -> Path:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from asmc_jax.plots import _save
+
+    h = record["history"]
+    it = [e["iteration"] for e in h if e["loss"] is not None]
+    loss = [e["loss"] for e in h if e["loss"] is not None]
+    val = [(e["iteration"], e["val_loss"]) for e in h if e.get("val_loss") is not None]
+    cfg = record["config"]
+    fig, ax = plt.subplots(figsize=(7, 4.2), constrained_layout=True)
+    ax.plot(it, loss, color="C0", label=f"training ({record['n_train']} scenarios)")
+    if val:
+        ax.plot(*zip(*val), "o-", color="C1", ms=3, label=f"validation ({record['n_val']} scenarios)")
+    ax.set_yscale("log")
+    ax.set_xlabel("iteration")
+    ax.set_ylabel(f"loss J ({cfg['reduce']}; 1 per term at the paper's gains)")
+    ax.set_title(f"gain tuning, {cfg['profile']} profile, {cfg['horizon']:g} s horizon, seed {cfg['seed']}")
+    ax.grid(True, which="both", alpha=0.3)
+    ax.legend()
+    return _save(fig, Path(path))
+
+
+def memory_estimate(cfg: tn.TuneConfig, mj_model) -> dict:
+    """Compiled memory of one train step (XLA's memory_analysis, where the backend reports it)."""
+    spec = tn.LossSpec.from_config(cfg)
+    dtype = tn.DTYPES[cfg.dtype]
+    key = jax.random.key(cfg.seed)
+    sc = tn.sample_batch(jax.random.fold_in(key, 0), cfg.n_train, cfg, "train")
+    data = tn.make_loss_data(mj_model, sc, spec, dtype)
+    theta = jnp.asarray(tn.theta_from_gains(cfg.initial_gains), dtype)
+    opt_state = make_optimizer(cfg.lr, cfg.clip).init(theta)
+    lo = hi = theta
+    compiled = train_step.lower(theta, opt_state, data, lo, hi, spec, cfg.lr, cfg.clip).compile()
+    out = {"n_train": cfg.n_train, "horizon_s": cfg.horizon, "chunk_steps": spec.chunk_steps,
+           "remat_steps": cfg.remat_steps, "dtype": cfg.dtype}
+    try:
+        ma = compiled.memory_analysis()
+        out.update({k: int(getattr(ma, k)) for k in ("temp_size_in_bytes", "argument_size_in_bytes",
+                                                       "output_size_in_bytes", "generated_code_size_in_bytes")})
+    except Exception as exc:  # not every backend reports it
+        out["error"] = repr(exc)
+    return out
