@@ -1,0 +1,139 @@
+"""``asmc tune-cmaes``: the gradient-free baseline, CMA-ES (``cma``) on the same loss and training batch.
+
+Same config, same training scenarios, same normalisation and the same box (``cma``'s ``bounds`` on
+theta = log gains) as ``asmc tune``. Each generation evaluates the whole population in ONE compiled
+forward call, ``vmap`` over candidates of the batch's ``vmap`` over scenarios.
+
+Rollouts spent: candidates x scenarios per generation. For the gradient method one value-and-gradient
+rollout of a scenario counts as one rollout (its wall time is a few forward rollouts; ``history.json``
+of ``asmc tune`` records the per-iteration time, so the wall-clock comparison can be made too).
+
+Writes ``cmaes.json`` (per generation: rollouts, best and mean loss of the generation, best so far, the
+best gains), ``gains.json`` (the best candidate) and ``loss_vs_rollouts.png`` (with ``--compare DIR``,
+the gradient run's training loss on the same axes, and the rollout ratio of issue 6's target).
+"""
+
+from __future__ import annotations
+
+import functools
+import json
+import sys
+import time
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from asmc_jax import tuning as tn
+from asmc_jax.io import write_json_atomic
+from tuning import tune
+
+
+@functools.partial(jax.jit, static_argnames=("spec",))
+def population_losses(thetas, data, spec):
+    """Loss J of each candidate, thetas (P, 4, 3) -> (P,), and diverged counts (P,)."""
+    out = jax.vmap(lambda th: tn.evaluate(th, data, spec))(thetas)
+    return out["loss"], jnp.sum(out["bad"], axis=-1)
+
+
+def run(cfg: tn.TuneConfig, mj_model, out_dir, generations: int = 60, popsize: int | None = None,
+        sigma0: float = 0.3, compare: Path | None = None, log=print, command=None) -> dict:
+    import cma
+    from tqdm import tqdm
+
+    out_dir = Path(out_dir)
+    t_start = time.perf_counter()
+    prob = tune.prepare(cfg, mj_model, log)
+    dtype, spec = prob.dtype, prob.spec
+    x0 = np.clip(prob.theta0, prob.space.lo, prob.space.hi).ravel()
+    opts = {"bounds": [prob.space.lo.ravel().tolist(), prob.space.hi.ravel().tolist()], "seed": cfg.seed + 1,
+            "verbose": -9, "maxiter": generations}
+    if popsize is not None:
+        opts["popsize"] = popsize
+    es = cma.CMAEvolutionStrategy(x0.tolist(), sigma0, opts)
+    device = jax.devices()[0]
+    gens, best, best_x = [], float("inf"), x0
+    with tqdm(total=generations, unit="gen", desc="cma-es", file=sys.stderr) as bar:
+        for g in range(generations):
+            xs = es.ask()
+            thetas = jax.device_put(jnp.asarray(np.reshape(xs, (-1, 4, 3)), dtype), device)
+            losses, n_bad = population_losses(thetas, prob.train, spec)
+            losses = np.asarray(losses, np.float64)
+            # cma minimises; a non-finite loss (should not happen: diverged scenarios are penalised) is worst
+            fit = np.where(np.isfinite(losses), losses, np.inf)
+            es.tell(xs, [float(x) if np.isfinite(x) else 1e30 for x in fit])
+            i = int(np.argmin(fit))
+            if fit[i] < best:
+                best, best_x = float(fit[i]), np.asarray(xs[i])
+            gens.append({"generation": g, "rollouts": (g + 1) * len(xs) * cfg.n_train, "popsize": len(xs),
+                         "best_loss": float(fit[i]), "mean_loss": float(np.mean(fit[np.isfinite(fit)])) if np.isfinite(fit).any() else None,
+                         "best_so_far": best, "n_diverged_best": int(np.asarray(n_bad)[i]),
+                         "best_gains": tn.gains_json(best_x.reshape(4, 3))})
+            bar.set_postfix(best=f"{best:.4g}")
+            bar.update(1)
+    theta_best = best_x.reshape(4, 3)
+    val_loss = float(tune.eval_fn(jax.device_put(jnp.asarray(theta_best, dtype), device), prob.val, spec)["loss"])
+    record = {"config": cfg.to_json(), "command": command, "commit": tune.git_commit(),
+              "device": f"{device.platform}: {device.device_kind}", "popsize": gens[0]["popsize"], "sigma0": sigma0,
+              "generations": gens, "final_best_loss": best, "final_val_loss": val_loss,
+              "final_gains": tn.gains_json(theta_best), "pinned": prob.space.pinned(theta_best),
+              "rollout_cost_note": "rollouts = candidates x training scenarios per generation (forward only)",
+              "wall_s": time.perf_counter() - t_start}
+    grad = None
+    if compare is not None:
+        grad = json.loads((Path(compare) / "history.json").read_text())
+        record["comparison"] = compare_runs(record, grad)
+        c = record["comparison"]
+        log(f"cma-es: gradient tuning reaches CMA-ES's final loss {best:.4g} after {c['grad_rollouts_to_reach']} "
+            f"rollouts against CMA-ES's {c['cmaes_rollouts']} (ratio {c['ratio']})")
+    write_json_atomic(out_dir / "gains.json", record["final_gains"])
+    write_json_atomic(out_dir / "cmaes.json", record)
+    curve_figure(record, grad, out_dir / "loss_vs_rollouts.png")
+    log(f"cma-es: best loss {best:.4g} (validation {val_loss:.4g}) after {gens[-1]['rollouts']} rollouts; "
+        f"wrote {out_dir}/cmaes.json, gains.json, loss_vs_rollouts.png")
+    return record
+
+
+def compare_runs(cma_record: dict, grad_history: dict) -> dict:
+    """Rollouts the gradient run needed to reach CMA-ES's final best loss, and the ratio to CMA-ES's."""
+    target = cma_record["final_best_loss"]
+    cma_rollouts = cma_record["generations"][-1]["rollouts"]
+    # rollouts spent before the loss at iteration i was known: (i + 1) value-and-gradient passes
+    reach = next(((h["iteration"] + 1) * grad_history["n_train"] for h in grad_history["history"]
+                  if h["loss"] is not None and h["loss"] <= target), None)
+    # CMA-ES: the first generation whose best-so-far is already within 0.1% of its final best
+    cma_reach = next(g["rollouts"] for g in cma_record["generations"] if g["best_so_far"] <= target * (1 + 1e-3))
+    same = grad_history["config"] == cma_record["config"]
+    return {"target_loss": target, "cmaes_rollouts": cma_rollouts, "cmaes_rollouts_to_within_0.1pct": cma_reach,
+            "grad_rollouts_to_reach": reach, "ratio": None if reach is None else reach / cma_rollouts,
+            "meets_one_fifth": None if reach is None else reach <= cma_rollouts / 5, "same_config": same}
+
+
+def curve_figure(record: dict, grad: dict | None, path) -> Path:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from asmc_jax.plots import _save
+
+    fig, ax = plt.subplots(figsize=(7, 4.2), constrained_layout=True)
+    g = record["generations"]
+    ax.plot([x["rollouts"] for x in g], [x["best_so_far"] for x in g], color="C3",
+            label=f"CMA-ES, best so far (population {record['popsize']})")
+    ax.plot([x["rollouts"] for x in g], [x["best_loss"] for x in g], ".", color="C3", alpha=0.4, ms=3,
+            label="CMA-ES, generation's best")
+    if grad is not None:
+        h = [x for x in grad["history"] if x["loss"] is not None]
+        ax.plot([(x["iteration"] + 1) * grad["n_train"] for x in h], [x["loss"] for x in h], color="C0",
+                label="gradient (Adam), 1 rollout = 1 value-and-gradient")
+    ax.set_xscale("log")
+    ax.set_yscale("log")
+    ax.set_xlabel("rollouts spent (scenario simulations)")
+    ax.set_ylabel("training loss J")
+    cfg = record["config"]
+    ax.set_title(f"loss against rollouts, {cfg['profile']} profile, {cfg['n_train']} scenarios x {cfg['horizon']:g} s")
+    ax.grid(True, which="both", alpha=0.3)
+    ax.legend()
+    return _save(fig, Path(path))

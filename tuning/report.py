@@ -1,0 +1,115 @@
+"""``asmc tune-report``: tuned gains against the paper's on held-out scenarios, in standard C MuJoCo.
+
+Held-out scenarios (never seen by the tuner: their own seed, noise stream 2): lambda_i ~ U[0.4, 1],
+mass/com/inertia scales ~ U[0.85, 1.15], friction_scale ~ U[0.5, 2]; half of them with an abrupt fault
+at fault_time ~ U[1, 8] s, the rest from t = 0; the interface profile of the tuning (``apply_profile``).
+Every gains set runs with both saturations, the smooth tanh (what the tuner saw) and the paper's hard
+sat, through ``sweeps.validate.run_engine("mujoco", ...)`` (the same controller step driving mj_step).
+
+Writes ``report.json`` (per run records), ``report.md`` (median iae_p, tau_rms, tau_tv per gains x
+saturation, ratios to the paper's gains under the same saturation, the issue-6 targets) and
+``heldout.png`` (box plots of the three metrics).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+
+import jax
+import numpy as np
+
+from asmc_jax import rollout
+from asmc_jax import tuning as tn
+from asmc_jax.controller import Gains, paper_gains
+from asmc_jax.io import write_json_atomic, write_text_atomic
+from asmc_jax.scenarios import SamplingConfig
+
+HELDOUT = SamplingConfig(lam_lo=0.4, scale_range=(0.85, 1.15), friction_range=(0.5, 2.0), fault_time_range=(1.0, 8.0))
+METRICS = ("iae_p", "tau_rms", "tau_tv")
+UNITS = {"iae_p": "m s", "tau_rms": "N m", "tau_tv": "N m"}
+SATURATIONS = ("tanh", "sat")
+
+
+def heldout_scenarios(n: int, seed: int, profile: str):
+    cfg = tn.TuneConfig(seed=seed, n_train=n, n_val=1, profile=profile, sampling=HELDOUT, fault_fraction=0.5)
+    drawn = tn.sample_batch(jax.random.fold_in(jax.random.key(seed), 2), n, cfg, "heldout")
+    return tn.apply_profile(drawn, profile, tn.noise_seeds(seed, 2, n))
+
+
+def run(out_dir, mj_model, tuned: dict[str, Gains], n: int = 64, seed: int = 2024, profile: str = "realistic",
+        horizon: float = 10.0, log=print) -> dict:
+    from sweeps.validate import run_engine
+
+    out_dir = Path(out_dir)
+    sim = rollout.SimConfig(horizon=horizon)
+    scen = heldout_scenarios(n, seed, profile)
+    sets = {"paper": paper_gains("sat"), **tuned}
+    runs, summary = [], {}
+    for label, g in sets.items():
+        for sat in SATURATIONS:
+            gs = dataclasses.replace(g, saturation=sat)
+            log(f"tune-report: {label} gains, {sat} saturation, {n} held-out scenarios in C MuJoCo")
+            res, _, wall = run_engine("mujoco", mj_model, scen, gs, sim, log=log)
+            for i, s in enumerate(scen):
+                runs.append({"gains": label, "saturation": sat, "name": s.name, "diverged": bool(res["diverged"][i]),
+                             **{k: float(res[k][i]) for k in METRICS}})
+            ok = ~np.asarray(res["diverged"])
+            summary[(label, sat)] = {"median": {k: float(np.median(res[k][ok])) if ok.any() else None for k in METRICS},
+                                     "n_diverged": int((~ok).sum()), "gains": gs.to_json(), "wall_s": wall}
+    table = [{"gains": lab, "saturation": sat, **v} for (lab, sat), v in summary.items()]
+    for row in table:
+        ref = summary[("paper", row["saturation"])]["median"]
+        row["ratio_to_paper"] = {k: (row["median"][k] / ref[k] if row["median"][k] is not None and ref[k] else None)
+                                 for k in METRICS}
+        row["meets_targets"] = (None if row["gains"] == "paper" or None in row["ratio_to_paper"].values() else
+                                bool(row["ratio_to_paper"]["iae_p"] <= 0.5 and row["ratio_to_paper"]["tau_rms"] <= 1.0
+                                     and row["ratio_to_paper"]["tau_tv"] <= 1.0))
+    content = {"n": n, "seed": seed, "profile": profile, "horizon_s": horizon, "sampling": dataclasses.asdict(HELDOUT),
+               "fault_fraction": 0.5, "scenarios": [s.to_json() for s in scen], "table": table, "runs": runs}
+    write_json_atomic(out_dir / "report.json", content)
+    write_text_atomic(out_dir / "report.md", markdown(content))
+    figure(content, out_dir / "heldout.png")
+    log(f"wrote {out_dir}/report.md, report.json, heldout.png")
+    return content
+
+
+def markdown(content: dict) -> str:
+    lines = [f"# Tuned against paper gains: {content['n']} held-out scenarios, C MuJoCo, {content['profile']} profile",
+             "",
+             f"lambda_i ~ U[0.4, 1], scales ~ U[0.85, 1.15], friction_scale ~ U[0.5, 2], half with fault_time ~ U[1, 8] s; "
+             f"seed {content['seed']}, {content['horizon_s']:g} s. Medians over non-diverged runs; ratios to the paper's "
+             "gains under the same saturation. Targets: iae_p ratio <= 0.5, tau_rms <= 1.0, tau_tv <= 1.0.",
+             "",
+             "| gains | saturation | median iae_p (m s) | median tau_rms (N m) | median tau_tv (N m) | iae_p ratio | "
+             "tau_rms ratio | tau_tv ratio | diverged | targets met |",
+             "|---|---|---|---|---|---|---|---|---|---|"]
+    f = lambda x, spec=".4g": "–" if x is None else format(x, spec)
+    for r in content["table"]:
+        m, q = r["median"], r["ratio_to_paper"]
+        met = "–" if r["meets_targets"] is None else ("yes" if r["meets_targets"] else "no")
+        lines.append(f"| {r['gains']} | {r['saturation']} | {f(m['iae_p'])} | {f(m['tau_rms'])} | {f(m['tau_tv'])} | "
+                     f"{f(q['iae_p'], '.3f')} | {f(q['tau_rms'], '.3f')} | {f(q['tau_tv'], '.3f')} | {r['n_diverged']} | {met} |")
+    return "\n".join(lines) + "\n"
+
+
+def figure(content: dict, path) -> Path:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from asmc_jax.plots import _save
+
+    keys = [(r["gains"], r["saturation"]) for r in content["table"]]
+    fig, axes = plt.subplots(1, 3, figsize=(13, 4.2), constrained_layout=True)
+    for ax, k in zip(axes, METRICS):
+        data = [[x[k] for x in content["runs"] if (x["gains"], x["saturation"]) == key and not x["diverged"]]
+                for key in keys]
+        ax.boxplot(data, showfliers=True)
+        ax.set_xticks(range(1, len(keys) + 1), [f"{g}\n{s}" for g, s in keys], fontsize=8)
+        ax.set_yscale("log")
+        ax.set_ylabel(f"{k} ({UNITS[k]})")
+        ax.grid(True, which="both", axis="y", alpha=0.3)
+    fig.suptitle(f"{content['n']} held-out scenarios in C MuJoCo, {content['profile']} profile")
+    return _save(fig, Path(path))
