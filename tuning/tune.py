@@ -46,8 +46,10 @@ def eval_fn(theta, data, spec):
 
 @functools.partial(jax.jit, static_argnames=("spec", "lr", "clip"))
 def train_step(theta, opt_state, data, lo, hi, spec, lr, clip):
-    """(theta, opt_state) -> (theta', opt_state', loss at theta, |grad| at theta, aux)."""
+    """(theta, opt_state) -> (theta', opt_state', loss at theta, |grad| at theta, aux); aux holds the
+    per-scenario losses, terms and bad flags, and the gradient dJ/dtheta (4, 3) itself."""
     loss, grad, aux = tn.loss_and_grad(theta, data, spec)
+    aux = dict(aux, grad=grad)
     opt = make_optimizer(lr, clip)
     updates, opt_state = opt.update(grad, opt_state, theta)
     theta_next = jnp.clip(optax.apply_updates(theta, updates), lo, hi)
