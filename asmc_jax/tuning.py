@@ -19,7 +19,8 @@ or a non-finite term) scores ``divergence_penalty`` with a zero gradient.
 
 Gradients are taken per scenario (``vmap`` of ``value_and_grad``) and combined with the reduction's
 weights (1/N, or 1/k on the worst k for CVaR, which is the CVaR's subgradient); a diverged scenario's
-gradient is masked with ``jnp.where`` so its NaNs cannot reach the sum. Memory is bounded by
+gradient is masked with ``jnp.where`` so its NaNs cannot reach the sum, and each scenario's gradient is
+clipped to norm ``scenario_clip`` (counted in the history) before the global-norm clip of the optimiser. Memory is bounded by
 ``chunked_rollout``: an outer ``lax.scan`` over time chunks of K control steps, each chunk a
 ``jax.checkpoint`` of ``rollout.rollout``, so reverse mode stores one carry per chunk boundary plus one
 chunk's internals.
@@ -96,6 +97,11 @@ class TuneConfig:
         steps not above it is used).
       remat_steps: also checkpoint every control step inside a chunk (less memory, ~1.3x compute).
       divergence_penalty: loss of a diverged scenario (normalised units; 3 is the paper gains' loss).
+      scenario_clip: each scenario's gradient (w.r.t. theta, per unit of its loss) is scaled down to this
+        norm before the reduction. Typical per-scenario gradients are O(1) (measured: |d log term /
+        d theta| <= 4 at the paper's gains); a rare scenario whose gradient explodes (seen: a batch
+        gradient norm of 5e15 in float32 over 0.5 s, from one scenario; the sensitivity of a stick-slip
+        transition of the stiff Coulomb friction) would otherwise set the whole step's direction.
       val_every: iterations between validation evaluations.
       initial_gains: {"b", "h", "psi", "sigma"}: numbers or lists of 3 (default: the paper's).
       ranges: {"b": [lo, hi], ...} search ranges (default ``DEFAULT_RANGES``).
@@ -121,6 +127,7 @@ class TuneConfig:
     time_chunk_steps: int = 100
     remat_steps: bool = False
     divergence_penalty: float = 30.0
+    scenario_clip: float = 10.0
     val_every: int = 5
     initial_gains: dict | None = None
     ranges: dict | None = None
@@ -143,6 +150,7 @@ class TuneConfig:
             raise InputError(f"{w}.reduce: must be one of {list(REDUCTIONS)}, got {self.reduce!r}")
         _number(f"{w}.cvar_alpha", self.cvar_alpha, 0.0, 1.0, lo_open=True)
         _number(f"{w}.divergence_penalty", self.divergence_penalty, 0.0, lo_open=True)
+        _number(f"{w}.scenario_clip", self.scenario_clip, 0.0, lo_open=True)
         if not isinstance(self.remat_steps, bool):
             raise InputError(f"{w}.remat_steps: must be true or false, got {self.remat_steps!r}")
         if self.dtype not in DTYPES:
@@ -393,13 +401,15 @@ class LossSpec:
     reduce: str
     alpha: float
     penalty: float
+    scenario_clip: float = 10.0
     saturation: str = "tanh"
 
     @classmethod
     def from_config(cls, cfg: TuneConfig) -> "LossSpec":
         sim = cfg.sim()
         return cls(sim=sim, chunk_steps=chunk_length(sim.n_steps, cfg.time_chunk_steps), remat_steps=cfg.remat_steps,
-                   reduce=cfg.reduce, alpha=float(cfg.cvar_alpha), penalty=float(cfg.divergence_penalty))
+                   reduce=cfg.reduce, alpha=float(cfg.cvar_alpha), penalty=float(cfg.divergence_penalty),
+                   scenario_clip=float(cfg.scenario_clip))
 
 
 @jax.tree_util.register_dataclass
@@ -446,8 +456,11 @@ def loss_and_grad(theta, data: LossData, spec: LossSpec):
     losses, grads, (terms, bad) = jax.vmap(one)(data.plant)
     w = reduce_weights(losses, spec.reduce, spec.alpha)
     grads = jnp.where(bad[:, None, None] | ~jnp.isfinite(grads), jnp.zeros_like(grads), grads)
-    grad = jnp.tensordot(jax.lax.stop_gradient(w), grads, axes=1)
-    return jnp.sum(w * losses), grad, dict(losses=losses, terms=terms, bad=bad)
+    norms = jnp.sqrt(jnp.sum(grads**2, axis=(1, 2)))
+    clipped = norms > spec.scenario_clip
+    scale = jnp.where(clipped, spec.scenario_clip / jnp.where(clipped, norms, 1.0), 1.0)
+    grad = jnp.tensordot(jax.lax.stop_gradient(w), grads * scale[:, None, None], axes=1)
+    return jnp.sum(w * losses), grad, dict(losses=losses, terms=terms, bad=bad, clipped=clipped, scenario_grad_norm=norms)
 
 
 def make_loss_data(mj_model, scenarios: list[Scenario], spec: LossSpec, dtype, weights=(1.0, 1.0, 1.0),

@@ -173,7 +173,9 @@ def run(cfg: tn.TuneConfig, mj_model, out_dir, log=print, problem: Problem | Non
             if first_step_s is None:
                 first_step_s = time.perf_counter() - t0
             entry = {"iteration": it, "rollouts": it * cfg.n_train, "loss": loss, "grad_norm": gnorm,
-                     "n_diverged": int(np.asarray(aux["bad"]).sum()), "gains": tn.gains_json(np.asarray(theta))}
+                     "n_diverged": int(np.asarray(aux["bad"]).sum()),
+                     "n_scenario_clipped": int(np.asarray(aux.get("clipped", np.zeros(1))).sum()),
+                     "gains": tn.gains_json(np.asarray(theta))}
             if it % cfg.val_every == 0:
                 entry["val_loss"] = val_loss if it == 0 else float(eval_fn(theta, prob.val, spec)["loss"])
             if not _finite(loss, gnorm):
@@ -186,7 +188,8 @@ def run(cfg: tn.TuneConfig, mj_model, out_dir, log=print, problem: Problem | Non
             history.append(entry)
             good_theta = np.asarray(theta, np.float64)
             theta = theta_next
-            bar.set_postfix(loss=f"{loss:.4g}", grad=f"{gnorm:.3g}", diverged=entry["n_diverged"])
+            bar.set_postfix(loss=f"{loss:.4g}", grad=f"{gnorm:.3g}", diverged=entry["n_diverged"],
+                            clipped=entry["n_scenario_clipped"])
             bar.update(1)
     loop_s = time.perf_counter() - t_loop
     if stopped is None:
