@@ -97,7 +97,7 @@ class TuneConfig:
         steps not above it is used).
       remat_steps: also checkpoint every control step inside a chunk (less memory, ~1.3x compute).
       divergence_penalty: loss of a diverged scenario (normalised units; 3 is the paper gains' loss).
-      scenario_clip: each scenario's gradient (w.r.t. theta, per unit of its loss) is scaled down to this
+      scenario_clip: each scenario's gradient d l_i / d theta is scaled down to this
         norm before the reduction. Typical per-scenario gradients are O(1) (measured: |d log term /
         d theta| <= 4 at the paper's gains); a rare scenario whose gradient explodes (seen: a batch
         gradient norm of 5e15 in float32 over 0.5 s, from one scenario; the sensitivity of a stick-slip
