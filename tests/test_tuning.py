@@ -150,12 +150,14 @@ def test_gradient_matches_central_differences_float64(tiny):
 
     cfg, prob, _, _, _ = tiny
     with jax.enable_x64(True):
-        theta = jnp.asarray(prob.theta0, jnp.float64)
-        opt_state = tune.make_optimizer(cfg.lr, cfg.clip).init(theta)
-        lo, hi = jnp.asarray(prob.space.lo), jnp.asarray(prob.space.hi)
+        # committed inputs, as in tune.run: the compiled train step and forward loss are reused
+        put = lambda x: jax.device_put(x, jax.devices()[0])
+        theta = put(jnp.asarray(prob.theta0, jnp.float64))
+        opt_state = put(tune.make_optimizer(cfg.lr, cfg.clip).init(theta))
+        lo, hi = put(jnp.asarray(prob.space.lo)), put(jnp.asarray(prob.space.hi))
         *_, aux = tune.train_step(theta, opt_state, prob.train, lo, hi, prob.spec, cfg.lr, cfg.clip)
         grad = np.asarray(aux["grad"])
-        f = lambda th: float(tune.eval_fn(jnp.asarray(th), prob.train, prob.spec)["loss"])
+        f = lambda th: float(tune.eval_fn(put(jnp.asarray(th)), prob.train, prob.spec)["loss"])
         assert np.all(np.isfinite(grad)) and np.abs(grad).max() > 0
         eps = 1e-5
         fd = np.zeros_like(grad)
