@@ -240,11 +240,31 @@ def init_state(length: int, dtype=jnp.float32) -> InterfaceState:
     return InterfaceState(k=jnp.zeros((), jnp.int32), q_prev=z, qd_hat=z, buffer=jnp.zeros((length, 3), dtype), tau_m=z)
 
 
+@jax.custom_jvp
+def quantize(q, step):
+    """round(q / step) * step (rad), with a straight-through derivative: d/dq = 1 (and 0 in ``step``).
+
+    The exact derivative of a quantiser is 0 almost everywhere, which would cut every gradient through the
+    feedback path (the loss would see the measurements as exogenous, the loop as open). The forward value
+    is exact (readings lie on the grid); only the tangent is the identity, the standard surrogate.
+    """
+    return jnp.round(q / step) * step
+
+
+@quantize.defjvp
+def _quantize_jvp(primals, tangents):
+    q, step = primals
+    dq, _ = tangents
+    return quantize(q, step), dq
+
+
 def measure(p: InterfaceParams, k, q_true):
-    """Encoder reading of ``q_true`` (rad): quantised to the grid Delta, plus white noise of sample ``k``."""
+    """Encoder reading of ``q_true`` (rad): quantised to the grid Delta, plus white noise of sample ``k``.
+
+    Gradients pass the quantiser straight through (``quantize``)."""
     on = p.encoder_step > 0
     step = jnp.where(on, p.encoder_step, 1.0)  # double where: no 0/0 in the untaken branch
-    q = jnp.where(on, jnp.round(q_true / step) * step, q_true)
+    q = jnp.where(on, quantize(q_true, step), q_true)
     noise = jax.random.normal(jax.random.fold_in(jax.random.wrap_key_data(p.key), k), q.shape, q.dtype)
     return jnp.where(p.noise_std > 0, q + p.noise_std * noise, q)
 

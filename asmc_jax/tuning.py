@@ -308,21 +308,14 @@ def noise_seeds(seed: int, stream: int, n: int) -> list[int]:
 def apply_profile(scenarios: list[Scenario], profile: str, seeds: list[int]) -> list[Scenario]:
     """The one place where the tuning config's interface profile meets the scenarios.
 
-    "ideal": the scenarios as they are (no sensor or actuator interface effects; ``seeds`` unused).
-    "realistic": needs the interface profile of issue #5 (``Scenario.profile`` and a per-scenario noise
-    ``seed``); until it is merged this raises.
+    Every scenario gets ``profile`` ("ideal": no sensor or actuator effects; "realistic": the defaults of
+    ``asmc_jax.interface.PROFILES``) and its own noise seed from ``seeds``.
     """
     if profile not in PROFILES:
         raise InputError(f"tune.profile: must be one of {list(PROFILES)}, got {profile!r}")
     if len(seeds) != len(scenarios):
         raise ValueError("one noise seed per scenario")
-    if profile == "ideal":
-        return list(scenarios)
-    fields = {f.name for f in dataclasses.fields(Scenario)}
-    if "profile" not in fields or "seed" not in fields:
-        raise InputError("tune.profile: 'realistic' needs the scenario interface profile (issue #5: "
-                         "Scenario.profile and a per-scenario noise seed), not in this build; use 'ideal'")
-    return [dataclasses.replace(s, profile="realistic", seed=int(k)) for s, k in zip(scenarios, seeds)]
+    return [dataclasses.replace(s, profile=profile, seed=int(k)) for s, k in zip(scenarios, seeds)]
 
 
 # ----------------------------------------------------------------------------------------- the loss
@@ -473,8 +466,9 @@ def make_loss_data(mj_model, scenarios: list[Scenario], spec: LossSpec, dtype, w
         raise InputError("tune: the scenario batch is empty")
     model = rollout.put_configured(mj_model, spec.sim)
     np_dtype = np.dtype(jnp.dtype(dtype).name)
-    plant = jax.tree_util.tree_map(lambda x: jnp.asarray(x, dtype), plants.plant_batch(mj_model, scenarios, np_dtype))
+    host = plants.plant_batch(mj_model, scenarios, np_dtype)
+    plant = jax.tree_util.tree_map(jnp.asarray, host)
     return LossData(model=model, plant=plant, nominal=NOMINAL.astype(dtype),
                     ref=rollout.make_reference(TrajectoryConfig(), spec.sim, dtype),
-                    carry0=rollout.init_carry(model, dtype), weights=jnp.asarray(weights, dtype),
+                    carry0=rollout.init_carry(model, dtype, host), weights=jnp.asarray(weights, dtype),
                     norm=jnp.asarray(norm, dtype))
