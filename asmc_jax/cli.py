@@ -166,6 +166,8 @@ def build_parser() -> argparse.ArgumentParser:
     tn.add_argument("--seed", type=int, default=None, help="override the config's seed")
     tn.add_argument("--iterations", type=int, default=None, help="override the config's iterations")
     tn.add_argument("--no-figures", action="store_true", help="skip loss.png")
+    tn.add_argument("--max-minutes", type=float, default=None,
+                    help="wall-clock budget: stop after the iteration that spends it, keeping the gains (default none)")
     tn.add_argument("--estimate-memory", action="store_true",
                     help="only compile one train step and print XLA's memory analysis (JSON) to stdout")
     tn.add_argument("--model", default=None, help="MJCF file of the robot (default: mjcf/serpent1.xml)")
@@ -363,6 +365,8 @@ def cmd_tune(args) -> int:
     from asmc_jax import robot
 
     cfg = _tune_config(args)
+    if args.max_minutes is not None and not args.max_minutes > 0:
+        raise InputError(f"tune.max_minutes: must be > 0, got {args.max_minutes}")
     model = robot.load_model(args.model)
     from tuning import tune
 
@@ -372,7 +376,7 @@ def cmd_tune(args) -> int:
         print(json.dumps(tune.memory_estimate(cfg, model)))
         return 0
     tune.run(cfg, model, Path(args.out), log=_log, command=" ".join(["asmc"] + sys.argv[1:]),
-             figures=not args.no_figures)
+             figures=not args.no_figures, max_seconds=None if args.max_minutes is None else 60 * args.max_minutes)
     return 0
 
 

@@ -138,8 +138,12 @@ def _finite(*xs) -> bool:
 
 
 def run(cfg: tn.TuneConfig, mj_model, out_dir, log=print, problem: Problem | None = None, command=None,
-        figures: bool = True) -> dict:
-    """The tuning loop; returns (and writes) the history record."""
+        figures: bool = True, max_seconds: float | None = None) -> dict:
+    """The tuning loop; returns (and writes) the history record.
+
+    ``max_seconds``: a wall-clock budget for the loop; when it is spent the run stops after the current
+    iteration, keeps its gains, and records the outcome "time budget" with the iterations done.
+    """
     from tqdm import tqdm
 
     out_dir = Path(out_dir)
@@ -161,6 +165,7 @@ def run(cfg: tn.TuneConfig, mj_model, out_dir, log=print, problem: Problem | Non
     history = record["history"]
     good_theta = np.asarray(theta, np.float64)
     stopped = None
+    budget_stop = None
     t_loop = time.perf_counter()
     first_step_s = None
     val_loss = float(eval_fn(theta, prob.val, spec)["loss"])
@@ -191,13 +196,18 @@ def run(cfg: tn.TuneConfig, mj_model, out_dir, log=print, problem: Problem | Non
             bar.set_postfix(loss=f"{loss:.4g}", grad=f"{gnorm:.3g}", diverged=entry["n_diverged"],
                             clipped=entry["n_scenario_clipped"])
             bar.update(1)
+            if max_seconds is not None and time.perf_counter() - t_start > max_seconds and it + 1 < cfg.iterations:
+                budget_stop = it + 1
+                log(f"tune: time budget of {max_seconds:.0f} s spent after {budget_stop} iterations; stopping")
+                break
     loop_s = time.perf_counter() - t_loop
+    done = budget_stop or cfg.iterations
     if stopped is None:
         final = eval_fn(theta, prob.train, spec)
         final_loss = float(final["loss"])
         if _finite(final_loss):
             good_theta = np.asarray(theta, np.float64)
-            history.append({"iteration": cfg.iterations, "rollouts": cfg.iterations * cfg.n_train, "loss": final_loss,
+            history.append({"iteration": done, "rollouts": done * cfg.n_train, "loss": final_loss,
                             "grad_norm": None, "n_diverged": int(np.asarray(final["bad"]).sum()),
                             "gains": tn.gains_json(good_theta),
                             "val_loss": float(eval_fn(theta, prob.val, spec)["loss"])})
@@ -206,11 +216,11 @@ def run(cfg: tn.TuneConfig, mj_model, out_dir, log=print, problem: Problem | Non
             log(f"tune: loss non-finite after the last update (iteration {cfg.iterations}); keeping the last good gains")
     pinned = prob.space.pinned(good_theta)
     record.update({
-        "outcome": "finished" if stopped is None else "non-finite",
-        "stopped_at_iteration": stopped,
+        "outcome": "non-finite" if stopped is not None else "time budget" if budget_stop else "finished",
+        "stopped_at_iteration": stopped if stopped is not None else budget_stop,
         "final_gains": tn.gains_json(good_theta),
         "pinned": pinned, "any_pinned": any(x is not None for v in pinned.values() for x in v),
-        "val_check": val_rise(history, cfg.iterations),
+        "val_check": val_rise(history, done),
         "timing_s": {"total": time.perf_counter() - t_start, "loop": loop_s,
                      "first_iteration_with_compile": first_step_s,
                      "per_iteration_after_first": (loop_s - (first_step_s or 0)) / max(1, len(history) - 2)},
@@ -257,7 +267,8 @@ def memory_estimate(cfg: tn.TuneConfig, mj_model) -> dict:
     spec = tn.LossSpec.from_config(cfg)
     dtype = tn.DTYPES[cfg.dtype]
     key = jax.random.key(cfg.seed)
-    sc = tn.sample_batch(jax.random.fold_in(key, 0), cfg.n_train, cfg, "train")
+    sc = tn.apply_profile(tn.sample_batch(jax.random.fold_in(key, 0), cfg.n_train, cfg, "train"), cfg.profile,
+                          tn.noise_seeds(cfg.seed, 0, cfg.n_train))
     data = tn.make_loss_data(mj_model, sc, spec, dtype)
     theta = jnp.asarray(tn.theta_from_gains(cfg.initial_gains), dtype)
     opt_state = make_optimizer(cfg.lr, cfg.clip).init(theta)
