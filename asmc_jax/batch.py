@@ -14,7 +14,6 @@ and each process must feed the same chunk (this module does, as chunks are drawn
 from __future__ import annotations
 
 import dataclasses
-import functools
 import math
 import os
 
@@ -46,14 +45,6 @@ def _run_chunk(params: Params, carry0, ref, sim: SimConfig):
     return jax.vmap(one)(params.plant)
 
 
-@functools.lru_cache(maxsize=None)
-def _chunk_fn(sim: SimConfig):
-    """The compiled chunk function, one per ``sim`` for the process: runners of the same configuration
-    (and shapes, dtypes, shardings) share its compiled executables instead of compiling again."""
-    return jax.jit(lambda c, plant, carry0, ref: _run_chunk(
-        Params(model=c["model"], plant=plant, gains=c["gains"], nominal=c["nominal"]), carry0, ref, sim))
-
-
 class BatchRunner:
     """Compiled, sharded MJX rollout for chunks of ``chunk_size`` plants (host NumPy in, metrics out)."""
 
@@ -81,7 +72,8 @@ class BatchRunner:
         self._rep, self._model, self.delay_buffer = rep, model, int(delay_buffer)
         self._carry0 = {}
         self._ref = jax.device_put(make_reference(traj, sim, dtype), rep)
-        self._fn = _chunk_fn(sim)
+        self._fn = jax.jit(lambda c, plant, carry0, ref: _run_chunk(
+            Params(model=c["model"], plant=plant, gains=c["gains"], nominal=c["nominal"]), carry0, ref, sim))
 
     def __call__(self, plant_chunk: plants.PlantParams) -> dict[str, np.ndarray]:
         """Metrics of up to ``chunk_size`` plants (leading axis), as NumPy arrays of that length."""

@@ -12,7 +12,6 @@ so it can show progress).
 from __future__ import annotations
 
 import dataclasses
-import functools
 import math
 from typing import Any
 
@@ -295,8 +294,13 @@ def simulate(
     batch = plant_batch.lam.shape[0]
     gains = jax.tree_util.tree_map(lambda x: jnp.asarray(x, dtype), gains)
     params = Params(model=model, plant=plant_batch, gains=gains, nominal=nominal)
+    in_axes = Params(model=None, plant=0, gains=None, nominal=None)
     carry = jax.vmap(lambda _: init_carry(model, dtype, host_plant))(jnp.arange(batch))
-    run = _batched_chunk_fn(sim, record)
+
+    def chunk(params, carry, ref_chunk):
+        return rollout(params, sim, carry, ref_chunk, record)
+
+    run = jax.jit(jax.vmap(chunk, in_axes=(in_axes, 0, None)))
     # Commit every input to the device, as the outputs are: otherwise the second chunk sees committed
     # arrays where the first saw uncommitted ones, and compiles again.
     device = jax.devices()[0]
@@ -316,18 +320,6 @@ def simulate(
     if record:
         series = {name: np.concatenate([p[name] for p in pieces], axis=1) for name in pieces[0]}
     return result, series
-
-
-@functools.lru_cache(maxsize=None)
-def _batched_chunk_fn(sim: SimConfig, record: bool):
-    """``jit(vmap(rollout))`` over the plants of a batch, one per (sim, record) for the process, so that
-    repeated ``simulate`` calls with the same shapes reuse the compiled executable."""
-    in_axes = Params(model=None, plant=0, gains=None, nominal=None)
-
-    def chunk(params, carry, ref_chunk):
-        return rollout(params, sim, carry, ref_chunk, record)
-
-    return jax.jit(jax.vmap(chunk, in_axes=(in_axes, 0, None)))
 
 
 def put_configured(mj_model: mujoco.MjModel, sim: SimConfig) -> mjx.Model:
