@@ -89,6 +89,8 @@ class TuneConfig:
         scenarios have an abrupt fault at fault_time ~ U[fault_time_range], the rest from t = 0.
       profile: interface profile of every scenario, "realistic" (default) or "ideal" (``apply_profile``).
       horizon: simulated seconds per rollout.
+      integrator, physics_substeps: the plant's physics (``rollout.SimConfig``; default the project's RK4
+        with 2 substeps of 0.5 ms under the 1 ms control period).
       iterations, lr, clip: Adam steps on theta = log(gains), learning rate (log units per step), and
         the global-norm gradient clip.
       w_e, w_tau, w_c: weights of the tracking, torque and chattering terms (> 0; see the module doc).
@@ -116,6 +118,8 @@ class TuneConfig:
     fault_fraction: float = 0.5
     profile: str = "realistic"
     horizon: float = 10.0
+    integrator: str = "rk4"
+    physics_substeps: int = 2
     iterations: int = 120
     lr: float = 0.05
     clip: float = 1.0
@@ -163,9 +167,10 @@ class TuneConfig:
 
     def sim(self) -> rollout.SimConfig:
         try:
-            return rollout.SimConfig(horizon=self.horizon)
+            return rollout.SimConfig(horizon=self.horizon, integrator=self.integrator,
+                                     physics_substeps=self.physics_substeps)
         except InputError as exc:
-            raise InputError(f"tune.horizon: {exc}") from None
+            raise InputError(f"tune: {exc}") from None
 
     def space(self) -> "GainSpace":
         return GainSpace.from_ranges(self.ranges)

@@ -2,10 +2,12 @@
 gradient of the tuning loss against central finite differences in float64 (issue 6, item 3).
 
 Cost: one float64 forward and one float64 train-step compilation, shared by the module (fixture
-``tiny``), on 2 scenarios x 0.1 s.
+``tiny``), on 2 scenarios x 0.1 s. The tiny config steps the plant with MJX's semi-implicit Euler (split
+friction as always): the gradient machinery under test (log-gains, checkpointed time chunks,
+per-scenario masking and clipping, the reduction) is the same, and the RK4 step's four forward passes
+would make the float64 train step compile about twice as long.
 """
 
-import dataclasses
 import json
 import math
 
@@ -22,7 +24,7 @@ SMOKE_SAMPLING = {"lam_lo": 0.3, "scale_range": [0.8, 1.2], "friction_range": [0
 
 def _tiny_config(**over):
     base = dict(seed=3, n_train=2, n_val=2, profile="ideal", horizon=0.1, iterations=3, lr=0.05, time_chunk_steps=50,
-                val_every=1, dtype="float64", sampling=SMOKE_SAMPLING)
+                val_every=1, dtype="float64", sampling=SMOKE_SAMPLING, integrator="euler")
     base.update(over)
     return tn.TuneConfig.from_json(base)
 
@@ -42,7 +44,8 @@ def _tiny_config(**over):
     ("initial_gains", {"b": 500, "h": 0.1, "psi": 60, "sigma": 1}, "tune.initial_gains.b: must lie in the search range [1, 200]"),
     ("initial_gains", {"b": 15, "h": -1, "psi": 60, "sigma": 1}, "tune.initial_gains.h: every entry must be finite and > 0"),
     ("ranges", {"psi": [10, 1]}, "tune.ranges.psi: must be [lo, hi] with 0 < lo < hi"),
-    ("horizon", 0.1005, "tune.horizon"),
+    ("horizon", 0.1005, "tune: sim.horizon"),
+    ("integrator", "rk45", "tune: sim.integrator"),
     ("bogus", 1, "tune: unknown field(s) ['bogus']"),
 ])
 def test_bad_config_is_a_one_line_error(field, value, message):
@@ -64,9 +67,8 @@ def test_empty_batch_and_realistic_profile_before_compile(mj_model):
     spec = tn.LossSpec.from_config(_tiny_config())
     with pytest.raises(InputError, match="empty"):
         tn.make_loss_data(mj_model, [], spec, jnp.float32)
-    if "profile" not in {f.name for f in dataclasses.fields(tn.Scenario)}:  # until issue 5's profile lands
-        with pytest.raises(InputError, match="realistic.*needs the scenario interface profile"):
-            tn.apply_profile(tn.sample_batch(jax.random.key(0), 2, _tiny_config(), "s"), "realistic", [1, 2])
+    realistic = tn.apply_profile(tn.sample_batch(jax.random.key(0), 2, _tiny_config(), "s"), "realistic", [1, 2])
+    assert [(s.profile, s.seed) for s in realistic] == [("realistic", 1), ("realistic", 2)]
 
 
 def test_cvar_against_numpy():
