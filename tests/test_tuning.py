@@ -170,3 +170,30 @@ def test_gradient_matches_central_differences_float64(tiny):
             fd[idx] = (f(th0 + e) - f(th0 - e)) / (2 * eps)
         rel = np.abs(grad - fd).max() / np.abs(fd).max()
         assert rel < 1e-3, (rel, grad, fd)
+
+
+def test_heldout_report_tables_and_figure(tmp_path, monkeypatch):
+    """tune-report's bookkeeping on a stand-in engine (closed-form metrics, no simulation): rows labelled by
+    gains set and saturation, medians over non-diverged runs, ratios to the paper's, the targets."""
+    import sweeps.validate
+    from asmc_jax.controller import make_gains
+    from tuning import report
+
+    def fake_engine(engine, mj_model, scen, gains, sim, log=print):
+        n = len(scen)
+        scale = float(gains.b[0]) / 15.0  # paper: b = 15 -> 1
+        res = {"iae_p": np.full(n, 1e-3 / scale), "tau_rms": np.full(n, 0.2 * scale), "tau_tv": np.full(n, 100.0 * scale),
+               "diverged": np.arange(n) == 0 if gains.saturation == "sat" else np.zeros(n, bool)}
+        return res, None, 0.0
+
+    monkeypatch.setattr(sweeps.validate, "run_engine", fake_engine)
+    tuned = {"stiff": make_gains(30.0, 0.1, 60.0, 1.0, "tanh"), "soft": make_gains(7.5, 0.1, 60.0, 1.0, "tanh")}
+    content = report.run(tmp_path, None, tuned, n=4, horizon=0.1, log=lambda m: None)
+    rows = {(r["gains"], r["saturation"]): r for r in content["table"]}
+    assert set(rows) == {(g, s) for g in ("paper", "stiff", "soft") for s in ("tanh", "sat")}
+    assert rows[("stiff", "tanh")]["ratio_to_paper"]["iae_p"] == pytest.approx(0.5)
+    assert rows[("stiff", "tanh")]["meets_targets"] is False  # twice the torque
+    assert rows[("soft", "sat")]["ratio_to_paper"]["tau_tv"] == pytest.approx(0.5) and rows[("soft", "sat")]["n_diverged"] == 1
+    md = (tmp_path / "report.md").read_text()
+    assert "| stiff | tanh |" in md and "| paper | sat |" in md
+    assert (tmp_path / "heldout.png").stat().st_size > 0

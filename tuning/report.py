@@ -56,7 +56,7 @@ def run(out_dir, mj_model, tuned: dict[str, Gains], n: int = 64, seed: int = 202
                              **{k: float(res[k][i]) for k in METRICS}})
             ok = ~np.asarray(res["diverged"])
             summary[(label, sat)] = {"median": {k: float(np.median(res[k][ok])) if ok.any() else None for k in METRICS},
-                                     "n_diverged": int((~ok).sum()), "gains": gs.to_json(), "wall_s": wall}
+                                     "n_diverged": int((~ok).sum()), "gain_values": gs.to_json(), "wall_s": wall}
     table = [{"gains": lab, "saturation": sat, **v} for (lab, sat), v in summary.items()]
     for row in table:
         ref = summary[("paper", row["saturation"])]["median"]
