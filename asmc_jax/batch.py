@@ -23,6 +23,7 @@ import mujoco
 import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
+from asmc_jax import interface as itf
 from asmc_jax import metrics, plants
 from asmc_jax.controller import Gains
 from asmc_jax.robot import NOMINAL, RobotParams
@@ -99,19 +100,13 @@ class BatchRunner:
         plant = jax.device_put(host, self.batch_sharding)
         return PendingChunk(self._fn(self._consts, plant, self._initial_carry(host), self._ref), n)
 
-
     def _initial_carry(self, plant):
-        """The carry at rest (replicated), cached by its interface shape."""
-        iface = plant.interface
-        length = None if iface is None else max(self.delay_buffer, int(np.max(iface.delay_steps)))
-        if length not in self._carry0:
-            carry = init_carry(self._model, self.dtype)
-            if iface is not None:
-                from asmc_jax import interface as itf
-
-                carry = dataclasses.replace(carry, iface=itf.init_state(length, self.dtype))
-            self._carry0[length] = jax.device_put(carry, self._rep)
-        return self._carry0[length]
+        """The carry at rest (replicated), cached by its interface shape (None: ideal plants)."""
+        key = None if plant.interface is None else max(self.delay_buffer, itf.buffer_length(plant.interface))
+        if key not in self._carry0:
+            carry = init_carry(self._model, self.dtype, plant, min_buffer=self.delay_buffer)
+            self._carry0[key] = jax.device_put(carry, self._rep)
+        return self._carry0[key]
 
 
 @dataclasses.dataclass

@@ -225,17 +225,19 @@ def control_step(params: Params, sim: SimConfig, carry: Carry, x: RefSample, rec
     return Carry(data=data_next, ctrl=ctrl, acc=acc, iface=istate), out
 
 
-def init_carry(model: mjx.Model, dtype=jnp.float32, plant: plants.PlantParams | None = None) -> Carry:
+def init_carry(model: mjx.Model, dtype=jnp.float32, plant: plants.PlantParams | None = None,
+               min_buffer: int = 0) -> Carry:
     """Rest at q = qdot = 0 (point O), z_hat = 0, empty metrics.
 
     ``plant`` (host arrays, batched or not): where it has an interface profile, the carry gets its state,
-    with a delay buffer as long as the plant's (batch's) largest ``delay_steps``.
+    with a delay buffer as long as the plant's (batch's) largest ``delay_steps``, and at least
+    ``min_buffer`` (so that chunks with smaller delays keep the same shapes).
     """
     with quiet_import():
         data = mjx.make_data(model, impl="jax")
     iface = None
     if plant is not None and plant.interface is not None:
-        iface = itf.init_state(itf.buffer_length(plant.interface), dtype)
+        iface = itf.init_state(max(min_buffer, itf.buffer_length(plant.interface)), dtype)
     return Carry(data=data, ctrl=init_state(dtype), acc=metrics.init(dtype), iface=iface)
 
 
@@ -253,8 +255,9 @@ def rollout(params: Params, sim: SimConfig, carry: Carry, ref: RefSample, record
     return jax.lax.scan(step, carry, ref)
 
 
-def _chunk_length(n_steps: int, target: int) -> int:
-    """Largest divisor of ``n_steps`` not above ``target`` (the time-chunk length of ``simulate``)."""
+def chunk_length(n_steps: int, target: int) -> int:
+    """Largest divisor of ``n_steps`` not above ``target``: the time-chunk length of ``simulate`` and of the
+    checkpointed tuning rollout (``asmc_jax.tuning``)."""
     for k in range(min(target, n_steps), 0, -1):
         if n_steps % k == 0:
             return k
@@ -305,7 +308,7 @@ def simulate(
     # arrays where the first saw uncommitted ones, and compiles again.
     device = jax.devices()[0]
     params, carry, ref = jax.device_put((params, carry, ref), device)
-    k = _chunk_length(sim.n_steps, max(1, int(round(chunk_seconds / sim.control_period))))
+    k = chunk_length(sim.n_steps, max(1, int(round(chunk_seconds / sim.control_period))))
     pieces = []
     for start in range(0, sim.n_steps, k):
         ref_chunk = jax.tree_util.tree_map(lambda x: x[start:start + k], ref)

@@ -310,6 +310,19 @@ def noise_seeds(seed: int, stream: int, n: int) -> list[int]:
     return [int(x) for x in ss.generate_state(n, np.uint32)]
 
 
+#: Scenario streams of a seed: each batch draws its scenarios and noise seeds from its own stream.
+STREAMS = {"train": 0, "val": 1, "heldout": 2}
+
+
+def profiled_batch(cfg: TuneConfig, stream: str, n: int) -> list[Scenario]:
+    """The n scenarios of ``stream`` ("train", "val", "heldout") of ``cfg.seed``: drawn by ``sample_batch``
+    from ``fold_in(key(seed), stream)``, named ``<stream><i>``, under ``cfg.profile`` with per-scenario
+    noise seeds of the same stream (``noise_seeds``)."""
+    k = STREAMS[stream]
+    drawn = sample_batch(jax.random.fold_in(jax.random.key(cfg.seed), k), n, cfg, stream)
+    return apply_profile(drawn, cfg.profile, noise_seeds(cfg.seed, k, n))
+
+
 def apply_profile(scenarios: list[Scenario], profile: str, seeds: list[int]) -> list[Scenario]:
     """The one place where the tuning config's interface profile meets the scenarios.
 
@@ -324,14 +337,6 @@ def apply_profile(scenarios: list[Scenario], profile: str, seeds: list[int]) -> 
 
 
 # ----------------------------------------------------------------------------------------- the loss
-
-
-def chunk_length(n_steps: int, target: int) -> int:
-    """Largest divisor of ``n_steps`` not above ``target``."""
-    for k in range(min(target, n_steps), 0, -1):
-        if n_steps % k == 0:
-            return k
-    return n_steps
 
 
 def chunked_rollout(params: rollout.Params, sim: rollout.SimConfig, carry, ref: rollout.RefSample,
@@ -405,7 +410,7 @@ class LossSpec:
     @classmethod
     def from_config(cls, cfg: TuneConfig) -> "LossSpec":
         sim = cfg.sim()
-        return cls(sim=sim, chunk_steps=chunk_length(sim.n_steps, cfg.time_chunk_steps), remat_steps=cfg.remat_steps,
+        return cls(sim=sim, chunk_steps=rollout.chunk_length(sim.n_steps, cfg.time_chunk_steps), remat_steps=cfg.remat_steps,
                    reduce=cfg.reduce, alpha=float(cfg.cvar_alpha), penalty=float(cfg.divergence_penalty),
                    scenario_clip=float(cfg.scenario_clip))
 

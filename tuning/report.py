@@ -16,7 +16,6 @@ from __future__ import annotations
 import dataclasses
 from pathlib import Path
 
-import jax
 import numpy as np
 
 from asmc_jax import rollout
@@ -33,8 +32,7 @@ SATURATIONS = ("tanh", "sat")
 
 def heldout_scenarios(n: int, seed: int, profile: str):
     cfg = tn.TuneConfig(seed=seed, n_train=n, n_val=1, profile=profile, sampling=HELDOUT, fault_fraction=0.5)
-    drawn = tn.sample_batch(jax.random.fold_in(jax.random.key(seed), 2), n, cfg, "heldout")
-    return tn.apply_profile(drawn, profile, tn.noise_seeds(seed, 2, n))
+    return tn.profiled_batch(cfg, "heldout", n)
 
 
 def run(out_dir, mj_model, tuned: dict[str, Gains], n: int = 64, seed: int = 2024, profile: str = "realistic",

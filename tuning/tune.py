@@ -76,11 +76,8 @@ def prepare(cfg: tn.TuneConfig, mj_model, log=print) -> Problem:
     """Sample and profile the batches, build the data, normalise at the paper's gains (one forward run)."""
     spec = tn.LossSpec.from_config(cfg)
     dtype = tn.DTYPES[cfg.dtype]
-    key = jax.random.key(cfg.seed)
-    train_sc = tn.apply_profile(tn.sample_batch(jax.random.fold_in(key, 0), cfg.n_train, cfg, "train"),
-                                cfg.profile, tn.noise_seeds(cfg.seed, 0, cfg.n_train))
-    val_sc = tn.apply_profile(tn.sample_batch(jax.random.fold_in(key, 1), cfg.n_val, cfg, "val"),
-                              cfg.profile, tn.noise_seeds(cfg.seed, 1, cfg.n_val))
+    train_sc = tn.profiled_batch(cfg, "train", cfg.n_train)
+    val_sc = tn.profiled_batch(cfg, "val", cfg.n_val)
     weights = (cfg.w_e, cfg.w_tau, cfg.w_c)
     # Commit every input to the device, as the outputs are: otherwise the second call sees committed
     # arrays where the first saw uncommitted ones, and compiles again (as in rollout.simulate).
@@ -266,10 +263,7 @@ def memory_estimate(cfg: tn.TuneConfig, mj_model) -> dict:
     """Compiled memory of one train step (XLA's memory_analysis, where the backend reports it)."""
     spec = tn.LossSpec.from_config(cfg)
     dtype = tn.DTYPES[cfg.dtype]
-    key = jax.random.key(cfg.seed)
-    sc = tn.apply_profile(tn.sample_batch(jax.random.fold_in(key, 0), cfg.n_train, cfg, "train"), cfg.profile,
-                          tn.noise_seeds(cfg.seed, 0, cfg.n_train))
-    data = tn.make_loss_data(mj_model, sc, spec, dtype)
+    data = tn.make_loss_data(mj_model, tn.profiled_batch(cfg, "train", cfg.n_train), spec, dtype)
     theta = jnp.asarray(tn.theta_from_gains(cfg.initial_gains), dtype)
     opt_state = make_optimizer(cfg.lr, cfg.clip).init(theta)
     lo = hi = theta
