@@ -5,22 +5,44 @@ The 12 gains (b, h, psi, sigma per joint) are tuned as theta = log(gains), an ar
 theta is clipped into [log lo, log hi] after every update, so a gain that ends at a bound is visible
 (``pinned``: within ``PIN_TOL`` of a bound in log space, i.e. within 1% of the bound's value).
 
-Loss over a batch of scenarios i = 1..N (per-scenario terms from the rollout's ``metrics.Accumulator``):
+Loss over a batch of scenarios i = 1..N (per-scenario terms t_i,k from the rollout's
+``metrics.Accumulator``: k = ise_p, tau_sq, tau_tv), with one of two per-scenario transforms:
 
-    l_i = w_e ise_p,i / ref_e + w_tau tau_sq,i / ref_tau + w_c tau_tv,i / ref_c
+    "linear":  l_i = w_e ise_p,i / ref_e + w_tau tau_sq,i / ref_tau + w_c tau_tv,i / ref_c
+    "log":     l_i = w_e log(ise_p,i / ref_i,e) + w_tau log(tau_sq,i / ref_i,tau) + w_c log(tau_tv,i / ref_i,c)
     J   = mean_i l_i                    (reduce "mean")
         | mean of the worst ceil(alpha N) l_i   (reduce "cvar", alpha = ``cvar_alpha``)
+        | w_e m_e + mu [w_tau relu(m_tau - log B_tau) + w_c relu(m_c - log B_c)]   (reduce "budget", log only)
+
+where, for "budget", m_k = mean_i log(t_i,k / ref_i,k) is the batch's mean log-ratio of term k, mu =
+``budget_weight`` and B_tau, B_c = ``budget_tau``, ``budget_c`` (ratios to the paper's gains, default 1).
+"budget" minimises the tracking term with the torque and the chattering held to a budget: an exact
+penalty, so for mu above the constraints' Lagrange multipliers the optimum sits on the budget. It is the
+form of issue 6's target (tracking better, torque and chattering no higher). A weighted sum of the
+three log-ratios has no interior optimum under the realistic profile (measured: weights (1, 1, 1) drive
+every gain up, towards tracking; (1, 3, 3) drive them down, towards torque), because the trade-off
+between tracking and noise-driven torque is close to a straight line in log space.
 
 with ise_p = integral of |e_p|^2 dt (m^2 s), tau_sq = integral of |tau_c|^2 dt (N^2 m^2 s), tau_tv = the
-total variation of tau_c (chattering, N m). ``ref_*`` are the batch means of each term at the paper's
-gains (tanh saturation) on the training batch, so every term is 1 at the paper's gains and the default
-weights (1, 1, 1) weigh a relative change of each equally. A scenario that diverges (``acc.diverged``
-or a non-finite term) scores ``divergence_penalty`` with a zero gradient.
+total variation of tau_c (chattering, N m). Both normalise at the paper's gains (tanh saturation):
+"linear" by the batch means ref_k of each term on the training batch, so every term is 1 at the paper's
+gains and the weights (1, 1, 1) weigh a relative change of each term's batch mean equally; "log" by each
+scenario's own terms ref_i,k, so J = 0 at the paper's gains and J is the weighted mean log-ratio to them
+(the log of a geometric mean). The linear mean is dominated by the worst scenarios: under the
+realistic profile, the paper gains' batch mean of tau_sq is 50-100x its median (a few scenarios wind
+the adaptive gain up against the servo limit), so it tunes those few scenarios. The log transform weighs
+a relative change in every scenario equally; its gradient d l_i = sum_k w_k d t_i,k / t_i,k cannot be
+dominated by a scenario whose terms are large. A scenario that diverges (``acc.diverged`` or a
+non-finite term) scores ``divergence_penalty`` (linear; log: sum_k w_k log(divergence_penalty)) with a
+zero gradient.
 
-Gradients are taken per scenario (``vmap`` of ``value_and_grad``) and combined with the reduction's
-weights (1/N, or 1/k on the worst k for CVaR, which is the CVaR's subgradient); a diverged scenario's
-gradient is masked with ``jnp.where`` so its NaNs cannot reach the sum, and each scenario's gradient is
-clipped to norm ``scenario_clip`` (counted in the history) before the global-norm clip of the optimiser. Memory is bounded by
+Gradients: one reverse pass through the batch. ``jax.vjp`` of the batch's terms (N, 3) with respect to
+a per-scenario copy of theta (N, 4, 3) runs the rollouts forward; J is a function of the terms matrix
+alone (``reduce_terms``), so dJ/dterms is cheap; the pullback of dJ/dterms gives each scenario's
+contribution c_i to dJ/dtheta (for "mean", c_i = grad l_i / N; for "cvar" the subgradient, 1/k on the
+worst k). A diverged scenario's contribution is masked with ``jnp.where`` so its NaNs cannot reach the
+sum, and each N c_i (the scenario's gradient at the scale of the whole batch's) is clipped to norm
+``scenario_clip`` (counted in the history) before the global-norm clip of the optimiser. Memory is bounded by
 ``chunked_rollout``: an outer ``lax.scan`` over time chunks of K control steps, each chunk a
 ``jax.checkpoint`` of ``rollout.rollout``, so reverse mode stores one carry per chunk boundary plus one
 chunk's internals.
@@ -51,7 +73,8 @@ DEFAULT_RANGES = {"b": (1.0, 200.0), "h": (1e-3, 10.0), "psi": (1.0, 1e4), "sigm
 #: A gain counts as pinned at a bound when |log(gain) - log(bound)| <= PIN_TOL (within 1%).
 PIN_TOL = 0.01
 PROFILES = ("ideal", "realistic")
-REDUCTIONS = ("mean", "cvar")
+REDUCTIONS = ("mean", "cvar", "budget")
+TRANSFORMS = ("linear", "log")
 DTYPES = {"float32": jnp.float32, "float64": jnp.float64}
 
 
@@ -94,13 +117,19 @@ class TuneConfig:
       iterations, lr, clip: Adam steps on theta = log(gains), learning rate (log units per step), and
         the global-norm gradient clip.
       w_e, w_tau, w_c: weights of the tracking, torque and chattering terms (> 0; see the module doc).
-      reduce, cvar_alpha: "mean", or "cvar": the mean of the worst ceil(alpha N) scenario losses.
+      transform: per-scenario loss, "linear" (default: terms over the batch means at the paper's gains)
+        or "log" (log-ratios to the scenario's own terms at the paper's gains; module doc).
+      reduce, cvar_alpha: "mean", or "cvar": the mean of the worst ceil(alpha N) scenario losses, or
+        "budget" (needs transform "log"): the tracking log-ratio with the torque and chattering
+        log-ratios held to a budget (module doc).
+      budget_weight, budget_tau, budget_c: mu, B_tau and B_c of "budget" (B: ratios to the paper's gains).
       time_chunk_steps: control steps per ``jax.checkpoint`` chunk (the largest divisor of the horizon's
         steps not above it is used).
       remat_steps: also checkpoint every control step inside a chunk (less memory, ~1.3x compute).
-      divergence_penalty: loss of a diverged scenario (normalised units; 3 is the paper gains' loss).
-      scenario_clip: each scenario's gradient d l_i / d theta is scaled down to this
-        norm before the reduction. Typical per-scenario gradients are O(1) (measured: |d log term /
+      divergence_penalty: loss of a diverged scenario (linear: normalised units, 3 is the paper gains'
+        loss; log: every term counts as this many times its value at the paper's gains).
+      scenario_clip: each scenario's gradient (N times its contribution to dJ/dtheta: d l_i / d theta
+        under "mean") is scaled down to this norm before the sum. Typical per-scenario gradients are O(1) (measured: |d log term /
         d theta| <= 4 at the paper's gains); a rare scenario whose gradient explodes (seen: a batch
         gradient norm of 5e15 in float32 over 0.5 s, from one scenario; the sensitivity of a stick-slip
         transition of the stiff Coulomb friction) would otherwise set the whole step's direction.
@@ -126,8 +155,12 @@ class TuneConfig:
     w_e: float = 1.0
     w_tau: float = 1.0
     w_c: float = 1.0
+    transform: str = "linear"
     reduce: str = "mean"
     cvar_alpha: float = 0.1
+    budget_weight: float = 10.0
+    budget_tau: float = 1.0
+    budget_c: float = 1.0
     time_chunk_steps: int = 100
     remat_steps: bool = False
     divergence_penalty: float = 30.0
@@ -150,10 +183,17 @@ class TuneConfig:
         _number(f"{w}.clip", self.clip, 0.0, lo_open=True)
         for name in ("w_e", "w_tau", "w_c"):
             _number(f"{w}.{name}", getattr(self, name), 0.0, lo_open=True)
+        if self.transform not in TRANSFORMS:
+            raise InputError(f"{w}.transform: must be one of {list(TRANSFORMS)}, got {self.transform!r}")
         if self.reduce not in REDUCTIONS:
             raise InputError(f"{w}.reduce: must be one of {list(REDUCTIONS)}, got {self.reduce!r}")
         _number(f"{w}.cvar_alpha", self.cvar_alpha, 0.0, 1.0, lo_open=True)
-        _number(f"{w}.divergence_penalty", self.divergence_penalty, 0.0, lo_open=True)
+        for name in ("budget_weight", "budget_tau", "budget_c"):
+            _number(f"{w}.{name}", getattr(self, name), 0.0, lo_open=True)
+        if self.reduce == "budget" and self.transform != "log":
+            raise InputError(f"{w}.reduce: 'budget' needs transform 'log', got transform {self.transform!r}")
+        _number(f"{w}.divergence_penalty", self.divergence_penalty, 1.0 if self.transform == "log" else 0.0,
+                lo_open=True)
         _number(f"{w}.scenario_clip", self.scenario_clip, 0.0, lo_open=True)
         if not isinstance(self.remat_steps, bool):
             raise InputError(f"{w}.remat_steps: must be true or false, got {self.remat_steps!r}")
@@ -368,10 +408,34 @@ def scenario_terms(acc) -> tuple[jax.Array, jax.Array]:
     return terms, bad
 
 
-def scenario_loss(terms, bad, weights, norm, penalty):
-    """l_i = sum_k w_k terms_k / norm_k, or ``penalty`` where ``bad`` (double where: NaN-safe)."""
-    safe = jnp.where(bad, jnp.ones_like(terms), terms)
+def scenario_loss(terms, bad, weights, norm, penalty, transform: str = "linear"):
+    """One scenario's loss (module doc): "linear" sum_k w_k terms_k / norm_k, or ``penalty`` where ``bad``;
+    "log" sum_k w_k log(terms_k / norm_k), or sum_k w_k log(penalty) where ``bad``. Double where: NaN-safe,
+    and a term of exactly 0 is floored at 1e-30 of its norm (log only)."""
+    safe = jnp.where(bad, norm, terms)
+    if transform == "log":
+        ratio = jnp.maximum(safe / norm, jnp.asarray(1e-30, terms.dtype))
+        return jnp.where(bad, jnp.sum(weights) * jnp.log(jnp.asarray(penalty, terms.dtype)), jnp.sum(weights * jnp.log(ratio)))
     return jnp.where(bad, jnp.asarray(penalty, terms.dtype), jnp.sum(weights * safe / norm))
+
+
+def normalisation(terms, bad, transform: str) -> np.ndarray:
+    """Per-scenario norms (N, 3) from the terms (N, 3) at the paper's gains (host side, float64).
+
+    "linear": every row is the batch mean over the scenarios that did not diverge. "log": row i is
+    scenario i's own terms; a scenario that diverged (or has a term <= 0) under the paper's gains takes
+    the batch mean instead. A mean of 0 (a term that is 0 in every scenario) becomes 1.
+    """
+    terms, bad = np.asarray(terms, np.float64), np.asarray(bad, bool)
+    if bad.all():
+        raise RuntimeError("tune: every scenario diverges under the paper's gains; cannot normalise")
+    mean = terms[~bad].mean(axis=0)
+    mean = np.where(mean > 0, mean, 1.0)
+    norm = np.broadcast_to(mean, terms.shape).copy()
+    if transform == "log":
+        own = ~bad[:, None] & (terms > 0) & np.isfinite(terms)
+        norm = np.where(own, terms, norm)
+    return norm
 
 
 def n_worst(n: int, alpha: float) -> int:
@@ -394,6 +458,19 @@ def reduce_losses(losses, reduce: str, alpha: float):
     return jnp.sum(reduce_weights(losses, reduce, alpha) * losses)
 
 
+def reduce_terms(terms, bad, weights, norm, spec: "LossSpec"):
+    """(J, per-scenario losses (N,)) of a batch's terms (N, 3), bad (N,), norms (N, 3) (module doc)."""
+    losses = jax.vmap(lambda t, b, n: scenario_loss(t, b, weights, n, spec.penalty, spec.transform))(terms, bad, norm)
+    if spec.reduce != "budget":
+        return reduce_losses(losses, spec.reduce, spec.alpha), losses
+    safe = jnp.where(bad[:, None], norm, terms)
+    logs = jnp.log(jnp.maximum(safe / norm, jnp.asarray(1e-30, terms.dtype)))
+    logs = jnp.where(bad[:, None], jnp.log(jnp.asarray(spec.penalty, terms.dtype)), logs)
+    m = jnp.mean(logs, axis=0)
+    over = jax.nn.relu(m[1:] - jnp.log(jnp.asarray([spec.budget_tau, spec.budget_c], terms.dtype)))
+    return weights[0] * m[0] + spec.budget_weight * jnp.sum(weights[1:] * over), losses
+
+
 @dataclasses.dataclass(frozen=True)
 class LossSpec:
     """Static description of the loss (hashable: a jit static argument)."""
@@ -406,20 +483,25 @@ class LossSpec:
     penalty: float
     scenario_clip: float = 10.0
     saturation: str = "tanh"
+    transform: str = "linear"
+    budget_weight: float = 10.0
+    budget_tau: float = 1.0
+    budget_c: float = 1.0
 
     @classmethod
     def from_config(cls, cfg: TuneConfig) -> "LossSpec":
         sim = cfg.sim()
         return cls(sim=sim, chunk_steps=rollout.chunk_length(sim.n_steps, cfg.time_chunk_steps), remat_steps=cfg.remat_steps,
                    reduce=cfg.reduce, alpha=float(cfg.cvar_alpha), penalty=float(cfg.divergence_penalty),
-                   scenario_clip=float(cfg.scenario_clip))
+                   scenario_clip=float(cfg.scenario_clip), transform=cfg.transform,
+                   budget_weight=float(cfg.budget_weight), budget_tau=float(cfg.budget_tau), budget_c=float(cfg.budget_c))
 
 
 @jax.tree_util.register_dataclass
 @dataclasses.dataclass(frozen=True)
 class LossData:
     """What the loss reads (traced): MJX model, plants (leading axis: scenario), nominal model, reference,
-    initial carry, weights (3,) and normalisation (3,)."""
+    initial carry, weights (3,) and per-scenario normalisation (N, 3) (``normalisation``)."""
 
     model: Any
     plant: plants.PlantParams
@@ -441,29 +523,26 @@ def scenario_rollout_terms(theta, data: LossData, plant, spec: LossSpec):
 def evaluate(theta, data: LossData, spec: LossSpec):
     """Forward only: dict of J, per-scenario losses (N,), terms (N, 3) and bad (N,)."""
     terms, bad = jax.vmap(lambda p: scenario_rollout_terms(theta, data, p, spec))(data.plant)
-    losses = jax.vmap(lambda t, b: scenario_loss(t, b, data.weights, data.norm, spec.penalty))(terms, bad)
-    return dict(loss=reduce_losses(losses, spec.reduce, spec.alpha), losses=losses, terms=terms, bad=bad)
+    loss, losses = reduce_terms(terms, bad, data.weights, data.norm, spec)
+    return dict(loss=loss, losses=losses, terms=terms, bad=bad)
 
 
 def loss_and_grad(theta, data: LossData, spec: LossSpec):
-    """(J, dJ/dtheta (4, 3), aux) with per-scenario gradients masked where a scenario is bad."""
-
-    def one(p):
-        def f(th):
-            terms, bad = scenario_rollout_terms(th, data, p, spec)
-            return scenario_loss(terms, bad, data.weights, data.norm, spec.penalty), (terms, bad)
-
-        (l, aux), g = jax.value_and_grad(f, has_aux=True)(theta)
-        return l, g, aux
-
-    losses, grads, (terms, bad) = jax.vmap(one)(data.plant)
-    w = reduce_weights(losses, spec.reduce, spec.alpha)
+    """(J, dJ/dtheta (4, 3), aux): one forward and one reverse pass through the batch (module doc), with
+    each scenario's contribution masked where it is bad or non-finite and clipped."""
+    n = data.norm.shape[0]
+    thetas = jnp.broadcast_to(theta, (n,) + theta.shape)
+    batch = lambda ths: jax.vmap(lambda th, p: scenario_rollout_terms(th, data, p, spec))(ths, data.plant)
+    terms, pullback, bad = jax.vjp(batch, thetas, has_aux=True)
+    (loss, losses), d_terms = jax.value_and_grad(reduce_terms, has_aux=True)(terms, bad, data.weights, data.norm, spec)
+    d_terms = jnp.where(bad[:, None] | ~jnp.isfinite(d_terms), jnp.zeros_like(d_terms), d_terms)
+    (grads,) = pullback(d_terms)
     grads = jnp.where(bad[:, None, None] | ~jnp.isfinite(grads), jnp.zeros_like(grads), grads)
-    norms = jnp.sqrt(jnp.sum(grads**2, axis=(1, 2)))
+    norms = n * jnp.sqrt(jnp.sum(grads**2, axis=(1, 2)))
     clipped = norms > spec.scenario_clip
     scale = jnp.where(clipped, spec.scenario_clip / jnp.where(clipped, norms, 1.0), 1.0)
-    grad = jnp.tensordot(jax.lax.stop_gradient(w), grads * scale[:, None, None], axes=1)
-    return jnp.sum(w * losses), grad, dict(losses=losses, terms=terms, bad=bad, clipped=clipped, scenario_grad_norm=norms)
+    grad = jnp.sum(grads * scale[:, None, None], axis=0)
+    return loss, grad, dict(losses=losses, terms=terms, bad=bad, clipped=clipped, scenario_grad_norm=norms)
 
 
 def make_loss_data(mj_model, scenarios: list[Scenario], spec: LossSpec, dtype, weights=(1.0, 1.0, 1.0),
@@ -481,4 +560,4 @@ def make_loss_data(mj_model, scenarios: list[Scenario], spec: LossSpec, dtype, w
     return LossData(model=model, plant=plant, nominal=NOMINAL.astype(dtype),
                     ref=rollout.make_reference(TrajectoryConfig(), spec.sim, dtype),
                     carry0=rollout.init_carry(model, dtype, host), weights=jnp.asarray(weights, dtype),
-                    norm=jnp.asarray(norm, dtype))
+                    norm=jnp.asarray(np.broadcast_to(np.asarray(norm, np.float64), (len(scenarios), 3)), dtype))

@@ -8,6 +8,7 @@ per-scenario masking and clipping, the reduction) is the same, and the RK4 step'
 would make the float64 train step compile about twice as long.
 """
 
+import dataclasses
 import json
 import math
 
@@ -47,6 +48,9 @@ def _tiny_config(**over):
     ("horizon", 0.1005, "tune: sim.horizon"),
     ("integrator", "rk45", "tune: sim.integrator"),
     ("bogus", 1, "tune: unknown field(s) ['bogus']"),
+    ("transform", "sqrt", "tune.transform: must be one of ['linear', 'log']"),
+    ("reduce", "budget", "tune.reduce: 'budget' needs transform 'log'"),
+    ("budget_tau", 0.0, "tune.budget_tau: must be a finite number > 0"),
 ])
 def test_bad_config_is_a_one_line_error(field, value, message):
     with pytest.raises(InputError) as exc:
@@ -82,6 +86,58 @@ def test_cvar_against_numpy():
         assert abs(float(tn.reduce_losses(jnp.asarray(x), "mean", alpha)) - x.mean()) <= 1e-6
         w = np.asarray(tn.reduce_weights(jnp.asarray(x), "cvar", alpha))
         assert np.isclose(w.sum(), 1) and (w > 0).sum() == k
+
+
+def test_log_penalty_must_exceed_one():
+    """log(penalty) must be > 0, or a diverged scenario would score better than the paper's gains."""
+    with pytest.raises(InputError, match=r"tune.divergence_penalty: must be a finite number > 1"):
+        _tiny_config(transform="log", divergence_penalty=0.5)
+    _tiny_config(transform="linear", divergence_penalty=0.5)
+
+
+def test_transforms_and_normalisation_against_numpy():
+    rng = np.random.default_rng(1)
+    terms = rng.lognormal(size=(6, 3))
+    bad = np.array([False, True, False, False, False, False])
+    terms[1] = np.nan
+    w = np.array([1.0, 2.0, 0.5])
+    mean = terms[~bad].mean(axis=0)
+    lin = tn.normalisation(terms, bad, "linear")
+    assert np.allclose(lin, mean[None, :])
+    own = tn.normalisation(terms, bad, "log")
+    assert np.allclose(own[~bad], terms[~bad]) and np.allclose(own[1], mean)  # the diverged one: batch mean
+    theta_terms = terms * rng.uniform(0.5, 2.0, size=terms.shape)  # the terms at other gains
+    for transform, norm in (("linear", lin), ("log", own)):
+        got = np.array([float(tn.scenario_loss(jnp.asarray(t), jnp.asarray(b), jnp.asarray(w), jnp.asarray(n), 30.0,
+                                               transform)) for t, b, n in zip(theta_terms, bad, norm)])
+        ref = (np.sum(w * theta_terms / norm, axis=1) if transform == "linear"
+               else np.sum(w * np.log(theta_terms / norm), axis=1))
+        ref[1] = 30.0 if transform == "linear" else w.sum() * np.log(30.0)
+        np.testing.assert_allclose(got, ref, rtol=1e-6)
+    with pytest.raises(RuntimeError, match="every scenario diverges"):
+        tn.normalisation(terms, np.ones(6, bool), "log")
+
+
+def test_budget_reduction_against_numpy():
+    """J = w_e m_e + mu sum_k w_k relu(m_k - log B_k), m_k the mean log-ratio of term k; a diverged
+    scenario counts log(penalty) in every term."""
+    rng = np.random.default_rng(2)
+    norm = rng.lognormal(size=(8, 3))
+    bad = np.zeros(8, bool)
+    bad[3] = True
+    w = np.array([1.0, 0.5, 2.0])
+    cfg = _tiny_config(transform="log", reduce="budget", budget_weight=7.0, budget_tau=1.1, budget_c=0.9)
+    spec = tn.LossSpec.from_config(cfg)
+    for scale in ((0.5, 1.3, 0.7), (2.0, 0.8, 1.0), (0.9, 1.0, 1.2)):
+        terms = norm * np.asarray(scale) * rng.uniform(0.9, 1.1, size=norm.shape)
+        logs = np.log(terms / norm)
+        logs[3] = np.log(cfg.divergence_penalty)
+        m = logs.mean(axis=0)
+        ref = w[0] * m[0] + 7.0 * (w[1] * max(0.0, m[1] - np.log(1.1)) + w[2] * max(0.0, m[2] - np.log(0.9)))
+        terms[3] = np.nan
+        got, losses = tn.reduce_terms(jnp.asarray(terms), jnp.asarray(bad), jnp.asarray(w), jnp.asarray(norm), spec)
+        assert abs(float(got) - ref) <= 1e-6 * max(1.0, abs(ref)), (scale, float(got), ref)  # float32
+        assert np.allclose(np.asarray(losses)[~bad], (w * np.log(terms / norm)).sum(axis=1)[~bad])
 
 
 def test_gain_space_round_trip_and_pinned():
@@ -146,6 +202,24 @@ def test_reproducible_from_the_seed(tiny):
     assert a["history"][0]["loss"] == pytest.approx(3.0, rel=1e-9)  # normalised at the paper's gains
 
 
+def test_log_transform_is_zero_at_the_paper_gains(tiny, mj_model):
+    """Per-scenario normalisation: J and every l_i are log(1) = 0 at the paper's gains, training and validation."""
+    from tuning import tune
+
+    cfg, *_ = tiny
+    with jax.enable_x64(True):
+        cfg = dataclasses.replace(cfg, transform="log")
+        prob = tune.prepare(cfg, mj_model, log=lambda m: None)
+        theta = jax.device_put(jnp.asarray(prob.theta0, jnp.float64), jax.devices()[0])
+        for data in (prob.train, prob.val):
+            out = tune.eval_fn(theta, data, prob.spec)
+            assert not np.asarray(out["bad"]).any()
+            np.testing.assert_allclose(np.asarray(out["losses"]), 0.0, atol=1e-12)
+        # and not 0 elsewhere: 10% larger gains change every scenario's loss
+        out = tune.eval_fn(theta + 0.1, prob.train, prob.spec)
+        assert np.all(np.abs(np.asarray(out["losses"])) > 1e-6)
+
+
 def test_gradient_matches_central_differences_float64(tiny):
     """d J / d theta (all 12 log-gains) of the train step against central differences of the forward loss."""
     from tuning import tune
@@ -197,3 +271,18 @@ def test_heldout_report_tables_and_figure(tmp_path, monkeypatch):
     md = (tmp_path / "report.md").read_text()
     assert "| stiff | tanh |" in md and "| paper | sat |" in md
     assert (tmp_path / "heldout.png").stat().st_size > 0
+
+
+def test_cmaes_comparison_counts_rollouts_with_negative_losses():
+    """The log transform's losses are negative once better than the paper's: the 0.1% tolerance is on |J|,
+    and a record's tuples compare equal to a loaded history's lists."""
+    from tuning.cmaes import compare_runs
+
+    cfg = {"sampling": {"scale_range": (0.8, 1.2)}, "n_train": 4}
+    cma = {"final_best_loss": -1.0, "config": cfg,
+           "generations": [{"rollouts": 32 * (g + 1), "best_so_far": b} for g, b in enumerate((-0.2, -0.5, -0.9995, -1.0))]}
+    grad = {"n_train": 4, "config": json.loads(json.dumps(cfg)),
+            "history": [{"iteration": i, "loss": l} for i, l in enumerate((0.0, -0.4, None, -1.2, -0.1))]}
+    c = compare_runs(cma, grad)
+    assert c["grad_rollouts_to_reach"] == 16 and c["cmaes_rollouts"] == 128 and c["ratio"] == 16 / 128
+    assert c["cmaes_rollouts_to_within_0.1pct"] == 96 and c["meets_one_fifth"] and c["same_config"]

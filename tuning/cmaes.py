@@ -103,8 +103,10 @@ def compare_runs(cma_record: dict, grad_history: dict) -> dict:
     reach = next(((h["iteration"] + 1) * grad_history["n_train"] for h in grad_history["history"]
                   if h["loss"] is not None and h["loss"] <= target), None)
     # CMA-ES: the first generation whose best-so-far is already within 0.1% of its final best
-    cma_reach = next(g["rollouts"] for g in cma_record["generations"] if g["best_so_far"] <= target * (1 + 1e-3))
-    same = grad_history["config"] == cma_record["config"]
+    # (the log transform's losses can be negative: the tolerance is taken on |target|)
+    cma_reach = next(g["rollouts"] for g in cma_record["generations"] if g["best_so_far"] <= target + 1e-3 * abs(target))
+    # through JSON, so that the record's tuples and the loaded history's lists compare equal
+    same = json.loads(json.dumps(grad_history["config"])) == json.loads(json.dumps(cma_record["config"]))
     return {"target_loss": target, "cmaes_rollouts": cma_rollouts, "cmaes_rollouts_to_within_0.1pct": cma_reach,
             "grad_rollouts_to_reach": reach, "ratio": None if reach is None else reach / cma_rollouts,
             "meets_one_fifth": None if reach is None else reach <= cma_rollouts / 5, "same_config": same}
@@ -128,11 +130,12 @@ def curve_figure(record: dict, grad: dict | None, path) -> Path:
         h = [x for x in grad["history"] if x["loss"] is not None]
         ax.plot([(x["iteration"] + 1) * grad["n_train"] for x in h], [x["loss"] for x in h], color="C0",
                 label="gradient (Adam), 1 rollout = 1 value-and-gradient")
+    cfg = record["config"]
     ax.set_xscale("log")
-    ax.set_yscale("log")
+    if cfg.get("transform", "linear") == "linear":
+        ax.set_yscale("log")  # the log transform's J is a log-ratio, negative once better than the paper's
     ax.set_xlabel("rollouts spent (scenario simulations)")
     ax.set_ylabel("training loss J")
-    cfg = record["config"]
     ax.set_title(f"loss against rollouts, {cfg['profile']} profile, {cfg['n_train']} scenarios x {cfg['horizon']:g} s")
     ax.grid(True, which="both", alpha=0.3)
     ax.legend()

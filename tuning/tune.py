@@ -3,7 +3,8 @@
 Writes into ``--out``:
   gains.json     the final gains, in the gains format of ``asmc validate`` (tanh saturation)
   history.json   the config, the normalisation, and per iteration: loss, gradient norm, diverged count,
-                 gains (and the validation loss where evaluated); the outcome (finished / non-finite
+                 gains, the worst training scenario (name, loss) and the median scenario loss (and the
+                 validation loss where evaluated); the outcome (finished / non-finite
                  stop), the pinned-gain and validation-rise checks, timings
   loss.png       training and validation loss against iteration
 
@@ -58,7 +59,8 @@ def train_step(theta, opt_state, data, lo, hi, spec, lr, clip):
 
 @dataclasses.dataclass
 class Problem:
-    """A prepared tuning problem: spec, training and validation data (normalised), theta0, box."""
+    """A prepared tuning problem: spec, training and validation data (normalised), theta0, box; ``norm``
+    (3,) is the training batch's mean normalisation (for the record)."""
 
     cfg: tn.TuneConfig
     spec: tn.LossSpec
@@ -88,14 +90,21 @@ def prepare(cfg: tn.TuneConfig, mj_model, log=print) -> Problem:
     log(f"tune: normalising at the paper's gains on {cfg.n_train} training scenarios x {cfg.horizon:g} s "
         f"(compiling the forward rollout)...")
     ref = eval_fn(theta_paper, train, spec)
-    terms, bad = np.asarray(ref["terms"], np.float64), np.asarray(ref["bad"])
-    if bad.all():
-        raise RuntimeError("tune: every training scenario diverges under the paper's gains; cannot normalise")
-    norm = terms[~bad].mean(axis=0)
-    norm = np.where(norm > 0, norm, 1.0)
-    norm_dev = jax.device_put(jnp.asarray(norm, dtype), device)
-    train = dataclasses.replace(train, norm=norm_dev)
-    val = dataclasses.replace(val, norm=norm_dev)
+    try:
+        norm_train = tn.normalisation(ref["terms"], ref["bad"], cfg.transform)
+    except RuntimeError:
+        raise RuntimeError("tune: every training scenario diverges under the paper's gains; cannot normalise") from None
+    if cfg.transform == "log":
+        # each validation scenario is normalised by its own terms at the paper's gains
+        ref_val = eval_fn(theta_paper, val, spec)
+        norm_val = tn.normalisation(ref_val["terms"], ref_val["bad"], "log")
+    else:
+        # the validation batch is measured in the training batch's units
+        norm_val = np.broadcast_to(norm_train[0], (cfg.n_val, 3))
+    put = lambda x: jax.device_put(jnp.asarray(x, dtype), device)
+    train = dataclasses.replace(train, norm=put(norm_train))
+    val = dataclasses.replace(val, norm=put(norm_val))
+    norm = norm_train.mean(axis=0)
     theta0 = tn.theta_from_gains(cfg.initial_gains)
     return Problem(cfg, spec, dtype, train, val, theta0, cfg.space(), norm, [s.name for s in train_sc],
                    [s.name for s in val_sc])
@@ -154,7 +163,10 @@ def run(cfg: tn.TuneConfig, mj_model, out_dir, log=print, problem: Problem | Non
     record = {
         "config": cfg.to_json(), "command": command, "commit": git_commit(),
         "device": f"{device.platform}: {device.device_kind}", "n_train": cfg.n_train, "n_val": cfg.n_val,
+        "transform": cfg.transform,
         "norm": {"ise_p_m2s": float(prob.norm[0]), "tau_sq_N2m2s": float(prob.norm[1]), "tau_tv_Nm": float(prob.norm[2])},
+        "norm_note": ("batch means at the paper's gains" if cfg.transform == "linear" else
+                      "mean over the training scenarios of each one's own terms at the paper's gains"),
         "chunk_steps": spec.chunk_steps, "rollouts_per_iteration": cfg.n_train,
         "rollout_cost_note": "one value-and-gradient rollout per training scenario per iteration counts as one rollout",
         "history": [],
@@ -178,6 +190,11 @@ def run(cfg: tn.TuneConfig, mj_model, out_dir, log=print, problem: Problem | Non
                      "n_diverged": int(np.asarray(aux["bad"]).sum()),
                      "n_scenario_clipped": int(np.asarray(aux.get("clipped", np.zeros(1))).sum()),
                      "gains": tn.gains_json(np.asarray(theta))}
+            if "losses" in aux and prob.train_names:
+                losses_i = np.asarray(aux["losses"], np.float64)
+                worst = int(np.argmax(losses_i))
+                entry["worst_scenario"] = {"name": prob.train_names[worst], "loss": float(losses_i[worst]),
+                                           "median_loss": float(np.median(losses_i))}
             if it % cfg.val_every == 0:
                 entry["val_loss"] = val_loss if it == 0 else float(eval_fn(theta, prob.val, spec)["loss"])
             if not _finite(loss, gnorm):
@@ -250,9 +267,12 @@ def loss_figure(record: dict, path) -> Path:
     ax.plot(it, loss, color="C0", label=f"training ({record['n_train']} scenarios)")
     if val:
         ax.plot(*zip(*val), "o-", color="C1", ms=3, label=f"validation ({record['n_val']} scenarios)")
-    ax.set_yscale("log")
     ax.set_xlabel("iteration")
-    ax.set_ylabel(f"loss J ({cfg['reduce']}; 1 per term at the paper's gains)")
+    if cfg.get("transform", "linear") == "log":
+        ax.set_ylabel(f"loss J ({cfg['reduce']} of weighted log-ratios; 0 at the paper's gains)")
+    else:
+        ax.set_yscale("log")
+        ax.set_ylabel(f"loss J ({cfg['reduce']}; 1 per term at the paper's gains)")
     ax.set_title(f"gain tuning, {cfg['profile']} profile, {cfg['horizon']:g} s horizon, seed {cfg['seed']}")
     ax.grid(True, which="both", alpha=0.3)
     ax.legend()
