@@ -23,6 +23,12 @@ three log-ratios has no interior optimum under the realistic profile (measured: 
 every gain up, towards tracking; (1, 3, 3) drive them down, towards torque), because the trade-off
 between tracking and noise-driven torque is close to a straight line in log space.
 
+``log_cap`` c soft-caps every log-ratio (x -> c tanh(x / c), ``log_ratios``) before the sums and means
+above. Without it the budget's batch means are still set by the few scenarios that wind up: one of 16
+training scenarios with a tau_sq log-ratio of 10 moves m_tau by 0.6, so the other 15 are held to about
+0.55x of the paper's torque, and the jumps of that one scenario in and out of windup dominate the
+training loss.
+
 with ise_p = integral of |e_p|^2 dt (m^2 s), tau_sq = integral of |tau_c|^2 dt (N^2 m^2 s), tau_tv = the
 total variation of tau_c (chattering, N m). Both normalise at the paper's gains (tanh saturation):
 "linear" by the batch means ref_k of each term on the training batch, so every term is 1 at the paper's
@@ -123,6 +129,7 @@ class TuneConfig:
         "budget" (needs transform "log"): the tracking log-ratio with the torque and chattering
         log-ratios held to a budget (module doc).
       budget_weight, budget_tau, budget_c: mu, B_tau and B_c of "budget" (B: ratios to the paper's gains).
+      log_cap: null (default) or c > 0: each log-ratio x becomes c tanh(x / c) (``log_ratios``; log only).
       time_chunk_steps: control steps per ``jax.checkpoint`` chunk (the largest divisor of the horizon's
         steps not above it is used).
       remat_steps: also checkpoint every control step inside a chunk (less memory, ~1.3x compute).
@@ -161,6 +168,7 @@ class TuneConfig:
     budget_weight: float = 10.0
     budget_tau: float = 1.0
     budget_c: float = 1.0
+    log_cap: float | None = None
     time_chunk_steps: int = 100
     remat_steps: bool = False
     divergence_penalty: float = 30.0
@@ -190,6 +198,10 @@ class TuneConfig:
         _number(f"{w}.cvar_alpha", self.cvar_alpha, 0.0, 1.0, lo_open=True)
         for name in ("budget_weight", "budget_tau", "budget_c"):
             _number(f"{w}.{name}", getattr(self, name), 0.0, lo_open=True)
+        if self.log_cap is not None:
+            _number(f"{w}.log_cap", self.log_cap, 0.0, lo_open=True)
+            if self.transform != "log":
+                raise InputError(f"{w}.log_cap: needs transform 'log', got transform {self.transform!r}")
         if self.reduce == "budget" and self.transform != "log":
             raise InputError(f"{w}.reduce: 'budget' needs transform 'log', got transform {self.transform!r}")
         _number(f"{w}.divergence_penalty", self.divergence_penalty, 1.0 if self.transform == "log" else 0.0,
@@ -408,14 +420,27 @@ def scenario_terms(acc) -> tuple[jax.Array, jax.Array]:
     return terms, bad
 
 
-def scenario_loss(terms, bad, weights, norm, penalty, transform: str = "linear"):
-    """One scenario's loss (module doc): "linear" sum_k w_k terms_k / norm_k, or ``penalty`` where ``bad``;
-    "log" sum_k w_k log(terms_k / norm_k), or sum_k w_k log(penalty) where ``bad``. Double where: NaN-safe,
-    and a term of exactly 0 is floored at 1e-30 of its norm (log only)."""
+def log_ratios(terms, bad, norm, penalty, cap=None):
+    """log(terms / norm) of one scenario (3,) (or a batch, (N, 3) with bad (N, 1)); where ``bad``,
+    log(penalty) in every term. With ``cap`` (> 0), each is soft-capped to cap tanh(x / cap): linear near
+    0, bounded by +-cap, so a scenario that winds up (a log-ratio of 10 or more in tau_sq) neither sets
+    the batch mean nor, with tanh' ~ 0 there, the gradient. Double where: NaN-safe; a term of exactly 0
+    is floored at 1e-30 of its norm."""
     safe = jnp.where(bad, norm, terms)
+    logs = jnp.log(jnp.maximum(safe / norm, jnp.asarray(1e-30, terms.dtype)))
+    logs = jnp.where(bad, jnp.log(jnp.asarray(penalty, terms.dtype)), logs)
+    if cap is not None:
+        logs = cap * jnp.tanh(logs / cap)
+    return logs
+
+
+def scenario_loss(terms, bad, weights, norm, penalty, transform: str = "linear", cap=None):
+    """One scenario's loss (module doc): "linear" sum_k w_k terms_k / norm_k, or ``penalty`` where ``bad``;
+    "log" sum_k w_k ``log_ratios`` (soft-capped at ``cap`` if given), where ``bad`` log(penalty) in every
+    term. Double where: NaN-safe."""
     if transform == "log":
-        ratio = jnp.maximum(safe / norm, jnp.asarray(1e-30, terms.dtype))
-        return jnp.where(bad, jnp.sum(weights) * jnp.log(jnp.asarray(penalty, terms.dtype)), jnp.sum(weights * jnp.log(ratio)))
+        return jnp.sum(weights * log_ratios(terms, bad, norm, penalty, cap))
+    safe = jnp.where(bad, norm, terms)
     return jnp.where(bad, jnp.asarray(penalty, terms.dtype), jnp.sum(weights * safe / norm))
 
 
@@ -460,12 +485,11 @@ def reduce_losses(losses, reduce: str, alpha: float):
 
 def reduce_terms(terms, bad, weights, norm, spec: "LossSpec"):
     """(J, per-scenario losses (N,)) of a batch's terms (N, 3), bad (N,), norms (N, 3) (module doc)."""
-    losses = jax.vmap(lambda t, b, n: scenario_loss(t, b, weights, n, spec.penalty, spec.transform))(terms, bad, norm)
+    losses = jax.vmap(lambda t, b, n: scenario_loss(t, b, weights, n, spec.penalty, spec.transform, spec.log_cap))(
+        terms, bad, norm)
     if spec.reduce != "budget":
         return reduce_losses(losses, spec.reduce, spec.alpha), losses
-    safe = jnp.where(bad[:, None], norm, terms)
-    logs = jnp.log(jnp.maximum(safe / norm, jnp.asarray(1e-30, terms.dtype)))
-    logs = jnp.where(bad[:, None], jnp.log(jnp.asarray(spec.penalty, terms.dtype)), logs)
+    logs = log_ratios(terms, bad[:, None], norm, spec.penalty, spec.log_cap)
     m = jnp.mean(logs, axis=0)
     over = jax.nn.relu(m[1:] - jnp.log(jnp.asarray([spec.budget_tau, spec.budget_c], terms.dtype)))
     return weights[0] * m[0] + spec.budget_weight * jnp.sum(weights[1:] * over), losses
@@ -487,6 +511,7 @@ class LossSpec:
     budget_weight: float = 10.0
     budget_tau: float = 1.0
     budget_c: float = 1.0
+    log_cap: float | None = None
 
     @classmethod
     def from_config(cls, cfg: TuneConfig) -> "LossSpec":
@@ -494,7 +519,8 @@ class LossSpec:
         return cls(sim=sim, chunk_steps=rollout.chunk_length(sim.n_steps, cfg.time_chunk_steps), remat_steps=cfg.remat_steps,
                    reduce=cfg.reduce, alpha=float(cfg.cvar_alpha), penalty=float(cfg.divergence_penalty),
                    scenario_clip=float(cfg.scenario_clip), transform=cfg.transform,
-                   budget_weight=float(cfg.budget_weight), budget_tau=float(cfg.budget_tau), budget_c=float(cfg.budget_c))
+                   budget_weight=float(cfg.budget_weight), budget_tau=float(cfg.budget_tau), budget_c=float(cfg.budget_c),
+                   log_cap=None if cfg.log_cap is None else float(cfg.log_cap))
 
 
 @jax.tree_util.register_dataclass

@@ -140,6 +140,28 @@ def test_budget_reduction_against_numpy():
         assert np.allclose(np.asarray(losses)[~bad], (w * np.log(terms / norm)).sum(axis=1)[~bad])
 
 
+def test_log_cap_against_numpy():
+    """log_cap c: every log-ratio x becomes c tanh(x / c), the diverged scenario's log(penalty) too."""
+    rng = np.random.default_rng(3)
+    norm = rng.lognormal(size=(5, 3))
+    terms = norm * np.exp(rng.normal(scale=3.0, size=norm.shape))  # log-ratios of a few units
+    bad = np.array([False, False, True, False, False])
+    w = np.array([1.0, 2.0, 0.5])
+    x = np.log(terms / norm)
+    x[2] = np.log(30.0)
+    capped = 2.0 * np.tanh(x / 2.0)
+    cfg = _tiny_config(transform="log", reduce="budget", log_cap=2.0, budget_weight=4.0)
+    spec = tn.LossSpec.from_config(cfg)
+    got, losses = tn.reduce_terms(jnp.asarray(terms), jnp.asarray(bad), jnp.asarray(w), jnp.asarray(norm), spec)
+    m = capped.mean(axis=0)
+    ref = w[0] * m[0] + 4.0 * (w[1] * max(0.0, m[1]) + w[2] * max(0.0, m[2]))
+    assert abs(float(got) - ref) <= 1e-5 * max(1.0, abs(ref))
+    np.testing.assert_allclose(np.asarray(losses), (w * capped).sum(axis=1), rtol=1e-5)
+    assert np.abs(capped).max() < 2.0 and np.abs(x).max() > 2.0  # the cap was exercised
+    with pytest.raises(InputError, match="tune.log_cap: needs transform 'log'"):
+        _tiny_config(log_cap=2.0)
+
+
 def test_gain_space_round_trip_and_pinned():
     space = tn.GainSpace.from_ranges(tn.DEFAULT_RANGES)
     theta = tn.theta_from_gains({"b": [15, 200, 1.005], "h": [0.1] * 3, "psi": [60] * 3, "sigma": [1] * 3})
