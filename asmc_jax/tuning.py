@@ -485,12 +485,15 @@ def reduce_losses(losses, reduce: str, alpha: float):
 
 def reduce_terms(terms, bad, weights, norm, spec: "LossSpec"):
     """(J, per-scenario losses (N,)) of a batch's terms (N, 3), bad (N,), norms (N, 3) (module doc)."""
-    losses = jax.vmap(lambda t, b, n: scenario_loss(t, b, weights, n, spec.penalty, spec.transform, spec.log_cap))(
-        terms, bad, norm)
+    if spec.transform == "log":
+        # the (N, 3) log-ratios once: the per-scenario losses and the budget's means both read them
+        logs = log_ratios(terms, bad[:, None], norm, spec.penalty, spec.log_cap)
+        losses = logs @ weights
+    else:
+        losses = jax.vmap(lambda t, b, n: scenario_loss(t, b, weights, n, spec.penalty))(terms, bad, norm)
     if spec.reduce != "budget":
         return reduce_losses(losses, spec.reduce, spec.alpha), losses
-    logs = log_ratios(terms, bad[:, None], norm, spec.penalty, spec.log_cap)
-    m = jnp.mean(logs, axis=0)
+    m = jnp.mean(logs, axis=0)  # "budget" needs transform "log" (TuneConfig checks it)
     over = jax.nn.relu(m[1:] - jnp.log(jnp.asarray([spec.budget_tau, spec.budget_c], terms.dtype)))
     return weights[0] * m[0] + spec.budget_weight * jnp.sum(weights[1:] * over), losses
 
