@@ -22,7 +22,7 @@ from asmc_jax.errors import InputError
 
 
 def _add_sim_args(p: argparse.ArgumentParser):
-    from asmc_jax.rollout import SimConfig
+    from asmc_jax.sim.step import SimConfig
 
     d = SimConfig()
     p.add_argument("--model", default=None, help="MJCF file of the robot (default: mjcf/serpent1.xml)")
@@ -56,13 +56,13 @@ def _add_interface_args(p: argparse.ArgumentParser, what: str = "scenario"):
 
 
 def _gains_from_args(args):
-    from asmc_jax import controller
+    from asmc_jax.control import controller
 
     return controller.load_gains(args.gains, controller=args.controller)
 
 
 def _with_profile(cases, profile):
-    from asmc_jax import interface
+    from asmc_jax.scenario import interface
 
     if profile is None:
         return cases
@@ -71,7 +71,7 @@ def _with_profile(cases, profile):
 
 
 def _sampling_from_args(args):
-    from asmc_jax import scenarios
+    from asmc_jax.scenario import scenarios
 
     return scenarios.SamplingConfig(lam_lo=args.lam_lo, scale_range=tuple(args.scale_range),
                                     friction_range=tuple(args.friction_range),
@@ -79,7 +79,7 @@ def _sampling_from_args(args):
 
 
 def _sim_from_args(args):
-    from asmc_jax.rollout import SimConfig
+    from asmc_jax.sim.step import SimConfig
 
     return SimConfig(horizon=args.horizon, control_period=args.control_period, physics_substeps=args.substeps,
                      integrator=args.integrator, friction=args.friction_integration)
@@ -199,9 +199,8 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def cmd_reproduce(args) -> int:
-    from asmc_jax import robot, scenarios
-
-    from asmc_jax import interface
+    from asmc_jax.model import robot
+    from asmc_jax.scenario import interface, scenarios
 
     sim = _sim_from_args(args)
     if args.profile is not None:
@@ -210,7 +209,7 @@ def cmd_reproduce(args) -> int:
     cases = scenarios.load_scenarios(args.scenarios)
     gains = _gains_from_args(args)
     sim = interface.resolve_sim(sim, cases)
-    from sweeps.paper import reproduce
+    from asmc_jax.experiments.reproduce import reproduce
 
     reproduce(Path(args.out), model, cases, gains, sim, figures=not args.no_figures, log=_log,
               precision=args.precision, profile=args.profile)
@@ -218,16 +217,15 @@ def cmd_reproduce(args) -> int:
 
 
 def cmd_validate(args) -> int:
-    from asmc_jax import robot, scenarios
-
-    from asmc_jax import interface
+    from asmc_jax.model import robot
+    from asmc_jax.scenario import interface, scenarios
 
     sim = _sim_from_args(args)
     model = robot.load_model(args.model)
     cases = _with_profile(scenarios.load_scenarios(args.scenarios), args.profile)
     gains = _gains_from_args(args)
     sim = interface.resolve_sim(sim, cases)
-    from sweeps.validate import validate
+    from asmc_jax.experiments.validate import validate
 
     validate(Path(args.out), model, cases, gains, sim, engine=args.engine, precision=args.precision,
              save_series=args.save_series, log=_log)
@@ -237,7 +235,7 @@ def cmd_validate(args) -> int:
 def cmd_scenarios(args) -> int:
     import jax
 
-    from asmc_jax import scenarios
+    from asmc_jax.scenario import scenarios
 
     cfg = _sampling_from_args(args)
     drawn = scenarios.sample(jax.random.key(args.seed), args.n, cfg, args.prefix)
@@ -250,11 +248,9 @@ def cmd_sweep(args) -> int:
     import dataclasses
     import json
 
-    from asmc_jax import robot, scenarios
-    from sweeps import monte_carlo as mc
-    from sweeps.paper import sim_json
-
-    from asmc_jax import interface
+    from asmc_jax.experiments import sweep as mc
+    from asmc_jax.model import robot
+    from asmc_jax.scenario import interface, scenarios
 
     sim = _sim_from_args(args)
     if args.profile is not None:
@@ -281,7 +277,7 @@ def cmd_sweep(args) -> int:
     if chunk is None:
         import jax.numpy as jnp
 
-        from asmc_jax.batch import auto_chunk_size
+        from asmc_jax.drivers.mjx import auto_chunk_size
 
         chunk = auto_chunk_size(n, model, sim, dtype=jnp.float32 if args.precision == "float32" else jnp.float64)
     import jax
@@ -290,7 +286,7 @@ def cmd_sweep(args) -> int:
     if chunk < 1 or chunk % n_dev:
         raise InputError(f"sweep.chunk_size: must be a positive multiple of the device count ({n_dev}), got {chunk}")
     spec = mc.SweepSpec(n=n, seed=args.seed, sampling=sampling, scenario_file_sha256=file_hash,
-                        gains=gains.to_json(), sim=sim_json(sim), chunk_size=int(chunk), precision=args.precision,
+                        gains=gains.to_json(), sim=sim.to_json(), chunk_size=int(chunk), precision=args.precision,
                         model_sha256=mc.file_sha256(model_path), format=args.format, profile=args.profile or "ideal")
     mc.run_sweep(Path(args.out), spec, model, gains, sim, from_file, resume=args.resume, figures=not args.no_figures,
                  log=_log)
@@ -298,8 +294,8 @@ def cmd_sweep(args) -> int:
 
 
 def cmd_bench(args) -> int:
-    from asmc_jax import robot
-    from sweeps.bench import bench
+    from asmc_jax.experiments.bench import bench
+    from asmc_jax.model import robot
 
     for name in ("batch", "steps", "grad_batch", "c_batch"):
         value = getattr(args, name)
@@ -316,8 +312,10 @@ def cmd_bench(args) -> int:
 
 
 def cmd_envelope(args) -> int:
-    from asmc_jax import controller, interface, robot
-    from sweeps.envelope import envelope
+    from asmc_jax.control import controller
+    from asmc_jax.experiments.envelope import envelope
+    from asmc_jax.model import robot
+    from asmc_jax.scenario import interface
 
     if args.n < 1:
         raise InputError(f"envelope.n: must be an integer >= 1, got {args.n}")
@@ -336,11 +334,11 @@ def cmd_envelope(args) -> int:
 
 
 def cmd_convergence(args) -> int:
-    from asmc_jax import robot
+    from asmc_jax.model import robot
 
     sim = _sim_from_args(args)
     model = robot.load_model(args.model)
-    from sweeps.convergence import convergence
+    from asmc_jax.experiments.convergence import convergence
 
     convergence(Path(args.out), model, sim, log=_log)
     return 0
@@ -362,13 +360,13 @@ def _tune_config(args):
 
 
 def cmd_tune(args) -> int:
-    from asmc_jax import robot
+    from asmc_jax.model import robot
 
     cfg = _tune_config(args)
     if args.max_minutes is not None and not args.max_minutes > 0:
         raise InputError(f"tune.max_minutes: must be > 0, got {args.max_minutes}")
     model = robot.load_model(args.model)
-    from tuning import tune
+    from asmc_jax.tuning import gradient as tune
 
     if args.estimate_memory:
         import json
@@ -381,7 +379,7 @@ def cmd_tune(args) -> int:
 
 
 def cmd_tune_cmaes(args) -> int:
-    from asmc_jax import robot
+    from asmc_jax.model import robot
 
     cfg = _tune_config(args)
     if args.generations < 1:
@@ -391,7 +389,7 @@ def cmd_tune_cmaes(args) -> int:
     if not args.sigma0 > 0:
         raise InputError(f"tune-cmaes.sigma0: must be > 0, got {args.sigma0}")
     model = robot.load_model(args.model)
-    from tuning import cmaes
+    from asmc_jax.tuning import cmaes
 
     cmaes.run(cfg, model, Path(args.out), args.generations, args.popsize, args.sigma0,
               compare=Path(args.compare) if args.compare else None, log=_log,
@@ -400,7 +398,8 @@ def cmd_tune_cmaes(args) -> int:
 
 
 def cmd_tune_report(args) -> int:
-    from asmc_jax import controller, robot
+    from asmc_jax.control import controller
+    from asmc_jax.model import robot
 
     if args.n < 1:
         raise InputError(f"tune-report.n: must be an integer >= 1, got {args.n}")
@@ -411,7 +410,7 @@ def cmd_tune_report(args) -> int:
         label = label or (p.parent.name if p.name == "gains.json" else p.stem)
         gains[label] = controller.load_gains(path)
     model = robot.load_model(args.model)
-    from tuning import report
+    from asmc_jax.tuning import report
 
     report.run(Path(args.out), model, gains, n=args.n, seed=args.seed, profile=args.profile, horizon=args.horizon,
                log=_log)

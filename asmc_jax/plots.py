@@ -118,7 +118,7 @@ def orientation_error(s: dict) -> np.ndarray:
 # drawing helpers
 # ----------------------------------------------------------------------------------------------------------------
 
-def _save(fig, path: Path) -> Path:
+def save_figure(fig, path: Path) -> Path:
     try:
         with atomic_path(path, suffix=".png") as tmp:
             fig.savefig(tmp, format="png", dpi=DPI)
@@ -221,7 +221,7 @@ def _fig_torques(s, title, path):
     for j in range(3):
         axes[j, 1].tick_params(labelleft=True)
     fig.suptitle(f"{title}: joint torques (cf. Figs. 9, 13, 14)")
-    return _save(fig, path)
+    return save_figure(fig, path)
 
 
 def _draw_points(ax):
@@ -290,7 +290,7 @@ def _fig_path(s, title, path):
     ax1.set_title("(b) position error magnitude")
     ax1.legend(loc="lower right")
     fig.suptitle(f"{title}: end-effector path (cf. Figs. 10-12)")
-    return _save(fig, path)
+    return save_figure(fig, path)
 
 
 def _fig_cartesian(s, title, path, key, qty, unit, figs, noisy=False):
@@ -335,7 +335,7 @@ def _fig_cartesian(s, title, path, key, qty, unit, figs, noisy=False):
     ax2.legend(loc="lower right", ncol=2, fontsize=9)
     ax2.set_xlabel("time t (s)")
     fig.suptitle(f"{title}: end-effector {path.stem.rsplit('_', 1)[-1]} (cf. Figs. {figs})")
-    return _save(fig, path)
+    return save_figure(fig, path)
 
 
 def _subsample(s, length: float, k: int = N_ARROWS) -> np.ndarray:
@@ -435,7 +435,7 @@ def _fig_orientation(s, title, path):
             axz.set_title(f"({tag}') phase 1 (0-{PHASE_TIMES[0]:g} s, O to A) enlarged, {len(sub)} samples "
                           f"evenly in time, arrows {small * 100:.1f} cm", fontsize=10)
     fig.suptitle(f"{title}: end-effector orientation vectors n, o along the path (cf. Figs. 24-27)")
-    return _save(fig, path)
+    return save_figure(fig, path)
 
 
 def _fig_angle(s, title, path):
@@ -467,7 +467,7 @@ def _fig_angle(s, title, path):
     ax2.legend(loc="lower right", fontsize=9)
     ax2.set_xlabel("time t (s)")
     fig.suptitle(f"{title}: end-effector orientation angle (cf. Figs. 28-30)")
-    return _save(fig, path)
+    return save_figure(fig, path)
 
 
 def _fig_adaptation(s, title, path):
@@ -481,7 +481,7 @@ def _fig_adaptation(s, title, path):
     axes[-1].set_xlabel("time t (s)")
     axes[0].set_title("adaptive switching gains $\\hat z$ per joint")
     fig.suptitle(f"{title}: gain adaptation (not in the paper)")
-    return _save(fig, path)
+    return save_figure(fig, path)
 
 
 def run_figures(series: dict, title: str, out_dir, prefix: str) -> list[Path]:
@@ -543,7 +543,7 @@ def comparison_figure(runs: dict[str, dict], out_path, title: str = "comparison 
         ax.legend(loc="best", fontsize=9)
     ax1.set_xlabel("time t (s)")
     fig.suptitle(title)
-    return _save(fig, Path(out_path))
+    return save_figure(fig, Path(out_path))
 
 
 # ----------------------------------------------------------------------------------------------------------------
@@ -597,7 +597,7 @@ def sweep_figures(cols: dict, out_dir) -> list[Path]:
     ax.set_title(f"distribution of the position error ({tag})")
     ax.legend()
     ax.grid(alpha=0.3)
-    paths.append(_save(fig, out_dir / "sweep_ep_distribution.png"))
+    paths.append(save_figure(fig, out_dir / "sweep_ep_distribution.png"))
 
     lam = np.stack([np.asarray(cols[f"lambda{j}"])[ok] for j in (1, 2, 3)], axis=1)
     fig, (a0, a1) = plt.subplots(1, 2, figsize=(13, 5.2), layout="constrained")
@@ -634,7 +634,7 @@ def sweep_figures(cols: dict, out_dir) -> list[Path]:
     for ax in (a0, a1):
         ax.grid(alpha=0.3)
     fig.suptitle(f"ASMC under torque degradation ({tag})")
-    paths.append(_save(fig, out_dir / "sweep_envelope.png"))
+    paths.append(save_figure(fig, out_dir / "sweep_envelope.png"))
 
     ft = np.asarray(cols["fault_time"])[ok]
     if np.ptp(ft) > 0:
@@ -654,7 +654,7 @@ def sweep_figures(cols: dict, out_dir) -> list[Path]:
         sm = plt.cm.ScalarMappable(cmap="plasma", norm=plt.Normalize(lmin.min(), lmin.max()))
         fig.colorbar(sm, ax=axes, label=r"min$_i\ \lambda_i$")
         fig.suptitle(f"abrupt faults: metrics against the fault time ({tag})")
-        paths.append(_save(fig, out_dir / "sweep_fault_time.png"))
+        paths.append(save_figure(fig, out_dir / "sweep_fault_time.png"))
     return paths
 
 
@@ -694,4 +694,4 @@ def envelope_comparison_figure(curves: dict, out_path, title: str = "fault-toler
         ax.legend(fontsize=8)
     axes[0][0].set_ylabel("ep_max_after_1s (m)")
     fig.suptitle(title)
-    return _save(fig, Path(out_path))
+    return save_figure(fig, Path(out_path))

@@ -8,6 +8,6 @@ os.environ.setdefault("JAX_PLATFORMS", "cpu")
 
 @pytest.fixture(scope="session")
 def mj_model():
-    from asmc_jax import robot
+    from asmc_jax.model import robot
 
     return robot.load_model()

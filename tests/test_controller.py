@@ -7,9 +7,9 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from asmc_jax import controller as ct
-from asmc_jax import dynamics, robot
+from asmc_jax.control import controller as ct
 from asmc_jax.errors import InputError
+from asmc_jax.model import dynamics, robot
 
 
 def _random_case(rng):
@@ -89,8 +89,8 @@ def test_baseline_controllers_and_gains_files(tmp_path):
     name their controller, and a mismatch with the asked-for controller is an error naming the field."""
     import jax
 
-    from asmc_jax import dynamics
     from asmc_jax.errors import InputError
+    from asmc_jax.model import dynamics
 
     with jax.enable_x64(True):
         nominal = robot.NOMINAL.astype(jnp.float64)

@@ -6,7 +6,7 @@ import mujoco
 import numpy as np
 import pytest
 
-from asmc_jax import dynamics, robot
+from asmc_jax.model import dynamics, robot
 
 
 @pytest.fixture(scope="module")

@@ -7,7 +7,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from asmc_jax import friction as fr
+from asmc_jax.model import friction as fr
 
 
 def hand(joint, w):

@@ -5,8 +5,12 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from asmc_jax import controller, metrics, mujoco_c, plants, rollout, scenarios
-from asmc_jax.scenarios import Scenario
+from asmc_jax.control import controller
+from asmc_jax.drivers import mjx, mujoco_c
+from asmc_jax.scenario import plants, scenarios
+from asmc_jax.scenario.scenarios import Scenario
+from asmc_jax.sim import metrics
+from asmc_jax.sim import step as rollout
 
 BATCH = scenarios.paper_cases() + [Scenario("late", lam=(0.7, 0.5, 0.9), mass_scale=(0.9, 1.1, 1.0),
                                             friction_scale=2.0, fault_time=0.15)]
@@ -21,7 +25,7 @@ def test_mjx_float64_matches_c_mujoco(mj_model, sim):
     gains = controller.paper_gains()
     c_res, c_ser = mujoco_c.simulate(mj_model, pb, gains, sim, record=True)
     with jax.enable_x64(True):
-        x_res, x_ser = rollout.simulate(mj_model, pb, gains, sim, record=True, dtype=jnp.float64)
+        x_res, x_ser = mjx.simulate(mj_model, pb, gains, sim, record=True, dtype=jnp.float64)
     # The paper's cases agree to round-off. In the extra scenario (friction x2, mixed faults), round-off
     # differences of ~1e-12 rad are amplified at stick-slip transitions of the stiff Coulomb friction, to
     # a few 1e-6 rad and ~1% on the chattering-sensitive ea_rms; the issue's tolerance is 1e-4 rad, 5%.
@@ -39,7 +43,7 @@ def test_mjx_float32_within_issue_tolerance(mj_model):
     pb32 = plants.plant_batch(mj_model, BATCH)
     pb64 = plants.plant_batch(mj_model, BATCH, np.float64)
     _, c_ser = mujoco_c.simulate(mj_model, pb64, controller.paper_gains(), sim, record=True)
-    _, x_ser = rollout.simulate(mj_model, pb32, controller.paper_gains(), sim, record=True)
+    _, x_ser = mjx.simulate(mj_model, pb32, controller.paper_gains(), sim, record=True)
     assert np.abs(x_ser["q"] - c_ser["q"]).max() <= 1e-4
 
 

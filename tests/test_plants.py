@@ -7,9 +7,10 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 
-from asmc_jax import dynamics, plants, robot
-from asmc_jax.robot import quiet_import
-from asmc_jax.scenarios import Scenario
+from asmc_jax.model import dynamics, robot
+from asmc_jax.model.robot import quiet_import
+from asmc_jax.scenario import plants
+from asmc_jax.scenario.scenarios import Scenario
 
 with quiet_import():
     from mujoco import mjx
@@ -73,7 +74,7 @@ def test_fault_applies_from_fault_time(mj_model):
 
 def test_implicit_friction_force_is_exact(mj_model):
     """The implicit mode only moves the linear part into dof_damping: the net force is still -tau_f."""
-    from asmc_jax import friction as fr
+    from asmc_jax.model import friction as fr
 
     w = np.array([0.004, -0.3, 1e-5])
     qfrc, damping = plants.friction_forces(fr.TABLE2, w, "implicit", xp=np)

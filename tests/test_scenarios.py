@@ -4,8 +4,8 @@ import json
 
 import pytest
 
-from asmc_jax import scenarios as sc
 from asmc_jax.errors import InputError
+from asmc_jax.scenario import scenarios as sc
 
 
 def test_paper_cases():

@@ -7,9 +7,9 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from asmc_jax import dynamics, robot
-from asmc_jax import trajectory as tr
+from asmc_jax.control import trajectory as tr
 from asmc_jax.errors import InputError
+from asmc_jax.model import dynamics, robot
 
 CFG = tr.TrajectoryConfig()
 

@@ -174,7 +174,7 @@ def test_gain_space_round_trip_and_pinned():
 
 def test_nonfinite_loss_stops_with_the_last_good_gains(tmp_path, monkeypatch):
     """A fake train step whose loss turns NaN at iteration 3: stop there, keep iteration 2's gains."""
-    from tuning import tune
+    from asmc_jax.tuning import gradient as tune
 
     cfg = _tiny_config(iterations=10, dtype="float32")
     space = cfg.space()
@@ -202,7 +202,7 @@ def test_nonfinite_loss_stops_with_the_last_good_gains(tmp_path, monkeypatch):
 
 @pytest.fixture(scope="module")
 def tiny(mj_model, tmp_path_factory):
-    from tuning import tune
+    from asmc_jax.tuning import gradient as tune
 
     with jax.enable_x64(True):
         cfg = _tiny_config()
@@ -226,7 +226,7 @@ def test_reproducible_from_the_seed(tiny):
 
 def test_log_transform_is_zero_at_the_paper_gains(tiny, mj_model):
     """Per-scenario normalisation: J and every l_i are log(1) = 0 at the paper's gains, training and validation."""
-    from tuning import tune
+    from asmc_jax.tuning import gradient as tune
 
     cfg, *_ = tiny
     with jax.enable_x64(True):
@@ -244,7 +244,7 @@ def test_log_transform_is_zero_at_the_paper_gains(tiny, mj_model):
 
 def test_gradient_matches_central_differences_float64(tiny):
     """d J / d theta (all 12 log-gains) of the train step against central differences of the forward loss."""
-    from tuning import tune
+    from asmc_jax.tuning import gradient as tune
 
     cfg, prob, _, _, _ = tiny
     with jax.enable_x64(True):
@@ -271,9 +271,9 @@ def test_gradient_matches_central_differences_float64(tiny):
 def test_heldout_report_tables_and_figure(tmp_path, monkeypatch):
     """tune-report's bookkeeping on a stand-in engine (closed-form metrics, no simulation): rows labelled by
     gains set and saturation, medians over non-diverged runs, ratios to the paper's, the targets."""
-    import sweeps.validate
-    from asmc_jax.controller import make_gains
-    from tuning import report
+    import asmc_jax.drivers.engines
+    from asmc_jax.control.controller import make_gains
+    from asmc_jax.tuning import report
 
     def fake_engine(engine, mj_model, scen, gains, sim, log=print):
         n = len(scen)
@@ -282,7 +282,7 @@ def test_heldout_report_tables_and_figure(tmp_path, monkeypatch):
                "diverged": np.arange(n) == 0 if gains.saturation == "sat" else np.zeros(n, bool)}
         return res, None, 0.0
 
-    monkeypatch.setattr(sweeps.validate, "run_engine", fake_engine)
+    monkeypatch.setattr(asmc_jax.drivers.engines, "run_engine", fake_engine)
     tuned = {"stiff": make_gains(30.0, 0.1, 60.0, 1.0, "tanh"), "soft": make_gains(7.5, 0.1, 60.0, 1.0, "tanh")}
     content = report.run(tmp_path, None, tuned, n=4, horizon=0.1, log=lambda m: None)
     rows = {(r["gains"], r["saturation"]): r for r in content["table"]}
@@ -298,7 +298,7 @@ def test_heldout_report_tables_and_figure(tmp_path, monkeypatch):
 def test_cmaes_comparison_counts_rollouts_with_negative_losses():
     """The log transform's losses are negative once better than the paper's: the 0.1% tolerance is on |J|,
     and a record's tuples compare equal to a loaded history's lists."""
-    from tuning.cmaes import compare_runs
+    from asmc_jax.tuning.cmaes import compare_runs
 
     cfg = {"sampling": {"scale_range": (0.8, 1.2)}, "n_train": 4}
     cma = {"final_best_loss": -1.0, "config": cfg,

@@ -3,9 +3,9 @@
 Two independent descriptions of the same robot live here:
 
 * ``NOMINAL``: the paper's nominal parameters (Table 1, eq. 24) as plain numbers. The controller's
-  analytic model (``asmc_jax.dynamics``) is built from these, exactly as in the paper.
+  analytic model (``asmc_jax.model.dynamics``) is built from these, exactly as in the paper.
 * ``load_model``: the MJCF file ``mjcf/serpent1.xml``, the plant. Perturbations are applied to the loaded
-  model in code (``asmc_jax.plants``).
+  model in code (``asmc_jax.scenario.plants``).
 
 A test checks that both give the same mass matrix at random configurations.
 
@@ -24,10 +24,11 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 
+from asmc_jax.data import default_mjcf
 from asmc_jax.errors import InputError
 
-#: Default robot model, ``mjcf/serpent1.xml`` at the project root.
-DEFAULT_MJCF = Path(__file__).resolve().parents[1] / "mjcf" / "serpent1.xml"
+#: Default robot model, ``mjcf/serpent1.xml`` (package data ``asmc_jax.mjcf``).
+DEFAULT_MJCF = default_mjcf()
 
 #: MuJoCo body names of the three moving links, in joint order.
 LINK_BODIES = ("link1", "link2", "link3")

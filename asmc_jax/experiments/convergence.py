@@ -16,10 +16,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from asmc_jax import metrics as mt
-from asmc_jax import plants, rollout, scenarios
-from asmc_jax.controller import paper_gains
+from asmc_jax.control.controller import paper_gains
+from asmc_jax.drivers import mjx
 from asmc_jax.io import write_json_atomic, write_text_atomic
+from asmc_jax.scenario import plants, scenarios
+from asmc_jax.sim import metrics as mt
+from asmc_jax.sim.step import SimConfig
 
 TOLERANCE = 0.05
 
@@ -28,11 +30,11 @@ def _run(model, sim, dtype):
     cases = scenarios.paper_cases()
     np_dtype = np.float64 if dtype == jnp.float64 else np.float32
     batch = plants.plant_batch(model, cases, np_dtype)
-    result, _ = rollout.simulate(model, batch, paper_gains("sat"), sim, dtype=dtype)
+    result, _ = mjx.simulate(model, batch, paper_gains("sat"), sim, dtype=dtype)
     return {c.name: {k: float(result[k][i]) for k in mt.METRICS} for i, c in enumerate(cases)}
 
 
-def convergence(out_dir: Path, model, sim: rollout.SimConfig, log=print) -> dict:
+def convergence(out_dir: Path, model, sim: SimConfig, log=print) -> dict:
     halved = dataclasses.replace(sim, physics_substeps=2 * sim.physics_substeps)
     runs = {}
     for label, dtype in (("float64", jnp.float64), ("float32", jnp.float32)):

@@ -21,12 +21,13 @@ from pathlib import Path
 
 import numpy as np
 
-from asmc_jax import interface
-from asmc_jax import metrics as mt
-from asmc_jax import rollout
-from asmc_jax.controller import Gains
+from asmc_jax.control.controller import Gains
+from asmc_jax.drivers import mjx
 from asmc_jax.io import write_json_atomic, write_text_atomic
-from asmc_jax.scenarios import Scenario
+from asmc_jax.scenario import interface
+from asmc_jax.scenario.scenarios import Scenario
+from asmc_jax.sim import metrics as mt
+from asmc_jax.sim.step import SimConfig
 
 #: The paper's reported numbers (Section 5.1, 5.3). None: not reported.
 PAPER = {
@@ -34,14 +35,8 @@ PAPER = {
     "case2": {"ep_max": 6.6e-4, "ep_max_after_1s": 4.6e-4, "en_max": 0.095, "en_max_phase2": 0.0026},
     "case3": {"ep_max": 2.8e-3, "ep_max_after_1s": 4.2e-4, "en_max": 0.106, "en_max_phase2": 0.0032},
 }
-#: Target of issue 2: each reproduced number at most this multiple of the paper's.
+#: Reproduction target: each reproduced number at most this multiple of the paper's.
 TARGET_RATIO = 3.0
-
-def sim_json(sim: rollout.SimConfig) -> dict:
-    d = dataclasses.asdict(sim)
-    d["physics_timestep"] = sim.physics_timestep
-    return d
-
 
 #: The ablation of the realistic profile: each imperfection alone (name, the overrides on the ideal profile).
 _R = interface.PROFILES["realistic"]
@@ -103,7 +98,7 @@ def profile_markdown(ideal: list[dict], real: list[dict], usage: list[float], ab
     return lines
 
 
-def report_markdown(records: list[dict], gains: Gains, sim: rollout.SimConfig, walls: dict,
+def report_markdown(records: list[dict], gains: Gains, sim: SimConfig, walls: dict,
                     precision: str = "float64", cross: list[dict] | None = None, extra: list[str] | None = None) -> str:
     """report.md: our metrics beside the paper's, with ratios and the factor-3 target."""
     gj = gains.to_json()
@@ -167,8 +162,8 @@ NOTES = """## Reading the comparison
   case 2's ep_max drops more than tenfold (to about 1.6e-4 m). This start-up stiction is why case 2's
   ep_max lands at about 3.1x the paper's, just outside the factor-3 target; the model is not adjusted to
   hit it. From 1 s on, the errors match the paper closely (case 2: 4.5e-4 m against 4.6e-4 m).
-* **Choices the paper leaves open** (all in `asmc_jax.trajectory.TrajectoryConfig` and
-  `asmc_jax.scenarios`): the jerk fraction of the trapezoidal acceleration (1/3), phase 2 split in thirds
+* **Choices the paper leaves open** (all in `asmc_jax.control.trajectory.TrajectoryConfig` and
+  `asmc_jax.scenario.scenarios`): the jerk fraction of the trapezoidal acceleration (1/3), phase 2 split in thirds
   (2 s each), the elbow branch (q2 >= 0), +10% on masses, centre-of-mass offsets (measured from each
   link's joint axis) and inertias in cases 2 and 3.
 """
@@ -179,7 +174,7 @@ def reproduce(
     mj_model,
     scenarios: list[Scenario],
     gains: Gains,
-    sim: rollout.SimConfig,
+    sim: SimConfig,
     figures: bool = True,
     log=print,
     precision: str = "float64",
@@ -192,14 +187,14 @@ def reproduce(
     """
     from tqdm import tqdm
 
-    from sweeps import validate as va
+    from asmc_jax.experiments import validate as va
 
     out_dir = Path(out_dir)
     names = [s.name for s in scenarios]
     records, cross, series, walls = va.evaluate(mj_model, scenarios, gains, sim, engines, precision, True, log)
     for engine in engines:
         va.write_series(out_dir, names, engine, series[engine])
-    content = {"gains": gains.to_json(), "sim": sim_json(sim), "precision": precision,
+    content = {"gains": gains.to_json(), "sim": sim.to_json(), "precision": precision,
                "scenarios": [s.to_json() for s in scenarios], "runs": records, "wall_s": walls}
     if cross is not None:
         content["cross_engine"] = cross
@@ -236,8 +231,8 @@ def _realistic(out_dir, mj_model, scenarios, gains, sim, engines, precision, log
     import jax
     import jax.numpy as jnp
 
-    from asmc_jax import plants
-    from sweeps import validate as va
+    from asmc_jax.experiments import validate as va
+    from asmc_jax.scenario import plants
 
     real = [s.with_interface("realistic") for s in scenarios]
     log("realistic interface profile:")
@@ -252,7 +247,7 @@ def _realistic(out_dir, mj_model, scenarios, gains, sim, engines, precision, log
     dtype = {"float64": jnp.float64, "float32": jnp.float32}[precision]
     start = time.perf_counter()
     with jax.enable_x64(precision == "float64"):
-        res, _ = rollout.simulate(mj_model, plants.plant_batch(mj_model, abl, np.dtype(precision)), gains, sim,
+        res, _ = mjx.simulate(mj_model, plants.plant_batch(mj_model, abl, np.dtype(precision)), gains, sim,
                                   dtype=dtype)
     abl_wall = time.perf_counter() - start
     abl_records = va.run_records([s.name for s in abl], "mjx", res)

@@ -10,7 +10,7 @@ of ``asmc tune`` records the per-iteration time, so the wall-clock comparison ca
 
 Writes ``cmaes.json`` (per generation: rollouts, best and mean loss of the generation, best so far, the
 best gains), ``gains.json`` (the best candidate) and ``loss_vs_rollouts.png`` (with ``--compare DIR``,
-the gradient run's training loss on the same axes, and the rollout ratio of issue 6's target).
+the gradient run's training loss on the same axes, and the rollout ratio of the tuning target).
 """
 
 from __future__ import annotations
@@ -27,14 +27,22 @@ import numpy as np
 
 from asmc_jax import tuning as tn
 from asmc_jax.io import write_json_atomic
-from tuning import tune
+from asmc_jax.tuning import gradient as tune
 
 
-@functools.partial(jax.jit, static_argnames=("spec",))
-def population_losses(thetas, data, spec):
-    """Loss J of each candidate, thetas (P, 4, 3) -> (P,), and diverged counts (P,)."""
+def _population_losses(thetas, data, spec):
     out = jax.vmap(lambda th: tn.evaluate(th, data, spec))(thetas)
     return out["loss"], jnp.sum(out["bad"], axis=-1)
+
+
+@functools.cache
+def _compiled_population():
+    return jax.jit(_population_losses, static_argnames=("spec",))
+
+
+def population_losses(thetas, data, spec):
+    """Loss J of each candidate, thetas (P, 4, 3) -> (P,), and diverged counts (P,) (compiled on first use)."""
+    return _compiled_population()(thetas, data, spec)
 
 
 def run(cfg: tn.TuneConfig, mj_model, out_dir, generations: int = 60, popsize: int | None = None,
@@ -52,12 +60,12 @@ def run(cfg: tn.TuneConfig, mj_model, out_dir, generations: int = 60, popsize: i
     if popsize is not None:
         opts["popsize"] = popsize
     es = cma.CMAEvolutionStrategy(x0.tolist(), sigma0, opts)
-    device = jax.devices()[0]
+    device = jax.devices()[0]  # for the record
     gens, best, best_x = [], float("inf"), x0
     with tqdm(total=generations, unit="gen", desc="cma-es", file=sys.stderr) as bar:
         for g in range(generations):
             xs = es.ask()
-            thetas = jax.device_put(jnp.asarray(np.reshape(xs, (-1, 4, 3)), dtype), device)
+            thetas = tune.replicate(jnp.asarray(np.reshape(xs, (-1, 4, 3)), dtype), prob.train)
             losses, n_bad = population_losses(thetas, prob.train, spec)
             losses = np.asarray(losses, np.float64)
             # cma minimises; a non-finite loss (should not happen: diverged scenarios are penalised) is worst
@@ -73,7 +81,7 @@ def run(cfg: tn.TuneConfig, mj_model, out_dir, generations: int = 60, popsize: i
             bar.set_postfix(best=f"{best:.4g}")
             bar.update(1)
     theta_best = best_x.reshape(4, 3)
-    val_loss = float(tune.eval_fn(jax.device_put(jnp.asarray(theta_best, dtype), device), prob.val, spec)["loss"])
+    val_loss = float(tune.eval_fn(tune.replicate(jnp.asarray(theta_best, dtype), prob.val), prob.val, spec)["loss"])
     record = {"config": cfg.to_json(), "command": command, "commit": tune.git_commit(),
               "device": f"{device.platform}: {device.device_kind}", "popsize": gens[0]["popsize"], "sigma0": sigma0,
               "generations": gens, "final_best_loss": best, "final_val_loss": val_loss,
@@ -118,7 +126,7 @@ def curve_figure(record: dict, grad: dict | None, path) -> Path:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from asmc_jax.plots import _save
+    from asmc_jax.plots import save_figure
 
     fig, ax = plt.subplots(figsize=(7, 4.2), constrained_layout=True)
     g = record["generations"]
@@ -139,4 +147,4 @@ def curve_figure(record: dict, grad: dict | None, path) -> Path:
     ax.set_title(f"loss against rollouts, {cfg['profile']} profile, {cfg['n_train']} scenarios x {cfg['horizon']:g} s")
     ax.grid(True, which="both", alpha=0.3)
     ax.legend()
-    return _save(fig, Path(path))
+    return save_figure(fig, Path(path))

@@ -28,7 +28,7 @@ import numpy as np
 import optax
 
 from asmc_jax import tuning as tn
-from asmc_jax.controller import paper_gains
+from asmc_jax.control.controller import paper_gains
 from asmc_jax.io import write_json_atomic
 
 #: Relative tolerance of "the validation loss does not rise over the last fifth".
@@ -39,22 +39,33 @@ def make_optimizer(lr: float, clip: float) -> optax.GradientTransformation:
     return optax.chain(optax.clip_by_global_norm(clip), optax.adam(lr))
 
 
-@functools.partial(jax.jit, static_argnames=("spec",))
-def eval_fn(theta, data, spec):
-    """Forward loss of a batch (jit-compiled once per batch shape and spec)."""
-    return tn.evaluate(theta, data, spec)
-
-
-@functools.partial(jax.jit, static_argnames=("spec", "lr", "clip"))
-def train_step(theta, opt_state, data, lo, hi, spec, lr, clip):
-    """(theta, opt_state) -> (theta', opt_state', loss at theta, |grad| at theta, aux); aux holds the
-    per-scenario losses, terms and bad flags, and the gradient dJ/dtheta (4, 3) itself."""
+def _train_step(theta, opt_state, data, lo, hi, spec, lr, clip):
     loss, grad, aux = tn.loss_and_grad(theta, data, spec)
     aux = dict(aux, grad=grad)
     opt = make_optimizer(lr, clip)
     updates, opt_state = opt.update(grad, opt_state, theta)
     theta_next = jnp.clip(optax.apply_updates(theta, updates), lo, hi)
     return theta_next, opt_state, loss, optax.global_norm(grad), aux
+
+
+@functools.cache
+def compiled(name: str):
+    """The jit-compiled ``"eval"`` or ``"train"`` step, built on first use (one per process, so the prepare
+    pass, the loop and the memory estimate share their compilations)."""
+    if name == "eval":
+        return jax.jit(tn.evaluate, static_argnames=("spec",))
+    return jax.jit(_train_step, static_argnames=("spec", "lr", "clip"))
+
+
+def eval_fn(theta, data, spec):
+    """Forward loss of a batch: dict of J, per-scenario losses, terms and bad flags (``tuning.evaluate``)."""
+    return compiled("eval")(theta, data, spec)
+
+
+def train_step(theta, opt_state, data, lo, hi, spec, lr, clip):
+    """(theta, opt_state) -> (theta', opt_state', loss at theta, |grad| at theta, aux); aux holds the
+    per-scenario losses, terms and bad flags, and the gradient dJ/dtheta (4, 3) itself."""
+    return compiled("train")(theta, opt_state, data, lo, hi, spec, lr, clip)
 
 
 @dataclasses.dataclass
@@ -81,12 +92,11 @@ def prepare(cfg: tn.TuneConfig, mj_model, log=print) -> Problem:
     train_sc = tn.profiled_batch(cfg, "train", cfg.n_train)
     val_sc = tn.profiled_batch(cfg, "val", cfg.n_val)
     weights = (cfg.w_e, cfg.w_tau, cfg.w_c)
-    # Commit every input to the device, as the outputs are: otherwise the second call sees committed
-    # arrays where the first saw uncommitted ones, and compiles again (as in rollout.simulate).
-    device = jax.devices()[0]
-    train = jax.device_put(tn.make_loss_data(mj_model, train_sc, spec, dtype, weights), device)
-    val = jax.device_put(tn.make_loss_data(mj_model, val_sc, spec, dtype, weights), device)
-    theta_paper = jax.device_put(jnp.asarray(tn.theta_from_gains(paper_gains("tanh")), dtype), device)
+    # The MJX driver commits the data to the devices (make_loss_data); every other input is committed
+    # alongside it, as the outputs are: otherwise a second call, fed outputs of the first, compiles again.
+    train = tn.make_loss_data(mj_model, train_sc, spec, dtype, weights)
+    val = tn.make_loss_data(mj_model, val_sc, spec, dtype, weights)
+    theta_paper = replicate(jnp.asarray(tn.theta_from_gains(paper_gains("tanh")), dtype), train)
     log(f"tune: normalising at the paper's gains on {cfg.n_train} training scenarios x {cfg.horizon:g} s "
         f"(compiling the forward rollout)...")
     ref = eval_fn(theta_paper, train, spec)
@@ -101,13 +111,18 @@ def prepare(cfg: tn.TuneConfig, mj_model, log=print) -> Problem:
     else:
         # the validation batch is measured in the training batch's units
         norm_val = np.broadcast_to(norm_train[0], (cfg.n_val, 3))
-    put = lambda x: jax.device_put(jnp.asarray(x, dtype), device)
-    train = dataclasses.replace(train, norm=put(norm_train))
-    val = dataclasses.replace(val, norm=put(norm_val))
+    train = dataclasses.replace(train, norm=replicate(jnp.asarray(norm_train, dtype), train))
+    val = dataclasses.replace(val, norm=replicate(jnp.asarray(norm_val, dtype), val))
     norm = norm_train.mean(axis=0)
     theta0 = tn.theta_from_gains(cfg.initial_gains)
     return Problem(cfg, spec, dtype, train, val, theta0, cfg.space(), norm, [s.name for s in train_sc],
                    [s.name for s in val_sc])
+
+
+def replicate(x, data: tn.LossData | None):
+    """``x`` committed to the devices of ``data``, replicated (as the driver placed its weights); to the
+    default device where there is no data."""
+    return jax.device_put(x, jax.devices()[0] if data is None else data.weights.sharding)
 
 
 def git_commit() -> str | None:
@@ -157,9 +172,9 @@ def run(cfg: tn.TuneConfig, mj_model, out_dir, log=print, problem: Problem | Non
     prob = problem or prepare(cfg, mj_model, log)
     spec, dtype = prob.spec, prob.dtype
     device = jax.devices()[0]
-    lo, hi = jax.device_put((jnp.asarray(prob.space.lo, dtype), jnp.asarray(prob.space.hi, dtype)), device)
-    theta = jax.device_put(prob.space.project(jnp.asarray(prob.theta0, dtype)), device)
-    opt_state = jax.device_put(make_optimizer(cfg.lr, cfg.clip).init(theta), device)
+    lo, hi = replicate((jnp.asarray(prob.space.lo, dtype), jnp.asarray(prob.space.hi, dtype)), prob.train)
+    theta = replicate(prob.space.project(jnp.asarray(prob.theta0, dtype)), prob.train)
+    opt_state = replicate(make_optimizer(cfg.lr, cfg.clip).init(theta), prob.train)
     record = {
         "config": cfg.to_json(), "command": command, "commit": git_commit(),
         "device": f"{device.platform}: {device.device_kind}", "n_train": cfg.n_train, "n_val": cfg.n_val,
@@ -256,7 +271,7 @@ def loss_figure(record: dict, path) -> Path:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from asmc_jax.plots import _save
+    from asmc_jax.plots import save_figure
 
     h = record["history"]
     it = [e["iteration"] for e in h if e["loss"] is not None]
@@ -276,7 +291,7 @@ def loss_figure(record: dict, path) -> Path:
     ax.set_title(f"gain tuning, {cfg['profile']} profile, {cfg['horizon']:g} s horizon, seed {cfg['seed']}")
     ax.grid(True, which="both", alpha=0.3)
     ax.legend()
-    return _save(fig, Path(path))
+    return save_figure(fig, Path(path))
 
 
 def memory_estimate(cfg: tn.TuneConfig, mj_model) -> dict:
@@ -287,11 +302,11 @@ def memory_estimate(cfg: tn.TuneConfig, mj_model) -> dict:
     theta = jnp.asarray(tn.theta_from_gains(cfg.initial_gains), dtype)
     opt_state = make_optimizer(cfg.lr, cfg.clip).init(theta)
     lo = hi = theta
-    compiled = train_step.lower(theta, opt_state, data, lo, hi, spec, cfg.lr, cfg.clip).compile()
+    executable = compiled("train").lower(theta, opt_state, data, lo, hi, spec, cfg.lr, cfg.clip).compile()
     out = {"n_train": cfg.n_train, "horizon_s": cfg.horizon, "chunk_steps": spec.chunk_steps,
            "remat_steps": cfg.remat_steps, "dtype": cfg.dtype}
     try:
-        ma = compiled.memory_analysis()
+        ma = executable.memory_analysis()
         out.update({k: int(getattr(ma, k)) for k in ("temp_size_in_bytes", "argument_size_in_bytes",
                                                        "output_size_in_bytes", "generated_code_size_in_bytes")})
     except Exception as exc:  # not every backend reports it

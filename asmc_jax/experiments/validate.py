@@ -7,21 +7,18 @@ and, with both engines, a ``cross_engine`` list: per scenario ``q_maxdiff`` (max
 
 from __future__ import annotations
 
-import time
 from pathlib import Path
 
-import jax
-import jax.numpy as jnp
 import numpy as np
 
-from asmc_jax import metrics as mt
-from asmc_jax import mujoco_c, plants, rollout
-from asmc_jax.controller import Gains
+from asmc_jax.control.controller import Gains
+from asmc_jax.drivers.engines import ENGINES, run_engine
 from asmc_jax.io import write_json_atomic, write_npz_atomic
-from asmc_jax.scenarios import Scenario
+from asmc_jax.scenario.scenarios import Scenario
+from asmc_jax.sim import metrics as mt
+from asmc_jax.sim.step import SimConfig
 
-ENGINES = ("mjx", "mujoco")
-#: Agreement required between the engines (issue 3): joint angles and relative metric differences.
+#: Agreement required between the engines: joint angles and relative metric differences.
 Q_MAXDIFF_TOL = 1e-4
 METRIC_REL_TOL = 0.05
 SERIES_KEYS = ("t", "q", "qd", "q_des", "qd_des", "qdd_des", "p", "p_des", "tau_c", "tau_a", "z_hat",
@@ -37,32 +34,6 @@ def run_records(names, engine: str, result: dict) -> list[dict]:
         rec["diverged"] = bool(result["diverged"][i])
         out.append(rec)
     return out
-
-
-def run_engine(engine: str, mj_model, scenarios: list[Scenario], gains: Gains, sim: rollout.SimConfig,
-               precision: str = "float64", record: bool = False, log=print):
-    """(metrics, series, wall seconds) of the scenarios in one engine, with a progress bar."""
-    from tqdm import tqdm
-
-    if engine not in ENGINES:
-        raise ValueError(f"engine must be one of {ENGINES}")
-    n = len(scenarios)
-    start = time.perf_counter()
-    if engine == "mjx":
-        dtype = {"float64": jnp.float64, "float32": jnp.float32}[precision]
-        batch = plants.plant_batch(mj_model, scenarios, np.dtype(precision))
-        log(f"mjx ({precision}): {n} runs x {sim.horizon:g} s, one vmapped rollout; compiling...")
-        with jax.enable_x64(precision == "float64"), tqdm(total=sim.n_steps, unit="step", desc="mjx", leave=False) as bar:
-            result, series = rollout.simulate(mj_model, batch, gains, sim, record=record, progress=bar.update,
-                                              dtype=dtype)
-    else:
-        batch = plants.plant_batch(mj_model, scenarios, np.float64)
-        log(f"mujoco (C, float64): {n} runs x {sim.horizon:g} s in lockstep")
-        with tqdm(total=sim.n_steps, unit="step", desc="mujoco", leave=False) as bar:
-            result, series = mujoco_c.simulate(mj_model, batch, gains, sim, record=record, progress=bar.update)
-    wall = time.perf_counter() - start
-    log(f"{engine}: {n} runs in {wall:.1f} s ({n * sim.n_steps * sim.physics_substeps / wall:,.0f} physics steps/s)")
-    return result, series, wall
 
 
 def cross_engine(names, mjx_result, mjx_series, c_result, c_series) -> list[dict]:
@@ -99,14 +70,12 @@ def write_series(out_dir: Path, names, engine: str, series: dict) -> None:
         write_npz_atomic(out_dir / f"{name}_{engine}.npz", **{k: np.asarray(series[k][i]) for k in SERIES_KEYS})
 
 
-def validate(out_dir: Path, mj_model, scenarios: list[Scenario], gains: Gains, sim: rollout.SimConfig,
+def validate(out_dir: Path, mj_model, scenarios: list[Scenario], gains: Gains, sim: SimConfig,
              engine: str = "both", precision: str = "float64", save_series: bool = False, log=print) -> dict:
-    from sweeps.paper import sim_json
-
     engines = ENGINES if engine == "both" else (engine,)
     records, cross, series, walls = evaluate(mj_model, scenarios, gains, sim, engines, precision, save_series, log)
     out_dir = Path(out_dir)
-    content = {"gains": gains.to_json(), "sim": sim_json(sim), "precision": precision,
+    content = {"gains": gains.to_json(), "sim": sim.to_json(), "precision": precision,
                "scenarios": [s.to_json() for s in scenarios], "runs": records,
                "wall_s": walls}
     if cross is not None:

@@ -3,7 +3,7 @@ scanned over time.
 
 ``control_step(params, carry, x) -> (carry, record)`` is the single step function: the controller
 samples the plant at t_k = k T_c, its torque is held for ``physics_substeps`` MJX steps (zero-order
-hold), and the run's metrics are reduced on the fly (``asmc_jax.metrics``). ``rollout`` is a
+hold), and the run's metrics are reduced on the fly (``asmc_jax.sim.metrics``). ``rollout`` is a
 ``jax.lax.scan`` of it; nothing here is jit-compiled or vmapped: that happens at the call site (see
 ``simulate``, the host-side driver, which vmaps over scenarios, jit-compiles, and scans in time chunks
 so it can show progress).
@@ -20,13 +20,15 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 
+from asmc_jax.control import controller
+from asmc_jax.control.controller import ControllerState, Gains, Reference, init_state
+from asmc_jax.control.trajectory import TrajectoryConfig, reference_table
 from asmc_jax.errors import InputError
-
-from asmc_jax import controller, dynamics, metrics, plants
-from asmc_jax import interface as itf
-from asmc_jax.controller import ControllerState, Gains, Reference, init_state
-from asmc_jax.robot import RobotParams, quiet_import
-from asmc_jax.trajectory import TrajectoryConfig, reference_table
+from asmc_jax.model import dynamics
+from asmc_jax.model.robot import RobotParams, quiet_import
+from asmc_jax.scenario import interface as itf
+from asmc_jax.scenario import plants
+from asmc_jax.sim import metrics
 
 with quiet_import():
     from mujoco import mjx
@@ -42,7 +44,7 @@ class SimConfig:
       physics_substeps: physics steps per control period; the physics timestep is T_c / substeps.
       integrator: MuJoCo integrator, "rk4", "euler" (semi-implicit, implicit in damping) or
         "implicitfast".
-      friction: how the joint friction enters each physics step (``asmc_jax.plants``):
+      friction: how the joint friction enters each physics step (``asmc_jax.scenario.plants``):
         "split" (default): the engine's step of the rigid body, then a linearly implicit Euler step of
         the friction alone; stable for any timestep, so the tangent dynamics (and gradients) stay
         bounded at stick. "explicit": -tau_f(qdot) held over the step as an applied force; linearly
@@ -98,6 +100,12 @@ class SimConfig:
 
     def times(self) -> np.ndarray:
         return np.arange(self.n_steps) * self.control_period
+
+    def to_json(self) -> dict:
+        """The fields, plus the derived physics timestep (s), as written into results files."""
+        d = dataclasses.asdict(self)
+        d["physics_timestep"] = self.physics_timestep
+        return d
 
 
 @jax.tree_util.register_dataclass
@@ -178,7 +186,7 @@ def control_step(params: Params, sim: SimConfig, carry: Carry, x: RefSample, rec
     """One control period: measure, command, hold for the physics substeps, reduce metrics.
 
     Ideal plants (``params.plant.interface`` None): the controller sees the true q, qdot and its torque
-    reaches the plant at once. Otherwise the stages of ``asmc_jax.interface`` run in between; the metrics
+    reaches the plant at once. Otherwise the stages of ``asmc_jax.scenario.interface`` run in between; the metrics
     are always those of the true motion.
     """
     data = carry.data
@@ -239,90 +247,6 @@ def init_carry(model: mjx.Model, dtype=jnp.float32, plant: plants.PlantParams | 
     if plant is not None and plant.interface is not None:
         iface = itf.init_state(max(min_buffer, itf.buffer_length(plant.interface)), dtype)
     return Carry(data=data, ctrl=init_state(dtype), acc=metrics.init(dtype), iface=iface)
-
-
-def rollout(params: Params, sim: SimConfig, carry: Carry, ref: RefSample, record: bool = False, remat: bool = False):
-    """Scan ``control_step`` over the reference rows ``ref`` (leading axis: time).
-
-    ``remat``: wrap each control step in ``jax.checkpoint``, so that reverse-mode gradients store only
-    the carry per step and recompute the step's internals (memory linear in the horizon at a small
-    constant, about 1.5x the compute).
-    """
-    params = dataclasses.replace(params, model=plants.perturb(params.model, params.plant))
-    step = lambda c, x: control_step(params, sim, c, x, record)
-    if remat:
-        step = jax.checkpoint(step)
-    return jax.lax.scan(step, carry, ref)
-
-
-def chunk_length(n_steps: int, target: int) -> int:
-    """Largest divisor of ``n_steps`` not above ``target``: the time-chunk length of ``simulate`` and of the
-    checkpointed tuning rollout (``asmc_jax.tuning``)."""
-    for k in range(min(target, n_steps), 0, -1):
-        if n_steps % k == 0:
-            return k
-    return n_steps
-
-
-def simulate(
-    mj_model: mujoco.MjModel,
-    plant_batch: plants.PlantParams,
-    gains: Gains,
-    sim: SimConfig,
-    traj: TrajectoryConfig | None = None,
-    nominal: RobotParams | None = None,
-    record: bool = False,
-    chunk_seconds: float = 1.0,
-    progress=None,
-    dtype=jnp.float32,
-):
-    """Host-side driver: run a batch of plants (leading axis of ``plant_batch``) in MJX.
-
-    One ``jit(vmap(rollout))`` over scenarios, called on successive time chunks of about
-    ``chunk_seconds`` (one compilation; the carry is threaded between chunks) so that ``progress``, a
-    callable taking the number of control steps just done, can report.
-
-    Returns:
-      (metrics, series): metrics a dict of NumPy arrays with a leading batch axis; series None, or when
-      ``record`` a dict of NumPy arrays (batch, n_steps, ...).
-    """
-    from asmc_jax.robot import NOMINAL
-
-    traj = traj or TrajectoryConfig()
-    nominal = (nominal or NOMINAL).astype(dtype)
-    model = put_configured(mj_model, sim)
-    ref = make_reference(traj, sim, dtype)
-    host_plant = plant_batch
-    plant_batch = plants.cast_floats(plant_batch, dtype)
-    batch = plant_batch.lam.shape[0]
-    gains = jax.tree_util.tree_map(lambda x: jnp.asarray(x, dtype), gains)
-    params = Params(model=model, plant=plant_batch, gains=gains, nominal=nominal)
-    in_axes = Params(model=None, plant=0, gains=None, nominal=None)
-    carry = jax.vmap(lambda _: init_carry(model, dtype, host_plant))(jnp.arange(batch))
-
-    def chunk(params, carry, ref_chunk):
-        return rollout(params, sim, carry, ref_chunk, record)
-
-    run = jax.jit(jax.vmap(chunk, in_axes=(in_axes, 0, None)))
-    # Commit every input to the device, as the outputs are: otherwise the second chunk sees committed
-    # arrays where the first saw uncommitted ones, and compiles again.
-    device = jax.devices()[0]
-    params, carry, ref = jax.device_put((params, carry, ref), device)
-    k = chunk_length(sim.n_steps, max(1, int(round(chunk_seconds / sim.control_period))))
-    pieces = []
-    for start in range(0, sim.n_steps, k):
-        ref_chunk = jax.tree_util.tree_map(lambda x: x[start:start + k], ref)
-        carry, out = run(params, carry, ref_chunk)
-        jax.block_until_ready(carry.acc.n)
-        if record:
-            pieces.append(jax.tree_util.tree_map(np.asarray, out))
-        if progress is not None:
-            progress(k)
-    result = {k_: np.asarray(v) for k_, v in metrics.finalize(carry.acc, sim).items()}
-    series = None
-    if record:
-        series = {name: np.concatenate([p[name] for p in pieces], axis=1) for name in pieces[0]}
-    return result, series
 
 
 def put_configured(mj_model: mujoco.MjModel, sim: SimConfig) -> mjx.Model:

@@ -32,9 +32,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from asmc_jax.errors import InputError
-
-from asmc_jax import dynamics
-from asmc_jax.robot import RobotParams
+from asmc_jax.model import dynamics
+from asmc_jax.model.robot import RobotParams
 
 #: Saturation functions replacing sgn(.) in eqs. (11) and (13). ``sat`` is the paper's hard
 #: saturation clip(x, -1, 1); ``tanh`` is the smooth one used for gradients.

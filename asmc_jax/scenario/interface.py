@@ -69,7 +69,7 @@ PROFILES = {
     "ideal": dict(control_period=None, delay_steps=0, encoder_counts=None, noise_std=0.0, velocity_cutoff_hz=None,
                   torque_limit=None, actuator_time_constant=None),
     # A typical industrial cell: the simulation's control period (1 ms by default), one sample of computation
-    # delay, 17-bit encoders (noise optional, as in the issue: 0 here; ``ONE_COUNT_NOISE`` is the
+    # delay, 17-bit encoders (noise optional: 0 here; ``ONE_COUNT_NOISE`` is the
     # ablation's), velocity by differencing and a 100 Hz low-pass (a decade and a half above the closed
     # loop's b = 15 rad/s = 2.4 Hz, a fifth of the 500 Hz Nyquist rate), servo torque limits
     # (``REALISTIC_TORQUE_LIMIT``) and a 0.5 ms current loop.

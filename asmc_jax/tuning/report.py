@@ -4,10 +4,10 @@ Held-out scenarios (never seen by the tuner: their own seed, noise stream 2): la
 mass/com/inertia scales ~ U[0.85, 1.15], friction_scale ~ U[0.5, 2]; half of them with an abrupt fault
 at fault_time ~ U[1, 8] s, the rest from t = 0; the interface profile of the tuning (``apply_profile``).
 Every gains set runs with both saturations, the smooth tanh (what the tuner saw) and the paper's hard
-sat, through ``sweeps.validate.run_engine("mujoco", ...)`` (the same controller step driving mj_step).
+sat, through ``asmc_jax.drivers.engines.run_engine("mujoco", ...)`` (the same controller step driving mj_step).
 
 Writes ``report.json`` (per run records), ``report.md`` (median iae_p, tau_rms, tau_tv per gains x
-saturation, ratios to the paper's gains under the same saturation, the issue-6 targets) and
+saturation, ratios to the paper's gains under the same saturation, the tuning targets) and
 ``heldout.png`` (box plots of the three metrics).
 """
 
@@ -18,11 +18,11 @@ from pathlib import Path
 
 import numpy as np
 
-from asmc_jax import rollout
 from asmc_jax import tuning as tn
-from asmc_jax.controller import Gains, paper_gains
+from asmc_jax.control.controller import Gains, paper_gains
 from asmc_jax.io import write_json_atomic, write_text_atomic
-from asmc_jax.scenarios import SamplingConfig
+from asmc_jax.scenario.scenarios import SamplingConfig
+from asmc_jax.sim.step import SimConfig
 
 HELDOUT = SamplingConfig(lam_lo=0.4, scale_range=(0.85, 1.15), friction_range=(0.5, 2.0), fault_time_range=(1.0, 8.0))
 METRICS = ("iae_p", "tau_rms", "tau_tv")
@@ -37,10 +37,10 @@ def heldout_scenarios(n: int, seed: int, profile: str):
 
 def run(out_dir, mj_model, tuned: dict[str, Gains], n: int = 64, seed: int = 2024, profile: str = "realistic",
         horizon: float = 10.0, log=print) -> dict:
-    from sweeps.validate import run_engine
+    from asmc_jax.drivers.engines import run_engine
 
     out_dir = Path(out_dir)
-    sim = rollout.SimConfig(horizon=horizon)
+    sim = SimConfig(horizon=horizon)
     scen = heldout_scenarios(n, seed, profile)
     sets = {"paper": paper_gains("sat"), **tuned}
     runs, summary = [], {}
@@ -97,7 +97,7 @@ def figure(content: dict, path) -> Path:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from asmc_jax.plots import _save
+    from asmc_jax.plots import save_figure
 
     keys = [(r["gains"], r["saturation"]) for r in content["table"]]
     fig, axes = plt.subplots(1, 3, figsize=(13, 4.2), constrained_layout=True)
@@ -110,4 +110,4 @@ def figure(content: dict, path) -> Path:
         ax.set_ylabel(f"{k} ({UNITS[k]})")
         ax.grid(True, which="both", axis="y", alpha=0.3)
     fig.suptitle(f"{content['n']} held-out scenarios in C MuJoCo, {content['profile']} profile")
-    return _save(fig, Path(path))
+    return save_figure(fig, Path(path))

@@ -13,7 +13,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from asmc_jax.robot import RobotParams
+from asmc_jax.model.robot import RobotParams
 
 
 def _rot_z(angle):

@@ -14,17 +14,21 @@ C MuJoCo computes in float64; the controller is compiled in float64 too (``jax.e
 
 from __future__ import annotations
 
+import functools
+
 import jax
 import jax.numpy as jnp
 import mujoco
 import numpy as np
 
-from asmc_jax import controller, metrics, plants
-from asmc_jax import interface as itf
-from asmc_jax.controller import ControllerState, Gains, Reference
-from asmc_jax.robot import NOMINAL, RobotParams
-from asmc_jax.rollout import controller_sample, ee_kinematics
-from asmc_jax.trajectory import TrajectoryConfig, reference_table
+from asmc_jax.control import controller
+from asmc_jax.control.controller import ControllerState, Gains, Reference
+from asmc_jax.control.trajectory import TrajectoryConfig, reference_table
+from asmc_jax.model.robot import NOMINAL, RobotParams
+from asmc_jax.scenario import interface as itf
+from asmc_jax.scenario import plants
+from asmc_jax.sim import metrics
+from asmc_jax.sim.step import controller_sample, ee_kinematics
 
 
 def _controller_sample(gains, nominal, lam, fault_time, z_hat, q, qd, ref_row, t, dt):
@@ -40,9 +44,13 @@ def _interface_sample(gains, nominal, iface, istate, z_hat, q, qd, ref_row, dt):
     return tau_c, tau_cmd, ctrl.z_hat, istate, q_meas, qd_seen
 
 
-#: The controller sample for a whole batch, compiled once per process (per shapes and dtypes).
-_BATCH_STEP = jax.jit(jax.vmap(_controller_sample, in_axes=(None, None, 0, 0, 0, 0, 0, None, None, None)))
-_IFACE_STEP = jax.jit(jax.vmap(_interface_sample, in_axes=(None, None, 0, 0, 0, 0, 0, None, None)))
+@functools.cache
+def _batch_step(interface: bool):
+    """The controller sample for a whole batch, jit-compiled on first use, once per process (per shapes
+    and dtypes): ideal plants, or plants with an interface profile."""
+    if interface:
+        return jax.jit(jax.vmap(_interface_sample, in_axes=(None, None, 0, 0, 0, 0, 0, None, None)))
+    return jax.jit(jax.vmap(_controller_sample, in_axes=(None, None, 0, 0, 0, 0, 0, None, None, None)))
 
 
 def simulate(
@@ -57,7 +65,7 @@ def simulate(
 ):
     """Run a batch of plants (leading axis of ``plant_batch``) in C MuJoCo, in lockstep.
 
-    Same arguments and return value as ``asmc_jax.rollout.simulate``: (metrics, series), metrics a dict
+    Same arguments and return value as ``asmc_jax.sim.step.simulate``: (metrics, series), metrics a dict
     of NumPy arrays with a leading batch axis, series None or a dict of (batch, n_steps, ...) arrays.
     Every control sample makes one jit-compiled, vmapped controller call for the whole batch (the
     per-call overhead of JAX, ~0.2 ms, is paid once per sample, not once per scenario), then steps each
@@ -99,12 +107,12 @@ def simulate(
             q = np.stack([d.qpos for d in datas])
             qd = np.stack([d.qvel for d in datas])
             if iface is None:
-                tau_c, tau_a, z_next = _BATCH_STEP(gains64, nominal64, lam, fault_time, z_hat, q, qd, ref_rows[k],
+                tau_c, tau_a, z_next = _batch_step(False)(gains64, nominal64, lam, fault_time, z_hat, q, qd, ref_rows[k],
                                                    times[k], dt)
                 tau_a = np.asarray(tau_a)
                 tau_cmd, q_meas, qd_seen = tau_c, q, qd
             else:
-                tau_c, tau_cmd, z_next, istate, q_meas, qd_seen = _IFACE_STEP(
+                tau_c, tau_cmd, z_next, istate, q_meas, qd_seen = _batch_step(True)(
                     gains64, nominal64, iface, istate, z_hat, q, qd, ref_rows[k], dt)
                 tau_cmd_np, total = np.asarray(tau_cmd), np.zeros((batch, 3))
             for _ in range(sim.physics_substeps):

@@ -2,7 +2,7 @@
 
 The same ``n`` sampled scenarios (``scenarios.sample`` from the seed, each with its own noise seed) run
 under every controller's default gains (``controller.default_gains``) and every interface profile, in
-MJX through ``BatchRunner``: one compiled rollout per controller, the profiles of the same scenarios in
+MJX through the driver (``MJXDriver.submit``): one compiled rollout per controller, the profiles of the same scenarios in
 one batch (ideal rows run the interface's identity stages). Output folder:
 
   results.npz        per run: controller, profile, index, lambda1..3, lam_min, every metric, diverged
@@ -18,8 +18,8 @@ from pathlib import Path
 
 import numpy as np
 
-from asmc_jax import metrics as mt
 from asmc_jax.io import write_json_atomic, write_npz_atomic
+from asmc_jax.sim import metrics as mt
 
 N_BINS = 10
 
@@ -44,10 +44,11 @@ def envelope(out_dir: Path, mj_model, n: int, seed: int, sampling, sim, controll
     import jax.numpy as jnp
     from tqdm import tqdm
 
-    from asmc_jax import controller, plants
-    from asmc_jax.batch import BatchRunner, auto_chunk_size
-    from asmc_jax.interface import PROFILES
-    from asmc_jax.scenarios import sample
+    from asmc_jax.control import controller
+    from asmc_jax.drivers.mjx import MJXDriver, auto_chunk_size
+    from asmc_jax.scenario import plants
+    from asmc_jax.scenario.interface import PROFILES
+    from asmc_jax.scenario.scenarios import sample
 
     out_dir = Path(out_dir)
     drawn = sample(jax.random.key(seed), n, sampling)
@@ -64,12 +65,12 @@ def envelope(out_dir: Path, mj_model, n: int, seed: int, sampling, sim, controll
     log(f"envelope: {n} scenarios x {len(profiles)} profiles x {len(controllers)} controllers, {sim.horizon:g} s "
         f"each, chunks of {k}")
     with jax.enable_x64(precision == "float64"), tqdm(total=total * len(controllers), unit="run", desc="envelope") as bar:
+        driver = MJXDriver(mj_model, sim, dtype=dtype, delay_buffer=delay)
         for name in controllers:
             gains = controller.default_gains(name)
-            runner = BatchRunner(mj_model, gains, sim, k, dtype=dtype, delay_buffer=delay)
             for start in range(0, total, k):
                 chunk = runs[start:start + k]
-                res = runner(plants.plant_batch(mj_model, chunk, np.dtype(precision)))
+                res = driver.submit(plants.plant_batch(mj_model, chunk, np.dtype(precision)), gains, k).result()
                 for key in results:
                     results[key].append(np.asarray(res[key]))
                 bar.update(len(chunk))

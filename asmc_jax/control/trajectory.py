@@ -35,8 +35,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from asmc_jax.errors import InputError
-
-from asmc_jax.robot import NOMINAL
+from asmc_jax.model.robot import NOMINAL
 
 
 @dataclasses.dataclass(frozen=True)

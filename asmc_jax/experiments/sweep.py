@@ -1,7 +1,7 @@
 """``asmc sweep``: Monte Carlo robustness sweep over faults and plant perturbations, in MJX.
 
 Scenarios are drawn from the seed (scenario i from ``fold_in(key(seed), i)``) or read from a scenario
-file, and run in chunks by ``asmc_jax.batch.BatchRunner`` (one compiled, vmapped rollout per chunk,
+file, and run in chunks by the MJX driver (``asmc_jax.drivers.mjx.MJXDriver.submit``: one compiled, vmapped rollout per chunk,
 sharded over all visible devices). Output folder:
 
   sweep.json               the sweep's configuration (the fingerprint a --resume must match)
@@ -28,10 +28,10 @@ from pathlib import Path
 
 import numpy as np
 
-from asmc_jax import metrics as mt
 from asmc_jax.errors import InputError
 from asmc_jax.io import atomic_path, write_json_atomic
-from asmc_jax.scenarios import SamplingConfig, Scenario, sample
+from asmc_jax.scenario.scenarios import SamplingConfig, Scenario, sample
+from asmc_jax.sim import metrics as mt
 
 INPUT_COLUMNS = ("lam", "mass_scale", "com_scale", "inertia_scale")
 WORST_COUNT = 10
@@ -160,7 +160,7 @@ def run_sweep(out_dir: Path, spec: SweepSpec, mj_model, gains, sim, scenarios_fr
     import jax.numpy as jnp
     from tqdm import tqdm
 
-    from asmc_jax.batch import BatchRunner
+    from asmc_jax.drivers.mjx import MJXDriver
 
     out_dir = Path(out_dir)
     _check_resume(out_dir, spec, resume)
@@ -181,11 +181,11 @@ def run_sweep(out_dir: Path, spec: SweepSpec, mj_model, gains, sim, scenarios_fr
             if scenarios_from_file is not None:
                 delay = max(s.interface_values()["delay_steps"] for s in scenarios_from_file)
             else:
-                from asmc_jax.interface import PROFILES
+                from asmc_jax.scenario.interface import PROFILES
 
                 delay = PROFILES[spec.profile]["delay_steps"]
-            runner = BatchRunner(mj_model, gains, sim, k, dtype=dtype, delay_buffer=delay)
-            from asmc_jax import plants
+            driver = MJXDriver(mj_model, sim, dtype=dtype, delay_buffer=delay)
+            from asmc_jax.scenario import plants
 
             def prepare(c):
                 start, stop = c * k, min(spec.n, (c + 1) * k)
@@ -199,7 +199,7 @@ def run_sweep(out_dir: Path, spec: SweepSpec, mj_model, gains, sim, scenarios_fr
                 chunk_seconds, t_chunk = [], time.perf_counter()
                 for count in range(len(todo)):
                     c, start, chunk, plant = nxt
-                    pending = runner.submit(plant)
+                    pending = driver.submit(plant, gains, k)
                     nxt = prepare(todo[count + 1]) if count + 1 < len(todo) else None
                     write_table(path(c), chunk_table(chunk, start, pending.result()))
                     chunk_seconds.append(time.perf_counter() - t_chunk)

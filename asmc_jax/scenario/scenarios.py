@@ -5,7 +5,7 @@ A scenario file is a JSON list of objects
 "friction_scale": float, "fault_time": float}``. A missing key means nominal: scales 1.0, lambda 1.0,
 friction_scale 1.0 (Table 2 friction on; 0 turns it off), fault_time 0 s (lambda applies from the start).
 
-Meaning of the scales, per link i (applied to the loaded MuJoCo model by ``asmc_jax.plants``):
+Meaning of the scales, per link i (applied to the loaded MuJoCo model by ``asmc_jax.scenario.plants``):
   mass_scale     m_i -> s m_i;
   com_scale      the centre of mass measured from link i's own joint axis (the MuJoCo body origin),
                  r -> s r, all three components (only the in-plane part matters for this robot);
@@ -13,7 +13,7 @@ Meaning of the scales, per link i (applied to the loaded MuJoCo model by ``asmc_
   friction_scale every Table 2 torque (tau_brk, tau_C, k_v) of every joint, times s.
 ``lambda`` is the per-joint torque fault of eq. (2), tau_a = Lambda tau_c, lambda_i in (0, 1].
 
-Interface profile (``asmc_jax.interface``): ``"profile": "ideal" | "realistic"`` (default ideal: the
+Interface profile (``asmc_jax.scenario.interface``): ``"profile": "ideal" | "realistic"`` (default ideal: the
 paper's assumptions) and any field overriding it: ``control_period`` (s), ``delay_steps`` (samples),
 ``encoder_counts`` (per revolution), ``noise_std`` (rad), ``velocity_cutoff_hz`` (Hz), ``torque_limit``
 ([3] N m), ``actuator_time_constant`` (s); ``null`` switches a stage off. ``seed`` (integer in [0, 2^32))
@@ -29,8 +29,8 @@ from pathlib import Path
 
 import numpy as np
 
-from asmc_jax import interface
 from asmc_jax.errors import InputError
+from asmc_jax.scenario import interface
 
 VECTOR_FIELDS = ("lambda", "mass_scale", "com_scale", "inertia_scale")
 SCALAR_FIELDS = ("friction_scale", "fault_time")
@@ -97,7 +97,7 @@ class Scenario:
         object.__setattr__(self, "overrides", checked)
 
     def interface_values(self) -> dict:
-        """The resolved interface profile (``asmc_jax.interface.PROFILES`` with the overrides)."""
+        """The resolved interface profile (``asmc_jax.scenario.interface.PROFILES`` with the overrides)."""
         return interface.resolve(self.profile, dict(self.overrides))
 
     @property

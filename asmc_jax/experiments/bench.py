@@ -20,12 +20,12 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 
-from asmc_jax import controller, plants, scenarios
-from asmc_jax.batch import BatchRunner
+from asmc_jax.control import controller
+from asmc_jax.drivers.mjx import MJXDriver
 from asmc_jax.io import write_json_atomic
-from asmc_jax.robot import NOMINAL
-from asmc_jax.rollout import Params, SimConfig, init_carry, make_reference, put_configured, rollout
-from asmc_jax.trajectory import TrajectoryConfig
+from asmc_jax.scenario import plants, scenarios
+from asmc_jax.sim.scan import rollout
+from asmc_jax.sim.step import Params, SimConfig
 
 
 def _plants(mj_model, batch: int, dtype, profile: str = "ideal"):
@@ -47,26 +47,27 @@ def _timed(fn, repeats: int = 2):
 
 
 def bench_mjx(mj_model, sim, batch, profile: str = "ideal"):
-    runner = BatchRunner(mj_model, controller.paper_gains(), sim, batch)
+    driver = MJXDriver(mj_model, sim)
     pb = _plants(mj_model, batch, np.float32, profile)
-    first, best = _timed(lambda: runner(pb)["ep_max"])
+    gains = controller.paper_gains()
+    first, best = _timed(lambda: driver.submit(pb, gains, batch).result()["ep_max"])
     return batch * sim.n_steps * sim.physics_substeps / best, first
 
 
 def bench_grad(mj_model, sim, batch):
-    model = put_configured(mj_model, sim)
-    ref = make_reference(TrajectoryConfig(), sim)
-    carry0 = init_carry(model)
-    pb = jax.tree_util.tree_map(jnp.asarray, _plants(mj_model, batch, np.float32))
-    nominal = NOMINAL.astype(jnp.float32)
-    gains = jax.tree_util.tree_map(lambda x: jnp.asarray(x, jnp.float32), controller.paper_gains("tanh"))
+    """Value and gradient of the mean ise_p over ``batch`` scenarios with respect to the gains, through the
+    driver's placement and the per-step checkpointed scan."""
+    driver = MJXDriver(mj_model, sim)
+    host = driver.host_plants(_plants(mj_model, batch, np.float32))
+    plant, carry0 = driver.put_plants(host), driver.initial_carry(host)
+    gains = driver.gains(controller.paper_gains("tanh"))
 
     def loss(g):
-        def one(plant):
-            carry, _ = rollout(Params(model, plant, g, nominal), sim, carry0, ref, remat=True)
+        def one(p):
+            carry, _ = rollout(Params(driver.model, p, g, driver.nominal), sim, carry0, driver.ref, remat=True)
             return carry.acc.ise_p
 
-        return jnp.mean(jax.vmap(one)(pb))
+        return jnp.mean(jax.vmap(one)(plant))
 
     fn = jax.jit(jax.value_and_grad(loss))
     first, best = _timed(lambda: fn(gains))
@@ -76,7 +77,7 @@ def bench_grad(mj_model, sim, batch):
 
 
 def bench_mujoco_closed(mj_model, sim, batch):
-    from asmc_jax import mujoco_c
+    from asmc_jax.drivers import mujoco_c
 
     pb = _plants(mj_model, batch, np.float64)
     mujoco_c.simulate(mj_model, pb, controller.paper_gains(), SimConfig(horizon=0.01))  # compile the controller

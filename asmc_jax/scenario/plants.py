@@ -6,7 +6,7 @@ MuJoCo model is batched. ``perturb`` writes those arrays into an ``mjx.Model`` w
 so one compiled rollout serves every scenario); ``perturb_mujoco`` writes them into a C ``MjModel``.
 
 One physics substep (every plant; with an interface profile, tau_c is the delayed, limited and lagged
-command of ``asmc_jax.interface``):
+command of ``asmc_jax.scenario.interface``):
   tau_a = Lambda(t) tau_c                       (eq. 2; Lambda = I before ``fault_time``)
   ctrl  = tau_a, the engine's step, and -tau_f(qdot), the Table 2 friction as a generalized force,
   integrated as below.
@@ -32,10 +32,10 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 
-from asmc_jax import friction as fr
-from asmc_jax import interface as itf
-from asmc_jax.robot import body_ids, quiet_import
-from asmc_jax.scenarios import Scenario
+from asmc_jax.model import friction as fr
+from asmc_jax.model.robot import body_ids, quiet_import
+from asmc_jax.scenario import interface as itf
+from asmc_jax.scenario.scenarios import Scenario
 
 with quiet_import():
     from mujoco import mjx
@@ -55,7 +55,7 @@ class PlantParams:
       lam: (3,) torque fault of eq. (2), in (0, 1].
       fault_time: () time from which ``lam`` applies (1 before), s.
       friction: Table 2 friction scaled by the scenario's ``friction_scale``.
-      interface: the traced interface profile (``asmc_jax.interface.InterfaceParams``), or None when every
+      interface: the traced interface profile (``asmc_jax.scenario.interface.InterfaceParams``), or None when every
         plant of the batch is ideal (no interface stage is traced: the paper's set-up, bitwise as before).
     """
 

@@ -1,0 +1,61 @@
+"""Time: ``jax.lax.scan`` of the closed-loop step (``asmc_jax.sim.step.control_step``) over the reference.
+
+``rollout`` scans one control step per reference row; ``checkpointed_rollout`` is the same scan cut into
+``jax.checkpoint``-ed chunks, for reverse-mode gradients over long horizons. Neither is jit-compiled or
+vmapped here: the driver (``asmc_jax.drivers.mjx``) and the tuning loss do that at the call site.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+
+from asmc_jax.scenario import plants
+from asmc_jax.sim.step import Carry, Params, RefSample, SimConfig, control_step
+
+
+def rollout(params: Params, sim: SimConfig, carry: Carry, ref: RefSample, record: bool = False, remat: bool = False):
+    """Scan ``control_step`` over the reference rows ``ref`` (leading axis: time); returns (carry, records).
+
+    ``remat``: wrap each control step in ``jax.checkpoint``, so that reverse-mode gradients store only
+    the carry per step and recompute the step's internals (memory linear in the horizon at a small
+    constant, about 1.5x the compute).
+    """
+    params = dataclasses.replace(params, model=plants.perturb(params.model, params.plant))
+    step = lambda c, x: control_step(params, sim, c, x, record)
+    if remat:
+        step = jax.checkpoint(step)
+    return jax.lax.scan(step, carry, ref)
+
+
+def checkpointed_rollout(params: Params, sim: SimConfig, carry: Carry, ref: RefSample, chunk_steps: int,
+                         remat_steps: bool = False) -> Carry:
+    """``rollout`` over ``ref`` as a scan of ``jax.checkpoint``-ed chunks of ``chunk_steps`` rows; the final carry.
+
+    Reverse mode then stores one carry per chunk boundary plus one chunk's internals. ``chunk_steps``
+    must divide the number of rows (``chunk_length``). Each chunk calls ``rollout``, which applies the
+    plant's mass properties to the model at its start: ``plants.perturb`` sets (does not scale) them, so
+    doing it once per chunk gives the same model.
+    """
+    n = ref.t.shape[0]
+    if n % chunk_steps:
+        raise ValueError(f"chunk_steps {chunk_steps} must divide the {n} reference rows")
+    rows = jax.tree_util.tree_map(lambda x: x.reshape((n // chunk_steps, chunk_steps) + x.shape[1:]), ref)
+
+    @jax.checkpoint
+    def chunk(p, c, r):
+        c, _ = rollout(p, sim, c, r, record=False, remat=remat_steps)
+        return c
+
+    carry, _ = jax.lax.scan(lambda c, r: (chunk(params, c, r), None), carry, rows)
+    return carry
+
+
+def chunk_length(n_steps: int, target: int) -> int:
+    """Largest divisor of ``n_steps`` not above ``target``: the length of a time chunk (the driver's
+    progress chunks, the checkpointed chunks of the tuning rollout)."""
+    for k in range(min(target, n_steps), 0, -1):
+        if n_steps % k == 0:
+            return k
+    return n_steps

@@ -1,0 +1,225 @@
+"""The tuning config: one JSON file per run (``tuning/configs/``), validated at construction.
+
+Every field is checked before anything is compiled; a bad value ends the command with a one-line error
+naming the field (``tune.<field>``) and its allowed range.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import jax.numpy as jnp
+
+from asmc_jax.control.controller import GAIN_FIELDS, make_gains, paper_gains
+from asmc_jax.errors import InputError
+from asmc_jax.scenario.scenarios import SamplingConfig, ScenarioError
+from asmc_jax.sim.step import SimConfig
+from asmc_jax.tuning.space import DEFAULT_RANGES, GainSpace
+
+PROFILES = ("ideal", "realistic")
+REDUCTIONS = ("mean", "cvar", "budget")
+TRANSFORMS = ("linear", "log")
+DTYPES = {"float32": jnp.float32, "float64": jnp.float64}
+
+
+def _number(where, value, lo=None, hi=None, lo_open=False, integer=False):
+    ok = not isinstance(value, bool) and isinstance(value, (int, float)) and math.isfinite(value)
+    if ok and integer:
+        ok = float(value).is_integer()
+    if ok and lo is not None:
+        ok = value > lo if lo_open else value >= lo
+    if ok and hi is not None:
+        ok = value <= hi
+    if not ok:
+        kind = "an integer" if integer else "a finite number"
+        rng = ""
+        if lo is not None:
+            rng = f" {'>' if lo_open else '>='} {lo:g}"
+        if hi is not None:
+            rng += f"{' and' if rng else ''} <= {hi:g}"
+        raise InputError(f"{where}: must be {kind}{rng}, got {value!r}")
+    return int(value) if integer else float(value)
+
+
+@dataclasses.dataclass(frozen=True)
+class TuneConfig:
+    """A tuning run (validated at construction; ``from_json`` reads the config file format).
+
+    Attributes:
+      seed: PRNG seed; the training, validation and noise seeds are folded from it.
+      n_train, n_val: scenarios in the training and validation batches (validation: same distribution,
+        other draws; forward only, every ``val_every`` iterations).
+      sampling: the scenario distribution (``scenarios.SamplingConfig``); ``fault_fraction`` of the
+        scenarios have an abrupt fault at fault_time ~ U[fault_time_range], the rest from t = 0.
+      profile: interface profile of every scenario, "realistic" (default) or "ideal" (``apply_profile``).
+      horizon: simulated seconds per rollout.
+      integrator, physics_substeps: the plant's physics (``SimConfig``; default the project's RK4
+        with 2 substeps of 0.5 ms under the 1 ms control period).
+      iterations, lr, clip: Adam steps on theta = log(gains), learning rate (log units per step), and
+        the global-norm gradient clip.
+      w_e, w_tau, w_c: weights of the tracking, torque and chattering terms (> 0; see the module doc).
+      transform: per-scenario loss, "linear" (default: terms over the batch means at the paper's gains)
+        or "log" (log-ratios to the scenario's own terms at the paper's gains; module doc).
+      reduce, cvar_alpha: "mean", or "cvar": the mean of the worst ceil(alpha N) scenario losses, or
+        "budget" (needs transform "log"): the tracking log-ratio with the torque and chattering
+        log-ratios held to a budget (module doc).
+      budget_weight, budget_tau, budget_c: mu, B_tau and B_c of "budget" (B: ratios to the paper's gains).
+      log_cap: null (default) or c > 0: each log-ratio x becomes c tanh(x / c) (``log_ratios``; log only).
+      time_chunk_steps: control steps per ``jax.checkpoint`` chunk (the largest divisor of the horizon's
+        steps not above it is used).
+      remat_steps: also checkpoint every control step inside a chunk (less memory, ~1.3x compute).
+      divergence_penalty: loss of a diverged scenario (linear: normalised units, 3 is the paper gains'
+        loss; log: every term counts as this many times its value at the paper's gains).
+      scenario_clip: each scenario's gradient (N times its contribution to dJ/dtheta: d l_i / d theta
+        under "mean") is scaled down to this norm before the sum. Typical per-scenario gradients are O(1) (measured: |d log term /
+        d theta| <= 4 at the paper's gains); a rare scenario whose gradient explodes (seen: a batch
+        gradient norm of 5e15 in float32 over 0.5 s, from one scenario; the sensitivity of a stick-slip
+        transition of the stiff Coulomb friction) would otherwise set the whole step's direction.
+      val_every: iterations between validation evaluations.
+      initial_gains: {"b", "h", "psi", "sigma"}: numbers or lists of 3 (default: the paper's).
+      ranges: {"b": [lo, hi], ...} search ranges (default ``DEFAULT_RANGES``).
+      dtype: "float32" (default) or "float64".
+    """
+
+    seed: int = 0
+    n_train: int = 256
+    n_val: int = 64
+    sampling: SamplingConfig = SamplingConfig(lam_lo=0.3, scale_range=(0.8, 1.2), friction_range=(0.0, 2.0),
+                                              fault_time_range=(0.5, 8.0))
+    fault_fraction: float = 0.5
+    profile: str = "realistic"
+    horizon: float = 10.0
+    integrator: str = "rk4"
+    physics_substeps: int = 2
+    iterations: int = 120
+    lr: float = 0.05
+    clip: float = 1.0
+    w_e: float = 1.0
+    w_tau: float = 1.0
+    w_c: float = 1.0
+    transform: str = "linear"
+    reduce: str = "mean"
+    cvar_alpha: float = 0.1
+    budget_weight: float = 10.0
+    budget_tau: float = 1.0
+    budget_c: float = 1.0
+    log_cap: float | None = None
+    time_chunk_steps: int = 100
+    remat_steps: bool = False
+    divergence_penalty: float = 30.0
+    scenario_clip: float = 10.0
+    val_every: int = 5
+    initial_gains: dict | None = None
+    ranges: dict | None = None
+    dtype: str = "float32"
+
+    def __post_init__(self):
+        w = "tune"
+        _number(f"{w}.seed", self.seed, 0, integer=True)
+        for name in ("n_train", "n_val", "iterations", "time_chunk_steps", "val_every"):
+            _number(f"{w}.{name}", getattr(self, name), 1, integer=True)
+        _number(f"{w}.fault_fraction", self.fault_fraction, 0.0, 1.0)
+        if self.profile not in PROFILES:
+            raise InputError(f"{w}.profile: must be one of {list(PROFILES)}, got {self.profile!r}")
+        _number(f"{w}.horizon", self.horizon, 0.0, lo_open=True)
+        _number(f"{w}.lr", self.lr, 0.0, lo_open=True)
+        _number(f"{w}.clip", self.clip, 0.0, lo_open=True)
+        for name in ("w_e", "w_tau", "w_c"):
+            _number(f"{w}.{name}", getattr(self, name), 0.0, lo_open=True)
+        if self.transform not in TRANSFORMS:
+            raise InputError(f"{w}.transform: must be one of {list(TRANSFORMS)}, got {self.transform!r}")
+        if self.reduce not in REDUCTIONS:
+            raise InputError(f"{w}.reduce: must be one of {list(REDUCTIONS)}, got {self.reduce!r}")
+        _number(f"{w}.cvar_alpha", self.cvar_alpha, 0.0, 1.0, lo_open=True)
+        for name in ("budget_weight", "budget_tau", "budget_c"):
+            _number(f"{w}.{name}", getattr(self, name), 0.0, lo_open=True)
+        if self.log_cap is not None:
+            _number(f"{w}.log_cap", self.log_cap, 0.0, lo_open=True)
+            if self.transform != "log":
+                raise InputError(f"{w}.log_cap: needs transform 'log', got transform {self.transform!r}")
+        if self.reduce == "budget" and self.transform != "log":
+            raise InputError(f"{w}.reduce: 'budget' needs transform 'log', got transform {self.transform!r}")
+        _number(f"{w}.divergence_penalty", self.divergence_penalty, 1.0 if self.transform == "log" else 0.0,
+                lo_open=True)
+        _number(f"{w}.scenario_clip", self.scenario_clip, 0.0, lo_open=True)
+        if not isinstance(self.remat_steps, bool):
+            raise InputError(f"{w}.remat_steps: must be true or false, got {self.remat_steps!r}")
+        if self.dtype not in DTYPES:
+            raise InputError(f"{w}.dtype: must be one of {list(DTYPES)}, got {self.dtype!r}")
+        if not isinstance(self.sampling, SamplingConfig):
+            raise InputError(f"{w}.sampling: must be a SamplingConfig")
+        object.__setattr__(self, "ranges", _ranges(self.ranges))
+        object.__setattr__(self, "initial_gains", _initial(self.initial_gains, self.ranges))
+        self.sim()  # the horizon must be a whole number of control periods
+
+    def sim(self) -> SimConfig:
+        try:
+            return SimConfig(horizon=self.horizon, integrator=self.integrator,
+                                     physics_substeps=self.physics_substeps)
+        except InputError as exc:
+            raise InputError(f"tune: {exc}") from None
+
+    def space(self) -> "GainSpace":
+        return GainSpace.from_ranges(self.ranges)
+
+    def to_json(self) -> dict:
+        d = dataclasses.asdict(self)
+        d["sampling"] = dataclasses.asdict(self.sampling)
+        return d
+
+    @classmethod
+    def from_json(cls, obj) -> "TuneConfig":
+        if not isinstance(obj, dict):
+            raise InputError("tune: the config must be a JSON object")
+        fields = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(obj) - fields - {"comment"})
+        if unknown:
+            raise InputError(f"tune: unknown field(s) {unknown}; allowed: {sorted(fields)}")
+        kw = {k: v for k, v in obj.items() if k in fields}
+        if "sampling" in kw:
+            s = kw["sampling"]
+            sfields = {f.name for f in dataclasses.fields(SamplingConfig)}
+            if not isinstance(s, dict) or set(s) - sfields:
+                raise InputError(f"tune.sampling: must be an object with keys from {sorted(sfields)}, got {s!r}")
+            s = {k: tuple(v) if isinstance(v, list) else v for k, v in s.items()}
+            try:
+                kw["sampling"] = SamplingConfig(**{**dataclasses.asdict(cls.sampling), **s})
+            except ScenarioError as exc:
+                raise InputError(f"tune.{exc}") from None
+        return cls(**kw)
+
+
+def _ranges(ranges) -> dict:
+    out = dict(DEFAULT_RANGES)
+    if ranges is None:
+        return out
+    if not isinstance(ranges, dict) or set(ranges) - set(GAIN_FIELDS):
+        raise InputError(f"tune.ranges: must be an object with keys from {list(GAIN_FIELDS)}, got {ranges!r}")
+    for k, v in ranges.items():
+        if (not isinstance(v, (list, tuple)) or len(v) != 2
+                or any(isinstance(x, bool) or not isinstance(x, (int, float)) or not math.isfinite(x) for x in v)
+                or not 0 < v[0] < v[1]):
+            raise InputError(f"tune.ranges.{k}: must be [lo, hi] with 0 < lo < hi, got {v!r}")
+        out[k] = (float(v[0]), float(v[1]))
+    return out
+
+
+def _initial(initial, ranges) -> dict:
+    if initial is None:
+        g = paper_gains("tanh").to_json()
+    else:
+        if not isinstance(initial, dict) or set(initial) != set(GAIN_FIELDS):
+            raise InputError(f"tune.initial_gains: must be an object with exactly the keys {list(GAIN_FIELDS)}")
+        g = make_gains(*(initial[k] for k in GAIN_FIELDS), "tanh", where="tune.initial_gains").to_json()
+    for k in GAIN_FIELDS:
+        lo, hi = ranges[k]
+        if any(not lo <= x <= hi for x in g[k]):
+            raise InputError(f"tune.initial_gains.{k}: must lie in the search range [{lo:g}, {hi:g}], got {g[k]}")
+    return {k: g[k] for k in GAIN_FIELDS}
+
+
+def load_config(path) -> TuneConfig:
+    from asmc_jax.io import read_json_input
+
+    return TuneConfig.from_json(read_json_input(path, "tune config"))

@@ -1,0 +1,1 @@
+"""Canonical tuning configs, shipped as the package data ``asmc_jax.configs`` (``asmc tune --config NAME``)."""
