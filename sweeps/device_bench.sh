@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# The GPU figures of issue #4 in one command (run on the GPU machine from the project root; OUT: a folder).
+# The GPU throughput figures of docs/sweeps.md in one command (run on the GPU machine from the project root; OUT: a folder).
 # 1. asmc bench at three batch sizes (the best is reported), ideal and realistic profiles; 2. the MJX closed loop again with XLA's
 # command buffers (CUDA graphs) extended to while loops; 3. the 100k x 10 s sweep end to end.
 set -uo pipefail
