@@ -82,10 +82,19 @@ def test_divergence_is_a_flag_not_a_crash(mj_model):
     (dict(horizon=0.0), "sim.horizon"), (dict(control_period=-1e-3), "sim.control_period"),
     (dict(physics_substeps=0), "sim.physics_substeps"), (dict(integrator="verlet"), "sim.integrator"),
     (dict(horizon=0.0105), "whole number of control periods"), (dict(friction="implicit"), "needs integrator"),
+    (dict(horizon=1e-9), "sim.horizon: must be at least one control period"),
+    (dict(horizon=4e-4), "sim.horizon: must be at least one control period"),
+    (dict(integrator=["rk4"]), "sim.integrator: must be one of"), (dict(friction=["split"]), "sim.friction: must be one of"),
 ])
 def test_bad_sim_config(kwargs, match):
-    with pytest.raises(InputError, match=match):
+    with pytest.raises(InputError, match=match) as exc:
         rollout.SimConfig(**kwargs)
+    assert "\n" not in str(exc.value)
+
+
+def test_shortest_horizon_is_one_control_step():
+    assert rollout.SimConfig(horizon=1e-3).n_steps == 1
+    assert rollout.SimConfig(horizon=0.05, control_period=0.05).n_steps == 1
 
 
 def test_wrap_angle():

@@ -51,6 +51,26 @@ def _tiny_config(**over):
     ("transform", "sqrt", "tune.transform: must be one of ['linear', 'log']"),
     ("reduce", "budget", "tune.reduce: 'budget' needs transform 'log'"),
     ("budget_tau", 0.0, "tune.budget_tau: must be a finite number > 0"),
+    # integer fields take integers only: a JSON float (even a whole one) or a bool is an error
+    ("seed", 2.0, "tune.seed: must be an integer >= 0, got 2.0"),
+    ("seed", True, "tune.seed: must be an integer >= 0, got True"),
+    ("n_train", 4.0, "tune.n_train: must be an integer >= 1, got 4.0"),
+    ("n_val", 2.0, "tune.n_val: must be an integer >= 1, got 2.0"),
+    ("iterations", 2.0, "tune.iterations: must be an integer >= 1, got 2.0"),
+    ("iterations", True, "tune.iterations: must be an integer >= 1, got True"),
+    ("time_chunk_steps", 50.0, "tune.time_chunk_steps: must be an integer >= 1, got 50.0"),
+    ("val_every", 1.0, "tune.val_every: must be an integer >= 1, got 1.0"),
+    ("physics_substeps", 2.0, "tune.physics_substeps: must be an integer >= 1, got 2.0"),
+    ("physics_substeps", False, "tune.physics_substeps: must be an integer >= 1, got False"),
+    ("initial_gains", {"b": "15", "h": 0.1, "psi": 60, "sigma": 1}, "tune.initial_gains.b: must be a number or a list of 3 numbers"),
+    ("initial_gains", {"b": 15, "h": 0.1, "psi": ["60", 60, 60], "sigma": 1}, "tune.initial_gains.psi: must be a number"),
+    ("initial_gains", {"b": 15, "h": 0.1, "psi": 60, "sigma": True}, "tune.initial_gains.sigma: must be a number"),
+    ("horizon", 1e-9, "tune: sim.horizon: must be at least one control period"),
+    ("profile", ["ideal"], "tune.profile: must be one of ['ideal', 'realistic'], got ['ideal']"),
+    ("transform", ["log"], "tune.transform: must be one of ['linear', 'log'], got ['log']"),
+    ("reduce", ["mean"], "tune.reduce: must be one of ['mean', 'cvar', 'budget'], got ['mean']"),
+    ("dtype", ["float32"], "tune.dtype: must be one of ['float32', 'float64'], got ['float32']"),
+    ("integrator", ["euler"], "tune: sim.integrator: must be one of"),
 ])
 def test_bad_config_is_a_one_line_error(field, value, message):
     with pytest.raises(InputError) as exc:

@@ -79,13 +79,16 @@ class SimConfig:
                 raise InputError(f"sim.{name}: must be a finite number > 0, got {value!r}")
         if isinstance(self.physics_substeps, bool) or not isinstance(self.physics_substeps, int) or self.physics_substeps < 1:
             raise InputError(f"sim.physics_substeps: must be an integer >= 1, got {self.physics_substeps!r}")
-        if self.integrator not in plants.INTEGRATORS:
+        if not isinstance(self.integrator, str) or self.integrator not in plants.INTEGRATORS:
             raise InputError(f"sim.integrator: must be one of {sorted(plants.INTEGRATORS)}, got {self.integrator!r}")
-        if self.friction not in plants.FRICTION_MODES:
+        if not isinstance(self.friction, str) or self.friction not in plants.FRICTION_MODES:
             raise InputError(f"sim.friction: must be one of {list(plants.FRICTION_MODES)}, got {self.friction!r}")
         if self.friction == "implicit" and self.integrator == "rk4":
             raise InputError("sim.friction: 'implicit' needs integrator 'euler' or 'implicitfast' (rk4 treats damping explicitly)")
         steps = self.horizon / self.control_period
+        if steps < 1 - 1e-6:  # n_steps would round to 0: an empty scan, NaN metrics
+            raise InputError(f"sim.horizon: must be at least one control period ({self.control_period} s), "
+                             f"got {self.horizon}")
         if abs(steps - round(steps)) > 1e-6 * max(1.0, steps):
             raise InputError(f"sim.horizon: must be a whole number of control periods ({self.control_period} s), got {self.horizon}")
 

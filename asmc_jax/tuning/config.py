@@ -24,9 +24,7 @@ DTYPES = {"float32": jnp.float32, "float64": jnp.float64}
 
 
 def _number(where, value, lo=None, hi=None, lo_open=False, integer=False):
-    ok = not isinstance(value, bool) and isinstance(value, (int, float)) and math.isfinite(value)
-    if ok and integer:
-        ok = float(value).is_integer()
+    ok = not isinstance(value, bool) and isinstance(value, int if integer else (int, float)) and math.isfinite(value)
     if ok and lo is not None:
         ok = value > lo if lo_open else value >= lo
     if ok and hi is not None:
@@ -117,19 +115,19 @@ class TuneConfig:
     def __post_init__(self):
         w = "tune"
         _number(f"{w}.seed", self.seed, 0, integer=True)
-        for name in ("n_train", "n_val", "iterations", "time_chunk_steps", "val_every"):
+        for name in ("n_train", "n_val", "iterations", "time_chunk_steps", "val_every", "physics_substeps"):
             _number(f"{w}.{name}", getattr(self, name), 1, integer=True)
         _number(f"{w}.fault_fraction", self.fault_fraction, 0.0, 1.0)
-        if self.profile not in PROFILES:
+        if not isinstance(self.profile, str) or self.profile not in PROFILES:
             raise InputError(f"{w}.profile: must be one of {list(PROFILES)}, got {self.profile!r}")
         _number(f"{w}.horizon", self.horizon, 0.0, lo_open=True)
         _number(f"{w}.lr", self.lr, 0.0, lo_open=True)
         _number(f"{w}.clip", self.clip, 0.0, lo_open=True)
         for name in ("w_e", "w_tau", "w_c"):
             _number(f"{w}.{name}", getattr(self, name), 0.0, lo_open=True)
-        if self.transform not in TRANSFORMS:
+        if not isinstance(self.transform, str) or self.transform not in TRANSFORMS:
             raise InputError(f"{w}.transform: must be one of {list(TRANSFORMS)}, got {self.transform!r}")
-        if self.reduce not in REDUCTIONS:
+        if not isinstance(self.reduce, str) or self.reduce not in REDUCTIONS:
             raise InputError(f"{w}.reduce: must be one of {list(REDUCTIONS)}, got {self.reduce!r}")
         _number(f"{w}.cvar_alpha", self.cvar_alpha, 0.0, 1.0, lo_open=True)
         for name in ("budget_weight", "budget_tau", "budget_c"):
@@ -145,7 +143,7 @@ class TuneConfig:
         _number(f"{w}.scenario_clip", self.scenario_clip, 0.0, lo_open=True)
         if not isinstance(self.remat_steps, bool):
             raise InputError(f"{w}.remat_steps: must be true or false, got {self.remat_steps!r}")
-        if self.dtype not in DTYPES:
+        if not isinstance(self.dtype, str) or self.dtype not in DTYPES:
             raise InputError(f"{w}.dtype: must be one of {list(DTYPES)}, got {self.dtype!r}")
         if not isinstance(self.sampling, SamplingConfig):
             raise InputError(f"{w}.sampling: must be a SamplingConfig")
@@ -211,6 +209,11 @@ def _initial(initial, ranges) -> dict:
     else:
         if not isinstance(initial, dict) or set(initial) != set(GAIN_FIELDS):
             raise InputError(f"tune.initial_gains: must be an object with exactly the keys {list(GAIN_FIELDS)}")
+        for k in GAIN_FIELDS:  # make_gains would take the string "15" (np.asarray converts it) or a bool
+            v = initial[k]
+            items = v if isinstance(v, (list, tuple)) else [v]
+            if any(isinstance(x, bool) or not isinstance(x, (int, float)) for x in items):
+                raise InputError(f"tune.initial_gains.{k}: must be a number or a list of 3 numbers, got {v!r}")
         g = make_gains(*(initial[k] for k in GAIN_FIELDS), "tanh", where="tune.initial_gains").to_json()
     for k in GAIN_FIELDS:
         lo, hi = ranges[k]
