@@ -217,6 +217,37 @@ def test_nonfinite_loss_stops_with_the_last_good_gains(tmp_path, monkeypatch):
     assert json.loads((tmp_path / "history.json").read_text())["history"][-1]["loss"] is None
 
 
+def test_nonfinite_loss_at_iteration_0_keeps_the_initial_gains(tmp_path, monkeypatch):
+    """A fake train step whose first loss is NaN: outcome "non-finite" at iteration 0, the initial gains
+    written, and a final log line without losses (there is no finite one)."""
+    from asmc_jax.tuning import gradient as tune
+
+    cfg = _tiny_config(iterations=5, dtype="float32")
+    space = cfg.space()
+    theta0 = tn.theta_from_gains(cfg.initial_gains)
+    calls = []
+
+    def fake_step(theta, opt_state, data, lo, hi, spec, lr, clip):
+        calls.append(len(calls))
+        return theta + 0.01, opt_state, jnp.asarray(float("nan")), jnp.asarray(1.0), {"bad": np.zeros(2, bool)}
+
+    monkeypatch.setattr(tune, "train_step", fake_step)
+    monkeypatch.setattr(tune, "eval_fn", lambda theta, data, spec: {"loss": jnp.asarray(1.0), "bad": np.zeros(2, bool)})
+    prob = tune.Problem(cfg, tn.LossSpec.from_config(cfg), jnp.float32, None, None, theta0, space, np.ones(3), [], [])
+    lines = []
+    rec = tune.run(cfg, None, tmp_path, log=lines.append, problem=prob, figures=False)
+    assert calls == [0]
+    assert rec["outcome"] == "non-finite" and rec["stopped_at_iteration"] == 0
+    saved = json.loads((tmp_path / "gains.json").read_text())
+    for i, k in enumerate(("b", "h", "psi", "sigma")):  # the config's initial (the paper's) gains
+        np.testing.assert_allclose(saved[k], cfg.initial_gains[k], rtol=1e-6)
+        np.testing.assert_allclose(np.log(saved[k]), theta0[i], rtol=1e-6)
+    assert [h["loss"] for h in json.loads((tmp_path / "history.json").read_text())["history"]] == [None]
+    assert any("non-finite at iteration 0" in m and "initial gains" in m for m in lines)
+    summary = [m for m in lines if m.startswith("tune: non-finite;")]
+    assert len(summary) == 1 and "no finite loss" in summary[0] and "\n" not in summary[0]
+
+
 # ------------------------------------------------------------------------ compiled: float64, tiny batch
 
 

@@ -216,8 +216,8 @@ def run(cfg: tn.TuneConfig, mj_model, out_dir, log=print, problem: Problem | Non
                 entry["loss"] = None if not math.isfinite(loss) else loss
                 history.append(entry)
                 stopped = it
-                log(f"tune: loss or gradient non-finite at iteration {it}; stopping with the last good gains "
-                    f"(iteration {max(it - 1, 0)})")
+                log(f"tune: loss or gradient non-finite at iteration {it}; stopping with "
+                    + (f"the last good gains (iteration {it - 1})" if it else "the initial gains"))
                 break
             history.append(entry)
             good_theta = np.asarray(theta, np.float64)
@@ -259,7 +259,8 @@ def run(cfg: tn.TuneConfig, mj_model, out_dir, log=print, problem: Problem | Non
     if figures:
         loss_figure(record, out_dir / "loss.png")
     losses = [h["loss"] for h in history if h["loss"] is not None]
-    log(f"tune: {record['outcome']}; loss {losses[0]:.4g} -> {losses[-1]:.4g} over {len(history)} evaluations; "
+    trend = f"loss {losses[0]:.4g} -> {losses[-1]:.4g}" if losses else "no finite loss"
+    log(f"tune: {record['outcome']}; {trend} over {len(history)} evaluations; "
         f"pinned: {record['any_pinned']}; validation rises over the last fifth: {record['val_check'].get('rises')}")
     log(f"wrote {out_dir}/gains.json, history.json" + (", loss.png" if figures else ""))
     return record
