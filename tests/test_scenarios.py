@@ -60,6 +60,31 @@ def test_bad_files(tmp_path):
         sc.load_scenarios(tmp_path / "c.json")
 
 
+def test_load_is_linear_and_names_the_duplicates(tmp_path):
+    """40,000 minimal scenarios load in a few seconds (the per-name list.count check took ~26 s: quadratic),
+    and the duplicate check still names each repeated name once, on one line."""
+    import time
+
+    n = 40_000
+    path = tmp_path / "many.json"
+    path.write_text(json.dumps([{"name": f"s{i}"} for i in range(n)]))
+    t0 = time.perf_counter()
+    loaded = sc.load_scenarios(path)
+    elapsed = time.perf_counter() - t0
+    assert [s.name for s in loaded] == [f"s{i}" for i in range(n)]
+    assert elapsed < 6.0, f"load_scenarios took {elapsed:.1f} s for {n} scenarios"
+
+    (tmp_path / "dup.json").write_text('[{"name": "a"}, {"name": "a"}]')
+    with pytest.raises(InputError) as exc:
+        sc.load_scenarios(tmp_path / "dup.json")
+    assert str(exc.value) == "scenarios: names must be unique, repeated: ['a']"
+    names = [f"s{i}" for i in range(n)] + ["s7", "s3", "s7"]
+    (tmp_path / "dups.json").write_text(json.dumps([{"name": x} for x in names]))
+    with pytest.raises(InputError) as exc:
+        sc.load_scenarios(tmp_path / "dups.json")
+    assert str(exc.value) == "scenarios: names must be unique, repeated: ['s3', 's7']"
+
+
 def test_sampling_is_seeded_and_in_range():
     import jax
 

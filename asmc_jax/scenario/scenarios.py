@@ -23,6 +23,7 @@ reproducible on its own and differently named scenarios draw independent noise.
 
 from __future__ import annotations
 
+import collections
 import dataclasses
 import math
 from pathlib import Path
@@ -182,8 +183,8 @@ def load_scenarios(source: str | Path) -> list[Scenario]:
     if not isinstance(data, list) or not data:
         raise ScenarioError(f"scenarios: {path} must hold a non-empty JSON list of scenario objects")
     scenarios = [Scenario.from_json(obj, i) for i, obj in enumerate(data)]
-    names = [s.name for s in scenarios]
-    dup = sorted({n for n in names if names.count(n) > 1})
+    counts = collections.Counter(s.name for s in scenarios)  # linear (names.count per name was quadratic)
+    dup = sorted(n for n, c in counts.items() if c > 1)
     if dup:
         raise ScenarioError(f"scenarios: names must be unique, repeated: {dup}")
     return scenarios
