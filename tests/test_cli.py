@@ -1,8 +1,12 @@
-"""The command line end to end: asmc reproduce, and one-line errors before anything is compiled."""
+"""The command line end to end: asmc reproduce, and one-line errors before anything is compiled; the
+parser itself: version, help, choices, flags that conflict, gains and configs by name, progress."""
 
+import io
 import json
 import subprocess
 import sys
+import tomllib
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -108,11 +112,11 @@ def test_validate_end_to_end(tmp_path, capsys):
 
 
 @pytest.mark.parametrize("argv,match", [
-    (["validate", "--profile", "lab"], "--profile: field 'profile' must be one of ['ideal', 'realistic']"),
-    (["validate", "--controller", "pid"], "controller: must be one of ['asmc', 'ctc', 'smc']"),
-    (["sweep", "--profile", "lab", "--n", "2"], "field 'profile' must be one of"),
-    (["envelope", "--controllers", "asmc,pid"], "envelope.controllers: each must be one of"),
-    (["reproduce", "--profile", "noisy"], "field 'profile' must be one of"),
+    (["validate", "--profile", "lab"], "argument --profile: invalid choice: 'lab' (choose from 'ideal', 'realistic')"),
+    (["validate", "--controller", "pid"], "argument --controller: invalid choice: 'pid' (choose from 'asmc', 'smc', 'ctc')"),
+    (["sweep", "--profile", "lab", "--n", "2"], "argument --profile: invalid choice: 'lab'"),
+    (["envelope", "--controllers", "asmc", "pid"], "argument --controllers: invalid choice: 'pid'"),
+    (["reproduce", "--profile", "realistic"], "unrecognized arguments: --profile realistic"),  # now --realistic
 ])
 def test_bad_profile_and_controller(tmp_path, capsys, argv, match):
     code, err = _run(argv + ["--out", str(tmp_path / "o")], capsys)
@@ -141,3 +145,186 @@ def test_envelope_end_to_end(tmp_path):
         # The same plants under the two profiles: the interface changes the errors.
         assert np.all(z["ep_max"][:3] != z["ep_max"][3:])
     assert (out / "envelope.png").is_file()
+
+
+ROOT = Path(__file__).resolve().parents[1]
+#: The commands of the target CLI (docs' list), an independent reference for the registry.
+COMMANDS = ("reproduce", "validate", "sweep", "envelope", "bench", "convergence", "scenarios", "tune", "tune-cmaes",
+            "tune-report")
+
+
+def test_version_is_the_pyproject_version():
+    version = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]["version"]
+    proc = subprocess.run([sys.executable, "-m", "asmc_jax.cli", "--version"], capture_output=True, text=True,
+                          timeout=120)
+    assert proc.returncode == 0, proc.stderr
+    assert proc.stdout.strip() == f"asmc {version}"
+
+
+def test_every_command_has_help_with_its_example_and_formatter_defaults(capsys):
+    parser = cli.build_parser()
+    assert tuple(parser.command_parsers) == COMMANDS
+    assert cli.main(["--help"]) == 0
+    top = capsys.readouterr().out
+    assert all(f"    {c}" in top for c in COMMANDS)
+    for command in COMMANDS:
+        assert cli.main([command, "--help"]) == 0
+        out = capsys.readouterr().out
+        assert f"example:\n  asmc {command} " in out, command
+        for action in parser.command_parsers[command]._actions:
+            # No default typed into a help text: the formatter shows each one, as typed on the command line.
+            assert "default" not in (action.help or "").lower(), (command, action.dest, action.help)
+            d = action.default
+            if action.option_strings and d is not None and not isinstance(d, bool) and d != "==SUPPRESS==":
+                shown = " ".join(map(str, d)) if isinstance(d, (list, tuple)) else str(d)
+                assert f"(default: {shown})" in " ".join(out.split()), (command, action.dest)
+
+
+def _one_line(code, err, *needles):
+    assert code == 2, err
+    assert err.startswith("asmc: error: ") and err.count("\n") == 1 and "Traceback" not in err, err
+    for needle in needles:
+        assert needle in err, (needle, err)
+
+
+def test_bad_choice_names_the_flag(tmp_path):
+    proc = subprocess.run([sys.executable, "-m", "asmc_jax.cli", "reproduce", "--integrator", "rk5", "--out",
+                           str(tmp_path / "o")], capture_output=True, text=True, timeout=120)
+    _one_line(proc.returncode, proc.stderr, "argument --integrator: invalid choice: 'rk5'", "rk4", "implicitfast")
+    assert proc.stdout == "" and not (tmp_path / "o").exists()
+
+
+@pytest.mark.parametrize("argv,needles", [
+    (["bench", "--horizon", "1"], ["unrecognized arguments: --horizon 1", "asmc bench --help"]),
+    (["bench", "--profiles", "both"], ["argument --profiles: invalid choice: 'both'"]),
+    (["bench", "--profile", "ideal"], ["unrecognized arguments: --profile"]),  # no abbreviation of --profiles
+    (["sweep", "--scenarios", "paper", "--seed", "3"], ["sweep: --seed not with --scenarios"]),
+    (["sweep", "--scenarios", "paper", "--lam-lo", "0.5", "--friction-range", "0", "1"],
+     ["--lam-lo, --friction-range not with --scenarios"]),
+    (["tune"], ["asmc: error: tune: --config is required: a config file, or one of", "smoke", "realistic"]),
+    (["tune-cmaes"], ["tune-cmaes: --config is required", "smoke"]),
+    (["tune", "--config", "nosuch"], ["--config 'nosuch' is neither a file nor one of", "smoke"]),
+    (["validate", "--gains", "nosuch"], ["gains: 'nosuch' is neither a file nor a gains name", "paper, tuned"]),
+    (["tune-report", "--gains", "tuned", "tuned"], ["label 'tuned' given twice"]),
+    (["tune-report", "--gains", "paper"], ["'paper' is the baseline"]),
+])
+def test_conflicting_or_unknown_input_is_one_line(tmp_path, capsys, argv, needles):
+    code, err = _run(argv + ["--out", str(tmp_path / "o")], capsys)
+    _one_line(code, err, *needles)
+    assert not (tmp_path / "o").exists()
+
+
+def test_typed_control_period_against_the_scenarios(tmp_path, capsys):
+    from asmc_jax import arguments
+    from asmc_jax.scenario import scenarios
+
+    s = tmp_path / "s.json"
+    s.write_text(json.dumps([{"name": "slow", "control_period": 0.002}]))
+    code, err = _run(["validate", "--scenarios", str(s), "--control-period", "0.001", "--out", str(tmp_path / "o")],
+                     capsys)
+    _one_line(code, err, "--control-period 0.001 s conflicts with the scenarios' field 'control_period' 0.002 s")
+    cases = scenarios.load_scenarios(s)
+    for argv, period in ((["validate"], 0.002), (["validate", "--control-period", "0.002"], 0.002)):
+        args = cli.build_parser().parse_args(argv)
+        args.given_flags = cli._typed_flags(argv)
+        assert arguments.resolve_sim(args, arguments.sim_from_args(args), cases).control_period == period
+
+
+def test_gains_by_name():
+    from asmc_jax import arguments
+
+    ref = json.loads((ROOT / "tuning" / "gains" / "tuned.json").read_text())
+    gains = arguments.gains_from_args(cli.build_parser().parse_args(["validate", "--gains", "tuned"])).to_json()
+    assert gains["saturation"] == ref["saturation"] and gains["controller"] == "asmc"
+    for key in ("b", "h", "psi", "sigma"):
+        assert gains[key] == ref[key], key
+
+
+def test_config_by_name():
+    from asmc_jax import arguments, tuning
+
+    args = cli.build_parser().parse_args(["tune", "--config", "smoke", "--seed", "7"])
+    cfg = arguments.tune_config(args, "tune")
+    ref = tuning.load_config(ROOT / "tuning" / "configs" / "smoke.json")
+    assert cfg.seed == 7 and cfg.n_train == ref.n_train and cfg.iterations == ref.iterations
+
+
+def test_bench_profiles_and_out_folder(tmp_path, monkeypatch):
+    """bench's --profiles: both listed is the old 'both'; --out is a folder (bench.json inside)."""
+    from asmc_jax.experiments import bench
+
+    calls = []
+    monkeypatch.setattr(bench, "bench", lambda out, *a, **kw: calls.append((out, kw["profile"])))
+    for profiles, expect in ((["ideal"], "ideal"), (["realistic"], "realistic"), (["realistic", "ideal"], "both")):
+        assert cli.main(["bench", "--steps", "3", "--out", str(tmp_path), "--profiles", *profiles]) == 0
+        assert calls.pop() == (str(tmp_path), expect)
+    assert cli.build_parser().parse_args(["bench"]).out == "runs/bench"
+
+
+def test_bench_writes_bench_json_in_its_folder(tmp_path, monkeypatch):
+    from asmc_jax.experiments import bench
+
+    monkeypatch.setattr(bench, "bench_mjx", lambda model, sim, b, profile: (100.0 * b, 0.5))
+    out = tmp_path / "b"
+    record = bench.bench(out, None, [2, 4], 3, bench.SimConfig(), log=lambda m: None, profile="both", mjx_only=True)
+    on_disk = json.loads((out / "bench.json").read_text())
+    assert on_disk == json.loads(json.dumps(record)) and on_disk["profile"] == "both" and on_disk["batch"] == 4
+    assert set(on_disk) >= {"mjx_closed_loop_steps_per_s", "mjx_by_batch", "realistic_cost", "grad_steps_per_s"}
+
+
+def test_tune_report_takes_several_gains(tmp_path, monkeypatch):
+    """--gains A B (space-separated, each [LABEL=]FILE|NAME), on a stand-in engine (no simulation)."""
+    import asmc_jax.drivers.engines
+
+    def fake_engine(engine, mj_model, scen, gains, sim, log=print):
+        n = len(scen)
+        return ({"iae_p": np.full(n, float(gains.b[0])), "tau_rms": np.ones(n), "tau_tv": np.ones(n),
+                 "diverged": np.zeros(n, bool)}, None, 0.0)
+
+    monkeypatch.setattr(asmc_jax.drivers.engines, "run_engine", fake_engine)
+    g = tmp_path / "run1" / "gains.json"
+    g.parent.mkdir()
+    g.write_text(json.dumps({"b": [30, 30, 30], "h": [0.1] * 3, "psi": [60] * 3, "sigma": [1] * 3, "saturation": "tanh"}))
+    out = tmp_path / "r"
+    assert cli.main(["tune-report", "--gains", "tuned", str(g), "mine=" + str(g), "--n", "2", "--horizon", "0.1",
+                     "--out", str(out)]) == 0
+    table = json.loads((out / "report.json").read_text())["table"]
+    assert [r["gains"] for r in table if r["saturation"] == "tanh"] == ["paper", "tuned", "run1", "mine"]
+    tuned_b = json.loads((ROOT / "tuning" / "gains" / "tuned.json").read_text())["b"]
+    assert [r["gain_values"]["b"][0] for r in table if r["saturation"] == "tanh"] == [15.0, tuned_b[0], 30.0, 30.0]
+
+
+def test_plain_progress_off_a_terminal(monkeypatch):
+    from asmc_jax import progress
+
+    err = io.StringIO()  # not a terminal
+    monkeypatch.setattr(sys, "stderr", err)
+    with progress.progress(1000, "sweep", "scenario") as bar:
+        for _ in range(1000):
+            bar.update(1)
+        bar.set_postfix(loss="0.5")
+    text = err.getvalue()
+    assert "\r" not in text
+    assert text.splitlines() == [text.splitlines()[0]] and text.startswith("sweep: 1000/1000 scenario (100%), ")
+    assert text.rstrip().endswith("s elapsed, loss=0.5")
+    err.truncate(0), err.seek(0)
+    with progress.progress(4, "step", "step", interval=0.0) as bar:
+        for _ in range(4):
+            bar.update(1)
+    assert [line.split(",")[0] for line in err.getvalue().splitlines()] == [
+        "step: 1/4 step (25%)", "step: 2/4 step (50%)", "step: 3/4 step (75%)", "step: 4/4 step (100%)",
+        "step: 4/4 step (100%)"]
+
+
+def test_tqdm_bar_on_a_terminal(monkeypatch):
+    from asmc_jax import progress
+
+    class Terminal(io.StringIO):
+        def isatty(self):
+            return True
+
+    err = Terminal()
+    monkeypatch.setattr(sys, "stderr", err)
+    with progress.progress(3, "tune", "it") as bar:
+        bar.update(3)
+    assert "\r" in err.getvalue() and "3/3" in err.getvalue()

@@ -241,17 +241,25 @@ def gains_from_json(obj, where: str = "gains", dtype=np.float64):
 
 
 def load_gains(source, dtype=np.float64, controller: str | None = None):
-    """Gains from a JSON file, or for the name ``paper`` the paper's (hard sat) ASMC gains, or with
-    ``controller`` given that controller's ``default_gains``. A file naming another controller than
-    ``controller`` is an error."""
+    """Gains from ``source``: the name ``paper`` (the paper's hard sat ASMC gains, or with ``controller``
+    given that controller's ``default_gains``), a JSON file, or the name of a committed gains file
+    (``tuning/gains/NAME.json``, ``asmc_jax.data.gains_names()``; an existing file of that name wins).
+    A file naming another controller than ``controller`` is an error."""
     from pathlib import Path
 
+    from asmc_jax import data
     from asmc_jax.io import read_json_input
 
     if controller is not None and controller not in CONTROLLERS:
         raise InputError(f"controller: must be one of {sorted(CONTROLLERS)}, got {controller!r}")
     if str(source) == "paper":
         return default_gains(controller or "asmc", dtype)
+    if not Path(source).is_file():
+        names = data.gains_names()
+        if str(source) not in names:
+            raise InputError(f"gains: {str(source)!r} is neither a file nor a gains name (one of "
+                             f"{', '.join(['paper'] + names)})")
+        source = data.gains_path(str(source))
     obj = read_json_input(source, "gains")
     gains = gains_from_json(obj, f"gains {Path(source).name}", dtype)
     if controller is not None and gains.controller != controller:

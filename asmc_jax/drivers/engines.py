@@ -24,7 +24,7 @@ ENGINES = ("mjx", "mujoco")
 def run_engine(engine: str, mj_model, scenarios: list[Scenario], gains: Gains, sim: SimConfig,
                precision: str = "float64", record: bool = False, log=print):
     """(metrics, series, wall seconds) of the scenarios in one engine, with a progress bar."""
-    from tqdm import tqdm
+    from asmc_jax.progress import progress
 
     if engine not in ENGINES:
         raise ValueError(f"engine must be one of {ENGINES}")
@@ -34,13 +34,13 @@ def run_engine(engine: str, mj_model, scenarios: list[Scenario], gains: Gains, s
         dtype = {"float64": jnp.float64, "float32": jnp.float32}[precision]
         batch = plants.plant_batch(mj_model, scenarios, np.dtype(precision))
         log(f"mjx ({precision}): {n} runs x {sim.horizon:g} s, one vmapped rollout; compiling...")
-        with jax.enable_x64(precision == "float64"), tqdm(total=sim.n_steps, unit="step", desc="mjx", leave=False) as bar:
+        with jax.enable_x64(precision == "float64"), progress(sim.n_steps, "mjx", "step", leave=False) as bar:
             result, series = mjx.simulate(mj_model, batch, gains, sim, record=record, progress=bar.update,
                                               dtype=dtype)
     else:
         batch = plants.plant_batch(mj_model, scenarios, np.float64)
         log(f"mujoco (C, float64): {n} runs x {sim.horizon:g} s in lockstep")
-        with tqdm(total=sim.n_steps, unit="step", desc="mujoco", leave=False) as bar:
+        with progress(sim.n_steps, "mujoco", "step", leave=False) as bar:
             result, series = mujoco_c.simulate(mj_model, batch, gains, sim, record=record, progress=bar.update)
     wall = time.perf_counter() - start
     log(f"{engine}: {n} runs in {wall:.1f} s ({n * sim.n_steps * sim.physics_substeps / wall:,.0f} physics steps/s)")

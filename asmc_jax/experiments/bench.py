@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import os
 import time
+from pathlib import Path
 
 import jax
 import jax.numpy as jnp
@@ -106,9 +107,9 @@ def bench_rollout_open(mj_model, sim, batch):
     return batch * nstep / (time.perf_counter() - t0), nthread
 
 
-def bench(out_path, mj_model, batch, steps: int, sim: SimConfig, c_batch: int | None = None,
+def bench(out_dir, mj_model, batch, steps: int, sim: SimConfig, c_batch: int | None = None,
           grad_batch: int | None = None, log=print, profile: str = "ideal", mjx_only: bool = False) -> dict:
-    """Run every measurement; write and return the JSON record.
+    """Run every measurement; write the JSON record to ``out_dir/bench.json`` and return it.
 
     ``batch``: an MJX batch size, or a list of them: the MJX closed loop is measured at each (one
     compilation per size) and reported at the best, with every size's figure in ``mjx_by_batch``.
@@ -116,6 +117,7 @@ def bench(out_path, mj_model, batch, steps: int, sim: SimConfig, c_batch: int | 
     realistic at the best, in this process, with ``realistic_cost`` = 1 - realistic / ideal steps per second).
     ``mjx_only``: measure the MJX closed loop alone (e.g. to compare XLA flags); the other fields are null.
     """
+    out_path = Path(out_dir) / "bench.json"
     batches = [int(b) for b in np.atleast_1d(batch)]
     sim = SimConfig(**{**sim.__dict__, "horizon": steps * sim.control_period})
     dev = jax.devices()[0]
@@ -164,3 +166,52 @@ def bench(out_path, mj_model, batch, steps: int, sim: SimConfig, c_batch: int | 
     write_json_atomic(out_path, record)
     log(f"wrote {out_path}")
     return record
+
+
+# ---------------------------------------------------------------------------------------------------
+# The command line: ``asmc bench`` (asmc_jax.cli)
+
+COMMAND = "bench"
+HELP = "throughput: MJX closed loop, C MuJoCo closed loop, mujoco.rollout, gradients"
+DESCRIPTION = """\
+Physics steps per second, summed over the batch, of the MJX closed loop (at
+each --batch, the best reported), the same controller driving C MuJoCo,
+mujoco.rollout open loop (the C engine's ceiling) and the gradient of a
+tracking loss through the MJX rollout. Writes bench.json. The rollout length is
+--steps control steps (there is no --horizon). --profiles ideal realistic
+measures the MJX closed loop ideal at every batch size, then realistic at the
+best, in the same process, with realistic_cost."""
+EXAMPLE = "asmc bench --batch 1024 4096 --steps 1000 --profiles ideal realistic"
+
+
+def add_arguments(parser) -> None:
+    from asmc_jax import arguments as a
+
+    a.add_out(parser, COMMAND, "bench.json")
+    parser.add_argument("--batch", type=int, nargs="+", default=[1024], metavar="N",
+                        help="MJX batch size, or several: each is measured and the best reported")
+    parser.add_argument("--steps", type=int, default=1000, metavar="N", help="control steps per rollout (its length)")
+    parser.add_argument("--profiles", nargs="+", choices=a.profile_names(), default=["ideal"], metavar="NAME",
+                        help="interface profiles of the MJX closed loop, ideal and/or realistic (both: ideal at "
+                             "every batch size, realistic at the best, with the cost of realistic against ideal)")
+    parser.add_argument("--grad-batch", type=int, default=None, metavar="N",
+                        help="batch of the gradient measurement; without it min(batch, 256)")
+    parser.add_argument("--c-batch", type=int, default=None, metavar="N",
+                        help="batch of the C MuJoCo closed loop; without it min(batch, 16)")
+    parser.add_argument("--mjx-only", action="store_true",
+                        help="measure only the MJX closed loop (e.g. to compare XLA flags)")
+    a.add_sim(parser, horizon=False)
+
+
+def main(args) -> int:
+    from asmc_jax import arguments as a
+    from asmc_jax.model import robot
+
+    a.check_min(COMMAND, args, ("batch", "steps", "grad_batch", "c_batch"))
+    chosen = set(args.profiles)
+    profile = "both" if chosen == {"ideal", "realistic"} else chosen.pop()
+    sim = a.sim_from_args(args)
+    model = robot.load_model(args.model)
+    bench(args.out, model, args.batch, args.steps, sim, args.c_batch, args.grad_batch, log=a.log, profile=profile,
+          mjx_only=args.mjx_only)
+    return 0

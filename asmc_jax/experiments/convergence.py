@@ -83,3 +83,33 @@ def markdown(c: dict) -> str:
                      f"{r['change_f64']:.2%} | {r['base_f32']:.4g} | {r['halved_f32']:.4g} | {r['change_f32']:.2%} | "
                      f"{r['f32_vs_f64']:.2%} |")
     return "\n".join(lines) + "\n"
+
+
+# ---------------------------------------------------------------------------------------------------
+# The command line: ``asmc convergence`` (asmc_jax.cli)
+
+COMMAND = "convergence"
+HELP = "timestep-convergence check of the paper's cases (float64 and float32)"
+DESCRIPTION = """\
+Runs the paper's three cases with the simulation flags and again with twice the
+physics substeps (the physics timestep halved, the control period unchanged),
+in float64 and in float32. Writes convergence.json and convergence.md; a
+relative change of 5% or more of any metric in float64 fails the check."""
+EXAMPLE = "asmc convergence --integrator rk4 --substeps 2"
+
+
+def add_arguments(parser) -> None:
+    from asmc_jax import arguments as a
+
+    a.add_out(parser, COMMAND, "convergence.json, convergence.md")
+    a.add_sim(parser)
+
+
+def main(args) -> int:
+    from asmc_jax import arguments as a
+    from asmc_jax.model import robot
+
+    sim = a.sim_from_args(args)
+    model = robot.load_model(args.model)
+    convergence(Path(args.out), model, sim, log=a.log)
+    return 0

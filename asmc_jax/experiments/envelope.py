@@ -42,10 +42,10 @@ def envelope(out_dir: Path, mj_model, n: int, seed: int, sampling, sim, controll
              precision: str = "float32", log=print) -> dict:
     import jax
     import jax.numpy as jnp
-    from tqdm import tqdm
 
     from asmc_jax.control import controller
     from asmc_jax.drivers.mjx import MJXDriver, auto_chunk_size
+    from asmc_jax.progress import progress
     from asmc_jax.scenario import plants
     from asmc_jax.scenario.interface import PROFILES
     from asmc_jax.scenario.scenarios import sample
@@ -64,7 +64,7 @@ def envelope(out_dir: Path, mj_model, n: int, seed: int, sampling, sim, controll
     results = {key: [] for key in mt.METRICS + ("diverged",)}
     log(f"envelope: {n} scenarios x {len(profiles)} profiles x {len(controllers)} controllers, {sim.horizon:g} s "
         f"each, chunks of {k}")
-    with jax.enable_x64(precision == "float64"), tqdm(total=total * len(controllers), unit="run", desc="envelope") as bar:
+    with jax.enable_x64(precision == "float64"), progress(total * len(controllers), "envelope", "run") as bar:
         driver = MJXDriver(mj_model, sim, dtype=dtype, delay_buffer=delay)
         for name in controllers:
             gains = controller.default_gains(name)
@@ -109,3 +109,49 @@ def envelope(out_dir: Path, mj_model, n: int, seed: int, sampling, sim, controll
                                      title=f"fault-tolerance envelope, {n} sampled plants, default gains of each controller")
     log(f"wrote {out_dir}/results.npz, summary.json, envelope.png")
     return summary
+
+
+# ---------------------------------------------------------------------------------------------------
+# The command line: ``asmc envelope`` (asmc_jax.cli)
+
+COMMAND = "envelope"
+HELP = "fault-tolerance envelope of ASMC, SMC and CTC, ideal and realistic (MJX)"
+DESCRIPTION = """\
+The same N sampled scenarios under every controller's default gains and every
+interface profile, in MJX: one compiled rollout per controller, the profiles of
+the same scenarios in one batch. Writes results.npz (one row per run),
+summary.json (binned p50 / p90 of ep_max_after_1s against min(lambda), the
+divergence count) and envelope.png."""
+EXAMPLE = "asmc envelope --n 256 --controllers asmc smc ctc --profiles ideal realistic"
+
+
+def add_arguments(parser) -> None:
+    from asmc_jax import arguments as a
+    from asmc_jax.control.controller import CONTROLLERS
+
+    a.add_out(parser, COMMAND, "results.npz, summary.json, envelope.png")
+    parser.add_argument("--n", type=int, default=256, help="number of sampled scenarios")
+    parser.add_argument("--seed", type=int, default=0, metavar="N", help="PRNG seed of the sampled scenarios")
+    parser.add_argument("--controllers", nargs="+", choices=tuple(CONTROLLERS), default=list(CONTROLLERS),
+                        metavar="NAME", help=f"controllers, each one of {', '.join(CONTROLLERS)}")
+    parser.add_argument("--profiles", nargs="+", choices=a.profile_names(), default=list(a.profile_names()),
+                        metavar="NAME", help=f"interface profiles, each one of {', '.join(a.profile_names())}")
+    parser.add_argument("--chunk-size", type=int, default=None, metavar="K",
+                        help="scenarios per compiled chunk; without it fitted to the devices")
+    a.add_precision(parser, "float32")
+    a.add_sampling(parser)
+    a.add_sim(parser)
+
+
+def main(args) -> int:
+    from asmc_jax import arguments as a
+    from asmc_jax.model import robot
+
+    a.check_min(COMMAND, args, ("n", "chunk_size"))
+    names = list(dict.fromkeys(args.controllers))
+    profiles = list(dict.fromkeys(args.profiles))
+    sim = a.sim_from_args(args)
+    model = robot.load_model(args.model)
+    envelope(Path(args.out), model, args.n, args.seed, a.sampling_from_args(args), sim, names, profiles,
+             chunk_size=args.chunk_size, precision=args.precision, log=a.log)
+    return 0

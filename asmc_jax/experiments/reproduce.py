@@ -7,7 +7,7 @@ again in standard C MuJoCo with the same controller code, and writes, into the o
   report.md               our metrics beside the paper's, with their ratio
   figures/*.png           counterparts of the paper's Figs. 9-30 for each run (MJX), and errors.png
                           (e_p and e_n of every run in both engines)
-With ``profile="realistic"`` (``asmc reproduce --profile realistic``) the cases run again under the
+With ``profile="realistic"`` (``asmc reproduce --realistic``) the cases run again under the
 realistic interface profile in both engines (``<name>_realistic_<engine>.npz``), beside the ideal ones in
 report.md, and an ablation runs in MJX: each imperfection of the profile alone on each case, in one
 vmapped rollout, with its cost against the ideal run in ep_max_after_1s, iae_p and tau_tv.
@@ -185,9 +185,8 @@ def reproduce(
 
     ``profile="realistic"``: also the realistic runs and the ablation (module docstring).
     """
-    from tqdm import tqdm
-
     from asmc_jax.experiments import validate as va
+    from asmc_jax.progress import progress
 
     out_dir = Path(out_dir)
     names = [s.name for s in scenarios]
@@ -210,13 +209,16 @@ def reproduce(
         runs, styles = {}, {}
         cmap = {name: f"C{i % 10}" for i, name in enumerate(names)}
         for engine in engines:
-            for i, name in enumerate(tqdm(names, desc=f"figures ({engine})", leave=False)):
-                one = {k: v[i] for k, v in series[engine].items()}
-                runs[f"{name} ({engine})"] = one
-                styles[f"{name} ({engine})"] = ({"color": cmap[name], "linewidth": 2.2, "alpha": 0.45} if engine == "mjx"
-                                               else {"color": cmap[name], "linewidth": 0.9, "linestyle": "--"})
-                if engine == "mjx":
-                    plots.run_figures(one, f"{name} (mjx)", fig_dir, f"{name}_mjx")
+            with progress(len(names), f"figures ({engine})", "run", leave=False) as bar:
+                for i, name in enumerate(names):
+                    one = {k: v[i] for k, v in series[engine].items()}
+                    runs[f"{name} ({engine})"] = one
+                    styles[f"{name} ({engine})"] = ({"color": cmap[name], "linewidth": 2.2, "alpha": 0.45}
+                                                   if engine == "mjx" else
+                                                   {"color": cmap[name], "linewidth": 0.9, "linestyle": "--"})
+                    if engine == "mjx":
+                        plots.run_figures(one, f"{name} (mjx)", fig_dir, f"{name}_mjx")
+                    bar.update(1)
         plots.comparison_figure(runs, fig_dir / "errors.png", styles=styles,
                                 title="position and orientation errors: MJX (wide, light) and C MuJoCo (dashed)")
     log(f"wrote {out_dir}/metrics.json, report.md, {len(names) * len(engines)} time series"
@@ -270,3 +272,50 @@ def _realistic(out_dir, mj_model, scenarios, gains, sim, engines, precision, log
     lines += ["", f"Targets (paper's gains, realistic profile): none diverged: {'yes' if t['none_diverged'] else '**no**'}; "
               f"no torque limit exceeded: {'yes' if t['no_limit_exceeded'] else '**no**'} (largest use {max(usage):.2f})."]
     return lines
+
+
+# ---------------------------------------------------------------------------------------------------
+# The command line: ``asmc reproduce`` (asmc_jax.cli)
+
+COMMAND = "reproduce"
+HELP = "the paper's three cases (Section 5) in MJX and C MuJoCo: metrics, report, figures"
+DESCRIPTION = """\
+The paper's simulation study (Truc et al. 2022, Section 5) with MuJoCo MJX as
+the plant: the three cases (or a scenario file) in one vmapped MJX rollout and
+again in standard C MuJoCo with the same controller code. Writes metrics.json,
+report.md (our metrics beside the paper's), <case>_<engine>.npz time series and
+figures/. With --realistic, the cases also run under the realistic interface
+profile in both engines, and the ablation (each imperfection alone, MJX)."""
+EXAMPLE = "asmc reproduce --out runs/reproduce --realistic"
+
+
+def add_arguments(parser) -> None:
+    from asmc_jax import arguments as a
+
+    a.add_out(parser, COMMAND, "metrics.json, report.md, <case>_<engine>.npz, figures/")
+    a.add_gains(parser)
+    parser.add_argument("--scenarios", default="paper", metavar="paper|FILE",
+                        help="scenario JSON file, or 'paper' (the paper's three cases)")
+    parser.add_argument("--realistic", action="store_true",
+                        help="also run the cases under the realistic interface profile (both engines) beside the "
+                             "ideal ones, and the ablation (each imperfection alone, MJX)")
+    a.add_controller(parser)
+    a.add_precision(parser, "float64", "case 1's sub-micrometre errors sit at float32 round-off, and on a CPU "
+                                       "float64 costs no time (C MuJoCo is always float64)")
+    parser.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
+    a.add_sim(parser)
+
+
+def main(args) -> int:
+    from asmc_jax import arguments as a
+    from asmc_jax.model import robot
+    from asmc_jax.scenario import scenarios
+
+    sim = a.sim_from_args(args)
+    model = robot.load_model(args.model)
+    cases = scenarios.load_scenarios(args.scenarios)
+    gains = a.gains_from_args(args)
+    sim = a.resolve_sim(args, sim, cases)
+    reproduce(Path(args.out), model, cases, gains, sim, figures=not args.no_figures, log=a.log,
+              precision=args.precision, profile="realistic" if args.realistic else None)
+    return 0

@@ -158,9 +158,9 @@ def run_sweep(out_dir: Path, spec: SweepSpec, mj_model, gains, sim, scenarios_fr
     """Run (or resume) a sweep; returns the summary, or None when stopped early by ``stop_after_chunks``."""
     import jax
     import jax.numpy as jnp
-    from tqdm import tqdm
 
     from asmc_jax.drivers.mjx import MJXDriver
+    from asmc_jax.progress import progress
 
     out_dir = Path(out_dir)
     _check_resume(out_dir, spec, resume)
@@ -194,7 +194,7 @@ def run_sweep(out_dir: Path, spec: SweepSpec, mj_model, gains, sim, scenarios_fr
 
             # Pipelined: chunk c+1 is drawn and converted on the host while chunk c runs on the devices.
             t0 = time.perf_counter()
-            with tqdm(total=spec.n, initial=done_count, unit="scenario", desc="sweep", smoothing=0.1) as bar:
+            with progress(spec.n, "sweep", "scenario", initial=done_count, smoothing=0.1) as bar:
                 nxt = prepare(todo[0])
                 chunk_seconds, t_chunk = [], time.perf_counter()
                 for count in range(len(todo)):
@@ -251,3 +251,87 @@ def finish(out_dir: Path, n_chunks: int, figures: bool, log=print, fmt: str = "p
         f"{ep.get('p50', float('nan')):.3g} m, p99 {ep.get('p99', float('nan')):.3g} m; wrote {out_dir}/results.{fmt}, "
         "summary.json" + (", figures/" if figures else ""))
     return summary
+
+
+# ---------------------------------------------------------------------------------------------------
+# The command line: ``asmc sweep`` (asmc_jax.cli)
+
+COMMAND = "sweep"
+HELP = "Monte Carlo sweep over faults and plant perturbations (MJX, chunked, resumable)"
+DESCRIPTION = """\
+Runs N scenarios sampled from the seed (or the scenarios of a file) in chunks
+of one compiled, vmapped MJX rollout, sharded over all visible devices. Writes
+sweep.json (the configuration a --resume must match), chunks/, results.parquet
+(or .npz), summary.json, resources.json and figures/. A killed sweep loses at
+most the chunk in flight; --resume runs only the missing chunks, with the same
+results as an uninterrupted sweep."""
+EXAMPLE = "asmc sweep --n 10000 --seed 1 --profile realistic"
+
+
+def add_arguments(parser) -> None:
+    from asmc_jax import arguments as a
+
+    a.add_out(parser, COMMAND, "sweep.json, chunks/, results.<format>, summary.json, resources.json, figures/")
+    parser.add_argument("--n", type=int, default=1000, help="number of sampled scenarios (not with --scenarios)")
+    parser.add_argument("--seed", type=int, default=0, metavar="N", help="PRNG seed of the sampled scenarios")
+    parser.add_argument("--scenarios", default=None, metavar="paper|FILE",
+                        help="scenario JSON file (or 'paper') to run instead of sampling")
+    a.add_gains(parser)
+    a.add_profile(parser, "sampled or file scenario")
+    a.add_controller(parser)
+    parser.add_argument("--chunk-size", type=int, default=None, metavar="K",
+                        help="scenarios per compiled chunk; without it fitted to the devices (or, with --resume, "
+                             "the interrupted sweep's)")
+    parser.add_argument("--resume", action="store_true", help="continue an interrupted sweep in --out")
+    a.add_precision(parser, "float32")
+    parser.add_argument("--format", choices=FORMATS, default="parquet", help="results file format (npz: no pyarrow)")
+    parser.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
+    a.add_sampling(parser)
+    a.add_sim(parser)
+
+
+def main(args) -> int:
+    from asmc_jax import arguments as a
+    from asmc_jax.model import robot
+    from asmc_jax.scenario import scenarios
+
+    sim = a.sim_from_args(args)
+    model_path = Path(args.model) if args.model else robot.DEFAULT_MJCF
+    model = robot.load_model(model_path)
+    gains = a.gains_from_args(args)
+    from_file = None
+    if args.scenarios is not None:
+        if a.given(args, "--n"):
+            raise InputError("sweep: give either --n (sampled scenarios) or --scenarios FILE, not both")
+        a.refuse_with(args, COMMAND, ("--seed",) + a.SAMPLING_FLAGS, "--scenarios",
+                      "these flags shape sampled scenarios only")
+        from_file = a.with_profile(scenarios.load_scenarios(args.scenarios), args.profile)
+        sim = a.resolve_sim(args, sim, from_file)
+        n, sampling = len(from_file), None
+        file_hash = file_sha256(args.scenarios) if args.scenarios != "paper" else "paper"
+    else:
+        n = args.n
+        if n < 1:
+            raise InputError(f"sweep.n: must be an integer >= 1, got {n}")
+        sampling, file_hash = dataclasses.asdict(a.sampling_from_args(args)), None
+    chunk = args.chunk_size
+    manifest = Path(args.out) / "sweep.json"
+    if chunk is None and args.resume and manifest.exists():
+        chunk = json.loads(manifest.read_text()).get("chunk_size")
+    if chunk is None:
+        import jax.numpy as jnp
+
+        from asmc_jax.drivers.mjx import auto_chunk_size
+
+        chunk = auto_chunk_size(n, model, sim, dtype=jnp.float32 if args.precision == "float32" else jnp.float64)
+    import jax
+
+    n_dev = len(jax.devices())
+    if chunk < 1 or chunk % n_dev:
+        raise InputError(f"sweep.chunk_size: must be a positive multiple of the device count ({n_dev}), got {chunk}")
+    spec = SweepSpec(n=n, seed=args.seed, sampling=sampling, scenario_file_sha256=file_hash, gains=gains.to_json(),
+                     sim=sim.to_json(), chunk_size=int(chunk), precision=args.precision,
+                     model_sha256=file_sha256(model_path), format=args.format, profile=args.profile or "ideal")
+    run_sweep(Path(args.out), spec, model, gains, sim, from_file, resume=args.resume, figures=not args.no_figures,
+              log=a.log)
+    return 0

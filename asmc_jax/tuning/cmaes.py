@@ -17,7 +17,6 @@ from __future__ import annotations
 
 import functools
 import json
-import sys
 import time
 from pathlib import Path
 
@@ -48,7 +47,8 @@ def population_losses(thetas, data, spec):
 def run(cfg: tn.TuneConfig, mj_model, out_dir, generations: int = 60, popsize: int | None = None,
         sigma0: float = 0.3, compare: Path | None = None, log=print, command=None) -> dict:
     import cma
-    from tqdm import tqdm
+
+    from asmc_jax.progress import progress
 
     out_dir = Path(out_dir)
     t_start = time.perf_counter()
@@ -62,7 +62,7 @@ def run(cfg: tn.TuneConfig, mj_model, out_dir, generations: int = 60, popsize: i
     es = cma.CMAEvolutionStrategy(x0.tolist(), sigma0, opts)
     device = jax.devices()[0]  # for the record
     gens, best, best_x = [], float("inf"), x0
-    with tqdm(total=generations, unit="gen", desc="cma-es", file=sys.stderr) as bar:
+    with progress(generations, "cma-es", "gen") as bar:
         for g in range(generations):
             xs = es.ask()
             thetas = tune.replicate(jnp.asarray(np.reshape(xs, (-1, 4, 3)), dtype), prob.train)
@@ -148,3 +148,53 @@ def curve_figure(record: dict, grad: dict | None, path) -> Path:
     ax.grid(True, which="both", alpha=0.3)
     ax.legend()
     return save_figure(fig, Path(path))
+
+
+# ---------------------------------------------------------------------------------------------------
+# The command line: ``asmc tune-cmaes`` (asmc_jax.cli)
+
+COMMAND = "tune-cmaes"
+HELP = "gradient-free baseline: CMA-ES on the same loss and training batch"
+DESCRIPTION = """\
+CMA-ES on the log-gains, with the config, training scenarios, normalisation and
+box of asmc tune; each generation evaluates the whole population in one
+compiled forward call. Writes cmaes.json (per generation: rollouts, best and
+mean loss, best gains), gains.json (the best candidate) and
+loss_vs_rollouts.png (with --compare DIR, against that asmc tune run's training
+loss). --seed overrides the config's seed on purpose."""
+EXAMPLE = "asmc tune-cmaes --config smoke --generations 20 --compare runs/tune"
+
+
+def add_arguments(parser) -> None:
+    from asmc_jax import arguments as a
+
+    a.add_config(parser)
+    a.add_out(parser, COMMAND, "cmaes.json, gains.json, loss_vs_rollouts.png")
+    parser.add_argument("--generations", type=int, default=60, metavar="N", help="CMA-ES generations")
+    parser.add_argument("--popsize", type=int, default=None, metavar="N",
+                        help="candidates per generation; without it cma's (11 for 12 gains)")
+    parser.add_argument("--sigma0", type=float, default=0.3, metavar="S", help="initial step size, in log-gain units")
+    parser.add_argument("--compare", default=None, metavar="DIR",
+                        help="an asmc tune output folder (same config) to plot against")
+    parser.add_argument("--seed", type=int, default=None, metavar="N", help="override the config's seed")
+    a.add_model(parser)
+
+
+def main(args) -> int:
+    from asmc_jax import arguments as a
+    from asmc_jax.errors import InputError
+    from asmc_jax.model import robot
+
+    cfg = a.tune_config(args, COMMAND)
+    if args.generations < 1:
+        raise InputError(f"tune-cmaes.generations: must be an integer >= 1, got {args.generations}")
+    if args.popsize is not None and args.popsize < 2:
+        raise InputError(f"tune-cmaes.popsize: must be an integer >= 2, got {args.popsize}")
+    if not args.sigma0 > 0:
+        raise InputError(f"tune-cmaes.sigma0: must be > 0, got {args.sigma0}")
+    if args.compare and not (Path(args.compare) / "history.json").is_file():
+        raise InputError(f"tune-cmaes: --compare {args.compare}: no history.json there (an asmc tune output folder)")
+    model = robot.load_model(args.model)
+    run(cfg, model, Path(args.out), args.generations, args.popsize, args.sigma0,
+        compare=Path(args.compare) if args.compare else None, log=a.log, command=a.command_line())
+    return 0

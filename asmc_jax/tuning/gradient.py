@@ -18,7 +18,6 @@ import dataclasses
 import functools
 import math
 import subprocess
-import sys
 import time
 from pathlib import Path
 
@@ -165,7 +164,7 @@ def run(cfg: tn.TuneConfig, mj_model, out_dir, log=print, problem: Problem | Non
     ``max_seconds``: a wall-clock budget for the loop; when it is spent the run stops after the current
     iteration, keeps its gains, and records the outcome "time budget" with the iterations done.
     """
-    from tqdm import tqdm
+    from asmc_jax.progress import progress
 
     out_dir = Path(out_dir)
     t_start = time.perf_counter()
@@ -193,7 +192,7 @@ def run(cfg: tn.TuneConfig, mj_model, out_dir, log=print, problem: Problem | Non
     t_loop = time.perf_counter()
     first_step_s = None
     val_loss = float(eval_fn(theta, prob.val, spec)["loss"])
-    with tqdm(total=cfg.iterations, unit="it", desc="tune", file=sys.stderr) as bar:
+    with progress(cfg.iterations, "tune", "it") as bar:
         for it in range(cfg.iterations):
             t0 = time.perf_counter()
             theta_next, opt_state, loss, gnorm, aux = train_step(theta, opt_state, prob.train, lo, hi, spec,
@@ -313,3 +312,53 @@ def memory_estimate(cfg: tn.TuneConfig, mj_model) -> dict:
     except Exception as exc:  # not every backend reports it
         out["error"] = repr(exc)
     return out
+
+
+# ---------------------------------------------------------------------------------------------------
+# The command line: ``asmc tune`` (asmc_jax.cli)
+
+COMMAND = "tune"
+HELP = "gradient-based gain tuning through the MJX rollout (Adam on log-gains)"
+DESCRIPTION = """\
+Tunes the ASMC gains by gradient descent (Adam on the log-gains) through the
+differentiable MJX rollout, on the training scenarios of a tuning config, with
+a validation batch. Writes gains.json (the tuned gains, for --gains of the
+other commands), history.json (per iteration: loss, gradient norm, gains,
+validation loss; the outcome and checks) and loss.png. --seed and --iterations
+override the config's values on purpose."""
+EXAMPLE = "asmc tune --config smoke --out runs/tune"
+
+
+def add_arguments(parser) -> None:
+    from asmc_jax import arguments as a
+
+    a.add_config(parser)
+    a.add_out(parser, COMMAND, "gains.json, history.json, loss.png")
+    parser.add_argument("--seed", type=int, default=None, metavar="N", help="override the config's seed")
+    parser.add_argument("--iterations", type=int, default=None, metavar="N", help="override the config's iterations")
+    parser.add_argument("--max-minutes", type=float, default=None, metavar="MIN",
+                        help="wall-clock budget: stop after the iteration that spends it, keeping the gains; "
+                             "without it, no budget")
+    parser.add_argument("--estimate-memory", action="store_true",
+                        help="only compile one train step and print XLA's memory analysis (JSON) to stdout")
+    parser.add_argument("--no-figures", action="store_true", help="skip loss.png")
+    a.add_model(parser)
+
+
+def main(args) -> int:
+    import json
+
+    from asmc_jax import arguments as a
+    from asmc_jax.errors import InputError
+    from asmc_jax.model import robot
+
+    cfg = a.tune_config(args, COMMAND)
+    if args.max_minutes is not None and not args.max_minutes > 0:
+        raise InputError(f"tune.max_minutes: must be > 0, got {args.max_minutes}")
+    model = robot.load_model(args.model)
+    if args.estimate_memory:
+        print(json.dumps(memory_estimate(cfg, model)))
+        return 0
+    run(cfg, model, Path(args.out), log=a.log, command=a.command_line(), figures=not args.no_figures,
+        max_seconds=None if args.max_minutes is None else 60 * args.max_minutes)
+    return 0

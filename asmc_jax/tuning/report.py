@@ -111,3 +111,68 @@ def figure(content: dict, path) -> Path:
         ax.grid(True, which="both", axis="y", alpha=0.3)
     fig.suptitle(f"{content['n']} held-out scenarios in C MuJoCo, {content['profile']} profile")
     return save_figure(fig, Path(path))
+
+
+# ---------------------------------------------------------------------------------------------------
+# The command line: ``asmc tune-report`` (asmc_jax.cli)
+
+COMMAND = "tune-report"
+HELP = "tuned gains against the paper's on held-out scenarios in C MuJoCo"
+DESCRIPTION = """\
+Runs each gains set, and the paper's gains as the baseline, with both
+saturations (tanh, what the tuner saw, and the paper's sat) on N held-out
+scenarios (their own seed, never seen by the tuner) in standard C MuJoCo.
+Writes report.json, report.md (median iae_p, tau_rms, tau_tv, ratios to the
+paper's gains, the tuning targets) and heldout.png. Each --gains value is
+[LABEL=]FILE|NAME; the label defaults to the file's folder (for
+.../gains.json), its stem, or the name."""
+EXAMPLE = "asmc tune-report --gains tuned mine=runs/tune/gains.json --n 64"
+
+
+def add_arguments(parser) -> None:
+    from asmc_jax import arguments as a
+    from asmc_jax import data
+
+    parser.add_argument("--gains", nargs="+", required=True, metavar="[LABEL=]FILE|NAME",
+                        help="the gains sets to compare with the paper's, space-separated: each a gains JSON file or "
+                             "the name of a committed gains file in tuning/gains/ (one of "
+                             f"{', '.join(data.gains_names())}), with an optional LABEL=")
+    a.add_out(parser, COMMAND, "report.md, report.json, heldout.png")
+    parser.add_argument("--n", type=int, default=64, help="held-out scenarios")
+    parser.add_argument("--seed", type=int, default=2024, metavar="N", help="PRNG seed of the held-out scenarios")
+    parser.add_argument("--profile", choices=a.profile_names(), default="realistic",
+                        help="interface profile of every held-out scenario")
+    parser.add_argument("--horizon", type=float, default=10.0, metavar="S", help="simulated time, s")
+    a.add_model(parser)
+
+
+def gains_sets(items) -> dict[str, Gains]:
+    """``[LABEL=]FILE|NAME`` values to labelled gains; a repeated label, or the baseline's ``paper``, is an error."""
+    from asmc_jax.control import controller
+    from asmc_jax.errors import InputError
+
+    out = {}
+    for item in items:
+        label, _, source = item.rpartition("=")
+        p = Path(source)
+        label = label or (p.parent.name if p.name == "gains.json" else p.stem)
+        if label == "paper":
+            raise InputError("tune-report: --gains: 'paper' is the baseline, which always runs; drop it (or give "
+                             "a gains file another LABEL=)")
+        if label in out:
+            raise InputError(f"tune-report: --gains: label {label!r} given twice; tell them apart with LABEL=")
+        out[label] = controller.load_gains(source)
+    return out
+
+
+def main(args) -> int:
+    from asmc_jax import arguments as a
+    from asmc_jax.errors import InputError
+    from asmc_jax.model import robot
+
+    if args.n < 1:
+        raise InputError(f"tune-report.n: must be an integer >= 1, got {args.n}")
+    gains = gains_sets(args.gains)
+    model = robot.load_model(args.model)
+    run(Path(args.out), model, gains, n=args.n, seed=args.seed, profile=args.profile, horizon=args.horizon, log=a.log)
+    return 0

@@ -1,0 +1,225 @@
+"""Argument groups shared by the commands, and their conversion into the library's objects.
+
+Each command module (``asmc_jax.cli.COMMAND_MODULES``) declares its own arguments with these groups:
+the simulation flags (``add_sim``), the sampling flags (``add_sampling``), the interface profile and the
+controller (``add_profile``, ``add_controller``), the gains (``add_gains``) and the output folder
+(``add_out``: ``runs/<command>`` by default). Imports run one way: cli -> command modules -> this module
+-> the library, whose modules are imported inside the functions. Defaults are shown by the help
+formatter, never written into the help texts.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+from asmc_jax.errors import InputError
+
+
+def log(msg: str) -> None:
+    """The commands' log: one line to stderr (stdout stays clean for output such as JSON)."""
+    print(msg, file=sys.stderr, flush=True)
+
+
+def given(args, flag: str) -> bool:
+    """Whether the user typed ``flag`` (e.g. ``"--n"``) on the command line, rather than taking its default.
+
+    ``asmc_jax.cli.main`` records the typed flags in ``args.given_flags``; a namespace without them
+    (built by hand) counts as having none typed.
+    """
+    return flag in getattr(args, "given_flags", ())
+
+
+def refuse_with(args, command: str, flags, other: str, reason: str) -> None:
+    """One-line error when any of ``flags`` was typed together with ``other``, which would leave them
+    silently ignored (``reason``)."""
+    typed = [f for f in flags if given(args, f)]
+    if typed:
+        raise InputError(f"{command}: {', '.join(typed)} not with {other}: {reason}; drop "
+                         + ("it" if len(typed) == 1 else "them"))
+
+
+def check_min(command: str, args, names, minimum: int = 1) -> None:
+    """Each integer option in ``names`` (attribute names; None: not given) is at least ``minimum``."""
+    for name in names:
+        value = getattr(args, name)
+        for v in value if isinstance(value, (list, tuple)) else [value]:
+            if v is not None and v < minimum:
+                raise InputError(f"{command}.{name}: must be an integer >= {minimum}, got {v}")
+
+
+# ---------------------------------------------------------------------------------------------------
+# Argument groups
+
+
+def add_out(p: argparse.ArgumentParser, command: str, contents: str = "") -> None:
+    """``--out``: the output folder, ``runs/<command>`` unless given."""
+    p.add_argument("--out", default=f"runs/{command}", metavar="DIR",
+                   help="output folder" + (f": {contents}" if contents else ""))
+
+
+def add_model(p) -> None:
+    p.add_argument("--model", default=None, metavar="FILE",
+                   help="MJCF file of the robot; without it the packaged mjcf/serpent1.xml")
+
+
+def add_sim(p: argparse.ArgumentParser, horizon: bool = True) -> None:
+    """The simulation flags (``SimConfig``), with ``--model``; ``horizon=False`` leaves out ``--horizon``."""
+    from asmc_jax.scenario import plants
+    from asmc_jax.sim.step import SimConfig
+
+    d = SimConfig()
+    g = p.add_argument_group("simulation")
+    add_model(g)
+    if horizon:
+        g.add_argument("--horizon", type=float, default=d.horizon, metavar="S", help="simulated time, s")
+    g.add_argument("--control-period", type=float, default=d.control_period, metavar="S",
+                   help="controller sample period, s")
+    g.add_argument("--substeps", type=int, default=d.physics_substeps, metavar="N",
+                   help="physics steps per control period")
+    g.add_argument("--integrator", choices=tuple(plants.INTEGRATORS), default=d.integrator, help="MuJoCo integrator")
+    g.add_argument("--friction-integration", choices=plants.FRICTION_MODES, default=d.friction,
+                   help="how the joint friction enters each physics step (implicit: euler or implicitfast only)")
+
+
+def add_sampling(p: argparse.ArgumentParser) -> None:
+    """The distribution of sampled scenarios (``SamplingConfig``)."""
+    from asmc_jax.scenario.scenarios import SamplingConfig
+
+    d = SamplingConfig()
+    g = p.add_argument_group("sampled scenarios")
+    g.add_argument("--lam-lo", type=float, default=d.lam_lo, metavar="LO", help="lambda_i ~ U[LO, 1] per joint")
+    g.add_argument("--scale-range", type=float, nargs=2, default=d.scale_range, metavar=("LO", "HI"),
+                   help="mass, com and inertia scales ~ U[LO, HI] per link")
+    g.add_argument("--friction-range", type=float, nargs=2, default=d.friction_range, metavar=("LO", "HI"),
+                   help="friction_scale ~ U[LO, HI]")
+    g.add_argument("--fault-time-range", type=float, nargs=2, default=d.fault_time_range, metavar=("LO", "HI"),
+                   help="fault_time ~ U[LO, HI] s (0 0: faults from the start)")
+
+
+SAMPLING_FLAGS = ("--lam-lo", "--scale-range", "--friction-range", "--fault-time-range")
+
+
+def profile_names() -> tuple[str, ...]:
+    from asmc_jax.scenario.interface import PROFILES
+
+    return tuple(PROFILES)
+
+
+def add_profile(p, what: str = "scenario") -> None:
+    """``--profile``: the interface profile of every scenario (one meaning wherever it appears)."""
+    p.add_argument("--profile", choices=profile_names(), default=None,
+                   help=f"interface profile of every {what} (its own field overrides still apply); without it "
+                        "each scenario keeps its own, ideal unless it names one")
+
+
+def add_controller(p) -> None:
+    from asmc_jax.control.controller import CONTROLLERS
+
+    p.add_argument("--controller", choices=tuple(CONTROLLERS), default=None,
+                   help="the controller; without it the one the gains file names (asmc for paper); with "
+                        "--gains paper, that controller's standard gains")
+
+
+def gains_help() -> str:
+    from asmc_jax import data
+
+    return ("'paper' (the paper's gains), the name of a committed gains file in tuning/gains/ (one of "
+            f"{', '.join(data.gains_names())}), or a gains JSON file")
+
+
+def add_gains(p) -> None:
+    p.add_argument("--gains", default="paper", metavar="paper|NAME|FILE", help="gains: " + gains_help())
+
+
+def add_precision(p, default: str, help: str = "") -> None:
+    p.add_argument("--precision", choices=("float64", "float32"), default=default,
+                   help="floating point precision of MJX" + (f": {help}" if help else ""))
+
+
+def add_config(p) -> None:
+    from asmc_jax import data
+
+    p.add_argument("--config", default=None, metavar="NAME|FILE",
+                   help="tuning config, required: a config JSON file, or the name of a canonical config in "
+                        f"tuning/configs/ (one of {', '.join(data.config_names())})")
+
+
+# ---------------------------------------------------------------------------------------------------
+# Conversion into library objects
+
+
+def sim_from_args(args):
+    """The ``SimConfig`` of the simulation flags (``--horizon`` where the command has it)."""
+    from asmc_jax.sim.step import SimConfig
+
+    over = {"horizon": args.horizon} if hasattr(args, "horizon") else {}
+    return SimConfig(control_period=args.control_period, physics_substeps=args.substeps, integrator=args.integrator,
+                     friction=args.friction_integration, **over)
+
+
+def resolve_sim(args, sim, cases):
+    """``interface.resolve_sim``: the scenarios' control period where they name one; a typed
+    ``--control-period`` that differs from it is an error, not silently replaced."""
+    from asmc_jax.scenario import interface
+
+    out = interface.resolve_sim(sim, cases)
+    if out is not sim and given(args, "--control-period"):
+        raise InputError(f"--control-period {sim.control_period:g} s conflicts with the scenarios' field "
+                         f"'control_period' {out.control_period:g} s; give one of them")
+    return out
+
+
+def sampling_from_args(args):
+    from asmc_jax.scenario import scenarios
+
+    return scenarios.SamplingConfig(lam_lo=args.lam_lo, scale_range=tuple(args.scale_range),
+                                    friction_range=tuple(args.friction_range),
+                                    fault_time_range=tuple(args.fault_time_range))
+
+
+def gains_from_args(args):
+    """``--gains`` (and ``--controller`` where the command has it) through ``controller.load_gains``."""
+    from asmc_jax.control import controller
+
+    return controller.load_gains(args.gains, controller=getattr(args, "controller", None))
+
+
+def with_profile(cases, profile):
+    """The scenarios under ``profile`` (``--profile``), or unchanged without one."""
+    from asmc_jax.scenario import interface
+
+    if profile is None:
+        return cases
+    interface.check_profile(profile, "--profile")
+    return [c.with_interface(profile) for c in cases]
+
+
+def tune_config(args, command: str):
+    """The tuning config of ``--config NAME|FILE``, with ``--seed`` and ``--iterations`` (where the
+    command has them) overriding the config's on purpose."""
+    import dataclasses
+    from pathlib import Path
+
+    from asmc_jax import data, tuning
+
+    names = data.config_names()
+    if args.config is None:
+        raise InputError(f"{command}: --config is required: a config file, or one of {', '.join(names)}")
+    path = Path(args.config)
+    if not path.is_file():
+        if args.config not in names:
+            raise InputError(f"{command}: --config {args.config!r} is neither a file nor one of {', '.join(names)}")
+        path = data.config_path(args.config)
+    cfg = tuning.load_config(path)
+    over = {}
+    if getattr(args, "seed", None) is not None:
+        over["seed"] = args.seed
+    if getattr(args, "iterations", None) is not None:
+        over["iterations"] = args.iterations
+    return dataclasses.replace(cfg, **over) if over else cfg
+
+
+def command_line() -> str:
+    """The command as typed, for the records of tuning runs."""
+    return " ".join(["asmc"] + sys.argv[1:])

@@ -1,0 +1,40 @@
+"""``asmc scenarios``: draw N seeded random scenarios (``scenarios.sample``) and write them to a scenario file.
+
+The file is the input of ``asmc validate --scenarios``, ``asmc sweep --scenarios`` and
+``asmc reproduce --scenarios``; scenario i is drawn from ``fold_in(key(seed), i)`` alone, as in a sweep.
+"""
+
+from __future__ import annotations
+
+COMMAND = "scenarios"
+HELP = "write N random scenarios (seeded) to a scenario file"
+DESCRIPTION = """\
+Draws N random scenarios from the seed (faults lambda_i, mass / com / inertia
+scales, friction scale, fault time, each with its own noise seed) and writes
+them to a scenario JSON file, named PREFIX0, PREFIX1, ... The same seed and
+sampling flags give the scenarios of asmc sweep --n N (whose default profile,
+ideal, these keep)."""
+EXAMPLE = "asmc scenarios --n 100 --seed 0 --out scenarios.json"
+
+
+def add_arguments(parser) -> None:
+    from asmc_jax import arguments as a
+
+    parser.add_argument("--n", type=int, required=True, help="number of scenarios")
+    parser.add_argument("--out", required=True, metavar="FILE", help="scenario JSON file to write")
+    parser.add_argument("--seed", type=int, default=0, metavar="N", help="PRNG seed")
+    parser.add_argument("--prefix", default="s", help="scenario name prefix: PREFIX0, PREFIX1, ...")
+    a.add_sampling(parser)
+
+
+def main(args) -> int:
+    import jax
+
+    from asmc_jax import arguments as a
+    from asmc_jax.scenario import scenarios
+
+    cfg = a.sampling_from_args(args)
+    drawn = scenarios.sample(jax.random.key(args.seed), args.n, cfg, args.prefix)
+    scenarios.save_scenarios(drawn, args.out)
+    a.log(f"wrote {len(drawn)} scenarios to {args.out} (seed {args.seed})")
+    return 0
