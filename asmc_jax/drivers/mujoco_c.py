@@ -7,7 +7,8 @@ torque limit) for plants with an interface profile, whose current-loop lag and f
 substep as ``interface.lag_substep`` and ``plants.actuator_torque`` in NumPy; the friction is
 ``plants.friction_forces`` with NumPy as the array module; the reference table, the model
 perturbation (``plants.plant_params``) and the metrics definitions are shared. Metrics are reduced from
-the recorded time series by ``metrics.from_series`` (tested equal to the MJX on-the-fly reduction).
+the recorded time series by ``metrics.from_series`` (tested equal to the MJX on-the-fly reduction; sat_frac
+from the recorded ``tau_cmd`` against each scenario's torque limit).
 
 C MuJoCo computes in float64; the controller is compiled in float64 too (``jax.enable_x64``).
 """
@@ -158,11 +159,13 @@ def simulate(
                   qdd_des=tile(table["qdd_des"]), p=p, p_des=tile(table["p_des"]), v=v, v_des=tile(table["v_des"]),
                   acc=a, acc_des=tile(table["acc_des"]), phi=q_s.sum(axis=-1), phi_des=tile(table["phi_des"]),
                   tau_c=tau_c_s, tau_a=tau_a_s, z_hat=z_s, q_meas=qm_s, qd_meas=qdm_s, tau_cmd=tcmd_s)
+    limits = None if plant_batch.interface is None else np.asarray(plant_batch.interface.torque_limit, np.float64)
     results = []
     for i in range(batch):
         one = {key: val[i] for key, val in series.items()}
-        m = metrics.from_series(one, sim)
+        m = metrics.from_series(one, sim, torque_limit=None if limits is None else limits[i])
         m["diverged"] = _diverged(one, sim)
+        m.update(metrics.flags(m, sim, xp=np))
         results.append(m)
     out = {key: np.asarray([r[key] for r in results]) for key in results[0]}
     return out, (series if record else None)

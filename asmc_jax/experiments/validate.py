@@ -2,7 +2,9 @@
 
 Writes ``DIR/metrics.json`` in the schema of ``asmc reproduce`` (one record per scenario and engine)
 and, with both engines, a ``cross_engine`` list: per scenario ``q_maxdiff`` (max over time and joints of
-|q_mjx - q_mujoco|, rad) and the relative difference of every metric, |mjx - mujoco| / |mujoco|.
+|q_mjx - q_mujoco|, rad), the relative difference of every metric, |mjx - mujoco| / |mujoco|
+(``metrics.relative_change``: NaN in both engines agrees), and whether the flags recovered and lost are the
+same (``recovered_same``, ``lost_same``).
 """
 
 from __future__ import annotations
@@ -30,8 +32,8 @@ def run_records(names, engine: str, result: dict) -> list[dict]:
     out = []
     for i, name in enumerate(names):
         rec = {"name": name, "engine": engine}
-        rec.update({k: float(result[k][i]) for k in mt.METRICS})
-        rec["diverged"] = bool(result["diverged"][i])
+        rec.update({k: float(result[k][i]) for k in mt.ALL_METRICS if k in result})
+        rec.update({k: bool(result[k][i]) for k in mt.FLAGS if k in result})
         out.append(rec)
     return out
 
@@ -41,11 +43,14 @@ def cross_engine(names, mjx_result, mjx_series, c_result, c_series) -> list[dict
     for i, name in enumerate(names):
         diff = np.abs(np.asarray(mjx_series["q"][i], np.float64) - c_series["q"][i])
         rec = {"name": name, "q_maxdiff": float(np.nanmax(diff)) if np.isfinite(diff).any() else float("nan")}
-        for k in mt.METRICS:
+        for k in mt.ALL_METRICS:  # NaN in both (a missing ep_end_hold) agrees, in one does not
             a, b = float(mjx_result[k][i]), float(c_result[k][i])
             rec[f"{k}_rel_diff"] = mt.relative_change(b, a, k)
+        for k in ("recovered", "lost"):  # flags compare exactly
+            rec[f"{k}_same"] = bool(mjx_result[k][i]) == bool(c_result[k][i])
         rec["agrees"] = bool(rec["q_maxdiff"] <= Q_MAXDIFF_TOL
-                             and all(rec[f"{k}_rel_diff"] <= METRIC_REL_TOL for k in mt.METRICS))
+                             and all(rec[f"{k}_rel_diff"] <= METRIC_REL_TOL for k in mt.ALL_METRICS)
+                             and rec["recovered_same"] and rec["lost_same"])
         out.append(rec)
     return out
 

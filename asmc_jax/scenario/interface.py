@@ -295,6 +295,12 @@ def limit(p: InterfaceParams, tau, xp=jnp):
     return xp.clip(tau, -p.torque_limit, p.torque_limit)
 
 
+def at_limit(p: InterfaceParams, tau_cmd, xp=jnp):
+    """() bool: the limited command ``tau_cmd`` sits at the torque limit on any joint (the limit clipped it,
+    or the delayed torque landed exactly on it); False with no limit (inf). The metric ``sat_frac``."""
+    return xp.any(xp.abs(tau_cmd) >= p.torque_limit, axis=-1)
+
+
 def lag_coefficients(time_constant, dt, xp=jnp):
     """(beta, gamma) of the exact first-order lag over a substep dt under a held input:
     end = cmd + (start - cmd) beta, mean over the substep = cmd + (start - cmd) gamma, with beta = exp(-dt/T),

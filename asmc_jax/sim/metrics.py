@@ -17,6 +17,19 @@ Reported (``METRIC_UNITS``):
   tau_tv                    chattering: total variation of tau_c, sum_k sum_j |tau_c,j(t_k) - tau_c,j(t_k-1)|, N m
   diverged                  a state became non-finite or left the sane bounds of ``SimConfig``
 
+The tail metrics (``TAIL_METRICS``, ``FLAGS``): what a median hides, one number or flag per run.
+  sat_frac                  share of control samples in which the command sits at the interface's torque
+                            limit on any joint (|tau_cmd,j| >= tau_max,j: clipped); 0 for ideal plants
+  z_max                     max over time and joints of the adaptive gain z_hat at the samples, rad/s^2
+                            (0 for SMC and CTC)
+  ep_end_hold               e_p at the end of the hold at A: the last sample before ``phase2_window[0]``
+                            (4 s), m; NaN (missing, not 0) when the horizon ends before the hold does
+  ep_end                    e_p at the last sample, m
+  recovered                 ep_end_hold <= ``RECOVERY_TOL`` and ep_end <= ``RECOVERY_TOL`` (the end alone
+                            where ep_end_hold is missing)
+  lost                      ep_max_after_1s > ``LOST_TOL`` and not diverged: the run stayed finite but
+                            left the path by more than 10 mm
+
 The accumulator also keeps ise_p (integral of e_p^2 dt, m^2 s) and the integral of |tau_c|^2 dt for
 differentiable losses; every norm is a ``safe_norm`` so gradients stay finite where an error is 0.
 """
@@ -24,6 +37,7 @@ differentiable losses; every norm is a ``safe_norm`` so gradients stay finite wh
 from __future__ import annotations
 
 import dataclasses
+import math
 
 import jax
 import jax.numpy as jnp
@@ -33,16 +47,36 @@ METRIC_UNITS = {
     "ep_max": "m", "ep_max_after_1s": "m", "en_max": "rad", "en_max_phase2": "rad", "ev_rms": "m/s",
     "ea_rms": "m/s^2", "iae_p": "m s", "tau_rms": "N m", "tau_tv": "N m",
 }
-METRICS = tuple(METRIC_UNITS)
+#: The tail metrics (module docstring): reduced on the fly with the others, kept out of ``METRICS`` so the
+#: paper-style tables and the timestep-convergence check stay as they were.
+TAIL_METRIC_UNITS = {"sat_frac": "1", "z_max": "rad/s^2", "ep_end_hold": "m", "ep_end": "m"}
+METRIC_UNITS.update(TAIL_METRIC_UNITS)
+METRICS = ("ep_max", "ep_max_after_1s", "en_max", "en_max_phase2", "ev_rms", "ea_rms", "iae_p", "tau_rms", "tau_tv")
+TAIL_METRICS = tuple(TAIL_METRIC_UNITS)
+#: Every float metric a run reports, in results files (``METRICS`` then ``TAIL_METRICS``).
+ALL_METRICS = METRICS + TAIL_METRICS
+#: Boolean per-run flags.
+FLAGS = ("diverged", "recovered", "lost")
+
+#: A run has recovered when e_p is at most this at the end of the hold at A and at the end of the run, m
+#: (1 mm: a hundred times the tracking error of the paper's worst case at those instants, well below what a
+#: pick-and-place cell tolerates).
+RECOVERY_TOL = 1e-3
+#: A run is lost when e_p exceeds this after the first second (ep_max_after_1s) without diverging, m (10 mm).
+LOST_TOL = 1e-2
 
 #: Round-off level of each metric: a relative change is taken against at least this magnitude, so
 #: comparisons of metrics that are essentially zero are not judged on noise.
 ROUNDOFF_FLOOR = {"ep_max": 1e-9, "ep_max_after_1s": 1e-9, "en_max": 1e-8, "en_max_phase2": 1e-8, "ev_rms": 1e-9,
-                  "ea_rms": 1e-8, "iae_p": 1e-10, "tau_rms": 1e-9, "tau_tv": 1e-9}
+                  "ea_rms": 1e-8, "iae_p": 1e-10, "tau_rms": 1e-9, "tau_tv": 1e-9,
+                  "sat_frac": 1e-3, "z_max": 1e-6, "ep_end_hold": 1e-7, "ep_end": 1e-7}
 
 
 def relative_change(reference: float, value: float, metric: str) -> float:
-    """|value - reference| / max(|reference|, ROUNDOFF_FLOOR[metric])."""
+    """|value - reference| / max(|reference|, ROUNDOFF_FLOOR[metric]); 0 where both are NaN (both missing,
+    e.g. ep_end_hold of a short run), inf where only one is."""
+    if math.isnan(reference) or math.isnan(value):
+        return 0.0 if math.isnan(reference) and math.isnan(value) else math.inf
     return abs(value - reference) / max(abs(reference), ROUNDOFF_FLOOR[metric])
 
 def wrap_angle(x):
@@ -62,6 +96,8 @@ class Sample:
     v: jax.Array
     a: jax.Array
     phi: jax.Array
+    z_hat: jax.Array | None = None  # (3,) adaptive gains at the sample; None: 0
+    saturated: jax.Array | None = None  # () bool, the command at the torque limit; None: False
 
 
 @jax.tree_util.register_dataclass
@@ -80,11 +116,17 @@ class Accumulator:
     tau_prev: jax.Array
     n: jax.Array
     diverged: jax.Array
+    n_sat: jax.Array
+    z_max: jax.Array
+    ep_end_hold: jax.Array  # (2,) p_d - p at the last sample before phase2_window[0], m
+    ep_end: jax.Array  # (2,) p_d - p at the latest sample, m
 
 
 def init(dtype=jnp.float32) -> Accumulator:
     z = jnp.zeros((), dtype)
-    return Accumulator(z, z, z, z, z, z, z, z, z, z, jnp.zeros(3, dtype), jnp.zeros((), jnp.int32), jnp.zeros((), bool))
+    n0 = jnp.zeros((), jnp.int32)
+    z2 = jnp.zeros(2, dtype)
+    return Accumulator(z, z, z, z, z, z, z, z, z, z, jnp.zeros(3, dtype), n0, jnp.zeros((), bool), n0, z, z2, z2)
 
 
 def safe_norm(x):
@@ -125,7 +167,25 @@ def update(acc: Accumulator, s: Sample, ref, sim) -> Accumulator:
         tau_prev=s.tau_c,
         n=acc.n + 1,
         diverged=acc.diverged | ~(finite & bounded),
+        n_sat=acc.n_sat + (0 if s.saturated is None else s.saturated.astype(jnp.int32)),
+        z_max=acc.z_max if s.z_hat is None else _max(acc.z_max, jnp.max(s.z_hat)),
+        ep_end_hold=jnp.where(s.t < sim.phase2_window[0] - 1e-9, ref.p - s.p, acc.ep_end_hold),
+        ep_end=ref.p - s.p,
     )
+
+
+def _reaches_hold_end(sim) -> bool:
+    """Static: the horizon covers the hold at A (its last sample is before ``phase2_window[0]``)."""
+    return sim.horizon >= sim.phase2_window[0] - 1e-9
+
+
+def flags(m: dict, sim, xp=jnp) -> dict:
+    """``recovered`` and ``lost`` from ep_end_hold, ep_end, ep_max_after_1s and diverged (NaN compares
+    False: a NaN error is neither recovered nor lost)."""
+    end_ok = m["ep_end"] <= RECOVERY_TOL
+    recovered = (m["ep_end_hold"] <= RECOVERY_TOL) & end_ok if _reaches_hold_end(sim) else end_ok
+    lost = (m["ep_max_after_1s"] > LOST_TOL) & ~xp.asarray(m["diverged"], bool)
+    return {"recovered": recovered, "lost": lost}
 
 
 def finalize(acc: Accumulator, sim) -> dict:
@@ -135,11 +195,24 @@ def finalize(acc: Accumulator, sim) -> dict:
     out["ea_rms"] = jnp.sqrt(acc.ea_sq / acc.n)
     out["tau_rms"] = jnp.sqrt(acc.tau_sq / (acc.n * sim.control_period))
     out["diverged"] = acc.diverged
-    return {k: out[k] for k in METRICS + ("diverged",)}
+    out["sat_frac"] = acc.n_sat / acc.n
+    out["z_max"] = acc.z_max
+    # The error vectors are kept and their norms taken here: keeping e_p itself in the carry changes how
+    # XLA fuses the other reductions of e_p (iae_p moved by one ulp).
+    hold = jnp.linalg.norm(acc.ep_end_hold, axis=-1)
+    out["ep_end_hold"] = hold if _reaches_hold_end(sim) else jnp.full_like(hold, jnp.nan)
+    out["ep_end"] = jnp.linalg.norm(acc.ep_end, axis=-1)
+    out.update(flags(out, sim))
+    return {k: out[k] for k in ALL_METRICS + FLAGS}
 
 
-def from_series(series: dict, sim) -> dict:
-    """The same metrics computed in NumPy from a recorded time series (an independent check)."""
+def from_series(series: dict, sim, torque_limit=None) -> dict:
+    """The same metrics computed in NumPy from a recorded time series (an independent check).
+
+    ``torque_limit``: (3,) the interface's limit, N m (None or inf: none), against which ``tau_cmd`` of the
+    series gives sat_frac; the series' ``z_hat`` (absent: 0) gives z_max. ``diverged`` and the flags that
+    need it (``flags``) are the caller's.
+    """
     t = np.asarray(series["t"], np.float64)
     ep = np.linalg.norm(series["p_des"] - series["p"], axis=-1)
     en = np.abs(np.angle(np.exp(1j * (np.asarray(series["phi_des"], np.float64) - series["phi"]))))
@@ -153,4 +226,21 @@ def from_series(series: dict, sim) -> dict:
         "ea_rms": np.sqrt(np.mean(ea**2)),
         "iae_p": ep.sum() * sim.control_period, "tau_rms": np.sqrt(np.mean(np.sum(tau**2, axis=-1))),
         "tau_tv": np.abs(np.diff(tau, axis=0)).sum(),
+        "sat_frac": _sat_frac(series, torque_limit),
+        "z_max": _nanmax(np.asarray(series["z_hat"], np.float64)) if "z_hat" in series else 0.0,
+        "ep_end_hold": ep[t < sim.phase2_window[0] - 1e-9][-1] if t[-1] + sim.control_period
+                       >= sim.phase2_window[0] - 1e-9 else np.nan,
+        "ep_end": ep[-1],
     }
+
+
+def _nanmax(x):
+    """Max, NaN where any element is NaN (as the on-the-fly ``_max``)."""
+    return np.nan if np.isnan(x).any() else float(np.max(x, initial=0.0))
+
+
+def _sat_frac(series: dict, torque_limit) -> float:
+    if torque_limit is None:
+        return 0.0
+    limit = np.asarray(torque_limit, np.float64)
+    return float(np.mean(np.any(np.abs(np.asarray(series["tau_cmd"], np.float64)) >= limit, axis=-1)))

@@ -206,6 +206,7 @@ def control_step(params: Params, sim: SimConfig, carry: Carry, x: RefSample, rec
 
         data_next, _ = jax.lax.scan(substep, data, None, length=sim.physics_substeps)
         q_meas, qd_seen, tau_cmd = q, qd, tau_c
+        saturated = jnp.zeros((), bool)  # no torque limit
     else:
         if istate is None:
             raise ValueError("control_step: a plant with an interface profile needs init_carry(model, dtype, plant)")
@@ -224,15 +225,17 @@ def control_step(params: Params, sim: SimConfig, carry: Carry, x: RefSample, rec
                                                     length=sim.physics_substeps)
         tau_a = total / sim.physics_substeps
         istate = dataclasses.replace(istate, tau_m=tau_m)
+        saturated = itf.at_limit(iface, tau_cmd)
     qdd_mean = (data_next.qvel - qd) / sim.control_period
     p, v, a = ee_kinematics(params.nominal, q, qd, qdd_mean)
-    sample = metrics.Sample(t=x.t, q=q, qd=qd, tau_c=tau_c, p=p, v=v, a=a, phi=jnp.sum(q))
+    sample = metrics.Sample(t=x.t, q=q, qd=qd, tau_c=tau_c, p=p, v=v, a=a, phi=jnp.sum(q), z_hat=carry.ctrl.z_hat,
+                            saturated=saturated)
     acc = metrics.update(carry.acc, sample, x, sim)
     out = None
     if record:
         out = dict(t=x.t, q=q, qd=qd, qdd=qdd_mean, q_des=x.q, qd_des=x.qd, qdd_des=x.qdd, p=p, p_des=x.p, v=v,
                    v_des=x.v, acc=a, acc_des=x.acc, phi=jnp.sum(q), phi_des=x.phi, tau_c=tau_c, tau_a=tau_a,
-                   z_hat=carry.ctrl.z_hat, q_meas=q_meas, qd_meas=qd_seen, tau_cmd=tau_cmd)
+                   z_hat=carry.ctrl.z_hat, q_meas=q_meas, qd_meas=qd_seen, tau_cmd=tau_cmd, saturated=saturated)
     return Carry(data=data_next, ctrl=ctrl, acc=acc, iface=istate), out
 
 
