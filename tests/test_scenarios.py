@@ -61,18 +61,27 @@ def test_bad_files(tmp_path):
 
 
 def test_load_is_linear_and_names_the_duplicates(tmp_path):
-    """40,000 minimal scenarios load in a few seconds (the per-name list.count check took ~26 s: quadratic),
-    and the duplicate check still names each repeated name once, on one line."""
+    """Loading time grows linearly in the number of scenarios (the per-name list.count check made it quadratic:
+    26 s for 40,000), and the duplicate check still names each repeated name once, on one line.
+
+    Judged by the ratio of the best of two timings at 40,000 and at 10,000 scenarios, not by a wall-clock
+    bound: linear gives about 4, the quadratic check about 13."""
     import time
 
+    def best_load_seconds(n):
+        path = tmp_path / f"many{n}.json"
+        path.write_text(json.dumps([{"name": f"s{i}"} for i in range(n)]))
+        times = []
+        for _ in range(2):
+            t0 = time.perf_counter()
+            loaded = sc.load_scenarios(path)
+            times.append(time.perf_counter() - t0)
+        assert [s.name for s in loaded] == [f"s{i}" for i in range(n)]
+        return min(times)
+
+    small, large = best_load_seconds(10_000), best_load_seconds(40_000)
+    assert large / small < 8.0, f"40,000 scenarios took {large:.2f} s, 10,000 took {small:.2f} s"
     n = 40_000
-    path = tmp_path / "many.json"
-    path.write_text(json.dumps([{"name": f"s{i}"} for i in range(n)]))
-    t0 = time.perf_counter()
-    loaded = sc.load_scenarios(path)
-    elapsed = time.perf_counter() - t0
-    assert [s.name for s in loaded] == [f"s{i}" for i in range(n)]
-    assert elapsed < 6.0, f"load_scenarios took {elapsed:.1f} s for {n} scenarios"
 
     (tmp_path / "dup.json").write_text('[{"name": "a"}, {"name": "a"}]')
     with pytest.raises(InputError) as exc:
