@@ -114,3 +114,39 @@ def test_bad_sweep_input(tmp_path, capsys):
     assert "sampling.lam_lo" in capsys.readouterr().err
     assert cli.main(["sweep", "--out", str(tmp_path / "a"), "--n", "5", "--scenarios", "paper"]) == 2
     assert "not both" in capsys.readouterr().err
+
+
+def test_tail_columns_and_counts(uninterrupted, mj_model):
+    """The results table has the tail metrics and the demand columns; summary.json counts them."""
+    import jax
+
+    from asmc_jax.scenario import demand
+
+    cols = _results(uninterrupted)
+    assert {"sat_frac", "z_max", "ep_end_hold", "ep_end", "recovered", "lost", "demand_ratio", "feasible"} <= set(cols)
+    assert np.isnan(cols["ep_end_hold"]).all()  # 0.3 s does not reach the end of the hold
+    drawn = scenarios.sample(jax.random.key(5), 24, scenarios.SamplingConfig(fault_time_range=(0.0, 0.2)))
+    need = demand.demand(mj_model, drawn, rollout.SimConfig(horizon=0.3))
+    np.testing.assert_array_equal(cols["demand_ratio"], need["demand_ratio"])
+    summary = json.loads((uninterrupted / "summary.json").read_text())
+    assert summary["counts"] == {"diverged": 0, "lost": int(cols["lost"].sum()),
+                                 "not_recovered": int((~cols["recovered"]).sum()),
+                                 "infeasible": int((~cols["feasible"]).sum())}
+    assert summary["lost"] == summary["counts"]["lost"]
+
+
+def test_summarize_hand_built_table():
+    """Counts and percentiles of a tiny table, by hand; diverged runs count as not recovered, not as lost."""
+    cols = {"index": np.arange(4), "name": np.array(list("abcd"), dtype=object),
+            "ep_max_after_1s": np.array([1e-4, 2e-2, 5e-3, np.nan]), "diverged": np.array([False, False, False, True]),
+            "lost": np.array([False, True, False, False]), "recovered": np.array([True, False, False, False]),
+            "demand_ratio": np.array([0.5, 1.5, 0.9, 0.2]), "feasible": np.array([True, False, True, True])}
+    s = mc.summarize(cols)
+    assert s["counts"] == {"diverged": 1, "lost": 1, "not_recovered": 3, "infeasible": 1}
+    assert s["n"] == 4 and s["diverged"] == 1
+    ep = s["metrics"]["ep_max_after_1s"]
+    assert ep["p50"] == pytest.approx(5e-3) and ep["p90"] == pytest.approx(np.percentile([1e-4, 2e-2, 5e-3], 90))
+    assert s["metrics"]["demand_ratio"]["max"] == 1.5  # the diverged run is left out of the percentiles
+    # Older tables without the new columns still summarise.
+    old = {k: cols[k] for k in ("index", "name", "ep_max_after_1s", "diverged")}
+    assert mc.summarize(old)["counts"] == {"diverged": 1}

@@ -71,8 +71,9 @@ def scenario_slice(spec: SweepSpec, scenarios_from_file, start: int, stop: int) 
                   profile=spec.profile)
 
 
-def chunk_table(scenarios: list[Scenario], start: int, result: dict) -> dict[str, np.ndarray]:
-    """Columns of one chunk: index, name, inputs (one column per joint/link), metrics, diverged."""
+def chunk_table(scenarios: list[Scenario], start: int, result: dict, demand: dict | None = None) -> dict[str, np.ndarray]:
+    """Columns of one chunk: index, name, inputs (one column per joint/link), metrics, the flags diverged,
+    recovered and lost, and (``demand``: ``scenario.demand.demand`` of the chunk) demand_ratio and feasible."""
     cols = {"index": np.arange(start, start + len(scenarios), dtype=np.int64),
             "name": np.array([s.name for s in scenarios], dtype=object)}
     for key in INPUT_COLUMNS:
@@ -83,9 +84,15 @@ def chunk_table(scenarios: list[Scenario], start: int, result: dict) -> dict[str
     cols["friction_scale"] = np.array([s.friction_scale for s in scenarios], np.float64)
     cols["fault_time"] = np.array([s.fault_time for s in scenarios], np.float64)
     cols["seed"] = np.array([s.noise_seed for s in scenarios], np.int64)
-    for key in mt.METRICS:
-        cols[key] = np.asarray(result[key], np.float64)
-    cols["diverged"] = np.asarray(result["diverged"], bool)
+    for key in mt.ALL_METRICS:
+        if key in result:
+            cols[key] = np.asarray(result[key], np.float64)
+    for key in mt.FLAGS:
+        if key in result:
+            cols[key] = np.asarray(result[key], bool)
+    if demand is not None:
+        cols["demand_ratio"] = np.asarray(demand["demand_ratio"], np.float64)
+        cols["feasible"] = np.asarray(demand["feasible"], bool)
     return cols
 
 
@@ -117,20 +124,40 @@ def read_table(path: Path) -> dict[str, np.ndarray]:
     return {name: table.column(name).to_numpy(zero_copy_only=False) for name in table.column_names}
 
 
+def tail_counts(cols: dict[str, np.ndarray]) -> dict:
+    """Counts of the runs a median hides: lost, not recovered (diverged runs included), infeasible (demand
+    ratio above 1), diverged; a count whose column the table lacks (older results) is left out."""
+    out = {"diverged": int(np.sum(cols["diverged"]))}
+    if "lost" in cols:
+        out["lost"] = int(np.sum(cols["lost"]))
+    if "recovered" in cols:
+        out["not_recovered"] = int(np.sum(~np.asarray(cols["recovered"], bool)))
+    if "feasible" in cols:
+        out["infeasible"] = int(np.sum(~np.asarray(cols["feasible"], bool)))
+    return out
+
+
+SUMMARY_COLUMNS = mt.ALL_METRICS + ("demand_ratio",)
+
+
 def summarize(cols: dict[str, np.ndarray]) -> dict:
-    """Percentiles over the scenarios that did not diverge, the divergence count, the worst scenarios."""
+    """Percentiles over the scenarios that did not diverge, the tail counts (``tail_counts``: also as
+    top-level keys), the worst scenarios."""
     ok = ~cols["diverged"]
-    summary = {"n": int(len(ok)), "diverged": int((~ok).sum()), "metrics": {}}
-    for key in mt.METRICS:
+    counts = tail_counts(cols)
+    summary = {"n": int(len(ok)), **counts, "counts": counts, "metrics": {}}
+    for key in SUMMARY_COLUMNS:
+        if key not in cols:
+            continue
         vals = cols[key][ok & np.isfinite(cols[key])]
-        entry = {"unit": mt.METRIC_UNITS[key]}
+        entry = {"unit": mt.METRIC_UNITS.get(key, "1")}
         if vals.size:
             entry.update({f"p{p}": float(np.percentile(vals, p)) for p in PERCENTILES})
             entry["max"] = float(vals.max())
         summary["metrics"][key] = entry
     score = np.where(ok, cols["ep_max_after_1s"], np.inf)
     worst = np.argsort(-score, kind="stable")[:WORST_COUNT]
-    inputs = [k for k in cols if k not in mt.METRICS and k not in ("index", "diverged")]
+    inputs = [k for k in cols if k not in mt.ALL_METRICS and k not in ("index", "diverged")]
     summary["worst_by_ep_max_after_1s"] = [
         {**{k: (cols[k][i].item() if hasattr(cols[k][i], "item") else cols[k][i]) for k in inputs},
          "index": int(cols["index"][i]), "ep_max_after_1s": float(cols["ep_max_after_1s"][i]),
@@ -185,12 +212,15 @@ def run_sweep(out_dir: Path, spec: SweepSpec, mj_model, gains, sim, scenarios_fr
 
                 delay = PROFILES[spec.profile]["delay_steps"]
             driver = MJXDriver(mj_model, sim, dtype=dtype, delay_buffer=delay)
-            from asmc_jax.scenario import plants
+            from asmc_jax.scenario import demand, plants
+
+            basis = demand.InverseBasis.build(mj_model, sim.times())  # once; each chunk's demand is then cheap
 
             def prepare(c):
                 start, stop = c * k, min(spec.n, (c + 1) * k)
                 chunk = scenario_slice(spec, scenarios_from_file, start, stop)
-                return c, start, chunk, plants.plant_batch(mj_model, chunk, np.dtype(spec.precision))
+                return (c, start, chunk, plants.plant_batch(mj_model, chunk, np.dtype(spec.precision)),
+                        demand.demand(mj_model, chunk, sim, basis=basis))
 
             # Pipelined: chunk c+1 is drawn and converted on the host while chunk c runs on the devices.
             t0 = time.perf_counter()
@@ -198,10 +228,10 @@ def run_sweep(out_dir: Path, spec: SweepSpec, mj_model, gains, sim, scenarios_fr
                 nxt = prepare(todo[0])
                 chunk_seconds, t_chunk = [], time.perf_counter()
                 for count in range(len(todo)):
-                    c, start, chunk, plant = nxt
+                    c, start, chunk, plant, need = nxt
                     pending = driver.submit(plant, gains, k)
                     nxt = prepare(todo[count + 1]) if count + 1 < len(todo) else None
-                    write_table(path(c), chunk_table(chunk, start, pending.result()))
+                    write_table(path(c), chunk_table(chunk, start, pending.result(), need))
                     chunk_seconds.append(time.perf_counter() - t_chunk)
                     t_chunk = time.perf_counter()
                     bar.update(len(chunk))
@@ -238,7 +268,8 @@ def peak_memory(devices) -> dict:
 
 def finish(out_dir: Path, n_chunks: int, figures: bool, log=print, fmt: str = "parquet") -> dict:
     parts = [read_table(out_dir / "chunks" / f"chunk_{c:06d}.{fmt}") for c in range(n_chunks)]
-    cols = {key: np.concatenate([p[key] for p in parts]) for key in parts[0]}
+    # Columns every chunk has (chunks written before a column existed lack it; a resumed sweep keeps going).
+    cols = {key: np.concatenate([p[key] for p in parts]) for key in parts[0] if all(key in p for p in parts)}
     write_table(out_dir / f"results.{fmt}", cols)
     summary = summarize(cols)
     write_json_atomic(out_dir / "summary.json", summary)
@@ -247,7 +278,9 @@ def finish(out_dir: Path, n_chunks: int, figures: bool, log=print, fmt: str = "p
 
         plots.sweep_figures(cols, out_dir / "figures")
     ep = summary["metrics"]["ep_max_after_1s"]
-    log(f"sweep: {summary['n']} scenarios, {summary['diverged']} diverged; ep_max_after_1s p50 "
+    tail = ", ".join(f"{v} {k.replace('_', ' ')}" for k, v in summary["counts"].items() if k != "diverged")
+    log(f"sweep: {summary['n']} scenarios, {summary['diverged']} diverged" + (f", {tail}" if tail else "")
+        + "; ep_max_after_1s p50 "
         f"{ep.get('p50', float('nan')):.3g} m, p99 {ep.get('p99', float('nan')):.3g} m; wrote {out_dir}/results.{fmt}, "
         "summary.json" + (", figures/" if figures else ""))
     return summary
