@@ -329,20 +329,34 @@ def test_heldout_report_tables_and_figure(tmp_path, monkeypatch):
     def fake_engine(engine, mj_model, scen, gains, sim, log=print):
         n = len(scen)
         scale = float(gains.b[0]) / 15.0  # paper: b = 15 -> 1
-        res = {"iae_p": np.full(n, 1e-3 / scale), "tau_rms": np.full(n, 0.2 * scale), "tau_tv": np.full(n, 100.0 * scale),
-               "diverged": np.arange(n) == 0 if gains.saturation == "sat" else np.zeros(n, bool)}
+        diverged = np.arange(n) == 0 if gains.saturation == "sat" else np.zeros(n, bool)
+        ep = np.array([1e-4, 2e-3, 3e-2, 4e-4][:n]) / scale
+        res = {"iae_p": np.full(n, 1e-3 / scale) * np.arange(1, n + 1), "tau_rms": np.full(n, 0.2 * scale),
+               "tau_tv": np.full(n, 100.0 * scale), "diverged": diverged, "ep_max_after_1s": ep,
+               "lost": (ep > 1e-2) & ~diverged, "recovered": (ep <= 1e-3) & ~diverged}
         return res, None, 0.0
 
+    import asmc_jax.scenario.demand
     monkeypatch.setattr(asmc_jax.drivers.engines, "run_engine", fake_engine)
+    monkeypatch.setattr(asmc_jax.scenario.demand, "demand", lambda m, scen, sim: {
+        "demand_ratio": np.array([0.5, 1.2, 0.9, 2.0]), "feasible": np.array([True, False, True, False])})
     tuned = {"stiff": make_gains(30.0, 0.1, 60.0, 1.0, "tanh"), "soft": make_gains(7.5, 0.1, 60.0, 1.0, "tanh")}
     content = report.run(tmp_path, None, tuned, n=4, horizon=0.1, log=lambda m: None)
     rows = {(r["gains"], r["saturation"]): r for r in content["table"]}
     assert set(rows) == {(g, s) for g in ("paper", "stiff", "soft") for s in ("tanh", "sat")}
     assert rows[("stiff", "tanh")]["ratio_to_paper"]["iae_p"] == pytest.approx(0.5)
+    # The tail, by hand: iae_p = 1e-3/scale x (1, 2, 3, 4), ep = (1e-4, 2e-3, 3e-2, 4e-4)/scale; run 0 diverges
+    # under "sat".
+    paper_sat, stiff = rows[("paper", "sat")], rows[("stiff", "tanh")]
+    assert paper_sat["p90"]["iae_p"] == pytest.approx(np.percentile([2e-3, 3e-3, 4e-3], 90))
+    assert stiff["p90"]["ep_max_after_1s"] == pytest.approx(np.percentile([5e-5, 1e-3, 1.5e-2, 2e-4], 90))
+    assert (paper_sat["n_lost"], paper_sat["n_not_recovered"], paper_sat["n_infeasible"]) == (1, 3, 2)
+    assert (stiff["n_lost"], stiff["n_not_recovered"], stiff["n_diverged"]) == (1, 1, 0)
+    assert (rows[("soft", "tanh")]["n_lost"], rows[("soft", "tanh")]["n_not_recovered"]) == (1, 2)  # ep x 2
     assert rows[("stiff", "tanh")]["meets_targets"] is False  # twice the torque
     assert rows[("soft", "sat")]["ratio_to_paper"]["tau_tv"] == pytest.approx(0.5) and rows[("soft", "sat")]["n_diverged"] == 1
     md = (tmp_path / "report.md").read_text()
-    assert "| stiff | tanh |" in md and "| paper | sat |" in md
+    assert "| stiff | tanh |" in md and "| paper | sat |" in md and "| lost | not recovered | infeasible |" in md
     assert (tmp_path / "heldout.png").stat().st_size > 0
 
 

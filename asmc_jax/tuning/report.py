@@ -28,6 +28,8 @@ HELDOUT = SamplingConfig(lam_lo=0.4, scale_range=(0.85, 1.15), friction_range=(0
 METRICS = ("iae_p", "tau_rms", "tau_tv")
 UNITS = {"iae_p": "m s", "tau_rms": "N m", "tau_tv": "N m"}
 SATURATIONS = ("tanh", "sat")
+#: Metrics whose 90th percentile the report gives beside the median (the tail a median hides).
+P90_METRICS = ("iae_p", "ep_max_after_1s")
 
 
 def heldout_scenarios(n: int, seed: int, profile: str):
@@ -38,10 +40,13 @@ def heldout_scenarios(n: int, seed: int, profile: str):
 def run(out_dir, mj_model, tuned: dict[str, Gains], n: int = 64, seed: int = 2024, profile: str = "realistic",
         horizon: float = 10.0, log=print) -> dict:
     from asmc_jax.drivers.engines import run_engine
+    from asmc_jax.scenario import demand
 
     out_dir = Path(out_dir)
     sim = SimConfig(horizon=horizon)
     scen = heldout_scenarios(n, seed, profile)
+    need = demand.demand(mj_model, scen, sim)  # the plants' own torque demand: the same for every gains set
+    infeasible = ~np.asarray(need["feasible"], bool)
     sets = {"paper": paper_gains("sat"), **tuned}
     runs, summary = [], {}
     for label, g in sets.items():
@@ -51,10 +56,17 @@ def run(out_dir, mj_model, tuned: dict[str, Gains], n: int = 64, seed: int = 202
             res, _, wall = run_engine("mujoco", mj_model, scen, gs, sim, log=log)
             for i, s in enumerate(scen):
                 runs.append({"gains": label, "saturation": sat, "name": s.name, "diverged": bool(res["diverged"][i]),
-                             **{k: float(res[k][i]) for k in METRICS}})
+                             **{k: float(res[k][i]) for k in METRICS + ("ep_max_after_1s",)},
+                             "recovered": bool(res["recovered"][i]), "lost": bool(res["lost"][i]),
+                             "demand_ratio": float(need["demand_ratio"][i]), "feasible": bool(need["feasible"][i])})
             ok = ~np.asarray(res["diverged"])
             summary[(label, sat)] = {"median": {k: float(np.median(res[k][ok])) if ok.any() else None for k in METRICS},
-                                     "n_diverged": int((~ok).sum()), "gain_values": gs.to_json(), "wall_s": wall}
+                                     "p90": {k: float(np.percentile(res[k][ok], 90)) if ok.any() else None
+                                             for k in P90_METRICS},
+                                     "n_diverged": int((~ok).sum()), "n_lost": int(np.sum(res["lost"])),
+                                     "n_not_recovered": int(np.sum(~np.asarray(res["recovered"], bool))),
+                                     "n_infeasible": int(infeasible.sum()),
+                                     "gain_values": gs.to_json(), "wall_s": wall}
     table = [{"gains": lab, "saturation": sat, **v} for (lab, sat), v in summary.items()]
     for row in table:
         ref = summary[("paper", row["saturation"])]["median"]
@@ -77,17 +89,24 @@ def markdown(content: dict) -> str:
              "",
              f"lambda_i ~ U[0.4, 1], scales ~ U[0.85, 1.15], friction_scale ~ U[0.5, 2], half with fault_time ~ U[1, 8] s; "
              f"seed {content['seed']}, {content['horizon_s']:g} s. Medians over non-diverged runs; ratios to the paper's "
-             "gains under the same saturation. Targets: iae_p ratio <= 0.5, tau_rms <= 1.0, tau_tv <= 1.0.",
+             "gains under the same saturation. Targets: iae_p ratio <= 0.5, tau_rms <= 1.0, tau_tv <= 1.0. "
+             "p90: 90th percentile over non-diverged runs. Counts over all runs: lost (ep_max_after_1s > 10 mm, "
+             "not diverged), not recovered (e_p > 1 mm at the end of the hold at A or of the run; diverged runs "
+             "included), infeasible (the plant's demand ratio above 1: no gains can track it), diverged.",
              "",
              "| gains | saturation | median iae_p (m s) | median tau_rms (N m) | median tau_tv (N m) | iae_p ratio | "
-             "tau_rms ratio | tau_tv ratio | diverged | targets met |",
-             "|---|---|---|---|---|---|---|---|---|---|"]
+             "tau_rms ratio | tau_tv ratio | p90 iae_p (m s) | p90 ep_max_after_1s (m) | lost | not recovered | infeasible | "
+             "diverged | targets met |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     f = lambda x, spec=".4g": "–" if x is None else format(x, spec)
     for r in content["table"]:
         m, q = r["median"], r["ratio_to_paper"]
         met = "–" if r["meets_targets"] is None else ("yes" if r["meets_targets"] else "no")
         lines.append(f"| {r['gains']} | {r['saturation']} | {f(m['iae_p'])} | {f(m['tau_rms'])} | {f(m['tau_tv'])} | "
-                     f"{f(q['iae_p'], '.3f')} | {f(q['tau_rms'], '.3f')} | {f(q['tau_tv'], '.3f')} | {r['n_diverged']} | {met} |")
+                     f"{f(q['iae_p'], '.3f')} | {f(q['tau_rms'], '.3f')} | {f(q['tau_tv'], '.3f')} | "
+                     f"{f(r.get('p90', {}).get('iae_p'))} | {f(r.get('p90', {}).get('ep_max_after_1s'))} | "
+                     f"{r.get('n_lost', '–')} | {r.get('n_not_recovered', '–')} | {r.get('n_infeasible', '–')} | "
+                     f"{r['n_diverged']} | {met} |")
     return "\n".join(lines) + "\n"
 
 
