@@ -113,7 +113,7 @@ def test_validate_end_to_end(tmp_path, capsys):
 
 @pytest.mark.parametrize("argv,match", [
     (["validate", "--profile", "lab"], "argument --profile: invalid choice: 'lab' (choose from 'ideal', 'realistic')"),
-    (["validate", "--controller", "pid"], "argument --controller: invalid choice: 'pid' (choose from 'asmc', 'smc', 'ctc')"),
+    (["validate", "--controller", "pid"], "argument --controller: invalid choice: 'pid' (choose from 'asmc', 'basmc', 'smc', 'ctc')"),
     (["sweep", "--profile", "lab", "--n", "2"], "argument --profile: invalid choice: 'lab'"),
     (["envelope", "--controllers", "asmc", "pid"], "argument --controllers: invalid choice: 'pid'"),
     (["reproduce", "--profile", "realistic"], "unrecognized arguments: --profile realistic"),  # now --realistic
@@ -144,6 +144,12 @@ def test_envelope_end_to_end(tmp_path):
         assert list(z["profile"]) == ["ideal"] * 3 + ["realistic"] * 3 and z["lam_min"].shape == (6,)
         # The same plants under the two profiles: the interface changes the errors.
         assert np.all(z["ep_max"][:3] != z["ep_max"][3:])
+        # Tail counts per profile, from the table's flags and demand columns.
+        for i, name in enumerate(("ideal", "realistic")):
+            sel = slice(3 * i, 3 * i + 3)
+            assert prof[name]["lost"] == int(z["lost"][sel].sum())
+            assert prof[name]["not_recovered"] == int((~z["recovered"][sel]).sum())
+            assert prof[name]["infeasible"] == int((~z["feasible"][sel]).sum())
     assert (out / "envelope.png").is_file()
 
 

@@ -61,7 +61,7 @@ def envelope(out_dir: Path, mj_model, n: int, seed: int, sampling, sim, controll
     delay = max(PROFILES[p]["delay_steps"] for p in profiles)
     lam = np.array([s.lam for s in runs])
     cols = {key: [] for key in ("controller", "profile", "index")}
-    results = {key: [] for key in mt.METRICS + ("diverged",)}
+    results = {key: [] for key in mt.ALL_METRICS + mt.FLAGS}
     log(f"envelope: {n} scenarios x {len(profiles)} profiles x {len(controllers)} controllers, {sim.horizon:g} s "
         f"each, chunks of {k}")
     with jax.enable_x64(precision == "float64"), progress(total * len(controllers), "envelope", "run") as bar:
@@ -83,6 +83,11 @@ def envelope(out_dir: Path, mj_model, n: int, seed: int, sampling, sim, controll
     for j in range(3):
         table[f"lambda{j + 1}"] = lam_all[:, j]
     table["lam_min"] = lam_all.min(axis=1)
+    from asmc_jax.scenario import demand
+
+    need = demand.demand(mj_model, runs, sim)  # the plants' torque demand, before any controller
+    table["demand_ratio"] = np.tile(need["demand_ratio"], len(controllers))
+    table["feasible"] = np.tile(need["feasible"], len(controllers))
     write_npz_atomic(out_dir / "results.npz", **table)
     summary = {"n": n, "seed": seed, "sampling": dataclasses.asdict(sampling), "controllers": {}, "precision": precision,
                "horizon_s": sim.horizon}
@@ -94,14 +99,17 @@ def envelope(out_dir: Path, mj_model, n: int, seed: int, sampling, sim, controll
             sel = (table["controller"] == name) & (table["profile"] == prof)
             ep, div = table["ep_max_after_1s"][sel], table["diverged"][sel]
             ok = ~div & np.isfinite(ep)
-            entry = {"diverged": int(div.sum()),
+            entry = {"diverged": int(div.sum()), "lost": int(table["lost"][sel].sum()),
+                     "not_recovered": int((~table["recovered"][sel]).sum()),
+                     "infeasible": int((~table["feasible"][sel]).sum()),
                      "binned_ep_max_after_1s": binned_envelope(table["lam_min"][sel], ep, div, lo)}
             if ok.any():
-                entry.update({f"p{p}": float(np.percentile(ep[ok], p)) for p in (50, 90)}, max=float(ep[ok].max()))
+                entry.update({f"p{p}": float(np.percentile(ep[ok], p)) for p in (50, 90, 99)}, max=float(ep[ok].max()))
             summary["controllers"][name]["profiles"][prof] = entry
             curves[(name, prof)] = {"lam_min": table["lam_min"][sel], "ep_max_after_1s": ep, "diverged": div}
             log(f"  {name:4s} {prof:9s}: ep_max_after_1s p50 {entry.get('p50', float('nan')):.3g} m, "
-                f"p90 {entry.get('p90', float('nan')):.3g} m, {entry['diverged']} diverged")
+                f"p90 {entry.get('p90', float('nan')):.3g} m, {entry['lost']} lost, {entry['not_recovered']} not "
+                f"recovered, {entry['infeasible']} infeasible, {entry['diverged']} diverged")
     write_json_atomic(out_dir / "summary.json", summary)
     from asmc_jax import plots
 
