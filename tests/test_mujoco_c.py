@@ -35,6 +35,11 @@ def test_mjx_float64_matches_c_mujoco(mj_model, sim):
     for k in metrics.METRICS:
         np.testing.assert_allclose(x_res[k][:3], c_res[k][:3], rtol=1e-6, atol=1e-12, err_msg=k)
         np.testing.assert_allclose(x_res[k], c_res[k], rtol=0.05, atol=1e-12, err_msg=k)  # issue 3's 5%
+    for k in metrics.TAIL_METRICS:  # on the fly (MJX) against from_series (C); ep_end_hold is NaN in both (0.4 s)
+        np.testing.assert_allclose(x_res[k][:3], c_res[k][:3], rtol=1e-6, atol=1e-12, err_msg=k)
+        np.testing.assert_allclose(x_res[k], c_res[k], rtol=0.05, atol=1e-9, err_msg=k)
+    for k in ("recovered", "lost"):
+        np.testing.assert_array_equal(x_res[k], c_res[k], err_msg=k)
     assert not c_res["diverged"].any()
 
 
@@ -52,3 +57,17 @@ def test_c_engine_flags_divergence(mj_model):
     pb = plants.plant_batch(mj_model, scenarios.paper_cases()[:1], np.float64)
     res, ser = mujoco_c.simulate(mj_model, pb, controller.make_gains(400.0, 0.1, 60.0, 1.0), sim, record=True)
     assert res["diverged"].all()
+
+
+def test_c_engine_tail_metrics_with_a_clipping_limit(mj_model):
+    """C MuJoCo's sat_frac from its tau_cmd series and the scenario's limit = MJX's on-the-fly count."""
+    sim = rollout.SimConfig(horizon=0.3, integrator="euler")
+    tight = [Scenario("tight", lam=(0.6, 0.6, 0.6), profile="realistic", overrides={"torque_limit": [0.6, 0.3, 0.1]})]
+    pb = plants.plant_batch(mj_model, tight, np.float64)
+    c_res, c_ser = mujoco_c.simulate(mj_model, pb, controller.paper_gains(), sim, record=True)
+    with jax.enable_x64(True):
+        x_res, _ = mjx.simulate(mj_model, pb, controller.paper_gains(), sim, dtype=jnp.float64)
+    assert 0 < c_res["sat_frac"][0] < 1
+    assert c_res["sat_frac"][0] == pytest.approx(np.mean(np.any(np.abs(c_ser["tau_cmd"][0]) >= [0.6, 0.3, 0.1], -1)))
+    np.testing.assert_allclose(x_res["sat_frac"], c_res["sat_frac"], rtol=0, atol=2 / sim.n_steps)
+    np.testing.assert_allclose(x_res["z_max"], c_res["z_max"], rtol=1e-6)

@@ -105,3 +105,45 @@ def test_wrap_angle():
     np.testing.assert_allclose(w, expected, atol=1e-6)
     assert w[1] == np.float32(1e-7) and w[7] == np.float32(4e-6)  # small errors pass through exactly
     assert np.all(w > -np.pi) and np.all(w <= np.pi + 1e-6)
+
+
+def test_tail_metrics_match_numpy_reduction(mj_model):
+    """sat_frac, z_max, ep_end_hold, ep_end, recovered, lost: on the fly = NumPy from the series, past the
+    hold's end (4.2 s), with a torque limit that clips; a 0.5 s run reports ep_end_hold as missing."""
+    sim = rollout.SimConfig(horizon=4.2, integrator="euler")
+    tight = Scenario("tight", lam=(0.6, 0.6, 0.6), profile="realistic", overrides={"torque_limit": [0.6, 0.3, 0.1]})
+    batch = [scenarios.paper_cases()[2], tight]
+    pb = plants.plant_batch(mj_model, batch, np.float64)
+    import jax
+
+    with jax.enable_x64(True):
+        res, series = mjx.simulate(mj_model, pb, controller.paper_gains(), sim, record=True, dtype=jnp.float64)
+    limits = [None, np.array([0.6, 0.3, 0.1])]
+    for i in range(len(batch)):
+        one = {k: v[i] for k, v in series.items()}
+        ref = metrics.from_series(one, sim, torque_limit=limits[i])
+        ref["diverged"] = bool(res["diverged"][i])
+        ref.update(metrics.flags(ref, sim, xp=np))
+        for k in metrics.TAIL_METRICS:
+            assert res[k][i] == pytest.approx(ref[k], rel=1e-12, abs=1e-15), (batch[i].name, k)
+        for k in ("recovered", "lost"):
+            assert bool(res[k][i]) == bool(ref[k]), (batch[i].name, k)
+        # Independent of from_series: the hold's end is the sample at 3.999 s, the end the last one.
+        t = one["t"]
+        ep = np.linalg.norm(one["p_des"] - one["p"], axis=-1)
+        assert res["ep_end_hold"][i] == pytest.approx(ep[np.flatnonzero(np.isclose(t, 3.999))[0]], rel=1e-12)
+        assert res["ep_end"][i] == pytest.approx(ep[-1], rel=1e-12)
+        assert res["z_max"][i] == pytest.approx(np.max(one["z_hat"]), rel=1e-12)
+    assert res["sat_frac"][0] == 0.0 and 0.0 < res["sat_frac"][1] < 1.0
+    # Closed form of sat_frac: the share of samples where the delayed command exceeds the limit.
+    delayed = np.concatenate([np.zeros((1, 3)), series["tau_c"][1][:-1]])  # one sample of delay
+    assert res["sat_frac"][1] == pytest.approx(np.mean(np.any(np.abs(delayed) >= limits[1], axis=-1)), abs=1e-3)
+    assert res["z_max"][0] > 0 and bool(res["recovered"][0]) and not bool(res["lost"][0])
+
+
+def test_short_run_reports_missing_hold(short_batch):
+    batch, res, series = short_batch
+    assert np.isnan(res["ep_end_hold"]).all() and np.isfinite(res["ep_end"]).all()
+    np.testing.assert_array_equal(res["recovered"], res["ep_end"] <= metrics.RECOVERY_TOL)
+    np.testing.assert_array_equal(res["lost"], (res["ep_max_after_1s"] > metrics.LOST_TOL) & ~res["diverged"])
+    assert (res["sat_frac"] == 0).all()
