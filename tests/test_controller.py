@@ -126,3 +126,231 @@ def test_baseline_controllers_and_gains_files(tmp_path):
     bad.write_text(json.dumps({"controller": "ctc", "kp": [1, 1, 1], "kd": [1, -1, 1]}))
     with pytest.raises(InputError, match="kd: every entry must be finite and > 0"):
         ct.load_gains(bad)
+
+
+# ---- bounded ASMC ("basmc") -------------------------------------------------------------------------
+
+def _fixed_input():
+    nominal = robot.NOMINAL.astype(jnp.float64)
+    q, qd = jnp.array([0.3, -0.5, 0.2]), jnp.array([0.1, 0.4, -0.2])
+    ref = ct.Reference(q=jnp.array([0.31, -0.45, 0.1]), qd=jnp.array([0.0, 0.5, -0.1]), qdd=jnp.array([1.0, -2.0, 0.5]))
+    return nominal, q, qd, ref, ct.ControllerState(z_hat=jnp.array([0.5, 2.0, 7.0]))
+
+
+#: asmc_step's float64 output on _fixed_input with the paper's gains, recorded before basmc was added.
+_ASMC_BITS = {
+    "sat": (['0x1.3e51ffc4043b1p-2', '0x1.cb71c081da472p-4', '0x1.50eb1fd4eb368p-6'],
+            ['0x1.00c49ba5e3540p-1', '0x1.06872b020c49cp+1', '0x1.c5604189374bcp+2']),
+    "tanh": (['0x1.1efa852ed1a14p-2', '0x1.a750846256c05p-4', '0x1.2e980b9132f33p-6'],
+             ['0x1.00b5b63c76d02p-1', '0x1.06872af8fad07p+1', '0x1.c56041893743ap+2']),
+}
+
+
+@pytest.mark.parametrize("saturation", ["sat", "tanh"])
+def test_asmc_step_bitwise_unchanged(saturation):
+    """The paper's law: the recorded bits, and a hand-coded eqs. (11), (13)."""
+    with jax.enable_x64(True):
+        nominal, q, qd, ref, st = _fixed_input()
+        g = ct.paper_gains(saturation)
+        tau, nxt = ct.step(g, nominal, st, q, qd, ref, 1e-3)
+        assert [float(x).hex() for x in np.asarray(tau)] == _ASMC_BITS[saturation][0]
+        assert [float(x).hex() for x in np.asarray(nxt.z_hat)] == _ASMC_BITS[saturation][1]
+        sat = ct.SATURATIONS[saturation]
+        s = g.b * (ref.q - q) + (ref.qd - qd)
+        sw = sat(s / g.h)
+        tau_hand = dynamics.mass_matrix(nominal, q) @ (g.b * (ref.qd - qd) + ref.qdd + (st.z_hat + g.sigma) * sw) \
+            + dynamics.bias_forces(nominal, q, qd)
+        np.testing.assert_array_equal(tau, tau_hand)
+        np.testing.assert_array_equal(nxt.z_hat, st.z_hat + 1e-3 * g.psi * s * sw)
+
+
+@pytest.mark.parametrize("saturation", ["sat", "tanh"])
+def test_basmc_with_its_mechanisms_off_is_asmc(saturation):
+    """leak 0, dead-zone 0, tau_max inf: bit for bit the paper's law, eagerly and under jit, over many steps."""
+    rng = np.random.default_rng(1)
+    off = ct.make_bounded_gains(15.0, 0.1, 60.0, 1.0, 0.0, 0.0, 0.0, None, saturation)
+    paper = ct.paper_gains(saturation)
+    with jax.enable_x64(True):
+        nominal = robot.NOMINAL.astype(jnp.float64)
+        for fn in (ct.step, jax.jit(ct.step)):
+            sa = sb = ct.init_state(jnp.float64)
+            for _ in range(20):
+                q, qd, ref = _random_case(rng)
+                ta, sa = fn(paper, nominal, sa, q, qd, ref, 1e-3)
+                tb, sb = fn(off, nominal, sb, q, qd, ref, 1e-3)
+                np.testing.assert_array_equal(ta, tb)
+                np.testing.assert_array_equal(sa.z_hat, sb.z_hat)
+            assert np.all(np.asarray(sa.z_hat) > 0)
+
+
+def _at_s(s_target, z_hat, gains):
+    """A sample at q = qd = 0 whose sliding variable is s_target (e = s/b, edot = 0)."""
+    with jax.enable_x64(True):
+        nominal = robot.NOMINAL.astype(jnp.float64)
+        s_target = jnp.asarray(s_target, jnp.float64)
+        ref = ct.Reference(q=s_target / jnp.asarray(gains.b), qd=jnp.zeros(3), qdd=jnp.zeros(3))
+        return _jit_step(gains, nominal, ct.ControllerState(z_hat=jnp.asarray(z_hat, jnp.float64)), jnp.zeros(3),
+                         jnp.zeros(3), ref, 1e-3)
+
+
+_jit_step = jax.jit(ct.step)
+
+
+@pytest.mark.parametrize("saturation", ["sat", "tanh"])
+def test_basmc_dead_zone(saturation):
+    """No growth for |s| <= delta; above it, growth by the shrunk s_dz (hard: |s| - delta)."""
+    g = ct.make_bounded_gains(15.0, 0.1, 60.0, 1.0, 0.0, 0.0, 0.02, None, saturation)
+    z0 = [1.0, 2.0, 3.0]
+    with jax.enable_x64(True):
+        _, nxt = _at_s([0.02, -0.019, 0.0], z0, g)
+        np.testing.assert_array_equal(nxt.z_hat, z0)
+        _, nxt = _at_s([0.05, -0.07, 0.3], z0, g)
+        s_dz = np.array([0.03, -0.05, 0.28]) if saturation == "sat" else np.array([0.02, -0.04, 0.27])  # C1: |s| - 1.5 delta
+        sw = np.clip(s_dz / 0.1, -1, 1) if saturation == "sat" else np.tanh(s_dz / 0.1)
+        np.testing.assert_allclose(nxt.z_hat, np.array(z0) + 1e-3 * 60 * s_dz * sw, rtol=1e-10)
+
+
+def test_basmc_leakage_decays_to_the_floor():
+    """s = 0: z_hat - z0 shrinks by (1 - l dt) per step (forward Euler of exp(-l t)); z_hat >= 0 always."""
+    g = ct.make_bounded_gains(15.0, 0.1, 60.0, 1.0, [0.5, 2.0, 50.0], [1.0, 0.0, 4.0], 0.0, None)
+    with jax.enable_x64(True):
+        z = np.array([10.0, 3.0, 0.0])
+        for k in range(1, 1001):
+            _, nxt = _at_s([0.0, 0.0, 0.0], z, g)
+            z = np.asarray(nxt.z_hat)
+        expected = np.array([1.0, 0.0, 4.0]) + (np.array([10.0, 3.0, 0.0]) - [1.0, 0.0, 4.0]) \
+            * (1 - 1e-3 * np.array([0.5, 2.0, 50.0])) ** 1000
+        np.testing.assert_allclose(z, expected, rtol=1e-10)
+        np.testing.assert_allclose(z[:2], [1 + 9 * np.exp(-0.5), 3 * np.exp(-2.0)], rtol=3e-3)  # exp(-l t), to O(l dt)
+        big = ct.make_bounded_gains(15.0, 0.1, 60.0, 1.0, 2000.0, 0.0, 0.0, None)  # l dt = 2: the clamp
+        _, nxt = _at_s([0.0, 0.0, 0.0], [1.0, 1.0, 1.0], big)
+        np.testing.assert_array_equal(nxt.z_hat, 0.0)
+
+
+@pytest.mark.parametrize("saturation", ["sat", "tanh"])
+def test_basmc_conditional_integration(saturation):
+    """No growth on any joint while some |tau_c,j| >= tau_max,j; full growth with every joint below (hard) or
+    below 0.9 tau_max (smooth)."""
+    z0 = [5.0, 5.0, 5.0]
+    s = [0.3, -0.3, 0.3]
+    paper = ct.make_bounded_gains(15.0, 0.1, 60.0, 1.0, 0.0, 0.0, 0.0, None, saturation)
+    tau, free = _at_s(s, z0, paper)
+    tau = np.abs(np.asarray(tau))
+    for lim in ([tau[0], tau[1] * 2, tau[2] * 2], [tau[0] * 2, tau[1] * 0.5, tau[2] * 2]):  # at, above the limit
+        _, nxt = _at_s(s, z0, ct.make_bounded_gains(15.0, 0.1, 60.0, 1.0, 0.0, 0.0, 0.0, lim, saturation))
+        np.testing.assert_array_equal(nxt.z_hat, z0)
+    _, nxt = _at_s(s, z0, ct.make_bounded_gains(15.0, 0.1, 60.0, 1.0, 0.0, 0.0, 0.0, tau / 0.89, saturation))
+    np.testing.assert_array_equal(nxt.z_hat, free.z_hat)  # every joint below 0.9 of its limit
+    assert np.all(np.asarray(free.z_hat) > z0)
+
+
+def test_basmc_bounded_under_persistent_error():
+    """A constant error that drives the command to the limit: eq. (13) grows without bound; the leak alone
+    bounds z_hat by z0 + psi |s| sat(|s|/h) / l; the freeze alone stalls it (tau_c = a + M diag(sat) z_hat
+    with M invertible: the z_hat >= 0 keeping every |tau_c,j| < tau_max,j form a bounded set) within one
+    step's growth of the first limit reached, |tau_c,i| < tau_max,i + sum_j |M_ij| dt psi_j |s_j|."""
+    s = np.array([0.2, -0.3, 0.25])
+    n = 3000
+    with jax.enable_x64(True):
+        nominal = robot.NOMINAL.astype(jnp.float64)
+        m = np.abs(np.asarray(dynamics.mass_matrix(nominal, jnp.zeros(3))))
+
+        def run(g):
+            z, taus, zs = np.zeros(3), [], []
+            for _ in range(n):
+                tau, nxt = _at_s(s, z, g)
+                z = np.asarray(nxt.z_hat)
+                taus.append(np.asarray(tau))
+                zs.append(z)
+            return np.array(taus), np.array(zs)
+
+        _, z_paper = run(ct.paper_gains())
+        np.testing.assert_allclose(z_paper[-1], 1e-3 * n * 60 * np.abs(s), rtol=1e-9)  # linear growth, no bound
+        leak = np.array([2.0, 1.0, 4.0])
+        _, z_leak = run(ct.make_bounded_gains(15.0, 0.1, 60.0, 1.0, leak, 0.5, 0.0, None))
+        bound = 0.5 + 60 * np.abs(s) / leak
+        assert np.all(z_leak <= bound + 1e-12)
+        np.testing.assert_allclose(z_leak[-1], bound - bound * (1 - 1e-3 * leak) ** n, rtol=1e-9)  # from 0 to it
+        tau_max = np.array([0.5, 0.2, 0.05])
+        taus, z_frz = run(ct.make_bounded_gains(15.0, 0.1, 60.0, 1.0, 0.0, 0.0, 0.0, tau_max))
+        np.testing.assert_array_equal(z_frz[-1], z_frz[n // 2])  # stalled
+        assert np.all(np.abs(taus) < tau_max + m @ (1e-3 * 60 * np.abs(s)))
+        assert np.any(np.abs(taus[-1]) >= tau_max)
+        assert np.all(z_frz[-1] < 0.01 * z_paper[-1])
+
+
+@pytest.mark.parametrize("field", ["leak", "z_floor", "dead_zone", "tau_max"])
+def test_basmc_gradients_match_finite_differences(field):
+    """tanh: d(sum z_hat + sum tau_c over 30 steps)/d(field) against central differences, float64, with
+    every mechanism active (s crossing the dead-zone edge, tau_c in the freeze band)."""
+    base = dict(leak=np.array([0.3, 0.5, 0.2]), z_floor=np.array([0.5, 1.0, 0.2]),
+                dead_zone=np.array([0.02, 0.03, 0.01]), tau_max=np.array([0.3, 0.08, 0.02]))
+    rng = np.random.default_rng(3)
+    with jax.enable_x64(True):
+        nominal = robot.NOMINAL.astype(jnp.float64)
+        q0 = jnp.asarray(rng.uniform(-1, 1, 3))
+        refs = [ct.Reference(q=q0 + 0.004 * (k % 7 - 3) * jnp.array([1.0, -1.0, 0.5]), qd=jnp.asarray(0.1 * np.sin(k) * np.ones(3)),
+                             qdd=jnp.zeros(3)) for k in range(30)]
+
+        def loss(x):
+            g = ct.BoundedGains(b=jnp.full(3, 15.0), h=jnp.full(3, 0.1), psi=jnp.full(3, 60.0), sigma=jnp.ones(3),
+                                **{**{k: jnp.asarray(v) for k, v in base.items()}, field: x}, saturation="tanh")
+            st, total = ct.ControllerState(z_hat=jnp.array([1.0, 2.0, 0.5])), 0.0
+            for r in refs:
+                tau, st = ct.step(g, nominal, st, q0, jnp.zeros(3), r, 1e-3)
+                total = total + jnp.sum(st.z_hat) + jnp.sum(tau)
+            return total
+
+        x0 = jnp.asarray(base[field])
+        grad = np.asarray(jax.grad(loss)(x0))
+        assert np.all(np.isfinite(grad))
+        eps = 1e-6 * np.maximum(np.abs(np.asarray(x0)), 1e-3)
+        fd = np.array([(loss(x0.at[i].add(eps[i])) - loss(x0.at[i].add(-eps[i]))) / (2 * eps[i]) for i in range(3)])
+        np.testing.assert_allclose(grad, fd, rtol=1e-5, atol=1e-8)
+        assert np.any(np.abs(grad) > 1e-6)
+
+
+def test_basmc_gradients_finite_at_s_zero_and_dead_zone_edge():
+    with jax.enable_x64(True):
+        def f(s, delta):
+            return jnp.sum(ct.dead_zone(s, delta, True) * jnp.tanh(ct.dead_zone(s, delta, True) / 0.1))
+        for s in (jnp.zeros(3), jnp.array([0.02, -0.02, 0.04])):
+            for delta in (jnp.zeros(3), jnp.full(3, 0.02)):
+                gs, gd = jax.grad(f, argnums=(0, 1))(s, delta)
+                assert np.all(np.isfinite(gs)) and np.all(np.isfinite(gd))
+        g = jax.grad(lambda t, m: jnp.sum(ct.growth_gate(t, m, True)), argnums=(0, 1))(
+            jnp.array([0.0, 0.95, 2.0]), jnp.array([jnp.inf, 1.0, 1.0]))
+        assert all(np.all(np.isfinite(x)) for x in g)
+
+
+def test_basmc_gains_json_defaults_and_errors(tmp_path):
+    g = ct.default_gains("basmc")
+    assert isinstance(g, ct.BoundedGains) and g.controller == "basmc" and g.saturation == "sat"
+    assert g.to_json() == {"controller": "basmc", "b": [15.0] * 3, "h": [0.1] * 3, "psi": [60.0] * 3, "sigma": [1.0] * 3,
+                           "leak": [0.01] * 3, "z_floor": [0.0] * 3, "dead_zone": [0.002] * 3,
+                           "tau_max": [3.7, 0.92, 0.25], "saturation": "sat"}
+    assert ct.load_gains("paper", controller="basmc").to_json() == g.to_json()
+    assert ct.paper_gains().to_json() == {"controller": "asmc", "b": [15.0] * 3, "h": [0.1] * 3, "psi": [60.0] * 3,
+                                          "sigma": [1.0] * 3, "saturation": "sat"}
+    nolim = ct.make_bounded_gains(15, 0.1, 60, 1, 0, 0, 0, [1.0, None, np.inf], "tanh")
+    path = tmp_path / "b.json"
+    path.write_text(json.dumps(nolim.to_json()))
+    assert json.loads(path.read_text())["tau_max"] == [1.0, None, None]
+    back = ct.load_gains(path, controller="basmc")
+    assert back.to_json() == nolim.to_json() and np.isinf(np.asarray(back.tau_max)[1])
+    assert len(jax.tree_util.tree_leaves(back)) == 8
+    good = g.to_json()
+    for field, bad, match in [("leak", [0.1, -1, 0.1], r"leak: every entry must be >= 0 and finite"),
+                              ("dead_zone", [0.1, None, 0.1], r"dead_zone: must be a list of 3 numbers"),
+                              ("z_floor", [0.1, float("nan"), 0.1], r"z_floor: every entry must be >= 0"),
+                              ("tau_max", [0.0, 1, 1], r"tau_max: every entry must be > 0 \(inf or null: no limit\)"),
+                              ("tau_max", [1, 1], r"tau_max: must be a list of 3 numbers \(null: no limit\)")]:
+        path.write_text(json.dumps({**good, field: bad}))
+        with pytest.raises(InputError, match=match):
+            ct.load_gains(path)
+    path.write_text(json.dumps({k: v for k, v in good.items() if k != "leak"}))
+    with pytest.raises(InputError, match=r"missing field\(s\) \['leak'\]"):
+        ct.load_gains(path)
+    with pytest.raises(InputError, match="field 'controller' is 'basmc'"):
+        path.write_text(json.dumps(good))
+        ct.load_gains(path, controller="asmc")

@@ -21,6 +21,30 @@ Baselines behind the same interface (``CONTROLLERS``, dispatched by ``step`` on 
   "ctc"   computed-torque PD on the nominal model: tau_c = M (qdd_d + Kd edot + Kp e) + C qdot + G.
           Default Kp = b^2, Kd = 2 b with b = 15 (225, 30): a critically damped double pole at -b, the
           closed-loop bandwidth of ASMC's sliding surface s = B e + edot.
+  "basmc" bounded ASMC: eqs. (9) and (11) unchanged, eq. (13) replaced by a bounded adaptation law
+          (``BoundedGains``, ``basmc_step``):
+
+    s_dz,i = s_i - clip(s_i, -delta_i, delta_i)                  rad/s   dead-zone ("sat")      (B1)
+    s_dz,i = sgn(s_i) dz(|s_i| - delta_i), dz(r) = 0 (r <= 0), r^2 / (2 delta_i) (0 < r < delta_i),
+             r - delta_i / 2 (r >= delta_i)                      rad/s   C1 dead-zone ("tanh")  (B1')
+    g = prod_j 1[|tau_c,j| < tau_max,j]                          -       conditional integration ("sat")  (B2)
+    g = prod_j (1 - x_j^2 (3 - 2 x_j)), x_j = clip((|tau_c,j| / tau_max,j - 1 + w) / w, 0, 1), w = 0.1
+                                                                 -       smooth freeze ("tanh") (B2')
+    zdot_i = g psi_i s_dz,i sat(s_dz,i / h_i) - l_i (z_hat_i - z0_i)   rad/s^3                  (B3)
+    z_hat_i(k+1) = max(z_hat_i(k) + dt zdot_i, 0),  z_hat(0) = 0  rad/s^2 forward Euler, z_hat >= 0  (B4)
+
+          Parameters, per joint: ``dead_zone`` delta (rad/s, >= 0): no adaptation while |s_i| <= delta_i,
+          the measurement-noise level of s; ``tau_max`` (N m, > 0, inf allowed): the drive's rated torque,
+          the growth of z_hat_i is frozen while |tau_c,i| >= tau_max_i (a controller setting, not the plant's
+          interface limit). The freeze is one for all joints: M is not diagonal, so
+          growing z_hat_j on an unsaturated joint j can pull a saturated joint's torque back under its limit
+          and let it wind up again; frozen together, z_hat stops once any torque reaches its limit. ``leak`` l (1/s, >= 0): sigma-modification rate, z_hat relaxes to ``z_floor``
+          z0 (rad/s^2, >= 0) with time constant 1/l. delta = 0, tau_max = inf and l = 0 give eq. (13)
+          exactly (bit for bit). Defaults (``default_gains("basmc")``, docs/design.md says why): the
+          paper's b, h, psi, sigma; delta = 0.002 rad/s; tau_max = (3.7, 0.92, 0.25) N m; l = 0.01 1/s;
+          z0 = 0. Bound: under any s, z_hat_i stays below max(z_hat_i(0), z0_i + psi_i s_max sat(s_max / h_i)
+          / l_i) with s_max the largest |s_i|, and with the freeze it stops growing once any |tau_c,j| reaches
+          tau_max_j.
 """
 
 from __future__ import annotations
@@ -43,8 +67,13 @@ SATURATIONS = {
 }
 
 GAIN_FIELDS = ("b", "h", "psi", "sigma")
+#: The bounded law's own fields (``BoundedGains``), after GAIN_FIELDS.
+BOUNDED_FIELDS = ("leak", "z_floor", "dead_zone", "tau_max")
 #: Controllers behind ``step``, and the gain fields each one's JSON holds.
-CONTROLLERS = {"asmc": GAIN_FIELDS, "smc": ("b", "h", "sigma"), "ctc": ("kp", "kd")}
+CONTROLLERS = {"asmc": GAIN_FIELDS, "basmc": GAIN_FIELDS + BOUNDED_FIELDS, "smc": ("b", "h", "sigma"),
+               "ctc": ("kp", "kd")}
+#: Width of the smooth freeze (B2') as a fraction of tau_max: growth fades out from 0.9 tau_max to tau_max.
+FREEZE_BAND = 0.1
 
 
 @jax.tree_util.register_dataclass
@@ -77,6 +106,42 @@ class Gains:
 
 @jax.tree_util.register_dataclass
 @dataclasses.dataclass(frozen=True)
+class BoundedGains:
+    """Bounded ASMC ("basmc") gains: the ASMC fields plus the bounded law's, each per joint (3,).
+
+    Attributes:
+      b, h, psi, sigma: as in ``Gains`` (1/s, rad/s, 1/s^2, rad/s^2).
+      leak: sigma-modification rate l of (B3), 1/s (0: no leakage).
+      z_floor: z0, the value z_hat relaxes to under the leak, rad/s^2.
+      dead_zone: delta of (B1), rad/s: no adaptation while |s_i| <= delta_i (0: no dead-zone).
+      tau_max: the drive's rated torque of (B2), N m: z_hat stops growing (every joint) while any
+        |tau_c,j| >= tau_max_j (inf: never frozen).
+      saturation: "sat" (hard forms B1, B2) or "tanh" (smooth forms B1', B2').
+      controller: static, "basmc".
+    """
+
+    b: jax.Array
+    h: jax.Array
+    psi: jax.Array
+    sigma: jax.Array
+    leak: jax.Array
+    z_floor: jax.Array
+    dead_zone: jax.Array
+    tau_max: jax.Array
+    saturation: str = dataclasses.field(default="sat", metadata=dict(static=True))
+    controller: str = dataclasses.field(default="basmc", metadata=dict(static=True))
+
+    def to_json(self) -> dict:
+        """JSON object; an infinite tau_max entry is written as null (no limit)."""
+        out = {"controller": "basmc"}
+        out.update({k: [float(x) if np.isfinite(x) else None for x in np.asarray(getattr(self, k), np.float64)]
+                    for k in CONTROLLERS["basmc"]})
+        out["saturation"] = self.saturation
+        return out
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
 class CTCGains:
     """Computed-torque PD gains, per joint (3,): kp (1/s^2) and kd (1/s); ``controller`` is "ctc" (static)."""
 
@@ -97,6 +162,37 @@ def _vector(name, value, where, dtype):
     if not np.all(np.isfinite(arr)) or np.any(arr <= 0):
         raise InputError(f"{where}.{name}: every entry must be finite and > 0, got {arr.tolist()}")
     return np.asarray(arr, dtype)
+
+
+def _bounded_vector(name, value, where, dtype, allow_zero: bool, allow_inf: bool = False):
+    """A scalar or 3-vector, each entry >= 0 (``allow_zero``) or > 0, finite unless ``allow_inf``."""
+    arr = np.asarray(value, dtype=np.float64)
+    if arr.ndim == 0:
+        arr = np.full(3, float(arr))
+    if arr.shape != (3,):
+        raise InputError(f"{where}.{name}: must be a number or a list of 3 numbers, got shape {arr.shape}")
+    ok = ~np.isnan(arr) & (np.isfinite(arr) | (allow_inf & (arr > 0))) & ((arr >= 0) if allow_zero else (arr > 0))
+    if not np.all(ok):
+        rng = (">= 0" if allow_zero else "> 0") + (" (inf or null: no limit)" if allow_inf else " and finite")
+        raise InputError(f"{where}.{name}: every entry must be {rng}, got {arr.tolist()}")
+    return np.asarray(arr, dtype)
+
+
+def make_bounded_gains(b, h, psi, sigma, leak, z_floor, dead_zone, tau_max, saturation: str = "sat",
+                       dtype=np.float64, where: str = "gains") -> BoundedGains:
+    """Bounded ASMC gains: b, h, psi, sigma as ``make_gains``; leak (1/s), z_floor (rad/s^2) and dead_zone
+    (rad/s) each >= 0 and finite; tau_max (N m) > 0, inf allowed (None entries mean inf)."""
+    if saturation not in SATURATIONS:
+        raise InputError(f"{where}.saturation: must be one of {sorted(SATURATIONS)}, got {saturation!r}")
+    values = {name: _vector(name, v, where, dtype) for name, v in zip(GAIN_FIELDS, (b, h, psi, sigma))}
+    values["leak"] = _bounded_vector("leak", leak, where, dtype, allow_zero=True)
+    values["z_floor"] = _bounded_vector("z_floor", z_floor, where, dtype, allow_zero=True)
+    values["dead_zone"] = _bounded_vector("dead_zone", dead_zone, where, dtype, allow_zero=True)
+    if isinstance(tau_max, (list, tuple)):
+        tau_max = [np.inf if x is None else x for x in tau_max]
+    values["tau_max"] = _bounded_vector("tau_max", np.inf if tau_max is None else tau_max, where, dtype,
+                                        allow_zero=False, allow_inf=True)
+    return BoundedGains(**values, saturation=saturation)
 
 
 def make_gains(b, h, psi, sigma, saturation: str = "sat", dtype=np.float64, where: str = "gains",
@@ -132,12 +228,24 @@ def default_gains(controller: str = "asmc", dtype=np.float64):
         return make_gains(15.0, 0.1, 0.0, (5.0, 20.0, 55.0), "sat", dtype, controller="smc")
     if controller == "ctc":
         return make_ctc_gains(15.0**2, 2 * 15.0, dtype)
+    if controller == "basmc":
+        return bounded_gains("sat", dtype)
     raise InputError(f"controller: must be one of {sorted(CONTROLLERS)}, got {controller!r}")
 
 
 def paper_gains(saturation: str = "sat", dtype=np.float64) -> Gains:
     """The paper's gains (Section 5): b = 15, h = 0.1, psi = 60, sigma = 1 on every joint."""
     return make_gains(15.0, 0.1, 60.0, 1.0, saturation, dtype)
+
+
+#: Defaults of the bounded law (docs/design.md, "Bounded ASMC", says why): the rated torque of each drive
+#: (N m), the dead-zone (rad/s), the leak (1/s) and the floor (rad/s^2).
+BOUNDED_DEFAULTS = dict(leak=0.01, z_floor=0.0, dead_zone=0.002, tau_max=(3.7, 0.92, 0.25))
+
+
+def bounded_gains(saturation: str = "sat", dtype=np.float64) -> BoundedGains:
+    """basmc's defaults: the paper's b, h, psi, sigma and ``BOUNDED_DEFAULTS``."""
+    return make_bounded_gains(15.0, 0.1, 60.0, 1.0, saturation=saturation, dtype=dtype, **BOUNDED_DEFAULTS)
 
 
 @jax.tree_util.register_dataclass
@@ -197,6 +305,45 @@ def asmc_step(
     return tau_c, ControllerState(z_hat=z_next)
 
 
+def dead_zone(s, delta, smooth: bool):
+    """s_dz of (B1) (hard) or (B1') (C1, exactly 0 for |s| <= delta); delta = 0 returns s itself."""
+    if not smooth:
+        return s - jnp.clip(s, -delta, delta)
+    r = jnp.abs(s) - delta
+    safe = jnp.where(delta > 0, delta, 1.0)  # double where: no 0/0 in the unused branch's gradient
+    quad = jnp.where(r > 0, r, 0.0) ** 2 / (2 * safe)
+    d = jnp.where(r <= 0, 0.0, jnp.where(r < delta, quad, r - delta / 2))
+    return jnp.sign(s) * d
+
+
+def growth_gate(tau_c, tau_max, smooth: bool):
+    """g of (B2) or (B2'), one for all joints: the product over joints of 1[|tau_c,j| < tau_max,j] (hard) or
+    of a smoothstep that fades from 1 at 0.9 tau_max,j to 0 at tau_max,j (FREEZE_BAND)."""
+    u = jnp.abs(tau_c) / tau_max
+    if not smooth:
+        return jnp.all(u < 1).astype(tau_c.dtype)
+    x = jnp.clip((u - (1 - FREEZE_BAND)) / FREEZE_BAND, 0.0, 1.0)
+    return jnp.prod(1 - x * x * (3 - 2 * x))
+
+
+def basmc_step(gains: BoundedGains, nominal: RobotParams, state: ControllerState, q, qd, ref: Reference, dt):
+    """Bounded ASMC: tau_c of eq. (11) as ``asmc_step``, z_hat by (B1)-(B4) (module docstring)."""
+    sat = SATURATIONS[gains.saturation]
+    smooth = gains.saturation == "tanh"
+    s, edot = sliding_variable(gains, q, qd, ref)
+    switch = sat(s / gains.h)
+    m_hat = dynamics.mass_matrix(nominal, q)
+    accel = gains.b * edot + ref.qdd + (state.z_hat + gains.sigma) * switch
+    tau_c = m_hat @ accel + dynamics.bias_forces(nominal, q, qd)
+    s_dz = dead_zone(s, gains.dead_zone, smooth)
+    gate = growth_gate(tau_c, gains.tau_max, smooth)
+    # asmc_step's update with psi gated, minus the leak: delta = 0, tau_max = inf (gate 1) and leak = 0
+    # give eq. (13) bit for bit, also where XLA fuses the multiply-adds.
+    z_next = state.z_hat + dt * (gains.psi * gate) * s_dz * sat(s_dz / gains.h)
+    z_next = z_next - dt * gains.leak * (state.z_hat - gains.z_floor)
+    return tau_c, ControllerState(z_hat=jnp.maximum(z_next, 0.0))
+
+
 def ctc_step(gains: CTCGains, nominal: RobotParams, state: ControllerState, q, qd, ref: Reference, dt):
     """Computed torque PD on the nominal model: tau_c = M (qdd_d + Kd edot + Kp e) + C qdot + G (N m)."""
     accel = ref.qdd + gains.kd * (ref.qd - qd) + gains.kp * (ref.q - q)
@@ -204,18 +351,22 @@ def ctc_step(gains: CTCGains, nominal: RobotParams, state: ControllerState, q, q
 
 
 def step(gains, nominal: RobotParams, state: ControllerState, q, qd, ref: Reference, dt):
-    """One sample of the controller the gains name (``asmc_step`` for "asmc" and "smc", ``ctc_step``)."""
+    """One sample of the controller the gains name (``asmc_step`` for "asmc" and "smc", ``basmc_step``,
+    ``ctc_step``)."""
     if isinstance(gains, CTCGains):
         return ctc_step(gains, nominal, state, q, qd, ref, dt)
+    if isinstance(gains, BoundedGains):
+        return basmc_step(gains, nominal, state, q, qd, ref, dt)
     return asmc_step(gains, nominal, state, q, qd, ref, dt)
 
 
-GAINS_KEYS = ("controller",) + GAIN_FIELDS + ("saturation", "kp", "kd")
+GAINS_KEYS = ("controller",) + GAIN_FIELDS + BOUNDED_FIELDS + ("saturation", "kp", "kd")
 
 
 def gains_from_json(obj, where: str = "gains", dtype=np.float64):
     """Gains from ``{"controller": "asmc", "b": [3], "h": [3], "psi": [3], "sigma": [3], "saturation": "sat" | "tanh"}``
-    (``controller`` defaults to "asmc"; "smc" takes b, h, sigma, saturation; "ctc" takes kp, kd)."""
+    (``controller`` defaults to "asmc"; "smc" takes b, h, sigma, saturation; "basmc" adds leak, z_floor,
+    dead_zone and tau_max to asmc's, tau_max entries may be null: no limit; "ctc" takes kp, kd)."""
     if not isinstance(obj, dict):
         raise InputError(f"{where}: must be a JSON object with keys {list(GAINS_KEYS)}")
     name = obj.get("controller", "asmc")
@@ -231,11 +382,15 @@ def gains_from_json(obj, where: str = "gains", dtype=np.float64):
         raise InputError(f"{where}: missing field(s) {missing}")
     for k in fields:
         v = obj[k]
-        ok = isinstance(v, list) and len(v) == 3 and all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in v)
+        ok = isinstance(v, list) and len(v) == 3 and all(
+            (isinstance(x, (int, float)) and not isinstance(x, bool)) or (x is None and k == "tau_max") for x in v)
         if not ok:
-            raise InputError(f"{where}.{k}: must be a list of 3 numbers, got {v!r}")
+            what = "3 numbers (null: no limit)" if k == "tau_max" else "3 numbers"
+            raise InputError(f"{where}.{k}: must be a list of {what}, got {v!r}")
     if name == "ctc":
         return make_ctc_gains(obj["kp"], obj["kd"], dtype, where)
+    if name == "basmc":
+        return make_bounded_gains(*(obj[k] for k in CONTROLLERS["basmc"]), obj.get("saturation", "sat"), dtype, where)
     return make_gains(obj["b"], obj["h"], obj.get("psi", 0.0), obj["sigma"], obj.get("saturation", "sat"), dtype, where,
                       controller=name)
 
