@@ -659,8 +659,8 @@ def sweep_figures(cols: dict, out_dir) -> list[Path]:
 
 
 def envelope_comparison_figure(curves: dict, out_path, title: str = "fault-tolerance envelope") -> Path:
-    """ep_max_after_1s against min(lambda), one curve per (controller, profile): binned p50 (solid) and p90
-    (dashed), ideal in one panel and realistic in the other.
+    """ep_max_after_1s against min(lambda), one curve per (controller, profile): binned p50 (solid; basmc
+    dash-dot) and p90 (dashed; basmc dotted), ideal in one panel and realistic in the other.
 
     ``curves``: {(controller, profile): {"lam_min": (n,), "ep_max_after_1s": (n,), "diverged": (n,)}}.
     Diverged scenarios are left out and counted in the legend.
@@ -671,21 +671,24 @@ def envelope_comparison_figure(curves: dict, out_path, title: str = "fault-toler
     lmins = np.concatenate([np.asarray(c["lam_min"]) for c in curves.values()])
     edges = np.linspace(lmins.min(), 1.0, 11) if lmins.size and lmins.min() < 1.0 else np.array([0.0, 1.0])
     mid = 0.5 * (edges[1:] + edges[:-1])
-    colors = {"asmc": "C0", "smc": "C1", "ctc": "C2"}
+    # Per controller: colour and the p50 / p90 line styles; basmc in Okabe-Ito reddish purple (colour-blind
+    # safe beside C0-C2) with dash-dot / dotted lines, so it reads apart from asmc without colour.
+    styles = {"asmc": ("C0", "-", "--"), "basmc": ("#CC79A7", "-.", ":"), "smc": ("C1", "-", "--"),
+              "ctc": ("C2", "-", "--")}
     for ax, prof in zip(axes[0], profiles):
         for (ctrl, p), c in curves.items():
             if p != prof:
                 continue
             ok = ~np.asarray(c["diverged"], bool) & np.isfinite(c["ep_max_after_1s"])
             x, y = np.asarray(c["lam_min"])[ok], np.asarray(c["ep_max_after_1s"])[ok]
-            color = colors.get(ctrl, None)
+            color, p50_style, p90_style = styles.get(ctrl, (None, "-", "--"))
             n_div = int((~ok).sum())
             if x.size:
                 ax.scatter(x, y, s=3, alpha=0.15, color=color, rasterized=True)
                 st = _binned(x, y, edges)
                 label = ctrl.upper() + (f" ({n_div} diverged)" if n_div else "")
-                ax.plot(mid, st[0], color=color, linewidth=2, label=f"{label} p50")
-                ax.plot(mid, st[1], color=color, linestyle="--", linewidth=1.2, label=f"{ctrl.upper()} p90")
+                ax.plot(mid, st[0], color=color, linestyle=p50_style, linewidth=2, label=f"{label} p50")
+                ax.plot(mid, st[1], color=color, linestyle=p90_style, linewidth=1.2, label=f"{ctrl.upper()} p90")
         if any(np.any(np.asarray(c["ep_max_after_1s"]) > 0) for (_, p), c in curves.items() if p == prof):
             ax.set_yscale("log")
         ax.set_xlabel(r"min$_i\ \lambda_i$ (weakest actuator's torque fraction)")

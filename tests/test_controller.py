@@ -327,7 +327,7 @@ def test_basmc_gains_json_defaults_and_errors(tmp_path):
     g = ct.default_gains("basmc")
     assert isinstance(g, ct.BoundedGains) and g.controller == "basmc" and g.saturation == "sat"
     assert g.to_json() == {"controller": "basmc", "b": [15.0] * 3, "h": [0.1] * 3, "psi": [60.0] * 3, "sigma": [1.0] * 3,
-                           "leak": [0.01] * 3, "z_floor": [0.0] * 3, "dead_zone": [0.002] * 3,
+                           "leak": [0.005] * 3, "z_floor": [0.0] * 3, "dead_zone": [0.001] * 3,
                            "tau_max": [3.7, 0.92, 0.25], "saturation": "sat"}
     assert ct.load_gains("paper", controller="basmc").to_json() == g.to_json()
     assert ct.paper_gains().to_json() == {"controller": "asmc", "b": [15.0] * 3, "h": [0.1] * 3, "psi": [60.0] * 3,

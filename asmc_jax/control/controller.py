@@ -41,7 +41,7 @@ Baselines behind the same interface (``CONTROLLERS``, dispatched by ``step`` on 
           and let it wind up again; frozen together, z_hat stops once any torque reaches its limit. ``leak`` l (1/s, >= 0): sigma-modification rate, z_hat relaxes to ``z_floor``
           z0 (rad/s^2, >= 0) with time constant 1/l. delta = 0, tau_max = inf and l = 0 give eq. (13)
           exactly (bit for bit). Defaults (``default_gains("basmc")``, docs/design.md says why): the
-          paper's b, h, psi, sigma; delta = 0.002 rad/s; tau_max = (3.7, 0.92, 0.25) N m; l = 0.01 1/s;
+          paper's b, h, psi, sigma; delta = 0.001 rad/s; tau_max = (3.7, 0.92, 0.25) N m; l = 0.005 1/s;
           z0 = 0. Bound: under any s, z_hat_i stays below max(z_hat_i(0), z0_i + psi_i s_max sat(s_max / h_i)
           / l_i) with s_max the largest |s_i|, and with the freeze it stops growing once any |tau_c,j| reaches
           tau_max_j.
@@ -240,7 +240,7 @@ def paper_gains(saturation: str = "sat", dtype=np.float64) -> Gains:
 
 #: Defaults of the bounded law (docs/design.md, "Bounded ASMC", says why): the rated torque of each drive
 #: (N m), the dead-zone (rad/s), the leak (1/s) and the floor (rad/s^2).
-BOUNDED_DEFAULTS = dict(leak=0.01, z_floor=0.0, dead_zone=0.002, tau_max=(3.7, 0.92, 0.25))
+BOUNDED_DEFAULTS = dict(leak=0.005, z_floor=0.0, dead_zone=0.001, tau_max=(3.7, 0.92, 0.25))
 
 
 def bounded_gains(saturation: str = "sat", dtype=np.float64) -> BoundedGains:
