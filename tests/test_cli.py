@@ -282,10 +282,14 @@ def test_tune_report_takes_several_gains(tmp_path, monkeypatch):
     """--gains A B (space-separated, each [LABEL=]FILE|NAME), on a stand-in engine (no simulation)."""
     import asmc_jax.drivers.engines
 
+    from asmc_jax.sim.metrics import ALL_METRICS
+
     def fake_engine(engine, mj_model, scen, gains, sim, log=print):
         n = len(scen)
-        return ({"iae_p": np.full(n, float(gains.b[0])), "tau_rms": np.ones(n), "tau_tv": np.ones(n),
-                 "diverged": np.zeros(n, bool)}, None, 0.0)
+        res = {k: np.ones(n) for k in ALL_METRICS}
+        res.update(iae_p=np.full(n, float(gains.b[0])), diverged=np.zeros(n, bool), recovered=np.ones(n, bool),
+                   lost=np.zeros(n, bool))
+        return res, None, 0.0
 
     monkeypatch.setattr(asmc_jax.drivers.engines, "run_engine", fake_engine)
     g = tmp_path / "run1" / "gains.json"
