@@ -128,6 +128,11 @@ def gains_help() -> str:
             f"{', '.join(data.gains_names())}), or a gains JSON file")
 
 
+def add_scenarios(p) -> None:
+    p.add_argument("--scenarios", default="paper", metavar="paper|FILE",
+                   help="scenario JSON file, or 'paper' (the paper's three cases)")
+
+
 def add_gains(p) -> None:
     p.add_argument("--gains", default="paper", metavar="paper|NAME|FILE", help="gains: " + gains_help())
 

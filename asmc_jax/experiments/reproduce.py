@@ -294,8 +294,7 @@ def add_arguments(parser) -> None:
 
     a.add_out(parser, COMMAND, "metrics.json, report.md, <case>_<engine>.npz, figures/")
     a.add_gains(parser)
-    parser.add_argument("--scenarios", default="paper", metavar="paper|FILE",
-                        help="scenario JSON file, or 'paper' (the paper's three cases)")
+    a.add_scenarios(parser)
     parser.add_argument("--realistic", action="store_true",
                         help="also run the cases under the realistic interface profile (both engines) beside the "
                              "ideal ones, and the ablation (each imperfection alone, MJX)")

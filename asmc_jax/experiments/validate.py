@@ -119,8 +119,7 @@ def add_arguments(parser) -> None:
 
     a.add_out(parser, COMMAND, "metrics.json (and <name>_<engine>.npz with --save-series)")
     a.add_gains(parser)
-    parser.add_argument("--scenarios", default="paper", metavar="paper|FILE",
-                        help="scenario JSON file, or 'paper' (the paper's three cases)")
+    a.add_scenarios(parser)
     parser.add_argument("--engine", choices=ENGINES + ("both",), default="both", help="plant engine(s)")
     a.add_profile(parser)
     a.add_controller(parser)
