@@ -212,7 +212,7 @@ def test_bad_choice_names_the_flag(tmp_path):
     (["tune", "--config", "nosuch"], ["--config 'nosuch' is neither a file nor one of", "smoke"]),
     (["validate", "--gains", "nosuch"], ["gains: 'nosuch' is neither a file nor a gains name", "paper, tuned"]),
     (["tune-report", "--gains", "tuned", "tuned"], ["label 'tuned' given twice"]),
-    (["tune-report", "--gains", "paper"], ["'paper' is the baseline"]),
+    (["tune-report", "--gains", "paper"], ["'paper' is a baseline"]),
 ])
 def test_conflicting_or_unknown_input_is_one_line(tmp_path, capsys, argv, needles):
     code, err = _run(argv + ["--out", str(tmp_path / "o")], capsys)
@@ -299,9 +299,9 @@ def test_tune_report_takes_several_gains(tmp_path, monkeypatch):
     assert cli.main(["tune-report", "--gains", "tuned", str(g), "mine=" + str(g), "--n", "2", "--horizon", "0.1",
                      "--out", str(out)]) == 0
     table = json.loads((out / "report.json").read_text())["table"]
-    assert [r["gains"] for r in table if r["saturation"] == "tanh"] == ["paper", "tuned", "run1", "mine"]
+    assert [r["gains"] for r in table if r["saturation"] == "tanh"] == ["paper", "smc", "tuned", "run1", "mine"]
     tuned_b = json.loads((ROOT / "tuning" / "gains" / "tuned.json").read_text())["b"]
-    assert [r["gain_values"]["b"][0] for r in table if r["saturation"] == "tanh"] == [15.0, tuned_b[0], 30.0, 30.0]
+    assert [r["gain_values"]["b"][0] for r in table if r["saturation"] == "tanh"] == [15.0, 15.0, tuned_b[0], 30.0, 30.0]
 
 
 def test_plain_progress_off_a_terminal(monkeypatch):

@@ -343,7 +343,8 @@ def test_heldout_report_tables_and_figure(tmp_path, monkeypatch):
     tuned = {"stiff": make_gains(30.0, 0.1, 60.0, 1.0, "tanh"), "soft": make_gains(7.5, 0.1, 60.0, 1.0, "tanh")}
     content = report.run(tmp_path, None, tuned, n=4, horizon=0.1, log=lambda m: None)
     rows = {(r["gains"], r["saturation"]): r for r in content["table"]}
-    assert set(rows) == {(g, s) for g in ("paper", "stiff", "soft") for s in ("tanh", "sat")}
+    assert set(rows) == {(g, s) for g in ("paper", "smc", "stiff", "soft") for s in ("tanh", "sat")}
+    assert rows[("smc", "sat")]["gain_values"]["sigma"] == [5.0, 20.0, 55.0] and rows[("smc", "sat")]["meets_targets"] is None
     assert rows[("stiff", "tanh")]["ratio_to_paper"]["iae_p"] == pytest.approx(0.5)
     # The tail, by hand: iae_p = 1e-3/scale x (1, 2, 3, 4), ep = (1e-4, 2e-3, 3e-2, 4e-4)/scale; run 0 diverges
     # under "sat".

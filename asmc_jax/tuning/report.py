@@ -3,7 +3,8 @@
 Held-out scenarios (never seen by the tuner: their own seed, noise stream 2): lambda_i ~ U[0.4, 1],
 mass/com/inertia scales ~ U[0.85, 1.15], friction_scale ~ U[0.5, 2]; half of them with an abrupt fault
 at fault_time ~ U[1, 8] s, the rest from t = 0; the interface profile of the tuning (``apply_profile``).
-Every gains set runs with both saturations, the smooth tanh (what the tuner saw) and the paper's hard
+The paper's gains and the fixed-gain SMC baseline (``baselines``) always run beside the tuned sets. Every
+gains set runs with both saturations, the smooth tanh (what the tuner saw) and the paper's hard
 sat, through ``asmc_jax.drivers.engines.run_engine("mujoco", ...)`` (the same controller step driving mj_step).
 
 Writes ``report.json`` (per run records), ``report.md`` (median iae_p, tau_rms, tau_tv per gains x
@@ -32,6 +33,14 @@ SATURATIONS = ("tanh", "sat")
 P90_METRICS = ("iae_p", "ep_max_after_1s")
 
 
+def baselines() -> dict:
+    """The gains every report shows beside the paper's: the fixed-gain SMC baseline at its defaults (it cannot
+    wind up: the reference a tuned adaptive law has to beat in the tail)."""
+    from asmc_jax.control.controller import default_gains
+
+    return {"smc": default_gains("smc")}
+
+
 def heldout_scenarios(n: int, seed: int, profile: str):
     cfg = tn.TuneConfig(seed=seed, n_train=n, n_val=1, profile=profile, sampling=HELDOUT, fault_fraction=0.5)
     return tn.profiled_batch(cfg, "heldout", n)
@@ -47,7 +56,7 @@ def run(out_dir, mj_model, tuned: dict[str, Gains], n: int = 64, seed: int = 202
     scen = heldout_scenarios(n, seed, profile)
     need = demand.demand(mj_model, scen, sim)  # the plants' own torque demand: the same for every gains set
     infeasible = ~np.asarray(need["feasible"], bool)
-    sets = {"paper": paper_gains("sat"), **tuned}
+    sets = {"paper": paper_gains("sat"), **baselines(), **tuned}
     runs, summary = [], {}
     for label, g in sets.items():
         for sat in SATURATIONS:
@@ -72,7 +81,8 @@ def run(out_dir, mj_model, tuned: dict[str, Gains], n: int = 64, seed: int = 202
         ref = summary[("paper", row["saturation"])]["median"]
         row["ratio_to_paper"] = {k: (row["median"][k] / ref[k] if row["median"][k] is not None and ref[k] else None)
                                  for k in METRICS}
-        row["meets_targets"] = (None if row["gains"] == "paper" or None in row["ratio_to_paper"].values() else
+        row["meets_targets"] = (None if row["gains"] in ("paper",) + tuple(baselines())
+                                or None in row["ratio_to_paper"].values() else
                                 bool(row["ratio_to_paper"]["iae_p"] <= 0.5 and row["ratio_to_paper"]["tau_rms"] <= 1.0
                                      and row["ratio_to_paper"]["tau_tv"] <= 1.0))
     content = {"n": n, "seed": seed, "profile": profile, "horizon_s": horizon, "sampling": dataclasses.asdict(HELDOUT),
@@ -138,11 +148,12 @@ def figure(content: dict, path) -> Path:
 COMMAND = "tune-report"
 HELP = "tuned gains against the paper's on held-out scenarios in C MuJoCo"
 DESCRIPTION = """\
-Runs each gains set, and the paper's gains as the baseline, with both
-saturations (tanh, what the tuner saw, and the paper's sat) on N held-out
-scenarios (their own seed, never seen by the tuner) in standard C MuJoCo.
-Writes report.json, report.md (median iae_p, tau_rms, tau_tv, ratios to the
-paper's gains, the tuning targets) and heldout.png. Each --gains value is
+Runs each gains set, and the baselines (the paper's gains and the fixed-gain
+SMC at its defaults), with both saturations (tanh, what the tuner saw, and the
+paper's sat) on N held-out scenarios (their own seed, never seen by the tuner)
+in standard C MuJoCo. Writes report.json, report.md (medians and p90 of
+iae_p, tau_rms, tau_tv, ratios to the paper's gains, lost / not recovered /
+infeasible / diverged counts, the tuning targets) and heldout.png. Each --gains value is
 [LABEL=]FILE|NAME; the label defaults to the file's folder (for
 .../gains.json), its stem, or the name."""
 EXAMPLE = "asmc tune-report --gains tuned mine=runs/tune/gains.json --n 64"
@@ -166,7 +177,8 @@ def add_arguments(parser) -> None:
 
 
 def gains_sets(items) -> dict[str, Gains]:
-    """``[LABEL=]FILE|NAME`` values to labelled gains; a repeated label, or the baseline's ``paper``, is an error."""
+    """``[LABEL=]FILE|NAME`` values to labelled gains; a repeated label, or a baseline's (``paper``, ``smc``), is
+    an error."""
     from asmc_jax.control import controller
     from asmc_jax.errors import InputError
 
@@ -175,8 +187,8 @@ def gains_sets(items) -> dict[str, Gains]:
         label, _, source = item.rpartition("=")
         p = Path(source)
         label = label or (p.parent.name if p.name == "gains.json" else p.stem)
-        if label == "paper":
-            raise InputError("tune-report: --gains: 'paper' is the baseline, which always runs; drop it (or give "
+        if label == "paper" or label in baselines():
+            raise InputError(f"tune-report: --gains: {label!r} is a baseline, which always runs; drop it (or give "
                              "a gains file another LABEL=)")
         if label in out:
             raise InputError(f"tune-report: --gains: label {label!r} given twice; tell them apart with LABEL=")
