@@ -349,7 +349,9 @@ def test_heldout_report_tables_and_figure(tmp_path, monkeypatch):
     # The tail, by hand: iae_p = 1e-3/scale x (1, 2, 3, 4), ep = (1e-4, 2e-3, 3e-2, 4e-4)/scale; run 0 diverges
     # under "sat".
     paper_sat, stiff = rows[("paper", "sat")], rows[("stiff", "tanh")]
-    assert paper_sat["p90"]["iae_p"] == pytest.approx(np.percentile([2e-3, 3e-3, 4e-3], 90))
+    # one of the paper's four sat runs diverged: the p90 falls on it (ranked worst), not on the best three
+    assert paper_sat["p90"]["iae_p"] is None and paper_sat["p90"]["ep_max_after_1s"] is None
+    assert rows[("paper", "tanh")]["p90"]["iae_p"] == pytest.approx(np.percentile([1e-3, 2e-3, 3e-3, 4e-3], 90))
     assert stiff["p90"]["ep_max_after_1s"] == pytest.approx(np.percentile([5e-5, 1e-3, 1.5e-2, 2e-4], 90))
     assert (paper_sat["n_lost"], paper_sat["n_not_recovered"], paper_sat["n_infeasible"]) == (1, 3, 2)
     assert (stiff["n_lost"], stiff["n_not_recovered"], stiff["n_diverged"]) == (1, 1, 0)

@@ -41,6 +41,13 @@ def baselines() -> dict:
     return {"smc": default_gains("smc")}
 
 
+def tail_percentile(values, diverged, q: float) -> float | None:
+    """The q-th percentile over all runs with the diverged ones ranked worst (+inf): a tail statistic that
+    dropped them would improve as runs diverge. None where the percentile falls on a diverged run."""
+    x = np.percentile(np.where(np.asarray(diverged, bool), np.inf, np.asarray(values, np.float64)), q)
+    return float(x) if np.isfinite(x) else None
+
+
 def heldout_scenarios(n: int, seed: int, profile: str):
     cfg = tn.TuneConfig(seed=seed, n_train=n, n_val=1, profile=profile, sampling=HELDOUT, fault_fraction=0.5)
     return tn.profiled_batch(cfg, "heldout", n)
@@ -70,8 +77,7 @@ def run(out_dir, mj_model, tuned: dict[str, Gains], n: int = 64, seed: int = 202
                              "demand_ratio": float(need["demand_ratio"][i]), "feasible": bool(need["feasible"][i])})
             ok = ~np.asarray(res["diverged"])
             summary[(label, sat)] = {"median": {k: float(np.median(res[k][ok])) if ok.any() else None for k in METRICS},
-                                     "p90": {k: float(np.percentile(res[k][ok], 90)) if ok.any() else None
-                                             for k in P90_METRICS},
+                                     "p90": {k: tail_percentile(res[k], ~ok, 90) for k in P90_METRICS},
                                      "n_diverged": int((~ok).sum()), "n_lost": int(np.sum(res["lost"])),
                                      "n_not_recovered": int(np.sum(~np.asarray(res["recovered"], bool))),
                                      "n_infeasible": int(infeasible.sum()),
@@ -100,7 +106,7 @@ def markdown(content: dict) -> str:
              f"lambda_i ~ U[0.4, 1], scales ~ U[0.85, 1.15], friction_scale ~ U[0.5, 2], half with fault_time ~ U[1, 8] s; "
              f"seed {content['seed']}, {content['horizon_s']:g} s. Medians over non-diverged runs; ratios to the paper's "
              "gains under the same saturation. Targets: iae_p ratio <= 0.5, tau_rms <= 1.0, tau_tv <= 1.0. "
-             "p90: 90th percentile over non-diverged runs. Counts over all runs: lost (ep_max_after_1s > 10 mm, "
+             "p90: 90th percentile over all runs, the diverged ranked worst ('diverged' where it falls on one). Counts over all runs: lost (ep_max_after_1s > 10 mm, "
              "not diverged), not recovered (e_p > 1 mm at the end of the hold at A or of the run; diverged runs "
              "included), infeasible (the plant's demand ratio above 1: no gains can track it), diverged.",
              "",
@@ -109,12 +115,13 @@ def markdown(content: dict) -> str:
              "diverged | targets met |",
              "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     f = lambda x, spec=".4g": "–" if x is None else format(x, spec)
+    tail = lambda r, k: "diverged" if r.get("p90", {}).get(k, 0) is None else f(r.get("p90", {}).get(k))
     for r in content["table"]:
         m, q = r["median"], r["ratio_to_paper"]
         met = "–" if r["meets_targets"] is None else ("yes" if r["meets_targets"] else "no")
         lines.append(f"| {r['gains']} | {r['saturation']} | {f(m['iae_p'])} | {f(m['tau_rms'])} | {f(m['tau_tv'])} | "
                      f"{f(q['iae_p'], '.3f')} | {f(q['tau_rms'], '.3f')} | {f(q['tau_tv'], '.3f')} | "
-                     f"{f(r.get('p90', {}).get('iae_p'))} | {f(r.get('p90', {}).get('ep_max_after_1s'))} | "
+                     f"{tail(r, 'iae_p')} | {tail(r, 'ep_max_after_1s')} | "
                      f"{r.get('n_lost', '–')} | {r.get('n_not_recovered', '–')} | {r.get('n_infeasible', '–')} | "
                      f"{r['n_diverged']} | {met} |")
     return "\n".join(lines) + "\n"
