@@ -17,7 +17,7 @@ from __future__ import annotations
 import argparse
 import sys
 
-from asmc_jax import __version__
+from asmc_jax import __version__, compile_cache
 from asmc_jax.errors import InputError
 from asmc_jax.experiments import bench, convergence, envelope, reproduce, sweep, validate
 from asmc_jax.scenario import draw
@@ -53,9 +53,17 @@ class ArgumentParser(argparse.ArgumentParser):
 
 def build_parser() -> ArgumentParser:
     parser = ArgumentParser(prog="asmc", description="ASMC under actuator torque degradation, on MuJoCo MJX.",
-                            epilog="Run 'asmc COMMAND --help' for a command's options and an example.",
+                            epilog="Run 'asmc COMMAND --help' for a command's options and an example.\n\n"
+                                   "Compiled XLA programs are kept in a persistent cache, so a second run of a\n"
+                                   "command skips most compilation: $ASMC_COMPILE_CACHE if set ('off' turns it\n"
+                                   "off), else ~/.cache/asmc-jax/xla (under $XDG_CACHE_HOME if set). Entries are\n"
+                                   "keyed on the program, the jax/XLA version and the backend; stale ones are\n"
+                                   "harmless, and the folder can be deleted at any time.",
                             formatter_class=HelpFormatter, allow_abbrev=False)
     parser.add_argument("--version", action="version", version=f"%(prog)s {__version__}")
+    parser.add_argument("--no-compile-cache", dest="compile_cache", action="store_false",
+                        help="compile every program afresh: neither read nor write the persistent "
+                             "compilation cache (as ASMC_COMPILE_CACHE=off)")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     parser.command_parsers = {}
     for module in COMMAND_MODULES:
@@ -81,6 +89,8 @@ def main(argv=None) -> int:
     except SystemExit as exc:  # --help and --version (0), usage errors (2, their line already written)
         return exc.code if isinstance(exc.code, int) else 2
     args.given_flags = _typed_flags(argv)
+    if args.compile_cache:  # before the command compiles anything; a folder it cannot write only warns
+        compile_cache.enable()
     commands = {module.COMMAND: module for module in COMMAND_MODULES}
     try:
         return commands[args.command].main(args)

@@ -1,0 +1,81 @@
+"""JAX's persistent compilation cache: compile each XLA program once per machine, not once per run.
+
+``enable()`` points JAX at a cache folder so a compiled program is written there and a later process
+that builds the same program loads it instead of compiling it again. The ``asmc`` command calls it
+before running any command (``asmc --no-compile-cache COMMAND`` skips it); library users call it
+themselves, before their first compilation.
+
+The folder: ``enable(path)`` if a path is given, else the ``ASMC_COMPILE_CACHE`` environment variable
+if set, else ``$XDG_CACHE_HOME/asmc-jax/xla`` (``~/.cache/asmc-jax/xla``). The value ``off`` (or an
+empty value) turns the cache off. JAX keys each entry on the program, the jax/jaxlib (XLA) version and
+the backend and its devices, so a code change simply compiles a new entry and stale ones are harmless
+(delete the folder to reclaim the space).
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+import tempfile
+from pathlib import Path
+
+ENV_VAR = "ASMC_COMPILE_CACHE"
+OFF = ("", "off")
+
+#: Only programs that took at least this long to compile are written (the sweep's and the tuners'
+#: programs, not the many tiny helpers jax compiles along the way).
+MIN_COMPILE_SECONDS = 1.0
+
+
+def default_dir() -> Path:
+    """``$XDG_CACHE_HOME/asmc-jax/xla``, ``~/.cache/asmc-jax/xla`` when XDG_CACHE_HOME is unset."""
+    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+    return Path(base) / "asmc-jax" / "xla"
+
+
+def resolve(path: str | os.PathLike | None = None) -> Path | None:
+    """The cache folder ``enable`` would use, or None when the cache is turned off."""
+    if path is None:
+        path = os.environ.get(ENV_VAR)
+        if path is None:
+            return default_dir()
+    text = os.fspath(path)
+    if text.strip().lower() in OFF:
+        return None
+    return Path(text).expanduser()
+
+
+def _writable(folder: Path) -> str | None:
+    """None when ``folder`` exists (created if need be) and takes a file, else why not."""
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+        with tempfile.NamedTemporaryFile(dir=folder, prefix=".probe-"):
+            pass
+    except OSError as exc:
+        return exc.strerror or str(exc)
+    return None
+
+
+def enable(path: str | os.PathLike | None = None, *,
+           min_compile_seconds: float = MIN_COMPILE_SECONDS) -> Path | None:
+    """Turn on JAX's persistent compilation cache; return its folder, or None when it is off.
+
+    ``path``: the folder (``"off"`` turns the cache off); None reads ``ASMC_COMPILE_CACHE`` and falls
+    back to ``default_dir()``. ``min_compile_seconds``: programs compiled faster are not written (0
+    writes every program). A folder that cannot be created or written prints one warning line to
+    stderr and leaves the cache off; it never raises. Call it before the first compilation: JAX
+    reads these settings when it first compiles.
+    """
+    folder = resolve(path)
+    if folder is None:
+        return None
+    reason = _writable(folder)
+    if reason is not None:
+        print(f"asmc: warning: compilation cache off, cannot write {folder}: {reason}", file=sys.stderr)
+        return None
+    import jax
+
+    jax.config.update("jax_compilation_cache_dir", str(folder))
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", float(min_compile_seconds))
+    jax.config.update("jax_persistent_cache_min_entry_size_bytes", -1)  # no size floor, no override
+    return folder
