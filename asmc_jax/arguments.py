@@ -11,7 +11,9 @@ formatter, never written into the help texts.
 from __future__ import annotations
 
 import argparse
+import os
 import sys
+from pathlib import Path
 
 from asmc_jax.errors import InputError
 
@@ -56,6 +58,28 @@ def add_out(p: argparse.ArgumentParser, command: str, contents: str = "") -> Non
     """``--out``: the output folder, ``runs/<command>`` unless given."""
     p.add_argument("--out", default=f"runs/{command}", metavar="DIR",
                    help="output folder" + (f": {contents}" if contents else ""))
+    p.set_defaults(out_kind="folder")
+
+
+def check_out(args, command: str) -> None:
+    """``--out`` can be written, checked before anything runs (``asmc_jax.cli.main``): a folder (``add_out``)
+    must not be a file, a file (``out_kind`` "file") must not be a folder, and the nearest existing folder
+    above it must be a writable folder. Nothing is created here, so a later bad input leaves no folder."""
+    kind, out = getattr(args, "out_kind", None), getattr(args, "out", None)
+    if kind is None or out is None:
+        return
+    path = Path(out)
+    if kind == "folder" and path.exists() and not path.is_dir():
+        raise InputError(f"{command} --out: {out!r} is a file; give a folder")
+    if kind == "file" and path.is_dir():
+        raise InputError(f"{command} --out: {out!r} is a folder; give a file name")
+    probe = (path if kind == "folder" else path.parent).absolute()
+    while not probe.exists():
+        probe = probe.parent
+    if not probe.is_dir():
+        raise InputError(f"{command} --out: cannot create {out!r}: {str(probe)!r} is a file, not a folder")
+    if not os.access(probe, os.W_OK | os.X_OK):
+        raise InputError(f"{command} --out: cannot create {out!r}: {str(probe)!r} is not writable")
 
 
 def add_model(p) -> None:

@@ -17,7 +17,7 @@ from __future__ import annotations
 import argparse
 import sys
 
-from asmc_jax import __version__, compile_cache
+from asmc_jax import __version__, arguments, compile_cache
 from asmc_jax.errors import InputError
 from asmc_jax.experiments import bench, convergence, envelope, reproduce, sweep, validate
 from asmc_jax.scenario import draw
@@ -93,6 +93,7 @@ def main(argv=None) -> int:
         compile_cache.enable()
     commands = {module.COMMAND: module for module in COMMAND_MODULES}
     try:
+        arguments.check_out(args, args.command)  # an unwritable --out fails now, not after the whole job
         return commands[args.command].main(args)
     except InputError as exc:  # ModelError, ScenarioError and config errors: one line, no traceback
         print(f"asmc: error: {exc}", file=sys.stderr)

@@ -338,3 +338,29 @@ def test_tqdm_bar_on_a_terminal(monkeypatch):
     with progress.progress(3, "tune", "it") as bar:
         bar.update(3)
     assert "\r" in err.getvalue() and "3/3" in err.getvalue()
+
+
+@pytest.mark.parametrize("argv", [
+    ["reproduce"], ["validate"], ["sweep", "--n", "2"], ["envelope", "--n", "2"], ["bench"], ["convergence"],
+    ["tune", "--config", "smoke"], ["tune-cmaes", "--config", "smoke"], ["tune-report", "--gains", "tuned"],
+])
+def test_unwritable_out_fails_before_anything_runs(tmp_path, capsys, monkeypatch, argv):
+    """--out below a file (or a file where a folder is wanted): one line naming --out, exit 2, before the
+    command starts (its main is never called)."""
+    blocker = tmp_path / "afile"
+    blocker.write_text("not a folder")
+    started = []
+    for module in cli.COMMAND_MODULES:
+        monkeypatch.setattr(module, "main", lambda args, m=module: started.append(m.COMMAND) or 0)
+    for out, match in ((blocker / "x", "is a file, not a folder"), (blocker, "is a file; give a folder")):
+        code, err = _run(argv + ["--out", str(out)], capsys)
+        assert code == 2 and err.startswith(f"asmc: error: {argv[0]} --out: ") and match in err, err
+        assert err.count("\n") == 1
+    assert started == []
+    code, _ = _run(argv + ["--out", str(tmp_path / "new" / "folder")], capsys)
+    assert code == 0 and started == [argv[0]] and not (tmp_path / "new").exists()  # checked, not created
+
+
+def test_scenarios_out_is_a_file(tmp_path, capsys):
+    code, err = _run(["scenarios", "--n", "2", "--out", str(tmp_path)], capsys)
+    assert code == 2 and "scenarios --out: " in err and "is a folder; give a file name" in err
