@@ -71,3 +71,18 @@ def test_c_engine_tail_metrics_with_a_clipping_limit(mj_model):
     assert c_res["sat_frac"][0] == pytest.approx(np.mean(np.any(np.abs(c_ser["tau_cmd"][0]) >= [0.6, 0.3, 0.1], -1)))
     np.testing.assert_allclose(x_res["sat_frac"], c_res["sat_frac"], rtol=0, atol=2 / sim.n_steps)
     np.testing.assert_allclose(x_res["z_max"], c_res["z_max"], rtol=1e-6)
+
+
+def test_runaway_command_is_diverged_in_both_engines(mj_model):
+    """Absurd gains: C MuJoCo zeroes a control above 1e10 (BADCTRL) and would run on, finite; both engines
+    must flag the run diverged, and a sane run in the same batch stays untouched."""
+    pb = plants.plant_batch(mj_model, [Scenario(name="a", lam=(0.9, 0.9, 0.9)), Scenario(name="b")])
+    sim = rollout.SimConfig(horizon=0.02, integrator="euler")
+    runaway = controller.make_gains(15.0, 0.1, 60.0, 1e13)
+    c_res, _ = mujoco_c.simulate(mj_model, pb, runaway, sim)
+    assert c_res["diverged"].tolist() == [True, True]
+    with jax.enable_x64(True):
+        x_res, _ = mjx.simulate(mj_model, pb, runaway, sim, dtype=jnp.float64)
+    assert x_res["diverged"].tolist() == [True, True]
+    sane, _ = mujoco_c.simulate(mj_model, pb, controller.paper_gains(), sim)
+    assert sane["diverged"].tolist() == [False, False]

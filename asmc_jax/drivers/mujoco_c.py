@@ -88,7 +88,10 @@ def simulate(
     shape = (batch, n, 3)
     q_s, qd_s, tau_c_s, tau_a_s, z_s, qd_next, qm_s, qdm_s, tcmd_s = (np.full(shape, np.nan) for _ in range(9))
     alive = np.ones(batch, bool)
-    bad = (mujoco.mjtWarning.mjWARN_BADQPOS, mujoco.mjtWarning.mjWARN_BADQVEL, mujoco.mjtWarning.mjWARN_BADQACC)
+    # BADCTRL: MuJoCo zeroes a control above 1e10 (and goes on with a finite, meaningless run); MJX has no
+    # such guard, so both engines count it as diverged (metrics.MAX_CONTROL)
+    bad = (mujoco.mjtWarning.mjWARN_BADQPOS, mujoco.mjtWarning.mjWARN_BADQVEL, mujoco.mjtWarning.mjWARN_BADQACC,
+           mujoco.mjtWarning.mjWARN_BADCTRL)
     lam_np = np.asarray(plant_batch.lam, np.float64)
     ft_np = np.asarray(plant_batch.fault_time, np.float64)
     with jax.enable_x64(True):
@@ -173,5 +176,6 @@ def simulate(
 
 def _diverged(series: dict, sim) -> bool:
     finite = all(np.all(np.isfinite(series[k])) for k in ("q", "qd", "tau_c"))
-    bounded = np.all(np.abs(series["q"]) <= sim.max_joint_angle) and np.all(np.abs(series["qd"]) <= sim.max_joint_speed)
+    bounded = (np.all(np.abs(series["q"]) <= sim.max_joint_angle) and np.all(np.abs(series["qd"]) <= sim.max_joint_speed)
+               and np.all(np.abs(series["tau_c"]) <= metrics.MAX_CONTROL))
     return bool(not (finite and bounded))

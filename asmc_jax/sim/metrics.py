@@ -15,7 +15,8 @@ Reported (``METRIC_UNITS``):
   iae_p                     integral of e_p dt, m s
   tau_rms                   sqrt(mean over time of |tau_c|^2), N m (|.| the norm over the three joints)
   tau_tv                    chattering: total variation of tau_c, sum_k sum_j |tau_c,j(t_k) - tau_c,j(t_k-1)|, N m
-  diverged                  a state became non-finite or left the sane bounds of ``SimConfig``
+  diverged                  a state became non-finite or left the sane bounds of ``SimConfig``, or a command
+                            exceeded ``MAX_CONTROL``
 
 The tail metrics (``TAIL_METRICS``, ``FLAGS``): what a median hides, one number or flag per run.
   sat_frac                  share of control samples in which the command sits at the interface's torque
@@ -57,6 +58,9 @@ TAIL_METRICS = tuple(TAIL_METRIC_UNITS)
 ALL_METRICS = METRICS + TAIL_METRICS
 #: Boolean per-run flags.
 FLAGS = ("diverged", "recovered", "lost")
+#: |tau_c| (N m) above which a run counts as diverged in both engines: C MuJoCo zeroes a control above
+#: 1e10 (its BADCTRL warning) and would otherwise report a finite run with a meaningless torque.
+MAX_CONTROL = 1e10
 
 #: A run has recovered when e_p is at most this at the end of the hold at A and at the end of the run, m
 #: (1 mm: a hundred times the tracking error of the paper's worst case at those instants, well below what a
@@ -151,7 +155,8 @@ def update(acc: Accumulator, s: Sample, ref, sim) -> Accumulator:
     zero = jnp.zeros_like(ep)
     in_phase2 = (s.t >= sim.phase2_window[0] - 1e-9) & (s.t <= sim.phase2_window[1] + 1e-9)
     finite = jnp.all(jnp.isfinite(s.q)) & jnp.all(jnp.isfinite(s.qd)) & jnp.all(jnp.isfinite(s.tau_c))
-    bounded = (jnp.max(jnp.abs(s.q)) <= sim.max_joint_angle) & (jnp.max(jnp.abs(s.qd)) <= sim.max_joint_speed)
+    bounded = ((jnp.max(jnp.abs(s.q)) <= sim.max_joint_angle) & (jnp.max(jnp.abs(s.qd)) <= sim.max_joint_speed)
+               & (jnp.max(jnp.abs(s.tau_c)) <= MAX_CONTROL))
     tv = jnp.where(acc.n > 0, jnp.sum(jnp.abs(s.tau_c - acc.tau_prev)), zero)
     return Accumulator(
         ep_max=_max(acc.ep_max, ep),
