@@ -1,7 +1,7 @@
 """Gain tuning: config → gain space → scenario batches → loss → optimiser → held-out report.
 
 - ``config``: ``TuneConfig``, the validated JSON config of a run.
-- ``space``: theta = log(gains), (4, 3), boxed in each gain's search range.
+- ``space``: theta = log(gains), (4, 3) for asmc or (6, 3) for basmc, boxed in each gain's search range.
 - ``batches``: the training, validation and held-out scenario streams of a seed.
 - ``loss``: the per-scenario terms, their transforms and reductions, and ``loss_and_grad``.
 - ``gradient``: the Adam loop (``asmc tune``); ``cmaes``: the gradient-free baseline (``asmc tune-cmaes``);
@@ -43,15 +43,17 @@ from asmc_jax.tuning.loss import (
 from asmc_jax.tuning.space import (
     DEFAULT_RANGES,
     PIN_TOL,
+    TUNED_FIELDS,
     GainSpace,
+    controller_of,
     gains_from_theta,
     gains_json,
     theta_from_gains,
 )
 
 __all__ = [
-    "DEFAULT_RANGES", "DTYPES", "PIN_TOL", "PROFILES", "REDUCTIONS", "STREAMS", "TRANSFORMS", "GainSpace",
-    "LossData", "LossSpec", "TuneConfig", "apply_profile", "evaluate", "gains_from_theta", "gains_json",
+    "DEFAULT_RANGES", "DTYPES", "PIN_TOL", "PROFILES", "REDUCTIONS", "STREAMS", "TRANSFORMS", "TUNED_FIELDS", "GainSpace",
+    "LossData", "LossSpec", "TuneConfig", "apply_profile", "controller_of", "evaluate", "gains_from_theta", "gains_json",
     "load_config", "log_ratios", "loss_and_grad", "make_loss_data", "n_worst", "noise_seeds", "normalisation",
     "profiled_batch", "reduce_losses", "reduce_terms", "reduce_weights", "sample_batch", "scenario_loss",
     "scenario_terms", "theta_from_gains",

@@ -40,7 +40,7 @@ def _compiled_population():
 
 
 def population_losses(thetas, data, spec):
-    """Loss J of each candidate, thetas (P, 4, 3) -> (P,), and diverged counts (P,) (compiled on first use)."""
+    """Loss J of each candidate, thetas (P, n, 3) -> (P,), and diverged counts (P,) (compiled on first use)."""
     return _compiled_population()(thetas, data, spec)
 
 
@@ -65,7 +65,7 @@ def run(cfg: tn.TuneConfig, mj_model, out_dir, generations: int = 60, popsize: i
     with progress(generations, "cma-es", "gen") as bar:
         for g in range(generations):
             xs = es.ask()
-            thetas = tune.replicate(jnp.asarray(np.reshape(xs, (-1, 4, 3)), dtype), prob.train)
+            thetas = tune.replicate(jnp.asarray(np.reshape(xs, (-1,) + prob.theta0.shape), dtype), prob.train)
             losses, n_bad = population_losses(thetas, prob.train, spec)
             losses = np.asarray(losses, np.float64)
             # cma minimises; a non-finite loss (should not happen: diverged scenarios are penalised) is worst
@@ -77,10 +77,10 @@ def run(cfg: tn.TuneConfig, mj_model, out_dir, generations: int = 60, popsize: i
             gens.append({"generation": g, "rollouts": (g + 1) * len(xs) * cfg.n_train, "popsize": len(xs),
                          "best_loss": float(fit[i]), "mean_loss": float(np.mean(fit[np.isfinite(fit)])) if np.isfinite(fit).any() else None,
                          "best_so_far": best, "n_diverged_best": int(np.asarray(n_bad)[i]),
-                         "best_gains": tn.gains_json(best_x.reshape(4, 3))})
+                         "best_gains": tn.gains_json(best_x.reshape(prob.theta0.shape))})
             bar.set_postfix(best=f"{best:.4g}")
             bar.update(1)
-    theta_best = best_x.reshape(4, 3)
+    theta_best = best_x.reshape(prob.theta0.shape)
     val_loss = float(tune.eval_fn(tune.replicate(jnp.asarray(theta_best, dtype), prob.val), prob.val, spec)["loss"])
     record = {"config": cfg.to_json(), "command": command, "commit": tune.git_commit(),
               "device": f"{device.platform}: {device.device_kind}", "popsize": gens[0]["popsize"], "sigma0": sigma0,

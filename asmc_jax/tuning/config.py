@@ -11,11 +11,11 @@ import math
 
 import jax.numpy as jnp
 
-from asmc_jax.control.controller import GAIN_FIELDS, make_gains, paper_gains
+from asmc_jax.control.controller import BOUNDED_DEFAULTS, GAIN_FIELDS, make_bounded_gains, make_gains, paper_gains
 from asmc_jax.errors import InputError
 from asmc_jax.scenario.scenarios import SamplingConfig, ScenarioError
 from asmc_jax.sim.step import SimConfig
-from asmc_jax.tuning.space import DEFAULT_RANGES, GainSpace
+from asmc_jax.tuning.space import DEFAULT_RANGES, TUNED_FIELDS, GainSpace
 
 PROFILES = ("ideal", "realistic")
 REDUCTIONS = ("mean", "cvar", "budget")
@@ -75,8 +75,12 @@ class TuneConfig:
         gradient norm of 5e15 in float32 over 0.5 s, from one scenario; the sensitivity of a stick-slip
         transition of the stiff Coulomb friction) would otherwise set the whole step's direction.
       val_every: iterations between validation evaluations.
-      initial_gains: {"b", "h", "psi", "sigma"}: numbers or lists of 3 (default: the paper's).
-      ranges: {"b": [lo, hi], ...} search ranges (default ``DEFAULT_RANGES``).
+      controller: the law tuned, "asmc" (default: the paper's; theta (4, 3)) or "basmc" (the bounded law:
+        also leak and dead_zone, theta (6, 3); z_floor and tau_max held at their defaults, ``space``).
+        The loss is normalised at the paper's ASMC gains under either.
+      initial_gains: {"b", "h", "psi", "sigma"} (basmc: and "leak", "dead_zone"): numbers or lists of 3
+        (default: the paper's; basmc: ``controller.bounded_gains``'s).
+      ranges: {"b": [lo, hi], ...} search ranges of the controller's tuned fields (default ``DEFAULT_RANGES``).
       dtype: "float32" (default) or "float64".
     """
 
@@ -111,6 +115,7 @@ class TuneConfig:
     initial_gains: dict | None = None
     ranges: dict | None = None
     dtype: str = "float32"
+    controller: str = "asmc"
 
     def __post_init__(self):
         w = "tune"
@@ -147,8 +152,10 @@ class TuneConfig:
             raise InputError(f"{w}.dtype: must be one of {list(DTYPES)}, got {self.dtype!r}")
         if not isinstance(self.sampling, SamplingConfig):
             raise InputError(f"{w}.sampling: must be a SamplingConfig")
-        object.__setattr__(self, "ranges", _ranges(self.ranges))
-        object.__setattr__(self, "initial_gains", _initial(self.initial_gains, self.ranges))
+        if not isinstance(self.controller, str) or self.controller not in TUNED_FIELDS:
+            raise InputError(f"{w}.controller: must be one of {list(TUNED_FIELDS)}, got {self.controller!r}")
+        object.__setattr__(self, "ranges", _ranges(self.ranges, self.controller))
+        object.__setattr__(self, "initial_gains", _initial(self.initial_gains, self.ranges, self.controller))
         self.sim()  # the horizon must be a whole number of control periods
 
     def sim(self) -> SimConfig:
@@ -159,7 +166,7 @@ class TuneConfig:
             raise InputError(f"tune: {exc}") from None
 
     def space(self) -> "GainSpace":
-        return GainSpace.from_ranges(self.ranges)
+        return GainSpace.from_ranges(self.ranges, self.controller)
 
     def to_json(self) -> dict:
         d = dataclasses.asdict(self)
@@ -188,12 +195,14 @@ class TuneConfig:
         return cls(**kw)
 
 
-def _ranges(ranges) -> dict:
-    out = dict(DEFAULT_RANGES)
+def _ranges(ranges, controller: str = "asmc") -> dict:
+    fields = TUNED_FIELDS[controller]
+    out = {k: DEFAULT_RANGES[k] for k in fields}
     if ranges is None:
         return out
-    if not isinstance(ranges, dict) or set(ranges) - set(GAIN_FIELDS):
-        raise InputError(f"tune.ranges: must be an object with keys from {list(GAIN_FIELDS)}, got {ranges!r}")
+    if not isinstance(ranges, dict) or set(ranges) - set(fields):
+        raise InputError(f"tune.ranges: must be an object with keys from {list(fields)}"
+                         + ("" if controller == "asmc" else f" (controller {controller!r})") + f", got {ranges!r}")
     for k, v in ranges.items():
         if (not isinstance(v, (list, tuple)) or len(v) != 2
                 or any(isinstance(x, bool) or not isinstance(x, (int, float)) or not math.isfinite(x) for x in v)
@@ -203,23 +212,33 @@ def _ranges(ranges) -> dict:
     return out
 
 
-def _initial(initial, ranges) -> dict:
+def _initial(initial, ranges, controller: str = "asmc") -> dict:
+    fields = TUNED_FIELDS[controller]
     if initial is None:
         g = paper_gains("tanh").to_json()
+        if controller == "basmc":
+            g.update({k: [float(BOUNDED_DEFAULTS[k])] * 3 for k in fields[len(GAIN_FIELDS):]})
     else:
-        if not isinstance(initial, dict) or set(initial) != set(GAIN_FIELDS):
-            raise InputError(f"tune.initial_gains: must be an object with exactly the keys {list(GAIN_FIELDS)}")
-        for k in GAIN_FIELDS:  # make_gains would take the string "15" (np.asarray converts it) or a bool
+        if not isinstance(initial, dict) or set(initial) != set(fields):
+            raise InputError(f"tune.initial_gains: must be an object with exactly the keys {list(fields)}"
+                             + ("" if controller == "asmc" else f" (controller {controller!r})"))
+        for k in fields:  # make_gains would take the string "15" (np.asarray converts it) or a bool
             v = initial[k]
             items = v if isinstance(v, (list, tuple)) else [v]
             if any(isinstance(x, bool) or not isinstance(x, (int, float)) for x in items):
                 raise InputError(f"tune.initial_gains.{k}: must be a number or a list of 3 numbers, got {v!r}")
-        g = make_gains(*(initial[k] for k in GAIN_FIELDS), "tanh", where="tune.initial_gains").to_json()
-    for k in GAIN_FIELDS:
+        if controller == "asmc":
+            g = make_gains(*(initial[k] for k in GAIN_FIELDS), "tanh", where="tune.initial_gains").to_json()
+        else:
+            held = {k: v for k, v in BOUNDED_DEFAULTS.items() if k not in fields}
+            g = make_bounded_gains(**{k: initial[k] for k in fields}, **held, saturation="tanh",
+                                   where="tune.initial_gains").to_json()
+    for k in fields:
         lo, hi = ranges[k]
         if any(not lo <= x <= hi for x in g[k]):
-            raise InputError(f"tune.initial_gains.{k}: must lie in the search range [{lo:g}, {hi:g}], got {g[k]}")
-    return {k: g[k] for k in GAIN_FIELDS}
+            zero = " (a tuned gain is log-parametrised: 0 is not allowed)" if any(x == 0 for x in g[k]) else ""
+            raise InputError(f"tune.initial_gains.{k}: must lie in the search range [{lo:g}, {hi:g}], got {g[k]}{zero}")
+    return {k: g[k] for k in fields}
 
 
 def load_config(path) -> TuneConfig:

@@ -63,7 +63,7 @@ def eval_fn(theta, data, spec):
 
 def train_step(theta, opt_state, data, lo, hi, spec, lr, clip):
     """(theta, opt_state) -> (theta', opt_state', loss at theta, |grad| at theta, aux); aux holds the
-    per-scenario losses, terms and bad flags, and the gradient dJ/dtheta (4, 3) itself."""
+    per-scenario losses, terms and bad flags, and the gradient dJ/dtheta (theta's shape) itself."""
     return compiled("train")(theta, opt_state, data, lo, hi, spec, lr, clip)
 
 
@@ -95,6 +95,7 @@ def prepare(cfg: tn.TuneConfig, mj_model, log=print) -> Problem:
     # alongside it, as the outputs are: otherwise a second call, fed outputs of the first, compiles again.
     train = tn.make_loss_data(mj_model, train_sc, spec, dtype, weights)
     val = tn.make_loss_data(mj_model, val_sc, spec, dtype, weights)
+    # the reference is the paper's ASMC gains under either controller (a basmc run is measured against it)
     theta_paper = replicate(jnp.asarray(tn.theta_from_gains(paper_gains("tanh")), dtype), train)
     log(f"tune: normalising at the paper's gains on {cfg.n_train} training scenarios x {cfg.horizon:g} s "
         f"(compiling the forward rollout)...")
@@ -113,7 +114,7 @@ def prepare(cfg: tn.TuneConfig, mj_model, log=print) -> Problem:
     train = dataclasses.replace(train, norm=replicate(jnp.asarray(norm_train, dtype), train))
     val = dataclasses.replace(val, norm=replicate(jnp.asarray(norm_val, dtype), val))
     norm = norm_train.mean(axis=0)
-    theta0 = tn.theta_from_gains(cfg.initial_gains)
+    theta0 = tn.theta_from_gains(cfg.initial_gains, cfg.controller)
     return Problem(cfg, spec, dtype, train, val, theta0, cfg.space(), norm, [s.name for s in train_sc],
                    [s.name for s in val_sc])
 
@@ -299,7 +300,7 @@ def memory_estimate(cfg: tn.TuneConfig, mj_model) -> dict:
     spec = tn.LossSpec.from_config(cfg)
     dtype = tn.DTYPES[cfg.dtype]
     data = tn.make_loss_data(mj_model, tn.profiled_batch(cfg, "train", cfg.n_train), spec, dtype)
-    theta = jnp.asarray(tn.theta_from_gains(cfg.initial_gains), dtype)
+    theta = jnp.asarray(tn.theta_from_gains(cfg.initial_gains, cfg.controller), dtype)
     opt_state = make_optimizer(cfg.lr, cfg.clip).init(theta)
     lo = hi = theta
     executable = compiled("train").lower(theta, opt_state, data, lo, hi, spec, cfg.lr, cfg.clip).compile()

@@ -1,6 +1,7 @@
 """The tuning loss and its gradient, over a batch of scenarios rolled out in MJX.
 
-The 12 gains are tuned as theta = log(gains), shape (4, 3) (``asmc_jax.tuning.space``). Loss over a batch of scenarios i = 1..N (per-scenario terms t_i,k from the rollout's
+The gains are tuned as theta = log(gains), shape (4, 3) for "asmc" or (6, 3) for "basmc" (``asmc_jax.tuning.space``;
+the rollout's controller follows theta's rows). Loss over a batch of scenarios i = 1..N (per-scenario terms t_i,k from the rollout's
 ``metrics.Accumulator``: k = ise_p, tau_sq, tau_tv), with one of two per-scenario transforms:
 
     "linear":  l_i = w_e ise_p,i / ref_e + w_tau tau_sq,i / ref_tau + w_c tau_tv,i / ref_c
@@ -38,7 +39,7 @@ non-finite term) scores ``divergence_penalty`` (linear; log: sum_k w_k log(diver
 zero gradient.
 
 Gradients: one reverse pass through the batch. ``jax.vjp`` of the batch's terms (N, 3) with respect to
-a per-scenario copy of theta (N, 4, 3) runs the rollouts forward; J is a function of the terms matrix
+a per-scenario copy of theta (N, n, 3) runs the rollouts forward; J is a function of the terms matrix
 alone (``reduce_terms``), so dJ/dterms is cheap; the pullback of dJ/dterms gives each scenario's
 contribution c_i to dJ/dtheta (for "mean", c_i = grad l_i / N; for "cvar" the subgradient, 1/k on the
 worst k). A diverged scenario's contribution is masked with ``jnp.where`` so its NaNs cannot reach the
@@ -216,7 +217,7 @@ def evaluate(theta, data: LossData, spec: LossSpec):
 
 
 def loss_and_grad(theta, data: LossData, spec: LossSpec):
-    """(J, dJ/dtheta (4, 3), aux): one forward and one reverse pass through the batch (module doc), with
+    """(J, dJ/dtheta (theta's shape), aux): one forward and one reverse pass through the batch (module doc), with
     each scenario's contribution masked where it is bad or non-finite and clipped."""
     n = data.norm.shape[0]
     thetas = jnp.broadcast_to(theta, (n,) + theta.shape)
