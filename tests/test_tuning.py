@@ -376,3 +376,128 @@ def test_cmaes_comparison_counts_rollouts_with_negative_losses():
     c = compare_runs(cma, grad)
     assert c["grad_rollouts_to_reach"] == 16 and c["cmaes_rollouts"] == 128 and c["ratio"] == 16 / 128
     assert c["cmaes_rollouts_to_within_0.1pct"] == 96 and c["meets_one_fifth"] and c["same_config"]
+
+
+# ------------------------------------------------------------------ the bounded law ("basmc") in the tuner
+
+BASMC_PAPER = {"b": 15, "h": 0.1, "psi": 60, "sigma": 1}
+
+
+def test_asmc_theta_shape_and_values_unchanged():
+    """The default controller's gain space is the paper's (4, 3) log-gains, its gains JSON has no controller key."""
+    cfg = _tiny_config()
+    assert cfg.controller == "asmc" and set(cfg.ranges) == set(cfg.initial_gains) == {"b", "h", "psi", "sigma"}
+    theta = tn.theta_from_gains(cfg.initial_gains)
+    np.testing.assert_array_equal(theta, np.log(np.array([[15.0] * 3, [0.1] * 3, [60.0] * 3, [1.0] * 3])))
+    space = cfg.space()
+    assert space.lo.shape == space.hi.shape == (4, 3) and space.fields == ("b", "h", "psi", "sigma")
+    np.testing.assert_array_equal(space.lo[:, 0], np.log([1.0, 1e-3, 1.0, 1e-2]))
+    assert set(tn.gains_json(theta)) == {"b", "h", "psi", "sigma", "saturation"}
+    assert type(tn.gains_from_theta(jnp.asarray(theta))).__name__ == "Gains"
+
+
+def test_basmc_theta_round_trips_through_load_gains(tmp_path):
+    from asmc_jax.control import controller
+
+    cfg = _tiny_config(controller="basmc", initial_gains={**BASMC_PAPER, "leak": [0.01, 0.02, 0.5], "dead_zone": 2e-3})
+    theta = tn.theta_from_gains(cfg.initial_gains, "basmc")
+    assert theta.shape == (6, 3) and cfg.space().lo.shape == (6, 3) and tn.controller_of(theta) == "basmc"
+    g = tn.gains_json(theta)
+    assert g["controller"] == "basmc" and g["z_floor"] == [0.0] * 3 and g["tau_max"] == [3.7, 0.92, 0.25]
+    (tmp_path / "gains.json").write_text(json.dumps(g))
+    loaded = controller.load_gains(tmp_path / "gains.json", controller="basmc")
+    assert isinstance(loaded, controller.BoundedGains) and loaded.saturation == "tanh"
+    np.testing.assert_allclose(loaded.leak, [0.01, 0.02, 0.5], rtol=1e-12)
+    np.testing.assert_allclose(tn.theta_from_gains(loaded), theta, rtol=0, atol=1e-12)
+    assert loaded.to_json() == g
+    traced = tn.gains_from_theta(jnp.asarray(theta))
+    assert isinstance(traced, controller.BoundedGains)
+    np.testing.assert_allclose(np.asarray(traced.tau_max), [3.7, 0.92, 0.25], rtol=1e-6)
+    # the default start is basmc's defaults
+    assert _tiny_config(controller="basmc").initial_gains["leak"] == [0.005] * 3
+
+
+@pytest.mark.parametrize("over, message", [
+    ({"controller": "ctc"}, "tune.controller: must be one of ['asmc', 'basmc'], got 'ctc'"),
+    ({"controller": "basmc", "initial_gains": {**BASMC_PAPER, "leak": 0, "dead_zone": 1e-3}},
+     "tune.initial_gains.leak: must lie in the search range [0.0001, 1], got [0.0, 0.0, 0.0] (a tuned gain is log"),
+    ({"controller": "basmc", "initial_gains": {**BASMC_PAPER, "leak": -1, "dead_zone": 1e-3}},
+     "tune.initial_gains.leak: every entry must be >= 0 and finite"),
+    ({"controller": "basmc", "initial_gains": {**BASMC_PAPER, "leak": "0.1", "dead_zone": 1e-3}},
+     "tune.initial_gains.leak: must be a number or a list of 3 numbers"),
+    ({"controller": "basmc", "initial_gains": BASMC_PAPER}, "tune.initial_gains: must be an object with exactly the keys"),
+    ({"initial_gains": {**BASMC_PAPER, "leak": 0.1}}, "tune.initial_gains: must be an object with exactly the keys"),
+    ({"ranges": {"leak": [1e-3, 1]}}, "tune.ranges: must be an object with keys from ['b', 'h', 'psi', 'sigma'], got"),
+    ({"controller": "basmc", "ranges": {"tau_max": [1, 2]}}, "tune.ranges: must be an object with keys from"),
+    ({"controller": "basmc", "ranges": {"dead_zone": [0, 1]}}, "tune.ranges.dead_zone: must be [lo, hi] with 0 < lo < hi"),
+])
+def test_bad_basmc_config_is_a_one_line_error(over, message):
+    with pytest.raises(InputError) as exc:
+        _tiny_config(**over)
+    assert message in str(exc.value) and "\n" not in str(exc.value)
+
+
+def test_packaged_basmc_smoke_config():
+    from asmc_jax import data
+
+    cfg = tn.load_config(data.config_path("smoke_basmc"))
+    assert cfg.controller == "basmc" and cfg.space().lo.shape == (6, 3)
+
+
+def test_basmc_gradient_matches_central_differences_float64(mj_model):
+    """d J / d (log leak, log dead_zone) of the train step against central differences of the forward loss,
+    from a start where both matter over 0.1 s (a leak of 0.5 1/s, a dead-zone of 0.01 rad/s)."""
+    from asmc_jax.tuning import gradient as tune
+
+    with jax.enable_x64(True):
+        cfg = _tiny_config(controller="basmc", initial_gains={**BASMC_PAPER, "leak": 0.5, "dead_zone": 0.01})
+        prob = tune.prepare(cfg, mj_model, log=lambda m: None)
+        put = lambda x: jax.device_put(x, jax.devices()[0])
+        theta = put(jnp.asarray(prob.theta0, jnp.float64))
+        assert theta.shape == (6, 3)
+        opt_state = put(tune.make_optimizer(cfg.lr, cfg.clip).init(theta))
+        lo, hi = put(jnp.asarray(prob.space.lo)), put(jnp.asarray(prob.space.hi))
+        *_, aux = tune.train_step(theta, opt_state, prob.train, lo, hi, prob.spec, cfg.lr, cfg.clip)
+        grad = np.asarray(aux["grad"])
+        f = lambda th: float(tune.eval_fn(put(jnp.asarray(th)), prob.train, prob.spec)["loss"])
+        assert np.all(np.isfinite(grad))
+        eps = 1e-5
+        th0 = np.asarray(theta)
+        for row in (4, 5):  # leak, dead_zone
+            fd = np.zeros(3)
+            for j in range(3):
+                e = np.zeros_like(th0)
+                e[row, j] = eps
+                fd[j] = (f(th0 + e) - f(th0 - e)) / (2 * eps)
+            assert np.abs(fd).max() > 0
+            rel = np.abs(grad[row] - fd).max() / np.abs(fd).max()
+            assert rel < 1e-3, (row, rel, grad[row], fd)
+
+
+def test_heldout_report_takes_bounded_gains(tmp_path, monkeypatch):
+    """tune-report runs a basmc gains set under both saturations (``dataclasses.replace``) and records its JSON."""
+    import asmc_jax.drivers.engines
+    import asmc_jax.scenario.demand
+    from asmc_jax.control.controller import BoundedGains, bounded_gains
+    from asmc_jax.tuning import report
+
+    seen = []
+
+    def fake_engine(engine, mj_model, scen, gains, sim, log=print):
+        n = len(scen)
+        seen.append((type(gains).__name__, gains.saturation))
+        res = {"iae_p": np.full(n, 1e-3), "tau_rms": np.full(n, 0.2), "tau_tv": np.full(n, 100.0),
+               "diverged": np.zeros(n, bool), "ep_max_after_1s": np.full(n, 1e-4), "lost": np.zeros(n, bool),
+               "recovered": np.ones(n, bool)}
+        return res, None, 0.0
+
+    monkeypatch.setattr(asmc_jax.drivers.engines, "run_engine", fake_engine)
+    monkeypatch.setattr(asmc_jax.scenario.demand, "demand", lambda m, scen, sim: {
+        "demand_ratio": np.full(len(scen), 0.5), "feasible": np.ones(len(scen), bool)})
+    g = bounded_gains("tanh")
+    assert isinstance(report.dataclasses.replace(g, saturation="sat"), BoundedGains)
+    content = report.run(tmp_path, None, {"bounded": g}, n=2, horizon=0.1, log=lambda m: None)
+    assert ("BoundedGains", "tanh") in seen and ("BoundedGains", "sat") in seen
+    rows = {(r["gains"], r["saturation"]): r for r in content["table"]}
+    vals = rows[("bounded", "sat")]["gain_values"]
+    assert vals["controller"] == "basmc" and vals["saturation"] == "sat" and vals["tau_max"] == [3.7, 0.92, 0.25]
