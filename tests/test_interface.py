@@ -164,6 +164,23 @@ def test_control_period_is_one_per_run():
                                     Scenario("b", overrides={"control_period": 1e-3})])
 
 
+def test_delay_as_long_as_the_run_is_refused(tmp_path, capsys):
+    """100 control steps: a delay of 99 still lets the last command through, 100 never would."""
+    sim = rollout.SimConfig(horizon=0.1)
+    assert interface.resolve_sim(sim, [Scenario("ok", overrides={"delay_steps": 99})]) is sim
+    with pytest.raises(InputError) as exc:
+        interface.resolve_sim(sim, [Scenario("late", overrides={"delay_steps": 100})])
+    assert str(exc.value) == ("scenario 'late': field 'delay_steps' must be shorter than the run "
+                              "(100 control periods of 0.001 s), got 100")
+    from asmc_jax import cli
+
+    path = tmp_path / "late.json"
+    path.write_text('[{"name": "late", "delay_steps": 500}]')
+    assert cli.main(["validate", "--scenarios", str(path), "--horizon", "0.3", "--out", str(tmp_path / "o")]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("asmc: error: scenario 'late': field 'delay_steps' must be shorter") and err.count("\n") == 1
+
+
 # ---------------------------------------------------------------------------------------------------
 # Closed loop: one float64 MJX rollout and one C MuJoCo run of the same mixed batch.
 

@@ -191,17 +191,22 @@ def params_batch(values: list[dict], seeds: list[int], dtype=np.float32) -> Inte
 
 
 def resolve_sim(sim, scenarios):
-    """``sim`` with the control period the scenarios name (all alike), or ``sim`` when none names one."""
+    """``sim`` with the control period the scenarios name (all alike), or ``sim`` when none names one; a
+    scenario whose delay is as long as the run is an error."""
     periods = {s.interface_values()["control_period"] for s in scenarios} - {None}
     if len(periods) > 1:
         raise InputError(f"scenarios: field 'control_period' differs between scenarios ({sorted(periods)} s); "
                          "one run has one control period (it sets the time grid)")
-    if not periods:
-        return sim
-    period = periods.pop()
-    if math.isclose(period, sim.control_period, rel_tol=1e-12):
-        return sim
-    return dataclasses.replace(sim, control_period=period)
+    if periods:
+        period = periods.pop()
+        if not math.isclose(period, sim.control_period, rel_tol=1e-12):
+            sim = dataclasses.replace(sim, control_period=period)
+    for sc in scenarios:  # a delay as long as the run: no command would ever reach the plant
+        delay = sc.interface_values()["delay_steps"]
+        if delay >= sim.n_steps:
+            raise InputError(f"scenario {sc.name!r}: field 'delay_steps' must be shorter than the run "
+                             f"({sim.n_steps} control periods of {sim.control_period:g} s), got {delay}")
+    return sim
 
 
 def buffer_length(iface: InterfaceParams | None) -> int:
