@@ -199,9 +199,14 @@ class MJXDriver:
         return result, series
 
     def _broadcast(self, carry, size: int):
-        """The replicated carry as a batch of ``size`` identical carries, sharded like the plants."""
-        return jax.jit(lambda c: jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (size,) + x.shape), c),
-                       out_shardings=self.batch_sharding)(carry)
+        """The replicated carry as a batch of ``size`` identical carries, sharded like the plants (one compiled
+        broadcast per size, kept with the rollouts, not a new jit per call)."""
+        key = ("broadcast", size)
+        if key not in self._compiled:
+            self._compiled[key] = jax.jit(
+                lambda c: jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (size,) + x.shape), c),
+                out_shardings=self.batch_sharding)
+        return self._compiled[key](carry)
 
 
 @dataclasses.dataclass
