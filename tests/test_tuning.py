@@ -501,3 +501,77 @@ def test_heldout_report_takes_bounded_gains(tmp_path, monkeypatch):
     rows = {(r["gains"], r["saturation"]): r for r in content["table"]}
     vals = rows[("bounded", "sat")]["gain_values"]
     assert vals["controller"] == "basmc" and vals["saturation"] == "sat" and vals["tau_max"] == [3.7, 0.92, 0.25]
+
+
+# ------------------------------------------------------------- tail terms, forward mode, SMC (float64)
+
+
+def test_lost_penalty_against_numpy():
+    """The lost-path hinge of a batch of terms against its closed form, and its slope: ~0 well below the
+    threshold, ~1 per log unit of error well above it (never saturated), 3 log(penalty) where bad."""
+    from asmc_jax.tuning.loss import LOST_SHARPNESS, lost_penalty
+
+    horizon, tol = 10.0, 1e-3
+    terms = np.array([[1e-9 * horizon, 1.0, 1.0, 1e-5, 2e-5],      # tracked: every error 1e-5 .. 2e-5 m
+                      [1e-2 * horizon, 1.0, 1.0, 0.2, 0.1],        # lost: RMS 0.1 m, ends 0.2 and 0.1 m
+                      [np.nan, 1.0, 1.0, 0.0, 0.0]])
+    bad = np.array([False, False, True])
+    with jax.enable_x64(True):
+        got = np.asarray(lost_penalty(jnp.asarray(terms), jnp.asarray(bad), horizon, tol, 30.0))
+        e = np.stack([np.sqrt(terms[:2, 0] / horizon), terms[:2, 3], terms[:2, 4]], axis=1)
+        want = np.log1p(np.exp(LOST_SHARPNESS * np.log(e / tol))).sum(axis=1) / LOST_SHARPNESS
+        np.testing.assert_allclose(got[:2], want, rtol=1e-12)
+        assert got[2] == pytest.approx(3 * math.log(30.0))
+        assert got[0] < 1e-3 < 10 < got[1]
+        # d penalty / d log(end error): sigmoid(beta u), ~1 for the lost scenario
+        g = jax.grad(lambda x: lost_penalty(jnp.asarray(terms[1:2]).at[0, 4].set(jnp.exp(x)), jnp.asarray(bad[1:2]),
+                                            horizon, tol, 30.0)[0])(math.log(0.1))
+        assert 0.99 < float(g) <= 1.0
+
+
+def test_forward_mode_gradient_with_tail_terms_matches_central_differences(mj_model):
+    """The forward-mode gradient (one jvp per log-gain) of the budget loss with both tail terms on, against
+    central differences of the forward loss (the reverse-mode one is checked the same way above; forward
+    mode compiles in a third of its time, so this test uses it alone)."""
+    from asmc_jax.tuning import gradient as tune
+
+    with jax.enable_x64(True):
+        # no per-scenario clip: the tail terms make the scenario gradients larger than the default's 10
+        cfg = _tiny_config(transform="log", reduce="budget", log_cap=2.0, lost_weight=1.0, lost_tol=1e-5,
+                           tail_weight=1.0, cvar_alpha=0.5, gradient="forward", scenario_clip=1e9)
+        prob = tune.prepare(cfg, mj_model, log=lambda m: None)
+        put = lambda x: jax.device_put(x, jax.devices()[0])
+        theta = put(jnp.asarray(prob.theta0, jnp.float64) + 0.05)  # off the paper's gains: the terms are not 0
+        f = lambda th: float(tune.eval_fn(put(jnp.asarray(th)), prob.train, prob.spec)["loss"])
+        loss, grad, aux = jax.jit(tn.loss_and_grad, static_argnames="spec")(theta, prob.train, prob.spec)
+        grad = np.asarray(grad)
+        assert float(loss) == pytest.approx(f(np.asarray(theta)), rel=1e-12)
+        # the lost-path term is live: the end errors sit above lost_tol = 10 um in this short run
+        assert np.asarray(aux["ends"]).max() > 1e-5
+        eps = 1e-5
+        th0 = np.asarray(theta)
+        fd = np.zeros_like(th0)
+        for idx in np.ndindex(th0.shape):
+            e = np.zeros_like(th0)
+            e[idx] = eps
+            fd[idx] = (f(th0 + e) - f(th0 - e)) / (2 * eps)
+        rel = np.abs(grad - fd).max() / np.abs(fd).max()
+        assert rel < 1e-3, (rel, grad, fd)
+
+
+def test_smc_theta_round_trips_through_load_gains(tmp_path):
+    """The tuner's SMC space: theta (3, 3) of b, h, sigma from the baseline's defaults, psi held at 0, and
+    its gains file read back by load_gains as the same SMC gains."""
+    from asmc_jax.control import controller
+
+    cfg = _tiny_config(controller="smc")
+    theta = tn.theta_from_gains(cfg.initial_gains, "smc")
+    d = controller.default_gains("smc")
+    np.testing.assert_allclose(np.exp(theta), np.stack([d.b, d.h, d.sigma]), rtol=1e-12)
+    g = tn.gains_from_theta(jnp.asarray(theta))
+    assert g.controller == "smc" and np.all(np.asarray(g.psi) == 0)
+    path = tmp_path / "smc.json"
+    path.write_text(json.dumps(tn.gains_json(theta)))
+    back = controller.load_gains(str(path))
+    assert back.controller == "smc" and back.saturation == "tanh"
+    np.testing.assert_allclose(np.asarray(back.sigma), d.sigma, rtol=1e-12)

@@ -11,7 +11,14 @@ import math
 
 import jax.numpy as jnp
 
-from asmc_jax.control.controller import BOUNDED_DEFAULTS, GAIN_FIELDS, make_bounded_gains, make_gains, paper_gains
+from asmc_jax.control.controller import (
+    BOUNDED_DEFAULTS,
+    GAIN_FIELDS,
+    default_gains,
+    make_bounded_gains,
+    make_gains,
+    paper_gains,
+)
 from asmc_jax.errors import InputError
 from asmc_jax.scenario.scenarios import SamplingConfig, ScenarioError
 from asmc_jax.sim.step import SimConfig
@@ -19,6 +26,7 @@ from asmc_jax.tuning.space import DEFAULT_RANGES, TUNED_FIELDS, GainSpace
 
 PROFILES = ("ideal", "realistic")
 REDUCTIONS = ("mean", "cvar", "budget")
+GRADIENTS = ("reverse", "forward")
 TRANSFORMS = ("linear", "log")
 DTYPES = {"float32": jnp.float32, "float64": jnp.float64}
 
@@ -64,6 +72,13 @@ class TuneConfig:
         log-ratios held to a budget (module doc).
       budget_weight, budget_tau, budget_c: mu, B_tau and B_c of "budget" (B: ratios to the paper's gains).
       log_cap: null (default) or c > 0: each log-ratio x becomes c tanh(x / c) (``log_ratios``; log only).
+      lost_weight, lost_tol: weight (>= 0; default 0, off) of the lost-path penalty, and its threshold, m
+        (default 1 mm): a smooth hinge on the log of the run's RMS tracking error and of e_p at the end
+        of the hold at A and at the end, each against lost_tol (``loss.lost_penalty``; never capped).
+      tail_weight: weight (>= 0; default 0, off) of the CVaR (over the worst ceil(cvar_alpha N)
+        scenarios) of the uncapped tracking log-ratio, added to the loss.
+      gradient: "reverse" (default: one vjp through the checkpointed rollout) or "forward" (one jvp per
+        tuned parameter, in one pass: no reverse sweep, no checkpoints; ``loss.loss_and_grad``).
       time_chunk_steps: control steps per ``jax.checkpoint`` chunk (the largest divisor of the horizon's
         steps not above it is used).
       remat_steps: also checkpoint every control step inside a chunk (less memory, ~1.3x compute).
@@ -75,9 +90,10 @@ class TuneConfig:
         gradient norm of 5e15 in float32 over 0.5 s, from one scenario; the sensitivity of a stick-slip
         transition of the stiff Coulomb friction) would otherwise set the whole step's direction.
       val_every: iterations between validation evaluations.
-      controller: the law tuned, "asmc" (default: the paper's; theta (4, 3)) or "basmc" (the bounded law:
-        also leak and dead_zone, theta (6, 3); z_floor and tau_max held at their defaults, ``space``).
-        The loss is normalised at the paper's ASMC gains under either.
+      controller: the law tuned, "asmc" (default: the paper's; theta (4, 3)), "basmc" (the bounded law:
+        also leak and dead_zone, theta (6, 3); z_floor and tau_max held at their defaults, ``space``) or
+        "smc" (the fixed-gain baseline: b, h, sigma, theta (3, 3); from ``default_gains("smc")``).
+        The loss is normalised at the paper's ASMC gains under every one.
       initial_gains: {"b", "h", "psi", "sigma"} (basmc: and "leak", "dead_zone"): numbers or lists of 3
         (default: the paper's; basmc: ``controller.bounded_gains``'s).
       ranges: {"b": [lo, hi], ...} search ranges of the controller's tuned fields (default ``DEFAULT_RANGES``).
@@ -107,6 +123,10 @@ class TuneConfig:
     budget_tau: float = 1.0
     budget_c: float = 1.0
     log_cap: float | None = None
+    lost_weight: float = 0.0
+    lost_tol: float = 1e-3
+    tail_weight: float = 0.0
+    gradient: str = "reverse"
     time_chunk_steps: int = 100
     remat_steps: bool = False
     divergence_penalty: float = 30.0
@@ -141,6 +161,13 @@ class TuneConfig:
             _number(f"{w}.log_cap", self.log_cap, 0.0, lo_open=True)
             if self.transform != "log":
                 raise InputError(f"{w}.log_cap: needs transform 'log', got transform {self.transform!r}")
+        _number(f"{w}.lost_weight", self.lost_weight, 0.0)
+        _number(f"{w}.lost_tol", self.lost_tol, 0.0, lo_open=True)
+        _number(f"{w}.tail_weight", self.tail_weight, 0.0)
+        if self.tail_weight > 0 and self.transform != "log":
+            raise InputError(f"{w}.tail_weight: needs transform 'log', got transform {self.transform!r}")
+        if not isinstance(self.gradient, str) or self.gradient not in GRADIENTS:
+            raise InputError(f"{w}.gradient: must be one of {list(GRADIENTS)}, got {self.gradient!r}")
         if self.reduce == "budget" and self.transform != "log":
             raise InputError(f"{w}.reduce: 'budget' needs transform 'log', got transform {self.transform!r}")
         _number(f"{w}.divergence_penalty", self.divergence_penalty, 1.0 if self.transform == "log" else 0.0,
@@ -216,6 +243,9 @@ def _initial(initial, ranges, controller: str = "asmc") -> dict:
     fields = TUNED_FIELDS[controller]
     if initial is None:
         g = paper_gains("tanh").to_json()
+        if controller == "smc":
+            d = default_gains("smc")
+            g = make_gains(d.b, d.h, 0.0, d.sigma, "tanh", controller="smc").to_json()
         if controller == "basmc":
             g.update({k: [float(BOUNDED_DEFAULTS[k])] * 3 for k in fields[len(GAIN_FIELDS):]})
     else:
@@ -229,6 +259,9 @@ def _initial(initial, ranges, controller: str = "asmc") -> dict:
                 raise InputError(f"tune.initial_gains.{k}: must be a number or a list of 3 numbers, got {v!r}")
         if controller == "asmc":
             g = make_gains(*(initial[k] for k in GAIN_FIELDS), "tanh", where="tune.initial_gains").to_json()
+        elif controller == "smc":
+            g = make_gains(initial["b"], initial["h"], 0.0, initial["sigma"], "tanh", where="tune.initial_gains",
+                           controller="smc").to_json()
         else:
             held = {k: v for k, v in BOUNDED_DEFAULTS.items() if k not in fields}
             g = make_bounded_gains(**{k: initial[k] for k in fields}, **held, saturation="tanh",

@@ -25,6 +25,14 @@ training scenarios with a tau_sq log-ratio of 10 moves m_tau by 0.6, so the othe
 0.55x of the paper's torque, and the jumps of that one scenario in and out of windup dominate the
 training loss.
 
+Tail terms (added to J of any reduction; both off by default): ``lost_weight`` times the batch mean of
+``lost_penalty`` (a smooth hinge on the log of each scenario's RMS tracking error and of its e_p at the
+end of the hold at A and at the end, against ``lost_tol``), and ``tail_weight`` times the CVaR over the
+worst ceil(alpha N) of the uncapped tracking log-ratio log(ise_p,i / ref_i,e). The soft cap makes the
+budget blind to a lost scenario (tanh' ~ 0 at a log-ratio of 5); both tail terms grow with slope 1 per
+log unit there, and the lost-path one is absolute (an error of 10 mm costs whatever the paper's gains
+did on that scenario), so a gain change that loses a robot costs the loss what it costs the user.
+
 with ise_p = integral of |e_p|^2 dt (m^2 s), tau_sq = integral of |tau_c|^2 dt (N^2 m^2 s), tau_tv = the
 total variation of tau_c (chattering, N m). Both normalise at the paper's gains (tanh saturation):
 "linear" by the batch means ref_k of each term on the training batch, so every term is 1 at the paper's
@@ -38,7 +46,10 @@ dominated by a scenario whose terms are large. A scenario that diverges (``acc.d
 non-finite term) scores ``divergence_penalty`` (linear; log: sum_k w_k log(divergence_penalty)) with a
 zero gradient.
 
-Gradients: one reverse pass through the batch. ``jax.vjp`` of the batch's terms (N, 3) with respect to
+Gradients, ``gradient`` "forward": per scenario, one jvp per entry of theta (12 for asmc), vmapped so a
+single forward pass carries every tangent (``scenario_jacobian``); no reverse sweep, no checkpoints, and
+the chain rule through ``reduce_terms`` as below. Measured on CPU (2 scenarios x 0.1 s, float64): it
+compiles in a third of the reverse pass's time and runs 4x faster. "reverse" (default): one reverse pass through the batch. ``jax.vjp`` of the batch's terms (N, 3) with respect to
 a per-scenario copy of theta (N, n, 3) runs the rollouts forward; J is a function of the terms matrix
 alone (``reduce_terms``), so dJ/dterms is cheap; the pullback of dJ/dterms gives each scenario's
 contribution c_i to dJ/dtheta (for "mean", c_i = grad l_i / N; for "cvar" the subgradient, 1/k on the
@@ -67,17 +78,42 @@ from asmc_jax.drivers.mjx import MJXDriver
 from asmc_jax.errors import InputError
 from asmc_jax.scenario import plants
 from asmc_jax.scenario.scenarios import Scenario
+from asmc_jax.sim.metrics import safe_norm
 from asmc_jax.sim.scan import checkpointed_rollout, chunk_length
 from asmc_jax.sim.step import Params, RefSample, SimConfig
 from asmc_jax.tuning.config import TuneConfig
 from asmc_jax.tuning.space import gains_from_theta
 
+#: Terms per scenario: the three the budget weighs (ise_p, tau_sq, tau_tv), then the tracking errors at
+#: the end of the hold at A and at the end (|e_p|, m) that the lost-path penalty reads.
+N_TERMS = 5
+#: Sharpness beta of the lost-path hinge softplus(beta u) / beta (u in log units): 0.05 of slope where
+#: the error is a fifth of lost_tol, 0.95 where it is 5 times it.
+LOST_SHARPNESS = 2.0
+
 
 def scenario_terms(acc) -> tuple[jax.Array, jax.Array]:
-    """(terms (3,): ise_p, tau_sq, tau_tv; bad: diverged or non-finite) of one scenario's accumulator."""
-    terms = jnp.stack([acc.ise_p, acc.tau_sq, acc.tau_tv])
+    """(terms (``N_TERMS``,): ise_p, tau_sq, tau_tv, |e_p| at the end of the hold, |e_p| at the end; bad:
+    diverged or non-finite) of one scenario's accumulator."""
+    terms = jnp.stack([acc.ise_p, acc.tau_sq, acc.tau_tv, safe_norm(acc.ep_end_hold), safe_norm(acc.ep_end)])
     bad = acc.diverged | ~jnp.all(jnp.isfinite(terms))
     return terms, bad
+
+
+def lost_penalty(terms, bad, horizon_s: float, tol_m: float, penalty):
+    """Per-scenario lost-path penalty (N,) of a batch's terms (N, ``N_TERMS``): the sum over
+    u = log(e / tol) of softplus(beta u) / beta, for e the run's RMS tracking error sqrt(ise_p / horizon),
+    |e_p| at the end of the hold at A and |e_p| at the end, m (beta = ``LOST_SHARPNESS``). About 0 for a
+    scenario tracked well below ``tol_m``; for a lost one it grows as the log of its errors, with slope 1
+    in each: never saturated, so a gain change that loses a scenario costs, and its gradient says how to win
+    it back. A bad scenario scores 3 log(penalty) (zero gradient)."""
+    dt = terms.dtype
+    tiny = jnp.asarray(1e-30, dt)
+    safe = jnp.where(bad[:, None], jnp.ones_like(terms), terms)
+    errors = jnp.stack([jnp.sqrt(jnp.maximum(safe[:, 0], tiny) / horizon_s), safe[:, 3], safe[:, 4]], axis=1)
+    u = jnp.log(jnp.maximum(errors, tiny) / tol_m)
+    hinge = jnp.sum(jax.nn.softplus(LOST_SHARPNESS * u), axis=1) / LOST_SHARPNESS
+    return jnp.where(bad, 3 * jnp.log(jnp.asarray(penalty, dt)), hinge)
 
 
 def log_ratios(terms, bad, norm, penalty, cap=None):
@@ -144,7 +180,20 @@ def reduce_losses(losses, reduce: str, alpha: float):
 
 
 def reduce_terms(terms, bad, weights, norm, spec: "LossSpec"):
-    """(J, per-scenario losses (N,)) of a batch's terms (N, 3), bad (N,), norms (N, 3) (module doc)."""
+    """(J, per-scenario losses (N,)) of a batch's terms (N, ``N_TERMS``), bad (N,), norms (N, 3) (module
+    doc): the budget (or mean, or CVaR) of the first three, plus the tail terms where their weights are
+    set (``lost_weight`` times the batch mean of ``lost_penalty``, ``tail_weight`` times the CVaR of the
+    uncapped tracking log-ratio); the per-scenario losses are the first part's."""
+    j, losses = _reduce_main(terms[:, :3], bad, weights, norm, spec)
+    if spec.lost_weight > 0:
+        j = j + spec.lost_weight * jnp.mean(lost_penalty(terms, bad, spec.sim.horizon, spec.lost_tol, spec.penalty))
+    if spec.tail_weight > 0:
+        track = log_ratios(terms[:, :1], bad[:, None], norm[:, :1], spec.penalty)[:, 0]
+        j = j + spec.tail_weight * reduce_losses(track, "cvar", spec.alpha)
+    return j, losses
+
+
+def _reduce_main(terms, bad, weights, norm, spec: "LossSpec"):
     if spec.transform == "log":
         # the (N, 3) log-ratios once: the per-scenario losses and the budget's means both read them
         logs = log_ratios(terms, bad[:, None], norm, spec.penalty, spec.log_cap)
@@ -175,6 +224,10 @@ class LossSpec:
     budget_tau: float = 1.0
     budget_c: float = 1.0
     log_cap: float | None = None
+    lost_weight: float = 0.0
+    lost_tol: float = 1e-3
+    tail_weight: float = 0.0
+    gradient: str = "reverse"
 
     @classmethod
     def from_config(cls, cfg: TuneConfig) -> "LossSpec":
@@ -183,7 +236,9 @@ class LossSpec:
                    reduce=cfg.reduce, alpha=float(cfg.cvar_alpha), penalty=float(cfg.divergence_penalty),
                    scenario_clip=float(cfg.scenario_clip), transform=cfg.transform,
                    budget_weight=float(cfg.budget_weight), budget_tau=float(cfg.budget_tau), budget_c=float(cfg.budget_c),
-                   log_cap=None if cfg.log_cap is None else float(cfg.log_cap))
+                   log_cap=None if cfg.log_cap is None else float(cfg.log_cap),
+                   lost_weight=float(cfg.lost_weight), lost_tol=float(cfg.lost_tol),
+                   tail_weight=float(cfg.tail_weight), gradient=cfg.gradient)
 
 
 @jax.tree_util.register_dataclass
@@ -210,28 +265,52 @@ def scenario_rollout_terms(theta, data: LossData, plant, spec: LossSpec):
 
 
 def evaluate(theta, data: LossData, spec: LossSpec):
-    """Forward only: dict of J, per-scenario losses (N,), terms (N, 3) and bad (N,)."""
+    """Forward only: dict of J, per-scenario losses (N,), terms (N, 3) (ise_p, tau_sq, tau_tv), the end
+    errors (N, 2) (|e_p| at the end of the hold and at the end, m) and bad (N,)."""
     terms, bad = jax.vmap(lambda p: scenario_rollout_terms(theta, data, p, spec))(data.plant)
     loss, losses = reduce_terms(terms, bad, data.weights, data.norm, spec)
-    return dict(loss=loss, losses=losses, terms=terms, bad=bad)
+    return dict(loss=loss, losses=losses, terms=terms[:, :3], ends=terms[:, 3:], bad=bad)
+
+
+def scenario_jacobian(theta, data: LossData, plant, spec: LossSpec):
+    """(terms (``N_TERMS``,), bad, d terms / d theta (``N_TERMS``,) + theta.shape) of one scenario in
+    forward mode: one jvp per entry of theta, vmapped, so one pass carries every tangent beside the
+    primal state (which the vmap leaves unbatched: it is computed once). No reverse sweep, no stored
+    trajectory: memory is that of a forward rollout with theta.size extra copies of the carry."""
+    f = lambda th: scenario_rollout_terms(th, data, plant, spec)
+    basis = jnp.eye(theta.size, dtype=theta.dtype).reshape((theta.size,) + theta.shape)
+    push = lambda t: jax.jvp(f, (theta,), (t,), has_aux=True)
+    terms, tangents, bad = jax.vmap(push, out_axes=(None, 0, None))(basis)
+    return terms, bad, jnp.moveaxis(tangents, 0, -1).reshape(terms.shape + theta.shape)
 
 
 def loss_and_grad(theta, data: LossData, spec: LossSpec):
-    """(J, dJ/dtheta (theta's shape), aux): one forward and one reverse pass through the batch (module doc), with
-    each scenario's contribution masked where it is bad or non-finite and clipped."""
+    """(J, dJ/dtheta (theta's shape), aux): the batch's terms and their sensitivities, then the chain rule
+    through ``reduce_terms`` (module doc), with each scenario's contribution masked where it is bad or
+    non-finite and clipped. ``spec.gradient`` "reverse": one forward and one reverse pass (``jax.vjp``);
+    "forward": ``scenario_jacobian`` (the same gradient, to round-off)."""
     n = data.norm.shape[0]
-    thetas = jnp.broadcast_to(theta, (n,) + theta.shape)
-    batch = lambda ths: jax.vmap(lambda th, p: scenario_rollout_terms(th, data, p, spec))(ths, data.plant)
-    terms, pullback, bad = jax.vjp(batch, thetas, has_aux=True)
-    (loss, losses), d_terms = jax.value_and_grad(reduce_terms, has_aux=True)(terms, bad, data.weights, data.norm, spec)
-    d_terms = jnp.where(bad[:, None] | ~jnp.isfinite(d_terms), jnp.zeros_like(d_terms), d_terms)
-    (grads,) = pullback(d_terms)
+    reduce = jax.value_and_grad(reduce_terms, has_aux=True)
+    if spec.gradient == "forward":
+        terms, bad, jac = jax.vmap(lambda p: scenario_jacobian(theta, data, p, spec))(data.plant)
+        (loss, losses), d_terms = reduce(terms, bad, data.weights, data.norm, spec)
+        d_terms = jnp.where(bad[:, None] | ~jnp.isfinite(d_terms), jnp.zeros_like(d_terms), d_terms)
+        jac = jnp.where(jnp.isfinite(jac), jac, jnp.zeros_like(jac))
+        grads = jnp.einsum("ik,ik...->i...", d_terms, jac)
+    else:
+        thetas = jnp.broadcast_to(theta, (n,) + theta.shape)
+        batch = lambda ths: jax.vmap(lambda th, p: scenario_rollout_terms(th, data, p, spec))(ths, data.plant)
+        terms, pullback, bad = jax.vjp(batch, thetas, has_aux=True)
+        (loss, losses), d_terms = reduce(terms, bad, data.weights, data.norm, spec)
+        d_terms = jnp.where(bad[:, None] | ~jnp.isfinite(d_terms), jnp.zeros_like(d_terms), d_terms)
+        (grads,) = pullback(d_terms)
     grads = jnp.where(bad[:, None, None] | ~jnp.isfinite(grads), jnp.zeros_like(grads), grads)
     norms = n * jnp.sqrt(jnp.sum(grads**2, axis=(1, 2)))
     clipped = norms > spec.scenario_clip
     scale = jnp.where(clipped, spec.scenario_clip / jnp.where(clipped, norms, 1.0), 1.0)
     grad = jnp.sum(grads * scale[:, None, None], axis=0)
-    return loss, grad, dict(losses=losses, terms=terms, bad=bad, clipped=clipped, scenario_grad_norm=norms)
+    return loss, grad, dict(losses=losses, terms=terms[:, :3], ends=terms[:, 3:], bad=bad, clipped=clipped,
+                            scenario_grad_norm=norms)
 
 
 def make_loss_data(mj_model, scenarios: list[Scenario], spec: LossSpec, dtype, weights=(1.0, 1.0, 1.0),

@@ -8,8 +8,10 @@ in log space, i.e. within 1% of the bound's value).
            two fields are held at ``controller.BOUNDED_DEFAULTS``: z_floor (0 rad/s^2: a floor the leak pulls
            z_hat towards; 0 cannot be log-parametrised) and tau_max (the drive's rated torque, N m: a property
            of the hardware, not a tuning knob).
+  "smc"    rows b, h, sigma: shape (3, 3), the fixed-gain baseline (``Gains`` with controller "smc", psi = 0):
+           tuned by the same tuner, it is the fair comparison for the adaptive laws.
 
-The controller is read from theta's number of rows where it is not given (4: asmc, 6: basmc).
+The controller is read from theta's number of rows where it is not given (3: smc, 4: asmc, 6: basmc).
 """
 
 from __future__ import annotations
@@ -19,10 +21,16 @@ import dataclasses
 import jax.numpy as jnp
 import numpy as np
 
-from asmc_jax.control.controller import BOUNDED_DEFAULTS, CONTROLLERS, GAIN_FIELDS, BoundedGains, Gains
+from asmc_jax.control.controller import (
+    BOUNDED_DEFAULTS,
+    CONTROLLERS,
+    GAIN_FIELDS,
+    BoundedGains,
+    Gains,
+)
 
 #: The rows of theta for each tunable controller (module doc).
-TUNED_FIELDS = {"asmc": GAIN_FIELDS, "basmc": GAIN_FIELDS + ("leak", "dead_zone")}
+TUNED_FIELDS = {"asmc": GAIN_FIELDS, "basmc": GAIN_FIELDS + ("leak", "dead_zone"), "smc": ("b", "h", "sigma")}
 #: basmc's fields held at their defaults (``BOUNDED_DEFAULTS``), not tuned (module doc says why).
 HELD_FIELDS = ("z_floor", "tau_max")
 
@@ -66,7 +74,7 @@ class GainSpace:
 
 
 def controller_of(theta) -> str:
-    """The controller of a theta, from its number of rows (4: "asmc", 6: "basmc")."""
+    """The controller of a theta, from its number of rows (3: "smc", 4: "asmc", 6: "basmc")."""
     rows = {len(v): k for k, v in TUNED_FIELDS.items()}
     n = np.shape(theta)[0]
     if n not in rows:
@@ -95,6 +103,8 @@ def gains_from_theta(theta, saturation: str = "tanh", controller: str | None = N
     g = jnp.exp(theta)
     if controller == "asmc":
         return Gains(b=g[0], h=g[1], psi=g[2], sigma=g[3], saturation=saturation)
+    if controller == "smc":
+        return Gains(b=g[0], h=g[1], psi=jnp.zeros_like(g[0]), sigma=g[2], saturation=saturation, controller="smc")
     held = {k: jnp.broadcast_to(jnp.asarray(BOUNDED_DEFAULTS[k], g.dtype), (3,)) for k in HELD_FIELDS}
     return BoundedGains(b=g[0], h=g[1], psi=g[2], sigma=g[3], leak=g[4], dead_zone=g[5], **held,
                         saturation=saturation)
@@ -108,6 +118,8 @@ def gains_json(theta, saturation: str = "tanh", controller: str | None = None) -
     fields = TUNED_FIELDS[controller]
     if controller == "asmc":
         out = {k: [float(x) for x in g[r]] for r, k in enumerate(fields)}
+    elif controller == "smc":
+        out = {"controller": "smc"} | {k: [float(x) for x in g[r]] for r, k in enumerate(fields)}
     else:
         values = {k: g[r] for r, k in enumerate(fields)}
         values.update({k: np.broadcast_to(np.asarray(BOUNDED_DEFAULTS[k], np.float64), (3,)) for k in HELD_FIELDS})
