@@ -126,27 +126,37 @@ def curve_figure(record: dict, grad: dict | None, path) -> Path:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    from asmc_jax import style
     from asmc_jax.plots import save_figure
 
-    fig, ax = plt.subplots(figsize=(7, 4.2), constrained_layout=True)
+    fig, ax = plt.subplots(figsize=(8, 4.8), constrained_layout=True)
     g = record["generations"]
-    ax.plot([x["rollouts"] for x in g], [x["best_so_far"] for x in g], color="C3",
-            label=f"CMA-ES, best so far (population {record['popsize']})")
-    ax.plot([x["rollouts"] for x in g], [x["best_loss"] for x in g], ".", color="C3", alpha=0.4, ms=3,
-            label="CMA-ES, generation's best")
+    ax.plot([x["rollouts"] for x in g], [x["best_so_far"] for x in g], color=style.VERMILLION, linestyle="-",
+            label=f"CMA-ES training, best so far (population {record['popsize']})")
+    ax.plot([x["rollouts"] for x in g], [x["best_loss"] for x in g], ".", color=style.VERMILLION, alpha=0.4, ms=3,
+            label="CMA-ES training, generation's best")
+    if record.get("final_val_loss") is not None:  # validation of the final best candidate only
+        ax.plot([g[-1]["rollouts"]], [record["final_val_loss"]], "*", color=style.VERMILLION, ms=12, mec="black",
+                label=f"CMA-ES validation, final best: {record['final_val_loss']:.3g}")
     if grad is not None:
         h = [x for x in grad["history"] if x["loss"] is not None]
-        ax.plot([(x["iteration"] + 1) * grad["n_train"] for x in h], [x["loss"] for x in h], color="C0",
-                label="gradient (Adam), 1 rollout = 1 value-and-gradient")
+        ax.plot([(x["iteration"] + 1) * grad["n_train"] for x in h], [x["loss"] for x in h], color=style.BLUE,
+                linestyle="-", label="gradient (Adam) training, 1 rollout = 1 value-and-gradient")
+        v = [x for x in grad["history"] if x.get("val_loss") is not None]
+        if v:
+            ax.plot([(x["iteration"] + 1) * grad["n_train"] for x in v], [x["val_loss"] for x in v], "o--",
+                    color=style.BLUE, ms=4, mfc="white", label=f"gradient validation (last {v[-1]['val_loss']:.3g})")
     cfg = record["config"]
     ax.set_xscale("log")
     if cfg.get("transform", "linear") == "linear":
         ax.set_yscale("log")  # the log transform's J is a log-ratio, negative once better than the paper's
-    ax.set_xlabel("rollouts spent (scenario simulations)")
-    ax.set_ylabel("training loss J")
-    ax.set_title(f"loss against rollouts, {cfg['profile']} profile, {cfg['n_train']} scenarios x {cfg['horizon']:g} s")
+    ax.set_xlabel("rollouts spent on training (scenario simulations)")
+    ax.set_ylabel("loss J (lower is better)")
+    ax.set_title(f"training and validation loss against rollouts, {cfg['profile']} profile,\n"
+                 f"{cfg['n_train']} training / {cfg.get('n_val', '?')} validation scenarios x {cfg['horizon']:g} s",
+                 fontsize=10)
     ax.grid(True, which="both", alpha=0.3)
-    ax.legend()
+    ax.legend(fontsize=8)
     return save_figure(fig, Path(path))
 
 

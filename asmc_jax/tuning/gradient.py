@@ -272,6 +272,7 @@ def loss_figure(record: dict, path) -> Path:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    from asmc_jax import style
     from asmc_jax.plots import save_figure
 
     h = record["history"]
@@ -280,16 +281,18 @@ def loss_figure(record: dict, path) -> Path:
     val = [(e["iteration"], e["val_loss"]) for e in h if e.get("val_loss") is not None]
     cfg = record["config"]
     fig, ax = plt.subplots(figsize=(7, 4.2), constrained_layout=True)
-    ax.plot(it, loss, color="C0", label=f"training ({record['n_train']} scenarios)")
+    ax.plot(it, loss, color=style.BLUE, linestyle="-", label=f"training ({record['n_train']} scenarios)")
     if val:
-        ax.plot(*zip(*val), "o-", color="C1", ms=3, label=f"validation ({record['n_val']} scenarios)")
+        ax.plot(*zip(*val), "o--", color=style.VERMILLION, ms=3, label=f"validation ({record['n_val']} scenarios)")
     ax.set_xlabel("iteration")
     if cfg.get("transform", "linear") == "log":
-        ax.set_ylabel(f"loss J ({cfg['reduce']} of weighted log-ratios; 0 at the paper's gains)")
+        what = f"{cfg['reduce']} of weighted log-ratios; 0 at the paper's gains"
     else:
         ax.set_yscale("log")
-        ax.set_ylabel(f"loss J ({cfg['reduce']}; 1 per term at the paper's gains)")
-    ax.set_title(f"gain tuning, {cfg['profile']} profile, {cfg['horizon']:g} s horizon, seed {cfg['seed']}")
+        what = f"{cfg['reduce']}; 1 per term at the paper's gains"
+    ax.set_ylabel("loss J")
+    ax.set_title(f"gain tuning, {cfg['profile']} profile, {cfg['horizon']:g} s horizon, seed {cfg['seed']}\n"
+                 f"loss J: {what}", fontsize=10)
     ax.grid(True, which="both", alpha=0.3)
     ax.legend()
     return save_figure(fig, Path(path))
