@@ -1,11 +1,12 @@
-"""Figures of a run (asmc_jax.plots): every file written, a PNG of plausible size; input validated."""
+"""Figures of a run (asmc_jax.plots, asmc plot): every file written, a PNG of plausible size; the servo limits,
+the boundary layer and the spike annotation where they belong; no label cut off; input validated."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
-from asmc_jax import plots
+from asmc_jax import cli, plots, style
 
 N = 500
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
@@ -52,7 +53,7 @@ def _assert_png(path, min_bytes: int = 10_000):
 def test_run_figures_writes_pngs(tmp_path):
     paths = plots.run_figures(_series(), "test run (synthetic)", tmp_path / "figs", "case9")
     names = {p.name for p in paths}
-    expected = {f"case9_{k}.png" for k in ("torques", "path", "position", "velocity", "acceleration",
+    expected = {f"case9_{k}.png" for k in ("torques", "joints", "path", "position", "velocity", "acceleration",
                                           "orientation", "angle", "adaptation")}
     assert names == expected
     for p in paths:
@@ -63,8 +64,8 @@ def test_run_figures_writes_pngs(tmp_path):
 
 
 def test_run_figures_rewrites_existing_files(tmp_path):
-    first = plots.run_figures(_series(), "a", tmp_path, "r")
-    second = plots.run_figures(_series(scale=0.0), "b", tmp_path, "r")  # zero error: log panels must not fail
+    first = plots.run_figures(_series(200), "a", tmp_path, "r")
+    second = plots.run_figures(_series(200, scale=0.0), "b", tmp_path, "r")  # zero error: log panels must not fail
     assert first == second
     for p in second:
         _assert_png(p)
@@ -109,3 +110,120 @@ def test_comparison_figure_missing_key(tmp_path):
         plots.comparison_figure({"ok": _series(), "bad": bad}, tmp_path / "c.png")
     with pytest.raises(ValueError):
         plots.comparison_figure({}, tmp_path / "c.png")
+
+
+LIMIT = np.array([3.7, 0.92, 0.25])
+
+
+def _realistic(n: int = N) -> dict:
+    """_series with what the realistic profile saves: measurements, the command, gains, fault and limits,
+    and a t = 0 spike on tau_c as the singular start gives."""
+    s = _series(n)
+    rng = np.random.default_rng(1)
+    s["q_meas"] = s["q"] + 1e-5 * rng.standard_normal((n, 3))
+    s["qd_meas"] = s["qd"] + 1e-2 * rng.standard_normal((n, 3))
+    s["tau_c"] = s["tau_c"] + 0.02 * rng.standard_normal((n, 3))
+    s["tau_c"][0, 0] = -40.0  # the spike
+    s["tau_cmd"] = np.clip(s["tau_c"], -LIMIT, LIMIT)
+    s.update(gain_b=np.full(3, 15.0), gain_h=np.full(3, 0.1), lam=np.full(3, 0.5), fault_time=np.float64(2.0),
+             torque_limit=LIMIT, profile=np.str_("realistic"))
+    return s
+
+
+def test_torque_figure_limits_and_spike():
+    fig = plots.run_figure(_realistic(), "torques")
+    try:
+        axes = fig.axes
+        for j in range(3):
+            ax = axes[3 * j]  # (a) tau_c of joint j
+            ys = sorted(line.get_ydata()[0] for line in ax.lines  # horizontal black dotted: the servo limits
+                        if line.get_linestyle() == ":" and line.get_color() == style.BLACK
+                        and line.get_ydata()[0] == line.get_ydata()[1])
+            assert ys == pytest.approx([-LIMIT[j], LIMIT[j]]), (j, ys)
+            fault = [line.get_xdata()[0] for line in ax.lines if line.get_color() == style.PURPLE]
+            assert fault == [2.0]
+        lo, hi = axes[0].get_ylim()
+        assert lo > -5.0 and hi < 5.0  # scaled past the -40 N m spike at t = 0 ...
+        notes = " ".join(t.get_text() for t in axes[0].texts)
+        assert "off scale: -40" in notes and "singular start" in notes  # ... and the spike is named
+        assert style.overflow(fig) == {}
+    finally:
+        plots.plt.close(fig)
+
+
+def test_joint_figure_sliding_variable_and_band():
+    s = _realistic()
+    sv, e, ed = plots.sliding_variable(plots._validated(s, plots.RUN_KEYS, optional=plots.OPTIONAL_KEYS))
+    np.testing.assert_allclose(e, s["q_des"] - s["q_meas"])  # what the controller saw
+    np.testing.assert_allclose(sv, 15.0 * e + (s["qd_des"] - s["qd_meas"]))
+    fig = plots.run_figure(s, "joints")
+    try:
+        ax = fig.axes[2]  # (c) s of joint 1
+        band = ax.patches[0].get_path().get_extents().transformed(ax.patches[0].get_patch_transform())
+        assert (band.y0, band.y1) == pytest.approx((-0.1, 0.1))
+        assert any("|s| ≤ h" in t.get_text() for t in ax.texts)
+        assert style.overflow(fig) == {}
+    finally:
+        plots.plt.close(fig)
+
+
+def test_profile_figure(tmp_path):
+    out = plots.profile_figure(_series(200), _realistic(200), tmp_path / "case_profiles.png", "both profiles")
+    _assert_png(out)
+
+
+def test_palette_has_distinct_styles():
+    pairs = {(style.series(i)["color"], str(style.series(i)["linestyle"])) for i in range(7)}
+    assert len({c for c, _ in pairs}) == 7 and len({d for _, d in pairs}) == 7
+
+
+def test_sweep_envelope_is_a_density_above_thousands(tmp_path, monkeypatch):
+    figs = []
+    monkeypatch.setattr(plots, "save_figure", lambda fig, path: figs.append(fig) or path)
+    rng = np.random.default_rng(0)
+    n = plots.DENSITY_MIN_POINTS + 500
+    lam = rng.uniform(0.3, 1.0, (n, 3))
+    cols = {"diverged": np.zeros(n, bool), "ep_max_after_1s": 1e-3 / lam.min(1) * rng.uniform(0.5, 2, n),
+            "lambda1": lam[:, 0], "lambda2": lam[:, 1], "lambda3": lam[:, 2], "fault_time": np.zeros(n)}
+    plots.sweep_figures(cols, tmp_path)
+    from matplotlib.collections import PolyCollection
+
+    envelope = figs[1]
+    assert any(isinstance(c, PolyCollection) for c in envelope.axes[1].collections)  # hexbin, not 2,500 dots
+    for fig in figs:
+        assert style.overflow(fig) == {}
+        plots.plt.close(fig)
+
+
+def _npz(path, series):
+    np.savez(path, **series)
+    return path
+
+
+def test_plot_command_end_to_end(tmp_path, capsys):
+    a = _npz(tmp_path / "case9_mjx.npz", _series(200))
+    b = _npz(tmp_path / "case9_realistic_mjx.npz", _realistic(200))  # + the measurement figure
+    assert cli.main(["plot", str(a), str(b), "--out", str(tmp_path / "figs")]) == 0
+    made = sorted(p.name for p in (tmp_path / "figs").iterdir())
+    assert "errors.png" in made and "case9_realistic_mjx_measurement.png" in made
+    assert len(made) == 9 + 10 + 1
+    for name in made:
+        _assert_png(tmp_path / "figs" / name)
+
+
+@pytest.mark.parametrize("bad", ["missing", "foreign", "not_npz", "bad_shape"])
+def test_plot_command_bad_input_is_one_line(tmp_path, capsys, bad):
+    path = tmp_path / "run.npz"
+    if bad == "foreign":
+        np.savez(path, weights=np.zeros(3))
+    elif bad == "not_npz":
+        path.write_text("not an archive")
+    elif bad == "bad_shape":
+        s = _series()
+        s["q"] = s["q"][:, :2]
+        np.savez(path, **s)
+    capsys.readouterr()
+    code = cli.main(["plot", str(path), "--out", str(tmp_path / "figs")])
+    err = capsys.readouterr().err
+    assert code == 2 and err.startswith("asmc: error: plot: ") and err.count("\n") == 1, err
+    assert not (tmp_path / "figs").exists()

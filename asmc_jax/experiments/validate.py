@@ -25,6 +25,9 @@ Q_MAXDIFF_TOL = 1e-4
 METRIC_REL_TOL = 0.05
 SERIES_KEYS = ("t", "q", "qd", "q_des", "qd_des", "qdd_des", "p", "p_des", "tau_c", "tau_a", "z_hat",
                "qdd", "v", "v_des", "acc", "acc_des", "phi", "phi_des")
+#: Saved too where the engine records them: what the controller saw (q_meas, qd_meas: measured q and the
+#: estimated qdot, equal to q, qd on an ideal plant) and the command after delay and servo limit (tau_cmd).
+MEASURED_KEYS = ("q_meas", "qd_meas", "tau_cmd")
 
 
 def run_records(names, engine: str, result: dict) -> list[dict]:
@@ -70,9 +73,27 @@ def evaluate(mj_model, scenarios, gains, sim, engines, precision="float64", keep
     return records, cross, series, walls
 
 
-def write_series(out_dir: Path, names, engine: str, series: dict) -> None:
+def run_meta(scenarios: list[Scenario], gains: Gains) -> list[dict]:
+    """Per run, what its figures need beside the series (``asmc plot``): the gains' b (1/s) and h (rad/s)
+    that define s = B e + edot and its boundary layer, the fault (lam, fault_time, s), the servo limit
+    (N m, inf: none) and the profile's name. Controllers without a sliding surface (ctc): b, h NaN."""
+    b, h = (np.asarray(getattr(gains, k, np.full(3, np.nan)), np.float64) for k in ("b", "h"))
+    out = []
+    for s in scenarios:
+        lim = s.interface_values()["torque_limit"]
+        out.append({"gain_b": b, "gain_h": h,
+                    "lam": np.asarray(s.lam, np.float64), "fault_time": np.float64(s.fault_time),
+                    "torque_limit": np.full(3, np.inf) if lim is None else np.broadcast_to(np.asarray(lim, np.float64), (3,)),
+                    "profile": np.str_(s.profile), "controller": np.str_(gains.controller)})
+    return out
+
+
+def write_series(out_dir: Path, names, engine: str, series: dict, meta: list[dict] | None = None) -> None:
+    """``<name>_<engine>.npz`` per run: SERIES_KEYS, MEASURED_KEYS where recorded, and ``meta[i]`` (``run_meta``)."""
+    keys = SERIES_KEYS + tuple(k for k in MEASURED_KEYS if k in series)
     for i, name in enumerate(names):
-        write_npz_atomic(out_dir / f"{name}_{engine}.npz", **{k: np.asarray(series[k][i]) for k in SERIES_KEYS})
+        write_npz_atomic(out_dir / f"{name}_{engine}.npz", **{k: np.asarray(series[k][i]) for k in keys},
+                         **(meta[i] if meta else {}))
 
 
 def validate(out_dir: Path, mj_model, scenarios: list[Scenario], gains: Gains, sim: SimConfig,
@@ -90,7 +111,7 @@ def validate(out_dir: Path, mj_model, scenarios: list[Scenario], gains: Gains, s
                                 "worst_q_maxdiff": max(c["q_maxdiff"] for c in cross)}
     if save_series:
         for eng in engines:
-            write_series(out_dir, [s.name for s in scenarios], eng, series[eng])
+            write_series(out_dir, [s.name for s in scenarios], eng, series[eng], run_meta(scenarios, gains))
     write_json_atomic(out_dir / "metrics.json", content)
     log(f"wrote {out_dir}/metrics.json ({len(records)} records)")
     if cross is not None:

@@ -127,25 +127,54 @@ def markdown(content: dict) -> str:
     return "\n".join(lines) + "\n"
 
 
+#: the tuning targets as ratios to the paper's gains' median (report.md): iae_p <= 0.5, torque and chattering <= 1
+TARGETS = {"iae_p": 0.5, "tau_rms": 1.0, "tau_tv": 1.0}
+
+
 def figure(content: dict, path) -> Path:
+    """Box plots of METRICS per gains x saturation over the non-diverged runs, each box with its count of
+    diverged runs under it (they cannot be drawn: no finite metric), the paper's gains' median under the
+    same saturation (dotted) and the target (TARGETS x that median, dashed)."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    from asmc_jax import style
     from asmc_jax.plots import save_figure
 
     keys = [(r["gains"], r["saturation"]) for r in content["table"]]
-    fig, axes = plt.subplots(1, 3, figsize=(13, 4.2), constrained_layout=True)
-    for ax, k in zip(axes, METRICS):
-        data = [[x[k] for x in content["runs"] if (x["gains"], x["saturation"]) == key and not x["diverged"]]
-                for key in keys]
-        ax.boxplot(data, showfliers=True)
-        ax.set_xticks(range(1, len(keys) + 1), [f"{g}\n{s}" for g, s in keys], fontsize=8)
-        ax.set_yscale("log")
-        ax.set_ylabel(f"{k} ({UNITS[k]})")
-        ax.grid(True, which="both", axis="y", alpha=0.3)
-    fig.suptitle(f"{content['n']} held-out scenarios in C MuJoCo, {content['profile']} profile")
+    n_div = {(r["gains"], r["saturation"]): r["n_diverged"] for r in content["table"]}
+    paper = {r["saturation"]: r["median"] for r in content["table"] if r["gains"] == "paper"}
+    with style.context():
+        fig, axes = plt.subplots(1, 3, figsize=(14, 4.8), layout="constrained")
+        for ax, k in zip(axes, METRICS):
+            data = [[x[k] for x in content["runs"] if (x["gains"], x["saturation"]) == key and not x["diverged"]]
+                    for key in keys]
+            ax.boxplot([d if d else [np.nan] for d in data], showfliers=True,
+                       medianprops=dict(color=style.VERMILLION, linewidth=1.6),
+                       flierprops=dict(marker=".", markersize=3, markerfacecolor=style.GREY, markeredgecolor=style.GREY))
+            for x, (g, sat) in enumerate(keys, start=1):
+                ref = paper.get(sat, {}).get(k)
+                if ref:
+                    ax.plot([x - 0.42, x + 0.42], [ref, ref], **style.LIMIT,
+                            label="paper's gains, median (same saturation)" if x == 1 else None)
+                    ax.plot([x - 0.42, x + 0.42], [TARGETS[k] * ref] * 2, color=style.BLUE, linestyle="--",
+                            linewidth=1.3, label=f"target: {TARGETS[k]:g} x the paper's median" if x == 1 else None)
+            labels = [f"{g}\n{s}\n{n_div[(g, s)]} div." for g, s in keys]
+            ax.set_xticks(range(1, len(keys) + 1), labels, fontsize=8)
+            for tick, key in zip(ax.get_xticklabels(), keys):
+                if n_div[key]:
+                    tick.set_color(style.VERMILLION)
+                    tick.set_fontweight("bold")
+            ax.set_yscale("log")
+            ax.set_ylabel(f"{k} ({UNITS[k]})")
+            ax.grid(True, which="both", axis="y", alpha=0.3)
+            ax.legend(loc="best", fontsize=7)
+        n_total = sum(n_div.values())
+        fig.suptitle(f"{content['n']} held-out scenarios in C MuJoCo, {content['profile']} profile: boxes over the "
+                     "runs that did not diverge; under each, its count of diverged runs ('div.', not drawn)"
+                     + (f", {n_total} in all" if n_total else ""), fontsize=11)
     return save_figure(fig, Path(path))
 
 
