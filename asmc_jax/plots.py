@@ -558,6 +558,11 @@ def _draw_limit(ax, lim, j):
     if lim is None or not np.isfinite(lim[j]):
         return
     lo, hi = ax.get_ylim()
+    span = hi - lo
+    if hi < lim[j] <= hi + 0.25 * span:  # a limit just past the data's range: widen it to show the line
+        hi = lim[j] + 0.05 * span
+    if lo > -lim[j] >= lo - 0.25 * span:
+        lo = -lim[j] - 0.05 * span
     off = lim[j] > hi or -lim[j] < lo
     for sign in (1.0, -1.0):
         ax.axhline(sign * lim[j], **style.LIMIT, zorder=3,
