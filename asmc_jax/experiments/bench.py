@@ -8,6 +8,10 @@ timestep; the default RK4 with 2 substeps makes 2 per 1 ms control sample):
   mujoco_rollout_open_loop_steps_per_s  ``mujoco.rollout`` on all threads, open loop: the C engine's ceiling
   grad_steps_per_s                      value and gradient of a tracking loss (integral of e_p^2) with
                                         respect to the gains, through the MJX rollout (tanh saturation)
+
+``--tuning`` measures instead one iteration of the tuning loss of a config, by gradient mode, batch
+and horizon (``asmc_jax.tuning.benchmark``): seconds per iteration and scenario-seconds of gradient per
+second, in ``tuning``.
 """
 
 from __future__ import annotations
@@ -181,7 +185,8 @@ tracking loss through the MJX rollout. Writes bench.json. The rollout length is
 --steps control steps (there is no --horizon). --profiles ideal realistic
 measures the MJX closed loop ideal at every batch size, then realistic at the
 best, in the same process, with realistic_cost."""
-EXAMPLE = "asmc bench --batch 1024 4096 --steps 1000 --profiles ideal realistic"
+EXAMPLE = ("asmc bench --batch 1024 4096 --steps 1000 --profiles ideal realistic\n"
+           "  asmc bench --tuning --config realistic --gradient forward reverse --tune-batch 256 1024")
 
 
 def add_arguments(parser) -> None:
@@ -201,6 +206,35 @@ def add_arguments(parser) -> None:
     parser.add_argument("--mjx-only", action="store_true",
                         help="measure only the MJX closed loop (e.g. to compare XLA flags)")
     a.add_sim(parser, horizon=False)
+    g = parser.add_argument_group("tuning iteration (--tuning)")
+    g.add_argument("--tuning", action="store_true",
+                   help="measure only one iteration of a tuning config's loss and gradient (seconds per "
+                        "iteration, scenario-seconds of gradient per second) at each --gradient and --tune-batch")
+    g.add_argument("--config", default="realistic", metavar="NAME|FILE",
+                   help="tuning config whose loss is measured (default realistic)")
+    g.add_argument("--gradient", nargs="+", choices=("forward", "reverse"), default=["forward", "reverse"],
+                   metavar="MODE", help="gradient modes, forward and/or reverse (default both)")
+    g.add_argument("--tune-batch", type=int, nargs="+", default=[256], metavar="N",
+                   help="training batch sizes (default 256)")
+    g.add_argument("--tune-horizon", type=float, default=None, metavar="S",
+                   help="horizon of each scenario, s (default the config's)")
+
+
+def bench_tuning(args, model) -> dict:
+    from asmc_jax import arguments as a
+    from asmc_jax.tuning.benchmark import measure_all
+
+    cfg = a.tune_config(args, COMMAND)
+    horizon = cfg.horizon if args.tune_horizon is None else args.tune_horizon
+    if not horizon > 0:
+        raise a.InputError(f"bench.tune_horizon: must be > 0, got {horizon}")
+    dev = jax.devices()[0]
+    a.log(f"bench: tuning iteration of {args.config} on {dev.device_kind}")
+    records = measure_all(model, cfg, args.gradient, args.tune_batch, horizon, log=a.log)
+    record = {"device": f"{dev.platform}: {dev.device_kind}", "config": args.config, "tuning": records}
+    write_json_atomic(Path(args.out) / "bench.json", record)
+    a.log(f"wrote {Path(args.out) / 'bench.json'}")
+    return record
 
 
 def main(args) -> int:
@@ -208,6 +242,10 @@ def main(args) -> int:
     from asmc_jax.model import robot
 
     a.check_min(COMMAND, args, ("batch", "steps", "grad_batch", "c_batch"))
+    if args.tuning:
+        a.check_min(COMMAND, args, ("tune_batch",))
+        bench_tuning(args, robot.load_model(args.model))
+        return 0
     chosen = set(args.profiles)
     profile = "both" if chosen == {"ideal", "realistic"} else chosen.pop()
     sim = a.sim_from_args(args)
