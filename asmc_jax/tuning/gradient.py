@@ -1,12 +1,23 @@
 """``asmc tune``: gradient-based gain tuning through the MJX rollout (Adam on log-gains, optax).
 
-Writes into ``--out``:
-  gains.json     the final gains, in the gains format of ``asmc validate`` (tanh saturation)
-  history.json   the config, the normalisation, and per iteration: loss, gradient norm, diverged count,
-                 gains, the worst training scenario (name, loss) and the median scenario loss (and the
-                 validation loss where evaluated); the outcome (finished / non-finite
-                 stop), the pinned-gain and validation-rise checks, timings
-  loss.png       training and validation loss against iteration
+Writes into ``--out``, as it goes (atomically: every ``--checkpoint-every`` iterations, or sooner once
+30 s have passed, on Ctrl-C and SIGTERM) and at the end:
+  gains.json       the best gains so far, in the gains format of ``asmc validate`` (tanh saturation): those
+                   of the evaluated iteration with the lowest validation loss (the later on a tie; by the
+                   training loss where no validation loss is finite; the initial gains where no loss is)
+  last_gains.json  the last good gains (after the last update, or before the first non-finite step)
+  history.json     the config, the normalisation, and per iteration: loss, gradient norm, diverged count,
+                   gains, the worst training scenario (name, loss) and the median scenario loss (and the
+                   validation loss where evaluated); the outcome (finished / non-finite stop / time budget /
+                   interrupted, or "in progress" while running), which iteration gains.json holds, the
+                   pinned-gain and validation-rise checks, timings
+  checkpoint.npz   the optimiser's state after the last completed iteration: theta, the Adam state's
+                   leaves, the iteration, the history so far, and the config it was made with
+  loss.png         training and validation loss against iteration (at the end)
+
+``--resume`` continues the run in ``--out`` from its checkpoint, bitwise as if never stopped on the same
+machine (the same history, timings aside, and the same gains); a checkpoint made with another config is
+refused, naming the differing field, and a folder holding a run is refused without ``--resume``.
 
 Reproducible from the config's seed: the scenarios, noise seeds and the optimisation are deterministic
 (tested: the same config twice gives the same history, timings aside).
@@ -14,11 +25,16 @@ Reproducible from the config's seed: the scenarios, noise seeds and the optimisa
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import functools
+import json
 import math
+import signal
 import subprocess
+import threading
 import time
+import zipfile
 from pathlib import Path
 
 import jax
@@ -28,10 +44,22 @@ import optax
 
 from asmc_jax import tuning as tn
 from asmc_jax.control.controller import paper_gains
-from asmc_jax.io import write_json_atomic
+from asmc_jax.errors import InputError
+from asmc_jax.io import _clean, write_json_atomic, write_npz_atomic
 
 #: Relative tolerance of "the validation loss does not rise over the last fifth".
 VAL_RISE_TOL = 1e-3
+
+#: The optimiser's state, saved as the run goes (``write_checkpoint``), what ``--resume`` continues from.
+CHECKPOINT = "checkpoint.npz"
+CHECKPOINT_FORMAT = 1
+#: Save every this many iterations, or sooner once this many seconds have passed since the last save.
+CHECKPOINT_EVERY = 5
+CHECKPOINT_SECONDS = 30.0
+#: Outcomes of a complete run; "interrupted", "in progress" (killed hard) and "time budget" can be resumed.
+COMPLETE = ("finished", "non-finite")
+GAINS_NOTE = ("gains.json: the gains of the evaluated iteration with the lowest validation loss (training "
+              "loss where none has a finite one; the later on a tie); last_gains.json: the last good gains")
 
 
 def make_optimizer(lr: float, clip: float) -> optax.GradientTransformation:
@@ -158,17 +186,124 @@ def _finite(*xs) -> bool:
     return all(math.isfinite(float(x)) for x in xs)
 
 
+def best_entry(history: list[dict]) -> tuple[dict | None, str | None]:
+    """The history entry whose gains ``gains.json`` holds, and the loss it was chosen by: the lowest
+    validation loss among the entries with a finite training and validation loss (the later one on a tie);
+    where no such entry exists, the lowest finite training loss; (None, None) where no entry has a finite
+    loss (then the initial gains stand)."""
+    good = [h for h in history if h.get("loss") is not None and math.isfinite(h["loss"])]
+    validated = [h for h in good if h.get("val_loss") is not None and math.isfinite(h["val_loss"])]
+    key = "val_loss" if validated else "loss"
+    best = None
+    for h in validated or good:
+        if best is None or h[key] <= best[key]:
+            best = h
+    return best, key if best is not None else None
+
+
+@contextlib.contextmanager
+def sigterm_as_interrupt():
+    """Inside, SIGTERM raises KeyboardInterrupt as Ctrl-C does (main thread only), so that a run stopped
+    either way saves its state before it ends."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+
+    def handler(signum, frame):
+        raise KeyboardInterrupt(f"signal {signum}")
+
+    old = signal.signal(signal.SIGTERM, handler)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, old)
+
+
+def _comparable(obj):
+    """As it reads back from JSON (tuples become lists, non-finite floats None)."""
+    return json.loads(json.dumps(_clean(obj)))
+
+
+def check_folder(out_dir: Path, command: str, record_name: str, fingerprint: dict, resume: bool) -> dict | None:
+    """Before anything is compiled: the saved state to continue from (``--resume``), or None to start afresh.
+
+    A folder holding a run (``record_name`` or the checkpoint) is refused without ``resume``; with it, the
+    checkpoint must exist, read back, and have been made with the same ``fingerprint`` (the config; any
+    other field named), else a one-line error. ``--resume`` on an empty or missing folder starts afresh.
+    """
+    ck, rec = out_dir / CHECKPOINT, out_dir / record_name
+    if not resume:
+        if ck.exists() or rec.exists():
+            raise InputError(f"{command}: {out_dir} already holds a run ({rec.name if rec.exists() else ck.name}); "
+                             "pass --resume to continue it, or choose a new --out")
+        return None
+    if not ck.exists():
+        if rec.exists():
+            raise InputError(f"{command} --resume: {out_dir} holds {rec.name} but no {CHECKPOINT}; nothing to resume")
+        return None
+    try:
+        with np.load(ck) as z:
+            arrays = {k: z[k] for k in z.files}
+        state = json.loads(str(arrays.pop("state")[()]))
+        if state.get("format") != CHECKPOINT_FORMAT or state.get("command") != command:
+            raise ValueError(f"not a {command} checkpoint of format {CHECKPOINT_FORMAT}")
+    except (OSError, ValueError, KeyError, TypeError, zipfile.BadZipFile) as exc:
+        raise InputError(f"{command} --resume: {ck} cannot be read ({exc}); start afresh in a new --out") from None
+    old, new = state.get("fingerprint", {}), _comparable(fingerprint)
+    diff = sorted(k for k in set(old) | set(new) if k != "comment" and old.get(k) != new.get(k))
+    if diff:
+        raise InputError(f"{command} --resume: {out_dir} was made with another configuration (differs in "
+                         f"{', '.join(diff)}); refusing to mix results")
+    return {"state": state, "arrays": arrays}
+
+
+def write_checkpoint(out_dir: Path, command: str, fingerprint: dict, state: dict, **arrays) -> None:
+    """``checkpoint.npz``, atomically: the arrays and, as one JSON string, the fingerprint and ``state``."""
+    blob = json.dumps(_clean({"format": CHECKPOINT_FORMAT, "command": command, "fingerprint": fingerprint, **state}))
+    write_npz_atomic(out_dir / CHECKPOINT, state=np.asarray(blob), **arrays)
+
+
+@dataclasses.dataclass(frozen=True)
+class _Done:
+    """The state after the completed iterations: replaced in one assignment, so that an interrupt finds
+    either the previous one or this one, never a mix."""
+
+    next_iteration: int
+    theta: object
+    opt_state: object
+    good_theta: np.ndarray
+    n_history: int
+
+
 def run(cfg: tn.TuneConfig, mj_model, out_dir, log=print, problem: Problem | None = None, command=None,
-        figures: bool = True, max_seconds: float | None = None) -> dict:
+        figures: bool = True, max_seconds: float | None = None, resume: bool = False,
+        checkpoint_every: int = CHECKPOINT_EVERY, checkpoint_seconds: float = CHECKPOINT_SECONDS,
+        on_iteration=None) -> dict:
     """The tuning loop; returns (and writes) the history record.
 
-    ``max_seconds``: a wall-clock budget for the loop; when it is spent the run stops after the current
-    iteration, keeps its gains, and records the outcome "time budget" with the iterations done.
+    ``max_seconds``: a wall-clock budget for the loop (of this process: a resumed run starts it afresh);
+    when it is spent the run stops after the current iteration, keeps its gains, and records the outcome
+    "time budget" with the iterations done (``resume`` continues it).
+    ``resume``: continue the run saved in ``out_dir`` (``check_folder``); a complete one is returned as it is.
+    The state is saved every ``checkpoint_every`` iterations, or sooner once ``checkpoint_seconds`` have
+    passed since the last save, and on KeyboardInterrupt or SIGTERM (outcome "interrupted", then the
+    interrupt goes on). ``on_iteration(i)``: called after iteration ``i`` is complete (a test's hook).
     """
     from asmc_jax.progress import progress
 
     out_dir = Path(out_dir)
     t_start = time.perf_counter()
+    fingerprint = cfg.to_json()
+    saved = check_folder(out_dir, COMMAND, "history.json", fingerprint, resume)
+    if saved is not None and saved["state"]["outcome"] in COMPLETE:
+        # its history.json is returned as it is; where that is missing or another, the end is recomputed
+        try:
+            previous = json.loads((out_dir / "history.json").read_text())
+        except (OSError, ValueError):
+            previous = None
+        if isinstance(previous, dict) and previous.get("outcome") == saved["state"]["outcome"]:
+            log(f"tune: {out_dir} holds a complete run (outcome {previous['outcome']}); nothing to resume")
+            return previous
     prob = problem or prepare(cfg, mj_model, log)
     spec, dtype = prob.spec, prob.dtype
     device = jax.devices()[0]
@@ -184,86 +319,154 @@ def run(cfg: tn.TuneConfig, mj_model, out_dir, log=print, problem: Problem | Non
                       "mean over the training scenarios of each one's own terms at the paper's gains"),
         "chunk_steps": spec.chunk_steps, "rollouts_per_iteration": cfg.n_train,
         "rollout_cost_note": "one value-and-gradient rollout per training scenario per iteration counts as one rollout",
-        "history": [],
+        "gains_note": GAINS_NOTE, "resumed_at_iterations": [],
     }
-    history = record["history"]
-    good_theta = np.asarray(theta, np.float64)
+    history = []
+    done = _Done(0, theta, opt_state, np.asarray(theta, np.float64), 0)
+    if saved is not None:
+        st, arr = saved["state"], saved["arrays"]
+        history = list(st["history"])
+        record["resumed_at_iterations"] = list(st.get("resumed_at_iterations", [])) + [st["next_iteration"]]
+        if st.get("device") != record["device"]:
+            log(f"tune: resuming on {record['device']}, saved on {st.get('device')}: not bitwise the run it continues")
+        theta = replicate(jnp.asarray(_restore(arr["theta"], theta)), prob.train)
+        template, treedef = jax.tree_util.tree_flatten(opt_state)
+        if len(template) != sum(k.startswith("opt_") for k in arr):
+            raise InputError(f"tune --resume: {out_dir / CHECKPOINT} holds another optimiser state; "
+                             "start afresh in a new --out")
+        leaves = [jnp.asarray(_restore(arr[f"opt_{i}"], t)) for i, t in enumerate(template)]
+        opt_state = replicate(jax.tree_util.tree_unflatten(treedef, leaves), prob.train)
+        done = _Done(st["next_iteration"], theta, opt_state, np.asarray(arr["good_theta"], np.float64), len(history))
+        log(f"tune: resuming {out_dir} at iteration {done.next_iteration} of {cfg.iterations}")
+    start = done.next_iteration
+    last_save = time.perf_counter()
+
+    def save(outcome: str, stopped_at=None, final_entry=None, final_theta=None, n_iter=None, timing=None) -> dict:
+        """The checkpoint (the loop's state, ``done``), then history.json (``done``'s history and the
+        ``final_entry``: the final evaluation or the non-finite iteration), gains.json and last_gains.json
+        (``final_theta`` where the final evaluation was good, else ``done``'s last good gains)."""
+        hist = history[:done.n_history]
+        write_checkpoint(out_dir, COMMAND, fingerprint,
+                         {"outcome": outcome, "next_iteration": done.next_iteration, "history": hist,
+                          "device": record["device"], "resumed_at_iterations": record["resumed_at_iterations"]},
+                         theta=np.asarray(done.theta), good_theta=done.good_theta,
+                         **{f"opt_{i}": np.asarray(x) for i, x in enumerate(jax.tree_util.tree_leaves(done.opt_state))})
+        hist = hist + ([final_entry] if final_entry else [])
+        best, by = best_entry(hist)
+        last_theta = done.good_theta if final_theta is None else final_theta
+        last = tn.gains_json(last_theta)
+        pinned = prob.space.pinned(last_theta)
+        rec = dict(record, history=hist, outcome=outcome, stopped_at_iteration=stopped_at,
+                   final_gains=best["gains"] if best else last, last_gains=last,
+                   best={"iteration": best["iteration"], "by": by,
+                         "loss": best["loss"], "val_loss": best.get("val_loss")} if best else None,
+                   pinned=pinned, any_pinned=any(x is not None for v in pinned.values() for x in v),
+                   val_check=val_rise(hist, done.next_iteration if n_iter is None else n_iter), timing_s=timing)
+        write_json_atomic(out_dir / "history.json", rec)
+        write_json_atomic(out_dir / "gains.json", rec["final_gains"])
+        write_json_atomic(out_dir / "last_gains.json", last)
+        return rec
+
     stopped = None
     budget_stop = None
+    final_entry = final_theta = None
     t_loop = time.perf_counter()
     first_step_s = None
-    val_loss = float(eval_fn(theta, prob.val, spec)["loss"])
-    with progress(cfg.iterations, "tune", "it") as bar:
-        for it in range(cfg.iterations):
-            t0 = time.perf_counter()
-            theta_next, opt_state, loss, gnorm, aux = train_step(theta, opt_state, prob.train, lo, hi, spec,
-                                                                 cfg.lr, cfg.clip)
-            loss, gnorm = float(loss), float(gnorm)
-            if first_step_s is None:
-                first_step_s = time.perf_counter() - t0
-            entry = {"iteration": it, "rollouts": it * cfg.n_train, "loss": loss, "grad_norm": gnorm,
-                     "n_diverged": int(np.asarray(aux["bad"]).sum()),
-                     "n_scenario_clipped": int(np.asarray(aux.get("clipped", np.zeros(1))).sum()),
-                     "gains": tn.gains_json(np.asarray(theta))}
-            if "losses" in aux and prob.train_names:
-                losses_i = np.asarray(aux["losses"], np.float64)
-                worst = int(np.argmax(losses_i))
-                entry["worst_scenario"] = {"name": prob.train_names[worst], "loss": float(losses_i[worst]),
-                                           "median_loss": float(np.median(losses_i))}
-            if it % cfg.val_every == 0:
-                entry["val_loss"] = val_loss if it == 0 else float(eval_fn(theta, prob.val, spec)["loss"])
-            if not _finite(loss, gnorm):
-                entry["loss"] = None if not math.isfinite(loss) else loss
-                history.append(entry)
-                stopped = it
-                log(f"tune: loss or gradient non-finite at iteration {it}; stopping with "
-                    + (f"the last good gains (iteration {it - 1})" if it else "the initial gains"))
-                break
-            history.append(entry)
-            good_theta = np.asarray(theta, np.float64)
-            theta = theta_next
-            bar.set_postfix(loss=f"{loss:.4g}", grad=f"{gnorm:.3g}", diverged=entry["n_diverged"],
-                            clipped=entry["n_scenario_clipped"])
-            bar.update(1)
-            if max_seconds is not None and time.perf_counter() - t_start > max_seconds and it + 1 < cfg.iterations:
-                budget_stop = it + 1
-                log(f"tune: time budget of {max_seconds:.0f} s spent after {budget_stop} iterations; stopping")
-                break
+    try:
+        with sigterm_as_interrupt():
+            val_loss = float(eval_fn(theta, prob.val, spec)["loss"]) if start == 0 else None
+            with progress(cfg.iterations, "tune", "it", initial=start) as bar:
+                for it in range(start, cfg.iterations):
+                    t0 = time.perf_counter()
+                    theta_next, opt_next, loss, gnorm, aux = train_step(theta, opt_state, prob.train, lo, hi, spec,
+                                                                        cfg.lr, cfg.clip)
+                    loss, gnorm = float(loss), float(gnorm)
+                    if first_step_s is None:
+                        first_step_s = time.perf_counter() - t0
+                    entry = {"iteration": it, "rollouts": it * cfg.n_train, "loss": loss, "grad_norm": gnorm,
+                             "n_diverged": int(np.asarray(aux["bad"]).sum()),
+                             "n_scenario_clipped": int(np.asarray(aux.get("clipped", np.zeros(1))).sum()),
+                             "gains": tn.gains_json(np.asarray(theta))}
+                    if "losses" in aux and prob.train_names:
+                        losses_i = np.asarray(aux["losses"], np.float64)
+                        worst = int(np.argmax(losses_i))
+                        entry["worst_scenario"] = {"name": prob.train_names[worst], "loss": float(losses_i[worst]),
+                                                   "median_loss": float(np.median(losses_i))}
+                    if it % cfg.val_every == 0:
+                        entry["val_loss"] = val_loss if it == 0 else float(eval_fn(theta, prob.val, spec)["loss"])
+                    if not _finite(loss, gnorm):
+                        entry["loss"] = None if not math.isfinite(loss) else loss
+                        final_entry = entry  # recorded, not checkpointed: a resume recomputes it
+                        stopped = it
+                        log(f"tune: loss or gradient non-finite at iteration {it}; stopping with "
+                            + (f"the last good gains (iteration {it - 1})" if it else "the initial gains"))
+                        break
+                    history[done.n_history:] = [entry]
+                    done = _Done(it + 1, theta_next, opt_next, np.asarray(theta, np.float64), len(history))
+                    theta, opt_state = theta_next, opt_next
+                    bar.set_postfix(loss=f"{loss:.4g}", grad=f"{gnorm:.3g}", diverged=entry["n_diverged"],
+                                    clipped=entry["n_scenario_clipped"])
+                    bar.update(1)
+                    if it + 1 < cfg.iterations and ((it + 1) % checkpoint_every == 0
+                                                    or time.perf_counter() - last_save >= checkpoint_seconds):
+                        save("in progress")
+                        last_save = time.perf_counter()
+                    if on_iteration is not None:
+                        on_iteration(it)
+                    if (max_seconds is not None and time.perf_counter() - t_start > max_seconds
+                            and it + 1 < cfg.iterations):
+                        budget_stop = it + 1
+                        log(f"tune: time budget of {max_seconds:.0f} s spent after {budget_stop} iterations; stopping")
+                        break
+            n_done = budget_stop or cfg.iterations
+            if stopped is None:
+                final = eval_fn(theta, prob.train, spec)
+                final_loss = float(final["loss"])
+                if _finite(final_loss):
+                    # the final gains (theta after the last update) are the last good ones
+                    final_theta = np.asarray(theta, np.float64)
+                    final_entry = {"iteration": n_done, "rollouts": n_done * cfg.n_train, "loss": final_loss,
+                                   "grad_norm": None, "n_diverged": int(np.asarray(final["bad"]).sum()),
+                                   "gains": tn.gains_json(final_theta),
+                                   "val_loss": float(eval_fn(theta, prob.val, spec)["loss"])}
+                else:
+                    stopped = cfg.iterations
+                    log(f"tune: loss non-finite after the last update (iteration {cfg.iterations}); "
+                        "keeping the last good gains")
+    except KeyboardInterrupt:
+        save("interrupted", stopped_at=done.next_iteration,
+                   timing={"total": time.perf_counter() - t_start, "loop": time.perf_counter() - t_loop})
+        log(f"tune: interrupted after {done.next_iteration} of {cfg.iterations} iterations; wrote {out_dir}/"
+            f"history.json, gains.json, last_gains.json, {CHECKPOINT}; continue with --resume")
+        raise
     loop_s = time.perf_counter() - t_loop
-    done = budget_stop or cfg.iterations
-    if stopped is None:
-        final = eval_fn(theta, prob.train, spec)
-        final_loss = float(final["loss"])
-        if _finite(final_loss):
-            good_theta = np.asarray(theta, np.float64)
-            history.append({"iteration": done, "rollouts": done * cfg.n_train, "loss": final_loss,
-                            "grad_norm": None, "n_diverged": int(np.asarray(final["bad"]).sum()),
-                            "gains": tn.gains_json(good_theta),
-                            "val_loss": float(eval_fn(theta, prob.val, spec)["loss"])})
-        else:
-            stopped = cfg.iterations
-            log(f"tune: loss non-finite after the last update (iteration {cfg.iterations}); keeping the last good gains")
-    pinned = prob.space.pinned(good_theta)
-    record.update({
-        "outcome": "non-finite" if stopped is not None else "time budget" if budget_stop else "finished",
-        "stopped_at_iteration": stopped if stopped is not None else budget_stop,
-        "final_gains": tn.gains_json(good_theta),
-        "pinned": pinned, "any_pinned": any(x is not None for v in pinned.values() for x in v),
-        "val_check": val_rise(history, done),
-        "timing_s": {"total": time.perf_counter() - t_start, "loop": loop_s,
-                     "first_iteration_with_compile": first_step_s,
-                     "per_iteration_after_first": (loop_s - (first_step_s or 0)) / max(1, len(history) - 2)},
-    })
-    write_json_atomic(out_dir / "gains.json", record["final_gains"])
-    write_json_atomic(out_dir / "history.json", record)
+    n_here = done.n_history - len(saved["state"]["history"]) if saved is not None else done.n_history
+    timing = {"total": time.perf_counter() - t_start, "loop": loop_s, "first_iteration_with_compile": first_step_s,
+              "per_iteration_after_first": (loop_s - (first_step_s or 0)) / max(1, n_here - 1)}
+    outcome = "non-finite" if stopped is not None else "time budget" if budget_stop else "finished"
+    record = save(outcome, stopped_at=stopped if stopped is not None else budget_stop, final_entry=final_entry,
+                  final_theta=final_theta, n_iter=n_done, timing=timing)
     if figures:
         loss_figure(record, out_dir / "loss.png")
+    history = record["history"]
     losses = [h["loss"] for h in history if h["loss"] is not None]
     trend = f"loss {losses[0]:.4g} -> {losses[-1]:.4g}" if losses else "no finite loss"
+    best = record["best"]
     log(f"tune: {record['outcome']}; {trend} over {len(history)} evaluations; "
         f"pinned: {record['any_pinned']}; validation rises over the last fifth: {record['val_check'].get('rises')}")
-    log(f"wrote {out_dir}/gains.json, history.json" + (", loss.png" if figures else ""))
+    log(f"tune: gains.json holds the gains of iteration {best['iteration']} (lowest {best['by']})" if best else
+        "tune: gains.json holds the initial gains (no finite loss)")
+    log(f"wrote {out_dir}/gains.json, last_gains.json, history.json, {CHECKPOINT}" + (", loss.png" if figures else ""))
     return record
+
+
+def _restore(saved: np.ndarray, like) -> np.ndarray:
+    """A saved array, checked against the shape and dtype of the array it replaces."""
+    like = np.asarray(like)
+    if saved.shape != like.shape or saved.dtype != like.dtype:
+        raise InputError(f"tune --resume: the checkpoint holds a {saved.dtype}{list(saved.shape)} array where this "
+                         f"run has {like.dtype}{list(like.shape)}; start afresh in a new --out")
+    return saved
 
 
 def loss_figure(record: dict, path) -> Path:
@@ -328,8 +531,11 @@ Tunes the ASMC gains by gradient descent (Adam on the log-gains) through the
 differentiable MJX rollout, on the training scenarios of a tuning config, with
 a validation batch. Writes gains.json (the tuned gains, for --gains of the
 other commands), history.json (per iteration: loss, gradient norm, gains,
-validation loss; the outcome and checks) and loss.png. --seed and --iterations
-override the config's values on purpose."""
+validation loss; the outcome and checks), last_gains.json, checkpoint.npz and
+loss.png. gains.json holds the gains of the iteration with the lowest
+validation loss, last_gains.json the last ones. The files are written as the
+run goes and on Ctrl-C; --resume continues a stopped run bitwise. --seed and
+--iterations override the config's values on purpose."""
 EXAMPLE = "asmc tune --config smoke --out runs/tune"
 
 
@@ -337,12 +543,16 @@ def add_arguments(parser) -> None:
     from asmc_jax import arguments as a
 
     a.add_config(parser)
-    a.add_out(parser, COMMAND, "gains.json, history.json, loss.png")
+    a.add_out(parser, COMMAND, "gains.json, last_gains.json, history.json, checkpoint.npz, loss.png")
     parser.add_argument("--seed", type=int, default=None, metavar="N", help="override the config's seed")
     parser.add_argument("--iterations", type=int, default=None, metavar="N", help="override the config's iterations")
     parser.add_argument("--max-minutes", type=float, default=None, metavar="MIN",
                         help="wall-clock budget: stop after the iteration that spends it, keeping the gains; "
                              "without it, no budget")
+    parser.add_argument("--resume", action="store_true",
+                        help="continue the stopped run in --out from its checkpoint (the same config only)")
+    parser.add_argument("--checkpoint-every", type=int, default=CHECKPOINT_EVERY, metavar="N",
+                        help=f"save the state every N iterations (and at least every {CHECKPOINT_SECONDS:.0f} s)")
     parser.add_argument("--estimate-memory", action="store_true",
                         help="only compile one train step and print XLA's memory analysis (JSON) to stdout")
     parser.add_argument("--no-figures", action="store_true", help="skip loss.png")
@@ -353,16 +563,19 @@ def main(args) -> int:
     import json
 
     from asmc_jax import arguments as a
-    from asmc_jax.errors import InputError
     from asmc_jax.model import robot
 
     cfg = a.tune_config(args, COMMAND)
     if args.max_minutes is not None and not args.max_minutes > 0:
         raise InputError(f"tune.max_minutes: must be > 0, got {args.max_minutes}")
+    a.check_min(COMMAND, args, ["checkpoint_every"])
+    if not args.estimate_memory:  # a folder that cannot take this run fails now, before compiling
+        check_folder(Path(args.out), COMMAND, "history.json", cfg.to_json(), args.resume)
     model = robot.load_model(args.model)
     if args.estimate_memory:
         print(json.dumps(memory_estimate(cfg, model)))
         return 0
     run(cfg, model, Path(args.out), log=a.log, command=a.command_line(), figures=not args.no_figures,
-        max_seconds=None if args.max_minutes is None else 60 * args.max_minutes)
+        max_seconds=None if args.max_minutes is None else 60 * args.max_minutes, resume=args.resume,
+        checkpoint_every=args.checkpoint_every)
     return 0
