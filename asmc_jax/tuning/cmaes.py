@@ -9,14 +9,20 @@ rollout of a scenario counts as one rollout (its wall time is a few forward roll
 of ``asmc tune`` records the per-iteration time, so the wall-clock comparison can be made too).
 
 Writes ``cmaes.json`` (per generation: rollouts, best and mean loss of the generation, best so far, the
-best gains), ``gains.json`` (the best candidate) and ``loss_vs_rollouts.png`` (with ``--compare DIR``,
-the gradient run's training loss on the same axes, and the rollout ratio of the tuning target).
+best gains; the outcome), ``gains.json`` (the best candidate so far), ``checkpoint.npz`` (the pickled
+strategy, with its own random stream, the generation count and the config) and, at the end,
+``loss_vs_rollouts.png`` (with ``--compare DIR``, the gradient run's training loss on the same axes, and
+the rollout ratio of the tuning target). The first three are written as the run goes (every
+``--checkpoint-every`` generations or 30 s, on Ctrl-C and SIGTERM); ``--resume`` continues a stopped run
+bitwise, and refuses a checkpoint made with another config or strategy setting, as ``asmc tune`` does.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import json
+import pickle
 import time
 from pathlib import Path
 
@@ -44,62 +50,151 @@ def population_losses(thetas, data, spec):
     return _compiled_population()(thetas, data, spec)
 
 
+@dataclasses.dataclass(frozen=True)
+class _Done:
+    """The state after the completed generations (``es``: the pickled strategy, its random stream inside),
+    replaced in one assignment, so that an interrupt finds either the previous one or this one."""
+
+    next_generation: int
+    es: bytes
+    best: float
+    best_x: np.ndarray
+    n_generations: int
+
+
+def fingerprint(cfg: tn.TuneConfig, generations: int, popsize: int | None, sigma0: float) -> dict:
+    """What a ``--resume`` must match: the tuning config and the strategy's settings."""
+    return {**cfg.to_json(), "generations": generations, "popsize": popsize, "sigma0": sigma0}
+
+
 def run(cfg: tn.TuneConfig, mj_model, out_dir, generations: int = 60, popsize: int | None = None,
-        sigma0: float = 0.3, compare: Path | None = None, log=print, command=None) -> dict:
+        sigma0: float = 0.3, compare: Path | None = None, log=print, command=None, resume: bool = False,
+        checkpoint_every: int = tune.CHECKPOINT_EVERY, checkpoint_seconds: float = tune.CHECKPOINT_SECONDS,
+        figures: bool = True, on_generation=None) -> dict:
+    """CMA-ES over ``generations``; returns (and writes) the record of ``cmaes.json``.
+
+    The state (the pickled strategy, with its own random stream, and the generations so far) is saved every
+    ``checkpoint_every`` generations, or sooner once ``checkpoint_seconds`` have passed, and on
+    KeyboardInterrupt or SIGTERM (outcome "interrupted", then the interrupt goes on); ``resume`` continues
+    it bitwise (``tune.check_folder``). ``on_generation(g)``: called after generation ``g`` (a test's hook).
+    """
     import cma
 
     from asmc_jax.progress import progress
 
     out_dir = Path(out_dir)
     t_start = time.perf_counter()
+    fp = fingerprint(cfg, generations, popsize, sigma0)
+    saved = tune.check_folder(out_dir, COMMAND, "cmaes.json", fp, resume)
+    if saved is not None and saved["state"]["outcome"] == "finished":
+        try:
+            previous = json.loads((out_dir / "cmaes.json").read_text())
+        except (OSError, ValueError):
+            previous = None
+        if isinstance(previous, dict) and previous.get("outcome") == "finished":
+            log(f"cma-es: {out_dir} holds a complete run; nothing to resume")
+            return previous
     prob = tune.prepare(cfg, mj_model, log)
     dtype, spec = prob.dtype, prob.spec
     x0 = np.clip(prob.theta0, prob.space.lo, prob.space.hi).ravel()
-    opts = {"bounds": [prob.space.lo.ravel().tolist(), prob.space.hi.ravel().tolist()], "seed": cfg.seed + 1,
-            "verbose": -9, "maxiter": generations}
-    if popsize is not None:
-        opts["popsize"] = popsize
-    es = cma.CMAEvolutionStrategy(x0.tolist(), sigma0, opts)
     device = jax.devices()[0]  # for the record
-    gens, best, best_x = [], float("inf"), x0
-    with progress(generations, "cma-es", "gen") as bar:
-        for g in range(generations):
-            xs = es.ask()
-            thetas = tune.replicate(jnp.asarray(np.reshape(xs, (-1,) + prob.theta0.shape), dtype), prob.train)
-            losses, n_bad = population_losses(thetas, prob.train, spec)
-            losses = np.asarray(losses, np.float64)
-            # cma minimises; a non-finite loss (should not happen: diverged scenarios are penalised) is worst
-            fit = np.where(np.isfinite(losses), losses, np.inf)
-            es.tell(xs, [float(x) if np.isfinite(x) else 1e30 for x in fit])
-            i = int(np.argmin(fit))
-            if fit[i] < best:
-                best, best_x = float(fit[i]), np.asarray(xs[i])
-            gens.append({"generation": g, "rollouts": (g + 1) * len(xs) * cfg.n_train, "popsize": len(xs),
-                         "best_loss": float(fit[i]), "mean_loss": float(np.mean(fit[np.isfinite(fit)])) if np.isfinite(fit).any() else None,
-                         "best_so_far": best, "n_diverged_best": int(np.asarray(n_bad)[i]),
-                         "best_gains": tn.gains_json(best_x.reshape(prob.theta0.shape))})
-            bar.set_postfix(best=f"{best:.4g}")
-            bar.update(1)
-    theta_best = best_x.reshape(prob.theta0.shape)
-    val_loss = float(tune.eval_fn(tune.replicate(jnp.asarray(theta_best, dtype), prob.val), prob.val, spec)["loss"])
     record = {"config": cfg.to_json(), "command": command, "commit": tune.git_commit(),
-              "device": f"{device.platform}: {device.device_kind}", "popsize": gens[0]["popsize"], "sigma0": sigma0,
-              "generations": gens, "final_best_loss": best, "final_val_loss": val_loss,
-              "final_gains": tn.gains_json(theta_best), "pinned": prob.space.pinned(theta_best),
+              "device": f"{device.platform}: {device.device_kind}", "sigma0": sigma0,
               "rollout_cost_note": "rollouts = candidates x training scenarios per generation (forward only)",
-              "wall_s": time.perf_counter() - t_start}
+              "resumed_at_generations": []}
+    if saved is None:
+        # the strategy's own random stream (seeded as cma seeds the global one, so the same samples): it
+        # travels in the strategy's pickle, whatever else draws from numpy's global stream
+        opts = {"bounds": [prob.space.lo.ravel().tolist(), prob.space.hi.ravel().tolist()], "seed": float("nan"),
+                "randn": np.random.RandomState(cfg.seed + 1).randn, "verbose": -9, "maxiter": generations}
+        if popsize is not None:
+            opts["popsize"] = popsize
+        es = cma.CMAEvolutionStrategy(x0.tolist(), sigma0, opts)
+        gens = []
+        done = _Done(0, pickle.dumps(es), float("inf"), x0, 0)
+    else:
+        st, arr = saved["state"], saved["arrays"]
+        gens = list(st["generations"])
+        best = float("inf") if st["best"] is None else float(st["best"])
+        done = _Done(st["next_generation"], arr["es"].tobytes(), best, np.asarray(arr["best_x"], np.float64), len(gens))
+        es = pickle.loads(done.es)
+        record["resumed_at_generations"] = list(st.get("resumed_at_generations", [])) + [done.next_generation]
+        if st.get("device") != record["device"]:
+            log(f"cma-es: resuming on {record['device']}, saved on {st.get('device')}: not bitwise the run it continues")
+        log(f"cma-es: resuming {out_dir} at generation {done.next_generation} of {generations}")
+    shape = prob.theta0.shape
+
+    def save(outcome: str, extra: dict | None = None) -> dict:
+        """The checkpoint (``done``), then cmaes.json and gains.json (the best candidate so far)."""
+        hist = gens[:done.n_generations]
+        tune.write_checkpoint(out_dir, COMMAND, fp,
+                              {"outcome": outcome, "next_generation": done.next_generation, "generations": hist,
+                               "best": done.best, "device": record["device"],
+                               "resumed_at_generations": record["resumed_at_generations"]},
+                              es=np.frombuffer(done.es, np.uint8), best_x=done.best_x)
+        theta_best = done.best_x.reshape(shape)
+        rec = dict(record, outcome=outcome, popsize=hist[0]["popsize"] if hist else es.popsize, generations=hist,
+                   final_best_loss=done.best if hist else None, final_gains=tn.gains_json(theta_best),
+                   pinned=prob.space.pinned(theta_best), wall_s=time.perf_counter() - t_start, **(extra or {}))
+        write_json_atomic(out_dir / "cmaes.json", rec)
+        write_json_atomic(out_dir / "gains.json", rec["final_gains"])
+        return rec
+
+    last_save = time.perf_counter()
+    try:
+        with tune.sigterm_as_interrupt():
+            with progress(generations, "cma-es", "gen", initial=done.next_generation) as bar:
+                for g in range(done.next_generation, generations):
+                    xs = es.ask()
+                    thetas = tune.replicate(jnp.asarray(np.reshape(xs, (-1,) + shape), dtype), prob.train)
+                    losses, n_bad = population_losses(thetas, prob.train, spec)
+                    losses = np.asarray(losses, np.float64)
+                    # cma minimises; a non-finite loss (should not happen: diverged scenarios are penalised) is worst
+                    fit = np.where(np.isfinite(losses), losses, np.inf)
+                    es.tell(xs, [float(x) if np.isfinite(x) else 1e30 for x in fit])
+                    i = int(np.argmin(fit))
+                    best, best_x = done.best, done.best_x
+                    if fit[i] < best:
+                        best, best_x = float(fit[i]), np.asarray(xs[i])
+                    gens[done.n_generations:] = [{
+                        "generation": g, "rollouts": (g + 1) * len(xs) * cfg.n_train, "popsize": len(xs),
+                        "best_loss": float(fit[i]),
+                        "mean_loss": float(np.mean(fit[np.isfinite(fit)])) if np.isfinite(fit).any() else None,
+                        "best_so_far": best, "n_diverged_best": int(np.asarray(n_bad)[i]),
+                        "best_gains": tn.gains_json(best_x.reshape(shape))}]
+                    done = _Done(g + 1, pickle.dumps(es), best, best_x, len(gens))
+                    bar.set_postfix(best=f"{best:.4g}")
+                    bar.update(1)
+                    if g + 1 < generations and ((g + 1) % checkpoint_every == 0
+                                                or time.perf_counter() - last_save >= checkpoint_seconds):
+                        save("in progress")
+                        last_save = time.perf_counter()
+                    if on_generation is not None:
+                        on_generation(g)
+            theta_best = done.best_x.reshape(shape)
+            val_loss = float(tune.eval_fn(tune.replicate(jnp.asarray(theta_best, dtype), prob.val), prob.val,
+                                          spec)["loss"])
+    except KeyboardInterrupt:
+        save("interrupted")
+        log(f"cma-es: interrupted after {done.next_generation} of {generations} generations; wrote {out_dir}/"
+            f"cmaes.json, gains.json, {tune.CHECKPOINT}; continue with --resume")
+        raise
+    extra = {"final_val_loss": val_loss}
     grad = None
     if compare is not None:
         grad = json.loads((Path(compare) / "history.json").read_text())
-        record["comparison"] = compare_runs(record, grad)
+        extra["comparison"] = compare_runs({"final_best_loss": done.best, "generations": gens, "config": record["config"]},
+                                           grad)
+    record = save("finished", extra)
+    best = done.best
+    if compare is not None:
         c = record["comparison"]
         log(f"cma-es: gradient tuning reaches CMA-ES's final loss {best:.4g} after {c['grad_rollouts_to_reach']} "
             f"rollouts against CMA-ES's {c['cmaes_rollouts']} (ratio {c['ratio']})")
-    write_json_atomic(out_dir / "gains.json", record["final_gains"])
-    write_json_atomic(out_dir / "cmaes.json", record)
-    curve_figure(record, grad, out_dir / "loss_vs_rollouts.png")
+    if figures:
+        curve_figure(record, grad, out_dir / "loss_vs_rollouts.png")
     log(f"cma-es: best loss {best:.4g} (validation {val_loss:.4g}) after {gens[-1]['rollouts']} rollouts; "
-        f"wrote {out_dir}/cmaes.json, gains.json, loss_vs_rollouts.png")
+        f"wrote {out_dir}/cmaes.json, gains.json, {tune.CHECKPOINT}" + (", loss_vs_rollouts.png" if figures else ""))
     return record
 
 
@@ -169,9 +264,10 @@ DESCRIPTION = """\
 CMA-ES on the log-gains, with the config, training scenarios, normalisation and
 box of asmc tune; each generation evaluates the whole population in one
 compiled forward call. Writes cmaes.json (per generation: rollouts, best and
-mean loss, best gains), gains.json (the best candidate) and
+mean loss, best gains), gains.json (the best candidate), checkpoint.npz and
 loss_vs_rollouts.png (with --compare DIR, against that asmc tune run's training
-loss). --seed overrides the config's seed on purpose."""
+loss). The files are written as the run goes and on Ctrl-C; --resume continues
+a stopped run bitwise. --seed overrides the config's seed on purpose."""
 EXAMPLE = "asmc tune-cmaes --config smoke --generations 20 --compare runs/tune"
 
 
@@ -179,7 +275,7 @@ def add_arguments(parser) -> None:
     from asmc_jax import arguments as a
 
     a.add_config(parser)
-    a.add_out(parser, COMMAND, "cmaes.json, gains.json, loss_vs_rollouts.png")
+    a.add_out(parser, COMMAND, "cmaes.json, gains.json, checkpoint.npz, loss_vs_rollouts.png")
     parser.add_argument("--generations", type=int, default=60, metavar="N", help="CMA-ES generations")
     parser.add_argument("--popsize", type=int, default=None, metavar="N",
                         help="candidates per generation; without it cma's (11 for 12 gains)")
@@ -187,6 +283,10 @@ def add_arguments(parser) -> None:
     parser.add_argument("--compare", default=None, metavar="DIR",
                         help="an asmc tune output folder (same config) to plot against")
     parser.add_argument("--seed", type=int, default=None, metavar="N", help="override the config's seed")
+    parser.add_argument("--resume", action="store_true",
+                        help="continue the stopped run in --out from its checkpoint (the same settings only)")
+    parser.add_argument("--checkpoint-every", type=int, default=tune.CHECKPOINT_EVERY, metavar="N",
+                        help=f"save the state every N generations (and at least every {tune.CHECKPOINT_SECONDS:.0f} s)")
     a.add_model(parser)
 
 
@@ -204,7 +304,12 @@ def main(args) -> int:
         raise InputError(f"tune-cmaes.sigma0: must be > 0, got {args.sigma0}")
     if args.compare and not (Path(args.compare) / "history.json").is_file():
         raise InputError(f"tune-cmaes: --compare {args.compare}: no history.json there (an asmc tune output folder)")
+    a.check_min(COMMAND, args, ["checkpoint_every"])
+    # a folder that cannot take this run fails now, before compiling
+    tune.check_folder(Path(args.out), COMMAND, "cmaes.json", fingerprint(cfg, args.generations, args.popsize, args.sigma0),
+                      args.resume)
     model = robot.load_model(args.model)
     run(cfg, model, Path(args.out), args.generations, args.popsize, args.sigma0,
-        compare=Path(args.compare) if args.compare else None, log=a.log, command=a.command_line())
+        compare=Path(args.compare) if args.compare else None, log=a.log, command=a.command_line(),
+        resume=args.resume, checkpoint_every=args.checkpoint_every)
     return 0
