@@ -11,6 +11,7 @@ formatter, never written into the help texts.
 from __future__ import annotations
 
 import argparse
+import math
 import os
 import sys
 from pathlib import Path
@@ -80,6 +81,54 @@ def check_out(args, command: str) -> None:
         raise InputError(f"{command} --out: cannot create {out!r}: {str(probe)!r} is a file, not a folder")
     if not os.access(probe, os.W_OK | os.X_OK):
         raise InputError(f"{command} --out: cannot create {out!r}: {str(probe)!r} is not writable")
+
+
+#: Seeds of sampled scenarios: integers in [0, 2^32). jax.random.key takes these exactly whether float64 is
+#: on or off; with it off, a larger seed would be cut to its low 32 bits (2^32 would draw what 0 draws), and
+#: beyond the int64 range it does not convert at all.
+SEED_LIMIT = 2**32
+
+
+def seed_value(text: str) -> int:
+    """``type=`` of ``--seed``: an integer in [0, 2^32) (``SEED_LIMIT``), else argparse's one-line error."""
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be an integer in [0, 2^32), got {text!r}") from None
+    if not 0 <= value < SEED_LIMIT:
+        raise argparse.ArgumentTypeError(f"must be an integer in [0, 2^32), got {text}")
+    return value
+
+
+def add_seed(p, default: int, help: str = "PRNG seed of the sampled scenarios") -> None:
+    """``--seed``: an integer in [0, 2^32) (``seed_value``)."""
+    p.add_argument("--seed", type=seed_value, default=default, metavar="N", help=help + ", in [0, 2^32)")
+
+
+def check_seed(args) -> None:
+    """``args.seed`` (where the command has one) in [0, 2^32), for commands that declare ``--seed`` with
+    ``type=int`` rather than ``add_seed``."""
+    seed = getattr(args, "seed", None)
+    if seed is not None and not 0 <= seed < SEED_LIMIT:
+        shown = str(seed) if len(str(seed)) <= 24 else f"{str(seed)[:12]}... ({len(str(seed))} digits)"
+        raise InputError(f"--seed: must be an integer in [0, 2^32), got {shown}")
+
+
+#: The most control samples one run may take (horizon / control period): 10^6 is 1,000 s at the 1 ms
+#: default, 100 times the paper's run. The reference table and the recorded series grow with it, so a
+#: larger run (a typo such as --horizon 1e12 or --control-period 1e-300) is refused before allocating.
+MAX_CONTROL_STEPS = 1_000_000
+
+
+def check_steps(horizon, control_period, where: str = "sim") -> None:
+    """horizon / control_period at most ``MAX_CONTROL_STEPS``; values that are not positive finite numbers
+    are left to ``SimConfig``'s own checks."""
+    ok = all(isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x) and x > 0
+             for x in (horizon, control_period))
+    if ok and horizon / control_period > MAX_CONTROL_STEPS * (1 + 1e-9):
+        raise InputError(f"{where}: horizon {horizon:g} s / control_period {control_period:g} s = "
+                         f"{horizon / control_period:.3g} control steps; at most {MAX_CONTROL_STEPS:,} "
+                         "(MAX_CONTROL_STEPS) per run")
 
 
 def add_model(p) -> None:
@@ -183,6 +232,7 @@ def sim_from_args(args):
     from asmc_jax.sim.step import SimConfig
 
     over = {"horizon": args.horizon} if hasattr(args, "horizon") else {}
+    check_steps(over.get("horizon", SimConfig.horizon), args.control_period)
     return SimConfig(control_period=args.control_period, physics_substeps=args.substeps, integrator=args.integrator,
                      friction=args.friction_integration, **over)
 
@@ -192,6 +242,10 @@ def resolve_sim(args, sim, cases):
     ``--control-period`` that differs from it is an error, not silently replaced."""
     from asmc_jax.scenario import interface
 
+    for case in cases:  # a scenario's own period, checked before the run's time grid is built from it
+        period = case.interface_values()["control_period"]
+        if period is not None:
+            check_steps(sim.horizon, period, f"scenario {case.name!r}")
     out = interface.resolve_sim(sim, cases)
     if out is not sim and given(args, "--control-period"):
         raise InputError(f"--control-period {sim.control_period:g} s conflicts with the scenarios' field "
@@ -202,6 +256,7 @@ def resolve_sim(args, sim, cases):
 def sampling_from_args(args):
     from asmc_jax.scenario import scenarios
 
+    check_seed(args)  # the seed they are drawn from
     return scenarios.SamplingConfig(lam_lo=args.lam_lo, scale_range=tuple(args.scale_range),
                                     friction_range=tuple(args.friction_range),
                                     fault_time_range=tuple(args.fault_time_range))
@@ -246,7 +301,9 @@ def tune_config(args, command: str):
         over["seed"] = args.seed
     if getattr(args, "iterations", None) is not None:
         over["iterations"] = args.iterations
-    return dataclasses.replace(cfg, **over) if over else cfg
+    cfg = dataclasses.replace(cfg, **over) if over else cfg
+    check_steps(cfg.horizon, cfg.sim().control_period, "tune")
+    return cfg
 
 
 def command_line() -> str:

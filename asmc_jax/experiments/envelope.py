@@ -139,7 +139,7 @@ def add_arguments(parser) -> None:
 
     a.add_out(parser, COMMAND, "results.npz, summary.json, envelope.png")
     parser.add_argument("--n", type=int, default=256, help="number of sampled scenarios")
-    parser.add_argument("--seed", type=int, default=0, metavar="N", help="PRNG seed of the sampled scenarios")
+    a.add_seed(parser, 0)
     parser.add_argument("--controllers", nargs="+", choices=tuple(CONTROLLERS), default=list(CONTROLLERS),
                         metavar="NAME", help=f"controllers, each one of {', '.join(CONTROLLERS)}")
     parser.add_argument("--profiles", nargs="+", choices=a.profile_names(), default=list(a.profile_names()),

@@ -306,7 +306,7 @@ def add_arguments(parser) -> None:
 
     a.add_out(parser, COMMAND, "sweep.json, chunks/, results.<format>, summary.json, resources.json, figures/")
     parser.add_argument("--n", type=int, default=1000, help="number of sampled scenarios (not with --scenarios)")
-    parser.add_argument("--seed", type=int, default=0, metavar="N", help="PRNG seed of the sampled scenarios")
+    a.add_seed(parser, 0)
     parser.add_argument("--scenarios", default=None, metavar="paper|FILE",
                         help="scenario JSON file (or 'paper') to run instead of sampling")
     a.add_gains(parser)

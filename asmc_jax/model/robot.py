@@ -108,17 +108,29 @@ def load_model(path: str | Path | None = None) -> mujoco.MjModel:
     """Load and check a Serpent 1 MJCF file.
 
     Raises:
-      ModelError: the file is missing, does not parse, or lacks the three hinge joints with vertical
+      ModelError: the file is missing, is not UTF-8, does not parse (MuJoCo's whole message, on one
+        line), or lacks the three hinge joints with vertical
         axes, the three link bodies and one motor per joint.
     """
     path = Path(path) if path is not None else DEFAULT_MJCF
     if not path.is_file():
         raise ModelError(f"model: file {str(path)!r} not found (expected an MJCF file such as mjcf/serpent1.xml)")
     try:
+        path.read_bytes().decode("utf-8")
+    except UnicodeDecodeError as exc:  # MuJoCo would fail decoding its own message about the bytes
+        raise ModelError(f"model: {path} is not UTF-8 text (byte {exc.start}: {exc.reason}); MJCF files are "
+                         "UTF-8 XML") from None
+    except OSError as exc:
+        raise ModelError(f"model: cannot read {path}: {exc.strerror or exc}") from None
+    try:
         model = mujoco.MjModel.from_xml_path(str(path))
     except Exception as exc:  # mujoco raises ValueError with a multi-line message
-        first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
-        raise ModelError(f"model: {path} is not valid MJCF: {first}") from None
+        # Every line kept, joined: the first is often only a heading ("XML parse error 14:") and the next
+        # says what is wrong and where ("Error=XML_ERROR_MISMATCHED_ELEMENT ... Line number=1: ...").
+        lines = [line.strip() for line in str(exc).splitlines() if line.strip()]
+        reason = "".join(line + ("" if i == len(lines) - 1 else " " if line.endswith(":") else "; ")
+                         for i, line in enumerate(lines)) or type(exc).__name__
+        raise ModelError(f"model: {path} is not valid MJCF: {reason}") from None
     check_model(model, str(path))
     return model
 

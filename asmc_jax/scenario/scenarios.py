@@ -82,6 +82,9 @@ class Scenario:
             raise ScenarioError(f"{where}: field 'fault_time' must be >= 0 s, got {ft}")
         object.__setattr__(self, "friction_scale", fs)
         object.__setattr__(self, "fault_time", ft)
+        if not isinstance(self.profile, str):  # a list or object: not a name (check_profile would not hash it)
+            raise ScenarioError(f"{where}: field 'profile' must be one of {sorted(interface.PROFILES)}, "
+                                f"got {self.profile!r}")
         try:
             interface.check_profile(self.profile, where)
             items = dict(self.overrides)
@@ -138,7 +141,13 @@ class Scenario:
 
 
 def _bad_number(x) -> bool:
-    return isinstance(x, bool) or not isinstance(x, (int, float, np.floating, np.integer)) or not math.isfinite(x)
+    """Not a finite number: a bool, a non-number, inf or NaN, or an integer beyond +-2^63 (which float64
+    and int64 arrays cannot hold as given)."""
+    if isinstance(x, bool) or not isinstance(x, (int, float, np.floating, np.integer)):
+        return True
+    if isinstance(x, (int, np.integer)):
+        return not -2**63 < x < 2**63
+    return not math.isfinite(x)
 
 
 def _vector(value, where, key) -> tuple[float, float, float]:

@@ -31,20 +31,36 @@ TRANSFORMS = ("linear", "log")
 DTYPES = {"float32": jnp.float32, "float64": jnp.float64}
 
 
+#: Seeds are integers in [0, 2^32): jax.random.key takes them exactly in either precision (with float64 off,
+#: a larger seed is cut to its low 32 bits and would repeat a smaller one's draws).
+SEED_MAX = 2**32 - 1
+
+
+def _finite(value) -> bool:
+    """A finite number; an integer beyond +-2^63 is not (math.isfinite would overflow on it)."""
+    if isinstance(value, int):
+        return -2**63 < value < 2**63
+    return math.isfinite(value)
+
+
 def _number(where, value, lo=None, hi=None, lo_open=False, integer=False):
-    ok = not isinstance(value, bool) and isinstance(value, int if integer else (int, float)) and math.isfinite(value)
+    ok = not isinstance(value, bool) and isinstance(value, int if integer else (int, float)) and _finite(value)
     if ok and lo is not None:
         ok = value > lo if lo_open else value >= lo
     if ok and hi is not None:
         ok = value <= hi
     if not ok:
         kind = "an integer" if integer else "a finite number"
+        bound = lambda x: str(x) if isinstance(x, int) else f"{x:g}"  # noqa: E731
         rng = ""
         if lo is not None:
-            rng = f" {'>' if lo_open else '>='} {lo:g}"
+            rng = f" {'>' if lo_open else '>='} {bound(lo)}"
         if hi is not None:
-            rng += f"{' and' if rng else ''} <= {hi:g}"
-        raise InputError(f"{where}: must be {kind}{rng}, got {value!r}")
+            rng += f"{' and' if rng else ''} <= {bound(hi)}"
+        shown = repr(value)
+        if len(shown) > 40:  # a 400-digit integer: its head and its length
+            shown = f"{shown[:16]}... ({len(shown)} characters)"
+        raise InputError(f"{where}: must be {kind}{rng}, got {shown}")
     return int(value) if integer else float(value)
 
 
@@ -139,6 +155,10 @@ class TuneConfig:
 
     def __post_init__(self):
         w = "tune"
+        if isinstance(self.seed, int) and not isinstance(self.seed, bool) and not 0 <= self.seed <= SEED_MAX:
+            digits = str(self.seed)
+            shown = digits if len(digits) <= 24 else f"{digits[:12]}... ({len(digits)} digits)"
+            raise InputError(f"{w}.seed: must be an integer in [0, 2^32), got {shown}")
         _number(f"{w}.seed", self.seed, 0, integer=True)
         for name in ("n_train", "n_val", "iterations", "time_chunk_steps", "val_every", "physics_substeps"):
             _number(f"{w}.{name}", getattr(self, name), 1, integer=True)
