@@ -227,3 +227,26 @@ def test_plot_command_bad_input_is_one_line(tmp_path, capsys, bad):
     err = capsys.readouterr().err
     assert code == 2 and err.startswith("asmc: error: plot: ") and err.count("\n") == 1, err
     assert not (tmp_path / "figs").exists()
+
+
+def test_linked_figures_come_from_asmc_figures():
+    """The figures the README links exist and are those asmc figures wrote (manifest.json, sha256); every
+    figure docs/paper-cases.md links exists, and matches the manifest where asmc figures drew it."""
+    import hashlib
+    import json
+    import re
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1]
+    files = json.loads((root / "docs/figures/manifest.json").read_text())["files"]
+    for doc, base, from_manifest in (("README.md", root, True), ("docs/paper-cases.md", root / "docs", False)):
+        links = re.findall(r"\]\(((?:docs/)?figures/[^)]+)\)", (root / doc).read_text())
+        assert links, doc
+        for link in links:
+            path = base / link
+            assert path.is_file(), (doc, link)
+            entry = files.get(path.name)
+            if from_manifest:
+                assert entry is not None, (doc, link, "not drawn by asmc figures")
+            if entry is not None:
+                assert entry["sha256"] == hashlib.sha256(path.read_bytes()).hexdigest(), (link, "redrawn by hand?")
