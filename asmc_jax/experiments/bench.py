@@ -211,13 +211,13 @@ def add_arguments(parser) -> None:
                    help="measure only one iteration of a tuning config's loss and gradient (seconds per "
                         "iteration, scenario-seconds of gradient per second) at each --gradient and --tune-batch")
     g.add_argument("--config", default="realistic", metavar="NAME|FILE",
-                   help="tuning config whose loss is measured (default realistic)")
+                   help="tuning config whose loss is measured")
     g.add_argument("--gradient", nargs="+", choices=("forward", "reverse"), default=["forward", "reverse"],
-                   metavar="MODE", help="gradient modes, forward and/or reverse (default both)")
+                   metavar="MODE", help="gradient modes, forward and/or reverse")
     g.add_argument("--tune-batch", type=int, nargs="+", default=[256], metavar="N",
-                   help="training batch sizes (default 256)")
+                   help="training batch sizes")
     g.add_argument("--tune-horizon", type=float, default=None, metavar="S",
-                   help="horizon of each scenario, s (default the config's)")
+                   help="horizon of each scenario, s; without it the config's")
 
 
 def bench_tuning(args, model) -> dict:
