@@ -42,6 +42,11 @@ def _fsync(path, directory: bool = False) -> None:
 
 def _write_error(path: Path, exc: OSError) -> WriteError:
     reason = exc.strerror or str(exc) or type(exc).__name__
+    above = path.parent
+    while not above.exists() and above != above.parent:
+        above = above.parent
+    if not above.is_dir():  # mkdir's "File exists" would not say which
+        reason = f"{str(above)!r} is a file, not a folder"
     return WriteError(f"cannot write {str(path)!r}: {reason}")
 
 
