@@ -28,8 +28,9 @@ def test_reproduce_end_to_end(tmp_path):
     assert all(c["agrees"] for c in content["cross_engine"])
     for rec in content["runs"]:
         assert rec["diverged"] is False
-        for key in ("ep_max", "ep_max_after_1s", "en_max", "en_max_phase2", "iae_p", "tau_rms", "tau_tv"):
+        for key in ("ep_max", "ep_max_after_1s", "en_max", "iae_p", "tau_rms", "tau_tv"):
             assert isinstance(rec[key], float) and rec[key] >= 0
+        assert rec["en_max_phase2"] is None  # its window (4-10 s) is beyond the 1.2 s run: missing, not 0
     with np.load(out / "case2_mjx.npz") as z:
         for key in ("t", "q", "qd", "q_des", "qd_des", "qdd_des", "p", "p_des", "tau_c", "tau_a", "z_hat"):
             assert key in z.files
@@ -281,7 +282,6 @@ def test_bench_writes_bench_json_in_its_folder(tmp_path, monkeypatch):
 def test_tune_report_takes_several_gains(tmp_path, monkeypatch):
     """--gains A B (space-separated, each [LABEL=]FILE|NAME), on a stand-in engine (no simulation)."""
     import asmc_jax.drivers.engines
-
     from asmc_jax.sim.metrics import ALL_METRICS
 
     def fake_engine(engine, mj_model, scen, gains, sim, log=print):

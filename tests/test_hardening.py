@@ -118,3 +118,29 @@ def test_json_reader_keeps_ordinary_input(tmp_path):
     p = tmp_path / "ok.json"
     p.write_bytes("\ufeff".encode() + json.dumps([{"name": "a", "seed": 2**32 - 1, "lambda": [1, 0.5, 2**62]}]).encode())
     assert io.read_json_input(p, "scenarios") == [{"name": "a", "seed": 2**32 - 1, "lambda": [1, 0.5, 2**62]}]
+
+
+@pytest.mark.parametrize("horizon,missing", [(0.5, {"ep_max_after_1s", "en_max_phase2"}), (1.001, {"en_max_phase2"}),
+                                             (4.001, set())])
+def test_windowed_metrics_the_run_does_not_reach_are_missing(horizon, missing):
+    """ep_max_after_1s of a run shorter than 1 s and en_max_phase2 of one shorter than 4 s are NaN (null in
+    JSON), on the fly and from a series, never 0; a run that reaches the window reports it."""
+    import numpy as np
+
+    from asmc_jax.sim import metrics
+    from asmc_jax.sim.step import SimConfig
+
+    sim = SimConfig(horizon=horizon, integrator="euler", physics_substeps=1)
+    n = sim.n_steps
+    t = sim.times()
+    series = {"t": t, "p_des": np.zeros((n, 2)), "p": np.full((n, 2), 1e-3), "phi_des": np.zeros(n),
+              "phi": np.full(n, 1e-3), "v_des": np.zeros((n, 2)), "v": np.zeros((n, 2)), "acc_des": np.zeros((n, 2)),
+              "acc": np.zeros((n, 2)), "tau_c": np.ones((n, 3))}
+    ref = metrics.from_series(series, sim)
+    on_the_fly = metrics.finalize(metrics.init(), sim)
+    for key in metrics.WINDOWED:
+        assert bool(np.isnan(ref[key])) == (key in missing), key
+        assert bool(np.isnan(on_the_fly[key])) == (key in missing), key
+    assert json.loads(json.dumps(io._clean({"m": ref["ep_max_after_1s"]}))) == {
+        "m": None if "ep_max_after_1s" in missing else pytest.approx(np.sqrt(2) * 1e-3)}
+    assert not metrics.flags(ref | {"diverged": False}, sim, xp=np)["lost"]  # a missing window loses nothing

@@ -131,8 +131,10 @@ def report_markdown(records: list[dict], gains: Gains, sim: SimConfig, walls: di
                 continue
             ours = rec[key]
             ratio = ours / paper_value
+            verdict = ("missing: the run ends before the metric's window" if ours != ours  # NaN
+                       else "yes" if ratio <= TARGET_RATIO else "**no**")
             lines.append(f"| {rec['name']} | {rec['engine']} | {key} ({mt.METRIC_UNITS[key]}) | {ours:.3g} | "
-                         f"{paper_value:.3g} | {ratio:.2f} | {'yes' if ratio <= TARGET_RATIO else '**no**'} |")
+                         f"{paper_value:.3g} | {ratio:.2f} | {verdict} |")
     lines += ["", "## All metrics", "", "| run | engine | " + " | ".join(f"{k} ({mt.METRIC_UNITS[k]})" for k in mt.METRICS)
               + " | diverged |", "|---" * (len(mt.METRICS) + 3) + "|"]
     for rec in records:

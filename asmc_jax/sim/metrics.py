@@ -7,8 +7,11 @@ Per control sample t_k:
 
 Reported (``METRIC_UNITS``):
   ep_max, ep_max_after_1s   max e_p over the whole run and over t >= ``SimConfig.settle_time`` (1 s)
-                            (a window the run does not reach reports 0)
   en_max, en_max_phase2     max |e_n| over the run and over ``SimConfig.phase2_window`` (4-10 s: line AB)
+                            A windowed metric whose window the run does not reach (ep_max_after_1s of a run
+                            shorter than 1 s, en_max_phase2 of one shorter than 4 s) is missing: NaN in the
+                            arrays, null in JSON, no percentiles in summaries; never 0, which would read as
+                            perfect tracking (``window_reached``)
   ev_rms, ea_rms            RMS over time of e_v and e_a (peaks are not used: the largest acceleration
                             error sits in the first sample, the breakaway from rest against the stiff
                             friction, and does not converge under timestep halving; the RMS does)
@@ -29,7 +32,7 @@ The tail metrics (``TAIL_METRICS``, ``FLAGS``): what a median hides, one number 
   recovered                 ep_end_hold <= ``RECOVERY_TOL`` and ep_end <= ``RECOVERY_TOL`` (the end alone
                             where ep_end_hold is missing)
   lost                      ep_max_after_1s > ``LOST_TOL`` and not diverged: the run stayed finite but
-                            left the path by more than 10 mm
+                            left the path by more than 10 mm (False where ep_max_after_1s is missing)
 
 The accumulator also keeps ise_p (integral of e_p^2 dt, m^2 s) and the integral of |tau_c|^2 dt for
 differentiable losses; every norm is a ``safe_norm`` so gradients stay finite where an error is 0.
@@ -58,6 +61,10 @@ TAIL_METRICS = tuple(TAIL_METRIC_UNITS)
 ALL_METRICS = METRICS + TAIL_METRICS
 #: Boolean per-run flags.
 FLAGS = ("diverged", "recovered", "lost")
+#: Version of what a run's results mean (the metrics, the flags, their columns): part of a sweep's fingerprint,
+#: so a resumed sweep never mixes chunks computed under other definitions. Raise it whenever a metric changes.
+#: 2: windowed metrics whose window the run does not reach are NaN (missing), no longer 0.
+RESULTS_VERSION = 2
 #: |tau_c| (N m) above which a run counts as diverged in both engines: C MuJoCo zeroes a control above
 #: 1e10 (its BADCTRL warning) and would otherwise report a finite run with a meaningless torque.
 MAX_CONTROL = 1e10
@@ -179,6 +186,15 @@ def update(acc: Accumulator, s: Sample, ref, sim) -> Accumulator:
     )
 
 
+def window_reached(sim, start: float) -> bool:
+    """Static: the run has a control sample at or after ``start`` s (the last one is at horizon - period)."""
+    return (sim.n_steps - 1) * sim.control_period >= start - 1e-9
+
+
+#: The windowed metrics and the start of their window (a ``SimConfig`` attribute).
+WINDOWED = {"ep_max_after_1s": lambda sim: sim.settle_time, "en_max_phase2": lambda sim: sim.phase2_window[0]}
+
+
 def _reaches_hold_end(sim) -> bool:
     """Static: the horizon covers the hold at A (its last sample is before ``phase2_window[0]``)."""
     return sim.horizon >= sim.phase2_window[0] - 1e-9
@@ -196,6 +212,9 @@ def flags(m: dict, sim, xp=jnp) -> dict:
 def finalize(acc: Accumulator, sim) -> dict:
     """Metrics dict (arrays; leading batch axes kept) from the accumulator."""
     out = {k: getattr(acc, k) for k in ("ep_max", "ep_max_after_1s", "en_max", "en_max_phase2", "iae_p", "tau_tv")}
+    for k, start in WINDOWED.items():  # a window the run does not reach: missing, not 0
+        if not window_reached(sim, start(sim)):
+            out[k] = jnp.full_like(out[k], jnp.nan)
     out["ev_rms"] = jnp.sqrt(acc.ev_sq / acc.n)
     out["ea_rms"] = jnp.sqrt(acc.ea_sq / acc.n)
     out["tau_rms"] = jnp.sqrt(acc.tau_sq / (acc.n * sim.control_period))
@@ -225,9 +244,10 @@ def from_series(series: dict, sim, torque_limit=None) -> dict:
     ea = np.linalg.norm(series["acc_des"] - series["acc"], axis=-1)
     tau = np.asarray(series["tau_c"], np.float64)
     phase2 = (t >= sim.phase2_window[0] - 1e-9) & (t <= sim.phase2_window[1] + 1e-9)
+    after = t >= sim.settle_time - 1e-9
     return {
-        "ep_max": ep.max(), "ep_max_after_1s": np.max(ep[t >= sim.settle_time - 1e-9], initial=0.0), "en_max": en.max(),
-        "en_max_phase2": np.max(en[phase2], initial=0.0), "ev_rms": np.sqrt(np.mean(ev**2)),
+        "ep_max": ep.max(), "ep_max_after_1s": ep[after].max() if after.any() else np.nan, "en_max": en.max(),
+        "en_max_phase2": en[phase2].max() if phase2.any() else np.nan, "ev_rms": np.sqrt(np.mean(ev**2)),
         "ea_rms": np.sqrt(np.mean(ea**2)),
         "iae_p": ep.sum() * sim.control_period, "tau_rms": np.sqrt(np.mean(np.sum(tau**2, axis=-1))),
         "tau_tv": np.abs(np.diff(tau, axis=0)).sum(),
