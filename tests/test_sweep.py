@@ -150,3 +150,119 @@ def test_summarize_hand_built_table():
     # Older tables without the new columns still summarise.
     old = {k: cols[k] for k in ("index", "name", "ep_max_after_1s", "diverged")}
     assert mc.summarize(old)["counts"] == {"diverged": 1}
+
+
+def _copy(src, dst, drop=()):
+    import shutil
+
+    shutil.copytree(src, dst)
+    for name in drop:
+        (dst / name).unlink()
+    return dst
+
+
+def test_damaged_chunk_is_rerun_and_stale_temporaries_removed(uninterrupted, tmp_path, capsys):
+    """A truncated chunk (what a power loss before the rename could leave) is named and run again on
+    --resume; the other chunks are kept; the results equal the uninterrupted sweep's; temporary files of
+    killed writes are removed."""
+    out = _copy(uninterrupted, tmp_path / "damaged", drop=("results.parquet", "summary.json"))
+    chunk = out / "chunks" / "chunk_000001.parquet"
+    chunk.write_bytes(chunk.read_bytes()[:200])
+    kept = (out / "chunks" / "chunk_000002.parquet").stat().st_mtime_ns
+    (out / "chunks" / ".chunk_000002.parquet.x1y2.parquet.tmp").write_bytes(b"half")
+    (out / ".summary.json.z3.tmp").write_text("{")
+    assert cli.main(["sweep", "--out", str(out), "--resume"] + ARGS) == 0
+    err = capsys.readouterr().err
+    assert "chunk_000001.parquet is damaged (unreadable" in err and "running chunk 1 again" in err
+    assert "1 chunk(s) to run" in err and "removed 2 temporary file(s)" in err
+    assert (out / "chunks" / "chunk_000002.parquet").stat().st_mtime_ns == kept
+    assert not list(out.rglob("*.tmp"))
+    a, b = _results(uninterrupted), _results(out)
+    for key in a:
+        np.testing.assert_array_equal(a[key], b[key], err_msg=key)
+
+
+def _seed6():
+    return [("6" if prev == "--seed" else a) for prev, a in zip([None] + ARGS[:-1], ARGS)]
+
+
+def test_folder_of_another_sweep_is_refused_whatever_is_missing(uninterrupted, tmp_path, capsys):
+    """Chunks prove what they are: with sweep.json gone, a --seed 6 sweep into a --seed 5 folder is refused,
+    naming the first file of the other sweep, with or without --resume; nothing is compiled or written."""
+    for drop, names in ((("sweep.json",), "summary.json"),
+                        (("sweep.json", "summary.json"), "results.parquet"),
+                        (("sweep.json", "summary.json", "results.parquet"), "chunk_000000.parquet")):
+        out = _copy(uninterrupted, tmp_path / f"drop{len(drop)}", drop=drop)
+        before = sorted(p.name for p in out.rglob("*"))
+        for resume in ([], ["--resume"]):
+            assert cli.main(["sweep", "--out", str(out)] + resume + _seed6()) == 2
+            err = capsys.readouterr().err
+            assert f"{names} belongs to another sweep" in err and "refusing to mix results" in err, err
+            assert err.count("\n") == 1
+        assert sorted(p.name for p in out.rglob("*")) == before
+    # The same sweep with sweep.json gone: its chunks prove it; --resume finishes it (no chunk to run).
+    out = _copy(uninterrupted, tmp_path / "same", drop=("sweep.json", "summary.json", "results.parquet"))
+    assert cli.main(["sweep", "--out", str(out)] + ARGS) == 2
+    assert "already holds this sweep (3 of 3 chunks done); pass --resume" in capsys.readouterr().err
+    assert cli.main(["sweep", "--out", str(out), "--resume"] + ARGS) == 0
+    assert "0 chunk(s) to run" in capsys.readouterr().err
+    assert json.loads((out / "summary.json").read_text())["fingerprint"] == json.loads(
+        (out / "sweep.json").read_text())["fingerprint"]
+
+
+def test_damaged_folder_records_are_one_line(uninterrupted, tmp_path, capsys, monkeypatch):
+    """A truncated sweep.json, chunks/ that is a file, a chunk without a fingerprint (an older asmc's), a chunk
+    beyond the sweep's, a full disk: one line each, exit 2."""
+    import errno
+
+    from asmc_jax import io
+
+    cases = []
+    out = _copy(uninterrupted, tmp_path / "trunc")
+    (out / "sweep.json").write_text((out / "sweep.json").read_text()[:40])
+    cases.append((out, ["--resume"], "sweep.json cannot be read (", "it is damaged"))
+    out = tmp_path / "chunkfile"
+    out.mkdir()
+    (out / "chunks").write_text("")
+    cases.append((out, [], "chunks is a file, not a folder", ""))
+    out = _copy(uninterrupted, tmp_path / "old", drop=("sweep.json", "summary.json", "results.parquet"))
+    c0 = out / "chunks" / "chunk_000000.parquet"
+    mc.write_table(c0, mc.read_table(c0))  # as written before chunks recorded their sweep
+    cases.append((out, ["--resume"], "chunk_000000.parquet belongs to another sweep (it records no sweep fingerprint",
+                  ""))
+    out = _copy(uninterrupted, tmp_path / "extra", drop=("sweep.json",))
+    (out / "chunks" / "chunk_000003.parquet").write_bytes(b"")
+    cases.append((out, ["--resume"], "chunk_000003.parquet is not a chunk of this sweep (3 chunks of 8", ""))
+    for out, extra, first, second in cases:
+        assert cli.main(["sweep", "--out", str(out)] + extra + ARGS) == 2
+        err = capsys.readouterr().err
+        assert err.startswith("asmc: error: sweep") and first in err and second in err and err.count("\n") == 1, err
+    # A disk that fills up while the results are written: one line naming the file, no temporary left.
+    out = _copy(uninterrupted, tmp_path / "full", drop=("summary.json",))
+
+    def no_space(src, dst):
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    monkeypatch.setattr(io.os, "replace", no_space)
+    assert cli.main(["sweep", "--out", str(out), "--resume"] + ARGS) == 2
+    err = capsys.readouterr().err
+    assert "asmc: error: cannot write '" in err and "No space left on device" in err and err.count("\n") == 1, err
+    assert not list(out.rglob("*.tmp"))
+
+
+def test_a_start_that_stopped_before_its_first_chunk_does_not_block(tmp_path):
+    """A folder holding only this sweep's sweep.json (the start crashed after writing it) starts afresh,
+    with or without --resume; another sweep's sweep.json is refused."""
+    spec = mc.SweepSpec(n=16, seed=1, sampling={}, scenario_file_sha256=None, gains={}, sim={}, chunk_size=8,
+                        precision="float32", model_sha256="m")
+    from asmc_jax.io import write_json_atomic
+
+    write_json_atomic(tmp_path / "sweep.json", spec.manifest())
+    logs = []
+    assert mc._check_folder(tmp_path, spec, False, logs.append) == [0, 1]
+    assert "no results (a start that stopped before its first chunk); starting it" in logs[0]
+    assert mc._check_folder(tmp_path, spec, True, logs.append) == [0, 1]
+    other = mc.SweepSpec(**{**spec.to_json(), "seed": 2})
+    with pytest.raises(mc.InputError, match=r"holds another sweep \(its sweep.json differs in \['seed'\]\)"):
+        mc._check_folder(tmp_path, other, False)
+    assert spec.fingerprint() != other.fingerprint()

@@ -4,8 +4,9 @@ Scenarios are drawn from the seed (scenario i from ``fold_in(key(seed), i)``) or
 file, and run in chunks by the MJX driver (``asmc_jax.drivers.mjx.MJXDriver.submit``: one compiled, vmapped rollout per chunk,
 sharded over all visible devices). Output folder:
 
-  sweep.json               the sweep's configuration (the fingerprint a --resume must match)
-  chunks/chunk_NNNNNN.parquet   per-scenario inputs and metrics, one file per finished chunk (atomic)
+  sweep.json               the sweep's configuration and its fingerprint (``SweepSpec.fingerprint``)
+  chunks/chunk_NNNNNN.parquet   per-scenario inputs and metrics, one file per finished chunk (atomic), with
+                           the sweep's fingerprint in its schema metadata
   results.parquet          all chunks, in scenario order (written at the end); ``--format npz`` writes
                            .npz files instead (no pyarrow needed)
   summary.json             p50, p90, p99 and max of every metric, the divergence count, the worst scenarios
@@ -15,7 +16,9 @@ sharded over all visible devices). Output folder:
 
 A killed sweep loses at most the chunk in flight; ``--resume`` runs only the missing chunks. Every chunk
 has the same shape and its scenarios depend only on (seed, index), so an interrupted and resumed sweep
-gives exactly the results of an uninterrupted one.
+gives exactly the results of an uninterrupted one. Every file in the folder must carry this sweep's
+fingerprint (``_check_folder``): one of another sweep is refused, naming it, whatever else is missing; a
+damaged chunk is run again on ``--resume``.
 """
 
 from __future__ import annotations
@@ -29,7 +32,7 @@ from pathlib import Path
 import numpy as np
 
 from asmc_jax.errors import InputError
-from asmc_jax.io import atomic_path, write_json_atomic
+from asmc_jax.io import WriteError, atomic_path, remove_stale_temps, write_json_atomic
 from asmc_jax.scenario.scenarios import SamplingConfig, Scenario, sample
 from asmc_jax.sim import metrics as mt
 
@@ -56,6 +59,17 @@ class SweepSpec:
 
     def to_json(self) -> dict:
         return dataclasses.asdict(self)
+
+    def fingerprint(self) -> str:
+        """SHA-256 of the spec (config, seed, scenario source, model, gains, chunking) and of the results'
+        code version (``metrics.RESULTS_VERSION``): the same fingerprint, the same results."""
+        record = {"spec": self.to_json(), "results_version": mt.RESULTS_VERSION}
+        return hashlib.sha256(json.dumps(record, sort_keys=True).encode()).hexdigest()
+
+    def manifest(self) -> dict:
+        """``sweep.json``: the spec, the results' code version and the fingerprint, as it reads back."""
+        out = {**self.to_json(), "results_version": mt.RESULTS_VERSION, "fingerprint": self.fingerprint()}
+        return json.loads(json.dumps(out))  # tuples become lists
 
 
 def file_sha256(path) -> str:
@@ -99,29 +113,57 @@ def chunk_table(scenarios: list[Scenario], start: int, result: dict, demand: dic
 FORMATS = ("parquet", "npz")
 
 
-def write_table(path: Path, cols: dict[str, np.ndarray]) -> None:
-    """Write columns atomically as Parquet (pyarrow) or .npz, by the file's suffix."""
+#: Key of a results table's record of its sweep (``table_meta``): Parquet schema metadata, or an .npz entry.
+META_KEY = "asmc_sweep"
+
+
+def write_table(path: Path, cols: dict[str, np.ndarray], meta: dict | None = None) -> None:
+    """Write columns atomically as Parquet (pyarrow) or .npz, by the file's suffix; ``meta`` (the sweep's
+    fingerprint, the chunk's rows) goes into the Parquet schema metadata, or an .npz entry ``META_KEY``."""
     if path.suffix == ".npz":
         from asmc_jax.io import write_npz_atomic
 
-        write_npz_atomic(path, **{k: (v.astype(str) if v.dtype == object else v) for k, v in cols.items()})
+        arrays = {k: (v.astype(str) if v.dtype == object else v) for k, v in cols.items()}
+        if meta is not None:
+            arrays[META_KEY] = np.array(json.dumps(meta))
+        write_npz_atomic(path, **arrays)
         return
     import pyarrow as pa
     import pyarrow.parquet as pq
 
     table = pa.table({k: pa.array(list(v) if v.dtype == object else v) for k, v in cols.items()})
+    if meta is not None:
+        table = table.replace_schema_metadata({META_KEY: json.dumps(meta)})
     with atomic_path(path, suffix=".parquet") as tmp:
         pq.write_table(table, tmp)
 
 
-def read_table(path: Path) -> dict[str, np.ndarray]:
+def read_table(path: Path, with_meta: bool = False):
+    """The columns of a results table; with ``with_meta``, (columns, its ``META_KEY`` record or None)."""
+    meta = None
     if path.suffix == ".npz":
         with np.load(path) as z:
-            return {k: z[k] for k in z.files}
+            cols = {k: z[k] for k in z.files if k != META_KEY}
+            if META_KEY in z.files:
+                meta = json.loads(str(z[META_KEY][()]))
+    else:
+        import pyarrow.parquet as pq
+
+        table = pq.read_table(path)
+        cols = {name: table.column(name).to_numpy(zero_copy_only=False) for name in table.column_names}
+        raw = (table.schema.metadata or {}).get(META_KEY.encode())
+        meta = json.loads(raw) if raw is not None else None
+    return (cols, meta) if with_meta else cols
+
+
+def table_meta(path: Path):
+    """The ``META_KEY`` record of a results table, read without its columns where the format allows."""
+    if path.suffix == ".npz":
+        return read_table(path, with_meta=True)[1]
     import pyarrow.parquet as pq
 
-    table = pq.read_table(path)
-    return {name: table.column(name).to_numpy(zero_copy_only=False) for name in table.column_names}
+    raw = (pq.read_schema(path).metadata or {}).get(META_KEY.encode())
+    return json.loads(raw) if raw is not None else None
 
 
 def tail_counts(cols: dict[str, np.ndarray]) -> dict:
@@ -165,19 +207,122 @@ def summarize(cols: dict[str, np.ndarray]) -> dict:
     return summary
 
 
-def _check_resume(out_dir: Path, spec: SweepSpec, resume: bool) -> None:
-    manifest = out_dir / "sweep.json"
-    if manifest.exists():
-        old = json.loads(manifest.read_text())
-        if not resume:
-            raise InputError(f"sweep: {out_dir} already holds a sweep; pass --resume to continue it, or choose a new --out")
-        new = json.loads(json.dumps(spec.to_json()))  # as it reads back (tuples become lists)
-        if old != new:
-            diff = sorted(k for k in new if old.get(k) != new[k])
+def read_manifest(out_dir: Path) -> dict | None:
+    """``sweep.json`` of ``out_dir`` (None where there is none); unreadable or not JSON: a one-line error."""
+    manifest = Path(out_dir) / "sweep.json"
+    if not manifest.exists():
+        return None
+    try:
+        obj = json.loads(manifest.read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise InputError(f"sweep: {manifest} cannot be read ({str(exc).splitlines()[0]}): it is damaged; "
+                         "remove it (the chunks record their own sweep's fingerprint) or choose a new --out") from None
+    if not isinstance(obj, dict):
+        raise InputError(f"sweep: {manifest} is not a sweep record (a JSON object); remove it or choose a new --out")
+    return obj
+
+
+def _short(fp) -> str:
+    return fp[:12] if isinstance(fp, str) else "none"
+
+
+def _chunk_name(c: int, fmt: str) -> str:
+    return f"chunk_{c:06d}.{fmt}"
+
+
+def _verify_chunk(path: Path, fp: str, start: int, stop: int) -> tuple[str, str]:
+    """("ok" | "broken" | "foreign", why) of an existing chunk file: readable, of this sweep (its fingerprint),
+    with the rows start..stop-1."""
+    try:
+        cols, meta = read_table(path, with_meta=True)
+    except Exception as exc:  # truncated or damaged: pyarrow, zipfile and numpy each raise their own
+        return "broken", f"unreadable: {(str(exc).splitlines() or [type(exc).__name__])[0][:120]}"
+    if not isinstance(meta, dict) or "fingerprint" not in meta:
+        return "foreign", "it records no sweep fingerprint (written by an older asmc, or another program)"
+    if meta["fingerprint"] != fp:
+        return "foreign", f"its fingerprint is {_short(meta['fingerprint'])}, this sweep's {_short(fp)}"
+    index = cols.get("index")
+    if index is None or len(index) != stop - start or not np.array_equal(index, np.arange(start, stop)):
+        return "broken", f"it holds {0 if index is None else len(index)} rows, not scenarios {start}..{stop - 1}"
+    return "ok", ""
+
+
+def _check_folder(out_dir: Path, spec: SweepSpec, resume: bool, log=print) -> list[int]:
+    """The chunks still to run in ``out_dir``, after checking that everything there belongs to this sweep.
+
+    Refused, with one line naming the file: a ``sweep.json``, ``summary.json``, results table or chunk of
+    another sweep (another fingerprint), whatever else is missing, with or without ``--resume``; a folder
+    that already holds results of this sweep without ``--resume``. With ``--resume``, a chunk that cannot be
+    read or has the wrong rows (a damaged file) is run again, with a log line naming it. A folder whose only
+    record is this sweep's ``sweep.json`` (a start that stopped before its first chunk) starts afresh.
+    """
+    fp, fmt = spec.fingerprint(), spec.format
+    n_chunks = -(-spec.n // spec.chunk_size)
+    chunk_dir = out_dir / "chunks"
+    if chunk_dir.exists() and not chunk_dir.is_dir():
+        raise InputError(f"sweep: {chunk_dir} is a file, not a folder; remove it or choose a new --out")
+    old = read_manifest(out_dir)
+    new = spec.manifest()
+    if old is not None and old != new:
+        diff = sorted(k for k in set(new) | set(old) if old.get(k) != new.get(k) and k != "fingerprint")
+        if resume:
             raise InputError(f"sweep --resume: {out_dir} was made with another configuration (differs in {diff}); "
                              "refusing to mix results")
-    elif resume and out_dir.exists() and any(out_dir.iterdir()):
-        raise InputError(f"sweep --resume: {out_dir} holds no sweep.json; nothing to resume")
+        raise InputError(f"sweep: {out_dir} holds another sweep (its sweep.json differs in {diff}); choose a new "
+                         "--out")
+    found = []  # results of this sweep already there
+    summary = out_dir / "summary.json"
+    if summary.exists():
+        try:
+            got = json.loads(summary.read_text()).get("fingerprint")
+        except (OSError, UnicodeDecodeError, json.JSONDecodeError, AttributeError):
+            got = "unreadable"
+        if got != fp:
+            raise InputError(f"sweep: {summary} belongs to another sweep (fingerprint {_short(got)}, this sweep's "
+                             f"{_short(fp)}); refusing to mix results: choose a new --out")
+        found.append(summary.name)
+    for results in sorted(out_dir.glob("results.*")):
+        if results.suffix not in (".parquet", ".npz"):
+            continue
+        try:
+            got = (table_meta(results) or {}).get("fingerprint")
+        except Exception:  # damaged: rewritten at the end of a resumed sweep
+            got = fp if resume else "unreadable"
+        if got != fp:
+            raise InputError(f"sweep: {results} belongs to another sweep (fingerprint {_short(got)}, this sweep's "
+                             f"{_short(fp)}); refusing to mix results: choose a new --out")
+        found.append(results.name)
+    expected = {_chunk_name(c, fmt): c for c in range(n_chunks)}
+    todo, broken = [], []
+    present = sorted(chunk_dir.glob("chunk_*")) if chunk_dir.is_dir() else []
+    for path in present:
+        if path.name not in expected:
+            raise InputError(f"sweep: {path} is not a chunk of this sweep ({n_chunks} chunks of {spec.chunk_size} "
+                             f"{fmt}); refusing to mix results: choose a new --out")
+    for c in range(n_chunks):
+        path = chunk_dir / _chunk_name(c, fmt)
+        if not path.exists():
+            todo.append(c)
+            continue
+        state, why = _verify_chunk(path, fp, c * spec.chunk_size, min(spec.n, (c + 1) * spec.chunk_size))
+        if state == "foreign":
+            raise InputError(f"sweep: {path} belongs to another sweep ({why}); refusing to mix results: choose a "
+                             "new --out")
+        if state == "broken":
+            broken.append((c, path, why))
+            todo.append(c)
+        found.append(path.name)
+    if found and not resume:
+        raise InputError(f"sweep: {out_dir} already holds this sweep ({n_chunks - len(todo)} of {n_chunks} chunks "
+                         "done); pass --resume to continue it, or choose a new --out")
+    if resume and old is None and not found and out_dir.exists() and any(out_dir.iterdir()):
+        raise InputError(f"sweep --resume: {out_dir} holds no sweep.json and no chunks; nothing to resume")
+    if old is not None and not found and not resume:
+        log(f"sweep: {out_dir} holds this sweep's sweep.json and no results (a start that stopped before its "
+            "first chunk); starting it")
+    for c, path, why in sorted(broken):
+        log(f"sweep: {path} is damaged ({why}); running chunk {c} again")
+    return sorted(todo)
 
 
 def run_sweep(out_dir: Path, spec: SweepSpec, mj_model, gains, sim, scenarios_from_file=None, resume: bool = False,
@@ -190,14 +335,21 @@ def run_sweep(out_dir: Path, spec: SweepSpec, mj_model, gains, sim, scenarios_fr
     from asmc_jax.progress import progress
 
     out_dir = Path(out_dir)
-    _check_resume(out_dir, spec, resume)
+    todo = _check_folder(out_dir, spec, resume, log)
     chunk_dir = out_dir / "chunks"
-    chunk_dir.mkdir(parents=True, exist_ok=True)
-    write_json_atomic(out_dir / "sweep.json", spec.to_json())
+    try:
+        chunk_dir.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise WriteError(f"cannot create {str(chunk_dir)!r}: {exc.strerror or exc}") from None
+    stale = remove_stale_temps(out_dir) + remove_stale_temps(chunk_dir)
+    if stale:
+        log(f"sweep: removed {len(stale)} temporary file(s) of killed writes ({', '.join(p.name for p in stale[:3])}"
+            + (", ..." if len(stale) > 3 else "") + ")")
+    write_json_atomic(out_dir / "sweep.json", spec.manifest())
+    fp = spec.fingerprint()
     k = spec.chunk_size
     n_chunks = -(-spec.n // k)
-    path = lambda c: chunk_dir / f"chunk_{c:06d}.{spec.format}"
-    todo = [c for c in range(n_chunks) if not path(c).exists()]
+    path = lambda c: chunk_dir / _chunk_name(c, spec.format)
     done_count = sum(min(k, spec.n - c * k) for c in range(n_chunks) if c not in todo)
     devices = jax.devices()
     log(f"sweep: {spec.n} scenarios x {sim.horizon:g} s in {n_chunks} chunks of {k} on {len(devices)} "
@@ -231,7 +383,8 @@ def run_sweep(out_dir: Path, spec: SweepSpec, mj_model, gains, sim, scenarios_fr
                     c, start, chunk, plant, need = nxt
                     pending = driver.submit(plant, gains, k)
                     nxt = prepare(todo[count + 1]) if count + 1 < len(todo) else None
-                    write_table(path(c), chunk_table(chunk, start, pending.result(), need))
+                    write_table(path(c), chunk_table(chunk, start, pending.result(), need),
+                                {"fingerprint": fp, "chunk": c, "rows": len(chunk), "chunk_size": k})
                     chunk_seconds.append(time.perf_counter() - t_chunk)
                     t_chunk = time.perf_counter()
                     bar.update(len(chunk))
@@ -245,7 +398,19 @@ def run_sweep(out_dir: Path, spec: SweepSpec, mj_model, gains, sim, scenarios_fr
             log(f"sweep: ran {spec.n - done_count} scenarios in {run_s:.1f} s ({resources['scenarios_per_s']:,.0f}/s, "
                 "compilation included); peak host RSS "
                 f"{resources['peak_host_rss_bytes'] / 2**20:,.0f} MiB")
-    return finish(out_dir, n_chunks, figures, log, spec.format)
+    return finish(out_dir, n_chunks, figures, log, spec.format, fingerprint=fp)
+
+
+def _chunk_size_on_disk(out_dir: Path) -> int | None:
+    """The chunk size a resumed sweep without sweep.json used, as its chunk 0 records it."""
+    for path in sorted((out_dir / "chunks").glob("chunk_000000.*")) if (out_dir / "chunks").is_dir() else []:
+        try:
+            meta = table_meta(path)
+        except Exception:
+            continue
+        if isinstance(meta, dict) and isinstance(meta.get("chunk_size"), int):
+            return meta["chunk_size"]
+    return None
 
 
 def peak_memory(devices) -> dict:
@@ -266,12 +431,16 @@ def peak_memory(devices) -> dict:
     return out
 
 
-def finish(out_dir: Path, n_chunks: int, figures: bool, log=print, fmt: str = "parquet") -> dict:
-    parts = [read_table(out_dir / "chunks" / f"chunk_{c:06d}.{fmt}") for c in range(n_chunks)]
+def finish(out_dir: Path, n_chunks: int, figures: bool, log=print, fmt: str = "parquet",
+           fingerprint: str | None = None) -> dict:
+    """results.<fmt>, summary.json (both with the sweep's ``fingerprint``) and the figures, from the chunks."""
+    parts = [read_table(out_dir / "chunks" / _chunk_name(c, fmt)) for c in range(n_chunks)]
     # Columns every chunk has (chunks written before a column existed lack it; a resumed sweep keeps going).
     cols = {key: np.concatenate([p[key] for p in parts]) for key in parts[0] if all(key in p for p in parts)}
-    write_table(out_dir / f"results.{fmt}", cols)
+    write_table(out_dir / f"results.{fmt}", cols, None if fingerprint is None else {"fingerprint": fingerprint})
     summary = summarize(cols)
+    if fingerprint is not None:
+        summary["fingerprint"] = fingerprint
     write_json_atomic(out_dir / "summary.json", summary)
     if figures:
         from asmc_jax import plots
@@ -296,8 +465,9 @@ Runs N scenarios sampled from the seed (or the scenarios of a file) in chunks
 of one compiled, vmapped MJX rollout, sharded over all visible devices. Writes
 sweep.json (the configuration a --resume must match), chunks/, results.parquet
 (or .npz), summary.json, resources.json and figures/. A killed sweep loses at
-most the chunk in flight; --resume runs only the missing chunks, with the same
-results as an uninterrupted sweep."""
+most the chunk in flight; --resume runs only the missing chunks (and reruns a
+damaged one), with the same results as an uninterrupted sweep. Each file
+records the sweep's fingerprint: a folder holding another sweep's is refused."""
 EXAMPLE = "asmc sweep --n 10000 --seed 1 --profile realistic"
 
 
@@ -348,9 +518,8 @@ def main(args) -> int:
             raise InputError(f"sweep.n: must be an integer >= 1, got {n}")
         sampling, file_hash = dataclasses.asdict(a.sampling_from_args(args)), None
     chunk = args.chunk_size
-    manifest = Path(args.out) / "sweep.json"
-    if chunk is None and args.resume and manifest.exists():
-        chunk = json.loads(manifest.read_text()).get("chunk_size")
+    if chunk is None and args.resume:  # the interrupted sweep's: its sweep.json, else its first chunk's record
+        chunk = (read_manifest(Path(args.out)) or {}).get("chunk_size") or _chunk_size_on_disk(Path(args.out))
     if chunk is None:
         import jax.numpy as jnp
 
