@@ -527,6 +527,15 @@ def test_lost_penalty_against_numpy():
         g = jax.grad(lambda x: lost_penalty(jnp.asarray(terms[1:2]).at[0, 4].set(jnp.exp(x)), jnp.asarray(bad[1:2]),
                                             horizon, tol, 30.0)[0])(math.log(0.1))
         assert 0.99 < float(g) <= 1.0
+        # in the loss: lost_weight times the mean over the feasible scenarios only (an infeasible one is lost
+        # under any gains)
+        spec = tn.LossSpec(sim=tn.TuneConfig(horizon=horizon).sim(), chunk_steps=100, remat_steps=False,
+                           reduce="mean", alpha=0.1, penalty=30.0, transform="log", lost_weight=2.0, lost_tol=tol)
+        args = (jnp.asarray(terms[:2]), jnp.asarray(bad[:2]), jnp.ones(3), jnp.ones((2, 3)), spec)
+        base, _ = tn.reduce_terms(*args[:4], dataclasses.replace(spec, lost_weight=0.0))
+        for feasible, mean in (([1.0, 1.0], want.mean()), ([1.0, 0.0], want[0]), ([0.0, 0.0], 0.0)):
+            j, _ = tn.reduce_terms(*args, jnp.asarray(feasible))
+            assert float(j - base) == pytest.approx(2.0 * mean, rel=1e-12, abs=1e-15)
 
 
 def test_forward_mode_gradient_with_tail_terms_matches_central_differences(mj_model):

@@ -179,14 +179,20 @@ def reduce_losses(losses, reduce: str, alpha: float):
     return jnp.sum(reduce_weights(losses, reduce, alpha) * losses)
 
 
-def reduce_terms(terms, bad, weights, norm, spec: "LossSpec"):
+def reduce_terms(terms, bad, weights, norm, spec: "LossSpec", feasible=None):
     """(J, per-scenario losses (N,)) of a batch's terms (N, ``N_TERMS``), bad (N,), norms (N, 3) (module
     doc): the budget (or mean, or CVaR) of the first three, plus the tail terms where their weights are
-    set (``lost_weight`` times the batch mean of ``lost_penalty``, ``tail_weight`` times the CVaR of the
-    uncapped tracking log-ratio); the per-scenario losses are the first part's."""
+    set (``lost_weight`` times the mean of ``lost_penalty`` over the scenarios with ``feasible`` 1 (N,),
+    every one where None; ``tail_weight`` times the CVaR of the uncapped tracking log-ratio); the
+    per-scenario losses are the first part's."""
+    if feasible is None:
+        feasible = jnp.ones(terms.shape[:1], terms.dtype)
     j, losses = _reduce_main(terms[:, :3], bad, weights, norm, spec)
     if spec.lost_weight > 0:
-        j = j + spec.lost_weight * jnp.mean(lost_penalty(terms, bad, spec.sim.horizon, spec.lost_tol, spec.penalty))
+        # over the feasible scenarios only: one whose drive cannot deliver what the path needs is lost under
+        # any gains, and its gradient would only trade the others' tracking for its own
+        pen = lost_penalty(terms, bad, spec.sim.horizon, spec.lost_tol, spec.penalty)
+        j = j + spec.lost_weight * jnp.sum(feasible * pen) / jnp.maximum(jnp.sum(feasible), 1.0)
     if spec.tail_weight > 0:
         track = log_ratios(terms[:, :1], bad[:, None], norm[:, :1], spec.penalty)[:, 0]
         j = j + spec.tail_weight * reduce_losses(track, "cvar", spec.alpha)
@@ -245,7 +251,8 @@ class LossSpec:
 @dataclasses.dataclass(frozen=True)
 class LossData:
     """What the loss reads (traced): MJX model, plants (leading axis: scenario), nominal model, reference,
-    initial carry, weights (3,) and per-scenario normalisation (N, 3) (``normalisation``)."""
+    initial carry, weights (3,), per-scenario normalisation (N, 3) (``normalisation``) and feasibility
+    (N,): 1 where the plant's demand ratio is at most 1 (``scenario.demand``), else 0."""
 
     model: Any
     plant: plants.PlantParams
@@ -254,6 +261,7 @@ class LossData:
     carry0: Any
     weights: jax.Array
     norm: jax.Array
+    feasible: jax.Array
 
 
 def scenario_rollout_terms(theta, data: LossData, plant, spec: LossSpec):
@@ -268,7 +276,7 @@ def evaluate(theta, data: LossData, spec: LossSpec):
     """Forward only: dict of J, per-scenario losses (N,), terms (N, 3) (ise_p, tau_sq, tau_tv), the end
     errors (N, 2) (|e_p| at the end of the hold and at the end, m) and bad (N,)."""
     terms, bad = jax.vmap(lambda p: scenario_rollout_terms(theta, data, p, spec))(data.plant)
-    loss, losses = reduce_terms(terms, bad, data.weights, data.norm, spec)
+    loss, losses = reduce_terms(terms, bad, data.weights, data.norm, spec, data.feasible)
     return dict(loss=loss, losses=losses, terms=terms[:, :3], ends=terms[:, 3:], bad=bad)
 
 
@@ -293,7 +301,7 @@ def loss_and_grad(theta, data: LossData, spec: LossSpec):
     reduce = jax.value_and_grad(reduce_terms, has_aux=True)
     if spec.gradient == "forward":
         terms, bad, jac = jax.vmap(lambda p: scenario_jacobian(theta, data, p, spec))(data.plant)
-        (loss, losses), d_terms = reduce(terms, bad, data.weights, data.norm, spec)
+        (loss, losses), d_terms = reduce(terms, bad, data.weights, data.norm, spec, data.feasible)
         d_terms = jnp.where(bad[:, None] | ~jnp.isfinite(d_terms), jnp.zeros_like(d_terms), d_terms)
         jac = jnp.where(jnp.isfinite(jac), jac, jnp.zeros_like(jac))
         grads = jnp.einsum("ik,ik...->i...", d_terms, jac)
@@ -301,7 +309,7 @@ def loss_and_grad(theta, data: LossData, spec: LossSpec):
         thetas = jnp.broadcast_to(theta, (n,) + theta.shape)
         batch = lambda ths: jax.vmap(lambda th, p: scenario_rollout_terms(th, data, p, spec))(ths, data.plant)
         terms, pullback, bad = jax.vjp(batch, thetas, has_aux=True)
-        (loss, losses), d_terms = reduce(terms, bad, data.weights, data.norm, spec)
+        (loss, losses), d_terms = reduce(terms, bad, data.weights, data.norm, spec, data.feasible)
         d_terms = jnp.where(bad[:, None] | ~jnp.isfinite(d_terms), jnp.zeros_like(d_terms), d_terms)
         (grads,) = pullback(d_terms)
     grads = jnp.where(bad[:, None, None] | ~jnp.isfinite(grads), jnp.zeros_like(grads), grads)
@@ -324,6 +332,12 @@ def make_loss_data(mj_model, scenarios: list[Scenario], spec: LossSpec, dtype, w
     devices = jax.devices()
     driver = MJXDriver(mj_model, spec.sim, dtype=dtype, devices=devices if n % len(devices) == 0 else devices[:1])
     host = driver.host_plants(plants.plant_batch(mj_model, scenarios, np.dtype(jnp.dtype(dtype).name)), n)
+    feasible = np.ones(n)
+    if spec.lost_weight > 0:
+        from asmc_jax.scenario import demand
+
+        feasible = demand.demand(mj_model, scenarios, spec.sim)["feasible"].astype(np.float64)
+    rep = lambda x: driver.replicate(jnp.asarray(x, dtype))
     return LossData(model=driver.model, plant=driver.put_plants(host), nominal=driver.nominal, ref=driver.ref,
-                    carry0=driver.initial_carry(host), weights=driver.replicate(jnp.asarray(weights, dtype)),
-                    norm=driver.replicate(jnp.asarray(np.broadcast_to(np.asarray(norm, np.float64), (n, 3)), dtype)))
+                    carry0=driver.initial_carry(host), weights=rep(weights),
+                    norm=rep(np.broadcast_to(np.asarray(norm, np.float64), (n, 3))), feasible=rep(feasible))
