@@ -20,6 +20,7 @@ import sys
 from asmc_jax import __version__, arguments, compile_cache
 from asmc_jax.errors import InputError
 from asmc_jax.experiments import (
+    accuracy,
     animate,
     bench,
     convergence,
@@ -34,8 +35,8 @@ from asmc_jax.scenario import draw
 from asmc_jax.tuning import cmaes, gradient, report
 
 #: The commands, in the order ``asmc --help`` lists them.
-COMMAND_MODULES = (reproduce, validate, plot, animate, figures, sweep, envelope, bench, convergence, draw, gradient, cmaes,
-                   report)
+COMMAND_MODULES = (reproduce, validate, plot, animate, figures, sweep, envelope, bench, convergence, accuracy, draw,
+                   gradient, cmaes, report)
 
 
 class HelpFormatter(argparse.ArgumentDefaultsHelpFormatter, argparse.RawDescriptionHelpFormatter):

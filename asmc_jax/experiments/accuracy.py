@@ -1,0 +1,367 @@
+"""``asmc accuracy``: which integrator and physics timestep a sweep can afford, by measured accuracy.
+
+Samples scenarios from the sweep's own distribution (``scenarios.sample``, the sweep's seed rule), under
+each interface profile, and runs every candidate setting (integrator, physics substeps under the control
+period, friction integration) in MJX in float32, the sweep's precision, against a converged reference
+(by default RK4 at 0.125 ms in float64). For each setting and profile it compares the sweep's own
+statistics, p50, p90 and p99 of ``STAT_METRICS`` over the runs that did not diverge and the counts of
+lost and diverged runs, with the reference's: signed relative differences, each against at least the
+metric's round-off floor (``metrics.ROUNDOFF_FLOOR``) and a count against at least 1. A setting passes
+where every statistic of every profile is within ``TOLERANCE``; the cheapest passing setting by measured
+run time (compilation excluded, both profiles summed) is the recommendation. Where none passes, the
+statistic that fails most often is named.
+
+Writes ``accuracy.json``, ``accuracy.md`` and ``metrics.npz`` (every run's per-scenario metrics);
+``parts/`` keeps each finished run, so ``--resume`` of a killed run redoes only the missing ones.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import time
+from collections import Counter
+from pathlib import Path
+
+import numpy as np
+
+from asmc_jax.errors import InputError
+from asmc_jax.io import write_json_atomic, write_npz_atomic, write_text_atomic
+from asmc_jax.sim import metrics as mt
+from asmc_jax.sim.step import SimConfig
+
+#: The metrics whose percentiles are compared (the sweep's headline metrics).
+STAT_METRICS = ("ep_max_after_1s", "iae_p", "tau_rms", "tau_tv")
+PERCENTILES = (50, 90, 99)
+COUNTS = ("lost", "diverged")
+TOLERANCE = 0.02
+
+
+@dataclasses.dataclass(frozen=True)
+class Setting:
+    """A candidate physics setting: integrator, physics substeps per control period, friction integration."""
+
+    integrator: str
+    substeps: int
+    friction: str
+
+    @classmethod
+    def parse(cls, text: str) -> "Setting":
+        """``INTEGRATOR:SUBSTEPS:FRICTION``, e.g. ``euler:4:implicit``; checked by ``SimConfig``."""
+        parts = text.split(":")
+        if len(parts) != 3 or not parts[1].isdigit():
+            raise InputError(f"accuracy: a setting is INTEGRATOR:SUBSTEPS:FRICTION (e.g. euler:4:implicit), got {text!r}")
+        setting = cls(parts[0], int(parts[1]), parts[2])
+        setting.sim(SimConfig())  # the integrator, substeps and friction checks of SimConfig
+        return setting
+
+    def sim(self, base: SimConfig) -> SimConfig:
+        return dataclasses.replace(base, integrator=self.integrator, physics_substeps=self.substeps,
+                                   friction=self.friction)
+
+    def key(self) -> str:
+        return f"{self.integrator}:{self.substeps}:{self.friction}"
+
+    def label(self, control_period: float) -> str:
+        return f"{self.integrator} {control_period / self.substeps * 1e3:g} ms {self.friction}"
+
+    def force_evaluations(self) -> int:
+        """Evaluations of the dynamics per control period (RK4: 4 per physics step)."""
+        return self.substeps * (4 if self.integrator == "rk4" else 1)
+
+
+#: The issue's candidates at the 1 ms control period: RK4 at 0.5 ms (split friction: RK4 has no implicit
+#: damping), Euler and implicitfast at 0.5 and 0.25 ms, each with split and implicit friction.
+DEFAULT_SETTINGS = ("rk4:2:split", "euler:2:split", "euler:2:implicit", "euler:4:split", "euler:4:implicit",
+                    "implicitfast:2:split", "implicitfast:2:implicit", "implicitfast:4:split",
+                    "implicitfast:4:implicit")
+DEFAULT_REFERENCE = "rk4:8:split"
+
+
+def draw_plants(mj_model, n: int, seed: int, sampling, profile: str, np_dtype):
+    """The sweep's scenarios 0..n-1 of ``seed`` under ``profile``, as a plant batch."""
+    import jax
+
+    from asmc_jax.scenario import plants
+    from asmc_jax.scenario.scenarios import sample
+
+    return plants.plant_batch(mj_model, sample(jax.random.key(seed), n, sampling, profile=profile), np_dtype)
+
+
+def run_setting(mj_model, sim: SimConfig, gains, n: int, seed: int, sampling, profile: str, precision: str) -> dict:
+    """One batch of the sweep's scenarios under ``sim`` in MJX: per-scenario metrics and flags (NumPy),
+    with the seconds of compilation and of the run (compiled ahead, so the run excludes it)."""
+    import jax
+    import jax.numpy as jnp
+
+    from asmc_jax.drivers.mjx import MJXDriver
+    from asmc_jax.scenario.interface import PROFILES
+
+    f64 = precision == "float64"
+    with jax.enable_x64(f64):
+        plant_batch = draw_plants(mj_model, n, seed, sampling, profile, np.float64 if f64 else np.float32)
+        driver = MJXDriver(mj_model, sim, dtype=jnp.float64 if f64 else jnp.float32,
+                           delay_buffer=PROFILES[profile]["delay_steps"])
+        host = driver.host_plants(plant_batch)
+        params, carry = driver._params(driver.put_plants(host), gains), driver.initial_carry(host)
+        t0 = time.perf_counter()
+        compiled = driver._fn(False, True, False).lower(params, carry, driver.ref).compile()
+        compile_s = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        out, _ = compiled(params, carry, driver.ref)
+        jax.block_until_ready(out)
+        run_s = time.perf_counter() - t0
+    result = {k: np.asarray(v)[:n] for k, v in out.items()}
+    return {"metrics": result, "compile_s": compile_s, "run_s": run_s}
+
+
+def statistics(result: dict) -> dict:
+    """p50, p90, p99 of ``STAT_METRICS`` over the runs that did not diverge (NaN where none is finite), and
+    the counts of ``COUNTS``; the sweep's summary rules (``sweep.summarize``)."""
+    ok = ~np.asarray(result["diverged"], bool)
+    out = {}
+    for m in STAT_METRICS:
+        vals = np.asarray(result[m], np.float64)
+        vals = vals[ok & np.isfinite(vals)]
+        for p in PERCENTILES:
+            out[f"{m}_p{p}"] = float(np.percentile(vals, p)) if vals.size else float("nan")
+    for c in COUNTS:
+        out[c] = int(np.sum(np.asarray(result[c], bool)))
+    return out
+
+
+def stat_keys() -> list[str]:
+    return [f"{m}_p{p}" for m in STAT_METRICS for p in PERCENTILES] + list(COUNTS)
+
+
+def relative_differences(stats: dict, ref: dict) -> dict:
+    """Signed (value - reference) / max(|reference|, floor) of every statistic: a metric's floor is its
+    ``metrics.ROUNDOFF_FLOOR``, a count's is 1. NaN on both sides: 0; on one side: inf."""
+    out = {}
+    for key in stat_keys():
+        value, reference = stats[key], ref[key]
+        if np.isnan(value) or np.isnan(reference):
+            out[key] = 0.0 if np.isnan(value) and np.isnan(reference) else float("inf")
+            continue
+        floor = 1.0 if key in COUNTS else mt.ROUNDOFF_FLOOR[key.rsplit("_p", 1)[0]]
+        out[key] = (value - reference) / max(abs(reference), floor)
+    return out
+
+
+def assess(rows: list[dict], tolerance: float = TOLERANCE) -> dict:
+    """The recommendation from the table rows (one per setting and profile, with ``rel`` and ``run_s``):
+    each setting passes where every ``|rel|`` of every profile is within ``tolerance``; the cheapest
+    passing one (least run seconds over its profiles) is chosen. Where none passes, ``deciding`` names the
+    statistic that fails in the most settings (ties: the larger worst deviation)."""
+    by_setting: dict[str, dict] = {}
+    for r in rows:
+        s = by_setting.setdefault(r["setting"], {"setting": r["setting"], "label": r["label"], "run_s": 0.0,
+                                                 "worst": 0.0, "worst_stat": None, "failing": set()})
+        s["run_s"] += r["run_s"]
+        for key, rel in r["rel"].items():
+            if abs(rel) > tolerance:
+                s["failing"].add(key)
+            if abs(rel) > s["worst"] or s["worst_stat"] is None:
+                s["worst"], s["worst_stat"] = abs(rel), f"{r['profile']} {key}"
+    settings = []
+    for s in by_setting.values():
+        settings.append({**s, "passed": not s["failing"], "failing": sorted(s["failing"])})
+    passing = sorted((s for s in settings if s["passed"]), key=lambda s: s["run_s"])
+    out = {"tolerance": tolerance, "settings": settings, "chosen": passing[0]["setting"] if passing else None,
+           "deciding": None}
+    if not passing:
+        fails = Counter(k for s in settings for k in s["failing"])
+        worst = {k: max(abs(r["rel"][k]) for r in rows) for k in fails}
+        out["deciding"] = max(fails, key=lambda k: (fails[k], worst[k]))
+    return out
+
+
+def _part_path(out_dir: Path, profile: str, setting: Setting, precision: str) -> Path:
+    return out_dir / "parts" / f"{profile}_{setting.key().replace(':', '_')}_{precision}.npz"
+
+
+def _load_part(path: Path, spec: dict):
+    """A finished run saved in ``parts/`` whose spec matches, else None."""
+    try:
+        with np.load(path) as z:
+            if json.loads(str(z["spec"][()])) != spec:
+                return None
+            return {"metrics": {k[2:]: z[k] for k in z.files if k.startswith("m_")},
+                    "compile_s": float(z["compile_s"]), "run_s": float(z["run_s"])}
+    except (OSError, KeyError, ValueError):
+        return None
+
+
+def accuracy(out_dir: Path, mj_model, base: SimConfig, gains, n: int = 256, seed: int = 0, sampling=None,
+             profiles=("ideal", "realistic"), settings=DEFAULT_SETTINGS, reference: str = DEFAULT_REFERENCE,
+             reference_precision: str = "float64", precision: str = "float32", resume: bool = False,
+             command: str | None = None, log=print) -> dict:
+    """Run the reference and every setting under every profile; write accuracy.json, accuracy.md and
+    metrics.npz into ``out_dir``; return the record."""
+    from asmc_jax.scenario.scenarios import SamplingConfig
+    from asmc_jax.tuning.gradient import git_commit
+
+    sampling = sampling or SamplingConfig()
+    out_dir = Path(out_dir)
+    ref_setting = Setting.parse(reference)
+    cands = [Setting.parse(s) for s in settings]
+    spec_base = {"n": n, "seed": seed, "sampling": dataclasses.asdict(sampling), "sim": dataclasses.asdict(base),
+                 "gains": gains.to_json()}
+    spec_base = json.loads(json.dumps(spec_base))
+    runs, arrays = {}, {}
+    plan = [(p, ref_setting, reference_precision) for p in profiles] + [(p, s, precision) for p in profiles for s in cands]
+    for i, (profile, setting, prec) in enumerate(plan):
+        sim = setting.sim(base)
+        spec = {**spec_base, "profile": profile, "setting": setting.key(), "precision": prec}
+        part = _part_path(out_dir, profile, setting, prec)
+        got = _load_part(part, spec) if resume and part.exists() else None
+        if got is None:
+            log(f"accuracy [{i + 1}/{len(plan)}]: {profile}, {setting.label(base.control_period)}, {prec}, "
+                f"{n} scenarios x {base.horizon:g} s ...")
+            got = run_setting(mj_model, sim, gains, n, seed, sampling, profile, prec)
+            write_npz_atomic(part, spec=np.array(json.dumps(spec)), compile_s=got["compile_s"], run_s=got["run_s"],
+                             **{f"m_{k}": v for k, v in got["metrics"].items()})
+            log(f"  compiled in {got['compile_s']:.1f} s, ran in {got['run_s']:.1f} s")
+        else:
+            log(f"accuracy [{i + 1}/{len(plan)}]: {profile}, {setting.label(base.control_period)}: from {part}")
+        runs[(profile, setting.key(), prec)] = got
+        for k in STAT_METRICS + COUNTS:
+            arrays[f"{profile}/{setting.key()}/{prec}/{k}"] = np.asarray(got["metrics"][k])
+    rows, reference_rows = [], []
+    for profile in profiles:
+        ref_run = runs[(profile, ref_setting.key(), reference_precision)]
+        ref_stats = statistics(ref_run["metrics"])
+        reference_rows.append({"profile": profile, "setting": ref_setting.key(),
+                               "label": ref_setting.label(base.control_period), "precision": reference_precision,
+                               "stats": ref_stats, "physics_steps_per_control_step": ref_setting.substeps,
+                               "force_evaluations_per_control_step": ref_setting.force_evaluations(),
+                               "run_s": ref_run["run_s"], "compile_s": ref_run["compile_s"]})
+        for s in cands:
+            run = runs[(profile, s.key(), precision)]
+            stats = statistics(run["metrics"])
+            rows.append({"profile": profile, "setting": s.key(), "label": s.label(base.control_period),
+                         "precision": precision, "stats": stats, "rel": relative_differences(stats, ref_stats),
+                         "physics_steps_per_control_step": s.substeps,
+                         "force_evaluations_per_control_step": s.force_evaluations(),
+                         "run_s": run["run_s"], "compile_s": run["compile_s"]})
+    verdict = assess(rows)
+    current = Setting(SimConfig.integrator, SimConfig.physics_substeps, SimConfig.friction).key()
+    content = {"command": command, "commit": git_commit(), "n": n, "seed": seed, "horizon": base.horizon,
+               "control_period": base.control_period, "sampling": dataclasses.asdict(sampling),
+               "profiles": list(profiles), "precision": precision, "reference": reference_rows, "rows": rows,
+               **verdict, "current_default": current}
+    write_npz_atomic(out_dir / "metrics.npz", **arrays)
+    write_json_atomic(out_dir / "accuracy.json", content)
+    write_text_atomic(out_dir / "accuracy.md", markdown(content))
+    chosen = verdict["chosen"]
+    log(f"accuracy: {'cheapest within ' + format(TOLERANCE, '.0%') + ': ' + chosen if chosen else 'no setting within ' + format(TOLERANCE, '.0%') + ' (deciding: ' + str(verdict['deciding']) + ')'}"
+        f"; current default {current}; wrote {out_dir}/accuracy.md")
+    return content
+
+
+def _pct(x: float) -> str:
+    return "inf" if not np.isfinite(x) else f"{x:+.2%}"
+
+
+def markdown(c: dict) -> str:
+    period = c["control_period"]
+    lines = [
+        f"# Sweep accuracy: {c['n']} sampled scenarios x {c['horizon']:g} s, seed {c['seed']}, control period "
+        f"{period * 1e3:g} ms",
+        "",
+        f"Command: `{c['command']}`  ",
+        f"Commit: `{c['commit']}`",
+        "",
+        f"Reference: {c['reference'][0]['label']} in {c['reference'][0]['precision']}; candidates in "
+        f"{c['precision']}. Each cell is the candidate's statistic relative to the reference's (p50, p90, p99 "
+        "over the runs that did not diverge; counts against at least 1). Cost: physics steps (and force "
+        "evaluations) per control step, seconds of the batch's run on this machine (compilation excluded).",
+        "",
+        "Reference statistics:",
+        "",
+        "| profile | " + " | ".join(stat_keys()) + " | run s |",
+        "|---|" + "---|" * (len(stat_keys()) + 1),
+    ]
+    for r in c["reference"]:
+        cells = [f"{r['stats'][k]:.4g}" if k not in COUNTS else str(r["stats"][k]) for k in stat_keys()]
+        lines.append(f"| {r['profile']} | " + " | ".join(cells) + f" | {r['run_s']:.3g} |")
+    lines += ["", "| setting | profile | steps (evals) / control step | run s | " + " | ".join(stat_keys()) + " |",
+              "|---|---|---|---|" + "---|" * len(stat_keys())]
+    for r in c["rows"]:
+        cells = [_pct(r["rel"][k]) + (f" ({r['stats'][k]})" if k in COUNTS else "") for k in stat_keys()]
+        lines.append(f"| {r['label']} | {r['profile']} | {r['physics_steps_per_control_step']} "
+                     f"({r['force_evaluations_per_control_step']}) | {r['run_s']:.3g} | " + " | ".join(cells) + " |")
+    lines += ["", f"Within {c['tolerance']:.0%} of the reference on every statistic of every profile:", ""]
+    for s in sorted(c["settings"], key=lambda s: s["run_s"]):
+        why = "yes" if s["passed"] else f"no ({len(s['failing'])} statistics outside)"
+        lines.append(f"- {s['label']} (run {s['run_s']:.1f} s): {why}; largest |difference| {s['worst']:.2%} "
+                     f"({s['worst_stat']})")
+    lines.append("")
+    if c["chosen"]:
+        label = next(s["label"] for s in c["settings"] if s["setting"] == c["chosen"])
+        lines.append(f"Cheapest within {c['tolerance']:.0%}: **{label}** (`{c['chosen']}`); the sweep's default "
+                     f"before this run: `{c['current_default']}`.")
+    else:
+        lines.append(f"No setting is within {c['tolerance']:.0%}; the statistic that decides is "
+                     f"**{c['deciding']}** (outside in the most settings). The sweep's default: "
+                     f"`{c['current_default']}`.")
+    return "\n".join(lines) + "\n"
+
+
+# ---------------------------------------------------------------------------------------------------
+# The command line: ``asmc accuracy`` (asmc_jax.cli)
+
+COMMAND = "accuracy"
+HELP = "integrators and physics timesteps against a converged reference, on the sweep's statistics"
+DESCRIPTION = """\
+Samples --n scenarios from the sweep's distribution under each --profiles and
+runs every --settings (INTEGRATOR:SUBSTEPS:FRICTION) in MJX at --precision
+against the --reference setting in float64. Compares p50, p90, p99 of
+ep_max_after_1s, iae_p, tau_rms, tau_tv and the lost and diverged counts with
+the reference's, and names the cheapest setting (measured run seconds) within
+2% on all of them. Writes accuracy.json, accuracy.md, metrics.npz and parts/
+(--resume reuses the finished runs there)."""
+EXAMPLE = "asmc accuracy --n 256 --horizon 10 --out runs/accuracy"
+
+
+def add_arguments(parser) -> None:
+    from asmc_jax import arguments as a
+
+    a.add_out(parser, COMMAND, "accuracy.json, accuracy.md, metrics.npz, parts/")
+    parser.add_argument("--n", type=int, default=256, help="number of sampled scenarios")
+    a.add_seed(parser, 0)
+    a.add_gains(parser)
+    parser.add_argument("--profiles", nargs="+", choices=a.profile_names(), default=["ideal", "realistic"],
+                        metavar="NAME", help="interface profiles of the scenarios")
+    parser.add_argument("--settings", nargs="+", default=list(DEFAULT_SETTINGS), metavar="I:S:F",
+                        help="candidate settings, INTEGRATOR:SUBSTEPS:FRICTION")
+    parser.add_argument("--reference", default=DEFAULT_REFERENCE, metavar="I:S:F",
+                        help="the converged reference setting (run in float64)")
+    a.add_precision(parser, "float32", "of the candidates")
+    parser.add_argument("--resume", action="store_true", help="reuse the finished runs in --out/parts")
+    a.add_sampling(parser)
+    g = parser.add_argument_group("simulation")
+    a.add_model(g)
+    d = SimConfig()
+    g.add_argument("--horizon", type=float, default=d.horizon, metavar="S", help="simulated time, s")
+    g.add_argument("--control-period", type=float, default=d.control_period, metavar="S",
+                   help="controller sample period, s")
+
+
+def main(args) -> int:
+    from asmc_jax import arguments as a
+    from asmc_jax.model import robot
+
+    a.check_min(COMMAND, args, ("n",))
+    a.check_steps(args.horizon, args.control_period)
+    base = SimConfig(horizon=args.horizon, control_period=args.control_period)
+    sampling = a.sampling_from_args(args)
+    gains = a.gains_from_args(args)
+    for s in [args.reference] + args.settings:
+        Setting.parse(s)
+    model = robot.load_model(args.model)
+    accuracy(Path(args.out), model, base, gains, n=args.n, seed=args.seed, sampling=sampling,
+             profiles=tuple(dict.fromkeys(args.profiles)), settings=tuple(dict.fromkeys(args.settings)),
+             reference=args.reference, precision=args.precision, resume=args.resume, command=a.command_line(),
+             log=a.log)
+    return 0
