@@ -115,6 +115,7 @@ def test_interrupted_fake_run_leaves_a_usable_folder_and_resumes_bitwise(tmp_pat
     with pytest.raises(InputError, match="already holds a run"):
         tune.run(cfg, None, out, problem=problem(), **QUIET)
 
+    (out / ".history.json.killed.tmp").write_text("{")  # a write killed midway
     # stopped again (by SIGTERM this time), then resumed to the end
     def term(i):
         if i == 4:
@@ -123,6 +124,7 @@ def test_interrupted_fake_run_leaves_a_usable_folder_and_resumes_bitwise(tmp_pat
     with pytest.raises(KeyboardInterrupt):
         tune.run(cfg, None, out, problem=problem(), resume=True, on_iteration=term, **QUIET)
     assert _read(out / "history.json")["stopped_at_iteration"] == 5
+    assert not list(out.glob(".*.tmp"))
     assert signal.getsignal(signal.SIGTERM) is before  # the run's handler is gone again
     done = tune.run(cfg, None, out, problem=problem(), resume=True, **QUIET)
     assert _strip(done) == _strip(ref) and done["resumed_at_iterations"] == [2, 5]

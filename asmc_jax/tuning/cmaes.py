@@ -31,7 +31,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from asmc_jax import tuning as tn
-from asmc_jax.io import write_json_atomic
+from asmc_jax.io import remove_stale_temps, write_json_atomic
 from asmc_jax.tuning import gradient as tune
 
 
@@ -86,6 +86,7 @@ def run(cfg: tn.TuneConfig, mj_model, out_dir, generations: int = 60, popsize: i
     t_start = time.perf_counter()
     fp = fingerprint(cfg, generations, popsize, sigma0)
     saved = tune.check_folder(out_dir, COMMAND, "cmaes.json", fp, resume)
+    remove_stale_temps(out_dir)  # what killed writes left
     if saved is not None and saved["state"]["outcome"] == "finished":
         try:
             previous = json.loads((out_dir / "cmaes.json").read_text())

@@ -45,7 +45,7 @@ import optax
 from asmc_jax import tuning as tn
 from asmc_jax.control.controller import paper_gains
 from asmc_jax.errors import InputError
-from asmc_jax.io import _clean, write_json_atomic, write_npz_atomic
+from asmc_jax.io import _clean, remove_stale_temps, write_json_atomic, write_npz_atomic
 
 #: Relative tolerance of "the validation loss does not rise over the last fifth".
 VAL_RISE_TOL = 1e-3
@@ -295,6 +295,7 @@ def run(cfg: tn.TuneConfig, mj_model, out_dir, log=print, problem: Problem | Non
     t_start = time.perf_counter()
     fingerprint = cfg.to_json()
     saved = check_folder(out_dir, COMMAND, "history.json", fingerprint, resume)
+    remove_stale_temps(out_dir)  # what killed writes left
     if saved is not None and saved["state"]["outcome"] in COMPLETE:
         # its history.json is returned as it is; where that is missing or another, the end is recomputed
         try:
