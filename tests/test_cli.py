@@ -39,7 +39,7 @@ def test_reproduce_end_to_end(tmp_path):
     report = (out / "report.md").read_text()
     assert "| case2 | mjx | ep_max (m) |" in report and "ratio" in report
     figs = sorted(p.name for p in (out / "figures").glob("*.png"))
-    assert "case3_mjx_torques.png" in figs and "errors.png" in figs and len(figs) == 25
+    assert "case3_mjx_torques.png" in figs and "errors.png" in figs and len(figs) == 28
     assert (out / "case1_mujoco.npz").is_file()
     assert not list(out.rglob("*.tmp"))
 

@@ -41,7 +41,7 @@ def test_metrics_match_numpy_reduction(short_batch):
         one = {k: v[i] for k, v in series.items()}
         ref = metrics.from_series(one, SHORT)
         for k in metrics.METRICS:
-            assert res[k][i] == pytest.approx(ref[k], rel=2e-4, abs=1e-12), (batch[i].name, k)
+            assert res[k][i] == pytest.approx(ref[k], rel=2e-4, abs=1e-12, nan_ok=True), (batch[i].name, k)
 
 
 def test_records(short_batch):

@@ -418,7 +418,7 @@ def test_basmc_theta_round_trips_through_load_gains(tmp_path):
 
 
 @pytest.mark.parametrize("over, message", [
-    ({"controller": "ctc"}, "tune.controller: must be one of ['asmc', 'basmc'], got 'ctc'"),
+    ({"controller": "ctc"}, "tune.controller: must be one of ['asmc', 'basmc', 'smc'], got 'ctc'"),
     ({"controller": "basmc", "initial_gains": {**BASMC_PAPER, "leak": 0, "dead_zone": 1e-3}},
      "tune.initial_gains.leak: must lie in the search range [0.0001, 1], got [0.0, 0.0, 0.0] (a tuned gain is log"),
     ({"controller": "basmc", "initial_gains": {**BASMC_PAPER, "leak": -1, "dead_zone": 1e-3}},
