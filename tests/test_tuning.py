@@ -584,3 +584,26 @@ def test_smc_theta_round_trips_through_load_gains(tmp_path):
     back = controller.load_gains(str(path))
     assert back.controller == "smc" and back.saturation == "tanh"
     np.testing.assert_allclose(np.asarray(back.sigma), d.sigma, rtol=1e-12)
+
+
+def test_tail_percentile_ranks_diverged_worst_and_keeps_missing_apart():
+    from asmc_jax.tuning.report import tail_percentile
+
+    v = np.arange(10.0)
+    assert tail_percentile(v, np.zeros(10, bool), 90) == pytest.approx(np.percentile(v, 90))
+    assert tail_percentile(v, np.arange(10) == 0, 50) == pytest.approx(np.percentile(np.r_[v[1:], np.inf], 50))
+    assert tail_percentile(v, np.arange(10) >= 8, 90) is None  # the 90th percentile falls on a diverged run
+    assert math.isnan(tail_percentile(np.full(10, np.nan), np.zeros(10, bool), 90))  # missing, not diverged
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["--horizon", "1e12"], "tune-report: horizon 1e+12 s / control_period 0.001 s"),
+    (["--horizon", "nan"], "tune-report.horizon: must be a finite number > 0, got nan"),
+    (["--seed", str(2**64)], "tune-report.seed: must be an integer in [0, 2^32)"),
+])
+def test_bad_tune_report_input_is_one_line(argv, message, tmp_path, capsys):
+    from asmc_jax import cli
+
+    assert cli.main(["tune-report", "--gains", "tuned", "--out", str(tmp_path / "r"), *argv]) == 2
+    err = capsys.readouterr().err.strip()
+    assert message in err and "\n" not in err

@@ -15,6 +15,7 @@ saturation, ratios to the paper's gains under the same saturation, the tuning ta
 from __future__ import annotations
 
 import dataclasses
+import math
 from pathlib import Path
 
 import numpy as np
@@ -43,8 +44,12 @@ def baselines() -> dict:
 
 def tail_percentile(values, diverged, q: float) -> float | None:
     """The q-th percentile over all runs with the diverged ones ranked worst (+inf): a tail statistic that
-    dropped them would improve as runs diverge. None where the percentile falls on a diverged run."""
-    x = np.percentile(np.where(np.asarray(diverged, bool), np.inf, np.asarray(values, np.float64)), q)
+    dropped them would improve as runs diverge. None where the percentile falls on a diverged run; NaN
+    where the metric is missing (its window lies beyond the horizon)."""
+    values, diverged = np.asarray(values, np.float64), np.asarray(diverged, bool)
+    if np.isnan(values[~diverged]).any():
+        return math.nan  # a metric the horizon does not reach (ep_max_after_1s under 1 s): missing
+    x = np.percentile(np.where(diverged, np.inf, values), q)
     return float(x) if np.isfinite(x) else None
 
 
@@ -115,7 +120,10 @@ def markdown(content: dict) -> str:
              "diverged | targets met |",
              "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     f = lambda x, spec=".4g": "–" if x is None else format(x, spec)
-    tail = lambda r, k: "diverged" if r.get("p90", {}).get(k, 0) is None else f(r.get("p90", {}).get(k))
+    def tail(r, k):
+        x = r.get("p90", {}).get(k, 0)
+        return "diverged" if x is None else "missing" if math.isnan(x) else f(x)
+
     for r in content["table"]:
         m, q = r["median"], r["ratio_to_paper"]
         met = "–" if r["meets_targets"] is None else ("yes" if r["meets_targets"] else "no")
@@ -239,6 +247,11 @@ def main(args) -> int:
 
     if args.n < 1:
         raise InputError(f"tune-report.n: must be an integer >= 1, got {args.n}")
+    if not 0 <= args.seed < 2**32:
+        raise InputError(f"tune-report.seed: must be an integer in [0, 2^32), got {args.seed}")
+    if not (math.isfinite(args.horizon) and args.horizon > 0):
+        raise InputError(f"tune-report.horizon: must be a finite number > 0, got {args.horizon}")
+    a.check_steps(args.horizon, 1e-3, "tune-report")
     gains = gains_sets(args.gains)
     model = robot.load_model(args.model)
     run(Path(args.out), model, gains, n=args.n, seed=args.seed, profile=args.profile, horizon=args.horizon, log=a.log)
