@@ -110,11 +110,51 @@ def plant_batch(model: mujoco.MjModel, scenarios: list[Scenario], dtype=np.float
 
 
 def configure(model: mujoco.MjModel, timestep: float, integrator: str) -> mujoco.MjModel:
-    """A copy of ``model`` with the physics timestep (s) and integrator set."""
+    """A copy of ``model`` with the physics timestep (s) and integrator set, and the constraint stages of
+    features it does not have disabled (``unused_constraints``)."""
     out = copy.deepcopy(model)
     out.opt.timestep = timestep
     out.opt.integrator = INTEGRATORS[integrator]
+    out.opt.disableflags |= unused_constraints(out)
     return out
+
+
+_D = mujoco.mjtDisableBit
+
+
+def unused_constraints(model: mujoco.MjModel) -> int:
+    """Disable bits of the constraint features ``model`` has none of, for both engines: contacts (no geom
+    that can collide, no explicit pair), equality constraints, joint and tendon limits, dry friction
+    (frictionloss), and the whole constraint stage where all of these are absent. The Serpent 1 MJCF has
+    none: its geoms are display only and its friction is applied in code. Nothing it computes changes;
+    MuJoCo then skips building constraint rows and the solver."""
+    flags = 0
+    if model.npair == 0 and not np.any((model.geom_contype != 0) | (model.geom_conaffinity != 0)):
+        flags |= _D.mjDSBL_CONTACT
+    if model.neq == 0:
+        flags |= _D.mjDSBL_EQUALITY
+    if not np.any(model.jnt_limited) and not np.any(model.tendon_limited):
+        flags |= _D.mjDSBL_LIMIT
+    if not np.any(model.dof_frictionloss > 0) and not np.any(model.tendon_frictionloss > 0):
+        flags |= _D.mjDSBL_FRICTIONLOSS
+    family = _D.mjDSBL_CONTACT | _D.mjDSBL_EQUALITY | _D.mjDSBL_LIMIT | _D.mjDSBL_FRICTIONLOSS
+    if (flags | model.opt.disableflags) & family == family:
+        flags |= _D.mjDSBL_CONSTRAINT
+    return int(flags)
+
+
+#: Passive-force and Euler-damping stages, disabled in MJX where the model has no springs and no damping
+#: (``unused_passive``) and enabled again by the ``implicit`` friction, which puts its slope in dof_damping.
+PASSIVE_FLAGS = int(_D.mjDSBL_SPRING | _D.mjDSBL_DAMPER | _D.mjDSBL_EULERDAMP)
+
+
+def unused_passive(model: mujoco.MjModel) -> int:
+    """``PASSIVE_FLAGS`` where ``model`` has no joint or tendon stiffness, no damping and no gravity
+    compensation, else 0. MJX computes the passive forces and (Euler) refactors M + dt diag(damping)
+    every step even when they are zero; C MuJoCo already skips zero damping, so this is for MJX only."""
+    used = (np.any(model.jnt_stiffness != 0) or np.any(model.dof_damping != 0) or np.any(model.tendon_stiffness != 0)
+            or np.any(model.tendon_damping != 0) or np.any(model.body_gravcomp != 0))
+    return 0 if used else PASSIVE_FLAGS
 
 
 INTEGRATORS = {
@@ -125,7 +165,12 @@ INTEGRATORS = {
 
 
 def put_model(model: mujoco.MjModel) -> mjx.Model:
-    """The MJX (JAX implementation) version of a configured ``MjModel``."""
+    """The MJX (JAX implementation) version of a configured ``MjModel``, without the passive-force stages
+    where the model has no passive forces (``unused_passive``)."""
+    flags = unused_passive(model)
+    if flags:
+        model = copy.deepcopy(model)
+        model.opt.disableflags |= flags
     with quiet_import():
         return mjx.put_model(model, impl="jax")
 
@@ -176,7 +221,10 @@ def mjx_substep(model: mjx.Model, friction: fr.FrictionParams, data: mjx.Data, t
         dv = friction_velocity_step(mjx.full_m(model, pos), friction, data.qvel, dt)
         return data.replace(qvel=data.qvel + dv, qpos=data.qpos + dt * dv)
     qfrc, damping = friction_forces(friction, data.qvel, mode)
-    model = model.replace(dof_damping=damping)
+    opt = model.opt
+    if mode == "implicit":  # its damping needs the passive and Euler-damping stages (put_model's flags off)
+        opt = opt.replace(disableflags=type(opt.disableflags)(int(opt.disableflags) & ~PASSIVE_FLAGS))
+    model = model.replace(dof_damping=damping, opt=opt)
     data = data.replace(ctrl=tau_a, qfrc_applied=qfrc)
     return mjx.step(model, data)
 
