@@ -30,6 +30,18 @@ def _tiny_config(**over):
     return tn.TuneConfig.from_json(base)
 
 
+def assert_matches_central_differences(grad, f, th0, eps=1e-5, rtol=1e-3):
+    """Every component of ``grad`` against central differences of the scalar ``f`` at ``th0``, to a relative
+    error (against the largest component) below ``rtol``."""
+    fd = np.zeros_like(th0)
+    for idx in np.ndindex(th0.shape):
+        e = np.zeros_like(th0)
+        e[idx] = eps
+        fd[idx] = (f(th0 + e) - f(th0 - e)) / (2 * eps)
+    rel = np.abs(grad - fd).max() / np.abs(fd).max()
+    assert rel < rtol, (rel, grad, fd)
+
+
 # ------------------------------------------------------------------------------- bad input, no compile
 
 
@@ -308,15 +320,7 @@ def test_gradient_matches_central_differences_float64(tiny):
         grad = np.asarray(aux["grad"])
         f = lambda th: float(tune.eval_fn(put(jnp.asarray(th)), prob.train, prob.spec)["loss"])
         assert np.all(np.isfinite(grad)) and np.abs(grad).max() > 0
-        eps = 1e-5
-        fd = np.zeros_like(grad)
-        th0 = np.asarray(theta)
-        for idx in np.ndindex(grad.shape):
-            e = np.zeros_like(th0)
-            e[idx] = eps
-            fd[idx] = (f(th0 + e) - f(th0 - e)) / (2 * eps)
-        rel = np.abs(grad - fd).max() / np.abs(fd).max()
-        assert rel < 1e-3, (rel, grad, fd)
+        assert_matches_central_differences(grad, f, np.asarray(theta))
 
 
 def test_heldout_report_tables_and_figure(tmp_path, monkeypatch):
@@ -557,15 +561,7 @@ def test_forward_mode_gradient_with_tail_terms_matches_central_differences(mj_mo
         assert float(loss) == pytest.approx(f(np.asarray(theta)), rel=1e-12)
         # the lost-path term is live: the end errors sit above lost_tol = 10 um in this short run
         assert np.asarray(aux["ends"]).max() > 1e-5
-        eps = 1e-5
-        th0 = np.asarray(theta)
-        fd = np.zeros_like(th0)
-        for idx in np.ndindex(th0.shape):
-            e = np.zeros_like(th0)
-            e[idx] = eps
-            fd[idx] = (f(th0 + e) - f(th0 - e)) / (2 * eps)
-        rel = np.abs(grad - fd).max() / np.abs(fd).max()
-        assert rel < 1e-3, (rel, grad, fd)
+        assert_matches_central_differences(grad, f, np.asarray(theta))
 
 
 def test_smc_theta_round_trips_through_load_gains(tmp_path):
