@@ -272,11 +272,13 @@ def test_bench_writes_bench_json_in_its_folder(tmp_path, monkeypatch):
     from asmc_jax.experiments import bench
 
     monkeypatch.setattr(bench, "bench_mjx", lambda model, sim, b, profile: (100.0 * b, 0.5))
+    monkeypatch.setattr(bench, "bench_bare_mjx", lambda model, sim, b, profile: (250.0 * b, 0.5, True))
     out = tmp_path / "b"
     record = bench.bench(out, None, [2, 4], 3, bench.SimConfig(), log=lambda m: None, profile="both", mjx_only=True)
     on_disk = json.loads((out / "bench.json").read_text())
     assert on_disk == json.loads(json.dumps(record)) and on_disk["profile"] == "both" and on_disk["batch"] == 4
     assert set(on_disk) >= {"mjx_closed_loop_steps_per_s", "mjx_by_batch", "realistic_cost", "grad_steps_per_s"}
+    assert on_disk["bare_mjx_step_steps_per_s"] == 1000.0 and on_disk["closed_over_bare"] == 0.4  # at batch 4
 
 
 def test_tune_report_takes_several_gains(tmp_path, monkeypatch):

@@ -4,6 +4,9 @@ Physics steps per second, summed over the batch (one physics step = one MuJoCo s
 timestep; the default RK4 with 2 substeps makes 2 per 1 ms control sample):
 
   mjx_closed_loop_steps_per_s           ASMC + friction + fault in MJX, ``batch`` scenarios, compiled once
+  bare_mjx_step_steps_per_s             a bare ``mjx.step`` loop of the same configured model, the same
+                                        batch and physics steps, under a PD law on the 3 hinges: the MJX
+                                        ceiling; ``closed_over_bare`` is the closed loop's fraction of it
   mujoco_closed_loop_steps_per_s        the same controller driving C MuJoCo (host loop, one thread)
   mujoco_rollout_open_loop_steps_per_s  ``mujoco.rollout`` on all threads, open loop: the C engine's ceiling
   grad_steps_per_s                      value and gradient of a tracking loss (integral of e_p^2) with
@@ -57,6 +60,46 @@ def bench_mjx(mj_model, sim, batch, profile: str = "ideal"):
     gains = controller.paper_gains()
     first, best = _timed(lambda: driver.submit(pb, gains, batch).result()["ep_max"])
     return batch * sim.n_steps * sim.physics_substeps / best, first
+
+
+#: The bare loop's PD law on the hinges (N m/rad, N m s/rad): slow against every physics step, each
+#: joint's gain in proportion to its inertia about its axis, so the loop stays on a smooth, finite path.
+BARE_KP = (2.0, 0.5, 0.02)
+BARE_KD = (0.4, 0.1, 0.004)
+BARE_TARGET = (0.5, -0.8, 0.3)  # rad
+
+
+def bench_bare_mjx(mj_model, sim, batch, profile: str = "ideal"):
+    """A bare ``mjx.step`` loop: the closed loop's configured model (timestep, integrator, disable flags) with
+    each scenario's mass properties, ``lax.scan`` over the same number of physics steps, a PD law on the
+    hinges computed from the state in each step; no controller, friction, fault, interface or metrics.
+    Returns (physics steps/s, compile and first run s, whether every final state is finite)."""
+    from asmc_jax.model.robot import quiet_import
+
+    with quiet_import():
+        from mujoco import mjx
+
+    driver = MJXDriver(mj_model, sim)
+    host = driver.host_plants(_plants(mj_model, batch, np.float32, profile))
+    plant = driver.put_plants(host)
+    with quiet_import():
+        data0 = driver.replicate(mjx.make_data(driver.model, impl="jax"))
+    kp, kd, target = (jnp.asarray(x, jnp.float32) for x in (BARE_KP, BARE_KD, BARE_TARGET))
+    n = sim.n_steps * sim.physics_substeps
+
+    def one(p):
+        model = plants.perturb(driver.model, p)
+
+        def body(d, _):
+            return mjx.step(model, d.replace(ctrl=kp * (target - d.qpos) - kd * d.qvel)), None
+
+        d, _ = jax.lax.scan(body, data0, None, length=n)
+        return jnp.concatenate([d.qpos, d.qvel])
+
+    fn = jax.jit(jax.vmap(one))
+    first, best = _timed(lambda: fn(plant))
+    finite = bool(np.all(np.isfinite(np.asarray(fn(plant)))))
+    return batch * n / best, first, finite
 
 
 def bench_grad(mj_model, sim, batch):
@@ -149,6 +192,11 @@ def bench(out_dir, mj_model, batch, steps: int, sim: SimConfig, c_batch: int | N
         record["mjx_realistic_steps_per_s"] = rates["realistic"][0]
         record["realistic_cost"] = 1.0 - rates["realistic"][0] / rates["ideal"][0]
         log(f"  cost of the realistic profile: {record['realistic_cost']:.1%} fewer steps/s than ideal")
+    bare_rate, bare_compile, bare_finite = bench_bare_mjx(mj_model, sim, batch, first)
+    record.update(bare_mjx_step_steps_per_s=bare_rate, bare_mjx_step_compile_and_first_run_s=bare_compile,
+                  bare_mjx_step_finite=bare_finite, closed_over_bare=mjx_rate / bare_rate)
+    log(f"  bare mjx.step loop (PD law), batch {batch}: {bare_rate:,.0f} physics steps/s (compile + first run "
+        f"{bare_compile:.1f} s); closed loop / bare {record['closed_over_bare']:.2f}")
     if mjx_only:
         record.update(mujoco_closed_loop_steps_per_s=None, mujoco_rollout_open_loop_steps_per_s=None, grad_steps_per_s=None)
         write_json_atomic(out_path, record)
@@ -179,12 +227,14 @@ COMMAND = "bench"
 HELP = "throughput: MJX closed loop, C MuJoCo closed loop, mujoco.rollout, gradients"
 DESCRIPTION = """\
 Physics steps per second, summed over the batch, of the MJX closed loop (at
-each --batch, the best reported), the same controller driving C MuJoCo,
-mujoco.rollout open loop (the C engine's ceiling) and the gradient of a
-tracking loss through the MJX rollout. Writes bench.json. The rollout length is
---steps control steps (there is no --horizon). --profiles ideal realistic
-measures the MJX closed loop ideal at every batch size, then realistic at the
-best, in the same process, with realistic_cost."""
+each --batch, the best reported) beside a bare mjx.step loop of the same model,
+batch and steps (a PD law on the hinges; closed_over_bare is the ratio), the
+same controller driving C MuJoCo, mujoco.rollout open loop (the C engine's
+ceiling) and the gradient of a tracking loss through the MJX rollout. Writes
+bench.json. The rollout length is --steps control steps (there is no
+--horizon). --profiles ideal realistic measures the MJX closed loop ideal at
+every batch size, then realistic at the best, in the same process, with
+realistic_cost."""
 EXAMPLE = ("asmc bench --batch 1024 4096 --steps 1000 --profiles ideal realistic\n"
            "  asmc bench --tuning --config realistic --gradient forward reverse --tune-batch 256 1024")
 
