@@ -201,6 +201,7 @@ def accuracy(out_dir: Path, mj_model, base: SimConfig, gains, n: int = 256, seed
     from asmc_jax.scenario.scenarios import SamplingConfig
     from asmc_jax.tuning.gradient import git_commit
 
+    commit = git_commit()  # of the code that runs, read before it does
     sampling = sampling or SamplingConfig()
     out_dir = Path(out_dir)
     ref_setting = Setting.parse(reference)
@@ -246,7 +247,7 @@ def accuracy(out_dir: Path, mj_model, base: SimConfig, gains, n: int = 256, seed
                          "run_s": run["run_s"], "compile_s": run["compile_s"]})
     verdict = assess(rows)
     current = Setting(SimConfig.integrator, SimConfig.physics_substeps, SimConfig.friction).key()
-    content = {"command": command, "commit": git_commit(), "n": n, "seed": seed, "horizon": base.horizon,
+    content = {"command": command, "commit": commit, "n": n, "seed": seed, "horizon": base.horizon,
                "control_period": base.control_period, "sampling": dataclasses.asdict(sampling),
                "profiles": list(profiles), "precision": precision, "reference": reference_rows, "rows": rows,
                **verdict, "current_default": current}
