@@ -58,7 +58,7 @@ def test_the_cheapest_setting_within_tolerance_is_chosen():
     out = acc.assess(rows)
     assert out["chosen"] == "c" and out["deciding"] is None
     by = {s["setting"]: s for s in out["settings"]}
-    assert not by["b"]["passed"] and by["b"]["failing"] == ["tau_tv_p99"]
+    assert not by["b"]["passed"] and by["b"]["failing"] == ["realistic tau_tv_p99"]
     assert by["b"]["worst_stat"] == "realistic tau_tv_p99" and by["c"]["run_s"] == 6.0
 
 
@@ -66,7 +66,22 @@ def test_where_none_passes_the_most_common_failure_decides():
     rows = [_row("a", "ideal", 1.0, lost=1.0, tau_tv_p99=0.5), _row("b", "ideal", 2.0, lost=0.5),
             _row("c", "ideal", 3.0, tau_tv_p99=0.03, lost=-1.0)]
     out = acc.assess(rows)
-    assert out["chosen"] is None and out["deciding"] == "lost"
+    assert out["chosen"] is None and out["deciding"] == "ideal lost"
+
+
+def test_statistics_the_reference_does_not_reproduce_at_the_precision_are_left_out():
+    rows = [_row("ref", "ideal", 9.0), _row("ref", "realistic", 9.0, tau_rms_p90=-0.2, lost=0.05),
+            _row("a", "ideal", 1.0, tau_rms_p90=0.03), _row("a", "realistic", 1.0, tau_rms_p90=0.4, lost=-0.1),
+            _row("b", "ideal", 2.0), _row("b", "realistic", 2.0, tau_rms_p90=0.5, iae_p_p50=0.021)]
+    excluded = acc.unreproducible(rows, "ref")
+    assert excluded == {"ideal": [], "realistic": ["tau_rms_p90", "lost"]}
+    out = acc.assess(rows, excluded=excluded)
+    by = {s["setting"]: s for s in out["settings"]}
+    assert by["a"]["failing"] == ["ideal tau_rms_p90"]  # judged on the ideal profile, where it is reproducible
+    assert by["b"]["failing"] == ["realistic iae_p_p50"] and by["ref"]["passed"]
+    assert out["chosen"] == "ref" and out["excluded"] == excluded
+    floor = acc.assess(rows, excluded=excluded, floor="ref")  # the reference's own twin is never chosen
+    assert floor["chosen"] is None and floor["deciding"] == "ideal tau_rms_p90"  # one each: the larger deviation
 
 
 @pytest.mark.parametrize("text,match", [("rk4:2:implicit", "needs integrator"), ("euler:x:split", "INTEGRATOR:SUBSTEPS"),
@@ -78,7 +93,7 @@ def test_bad_settings_are_one_line_errors(text, match):
 
 def test_tiny_run_reference_matches_c_engine_and_float32_twin(tmp_path, mj_model):
     """The float64 reference (MJX) against C MuJoCo on the same scenarios, statistic by statistic; the same
-    setting in float32 within round-off of it, so it passes and is chosen. Implicit friction at the Table 2
+    setting in float32 within round-off of it (the float32 floor, never itself chosen). Implicit friction at the Table 2
     level (friction_scale 1): with split friction at 1 ms, or twice the friction, the engines' round-off
     grows at the stiff Coulomb term's stick-slip transitions to ~0.4% of tau_tv (tests/test_mujoco_c.py)."""
     from asmc_jax.drivers import mujoco_c
@@ -101,8 +116,10 @@ def test_tiny_run_reference_matches_c_engine_and_float32_twin(tmp_path, mj_model
     rel = rec["rows"][0]["rel"]
     assert max(abs(v) for k, v in rel.items() if not k.startswith("tau_tv")) < 1e-4
     assert max(abs(v) for k, v in rel.items() if k.startswith("tau_tv")) < acc.TOLERANCE
-    assert rec["chosen"] == setting
+    # the reference's own twin sets the float32 floor (nothing outside 2% here) and is no candidate
+    assert rec["floor"] == setting and rec["excluded"] == {"ideal": []} and rec["chosen"] is None
     on_disk = json.loads((tmp_path / "accuracy.json").read_text())
-    assert on_disk["chosen"] == setting and "| euler 1 ms implicit | ideal | 1 (1) |" in (tmp_path / "accuracy.md").read_text()
+    text = (tmp_path / "accuracy.md").read_text()
+    assert on_disk["floor"] == setting and "| euler 1 ms implicit | ideal | 1 (1) |" in text and "the floor" in text
     with np.load(tmp_path / "metrics.npz") as z:
         np.testing.assert_array_equal(z[f"ideal/{setting}/float64/iae_p"] > 0, True)

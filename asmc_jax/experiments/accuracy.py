@@ -6,8 +6,10 @@ period, friction integration) in MJX in float32, the sweep's precision, against 
 (by default RK4 at 0.125 ms in float64). For each setting and profile it compares the sweep's own
 statistics, p50, p90 and p99 of ``STAT_METRICS`` over the runs that did not diverge and the counts of
 lost and diverged runs, with the reference's: signed relative differences, each against at least the
-metric's round-off floor (``metrics.ROUNDOFF_FLOOR``) and a count against at least 1. A setting passes
-where every statistic of every profile is within ``TOLERANCE``; the cheapest passing setting by measured
+metric's round-off floor (``metrics.ROUNDOFF_FLOOR``) and a count against at least 1. The reference
+setting is also run at the candidates' precision: a statistic it does not reproduce within ``TOLERANCE``
+there cannot be judged at that precision and is left out (``unreproducible``). A setting passes where
+every other statistic of every profile is within ``TOLERANCE``; the cheapest passing setting by measured
 run time (compilation excluded, both profiles summed) is the recommendation. Where none passes, the
 statistic that fails most often is named.
 
@@ -70,11 +72,13 @@ class Setting:
         return self.substeps * (4 if self.integrator == "rk4" else 1)
 
 
-#: The issue's candidates at the 1 ms control period: RK4 at 0.5 ms (split friction: RK4 has no implicit
-#: damping), Euler and implicitfast at 0.5 and 0.25 ms, each with split and implicit friction.
+#: The candidates at the 1 ms control period: RK4 at 0.5 ms (split friction: RK4 has no implicit damping),
+#: Euler and implicitfast at 0.5 and 0.25 ms, each with split and implicit friction, and last the reference
+#: setting itself at the candidates' precision, which tells what that precision alone moves
+#: (``unreproducible``).
 DEFAULT_SETTINGS = ("rk4:2:split", "euler:2:split", "euler:2:implicit", "euler:4:split", "euler:4:implicit",
                     "implicitfast:2:split", "implicitfast:2:implicit", "implicitfast:4:split",
-                    "implicitfast:4:implicit")
+                    "implicitfast:4:implicit", "rk4:8:split")
 DEFAULT_REFERENCE = "rk4:8:split"
 
 
@@ -148,30 +152,51 @@ def relative_differences(stats: dict, ref: dict) -> dict:
     return out
 
 
-def assess(rows: list[dict], tolerance: float = TOLERANCE) -> dict:
+def unreproducible(rows: list[dict], reference: str, tolerance: float = TOLERANCE) -> dict[str, list[str]]:
+    """Per profile, the statistics that the reference setting itself, run at the candidates' precision
+    (its row among ``rows``, where there is one), does not reproduce within ``tolerance``: no candidate at
+    that precision can be judged on them (float32 round-off, amplified where runs are chaotic, such as those
+    that leave the path, moves them more than the tolerance), so ``assess`` leaves them out."""
+    out = {}
+    for r in rows:
+        if r["setting"] == reference:
+            out[r["profile"]] = [k for k, v in r["rel"].items() if abs(v) > tolerance]
+    return out
+
+
+def assess(rows: list[dict], tolerance: float = TOLERANCE, excluded: dict | None = None,
+           floor: str | None = None) -> dict:
     """The recommendation from the table rows (one per setting and profile, with ``rel`` and ``run_s``):
-    each setting passes where every ``|rel|`` of every profile is within ``tolerance``; the cheapest
-    passing one (least run seconds over its profiles) is chosen. Where none passes, ``deciding`` names the
-    statistic that fails in the most settings (ties: the larger worst deviation)."""
+    each setting passes where every ``|rel|`` of every profile is within ``tolerance``, leaving out the
+    statistics ``excluded`` names for a profile (``unreproducible``); the cheapest passing one (least run
+    seconds over its profiles) is chosen, never ``floor`` (the reference setting at the candidates'
+    precision, which passes by construction where ``excluded`` comes from it). Where none passes,
+    ``deciding`` names the statistic that fails in the most candidates (ties: the larger worst deviation)."""
+    excluded = excluded or {}
     by_setting: dict[str, dict] = {}
     for r in rows:
         s = by_setting.setdefault(r["setting"], {"setting": r["setting"], "label": r["label"], "run_s": 0.0,
                                                  "worst": 0.0, "worst_stat": None, "failing": set()})
         s["run_s"] += r["run_s"]
         for key, rel in r["rel"].items():
+            if key in excluded.get(r["profile"], ()):
+                continue
+            name = f"{r['profile']} {key}"
             if abs(rel) > tolerance:
-                s["failing"].add(key)
+                s["failing"].add(name)
             if abs(rel) > s["worst"] or s["worst_stat"] is None:
-                s["worst"], s["worst_stat"] = abs(rel), f"{r['profile']} {key}"
+                s["worst"], s["worst_stat"] = abs(rel), name
     settings = []
     for s in by_setting.values():
         settings.append({**s, "passed": not s["failing"], "failing": sorted(s["failing"])})
-    passing = sorted((s for s in settings if s["passed"]), key=lambda s: s["run_s"])
+    candidates = [s for s in settings if s["setting"] != floor]
+    passing = sorted((s for s in candidates if s["passed"]), key=lambda s: s["run_s"])
     out = {"tolerance": tolerance, "settings": settings, "chosen": passing[0]["setting"] if passing else None,
-           "deciding": None}
-    if not passing:
-        fails = Counter(k for s in settings for k in s["failing"])
-        worst = {k: max(abs(r["rel"][k]) for r in rows) for k in fails}
+           "deciding": None, "excluded": {p: list(k) for p, k in excluded.items()}, "floor": floor}
+    if candidates and not passing:
+        fails = Counter(k for s in candidates for k in s["failing"])
+        worst = {k: max(abs(r["rel"][k.split(" ", 1)[1]]) for r in rows if r["profile"] == k.split(" ", 1)[0])
+                 for k in fails}
         out["deciding"] = max(fails, key=lambda k: (fails[k], worst[k]))
     return out
 
@@ -245,7 +270,9 @@ def accuracy(out_dir: Path, mj_model, base: SimConfig, gains, n: int = 256, seed
                          "physics_steps_per_control_step": s.substeps,
                          "force_evaluations_per_control_step": s.force_evaluations(),
                          "run_s": run["run_s"], "compile_s": run["compile_s"]})
-    verdict = assess(rows)
+    twin = precision != reference_precision and ref_setting in cands  # the reference at the candidates' precision
+    verdict = assess(rows, excluded=unreproducible(rows, ref_setting.key()) if twin else {},
+                     floor=ref_setting.key() if twin else None)
     current = Setting(SimConfig.integrator, SimConfig.physics_substeps, SimConfig.friction).key()
     content = {"command": command, "commit": commit, "n": n, "seed": seed, "horizon": base.horizon,
                "control_period": base.control_period, "sampling": dataclasses.asdict(sampling),
@@ -288,17 +315,28 @@ def markdown(c: dict) -> str:
         lines.append(f"| {r['profile']} | " + " | ".join(cells) + f" | {r['run_s']:.3g} |")
     lines += ["", "| setting | profile | steps (evals) / control step | run s | " + " | ".join(stat_keys()) + " |",
               "|---|---|---|---|" + "---|" * len(stat_keys())]
+    excluded = c.get("excluded", {})
     for r in c["rows"]:
         cells = [_pct(r["rel"][k]) + (f" ({r['stats'][k]})" if k in COUNTS else "") for k in stat_keys()]
+        cells = [f"[{x}]" if k in excluded.get(r["profile"], ()) else x for k, x in zip(stat_keys(), cells)]
         lines.append(f"| {r['label']} | {r['profile']} | {r['physics_steps_per_control_step']} "
                      f"({r['force_evaluations_per_control_step']}) | {r['run_s']:.3g} | " + " | ".join(cells) + " |")
-    lines += ["", f"Within {c['tolerance']:.0%} of the reference on every statistic of every profile:", ""]
+    if any(excluded.values()):
+        ref_label = c["reference"][0]["label"]
+        lines += ["", f"[In brackets]: statistics that the reference setting itself ({ref_label}) does not reproduce "
+                  f"within {c['tolerance']:.0%} in {c['precision']}, so no {c['precision']} setting is judged on them: "
+                  + "; ".join(f"{p}: {', '.join(k) if k else 'none'}" for p, k in excluded.items()) + "."]
+    lines += ["", f"Within {c['tolerance']:.0%} of the reference on every statistic judged, every profile:", ""]
     for s in sorted(c["settings"], key=lambda s: s["run_s"]):
-        why = "yes" if s["passed"] else f"no ({len(s['failing'])} statistics outside)"
+        why = "yes" if s["passed"] else f"no ({len(s['failing'])} outside: {', '.join(s['failing'])})"
+        if s["setting"] == c.get("floor"):
+            why = "the reference at this precision: the floor, not a candidate"
         lines.append(f"- {s['label']} (run {s['run_s']:.1f} s): {why}; largest |difference| {s['worst']:.2%} "
                      f"({s['worst_stat']})")
     lines.append("")
-    if c["chosen"]:
+    if c["chosen"] is None and c["deciding"] is None:
+        lines.append("No candidate besides the reference's own setting was run.")
+    elif c["chosen"]:
         label = next(s["label"] for s in c["settings"] if s["setting"] == c["chosen"])
         lines.append(f"Cheapest within {c['tolerance']:.0%}: **{label}** (`{c['chosen']}`); the sweep's default "
                      f"before this run: `{c['current_default']}`.")
@@ -320,7 +358,8 @@ runs every --settings (INTEGRATOR:SUBSTEPS:FRICTION) in MJX at --precision
 against the --reference setting in float64. Compares p50, p90, p99 of
 ep_max_after_1s, iae_p, tau_rms, tau_tv and the lost and diverged counts with
 the reference's, and names the cheapest setting (measured run seconds) within
-2% on all of them. Writes accuracy.json, accuracy.md, metrics.npz and parts/
+2% on all of them, leaving out those that the reference setting itself (when
+it is among --settings) does not reproduce within 2% at --precision. Writes accuracy.json, accuracy.md, metrics.npz and parts/
 (--resume reuses the finished runs there)."""
 EXAMPLE = "asmc accuracy --n 256 --horizon 10 --out runs/accuracy"
 
