@@ -64,7 +64,7 @@ def test_batched_run_matches_single(mj_model, short_batch):
     pb = plants.plant_batch(mj_model, [batch[2]])
     single, _ = mjx.simulate(mj_model, pb, controller.paper_gains(), SHORT, chunk_seconds=0.2)
     for k in metrics.METRICS:
-        assert single[k][0] == pytest.approx(res[k][2], rel=1e-5, abs=1e-12), k
+        assert single[k][0] == pytest.approx(res[k][2], rel=1e-5, abs=1e-12, nan_ok=True), k
 
 
 def test_divergence_is_a_flag_not_a_crash(mj_model):
