@@ -218,6 +218,10 @@ def test_ideal_profile_reproduces_earlier_results_bitwise(mj_model, closed_loop)
         res, ser = mjx.simulate(mj_model, pb, controller.paper_gains(), SIM, record=True, dtype=jnp.float64)
     x_res, x_ser, _, _ = closed_loop
     for k, want in base.items():
+        if k in ("ep_max_after_1s", "en_max_phase2"):
+            # their windows (from 1 s, from 4 s) lie beyond the 0.3 s run: recorded as 0 before, missing now
+            assert want == [(0.0).hex()] * 3 and np.isnan(res[k]).all() and np.isnan(x_res[k][:3]).all(), k
+            continue
         got = ser["q"][:, -1].ravel() if k == "q_last" else res[k]
         assert [float(x).hex() for x in got] == want, k
         mixed = x_ser["q"][:3, -1].ravel() if k == "q_last" else x_res[k][:3]
