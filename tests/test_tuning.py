@@ -295,7 +295,8 @@ def test_log_transform_is_zero_at_the_paper_gains(tiny, mj_model):
     with jax.enable_x64(True):
         cfg = dataclasses.replace(cfg, transform="log")
         prob = tune.prepare(cfg, mj_model, log=lambda m: None)
-        theta = jax.device_put(jnp.asarray(prob.theta0, jnp.float64), jax.devices()[0])
+        # placed as tune.run places it (replicated over the driver's mesh): the compiled forward loss is reused
+        theta = tune.replicate(jnp.asarray(prob.theta0, jnp.float64), prob.train)
         for data in (prob.train, prob.val):
             out = tune.eval_fn(theta, data, prob.spec)
             assert not np.asarray(out["bad"]).any()
@@ -312,7 +313,7 @@ def test_gradient_matches_central_differences_float64(tiny):
     cfg, prob, _, _, _ = tiny
     with jax.enable_x64(True):
         # committed inputs, as in tune.run: the compiled train step and forward loss are reused
-        put = lambda x: jax.device_put(x, jax.devices()[0])
+        put = lambda x: tune.replicate(x, prob.train)
         theta = put(jnp.asarray(prob.theta0, jnp.float64))
         opt_state = put(tune.make_optimizer(cfg.lr, cfg.clip).init(theta))
         lo, hi = put(jnp.asarray(prob.space.lo)), put(jnp.asarray(prob.space.hi))

@@ -22,7 +22,7 @@ def test_basmc_gradient_matches_central_differences_float64(mj_model):
         cfg = _tiny_config(controller="basmc", initial_gains={**BASMC_PAPER, "leak": 0.5, "dead_zone": 0.01},
                            gradient="forward")
         prob = tune.prepare(cfg, mj_model, log=lambda m: None)
-        put = lambda x: jax.device_put(x, jax.devices()[0])
+        put = lambda x: tune.replicate(x, prob.train)  # as tune.run places it: compiled steps are reused
         theta = put(jnp.asarray(prob.theta0, jnp.float64))
         assert theta.shape == (6, 3)
         opt_state = put(tune.make_optimizer(cfg.lr, cfg.clip).init(theta))
@@ -55,7 +55,7 @@ def test_forward_mode_gradient_with_tail_terms_matches_central_differences(mj_mo
         cfg = _tiny_config(transform="log", reduce="budget", log_cap=2.0, lost_weight=1.0, lost_tol=1e-5,
                            tail_weight=1.0, cvar_alpha=0.5, gradient="forward", scenario_clip=1e9)
         prob = tune.prepare(cfg, mj_model, log=lambda m: None)
-        put = lambda x: jax.device_put(x, jax.devices()[0])
+        put = lambda x: tune.replicate(x, prob.train)  # as tune.run places it: compiled steps are reused
         theta = put(jnp.asarray(prob.theta0, jnp.float64) + 0.05)  # off the paper's gains: the terms are not 0
         f = lambda th: float(tune.eval_fn(put(jnp.asarray(th)), prob.train, prob.spec)["loss"])
         loss, grad, aux = jax.jit(tn.loss_and_grad, static_argnames="spec")(theta, prob.train, prob.spec)
