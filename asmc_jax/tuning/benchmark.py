@@ -20,25 +20,25 @@ import dataclasses
 import time
 
 import jax
+import jax.numpy as jnp
 
 from asmc_jax.tuning.batches import profiled_batch
 from asmc_jax.tuning.config import DTYPES, TuneConfig
+from asmc_jax.tuning.gradient import replicate
 from asmc_jax.tuning.loss import LossSpec, loss_and_grad, make_loss_data
+from asmc_jax.tuning.space import theta_from_gains
 
 
 def measure(mj_model, cfg: TuneConfig, gradient: str, batch: int, horizon: float, repeats: int = 2,
             log=print) -> dict:
     """One measurement (module doc) of ``cfg``'s loss with ``gradient`` mode, ``batch`` training
     scenarios and ``horizon`` seconds."""
-    from asmc_jax.tuning.space import theta_from_gains
-
     cfg = dataclasses.replace(cfg, gradient=gradient, n_train=batch, horizon=horizon)
     spec = LossSpec.from_config(cfg)
     dtype = DTYPES[cfg.dtype]
     data = make_loss_data(mj_model, profiled_batch(cfg, "train", batch), spec, dtype,
                           (cfg.w_e, cfg.w_tau, cfg.w_c))
-    theta = jax.device_put(jax.numpy.asarray(theta_from_gains(cfg.initial_gains, cfg.controller), dtype),
-                           data.weights.sharding)
+    theta = replicate(jnp.asarray(theta_from_gains(cfg.initial_gains, cfg.controller), dtype), data)
     step = jax.jit(loss_and_grad, static_argnames="spec")
     t0 = time.perf_counter()
     loss, grad, aux = jax.block_until_ready(step(theta, data, spec))
@@ -53,7 +53,7 @@ def measure(mj_model, cfg: TuneConfig, gradient: str, batch: int, horizon: float
               "integrator": cfg.integrator, "physics_substeps": cfg.physics_substeps, "dtype": cfg.dtype,
               "chunk_steps": spec.chunk_steps, "compile_and_first_s": first, "s_per_iteration": best,
               "scenario_s_per_s": batch * horizon / best, "physics_steps_per_s": batch * physics / best,
-              "grad_finite": bool(jax.numpy.all(jax.numpy.isfinite(grad))),
+              "grad_finite": bool(jnp.all(jnp.isfinite(grad))),
               "n_diverged": int(aux["bad"].sum())}
     log(f"  tuning, {gradient} mode, {batch} x {horizon:g} s: {best:.3g} s per iteration "
         f"({record['scenario_s_per_s']:,.0f} scenario-s of gradient per s; compile + first {first:.1f} s)")

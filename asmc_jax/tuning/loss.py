@@ -1,6 +1,6 @@
 """The tuning loss and its gradient, over a batch of scenarios rolled out in MJX.
 
-The gains are tuned as theta = log(gains), shape (4, 3) for "asmc" or (6, 3) for "basmc" (``asmc_jax.tuning.space``;
+The gains are tuned as theta = log(gains), shape (4, 3) for "asmc", (6, 3) for "basmc", (3, 3) for "smc" (``asmc_jax.tuning.space``;
 the rollout's controller follows theta's rows). Loss over a batch of scenarios i = 1..N (per-scenario terms t_i,k from the rollout's
 ``metrics.Accumulator``: k = ise_p, tau_sq, tau_tv), with one of two per-scenario transforms:
 
@@ -25,8 +25,8 @@ training scenarios with a tau_sq log-ratio of 10 moves m_tau by 0.6, so the othe
 0.55x of the paper's torque, and the jumps of that one scenario in and out of windup dominate the
 training loss.
 
-Tail terms (added to J of any reduction; both off by default): ``lost_weight`` times the batch mean of
-``lost_penalty`` (a smooth hinge on the log of each scenario's RMS tracking error and of its e_p at the
+Tail terms (added to J of any reduction; both off by default): ``lost_weight`` times the mean over the
+feasible scenarios (``LossData.feasible``) of ``lost_penalty`` (a smooth hinge on the log of each scenario's RMS tracking error and of its e_p at the
 end of the hold at A and at the end, against ``lost_tol``), and ``tail_weight`` times the CVaR over the
 worst ceil(alpha N) of the uncapped tracking log-ratio log(ise_p,i / ref_i,e). The soft cap makes the
 budget blind to a lost scenario (tanh' ~ 0 at a log-ratio of 5); both tail terms grow with slope 1 per
@@ -298,20 +298,19 @@ def loss_and_grad(theta, data: LossData, spec: LossSpec):
     non-finite and clipped. ``spec.gradient`` "reverse": one forward and one reverse pass (``jax.vjp``);
     "forward": ``scenario_jacobian`` (the same gradient, to round-off)."""
     n = data.norm.shape[0]
-    reduce = jax.value_and_grad(reduce_terms, has_aux=True)
     if spec.gradient == "forward":
         terms, bad, jac = jax.vmap(lambda p: scenario_jacobian(theta, data, p, spec))(data.plant)
-        (loss, losses), d_terms = reduce(terms, bad, data.weights, data.norm, spec, data.feasible)
-        d_terms = jnp.where(bad[:, None] | ~jnp.isfinite(d_terms), jnp.zeros_like(d_terms), d_terms)
         jac = jnp.where(jnp.isfinite(jac), jac, jnp.zeros_like(jac))
-        grads = jnp.einsum("ik,ik...->i...", d_terms, jac)
+        pull = lambda d: jnp.einsum("ik,ik...->i...", d, jac)
     else:
         thetas = jnp.broadcast_to(theta, (n,) + theta.shape)
         batch = lambda ths: jax.vmap(lambda th, p: scenario_rollout_terms(th, data, p, spec))(ths, data.plant)
         terms, pullback, bad = jax.vjp(batch, thetas, has_aux=True)
-        (loss, losses), d_terms = reduce(terms, bad, data.weights, data.norm, spec, data.feasible)
-        d_terms = jnp.where(bad[:, None] | ~jnp.isfinite(d_terms), jnp.zeros_like(d_terms), d_terms)
-        (grads,) = pullback(d_terms)
+        pull = lambda d: pullback(d)[0]
+    (loss, losses), d_terms = jax.value_and_grad(reduce_terms, has_aux=True)(terms, bad, data.weights, data.norm,
+                                                                             spec, data.feasible)
+    d_terms = jnp.where(bad[:, None] | ~jnp.isfinite(d_terms), jnp.zeros_like(d_terms), d_terms)
+    grads = pull(d_terms)
     grads = jnp.where(bad[:, None, None] | ~jnp.isfinite(grads), jnp.zeros_like(grads), grads)
     norms = n * jnp.sqrt(jnp.sum(grads**2, axis=(1, 2)))
     clipped = norms > spec.scenario_clip
