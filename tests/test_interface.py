@@ -271,3 +271,20 @@ def test_mjx_matches_c_mujoco_under_realistic(closed_loop):
     assert np.abs(x_ser["q_meas"][4] - x_ser["q"][4]).max() > 1e-5
     for k in ("ep_max", "iae_p", "tau_tv", "tau_rms"):
         np.testing.assert_allclose(x_res[k], c_res[k], rtol=1e-6, err_msg=k)
+
+
+def test_batched_noise_keys_equal_each_seeds_own_key():
+    """params_batch draws every scenario's key in one call: the key jax.random.key(seed) gives, for seeds
+    over the whole 32-bit range; one shared profile broadcasts to every scenario."""
+    import jax
+
+    seeds = [0, 1, 7, 2**31 - 1, 2**31, 3_000_000_000, 2**32 - 1]
+    values = interface.resolve("realistic", {})
+    batch = interface.params_batch(values, seeds)
+    listed = interface.params_batch([values] * len(seeds), seeds)
+    with jax.enable_x64(False):
+        expect = np.stack([np.asarray(jax.random.key_data(jax.random.key(s))) for s in seeds])
+    np.testing.assert_array_equal(batch.key, expect)
+    for a, b in zip(jax.tree_util.tree_leaves(batch), jax.tree_util.tree_leaves(listed)):
+        np.testing.assert_array_equal(a, b)
+    assert batch.torque_limit.shape == (len(seeds), 3) and batch.delay_steps.shape == (len(seeds),)

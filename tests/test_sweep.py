@@ -266,3 +266,58 @@ def test_a_start_that_stopped_before_its_first_chunk_does_not_block(tmp_path):
     with pytest.raises(mc.InputError, match=r"holds another sweep \(its sweep.json differs in \['seed'\]\)"):
         mc._check_folder(tmp_path, other, False)
     assert spec.fingerprint() != other.fingerprint()
+
+
+def test_results_are_the_chunks_in_order_and_the_worst_named(uninterrupted):
+    """results.parquet is streamed chunk by chunk: it equals the chunks read back and concatenated, one row
+    group per chunk; the summary's worst scenarios carry the names of their rows."""
+    import pyarrow.parquet as pq
+
+    chunks = [mc.read_table(p) for p in sorted((uninterrupted / "chunks").glob("chunk_*.parquet"))]
+    whole = _results(uninterrupted)
+    assert pq.ParquetFile(uninterrupted / "results.parquet").num_row_groups == len(chunks) == 3
+    assert list(whole) == list(chunks[0])
+    for key in whole:
+        np.testing.assert_array_equal(whole[key], np.concatenate([c[key] for c in chunks]), err_msg=key)
+    summary = json.loads((uninterrupted / "summary.json").read_text())
+    assert summary["fingerprint"] == mc.table_meta(uninterrupted / "results.parquet")["fingerprint"]
+    for entry in summary["worst_by_ep_max_after_1s"]:
+        assert entry["name"] == whole["name"][entry["index"]] == f"s{entry['index']}"
+        assert entry["lambda1"] == whole["lambda1"][entry["index"]]
+
+
+def test_a_sampled_chunk_is_prepared_without_one_object_per_scenario(mj_model, monkeypatch):
+    """A sampled chunk is drawn, converted and measured as columns: no Scenario is built (host memory
+    grows by arrays, not objects), and every array equals the one-object-per-scenario path's."""
+    from asmc_jax.scenario import demand
+
+    sim = rollout.SimConfig(horizon=1.5)
+    spec = mc.SweepSpec(n=40, seed=3, sampling={"lam_lo": 0.3, "scale_range": (0.8, 1.2), "friction_range": (0.0, 2.0),
+                                                "fault_time_range": (0.0, 1.0)},
+                        scenario_file_sha256=None, gains={}, sim={}, chunk_size=16, precision="float32",
+                        model_sha256="", profile="realistic")
+    basis = demand.InverseBasis.build(mj_model, sim.times())
+    built = []
+    original = scenarios.Scenario.__post_init__
+    monkeypatch.setattr(scenarios.Scenario, "__post_init__", lambda self: (built.append(self.name), original(self)))
+    chunk, plant, need = mc.prepare_chunk(spec, None, mj_model, sim, basis, 16, 40)
+    cols = mc.chunk_table(chunk, 16, {}, need)
+    assert built == [] and isinstance(chunk, scenarios.ScenarioBatch) and len(chunk) == 24
+    objects = chunk.scenarios()  # the reference: one Scenario each, through the list path
+    assert len(built) == 24 and objects[0].name == "s16" and objects[0].profile == "realistic"
+    ref_plant = plants.plant_batch(mj_model, objects, np.float32)
+    import jax
+
+    for path, a, b in zip(jax.tree_util.tree_leaves_with_path(plant), jax.tree_util.tree_leaves(plant),
+                          jax.tree_util.tree_leaves(ref_plant)):
+        np.testing.assert_array_equal(a, b, err_msg=jax.tree_util.keystr(path[0]))
+    ref_need = demand.demand(mj_model, objects, sim, basis=basis)
+    for key in need:
+        np.testing.assert_array_equal(need[key], ref_need[key], err_msg=key)
+    ref_cols = mc.chunk_table(objects, 16, {}, ref_need)
+    assert list(cols) == list(ref_cols)
+    for key in cols:
+        np.testing.assert_array_equal(cols[key], ref_cols[key], err_msg=key)
+    # The batch is the slice of the sweep's draw that sample() gives.
+    assert objects == scenarios.sample(jax.random.key(3), 40, scenarios.SamplingConfig(**spec.sampling),
+                                       profile="realistic")[16:]

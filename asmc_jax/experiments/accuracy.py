@@ -87,9 +87,9 @@ def draw_plants(mj_model, n: int, seed: int, sampling, profile: str, np_dtype):
     import jax
 
     from asmc_jax.scenario import plants
-    from asmc_jax.scenario.scenarios import sample
+    from asmc_jax.scenario.scenarios import sample_batch
 
-    return plants.plant_batch(mj_model, sample(jax.random.key(seed), n, sampling, profile=profile), np_dtype)
+    return plants.plant_batch(mj_model, sample_batch(jax.random.key(seed), n, sampling, profile=profile), np_dtype)
 
 
 def run_setting(mj_model, sim: SimConfig, gains, n: int, seed: int, sampling, profile: str, precision: str) -> dict:

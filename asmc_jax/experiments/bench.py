@@ -37,7 +37,7 @@ from asmc_jax.sim.step import Params, SimConfig
 
 
 def _plants(mj_model, batch: int, dtype, profile: str = "ideal"):
-    drawn = scenarios.sample(jax.random.key(0), batch, profile=profile)
+    drawn = scenarios.sample_batch(jax.random.key(0), batch, profile=profile)
     return plants.plant_batch(mj_model, drawn, dtype)
 
 

@@ -33,7 +33,7 @@ import numpy as np
 
 from asmc_jax.errors import InputError
 from asmc_jax.io import WriteError, atomic_path, remove_stale_temps, write_json_atomic
-from asmc_jax.scenario.scenarios import SamplingConfig, Scenario, sample
+from asmc_jax.scenario import scenarios as scn
 from asmc_jax.sim import metrics as mt
 
 INPUT_COLUMNS = ("lam", "mass_scale", "com_scale", "inertia_scale")
@@ -76,28 +76,41 @@ def file_sha256(path) -> str:
     return hashlib.sha256(Path(path).read_bytes()).hexdigest()
 
 
-def scenario_slice(spec: SweepSpec, scenarios_from_file, start: int, stop: int) -> list[Scenario]:
+def scenario_slice(spec: SweepSpec, scenarios_from_file, start: int, stop: int):
+    """Scenarios start..stop-1: a slice of the file's list, or a ``ScenarioBatch`` drawn as columns."""
     if scenarios_from_file is not None:
         return scenarios_from_file[start:stop]
     import jax
 
-    return sample(jax.random.key(spec.seed), stop - start, SamplingConfig(**spec.sampling), start=start,
-                  profile=spec.profile)
+    return scn.sample_batch(jax.random.key(spec.seed), stop - start, scn.SamplingConfig(**spec.sampling), start=start,
+                            profile=spec.profile)
 
 
-def chunk_table(scenarios: list[Scenario], start: int, result: dict, demand: dict | None = None) -> dict[str, np.ndarray]:
-    """Columns of one chunk: index, name, inputs (one column per joint/link), metrics, the flags diverged,
-    recovered and lost, and (``demand``: ``scenario.demand.demand`` of the chunk) demand_ratio and feasible."""
-    cols = {"index": np.arange(start, start + len(scenarios), dtype=np.int64),
-            "name": np.array([s.name for s in scenarios], dtype=object)}
+def prepare_chunk(spec: SweepSpec, scenarios_from_file, mj_model, sim, basis, start: int, stop: int):
+    """(scenarios, plant arrays, torque demand) of scenarios start..stop-1, on the host: drawn, converted
+    and measured as columns (``ScenarioBatch``), so memory grows with the chunk by arrays, not objects."""
+    from asmc_jax.scenario import demand, plants
+
+    chunk = scenario_slice(spec, scenarios_from_file, start, stop)
+    return (chunk, plants.plant_batch(mj_model, chunk, np.dtype(spec.precision)),
+            demand.demand(mj_model, chunk, sim, basis=basis))
+
+
+def chunk_table(scenarios, start: int, result: dict, demand: dict | None = None) -> dict[str, np.ndarray]:
+    """Columns of one chunk (a ``ScenarioBatch`` or a list of scenarios): index, name, inputs (one column per
+    joint/link), metrics, the flags diverged, recovered and lost, and (``demand``: ``scenario.demand.demand``
+    of the chunk) demand_ratio and feasible."""
+    inputs = scn.columns(scenarios)
+    names = (scenarios.names() if isinstance(scenarios, scn.ScenarioBatch)
+             else np.array([s.name for s in scenarios], dtype=object))
+    cols = {"index": np.arange(start, start + len(names), dtype=np.int64), "name": names}
     for key in INPUT_COLUMNS:
-        vals = np.array([getattr(s, key) for s in scenarios], np.float64)
         label = "lambda" if key == "lam" else key
         for j in range(3):
-            cols[f"{label}{j + 1}"] = vals[:, j]
-    cols["friction_scale"] = np.array([s.friction_scale for s in scenarios], np.float64)
-    cols["fault_time"] = np.array([s.fault_time for s in scenarios], np.float64)
-    cols["seed"] = np.array([s.noise_seed for s in scenarios], np.int64)
+            cols[f"{label}{j + 1}"] = inputs[key][:, j]
+    cols["friction_scale"] = inputs["friction_scale"]
+    cols["fault_time"] = inputs["fault_time"]
+    cols["seed"] = inputs["seed"]
     for key in mt.ALL_METRICS:
         if key in result:
             cols[key] = np.asarray(result[key], np.float64)
@@ -138,18 +151,19 @@ def write_table(path: Path, cols: dict[str, np.ndarray], meta: dict | None = Non
         pq.write_table(table, tmp)
 
 
-def read_table(path: Path, with_meta: bool = False):
-    """The columns of a results table; with ``with_meta``, (columns, its ``META_KEY`` record or None)."""
+def read_table(path: Path, with_meta: bool = False, columns=None):
+    """The columns of a results table (only ``columns`` where given); with ``with_meta``, (columns, its
+    ``META_KEY`` record or None)."""
     meta = None
     if path.suffix == ".npz":
         with np.load(path) as z:
-            cols = {k: z[k] for k in z.files if k != META_KEY}
+            cols = {k: z[k] for k in z.files if k != META_KEY and (columns is None or k in columns)}
             if META_KEY in z.files:
                 meta = json.loads(str(z[META_KEY][()]))
     else:
         import pyarrow.parquet as pq
 
-        table = pq.read_table(path)
+        table = pq.read_table(path, columns=None if columns is None else list(columns))
         cols = {name: table.column(name).to_numpy(zero_copy_only=False) for name in table.column_names}
         raw = (table.schema.metadata or {}).get(META_KEY.encode())
         meta = json.loads(raw) if raw is not None else None
@@ -364,15 +378,14 @@ def run_sweep(out_dir: Path, spec: SweepSpec, mj_model, gains, sim, scenarios_fr
 
                 delay = PROFILES[spec.profile]["delay_steps"]
             driver = MJXDriver(mj_model, sim, dtype=dtype, delay_buffer=delay)
-            from asmc_jax.scenario import demand, plants
+            from asmc_jax.scenario import demand
 
             basis = demand.InverseBasis.build(mj_model, sim.times())  # once; each chunk's demand is then cheap
 
             def prepare(c):
-                start, stop = c * k, min(spec.n, (c + 1) * k)
-                chunk = scenario_slice(spec, scenarios_from_file, start, stop)
-                return (c, start, chunk, plants.plant_batch(mj_model, chunk, np.dtype(spec.precision)),
-                        demand.demand(mj_model, chunk, sim, basis=basis))
+                start = c * k
+                return (c, start) + prepare_chunk(spec, scenarios_from_file, mj_model, sim, basis, start,
+                                                  min(spec.n, start + k))
 
             # Pipelined: chunk c+1 is drawn and converted on the host while chunk c runs on the devices.
             t0 = time.perf_counter()
@@ -433,12 +446,30 @@ def peak_memory(devices) -> dict:
 
 def finish(out_dir: Path, n_chunks: int, figures: bool, log=print, fmt: str = "parquet",
            fingerprint: str | None = None) -> dict:
-    """results.<fmt>, summary.json (both with the sweep's ``fingerprint``) and the figures, from the chunks."""
-    parts = [read_table(out_dir / "chunks" / _chunk_name(c, fmt)) for c in range(n_chunks)]
-    # Columns every chunk has (chunks written before a column existed lack it; a resumed sweep keeps going).
-    cols = {key: np.concatenate([p[key] for p in parts]) for key in parts[0] if all(key in p for p in parts)}
-    write_table(out_dir / f"results.{fmt}", cols, None if fingerprint is None else {"fingerprint": fingerprint})
+    """results.<fmt>, summary.json (both with the sweep's ``fingerprint``) and the figures, from the chunks.
+
+    Parquet results are written chunk by chunk (one row group each) and only their numeric columns are read
+    back for the summary, so host memory stays flat in the number of scenarios; .npz ones are concatenated
+    in memory (the format without pyarrow, for small sweeps)."""
+    paths = [out_dir / "chunks" / _chunk_name(c, fmt) for c in range(n_chunks)]
+    results = out_dir / f"results.{fmt}"
+    meta = None if fingerprint is None else {"fingerprint": fingerprint}
+    if fmt == "parquet":
+        keys = _concat_parquet(paths, results, meta)
+        cols = read_table(results, columns=[k for k in keys if k != "name"])
+    else:
+        parts = [read_table(p) for p in paths]
+        # Columns every chunk has (chunks written before a column existed lack it; a resumed sweep keeps going).
+        cols = {key: np.concatenate([p[key] for p in parts]) for key in parts[0] if all(key in p for p in parts)}
+        del parts
+        write_table(results, cols, meta)
     summary = summarize(cols)
+    if "name" not in cols:  # the worst scenarios' names, read for those rows only
+        import pyarrow.parquet as pq
+
+        names = pq.read_table(results, columns=["name"]).column("name")
+        for entry in summary["worst_by_ep_max_after_1s"]:
+            entry["name"] = names[entry["index"]].as_py()
     if fingerprint is not None:
         summary["fingerprint"] = fingerprint
     write_json_atomic(out_dir / "summary.json", summary)
@@ -453,6 +484,28 @@ def finish(out_dir: Path, n_chunks: int, figures: bool, log=print, fmt: str = "p
         f"{ep.get('p50', float('nan')):.3g} m, p99 {ep.get('p99', float('nan')):.3g} m; wrote {out_dir}/results.{fmt}, "
         "summary.json" + (", figures/" if figures else ""))
     return summary
+
+
+def _concat_parquet(paths: list[Path], out: Path, meta: dict | None) -> list[str]:
+    """Write the chunks' rows, in order, to one Parquet file (atomically, one chunk in memory at a time);
+    the columns every chunk has (a chunk written before a column existed lacks it), in chunk 0's order."""
+    import pyarrow.parquet as pq
+
+    schemas = [pq.read_schema(p) for p in paths]
+    keys = [k for k in schemas[0].names if all(k in s.names for s in schemas)]
+    with atomic_path(out, suffix=".parquet") as tmp:
+        writer = None
+        try:
+            for path in paths:
+                table = pq.read_table(path, columns=keys).replace_schema_metadata(
+                    None if meta is None else {META_KEY: json.dumps(meta)})
+                if writer is None:
+                    writer = pq.ParquetWriter(tmp, table.schema)
+                writer.write_table(table.cast(writer.schema))
+        finally:
+            if writer is not None:
+                writer.close()
+    return keys
 
 
 # ---------------------------------------------------------------------------------------------------

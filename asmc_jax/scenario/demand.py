@@ -41,6 +41,7 @@ from __future__ import annotations
 
 import copy
 import dataclasses
+import functools
 
 import mujoco
 import numpy as np
@@ -50,6 +51,7 @@ from asmc_jax.model import friction as fr
 from asmc_jax.model.robot import body_ids
 from asmc_jax.scenario import interface as itf
 from asmc_jax.scenario import plants
+from asmc_jax.scenario import scenarios as scn
 
 #: Scale settings (s_m, s_c, s_I) of one body whose responses, minus tau_0, give A..D (``_PHI``: the
 #: parameter vector (s_m, s_m s_c, s_I, s_m s_c^2) of each, an invertible system).
@@ -112,46 +114,74 @@ class InverseBasis:
 
     def needed_torque(self, scenarios) -> np.ndarray:
         """tau_needed of each scenario, (batch, n, 3) N m: inverse dynamics plus friction at qd_des."""
-        sm, sc, si = (np.array([getattr(s, k) for s in scenarios], np.float64)
-                      for k in ("mass_scale", "com_scale", "inertia_scale"))  # (batch, nbody)
-        coef = _phi(sm, sc, si) - 1.0  # (batch, nbody, 4)
-        scale = np.array([s.friction_scale for s in scenarios], np.float64)
+        cols = scn.columns(scenarios)
+        coef = _coefficients(cols)
         n = self.tau0.shape[0]
-        mixed = (coef.reshape(len(coef), -1) @ self.basis.reshape(-1, n * 3)).reshape(-1, n, 3)
-        return self.tau0 + mixed + scale[:, None, None] * self.friction0
+        mixed = (coef @ self.basis.reshape(-1, n * 3)).reshape(-1, n, 3)
+        return self.tau0 + mixed + cols["friction_scale"][:, None, None] * self.friction0
+
+
+def _coefficients(cols) -> np.ndarray:
+    """(batch, nbody * 4) the scale parameters of ``InverseBasis.basis``, minus 1, of each scenario."""
+    coef = _phi(cols["mass_scale"], cols["com_scale"], cols["inertia_scale"]) - 1.0  # (batch, nbody, 4)
+    return coef.reshape(len(coef), -1)
 
 
 def torque_limits(scenarios) -> np.ndarray:
     """(batch, 3) the limit each scenario's demand is measured against, N m: its interface's torque limit,
     or ``interface.REALISTIC_TORQUE_LIMIT`` where it has none (ideal plants)."""
-    out = []
-    for s in scenarios:
-        lim = s.interface_values()["torque_limit"]
-        out.append(itf.REALISTIC_TORQUE_LIMIT if lim is None else lim)
-    return np.asarray(out, np.float64)
+    rows = scn.interface_rows(scenarios)
+    one = lambda v: itf.REALISTIC_TORQUE_LIMIT if v["torque_limit"] is None else v["torque_limit"]
+    if isinstance(rows, dict):
+        return np.tile(np.asarray(one(rows), np.float64), (len(scenarios), 1))
+    return np.asarray([one(v) for v in rows], np.float64).reshape(-1, 3)
+
+
+@functools.cache
+def _ratios_program():
+    """The demand ratios of a block of scenarios, one compiled program (float64; XLA fuses the basis product
+    with the max over time, so a block costs one pass over its (block, n, 3) torques, on the default device)."""
+    import jax
+    import jax.numpy as jnp
+
+    def ratios(coef, scale, lam, fault, limit, basis, tau0, friction0, times, judged):
+        b, (n, nv) = coef.shape[0], tau0.shape
+        tau = tau0 + (coef @ basis).reshape(b, n, nv) + scale[:, None, None] * friction0
+        lam_t = jnp.where(times[None, :, None] >= fault[:, None, None], lam[:, None, :], 1.0)  # plants.actuator_torque
+        r = jnp.max(jnp.abs(tau) / (lam_t * limit[:, None, :]), axis=2)  # (block, n)
+        return jnp.max(r, axis=1), jnp.max(jnp.where(judged, r, 0.0), axis=1)
+
+    return jax.jit(ratios)
 
 
 def demand(mj_model: mujoco.MjModel, scenarios, sim, traj: TrajectoryConfig | None = None,
-           basis: InverseBasis | None = None, block: int = 256) -> dict:
+           basis: InverseBasis | None = None, block: int = 512) -> dict:
     """{"demand_ratio": (batch,), "demand_ratio_full": (batch,), "feasible": (batch,) bool} of the scenarios
-    on ``sim``'s time grid (``sim.settle_time``: the window's start).
+    (a ``ScenarioBatch`` or a list) on ``sim``'s time grid (``sim.settle_time``: the window's start).
 
     ``basis``: a prebuilt ``InverseBasis`` for ``mj_model`` and that grid (built here when None; build it
-    once and pass it when calling per chunk). Scenarios are processed in blocks of ``block`` to bound memory.
+    once and pass it when calling per chunk). Scenarios are processed in blocks of ``block`` (padded to one
+    shape: one compilation) to bound memory, in float64 whatever the sweep's precision.
     """
+    import jax
+
     if basis is None:
         basis = InverseBasis.build(mj_model, sim.times(), traj)
-    scenarios = list(scenarios)
-    ratios, full = np.empty(len(scenarios)), np.empty(len(scenarios))
+    cols = scn.columns(scenarios)
+    count = len(cols["lam"])
+    per = {"coef": _coefficients(cols), "scale": cols["friction_scale"], "lam": cols["lam"],
+           "fault": cols["fault_time"], "limit": torque_limits(scenarios)}
+    n = basis.tau0.shape[0]
+    size = min(block, 1 << max(0, count - 1).bit_length())  # small batches: the next power of two
     judged = basis.times >= sim.settle_time - 1e-9
-    for start in range(0, len(scenarios), block):
-        part = scenarios[start:start + block]
-        tau = basis.needed_torque(part)
-        lam = np.array([s.lam for s in part], np.float64)[:, None, :]
-        fault = np.array([s.fault_time for s in part], np.float64)[:, None, None]
-        lam_t = np.where(basis.times[None, :, None] >= fault, lam, 1.0)  # as plants.actuator_torque
-        limit = torque_limits(part)[:, None, :]
-        r = np.max(np.abs(tau) / (lam_t * limit), axis=2)  # (block, n)
-        full[start:start + block] = np.max(r, axis=1, initial=0.0)
-        ratios[start:start + block] = np.max(r[:, judged], axis=1, initial=0.0)
+    ratios, full = np.empty(count), np.empty(count)
+    with jax.enable_x64(True):
+        shared = (basis.basis.reshape(-1, n * 3), basis.tau0, basis.friction0, basis.times, judged)
+        program = _ratios_program()
+        for start in range(0, count, size):
+            stop = min(count, start + size)
+            part = {k: np.concatenate([v[start:stop], np.repeat(v[stop - 1:stop], size - (stop - start), 0)])
+                    for k, v in per.items()}  # the last block padded with its last scenario
+            f, r = program(part["coef"], part["scale"], part["lam"], part["fault"], part["limit"], *shared)
+            full[start:stop], ratios[start:stop] = np.asarray(f)[:stop - start], np.asarray(r)[:stop - start]
     return {"demand_ratio": ratios, "demand_ratio_full": full, "feasible": ratios <= 1.0}

@@ -173,19 +173,23 @@ class InterfaceParams:
     key: jax.Array
 
 
-def params_batch(values: list[dict], seeds: list[int], dtype=np.float32) -> InterfaceParams:
-    """NumPy ``InterfaceParams`` of resolved profiles (leading axis: scenario)."""
-    f = lambda xs: np.asarray(xs, np.float64).astype(dtype)
+def params_batch(values: list[dict] | dict, seeds, dtype=np.float32) -> InterfaceParams:
+    """NumPy ``InterfaceParams`` of resolved profiles (leading axis: scenario): one dict per seed, or one
+    dict that every scenario shares (a sampled batch: broadcast, nothing per scenario but its key)."""
+    seeds = np.asarray(seeds, np.int64)
+    n = len(seeds)
+    rows = [values] if isinstance(values, dict) else values
+    f = lambda xs: np.broadcast_to(np.asarray(xs, np.float64).astype(dtype), (n,) + np.shape(xs)[1:]).copy()
     off0 = lambda x: 0.0 if x is None else x
-    with jax.enable_x64(False):
-        keys = np.stack([np.asarray(jax.random.key_data(jax.random.key(s)), np.uint32) for s in seeds])
+    with jax.enable_x64(False):  # the key of jax.random.key(seed) for each seed, drawn in one call
+        keys = np.asarray(jax.random.key_data(jax.vmap(jax.random.key)(seeds.astype(np.uint32))), np.uint32)
     return InterfaceParams(
-        encoder_step=f([0.0 if v["encoder_counts"] is None else 2 * math.pi / v["encoder_counts"] for v in values]),
-        noise_std=f([v["noise_std"] for v in values]),
-        cutoff_hz=f([off0(v["velocity_cutoff_hz"]) for v in values]),
-        torque_limit=f([(math.inf,) * 3 if v["torque_limit"] is None else v["torque_limit"] for v in values]),
-        time_constant=f([off0(v["actuator_time_constant"]) for v in values]),
-        delay_steps=np.asarray([v["delay_steps"] for v in values], np.int32),
+        encoder_step=f([0.0 if v["encoder_counts"] is None else 2 * math.pi / v["encoder_counts"] for v in rows]),
+        noise_std=f([v["noise_std"] for v in rows]),
+        cutoff_hz=f([off0(v["velocity_cutoff_hz"]) for v in rows]),
+        torque_limit=f([(math.inf,) * 3 if v["torque_limit"] is None else v["torque_limit"] for v in rows]),
+        time_constant=f([off0(v["actuator_time_constant"]) for v in rows]),
+        delay_steps=np.broadcast_to(np.asarray([v["delay_steps"] for v in rows], np.int32), (n,)).copy(),
         key=keys,
     )
 

@@ -35,6 +35,7 @@ import numpy as np
 from asmc_jax.model import friction as fr
 from asmc_jax.model.robot import body_ids, quiet_import
 from asmc_jax.scenario import interface as itf
+from asmc_jax.scenario import scenarios as scn
 from asmc_jax.scenario.scenarios import Scenario
 
 with quiet_import():
@@ -82,12 +83,12 @@ def plant_params(model: mujoco.MjModel, scenario: Scenario, dtype=np.float32) ->
     return jax.tree_util.tree_map(lambda x: x[0], plant_batch(model, [scenario], dtype))
 
 
-def plant_batch(model: mujoco.MjModel, scenarios: list[Scenario], dtype=np.float32) -> PlantParams:
-    """The plant arrays of a list of scenarios, leading axis the scenario (NumPy, vectorised)."""
+def plant_batch(model: mujoco.MjModel, scenarios, dtype=np.float32) -> PlantParams:
+    """The plant arrays of a ``ScenarioBatch`` or a list of scenarios, leading axis the scenario (NumPy,
+    vectorised: a batch is converted column by column, never one object per scenario)."""
     ids = body_ids(model)
-    cols = {k: np.array([getattr(s, k) for s in scenarios], np.float64)
-            for k in ("lam", "mass_scale", "com_scale", "inertia_scale", "friction_scale", "fault_time")}
-    b = len(scenarios)
+    cols = scn.columns(scenarios)
+    b = len(cols["lam"])
     mass = np.tile(np.array(model.body_mass, np.float64), (b, 1))
     ipos = np.tile(np.array(model.body_ipos, np.float64), (b, 1, 1))
     inertia = np.tile(np.array(model.body_inertia, np.float64), (b, 1, 1))
@@ -98,10 +99,10 @@ def plant_batch(model: mujoco.MjModel, scenarios: list[Scenario], dtype=np.float
     friction = fr.FrictionParams(*(np.broadcast_to(np.asarray(x), (b, 3)) for x in
                                    (fr.TABLE2.tau_brk * scale, fr.TABLE2.w_brk, fr.TABLE2.tau_c * scale, fr.TABLE2.k_v * scale)))
     cast = lambda x: np.ascontiguousarray(x, dtype)
-    values = [s.interface_values() for s in scenarios]
+    values = scn.interface_rows(scenarios)
     iface = None
-    if not all(itf.is_ideal(v) for v in values):
-        iface = itf.params_batch(values, [s.noise_seed for s in scenarios], dtype)
+    if not (itf.is_ideal(values) if isinstance(values, dict) else all(itf.is_ideal(v) for v in values)):
+        iface = itf.params_batch(values, cols["seed"], dtype)
     return PlantParams(
         body_mass=cast(mass), body_ipos=cast(ipos), body_inertia=cast(inertia),
         lam=cast(cols["lam"]), fault_time=cast(cols["fault_time"]),

@@ -234,14 +234,92 @@ class SamplingConfig:
                 raise ScenarioError(f"sampling.{name}: must satisfy {bound}, got [{lo}, {hi}]")
 
 
-def sample(key, n: int, cfg: SamplingConfig = SamplingConfig(), prefix: str = "s", start: int = 0,
-           profile: str = "ideal") -> list[Scenario]:
-    """Scenarios ``start`` .. ``start + n - 1`` drawn from ``cfg`` with the JAX PRNG key ``key``.
+@dataclasses.dataclass(frozen=True)
+class ScenarioBatch:
+    """Sampled scenarios as columns, one array per field and no Python object per scenario: what a sweep
+    draws and converts, so host memory does not grow with the chunk size.
 
-    Each gets the interface ``profile`` and its own noise ``seed``, a 32-bit draw from its own key.
+    Scenario i of the batch is named ``f"{prefix}{start + i}"``, has the interface ``profile`` (no overrides)
+    and its own noise ``seed``; ``scenario(i)`` is the same ``Scenario`` that ``sample`` returns.
+
+    Attributes:
+      lam: (n, 3) torque fault of eq. (2), in (0, 1].
+      mass_scale, com_scale, inertia_scale: (n, 3) per link.
+      friction_scale: (n,); fault_time: (n,) s; seed: (n,) int64 in [0, 2^32).
+    """
+
+    lam: np.ndarray
+    mass_scale: np.ndarray
+    com_scale: np.ndarray
+    inertia_scale: np.ndarray
+    friction_scale: np.ndarray
+    fault_time: np.ndarray
+    seed: np.ndarray
+    start: int = 0
+    prefix: str = "s"
+    profile: str = "ideal"
+
+    def __post_init__(self):
+        interface.check_profile(self.profile, "sampling")
+
+    def __len__(self) -> int:
+        return len(self.lam)
+
+    @property
+    def noise_seed(self) -> np.ndarray:
+        return self.seed
+
+    def names(self) -> np.ndarray:
+        """(n,) the scenarios' names, ``PREFIX<index>`` (a NumPy string array: no Python object per name)."""
+        return np.char.add(self.prefix, np.arange(self.start, self.start + len(self)).astype(str))
+
+    def interface_values(self) -> dict:
+        """The resolved interface profile every scenario of the batch shares."""
+        return interface.resolve(self.profile, {})
+
+    def scenario(self, i: int) -> Scenario:
+        return Scenario(
+            name=f"{self.prefix}{self.start + i}", lam=tuple(float(x) for x in self.lam[i]),
+            mass_scale=tuple(float(x) for x in self.mass_scale[i]),
+            com_scale=tuple(float(x) for x in self.com_scale[i]),
+            inertia_scale=tuple(float(x) for x in self.inertia_scale[i]),
+            friction_scale=float(self.friction_scale[i]), fault_time=float(self.fault_time[i]),
+            profile=self.profile, seed=int(self.seed[i]))
+
+    def scenarios(self) -> list[Scenario]:
+        return [self.scenario(i) for i in range(len(self))]
+
+
+#: The per-scenario columns of ``columns`` (``Scenario`` attribute names).
+COLUMNS = ("lam", "mass_scale", "com_scale", "inertia_scale", "friction_scale", "fault_time")
+
+
+def columns(scenarios) -> dict[str, np.ndarray]:
+    """``COLUMNS`` and ``seed`` as float64 / int64 arrays (leading axis: scenario) of a ``ScenarioBatch`` (its
+    own arrays) or of a list of ``Scenario``."""
+    if isinstance(scenarios, ScenarioBatch):
+        out = {k: np.asarray(getattr(scenarios, k), np.float64) for k in COLUMNS}
+        out["seed"] = np.asarray(scenarios.seed, np.int64)
+        return out
+    out = {k: np.array([getattr(s, k) for s in scenarios], np.float64) for k in COLUMNS}
+    out["seed"] = np.array([s.noise_seed for s in scenarios], np.int64)
+    return out
+
+
+def interface_rows(scenarios) -> list[dict] | dict:
+    """The resolved interface profile of each scenario (a list), or the one a ``ScenarioBatch`` shares (a dict)."""
+    if isinstance(scenarios, ScenarioBatch):
+        return scenarios.interface_values()
+    return [s.interface_values() for s in scenarios]
+
+
+def sample_batch(key, n: int, cfg: SamplingConfig = SamplingConfig(), prefix: str = "s", start: int = 0,
+                 profile: str = "ideal") -> ScenarioBatch:
+    """Scenarios ``start`` .. ``start + n - 1`` drawn from ``cfg`` with the JAX PRNG key ``key``, as columns.
 
     Scenario i is drawn from ``fold_in(key, i)`` alone (reproducible, no hidden state), so any slice of
-    a sweep can be drawn on its own and equals the same slice of a larger draw.
+    a sweep can be drawn on its own and equals the same slice of a larger draw. Each gets the interface
+    ``profile`` and its own noise ``seed``, a 32-bit draw from its own key.
     """
     import jax
     import jax.numpy as jnp
@@ -265,14 +343,14 @@ def sample(key, n: int, cfg: SamplingConfig = SamplingConfig(), prefix: str = "s
     with jax.enable_x64(True):
         keys = jax.vmap(lambda i: jax.random.fold_in(key, i))(np.arange(start, start + n))
         draws = jax.tree_util.tree_map(np.asarray, jax.vmap(one)(keys))
-    out = []
-    for i in range(n):
-        lam = np.clip(draws["lam"][i], np.nextafter(0.0, 1.0), 1.0)  # U[lo, 1) stays in (0, 1]
-        out.append(Scenario(
-            name=f"{prefix}{start + i}", lam=tuple(float(x) for x in lam),
-            mass_scale=tuple(float(x) for x in draws["mass_scale"][i]),
-            com_scale=tuple(float(x) for x in draws["com_scale"][i]),
-            inertia_scale=tuple(float(x) for x in draws["inertia_scale"][i]),
-            friction_scale=float(draws["friction_scale"][i]), fault_time=float(draws["fault_time"][i]),
-            profile=profile, seed=int(draws["seed"][i])))
-    return out
+    return ScenarioBatch(
+        lam=np.clip(draws["lam"], np.nextafter(0.0, 1.0), 1.0),  # U[lo, 1) stays in (0, 1]
+        mass_scale=draws["mass_scale"], com_scale=draws["com_scale"], inertia_scale=draws["inertia_scale"],
+        friction_scale=draws["friction_scale"], fault_time=draws["fault_time"],
+        seed=draws["seed"].astype(np.int64), start=start, prefix=prefix, profile=profile)
+
+
+def sample(key, n: int, cfg: SamplingConfig = SamplingConfig(), prefix: str = "s", start: int = 0,
+           profile: str = "ideal") -> list[Scenario]:
+    """The scenarios of ``sample_batch``, one ``Scenario`` each (for scenario files and small batches)."""
+    return sample_batch(key, n, cfg, prefix, start, profile).scenarios()
