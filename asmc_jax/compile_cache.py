@@ -14,6 +14,7 @@ the backend and its devices, so a code change simply compiles a new entry and st
 
 from __future__ import annotations
 
+import contextlib
 import os
 import sys
 import tempfile
@@ -22,9 +23,10 @@ from pathlib import Path
 ENV_VAR = "ASMC_COMPILE_CACHE"
 OFF = ("", "off")
 
-#: Only programs that took at least this long to compile are written (the sweep's and the tuners'
-#: programs, not the many tiny helpers jax compiles along the way).
-MIN_COMPILE_SECONDS = 1.0
+#: Only programs that took at least this long to compile are written: the sweep's and the tuners' programs
+#: and the helpers that take a noticeable share of a warm start (the reference table, the PRNG draws), not
+#: the many trivial ones jax compiles along the way.
+MIN_COMPILE_SECONDS = 0.1
 
 
 def default_dir() -> Path:
@@ -79,3 +81,32 @@ def enable(path: str | os.PathLike | None = None, *,
     jax.config.update("jax_persistent_cache_min_compile_time_secs", float(min_compile_seconds))
     jax.config.update("jax_persistent_cache_min_entry_size_bytes", -1)  # no size floor, no override
     return folder
+
+
+#: JAX's monitoring events of one compilation, by stage: tracing to a jaxpr, lowering to MLIR, and the
+#: backend's compile (which, on a persistent-cache hit, is the time to load the program from the cache).
+COMPILE_EVENTS = {"/jax/core/compile/jaxpr_trace_duration": "trace",
+                  "/jax/core/compile/jaxpr_to_mlir_module_duration": "lower",
+                  "/jax/core/compile/backend_compile_duration": "compile"}
+
+
+@contextlib.contextmanager
+def compile_clock():
+    """Seconds this process spends compiling inside the block, as a dict filled while it runs:
+    {"trace": s, "lower": s, "compile": s, "total": s} (every program jax builds, from JAX's own monitoring
+    events). A repeated run whose programs all come from the cache spends only trace, lower and load time."""
+    import jax
+
+    totals = {"trace": 0.0, "lower": 0.0, "compile": 0.0, "total": 0.0}
+
+    def listener(event, duration, **_):
+        stage = COMPILE_EVENTS.get(event)
+        if stage is not None:
+            totals[stage] += duration
+            totals["total"] += duration
+
+    jax.monitoring.register_event_duration_secs_listener(listener)
+    try:
+        yield totals
+    finally:
+        jax.monitoring.unregister_event_duration_listener(listener)

@@ -82,3 +82,22 @@ def test_cli_enables_before_the_command_and_the_flag_skips_it(tmp_path, monkeypa
     assert calls == []
     assert cli.main(["scenarios", "--out", str(out), "--n", "2"]) == 0
     assert calls == [()]
+
+
+def test_compile_clock_counts_compilation_and_nothing_else():
+    """A new program inside the block is traced, lowered and compiled (time counted); calling it again,
+    already compiled, counts nothing; outside the block nothing is counted."""
+    import jax
+    import jax.numpy as jnp
+
+    f = jax.jit(lambda x: jnp.sin(x) * 2.5 + jnp.arange(7.0))
+    with compile_cache.compile_clock() as first:
+        f(1.0).block_until_ready()
+    assert first["compile"] > 0 and first["trace"] > 0
+    assert abs(first["total"] - (first["trace"] + first["lower"] + first["compile"])) < 1e-12
+    with compile_cache.compile_clock() as again:
+        f(2.0).block_until_ready()
+    assert again == {"trace": 0.0, "lower": 0.0, "compile": 0.0, "total": 0.0}
+    frozen = dict(first)
+    jax.jit(lambda x: x * 3.25 - 1.0)(4.0).block_until_ready()  # compiled after the block closed
+    assert first == frozen

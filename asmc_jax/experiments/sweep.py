@@ -11,7 +11,8 @@ sharded over all visible devices). Output folder:
                            .npz files instead (no pyarrow needed)
   summary.json             p50, p90, p99 and max of every metric, the divergence count, the worst scenarios
   resources.json           wall time of the run (compilation included), scenarios/s, seconds per chunk (the
-                           first includes compilation), peak host RSS and peak device memory (where reported)
+                           first includes compilation), seconds spent compiling (trace, lower, XLA compile or
+                           cache load: ``compile_cache.compile_clock``), peak host RSS and peak device memory
   figures/*.png            distribution of ep_max_after_1s, the fault-tolerance envelope, metrics vs fault_time
 
 A killed sweep loses at most the chunk in flight; ``--resume`` runs only the missing chunks. Every chunk
@@ -369,8 +370,10 @@ def run_sweep(out_dir: Path, spec: SweepSpec, mj_model, gains, sim, scenarios_fr
     log(f"sweep: {spec.n} scenarios x {sim.horizon:g} s in {n_chunks} chunks of {k} on {len(devices)} "
         f"{devices[0].platform} device(s); {len(todo)} chunk(s) to run")
     if todo:
+        from asmc_jax.compile_cache import compile_clock
+
         dtype = {"float32": jnp.float32, "float64": jnp.float64}[spec.precision]
-        with jax.enable_x64(spec.precision == "float64"):
+        with jax.enable_x64(spec.precision == "float64"), compile_clock() as compiling:
             if scenarios_from_file is not None:
                 delay = max(s.interface_values()["delay_steps"] for s in scenarios_from_file)
             else:
@@ -406,10 +409,11 @@ def run_sweep(out_dir: Path, spec: SweepSpec, mj_model, gains, sim, scenarios_fr
             run_s = time.perf_counter() - t0
             resources = {"run_seconds": run_s, "scenarios_run": spec.n - done_count,
                          "scenarios_per_s": (spec.n - done_count) / run_s,
-                         "chunk_seconds": chunk_seconds, **peak_memory(devices)}
+                         "chunk_seconds": chunk_seconds, "compile_seconds": dict(compiling),
+                         **peak_memory(devices)}
             write_json_atomic(out_dir / "resources.json", resources)
             log(f"sweep: ran {spec.n - done_count} scenarios in {run_s:.1f} s ({resources['scenarios_per_s']:,.0f}/s, "
-                "compilation included); peak host RSS "
+                f"compilation included: {compiling['total']:.1f} s); peak host RSS "
                 f"{resources['peak_host_rss_bytes'] / 2**20:,.0f} MiB")
     return finish(out_dir, n_chunks, figures, log, spec.format, fingerprint=fp)
 
