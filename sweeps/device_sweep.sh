@@ -1,0 +1,41 @@
+#!/usr/bin/env bash
+# The sweep's GPU targets in one command (run on the GPU machine from the project root; OUT: a folder):
+#   1. asmc bench --mjx-only: the closed loop beside the bare mjx.step loop of the same model, same batch;
+#   2. asmc sweep --n 100000 (10 s each, the default chunking) with an empty compilation cache: end to end;
+#   3. the identical sweep again: what the persistent cache leaves of compilation (resources.json);
+#   4. 1,000,000 scenarios x 1 s: peak host RSS at a million scenarios (a tenth of the 10 s sweep's work).
+# Each step has its own time limit, so the whole fits one 10-minute device call; the chunks and results
+# tables are removed afterwards, summary.json and resources.json kept beside each log.
+set -uo pipefail
+OUT=${OUT:-runs/device_sweep}
+N=${N:-100000}
+N_BIG=${N_BIG:-1000000}
+BIG_HORIZON=${BIG_HORIZON:-1}
+BENCH_BATCH=${BENCH_BATCH:-65536}
+SWEEP_ARGS=${SWEEP_ARGS:-}  # more sweep flags (a CPU dry run of the script: --horizon 0.5)
+mkdir -p "$OUT"
+export ASMC_COMPILE_CACHE="$OUT/xla_cache"
+rm -rf "$ASMC_COMPILE_CACHE"
+nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader > "$OUT/gpu.txt" 2>&1
+timed() {  # timed NAME LIMIT_S ARGS...: wall time and exit status of one asmc command, its log in OUT/NAME.log
+  local name=$1 limit=$2; shift 2
+  local t0 rc
+  t0=$(date +%s.%N)
+  timeout -s INT "$limit" python3 -m asmc_jax.cli "$@" > "$OUT/$name.log" 2>&1
+  rc=$?
+  echo "$name rc=$rc wall_s=$(awk "BEGIN {print $(date +%s.%N) - $t0}")" | tee -a "$OUT/timings.txt"
+  tail -3 "$OUT/$name.log"
+}
+timed bench 150 bench --mjx-only --batch "$BENCH_BATCH" --steps 500 --out "$OUT/bench"
+for run in cold warm; do
+  timed "sweep_${run}" 200 sweep --n "$N" --no-figures --out "$OUT/sweep_$run" $SWEEP_ARGS
+done
+timed sweep_big 170 sweep --n "$N_BIG" --horizon "$BIG_HORIZON" --no-figures --out "$OUT/sweep_big"
+for d in "$OUT"/sweep_*/; do
+  name=$(basename "$d")
+  cp "$d/resources.json" "$OUT/${name}_resources.json" 2>/dev/null
+  cp "$d/summary.json" "$OUT/${name}_summary.json" 2>/dev/null
+  rm -rf "$d"
+done
+du -sh "$ASMC_COMPILE_CACHE" > "$OUT/xla_cache_size.txt" 2>&1
+rm -rf "$ASMC_COMPILE_CACHE"
