@@ -250,3 +250,63 @@ def test_linked_figures_come_from_asmc_figures():
                 assert entry is not None, (doc, link, "not drawn by asmc figures")
             if entry is not None:
                 assert entry["sha256"] == hashlib.sha256(path.read_bytes()).hexdigest(), (link, "redrawn by hand?")
+
+
+def _sweep_folder(folder, n=3000):
+    """A finished sweep's folder as asmc figures reads it: results.npz and sweep.json (no simulation)."""
+    rng = np.random.default_rng(1)
+    lam = rng.uniform(0.3, 1.0, (n, 3))
+    ep = 1e-4 / lam.min(axis=1) ** 2 * rng.lognormal(0, 0.3, n)
+    cols = {"index": np.arange(n), "lambda1": lam[:, 0], "lambda2": lam[:, 1], "lambda3": lam[:, 2],
+            "ep_max_after_1s": ep, "iae_p": ep * 3, "fault_time": np.zeros(n), "diverged": np.arange(n) == 7}
+    folder.mkdir()
+    np.savez(folder / "results.npz", **cols)
+    (folder / "sweep.json").write_text('{"n": %d, "seed": 0, "profile": "ideal", "fingerprint": "f00"}' % n)
+    return folder
+
+
+def _envelope_folder(folder, n=40):
+    rng = np.random.default_rng(2)
+    rows = [(c, p, i) for c in ("asmc", "smc") for p in ("ideal", "realistic") for i in range(n)]
+    lam_min = np.tile(rng.uniform(0.3, 1.0, n), 4)
+    folder.mkdir()
+    np.savez(folder / "results.npz", controller=np.array([r[0] for r in rows]), profile=np.array([r[1] for r in rows]),
+             index=np.array([r[2] for r in rows]), lam_min=lam_min, ep_max_after_1s=1e-3 / lam_min,
+             diverged=np.zeros(len(rows), bool))
+    return folder
+
+
+def test_figures_command_draws_from_run_folders_and_records_them(tmp_path, capsys):
+    """asmc figures --sweep / --envelope: the figures from the folders' tables, each listed in the manifest
+    with its inputs' and its own sha256; a later call for other folders keeps the earlier entries."""
+    import hashlib
+    import json
+
+    sweep = _sweep_folder(tmp_path / "sweep")
+    env = _envelope_folder(tmp_path / "env")
+    out = tmp_path / "figs"
+    assert cli.main(["figures", "--out", str(out), "--sweep", str(sweep)]) == 0
+    assert cli.main(["figures", "--out", str(out), "--envelope", str(env)]) == 0
+    files = json.loads((out / "manifest.json").read_text())["files"]
+    assert set(files) == {"sweep_envelope.png", "sweep_ep_distribution.png", "envelope_controllers.png"}
+    for name, entry in files.items():
+        _assert_png(out / name)
+        assert entry["sha256"] == hashlib.sha256((out / name).read_bytes()).hexdigest()
+    assert files["sweep_envelope.png"]["inputs"]["results.npz"] == hashlib.sha256(
+        (sweep / "results.npz").read_bytes()).hexdigest()
+    assert files["sweep_envelope.png"]["from"].startswith("asmc sweep --n 3000 --seed 0")
+
+
+@pytest.mark.parametrize("flags,match", [
+    (["--cmaes", "{tmp}"], "give its asmc tune folder too"),
+    (["--sweep", "{tmp}"], "no results.parquet or results.npz"),
+    (["--envelope", "{tmp}"], "no results.npz"),
+    (["--tune", "{tmp}"], "no history.json"),
+])
+def test_figures_command_bad_folders_are_one_line(tmp_path, capsys, flags, match):
+    capsys.readouterr()
+    code = cli.main(["figures", "--out", str(tmp_path / "figs")] + [f.format(tmp=tmp_path) for f in flags])
+    err = capsys.readouterr().err
+    assert code == 2 and err.startswith("asmc: error: figures: ") and err.count("\n") == 1, err
+    assert match in err, err
+    assert not (tmp_path / "figs").exists()

@@ -91,7 +91,6 @@ def envelope(out_dir: Path, mj_model, n: int, seed: int, sampling, sim, controll
     write_npz_atomic(out_dir / "results.npz", **table)
     summary = {"n": n, "seed": seed, "sampling": dataclasses.asdict(sampling), "controllers": {}, "precision": precision,
                "horizon_s": sim.horizon}
-    curves = {}
     lo = float(min(sampling.lam_lo, table["lam_min"].min()))
     for name in controllers:
         summary["controllers"][name] = {"gains": controller.default_gains(name).to_json(), "profiles": {}}
@@ -106,17 +105,35 @@ def envelope(out_dir: Path, mj_model, n: int, seed: int, sampling, sim, controll
             if ok.any():
                 entry.update({f"p{p}": float(np.percentile(ep[ok], p)) for p in (50, 90, 99)}, max=float(ep[ok].max()))
             summary["controllers"][name]["profiles"][prof] = entry
-            curves[(name, prof)] = {"lam_min": table["lam_min"][sel], "ep_max_after_1s": ep, "diverged": div}
             log(f"  {name:4s} {prof:9s}: ep_max_after_1s p50 {entry.get('p50', float('nan')):.3g} m, "
                 f"p90 {entry.get('p90', float('nan')):.3g} m, {entry['lost']} lost, {entry['not_recovered']} not "
                 f"recovered, {entry['infeasible']} infeasible, {entry['diverged']} diverged")
     write_json_atomic(out_dir / "summary.json", summary)
-    from asmc_jax import plots
-
-    plots.envelope_comparison_figure(curves, out_dir / "envelope.png",
-                                     title=f"fault-tolerance envelope, {n} sampled plants, default gains of each controller")
+    figure(out_dir / "results.npz", out_dir / "envelope.png")
     log(f"wrote {out_dir}/results.npz, summary.json, envelope.png")
     return summary
+
+
+def figure(results_npz, out_path) -> Path:
+    """``envelope.png`` from an envelope's results.npz, without simulating: ep_max_after_1s against
+    min(lambda), one curve per controller, one panel per profile. ValueError (one line) for another file."""
+    from asmc_jax import plots
+
+    try:
+        with np.load(results_npz) as z:
+            table = {k: z[k] for k in ("controller", "profile", "index", "lam_min", "ep_max_after_1s", "diverged")}
+    except (OSError, ValueError, KeyError) as exc:
+        raise ValueError(f"{str(results_npz)!r} is not an asmc envelope results.npz ({str(exc).splitlines()[0]})") from None
+    curves = {}
+    for name in dict.fromkeys(table["controller"].tolist()):
+        for prof in dict.fromkeys(table["profile"].tolist()):
+            sel = (table["controller"] == name) & (table["profile"] == prof)
+            if sel.any():
+                curves[(name, prof)] = {"lam_min": table["lam_min"][sel], "ep_max_after_1s": table["ep_max_after_1s"][sel],
+                                        "diverged": table["diverged"][sel]}
+    n = len(np.unique(table["index"]))
+    return plots.envelope_comparison_figure(
+        curves, Path(out_path), title=f"fault-tolerance envelope, {n} sampled plants, default gains of each controller")
 
 
 # ---------------------------------------------------------------------------------------------------

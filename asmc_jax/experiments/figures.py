@@ -1,12 +1,20 @@
 """``asmc figures``: every figure committed under docs/figures from the code, with a manifest of its inputs.
 
-From an ``asmc reproduce --realistic`` folder (``--from DIR``; without it the reproduction runs first, into
-``--work``), it draws, with no further simulation: ``errors.png`` (the README's and docs/paper-cases.md's),
-``errors_realistic.png``, ``case3_profiles.png`` (both profiles side by side: the chattering),
-``case3_mjx_joints.png``, ``case3_mjx_torques.png``, ``case3_realistic_mjx_torques.png`` and the clip
-``case3.gif``. With ``--tune-report DIR`` (an ``asmc tune-report`` folder) also ``tuning_heldout.png`` from
-its report.json. ``manifest.json`` beside them names, per file, the command, the commit, the inputs (with
-their sha256) and the file's own sha256, so that a test can check a linked figure came from here.
+Each figure is drawn from the folder of the command that produced its data, with no further simulation:
+
+  --from DIR         an ``asmc reproduce --realistic`` folder (without any folder given, the reproduction
+                     runs first, into ``--work``): ``errors.png``, ``errors_realistic.png``,
+                     ``case3_profiles.png`` (both profiles side by side: the chattering), ``case3_mjx_joints.png``,
+                     ``case3_mjx_torques.png``, ``case3_realistic_mjx_torques.png`` and the clip ``case3.gif``;
+  --sweep DIR        a finished ``asmc sweep``: ``sweep_envelope.png``, ``sweep_ep_distribution.png``;
+  --envelope DIR     an ``asmc envelope`` folder: ``envelope_controllers.png``;
+  --tune-report DIR  an ``asmc tune-report`` folder: ``tuning_heldout.png``;
+  --tune DIR         an ``asmc tune`` folder: ``tuning_loss.png``;
+  --cmaes DIR        an ``asmc tune-cmaes`` folder, against --tune: ``tuning_cmaes_vs_gradient.png``.
+
+``manifest.json`` beside them names, per file, the command that made its inputs, the commit, the inputs (with
+their sha256) and the file's own sha256, so that a test can check a linked figure came from here; figures
+drawn by an earlier call from other folders stay listed.
 """
 
 from __future__ import annotations
@@ -15,23 +23,29 @@ import hashlib
 import json
 import shutil
 import subprocess
+import tempfile
 from pathlib import Path
 
 COMMAND = "figures"
-HELP = "regenerate the committed figures in docs/figures from a reproduce run, with a manifest"
+HELP = "regenerate the committed figures in docs/figures from the runs behind them, with a manifest"
 DESCRIPTION = """\
-Regenerates the figures committed under docs/figures: errors.png and the case 3
-figures (joint space, torques, both profiles side by side, the clip case3.gif)
-from an asmc reproduce --realistic folder (--from DIR; without it the
-reproduction runs first, about two minutes on 2 CPU cores), and, with
---tune-report DIR, tuning_heldout.png from that report. Writes manifest.json
-beside them: per file the command, the commit and the sha256 of its inputs."""
-EXAMPLE = "asmc figures --out docs/figures --from runs/reproduce"
+Regenerates the figures committed under docs/figures from the folders of the
+runs behind them, without simulating: errors.png and the case 3 figures (the
+clip case3.gif too) from an asmc reproduce --realistic folder (--from DIR;
+with no folder at all the reproduction runs first, about two minutes on 2 CPU
+cores), the sweep's envelope and distribution (--sweep), the three
+controllers' envelope (--envelope), the held-out tuning figure
+(--tune-report), the tuning loss (--tune) and CMA-ES against the gradient run
+(--cmaes, with --tune). Writes manifest.json beside them: per file the command
+behind its inputs, the commit and the sha256 of its inputs."""
+EXAMPLE = "asmc figures --out docs/figures --from runs/reproduce --sweep runs/sweep --envelope runs/envelope"
 
 #: figures copied from the reproduce folder's figures/ (drawn by reproduce.draw_figures)
 REPRODUCE_FIGURES = ("errors.png", "errors_realistic.png", "case3_profiles.png", "case3_mjx_joints.png",
                      "case3_mjx_torques.png", "case3_realistic_mjx_torques.png")
 CLIP = ("case3_mjx.npz", "case3.gif")
+#: figures copied from a sweep's plots.sweep_figures (the fault-time figure only exists when fault times vary)
+SWEEP_FIGURES = ("sweep_envelope.png", "sweep_ep_distribution.png", "sweep_fault_time.png")
 
 
 def sha256(path) -> str:
@@ -47,21 +61,16 @@ def git_commit() -> str | None:
         return None
 
 
-def figures(out_dir, run_dir, tune_report=None, log=print) -> dict:
-    """Draw the figures into ``out_dir`` from ``run_dir`` (a reproduce --realistic folder) and write the
-    manifest; returns it. ValueError (one line) for a folder that lacks what a figure needs."""
+def _reproduce_figures(out_dir: Path, run_dir: Path, log) -> tuple[dict, dict]:
+    """errors.png, the case 3 figures and the clip from a reproduce --realistic folder; (entries, its sim)."""
     from asmc_jax.experiments import animate, reproduce
-    from asmc_jax.io import write_json_atomic
 
-    out_dir, run_dir = Path(out_dir), Path(run_dir)
     meta = run_dir / "metrics.json"
     if not meta.is_file() or "realistic" not in json.loads(meta.read_text()):
         raise ValueError(f"{str(run_dir)!r} is not an asmc reproduce --realistic folder (its metrics.json has no "
                          "'realistic' runs)")
     tmp = run_dir / "figures"
     reproduce.draw_figures(run_dir, tmp, log=log)
-    out_dir.mkdir(parents=True, exist_ok=True)
-    commit = git_commit()
     entries = {}
     inputs = {"metrics.json": sha256(meta)}
     for name in REPRODUCE_FIGURES:
@@ -70,22 +79,115 @@ def figures(out_dir, run_dir, tune_report=None, log=print) -> dict:
     npz, gif = CLIP
     animate.animate(run_dir / npz, out_dir / gif, fps=20, speed=1.0, dpi=80, log=log)
     entries[gif] = {"from": f"asmc animate {npz} --fps 20 --speed 1 --dpi 80", "inputs": {npz: sha256(run_dir / npz)}}
+    return entries, json.loads(meta.read_text())["sim"]
+
+
+def _record(folder: Path, name: str, what: str) -> dict:
+    path = folder / name
+    if not path.is_file():
+        raise ValueError(f"{str(folder)!r}: no {name} (not an {what} folder)")
+    try:
+        return json.loads(path.read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise ValueError(f"{str(path)!r} cannot be read ({str(exc).splitlines()[0]})") from None
+
+
+def _sweep_figures(out_dir: Path, folder: Path) -> dict:
+    """sweep_envelope.png and sweep_ep_distribution.png from a sweep's results table (no simulation)."""
+    from asmc_jax import plots
+    from asmc_jax.experiments import sweep
+
+    results = [folder / f"results.{fmt}" for fmt in sweep.FORMATS if (folder / f"results.{fmt}").is_file()]
+    cols = sweep.read_table(results[0])
+    manifest = _record(folder, "sweep.json", "asmc sweep")
+    with tempfile.TemporaryDirectory() as tmp:
+        made = plots.sweep_figures(cols, Path(tmp))
+        entries = {}
+        for path in made:
+            if path.name in SWEEP_FIGURES:
+                shutil.copyfile(path, out_dir / path.name)
+                entries[path.name] = {
+                    "from": f"asmc sweep --n {manifest.get('n')} --seed {manifest.get('seed')} "
+                            f"(profile {manifest.get('profile')}), then plots.sweep_figures",
+                    "inputs": {results[0].name: sha256(results[0]), "sweep_fingerprint": manifest.get("fingerprint")}}
+    return entries
+
+
+def figures(out_dir, run_dir=None, tune_report=None, log=print, sweep=None, envelope=None, tune=None,
+            cmaes=None) -> dict:
+    """Draw the figures into ``out_dir`` from the folders given, without simulating, and update the manifest
+    (figures drawn earlier from other folders stay listed); returns it. ``run_dir``: a reproduce --realistic
+    folder; ``sweep``: a finished sweep; ``envelope``: an envelope folder; ``tune_report``: a tune-report
+    folder; ``tune``: an asmc tune folder (its loss history); ``cmaes``: an asmc tune-cmaes folder, drawn
+    against ``tune``. ValueError (one line) for a folder that lacks what a figure needs, before drawing."""
+    from asmc_jax.io import write_json_atomic
+
+    out_dir = Path(out_dir)
+    sources = {"run_dir": run_dir, "sweep": sweep, "envelope": envelope, "tune_report": tune_report, "tune": tune,
+               "cmaes": cmaes}
+    if all(v is None for v in sources.values()):
+        raise ValueError("nothing to draw: give a reproduce folder or at least one of the other folders")
+    if cmaes is not None and tune is None:
+        raise ValueError("a tune-cmaes folder is drawn against a gradient run: give its asmc tune folder too")
+    records = {}  # every folder checked before anything is drawn
+    if tune is not None:
+        records["tune"] = _record(Path(tune), "history.json", "asmc tune")
+    if cmaes is not None:
+        records["cmaes"] = _record(Path(cmaes), "cmaes.json", "asmc tune-cmaes")
+    if tune_report is not None:
+        records["tune_report"] = _record(Path(tune_report), "report.json", "asmc tune-report")
+    if sweep is not None:
+        from asmc_jax.experiments.sweep import FORMATS
+
+        if not any((Path(sweep) / f"results.{fmt}").is_file() for fmt in FORMATS):
+            raise ValueError(f"{str(sweep)!r}: no results.parquet or results.npz (not a finished asmc sweep folder)")
+        records["sweep"] = _record(Path(sweep), "sweep.json", "asmc sweep")
+    if envelope is not None and not (Path(envelope) / "results.npz").is_file():
+        raise ValueError(f"{str(envelope)!r}: no results.npz (not an asmc envelope folder)")
+    out_dir.mkdir(parents=True, exist_ok=True)
+    commit = git_commit()
+    entries, sim = {}, None
+    if run_dir is not None:
+        made, sim = _reproduce_figures(out_dir, Path(run_dir), log)
+        entries.update(made)
+    if sweep is not None:
+        entries.update(_sweep_figures(out_dir, Path(sweep)))
+    if envelope is not None:
+        from asmc_jax.experiments import envelope as env
+
+        results = Path(envelope) / "results.npz"
+        env.figure(results, out_dir / "envelope_controllers.png")
+        entries["envelope_controllers.png"] = {"from": "asmc envelope, then envelope.figure",
+                                               "inputs": {"results.npz": sha256(results)}}
     if tune_report is not None:
         from asmc_jax.tuning import report
 
-        rj = Path(tune_report) / "report.json"
-        if not rj.is_file():
-            raise ValueError(f"--tune-report {str(tune_report)!r}: no report.json (not an asmc tune-report folder)")
-        report.figure(json.loads(rj.read_text()), out_dir / "tuning_heldout.png")
+        report.figure(records["tune_report"], out_dir / "tuning_heldout.png")
         entries["tuning_heldout.png"] = {"from": "asmc tune-report, then tuning.report.figure",
-                                         "inputs": {"report.json": sha256(rj)}}
+                                         "inputs": {"report.json": sha256(Path(tune_report) / "report.json")}}
+    if tune is not None:
+        from asmc_jax.tuning import gradient
+
+        gradient.loss_figure(records["tune"], out_dir / "tuning_loss.png")
+        entries["tuning_loss.png"] = {"from": f"{records['tune'].get('command')}, then tuning.gradient.loss_figure",
+                                      "inputs": {"history.json": sha256(Path(tune) / "history.json")}}
+    if cmaes is not None:
+        from asmc_jax.tuning import cmaes as cm
+
+        cm.curve_figure(records["cmaes"], records["tune"], out_dir / "tuning_cmaes_vs_gradient.png")
+        entries["tuning_cmaes_vs_gradient.png"] = {
+            "from": f"{records['cmaes'].get('command')}, then tuning.cmaes.curve_figure against {records['tune'].get('command')}",
+            "inputs": {"cmaes.json": sha256(Path(cmaes) / "cmaes.json"),
+                       "history.json": sha256(Path(tune) / "history.json")}}
     for name, e in entries.items():
         e["sha256"] = sha256(out_dir / name)
     previous = {}
-    if (out_dir / "manifest.json").is_file():  # figures drawn by an earlier call with other inputs stay listed
-        previous = json.loads((out_dir / "manifest.json").read_text()).get("files", {})
-    manifest = {"command": "asmc figures", "commit": commit, "reproduce_folder_sim": json.loads(meta.read_text())["sim"],
-                "files": {**previous, **{k: {**v, "commit": commit} for k, v in entries.items()}}}
+    if (out_dir / "manifest.json").is_file():
+        previous = json.loads((out_dir / "manifest.json").read_text())
+    files = {**previous.get("files", {}), **{k: {**v, "commit": commit} for k, v in entries.items()}}
+    manifest = {"command": "asmc figures", "commit": commit,
+                "reproduce_folder_sim": sim if sim is not None else previous.get("reproduce_folder_sim"),
+                "files": files}
     write_json_atomic(out_dir / "manifest.json", manifest)
     log(f"figures: {len(entries)} files and manifest.json in {out_dir}")
     return manifest
@@ -102,6 +204,14 @@ def add_arguments(parser) -> None:
                         help="where the reproduction runs when --from is not given")
     parser.add_argument("--tune-report", default=None, metavar="DIR",
                         help="an asmc tune-report folder: also draw tuning_heldout.png from its report.json")
+    parser.add_argument("--sweep", default=None, metavar="DIR",
+                        help="a finished asmc sweep folder: also draw sweep_envelope.png, sweep_ep_distribution.png")
+    parser.add_argument("--envelope", default=None, metavar="DIR",
+                        help="an asmc envelope folder: also draw envelope_controllers.png")
+    parser.add_argument("--tune", default=None, metavar="DIR",
+                        help="an asmc tune folder: also draw tuning_loss.png (training and validation loss)")
+    parser.add_argument("--cmaes", default=None, metavar="DIR",
+                        help="an asmc tune-cmaes folder (with --tune): also draw tuning_cmaes_vs_gradient.png")
 
 
 def main(args) -> int:
@@ -109,7 +219,9 @@ def main(args) -> int:
     from asmc_jax.errors import InputError
 
     source = args.source
-    if source is None:
+    others = {"sweep": args.sweep, "envelope": args.envelope, "tune_report": args.tune_report, "tune": args.tune,
+              "cmaes": args.cmaes}
+    if source is None and all(v is None for v in others.values()):
         from asmc_jax.control.controller import paper_gains
         from asmc_jax.experiments import reproduce
         from asmc_jax.model import robot
@@ -121,7 +233,7 @@ def main(args) -> int:
                             SimConfig(), figures=False, log=a.log, profile="realistic")
         source = args.work
     try:
-        figures(Path(args.out), Path(source), args.tune_report, log=a.log)
+        figures(Path(args.out), None if source is None else Path(source), log=a.log, **others)
     except ValueError as exc:
         raise InputError(f"figures: {exc}") from None
     return 0
