@@ -310,3 +310,77 @@ def test_figures_command_bad_folders_are_one_line(tmp_path, capsys, flags, match
     assert code == 2 and err.startswith("asmc: error: figures: ") and err.count("\n") == 1, err
     assert match in err, err
     assert not (tmp_path / "figs").exists()
+
+
+def _tune_folders(tmp_path, with_times=True):
+    """An asmc tune and an asmc tune-cmaes folder as asmc figures reads them (records only, no simulation)."""
+    import json
+
+    cfg = {"transform": "log", "reduce": "mean", "profile": "realistic", "horizon": 3.0, "seed": 0, "n_train": 16,
+           "n_val": 8}
+    t = (lambda k: {"elapsed_s": 10.0 + 5.0 * k}) if with_times else (lambda k: {})
+    hist = {"config": cfg, "n_train": 16, "n_val": 8, "command": "asmc tune --config x",
+            "history": [{"iteration": i, "loss": -0.1 * i, "val_loss": -0.08 * i if i % 2 == 0 else None, **t(i)}
+                        for i in range(12)]}
+    gens = [{"generation": k, "rollouts": (k + 1) * 8 * 16, "best_loss": -0.05 * k, "best_so_far": -0.05 * k,
+             "best_val_loss": 0.02 * k, **t(k)} for k in range(10)]
+    cma = {"config": cfg, "generations": gens, "popsize": 8, "final_val_loss": 0.18, "command": "asmc tune-cmaes --config x"}
+    (tmp_path / "tune").mkdir()
+    (tmp_path / "tune" / "history.json").write_text(json.dumps(hist))
+    (tmp_path / "cma").mkdir()
+    (tmp_path / "cma" / "cmaes.json").write_text(json.dumps(cma))
+    return tmp_path / "tune", tmp_path / "cma"
+
+
+def _texts_inside(fig):
+    """Every title, axis label, legend entry and note of ``fig`` lies inside the saved canvas."""
+    fig.canvas.draw()
+    renderer = fig.canvas.get_renderer()
+    box = fig.bbox
+    texts = list(fig.texts) + ([fig._suptitle] if fig._suptitle is not None else [])
+    for ax in fig.axes:
+        texts += [ax.title, ax.xaxis.label, ax.yaxis.label] + list(ax.texts)
+        if ax.get_legend() is not None:
+            texts += list(ax.get_legend().get_texts())
+    for text in texts:
+        if text.get_visible() and text.get_text().strip():
+            ext = text.get_window_extent(renderer)
+            assert box.x0 - 1 <= ext.x0 and ext.x1 <= box.x1 + 1 and box.y0 - 1 <= ext.y0 and ext.y1 <= box.y1 + 1, \
+                text.get_text()
+
+
+@pytest.mark.parametrize("with_times", [True, False])
+def test_cmaes_against_gradient_has_validation_and_wall_time_panels(tmp_path, monkeypatch, with_times):
+    """Both panels (rollouts, wall time) with training and validation curves of both tuners; a record without
+    wall times says so on panel (b) instead of drawing nothing silently. No text is cut off."""
+    import json
+
+    from asmc_jax.tuning import cmaes
+
+    tune, cma = _tune_folders(tmp_path, with_times)
+    records = json.loads((cma / "cmaes.json").read_text()), json.loads((tune / "history.json").read_text())
+    _assert_png(cmaes.curve_figure(*records, tmp_path / "c.png"))
+    captured = []
+    monkeypatch.setattr(plots, "save_figure", lambda fig, path: captured.append(fig) or path)
+    cmaes.curve_figure(*records, tmp_path / "d.png")
+    fig = captured[0]
+    a, b = fig.axes
+    assert len(a.get_lines()) == 4  # CMA-ES and gradient, training and validation
+    assert len(b.get_lines()) == (4 if with_times else 0)
+    texts = [t.get_text() for t in b.texts]
+    assert with_times or any("not recorded for: CMA-ES, gradient (Adam)" in t for t in texts), texts
+    _texts_inside(fig)
+    plots.plt.close(fig)
+
+
+def test_figures_command_tuning_figures(tmp_path):
+    import json
+
+    tune, cma = _tune_folders(tmp_path)
+    out = tmp_path / "figs"
+    assert cli.main(["figures", "--out", str(out), "--tune", str(tune), "--cmaes", str(cma)]) == 0
+    files = json.loads((out / "manifest.json").read_text())["files"]
+    assert set(files) == {"tuning_loss.png", "tuning_cmaes_vs_gradient.png"}
+    assert files["tuning_cmaes_vs_gradient.png"]["from"].startswith("asmc tune-cmaes --config x")
+    for name in files:
+        _assert_png(out / name)

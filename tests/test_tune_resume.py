@@ -39,7 +39,11 @@ def _config(**over):
 def _strip(record: dict) -> dict:
     """A record without what differs between an uninterrupted and a resumed run (timings, the resumes)."""
     drop = {"timing_s", "wall_s", "resumed_at_iterations", "resumed_at_generations", "command", "commit"}
-    return {k: v for k, v in record.items() if k not in drop}
+    out = {k: v for k, v in record.items() if k not in drop}
+    for key in ("history", "generations"):  # each entry's wall time so far
+        if key in out:
+            out[key] = [{k: v for k, v in e.items() if k != "elapsed_s"} for e in out[key]]
+    return out
 
 
 def _interrupt_after(k):
@@ -108,7 +112,7 @@ def test_interrupted_fake_run_leaves_a_usable_folder_and_resumes_bitwise(tmp_pat
     rec = _read(out / "history.json")  # Ctrl-C after 2 iterations: history, gains, checkpoint
     assert rec["outcome"] == "interrupted" and rec["stopped_at_iteration"] == 2
     assert [h["iteration"] for h in rec["history"]] == [0, 1]
-    assert rec["history"] == ref["history"][:2]
+    assert _strip(rec)["history"] == _strip(ref)["history"][:2]
     controller.load_gains(str(out / "gains.json"))
     controller.load_gains(str(out / "last_gains.json"))
     assert (out / tune.CHECKPOINT).is_file()
@@ -128,6 +132,8 @@ def test_interrupted_fake_run_leaves_a_usable_folder_and_resumes_bitwise(tmp_pat
     assert signal.getsignal(signal.SIGTERM) is before  # the run's handler is gone again
     done = tune.run(cfg, None, out, problem=problem(), resume=True, **QUIET)
     assert _strip(done) == _strip(ref) and done["resumed_at_iterations"] == [2, 5]
+    elapsed = [h["elapsed_s"] for h in done["history"]]  # the wall-time clock continues across both resumes
+    assert len(elapsed) == len(ref["history"]) and all(0 < a <= b for a, b in zip(elapsed, elapsed[1:]))
     assert _read(out / "history.json") == tune._comparable(done)
     # a complete run resumes to itself
     assert tune.run(cfg, None, out, problem=problem(), resume=True, **QUIET) == _read(out / "history.json")
@@ -232,7 +238,7 @@ def test_mjx_cmaes_interrupted_and_resumed_is_bitwise_the_uninterrupted_run(mj_m
     with pytest.raises(KeyboardInterrupt):
         cmaes.run(cfg, mj_model, out, on_generation=_interrupt_after(1), **kw)
     rec = _read(out / "cmaes.json")
-    assert rec["outcome"] == "interrupted" and rec["generations"] == ref["generations"][:2]
+    assert rec["outcome"] == "interrupted" and _strip(rec)["generations"] == _strip(ref)["generations"][:2]
     assert _read(out / "gains.json") == ref["generations"][1]["best_gains"]
     np.random.seed(123)  # whatever else draws from numpy's global stream, the strategy keeps its own
     done = cmaes.run(cfg, mj_model, out, resume=True, **kw)

@@ -142,6 +142,15 @@ def run(cfg: tn.TuneConfig, mj_model, out_dir, generations: int = 60, popsize: i
         return rec
 
     last_save = time.perf_counter()
+    # wall time so far, compilation included, continued across resumes (from the last generation saved)
+    elapsed0 = gens[done.n_generations - 1].get("elapsed_s", 0.0) if done.n_generations else 0.0
+    best_val = gens[done.n_generations - 1].get("best_val_loss") if done.n_generations else None
+
+    def validate(x) -> float:
+        """The validation loss of candidate ``x`` (the gradient run's validation batch and loss)."""
+        theta = tune.replicate(jnp.asarray(np.reshape(x, shape), dtype), prob.val)
+        return float(tune.eval_fn(theta, prob.val, spec)["loss"])
+
     try:
         with tune.sigterm_as_interrupt():
             with progress(generations, "cma-es", "gen", initial=done.next_generation) as bar:
@@ -157,12 +166,15 @@ def run(cfg: tn.TuneConfig, mj_model, out_dir, generations: int = 60, popsize: i
                     best, best_x = done.best, done.best_x
                     if fit[i] < best:
                         best, best_x = float(fit[i]), np.asarray(xs[i])
+                        # validated when it changes, so the curve can be read against the gradient run's
+                        best_val = validate(best_x)
                     gens[done.n_generations:] = [{
                         "generation": g, "rollouts": (g + 1) * len(xs) * cfg.n_train, "popsize": len(xs),
                         "best_loss": float(fit[i]),
                         "mean_loss": float(np.mean(fit[np.isfinite(fit)])) if np.isfinite(fit).any() else None,
-                        "best_so_far": best, "n_diverged_best": int(np.asarray(n_bad)[i]),
-                        "best_gains": tn.gains_json(best_x.reshape(shape))}]
+                        "best_so_far": best, "best_val_loss": best_val, "n_diverged_best": int(np.asarray(n_bad)[i]),
+                        "best_gains": tn.gains_json(best_x.reshape(shape)),
+                        "elapsed_s": elapsed0 + time.perf_counter() - t_start}]
                     done = _Done(g + 1, pickle.dumps(es), best, best_x, len(gens))
                     bar.set_postfix(best=f"{best:.4g}")
                     bar.update(1)
@@ -172,9 +184,7 @@ def run(cfg: tn.TuneConfig, mj_model, out_dir, generations: int = 60, popsize: i
                         last_save = time.perf_counter()
                     if on_generation is not None:
                         on_generation(g)
-            theta_best = done.best_x.reshape(shape)
-            val_loss = float(tune.eval_fn(tune.replicate(jnp.asarray(theta_best, dtype), prob.val), prob.val,
-                                          spec)["loss"])
+            val_loss = validate(done.best_x)
     except KeyboardInterrupt:
         save("interrupted")
         log(f"cma-es: interrupted after {done.next_generation} of {generations} generations; wrote {out_dir}/"
@@ -217,6 +227,9 @@ def compare_runs(cma_record: dict, grad_history: dict) -> dict:
 
 
 def curve_figure(record: dict, grad: dict | None, path) -> Path:
+    """CMA-ES against the gradient run, training and validation loss, (a) against rollouts spent on training,
+    (b) against wall time (compilation included). CMA-ES's validation curve is its best-so-far candidate's,
+    evaluated whenever that changes; records without per-generation validation or wall time say so."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -225,35 +238,53 @@ def curve_figure(record: dict, grad: dict | None, path) -> Path:
     from asmc_jax import style
     from asmc_jax.plots import save_figure
 
-    fig, ax = plt.subplots(figsize=(8, 4.8), constrained_layout=True)
     g = record["generations"]
-    ax.plot([x["rollouts"] for x in g], [x["best_so_far"] for x in g], color=style.VERMILLION, linestyle="-",
-            label=f"CMA-ES training, best so far (population {record['popsize']})")
-    ax.plot([x["rollouts"] for x in g], [x["best_loss"] for x in g], ".", color=style.VERMILLION, alpha=0.4, ms=3,
-            label="CMA-ES training, generation's best")
-    if record.get("final_val_loss") is not None:  # validation of the final best candidate only
-        ax.plot([g[-1]["rollouts"]], [record["final_val_loss"]], "*", color=style.VERMILLION, ms=12, mec="black",
-                label=f"CMA-ES validation, final best: {record['final_val_loss']:.3g}")
+    cfg = record["config"]
+    runs = [("CMA-ES", style.VERMILLION, [(x["rollouts"], x.get("elapsed_s"), x["best_so_far"], x.get("best_val_loss"))
+                                          for x in g],
+             f"best so far (population {record['popsize']})")]
     if grad is not None:
         h = [x for x in grad["history"] if x["loss"] is not None]
-        ax.plot([(x["iteration"] + 1) * grad["n_train"] for x in h], [x["loss"] for x in h], color=style.BLUE,
-                linestyle="-", label="gradient (Adam) training, 1 rollout = 1 value-and-gradient")
-        v = [x for x in grad["history"] if x.get("val_loss") is not None]
-        if v:
-            ax.plot([(x["iteration"] + 1) * grad["n_train"] for x in v], [x["val_loss"] for x in v], "o--",
-                    color=style.BLUE, ms=4, mfc="white", label=f"gradient validation (last {v[-1]['val_loss']:.3g})")
-    cfg = record["config"]
-    ax.set_xscale("log")
-    if cfg.get("transform", "linear") == "linear":
-        ax.set_yscale("log")  # the log transform's J is a log-ratio, negative once better than the paper's
-    ax.set_xlabel("rollouts spent on training (scenario simulations)")
-    ax.set_ylabel("loss J (lower is better)")
-    ax.set_title(f"training and validation loss against rollouts, {cfg['profile']} profile,\n"
-                 f"{cfg['n_train']} training / {cfg.get('n_val', '?')} validation scenarios x {cfg['horizon']:g} s",
-                 fontsize=10)
-    ax.grid(True, which="both", alpha=0.3)
-    ax.legend(fontsize=8)
-    return save_figure(fig, Path(path))
+        # rollouts spent before the loss at iteration i was known: (i + 1) value-and-gradient passes
+        runs.append(("gradient (Adam)", style.BLUE, [((x["iteration"] + 1) * grad["n_train"], x.get("elapsed_s"),
+                                                      x["loss"], x.get("val_loss")) for x in h],
+                     "1 rollout = 1 value-and-gradient"))
+    with style.context():
+        fig, axes = plt.subplots(1, 2, figsize=(12, 4.8), layout="constrained", sharey=True)
+        for ax, col, xlabel in ((axes[0], 0, "rollouts spent on training (scenario simulations)"),
+                                (axes[1], 1, "wall time, compilation included (s)")):
+            missing = []
+            for name, color, rows, note in runs:
+                rows = [r for r in rows if r[col] is not None]
+                if not rows:
+                    missing.append(name)
+                    continue
+                ax.plot([r[col] for r in rows], [r[2] for r in rows], color=color, linestyle="-",
+                        label=f"{name} training, {note}")
+                val = [r for r in rows if r[3] is not None]
+                if val:
+                    ax.plot([r[col] for r in val], [r[3] for r in val], "o--", color=color, ms=3, mfc="white",
+                            label=f"{name} validation (last {val[-1][3]:.3g})")
+            if col == 0 and record.get("final_val_loss") is not None and not any(x.get("best_val_loss") for x in g):
+                ax.plot([g[-1]["rollouts"]], [record["final_val_loss"]], "*", color=style.VERMILLION, ms=12, mec="black",
+                        label=f"CMA-ES validation, final best only: {record['final_val_loss']:.3g}")
+            if missing:
+                ax.text(0.02, 0.02, f"not recorded for: {', '.join(missing)}", transform=ax.transAxes, fontsize=8,
+                        color=style.GREY)
+            ax.set_xscale("log")
+            ax.set_xlabel(xlabel)
+            ax.grid(True, which="both", alpha=0.3)
+            if ax.get_lines():
+                ax.legend(fontsize=7.5)
+        if cfg.get("transform", "linear") == "linear":
+            axes[0].set_yscale("log")  # the log transform's J is a log-ratio, negative once better than the paper's
+        axes[0].set_ylabel("loss J (lower is better; 0 = the paper's gains)" if cfg.get("transform") == "log"
+                           else "loss J (lower is better)")
+        axes[0].set_title("(a) against rollouts", fontsize=10)
+        axes[1].set_title("(b) against wall time", fontsize=10)
+        fig.suptitle(f"CMA-ES against gradient tuning, {cfg['profile']} profile, {cfg['n_train']} training / "
+                     f"{cfg.get('n_val', '?')} validation scenarios x {cfg['horizon']:g} s", fontsize=11)
+        return save_figure(fig, Path(path))
 
 
 # ---------------------------------------------------------------------------------------------------

@@ -341,6 +341,9 @@ def run(cfg: tn.TuneConfig, mj_model, out_dir, log=print, problem: Problem | Non
         log(f"tune: resuming {out_dir} at iteration {done.next_iteration} of {cfg.iterations}")
     start = done.next_iteration
     last_save = time.perf_counter()
+    # wall time of the tuning so far, compilation included, continued across resumes (from the last entry saved)
+    elapsed0 = next((e["elapsed_s"] for e in reversed(history[:done.n_history]) if "elapsed_s" in e), 0.0)
+    elapsed = lambda: elapsed0 + time.perf_counter() - t_start  # noqa: E731
 
     def save(outcome: str, stopped_at=None, final_entry=None, final_theta=None, n_iter=None, timing=None) -> dict:
         """The checkpoint (the loop's state, ``done``), then history.json (``done``'s history and the
@@ -395,6 +398,7 @@ def run(cfg: tn.TuneConfig, mj_model, out_dir, log=print, problem: Problem | Non
                                                    "median_loss": float(np.median(losses_i))}
                     if it % cfg.val_every == 0:
                         entry["val_loss"] = val_loss if it == 0 else float(eval_fn(theta, prob.val, spec)["loss"])
+                    entry["elapsed_s"] = elapsed()
                     if not _finite(loss, gnorm):
                         entry["loss"] = None if not math.isfinite(loss) else loss
                         final_entry = entry  # recorded, not checkpointed: a resume recomputes it
@@ -429,7 +433,7 @@ def run(cfg: tn.TuneConfig, mj_model, out_dir, log=print, problem: Problem | Non
                     final_entry = {"iteration": n_done, "rollouts": n_done * cfg.n_train, "loss": final_loss,
                                    "grad_norm": None, "n_diverged": int(np.asarray(final["bad"]).sum()),
                                    "gains": tn.gains_json(final_theta),
-                                   "val_loss": float(eval_fn(theta, prob.val, spec)["loss"])}
+                                   "val_loss": float(eval_fn(theta, prob.val, spec)["loss"]), "elapsed_s": elapsed()}
                 else:
                     stopped = cfg.iterations
                     log(f"tune: loss non-finite after the last update (iteration {cfg.iterations}); "
