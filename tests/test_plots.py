@@ -230,8 +230,8 @@ def test_plot_command_bad_input_is_one_line(tmp_path, capsys, bad):
 
 
 def test_linked_figures_come_from_asmc_figures():
-    """The figures the README links exist and are those asmc figures wrote (manifest.json, sha256); every
-    figure docs/paper-cases.md links exists, and matches the manifest where asmc figures drew it."""
+    """Every figure the README and the docs pages link exists and is the file asmc figures wrote (listed in
+    manifest.json with its sha256), and docs/figures holds nothing else: no figure drawn by hand, none stale."""
     import hashlib
     import json
     import re
@@ -239,17 +239,20 @@ def test_linked_figures_come_from_asmc_figures():
 
     root = Path(__file__).resolve().parents[1]
     files = json.loads((root / "docs/figures/manifest.json").read_text())["files"]
-    for doc, base, from_manifest in (("README.md", root, True), ("docs/paper-cases.md", root / "docs", False)):
-        links = re.findall(r"\]\(((?:docs/)?figures/[^)]+)\)", (root / doc).read_text())
-        assert links, doc
-        for link in links:
+    pages = [("README.md", root)] + [(p.relative_to(root).as_posix(), root / "docs") for p in sorted((root / "docs").glob("*.md"))]
+    linked = set()
+    for doc, base in pages:
+        for link in re.findall(r"\]\(((?:docs/)?figures/[^)]+)\)", (root / doc).read_text()):
             path = base / link
             assert path.is_file(), (doc, link)
             entry = files.get(path.name)
-            if from_manifest:
-                assert entry is not None, (doc, link, "not drawn by asmc figures")
-            if entry is not None:
-                assert entry["sha256"] == hashlib.sha256(path.read_bytes()).hexdigest(), (link, "redrawn by hand?")
+            assert entry is not None, (doc, link, "not drawn by asmc figures")
+            assert entry["sha256"] == hashlib.sha256(path.read_bytes()).hexdigest(), (link, "redrawn by hand?")
+            linked.add(path.name)
+    assert {"errors.png", "case3.gif", "tuning_heldout.png", "sweep_envelope.png"} <= linked
+    on_disk = {p.name for p in (root / "docs/figures").iterdir() if p.name != "manifest.json"}
+    assert on_disk == set(files), ("in docs/figures but not in the manifest", sorted(on_disk - set(files)),
+                                   "in the manifest but missing", sorted(set(files) - on_disk))
 
 
 def _sweep_folder(folder, n=3000):

@@ -271,14 +271,16 @@ def curve_figure(record: dict, grad: dict | None, path) -> Path:
             if missing:
                 ax.text(0.02, 0.02, f"not recorded for: {', '.join(missing)}", transform=ax.transAxes, fontsize=8,
                         color=style.GREY)
-            ax.set_xscale("log")
+            if col == 0:
+                ax.set_xscale("log")  # rollouts span decades; wall time reads best on a linear axis
             ax.set_xlabel(xlabel)
             ax.grid(True, which="both", alpha=0.3)
             if ax.get_lines():
                 ax.legend(fontsize=7.5)
         if cfg.get("transform", "linear") == "linear":
             axes[0].set_yscale("log")  # the log transform's J is a log-ratio, negative once better than the paper's
-        axes[0].set_ylabel("loss J (lower is better; 0 = the paper's gains)" if cfg.get("transform") == "log"
+        plain_log = cfg.get("transform") == "log" and not (cfg.get("lost_weight") or cfg.get("tail_weight"))
+        axes[0].set_ylabel("loss J (lower is better; 0 = the paper's gains)" if plain_log
                            else "loss J (lower is better)")
         axes[0].set_title("(a) against rollouts", fontsize=10)
         axes[1].set_title("(b) against wall time", fontsize=10)

@@ -493,11 +493,14 @@ def loss_figure(record: dict, path) -> Path:
     if val:
         ax.plot(*zip(*val), "o--", color=style.VERMILLION, ms=3, label=f"validation ({record['n_val']} scenarios)")
     ax.set_xlabel("iteration")
+    extra = [name for name, key in (("lost-path penalty", "lost_weight"), ("CVaR tail term", "tail_weight"))
+             if cfg.get(key)]
     if cfg.get("transform", "linear") == "log":
-        what = f"{cfg['reduce']} of weighted log-ratios; 0 at the paper's gains"
+        what = (f"{cfg['reduce']} of weighted log-ratios (0 at the paper's gains)"
+                + (f" + {' + '.join(extra)}" if extra else "; 0 at the paper's gains"))
     else:
         ax.set_yscale("log")
-        what = f"{cfg['reduce']}; 1 per term at the paper's gains"
+        what = f"{cfg['reduce']}; 1 per term at the paper's gains" + (f", + {' + '.join(extra)}" if extra else "")
     ax.set_ylabel("loss J")
     ax.set_title(f"gain tuning, {cfg['profile']} profile, {cfg['horizon']:g} s horizon, seed {cfg['seed']}\n"
                  f"loss J: {what}", fontsize=10)
