@@ -280,7 +280,7 @@ def tiny(mj_model, tmp_path_factory):
 def test_reproducible_from_the_seed(tiny):
     _, _, a, b, out = tiny
     assert a["outcome"] == "finished" and len(a["history"]) == 4
-    strip = lambda r: [{k: v for k, v in h.items()} for h in r["history"]]
+    strip = lambda r: [{k: v for k, v in h.items() if k != "elapsed_s"} for h in r["history"]]  # wall time aside
     assert strip(a) == strip(b)
     assert a["final_gains"] == b["final_gains"] == json.loads((out / "a" / "gains.json").read_text())
     assert (out / "b" / "loss.png").stat().st_size > 0

@@ -254,11 +254,14 @@ def draw_figures(run_dir, fig_dir=None, log=print) -> list[Path]:
         for prof in profiles:
             both, styles = {}, {}
             for i, name in enumerate(names):
-                color = style.series(i)["color"]
+                # the case by colour and marker (readable without colour), the engine by width and dash
+                case = {"color": style.series(i)["color"], "marker": style.MARKERS[i % len(style.MARKERS)],
+                        "markevery": (0.02 * i, 0.1), "markersize": 5}
                 for e in engines:
                     both[f"{name} ({e})"] = runs[prof][name][e]
-                    styles[f"{name} ({e})"] = ({"color": color, "linestyle": "-", "linewidth": 2.2, "alpha": 0.45}
-                                               if e == "mjx" else {"color": color, "linewidth": 0.9, "linestyle": "--"})
+                    styles[f"{name} ({e})"] = ({**case, "linestyle": "-", "linewidth": 2.2, "alpha": 0.45}
+                                               if e == "mjx" else {**case, "linewidth": 0.9, "linestyle": "--",
+                                                                   "mfc": "none"})
             file = "errors.png" if prof == "ideal" else f"errors_{prof}.png"
             what = "" if prof == "ideal" else f", {prof} interface profile"
             title = ("position and orientation errors" + what + ": MJX (wide, light) and C MuJoCo (dashed)"
@@ -276,7 +279,8 @@ def draw_figures(run_dir, fig_dir=None, log=print) -> list[Path]:
                 for prof, kw in (("ideal", {"linestyle": "-", "linewidth": 1.8, "alpha": 0.55}),
                                  ("realistic", {"linestyle": "--", "linewidth": 0.9})):
                     mixed[f"{name} {prof}"] = runs[prof][name][eng]
-                    styles[f"{name} {prof}"] = {"color": style.series(i)["color"], **kw}
+                    styles[f"{name} {prof}"] = {"color": style.series(i)["color"], "marker": style.MARKERS[i % len(style.MARKERS)],
+                                                "markevery": (0.02 * i, 0.1), "markersize": 5, **kw}
             paths.append(plots.comparison_figure(mixed, fig_dir / "errors_profiles.png", styles=styles,
                                                  title=f"errors under the ideal (solid) and the realistic (dashed) "
                                                        f"interface profile ({eng})"))
