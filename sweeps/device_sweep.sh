@@ -13,6 +13,8 @@ N_BIG=${N_BIG:-1000000}
 BIG_HORIZON=${BIG_HORIZON:-1}
 BENCH_BATCH=${BENCH_BATCH:-65536}
 SWEEP_ARGS=${SWEEP_ARGS:-}  # more sweep flags (a CPU dry run of the script: --horizon 0.5)
+STEPS=${STEPS:-bench cold warm big}  # a subset where the device time is short
+has() { [[ " $STEPS " == *" $1 "* ]]; }
 mkdir -p "$OUT"
 export ASMC_COMPILE_CACHE="$OUT/xla_cache"
 rm -rf "$ASMC_COMPILE_CACHE"
@@ -26,11 +28,11 @@ timed() {  # timed NAME LIMIT_S ARGS...: wall time and exit status of one asmc c
   echo "$name rc=$rc wall_s=$(awk "BEGIN {print $(date +%s.%N) - $t0}")" | tee -a "$OUT/timings.txt"
   tail -3 "$OUT/$name.log"
 }
-timed bench 150 bench --mjx-only --batch "$BENCH_BATCH" --steps 500 --out "$OUT/bench"
+has bench && timed bench 150 bench --mjx-only --batch "$BENCH_BATCH" --steps 500 --out "$OUT/bench"
 for run in cold warm; do
-  timed "sweep_${run}" 200 sweep --n "$N" --no-figures --out "$OUT/sweep_$run" $SWEEP_ARGS
+  has "$run" && timed "sweep_${run}" 200 sweep --n "$N" --no-figures --out "$OUT/sweep_$run" $SWEEP_ARGS
 done
-timed sweep_big 170 sweep --n "$N_BIG" --horizon "$BIG_HORIZON" --no-figures --out "$OUT/sweep_big"
+has big && timed sweep_big 170 sweep --n "$N_BIG" --horizon "$BIG_HORIZON" --no-figures --out "$OUT/sweep_big"
 for d in "$OUT"/sweep_*/; do
   name=$(basename "$d")
   cp "$d/resources.json" "$OUT/${name}_resources.json" 2>/dev/null
