@@ -345,10 +345,13 @@ def test_heldout_report_tables_and_figure(tmp_path, monkeypatch):
     monkeypatch.setattr(asmc_jax.drivers.engines, "run_engine", fake_engine)
     monkeypatch.setattr(asmc_jax.scenario.demand, "demand", lambda m, scen, sim: {
         "demand_ratio": np.array([0.5, 1.2, 0.9, 2.0]), "feasible": np.array([True, False, True, False])})
-    tuned = {"stiff": make_gains(30.0, 0.1, 60.0, 1.0, "tanh"), "soft": make_gains(7.5, 0.1, 60.0, 1.0, "tanh")}
+    from asmc_jax.control.controller import default_gains
+
+    tuned = {"stiff": make_gains(30.0, 0.1, 60.0, 1.0, "tanh"), "soft": make_gains(7.5, 0.1, 60.0, 1.0, "tanh"),
+             "bounded": default_gains("basmc")}
     content = report.run(tmp_path, None, tuned, n=4, horizon=0.1, log=lambda m: None)
     rows = {(r["gains"], r["saturation"]): r for r in content["table"]}
-    assert set(rows) == {(g, s) for g in ("paper", "smc", "stiff", "soft") for s in ("tanh", "sat")}
+    assert set(rows) == {(g, s) for g in ("paper", "smc", "stiff", "soft", "bounded") for s in ("tanh", "sat")}
     assert rows[("smc", "sat")]["gain_values"]["sigma"] == [5.0, 20.0, 55.0] and rows[("smc", "sat")]["meets_targets"] is None
     assert rows[("stiff", "tanh")]["ratio_to_paper"]["iae_p"] == pytest.approx(0.5)
     # The tail, by hand: iae_p = 1e-3/scale x (1, 2, 3, 4), ep = (1e-4, 2e-3, 3e-2, 4e-4)/scale; run 0 diverges
@@ -361,7 +364,15 @@ def test_heldout_report_tables_and_figure(tmp_path, monkeypatch):
     assert (paper_sat["n_lost"], paper_sat["n_not_recovered"], paper_sat["n_infeasible"]) == (1, 3, 2)
     assert (stiff["n_lost"], stiff["n_not_recovered"], stiff["n_diverged"]) == (1, 1, 0)
     assert (rows[("soft", "tanh")]["n_lost"], rows[("soft", "tanh")]["n_not_recovered"]) == (1, 2)  # ep x 2
-    assert rows[("stiff", "tanh")]["meets_targets"] is False  # twice the torque
+    assert rows[("stiff", "tanh")]["meets_targets"] is False  # twice the torque, by hand:
+    assert rows[("stiff", "tanh")]["missed_targets"] == ["tau_rms 2.00x > 1x", "tau_tv 2.00x > 1x"]
+    # half the gains: half the torque, twice the error, and every tail target missed
+    assert rows[("soft", "tanh")]["missed_targets"] == ["iae_p 2.00x > 0.5x"] + [
+        m for m in rows[("soft", "tanh")]["missed_targets"] if m.startswith("p90 iae_p")]
+    # the bounded law has its own targets: the paper's median (1x > 0.3x), run 2 (feasible) lost, runs 1 and
+    # 2 not recovered; its p90 ep_max_after_1s equals SMC's here (same b), so that one is met
+    assert rows[("bounded", "tanh")]["missed_targets"] == ["iae_p 1.00x > 0.3x", "1 feasible lost or diverged > 0",
+                                                           "2 not recovered > 0"]
     assert rows[("soft", "sat")]["ratio_to_paper"]["tau_tv"] == pytest.approx(0.5) and rows[("soft", "sat")]["n_diverged"] == 1
     md = (tmp_path / "report.md").read_text()
     assert "| stiff | tanh |" in md and "| paper | sat |" in md and "| lost | not recovered | infeasible |" in md

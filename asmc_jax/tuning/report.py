@@ -92,10 +92,7 @@ def run(out_dir, mj_model, tuned: dict[str, Gains], n: int = 64, seed: int = 202
         ref = summary[("paper", row["saturation"])]["median"]
         row["ratio_to_paper"] = {k: (row["median"][k] / ref[k] if row["median"][k] is not None and ref[k] else None)
                                  for k in METRICS}
-        row["meets_targets"] = (None if row["gains"] in ("paper",) + tuple(baselines())
-                                or None in row["ratio_to_paper"].values() else
-                                bool(row["ratio_to_paper"]["iae_p"] <= 0.5 and row["ratio_to_paper"]["tau_rms"] <= 1.0
-                                     and row["ratio_to_paper"]["tau_tv"] <= 1.0))
+        row["meets_targets"], row["missed_targets"] = check_targets(row, summary, runs)
     content = {"n": n, "seed": seed, "profile": profile, "horizon_s": horizon, "sampling": dataclasses.asdict(HELDOUT),
                "fault_fraction": 0.5, "scenarios": [s.to_json() for s in scen], "table": table, "runs": runs}
     write_json_atomic(out_dir / "report.json", content)
@@ -105,12 +102,61 @@ def run(out_dir, mj_model, tuned: dict[str, Gains], n: int = 64, seed: int = 202
     return content
 
 
+def check_targets(row: dict, summary: dict, runs: list[dict]) -> tuple[bool | None, list[str]]:
+    """(met, what was missed) for a tuned set's row; (None, []) for the paper's gains and the baselines.
+
+    The paper's law (and any law but the bounded one): median iae_p <= 0.5x the paper's gains', tau_rms and
+    tau_tv <= 1x, no more lost or diverged runs than the paper's gains and a p90 iae_p no larger than theirs
+    (same saturation). The bounded law (``basmc``): every feasible scenario tracked (none lost or diverged)
+    and every scenario recovered, median iae_p <= 0.3x the paper's ASMC at tau_tv <= 1x, and a p90
+    ep_max_after_1s no larger than the fixed-gain SMC baseline's. A p90 that falls on a diverged run misses."""
+    q = row["ratio_to_paper"]
+    if row["gains"] in ("paper",) + tuple(baselines()) or None in q.values():
+        return None, []
+    sat = row["saturation"]
+    paper = summary[("paper", sat)]
+    missed = []
+
+    def ratio(key, limit):
+        if q[key] > limit:
+            missed.append(f"{key} {q[key]:.2f}x > {limit:g}x")
+
+    def no_worse(key, ref, what):
+        got, lim = row["p90"][key], ref["p90"][key]
+        if got is None or (lim is not None and got > lim):
+            missed.append(f"p90 {key} {'diverged' if got is None else format(got, '.3g')} > {what}'s "
+                          f"{'diverged' if lim is None else format(lim, '.3g')}")
+
+    if row["gain_values"].get("controller") == "basmc":
+        ratio("iae_p", 0.3)
+        ratio("tau_tv", 1.0)
+        mine = [r for r in runs if r["gains"] == row["gains"] and r["saturation"] == sat and r["feasible"]]
+        lost = sum(r["lost"] or r["diverged"] for r in mine)
+        if lost:
+            missed.append(f"{lost} feasible lost or diverged > 0")
+        if row["n_not_recovered"]:
+            missed.append(f"{row['n_not_recovered']} not recovered > 0")
+        no_worse("ep_max_after_1s", summary[("smc", sat)], "SMC")
+    else:
+        ratio("iae_p", 0.5)
+        ratio("tau_rms", 1.0)
+        ratio("tau_tv", 1.0)
+        bad, ref = row["n_lost"] + row["n_diverged"], paper["n_lost"] + paper["n_diverged"]
+        if bad > ref:
+            missed.append(f"lost or diverged {bad} > paper's {ref}")
+        no_worse("iae_p", paper, "paper")
+    return not missed, missed
+
+
 def markdown(content: dict) -> str:
     lines = [f"# Tuned against paper gains: {content['n']} held-out scenarios, C MuJoCo, {content['profile']} profile",
              "",
              f"lambda_i ~ U[0.4, 1], scales ~ U[0.85, 1.15], friction_scale ~ U[0.5, 2], half with fault_time ~ U[1, 8] s; "
              f"seed {content['seed']}, {content['horizon_s']:g} s. Medians over non-diverged runs; ratios to the paper's "
-             "gains under the same saturation. Targets: iae_p ratio <= 0.5, tau_rms <= 1.0, tau_tv <= 1.0. "
+             "gains under the same saturation. Targets (the paper's law): iae_p ratio <= 0.5, tau_rms <= 1.0, tau_tv <= 1.0, "
+             "no more lost or diverged runs than the paper's gains, p90 iae_p no larger; (the bounded law, basmc): "
+             "iae_p ratio <= 0.3, tau_tv <= 1.0, no feasible scenario lost, every one recovered, p90 ep_max_after_1s "
+             "no larger than SMC's. "
              "p90: 90th percentile over all runs, the diverged ranked worst ('diverged' where it falls on one). Counts over all runs: lost (ep_max_after_1s > 10 mm, "
              "not diverged), not recovered (e_p > 1 mm at the end of the hold at A or of the run; diverged runs "
              "included), infeasible (the plant's demand ratio above 1: no gains can track it), diverged.",
@@ -126,7 +172,8 @@ def markdown(content: dict) -> str:
 
     for r in content["table"]:
         m, q = r["median"], r["ratio_to_paper"]
-        met = "–" if r["meets_targets"] is None else ("yes" if r["meets_targets"] else "no")
+        met = ("–" if r["meets_targets"] is None else "yes" if r["meets_targets"]
+               else "no: " + "; ".join(r.get("missed_targets", [])))
         lines.append(f"| {r['gains']} | {r['saturation']} | {f(m['iae_p'])} | {f(m['tau_rms'])} | {f(m['tau_tv'])} | "
                      f"{f(q['iae_p'], '.3f')} | {f(q['tau_rms'], '.3f')} | {f(q['tau_tv'], '.3f')} | "
                      f"{tail(r, 'iae_p')} | {tail(r, 'ep_max_after_1s')} | "
