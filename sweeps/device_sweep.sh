@@ -1,8 +1,8 @@
 #!/usr/bin/env bash
 # The sweep's GPU targets in one command (run on the GPU machine from the project root; OUT: a folder):
-#   1. asmc bench --mjx-only: the closed loop beside the bare mjx.step loop of the same model, same batch;
-#   2. asmc sweep --n 100000 (10 s each, the default chunking) with an empty compilation cache: end to end;
-#   3. the identical sweep again: what the persistent cache leaves of compilation (resources.json);
+#   1. asmc sweep --n 100000 (10 s each, the default chunking) with an empty compilation cache: end to end;
+#   2. the identical sweep again: what the persistent cache leaves of compilation (resources.json);
+#   3. asmc bench --mjx-only: the closed loop beside the bare mjx.step loop of the same model, same batch;
 #   4. 1,000,000 scenarios x 1 s: peak host RSS at a million scenarios (a tenth of the 10 s sweep's work).
 # Each step has its own time limit, so the whole fits one 10-minute device call; the chunks and results
 # tables are removed afterwards, summary.json and resources.json kept beside each log.
@@ -28,10 +28,10 @@ timed() {  # timed NAME LIMIT_S ARGS...: wall time and exit status of one asmc c
   echo "$name rc=$rc wall_s=$(awk "BEGIN {print $(date +%s.%N) - $t0}")" | tee -a "$OUT/timings.txt"
   tail -3 "$OUT/$name.log"
 }
-has bench && timed bench 150 bench --mjx-only --batch "$BENCH_BATCH" --steps 500 --out "$OUT/bench"
 for run in cold warm; do
   has "$run" && timed "sweep_${run}" 200 sweep --n "$N" --no-figures --out "$OUT/sweep_$run" $SWEEP_ARGS
 done
+has bench && timed bench 150 bench --mjx-only --batch "$BENCH_BATCH" --steps 500 --out "$OUT/bench"
 has big && timed sweep_big 170 sweep --n "$N_BIG" --horizon "$BIG_HORIZON" --no-figures --out "$OUT/sweep_big"
 for d in "$OUT"/sweep_*/; do
   name=$(basename "$d")
