@@ -28,16 +28,22 @@ timed() {  # timed NAME LIMIT_S ARGS...: wall time and exit status of one asmc c
   echo "$name rc=$rc wall_s=$(awk "BEGIN {print $(date +%s.%N) - $t0}")" | tee -a "$OUT/timings.txt"
   tail -3 "$OUT/$name.log"
 }
+keep() {  # keep NAME: a sweep's resources.json and summary.json beside its log, the rest removed (at once:
+  local d="$OUT/$1"  # a call that runs out of time still brings back what finished)
+  cp "$d/resources.json" "$OUT/${1}_resources.json" 2>/dev/null
+  cp "$d/summary.json" "$OUT/${1}_summary.json" 2>/dev/null
+  rm -rf "$d"
+}
 for run in cold warm; do
-  has "$run" && timed "sweep_${run}" 200 sweep --n "$N" --no-figures --out "$OUT/sweep_$run" $SWEEP_ARGS
+  if has "$run"; then
+    timed "sweep_${run}" 200 sweep --n "$N" --no-figures --out "$OUT/sweep_$run" $SWEEP_ARGS
+    keep "sweep_$run"
+  fi
 done
 has bench && timed bench 150 bench --mjx-only --batch "$BENCH_BATCH" --steps 500 --out "$OUT/bench"
-has big && timed sweep_big 170 sweep --n "$N_BIG" --horizon "$BIG_HORIZON" --no-figures --out "$OUT/sweep_big"
-for d in "$OUT"/sweep_*/; do
-  name=$(basename "$d")
-  cp "$d/resources.json" "$OUT/${name}_resources.json" 2>/dev/null
-  cp "$d/summary.json" "$OUT/${name}_summary.json" 2>/dev/null
-  rm -rf "$d"
-done
+if has big; then
+  timed sweep_big 170 sweep --n "$N_BIG" --horizon "$BIG_HORIZON" --no-figures --out "$OUT/sweep_big"
+  keep sweep_big
+fi
 du -sh "$ASMC_COMPILE_CACHE" > "$OUT/xla_cache_size.txt" 2>&1
 rm -rf "$ASMC_COMPILE_CACHE"
