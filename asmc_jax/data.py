@@ -12,8 +12,19 @@ from importlib import resources
 from pathlib import Path
 
 
+#: Where each data package lives in a source checkout (``pyproject.toml``'s package-dir), for a checkout
+#: imported from ``sys.path`` without being installed (``PYTHONPATH=$PWD``, as on a machine without pip access).
+CHECKOUT_FOLDERS = {"asmc_jax.mjcf": "mjcf", "asmc_jax.configs": "tuning/configs", "asmc_jax.gains": "tuning/gains"}
+
+
 def _folder(package: str) -> Path:
-    return Path(str(resources.files(package)))
+    try:
+        return Path(str(resources.files(package)))
+    except ModuleNotFoundError:
+        checkout = Path(__file__).resolve().parents[1] / CHECKOUT_FOLDERS[package]
+        if checkout.is_dir():
+            return checkout
+        raise
 
 
 def default_mjcf() -> Path:

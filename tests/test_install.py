@@ -61,3 +61,21 @@ def test_installed_wheel_finds_its_model_and_configs(tmp_path):
     assert out["configs"] == sorted(p.stem for p in (ROOT / "tuning" / "configs").glob("*.json"))
     assert out["gains"] == sorted(p.stem for p in (ROOT / "tuning" / "gains").glob("*.json"))
     assert out["smoke"] == json.loads((ROOT / "tuning" / "configs" / "smoke.json").read_text())["n_train"]
+
+
+def test_an_uninstalled_checkout_finds_its_data():
+    """Imported from sys.path without being installed (site-packages off: no editable install visible), the
+    package finds the model, configs and gains in the checkout's own folders, as pyproject.toml maps them."""
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1]
+    code = ("import sys; sys.path.insert(0, sys.argv[1]); from asmc_jax import data; "
+            "print(data.default_mjcf()); print(data.config_path('smoke')); print(len(data.gains_names()))")
+    out = subprocess.run([sys.executable, "-S", "-c", code, str(root)], capture_output=True, text=True, timeout=60)
+    assert out.returncode == 0, out.stderr
+    mjcf, config, n_gains = out.stdout.split()
+    assert Path(mjcf) == root / "mjcf" / "serpent1.xml" and Path(mjcf).is_file()
+    assert Path(config) == root / "tuning" / "configs" / "smoke.json" and Path(config).is_file()
+    assert int(n_gains) == len(list((root / "tuning" / "gains").glob("*.json"))) > 0
