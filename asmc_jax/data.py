@@ -11,7 +11,6 @@ from __future__ import annotations
 from importlib import resources
 from pathlib import Path
 
-
 #: Where each data package lives in a source checkout (``pyproject.toml``'s package-dir), for a checkout
 #: imported from ``sys.path`` without being installed (``PYTHONPATH=$PWD``, as on a machine without pip access).
 CHECKOUT_FOLDERS = {"asmc_jax.mjcf": "mjcf", "asmc_jax.configs": "tuning/configs", "asmc_jax.gains": "tuning/gains"}
