@@ -92,14 +92,13 @@ def _record(folder: Path, name: str, what: str) -> dict:
         raise ValueError(f"{str(path)!r} cannot be read ({str(exc).splitlines()[0]})") from None
 
 
-def _sweep_figures(out_dir: Path, folder: Path) -> dict:
-    """sweep_envelope.png and sweep_ep_distribution.png from a sweep's results table (no simulation)."""
+def _sweep_figures(out_dir: Path, results: Path, manifest: dict) -> dict:
+    """sweep_envelope.png and sweep_ep_distribution.png from a sweep's results table and its sweep.json
+    record (no simulation)."""
     from asmc_jax import plots
     from asmc_jax.experiments import sweep
 
-    results = [folder / f"results.{fmt}" for fmt in sweep.FORMATS if (folder / f"results.{fmt}").is_file()]
-    cols = sweep.read_table(results[0])
-    manifest = _record(folder, "sweep.json", "asmc sweep")
+    cols = sweep.read_table(results)
     with tempfile.TemporaryDirectory() as tmp:
         made = plots.sweep_figures(cols, Path(tmp))
         entries = {}
@@ -109,7 +108,7 @@ def _sweep_figures(out_dir: Path, folder: Path) -> dict:
                 entries[path.name] = {
                     "from": f"asmc sweep --n {manifest.get('n')} --seed {manifest.get('seed')} "
                             f"(profile {manifest.get('profile')}), then plots.sweep_figures",
-                    "inputs": {results[0].name: sha256(results[0]), "sweep_fingerprint": manifest.get("fingerprint")}}
+                    "inputs": {results.name: sha256(results), "sweep_fingerprint": manifest.get("fingerprint")}}
     return entries
 
 
@@ -139,7 +138,8 @@ def figures(out_dir, run_dir=None, tune_report=None, log=print, sweep=None, enve
     if sweep is not None:
         from asmc_jax.experiments.sweep import FORMATS
 
-        if not any((Path(sweep) / f"results.{fmt}").is_file() for fmt in FORMATS):
+        tables = [Path(sweep) / f"results.{fmt}" for fmt in FORMATS if (Path(sweep) / f"results.{fmt}").is_file()]
+        if not tables:
             raise ValueError(f"{str(sweep)!r}: no results.parquet or results.npz (not a finished asmc sweep folder)")
         records["sweep"] = _record(Path(sweep), "sweep.json", "asmc sweep")
     if envelope is not None and not (Path(envelope) / "results.npz").is_file():
@@ -151,7 +151,7 @@ def figures(out_dir, run_dir=None, tune_report=None, log=print, sweep=None, enve
         made, sim = _reproduce_figures(out_dir, Path(run_dir), log)
         entries.update(made)
     if sweep is not None:
-        entries.update(_sweep_figures(out_dir, Path(sweep)))
+        entries.update(_sweep_figures(out_dir, tables[0], records["sweep"]))
     if envelope is not None:
         from asmc_jax.experiments import envelope as env
 

@@ -130,11 +130,9 @@ def _coefficients(cols) -> np.ndarray:
 def torque_limits(scenarios) -> np.ndarray:
     """(batch, 3) the limit each scenario's demand is measured against, N m: its interface's torque limit,
     or ``interface.REALISTIC_TORQUE_LIMIT`` where it has none (ideal plants)."""
-    rows = scn.interface_rows(scenarios)
     one = lambda v: itf.REALISTIC_TORQUE_LIMIT if v["torque_limit"] is None else v["torque_limit"]
-    if isinstance(rows, dict):
-        return np.tile(np.asarray(one(rows), np.float64), (len(scenarios), 1))
-    return np.asarray([one(v) for v in rows], np.float64).reshape(-1, 3)
+    limits = np.asarray([one(v) for v in scn.interface_rows(scenarios)], np.float64).reshape(-1, 3)
+    return np.broadcast_to(limits, (len(scenarios), 3)).copy()  # a batch's one shared row, broadcast
 
 
 @functools.cache

@@ -175,7 +175,8 @@ class InterfaceParams:
 
 def params_batch(values: list[dict] | dict, seeds, dtype=np.float32) -> InterfaceParams:
     """NumPy ``InterfaceParams`` of resolved profiles (leading axis: scenario): one dict per seed, or one
-    dict that every scenario shares (a sampled batch: broadcast, nothing per scenario but its key)."""
+    dict (alone or in a list of one) that every scenario shares (a sampled batch: broadcast, nothing per
+    scenario but its key)."""
     seeds = np.asarray(seeds, np.int64)
     n = len(seeds)
     rows = [values] if isinstance(values, dict) else values

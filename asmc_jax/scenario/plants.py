@@ -101,7 +101,7 @@ def plant_batch(model: mujoco.MjModel, scenarios, dtype=np.float32) -> PlantPara
     cast = lambda x: np.ascontiguousarray(x, dtype)
     values = scn.interface_rows(scenarios)
     iface = None
-    if not (itf.is_ideal(values) if isinstance(values, dict) else all(itf.is_ideal(v) for v in values)):
+    if not all(itf.is_ideal(v) for v in values):
         iface = itf.params_batch(values, cols["seed"], dtype)
     return PlantParams(
         body_mass=cast(mass), body_ipos=cast(ipos), body_inertia=cast(inertia),

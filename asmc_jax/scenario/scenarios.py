@@ -265,10 +265,6 @@ class ScenarioBatch:
     def __len__(self) -> int:
         return len(self.lam)
 
-    @property
-    def noise_seed(self) -> np.ndarray:
-        return self.seed
-
     def names(self) -> np.ndarray:
         """(n,) the scenarios' names, ``PREFIX<index>`` (a NumPy string array: no Python object per name)."""
         return np.char.add(self.prefix, np.arange(self.start, self.start + len(self)).astype(str))
@@ -306,10 +302,11 @@ def columns(scenarios) -> dict[str, np.ndarray]:
     return out
 
 
-def interface_rows(scenarios) -> list[dict] | dict:
-    """The resolved interface profile of each scenario (a list), or the one a ``ScenarioBatch`` shares (a dict)."""
+def interface_rows(scenarios) -> list[dict]:
+    """The resolved interface profile of each scenario, or, for a ``ScenarioBatch``, the one row its
+    scenarios share (``interface.params_batch`` broadcasts it)."""
     if isinstance(scenarios, ScenarioBatch):
-        return scenarios.interface_values()
+        return [scenarios.interface_values()]
     return [s.interface_values() for s in scenarios]
 
 

@@ -5,14 +5,15 @@ theta = log gains) as ``asmc tune``. Each generation evaluates the whole populat
 forward call, ``vmap`` over candidates of the batch's ``vmap`` over scenarios.
 
 Rollouts spent: candidates x scenarios per generation. For the gradient method one value-and-gradient
-rollout of a scenario counts as one rollout (its wall time is a few forward rollouts; ``history.json``
-of ``asmc tune`` records the per-iteration time, so the wall-clock comparison can be made too).
+rollout of a scenario counts as one rollout (its wall time is a few forward rollouts; both records carry
+``elapsed_s`` per iteration / generation, so the wall-clock comparison is drawn too).
 
-Writes ``cmaes.json`` (per generation: rollouts, best and mean loss of the generation, best so far, the
-best gains; the outcome), ``gains.json`` (the best candidate so far), ``checkpoint.npz`` (the pickled
-strategy, with its own random stream, the generation count and the config) and, at the end,
-``loss_vs_rollouts.png`` (with ``--compare DIR``, the gradient run's training loss on the same axes, and
-the rollout ratio of the tuning target). The first three are written as the run goes (every
+Writes ``cmaes.json`` (per generation: rollouts, best and mean loss of the generation, best so far and its
+validation loss (evaluated whenever the best changes), the best gains, the wall time so far; the outcome),
+``gains.json`` (the best candidate so far), ``checkpoint.npz`` (the pickled strategy, with its own random
+stream, the generation count and the config) and, at the end, ``loss_vs_rollouts.png`` (with ``--compare
+DIR``, the gradient run's training and validation loss on the same axes, and the rollout ratio of the
+tuning target). The first three are written as the run goes (every
 ``--checkpoint-every`` generations or 30 s, on Ctrl-C and SIGTERM); ``--resume`` continues a stopped run
 bitwise, and refuses a checkpoint made with another config or strategy setting, as ``asmc tune`` does.
 """
@@ -265,7 +266,8 @@ def curve_figure(record: dict, grad: dict | None, path) -> Path:
                 if val:
                     ax.plot([r[col] for r in val], [r[3] for r in val], "o--", color=color, ms=3, mfc="white",
                             label=f"{name} validation (last {val[-1][3]:.3g})")
-            if col == 0 and record.get("final_val_loss") is not None and not any(x.get("best_val_loss") for x in g):
+            if (col == 0 and record.get("final_val_loss") is not None
+                    and all(x.get("best_val_loss") is None for x in g)):  # a record from before per-generation validation
                 ax.plot([g[-1]["rollouts"]], [record["final_val_loss"]], "*", color=style.VERMILLION, ms=12, mec="black",
                         label=f"CMA-ES validation, final best only: {record['final_val_loss']:.3g}")
             if missing:
@@ -279,7 +281,7 @@ def curve_figure(record: dict, grad: dict | None, path) -> Path:
                 ax.legend(fontsize=7.5)
         if cfg.get("transform", "linear") == "linear":
             axes[0].set_yscale("log")  # the log transform's J is a log-ratio, negative once better than the paper's
-        plain_log = cfg.get("transform") == "log" and not (cfg.get("lost_weight") or cfg.get("tail_weight"))
+        plain_log = cfg.get("transform") == "log" and not tune.tail_terms(cfg)
         axes[0].set_ylabel("loss J (lower is better; 0 = the paper's gains)" if plain_log
                            else "loss J (lower is better)")
         axes[0].set_title("(a) against rollouts", fontsize=10)

@@ -474,6 +474,13 @@ def _restore(saved: np.ndarray, like) -> np.ndarray:
     return saved
 
 
+def tail_terms(cfg: dict) -> list[str]:
+    """The names of the tail terms a config (as recorded, ``TuneConfig.to_json``) adds to the loss: with
+    any of them on, J is no longer 0 (log transform) or 1 per term (linear) at the paper's gains."""
+    return [name for name, key in (("lost-path penalty", "lost_weight"), ("CVaR tail term", "tail_weight"))
+            if cfg.get(key)]
+
+
 def loss_figure(record: dict, path) -> Path:
     import matplotlib
 
@@ -493,8 +500,7 @@ def loss_figure(record: dict, path) -> Path:
     if val:
         ax.plot(*zip(*val), "o--", color=style.VERMILLION, ms=3, label=f"validation ({record['n_val']} scenarios)")
     ax.set_xlabel("iteration")
-    extra = [name for name, key in (("lost-path penalty", "lost_weight"), ("CVaR tail term", "tail_weight"))
-             if cfg.get(key)]
+    extra = tail_terms(cfg)
     if cfg.get("transform", "linear") == "log":
         what = (f"{cfg['reduce']} of weighted log-ratios (0 at the paper's gains)"
                 + (f" + {' + '.join(extra)}" if extra else "; 0 at the paper's gains"))
