@@ -279,12 +279,56 @@ def test_basmc_bounded_under_persistent_error():
         assert np.all(z_frz[-1] < 0.01 * z_paper[-1])
 
 
-@pytest.mark.parametrize("field", ["leak", "z_floor", "dead_zone", "tau_max"])
+@pytest.mark.parametrize("saturation", ["sat", "tanh"])
+def test_basmc_back_calculation_undoes_windup(saturation):
+    """Above the rated torque, z_hat_i shrinks by dt k r_i z_hat_i (r_i: joint i's own excess, hard; the C1 ramp
+    x^2 / 2w, x - w/2 for smooth) on top of the frozen growth; below every limit it does nothing."""
+    z0 = np.array([5.0, 5.0, 5.0])
+    s = [0.3, -0.3, 0.3]
+    off = ct.make_bounded_gains(15.0, 0.1, 60.0, 1.0, 0.0, 0.0, 0.0, None, saturation)
+    tau, free = _at_s(s, z0, off)
+    tau = np.abs(np.asarray(tau))
+    k = np.array([10.0, 20.0, 40.0])
+    lim = np.array([tau[0] / 1.5, tau[1] * 2, tau[2] / 1.05])  # joint 1: 50% over, 2: below, 3: 5% over
+    _, nxt = _at_s(s, z0, ct.make_bounded_gains(15.0, 0.1, 60.0, 1.0, 0.0, 0.0, 0.0, lim, saturation, backcalc=k))
+    x = tau / lim - 1
+    r = np.maximum(x, 0) if saturation == "sat" else np.where(x <= 0, 0, np.where(x < 0.1, x * x / 0.2, x - 0.05))
+    np.testing.assert_allclose(nxt.z_hat, z0 - 1e-3 * k * r * z0, rtol=1e-12)  # growth frozen (a joint is over)
+    assert nxt.z_hat[1] == z0[1] and nxt.z_hat[0] < nxt.z_hat[2] < z0[2]
+    _, below = _at_s(s, z0, ct.make_bounded_gains(15.0, 0.1, 60.0, 1.0, 0.0, 0.0, 0.0, tau * 2, "sat", backcalc=k))
+    _, plain = _at_s(s, z0, ct.make_bounded_gains(15.0, 0.1, 60.0, 1.0, 0.0, 0.0, 0.0, tau * 2, "sat"))
+    np.testing.assert_array_equal(below.z_hat, plain.z_hat)
+
+
+def test_basmc_projection_caps_z_hat():
+    """z_hat never exceeds z_max: growth that would pass it stops there; below it the law is unchanged."""
+    s, z0 = [0.3, -0.3, 0.3], np.array([5.0, 5.0, 5.0])
+    _, free = _at_s(s, z0, ct.make_bounded_gains(15.0, 0.1, 60.0, 1.0, 0.0, 0.0, 0.0, None))
+    grown = np.asarray(free.z_hat)
+    assert np.all(grown > z0)
+    cap = np.array([z0[0], (z0[1] + grown[1]) / 2, grown[2] * 2])
+    _, nxt = _at_s(s, z0, ct.make_bounded_gains(15.0, 0.1, 60.0, 1.0, 0.0, 0.0, 0.0, None, z_max=cap))
+    np.testing.assert_array_equal(nxt.z_hat, [z0[0], cap[1], grown[2]])
+
+
+def test_basmc_optional_fields_absent_mean_off(tmp_path):
+    """A basmc gains file written before backcalc and z_max existed loads with both off, and runs as before."""
+    old = {"controller": "basmc", "b": [15.0] * 3, "h": [0.1] * 3, "psi": [60.0] * 3, "sigma": [1.0] * 3,
+           "leak": [0.005] * 3, "z_floor": [0.0] * 3, "dead_zone": [0.001] * 3, "tau_max": [3.7, 0.92, 0.25]}
+    path = tmp_path / "old.json"
+    path.write_text(json.dumps(old))
+    g = ct.load_gains(path)
+    np.testing.assert_array_equal(g.backcalc, 0.0)
+    assert np.all(np.isinf(g.z_max)) and g.to_json()["z_max"] == [None] * 3
+
+
+@pytest.mark.parametrize("field", ["leak", "z_floor", "dead_zone", "tau_max", "backcalc", "z_max"])
 def test_basmc_gradients_match_finite_differences(field):
     """tanh: d(sum z_hat + sum tau_c over 30 steps)/d(field) against central differences, float64, with
     every mechanism active (s crossing the dead-zone edge, tau_c in the freeze band)."""
     base = dict(leak=np.array([0.3, 0.5, 0.2]), z_floor=np.array([0.5, 1.0, 0.2]),
-                dead_zone=np.array([0.02, 0.03, 0.01]), tau_max=np.array([0.3, 0.08, 0.02]))
+                dead_zone=np.array([0.02, 0.03, 0.01]), tau_max=np.array([0.3, 0.08, 0.02]),
+                backcalc=np.array([0.5, 1.0, 2.0]), z_max=np.array([0.9, 1.5, 50.0]))
     rng = np.random.default_rng(3)
     with jax.enable_x64(True):
         nominal = robot.NOMINAL.astype(jnp.float64)
@@ -328,7 +372,8 @@ def test_basmc_gains_json_defaults_and_errors(tmp_path):
     assert isinstance(g, ct.BoundedGains) and g.controller == "basmc" and g.saturation == "sat"
     assert g.to_json() == {"controller": "basmc", "b": [15.0] * 3, "h": [0.1] * 3, "psi": [60.0] * 3, "sigma": [1.0] * 3,
                            "leak": [0.005] * 3, "z_floor": [0.0] * 3, "dead_zone": [0.001] * 3,
-                           "tau_max": [3.7, 0.92, 0.25], "saturation": "sat"}
+                           "tau_max": [3.7, 0.92, 0.25], "backcalc": [10.0] * 3, "z_max": [None] * 3,
+                           "saturation": "sat"}
     assert ct.load_gains("paper", controller="basmc").to_json() == g.to_json()
     assert ct.paper_gains().to_json() == {"controller": "asmc", "b": [15.0] * 3, "h": [0.1] * 3, "psi": [60.0] * 3,
                                           "sigma": [1.0] * 3, "saturation": "sat"}
@@ -338,13 +383,15 @@ def test_basmc_gains_json_defaults_and_errors(tmp_path):
     assert json.loads(path.read_text())["tau_max"] == [1.0, None, None]
     back = ct.load_gains(path, controller="basmc")
     assert back.to_json() == nolim.to_json() and np.isinf(np.asarray(back.tau_max)[1])
-    assert len(jax.tree_util.tree_leaves(back)) == 8
+    assert len(jax.tree_util.tree_leaves(back)) == 10
     good = g.to_json()
     for field, bad, match in [("leak", [0.1, -1, 0.1], r"leak: every entry must be >= 0 and finite"),
                               ("dead_zone", [0.1, None, 0.1], r"dead_zone: must be a list of 3 numbers"),
                               ("z_floor", [0.1, float("nan"), 0.1], r"z_floor: every entry must be >= 0"),
                               ("tau_max", [0.0, 1, 1], r"tau_max: every entry must be > 0 \(inf or null: no limit\)"),
-                              ("tau_max", [1, 1], r"tau_max: must be a list of 3 numbers \(null: no limit\)")]:
+                              ("tau_max", [1, 1], r"tau_max: must be a list of 3 numbers \(null: no limit\)"),
+                              ("backcalc", [1, -1, 1], r"backcalc: every entry must be >= 0 and finite"),
+                              ("z_max", [1, 0, 1], r"z_max: every entry must be > 0 \(inf or null: no limit\)")]:
         path.write_text(json.dumps({**good, field: bad}))
         with pytest.raises(InputError, match=match):
             ct.load_gains(path)

@@ -415,11 +415,11 @@ def test_asmc_theta_shape_and_values_unchanged():
 def test_basmc_theta_round_trips_through_load_gains(tmp_path):
     from asmc_jax.control import controller
 
-    cfg = _tiny_config(controller="basmc", initial_gains={**BASMC_PAPER, "leak": [0.01, 0.02, 0.5], "dead_zone": 2e-3})
+    cfg = _tiny_config(controller="basmc", initial_gains={**BASMC_PAPER, "leak": [0.01, 0.02, 0.5], "dead_zone": 2e-3, "backcalc": 10.0})
     theta = tn.theta_from_gains(cfg.initial_gains, "basmc")
-    assert theta.shape == (6, 3) and cfg.space().lo.shape == (6, 3) and tn.controller_of(theta) == "basmc"
+    assert theta.shape == (7, 3) and cfg.space().lo.shape == (7, 3) and tn.controller_of(theta) == "basmc"
     g = tn.gains_json(theta)
-    assert g["controller"] == "basmc" and g["z_floor"] == [0.0] * 3 and g["tau_max"] == [3.7, 0.92, 0.25]
+    assert g["controller"] == "basmc" and g["z_floor"] == [0.0] * 3 and g["tau_max"] == [3.7, 0.92, 0.25] and g["z_max"] == [None] * 3
     (tmp_path / "gains.json").write_text(json.dumps(g))
     loaded = controller.load_gains(tmp_path / "gains.json", controller="basmc")
     assert isinstance(loaded, controller.BoundedGains) and loaded.saturation == "tanh"
@@ -435,11 +435,11 @@ def test_basmc_theta_round_trips_through_load_gains(tmp_path):
 
 @pytest.mark.parametrize("over, message", [
     ({"controller": "ctc"}, "tune.controller: must be one of ['asmc', 'basmc', 'smc'], got 'ctc'"),
-    ({"controller": "basmc", "initial_gains": {**BASMC_PAPER, "leak": 0, "dead_zone": 1e-3}},
+    ({"controller": "basmc", "initial_gains": {**BASMC_PAPER, "leak": 0, "dead_zone": 1e-3, "backcalc": 10}},
      "tune.initial_gains.leak: must lie in the search range [0.0001, 1], got [0.0, 0.0, 0.0] (a tuned gain is log"),
-    ({"controller": "basmc", "initial_gains": {**BASMC_PAPER, "leak": -1, "dead_zone": 1e-3}},
+    ({"controller": "basmc", "initial_gains": {**BASMC_PAPER, "leak": -1, "dead_zone": 1e-3, "backcalc": 10}},
      "tune.initial_gains.leak: every entry must be >= 0 and finite"),
-    ({"controller": "basmc", "initial_gains": {**BASMC_PAPER, "leak": "0.1", "dead_zone": 1e-3}},
+    ({"controller": "basmc", "initial_gains": {**BASMC_PAPER, "leak": "0.1", "dead_zone": 1e-3, "backcalc": 10}},
      "tune.initial_gains.leak: must be a number or a list of 3 numbers"),
     ({"controller": "basmc", "initial_gains": BASMC_PAPER}, "tune.initial_gains: must be an object with exactly the keys"),
     ({"initial_gains": {**BASMC_PAPER, "leak": 0.1}}, "tune.initial_gains: must be an object with exactly the keys"),
@@ -457,7 +457,7 @@ def test_packaged_basmc_smoke_config():
     from asmc_jax import data
 
     cfg = tn.load_config(data.config_path("smoke_basmc"))
-    assert cfg.controller == "basmc" and cfg.space().lo.shape == (6, 3)
+    assert cfg.controller == "basmc" and cfg.space().lo.shape == (7, 3)
 
 
 def test_heldout_report_takes_bounded_gains(tmp_path, monkeypatch):

@@ -19,12 +19,12 @@ def test_basmc_gradient_matches_central_differences_float64(mj_model):
 
     with jax.enable_x64(True):
         # forward mode (it compiles in a third of reverse mode's time; the two agree, test below)
-        cfg = _tiny_config(controller="basmc", initial_gains={**BASMC_PAPER, "leak": 0.5, "dead_zone": 0.01},
+        cfg = _tiny_config(controller="basmc", initial_gains={**BASMC_PAPER, "leak": 0.5, "dead_zone": 0.01, "backcalc": 10.0},
                            gradient="forward")
         prob = tune.prepare(cfg, mj_model, log=lambda m: None)
         put = lambda x: tune.replicate(x, prob.train)  # as tune.run places it: compiled steps are reused
         theta = put(jnp.asarray(prob.theta0, jnp.float64))
-        assert theta.shape == (6, 3)
+        assert theta.shape == (7, 3)
         opt_state = put(tune.make_optimizer(cfg.lr, cfg.clip).init(theta))
         lo, hi = put(jnp.asarray(prob.space.lo)), put(jnp.asarray(prob.space.hi))
         *_, aux = tune.train_step(theta, opt_state, prob.train, lo, hi, prob.spec, cfg.lr, cfg.clip)

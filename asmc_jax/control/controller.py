@@ -30,8 +30,12 @@ Baselines behind the same interface (``CONTROLLERS``, dispatched by ``step`` on 
     g = prod_j 1[|tau_c,j| < tau_max,j]                          -       conditional integration ("sat")  (B2)
     g = prod_j (1 - x_j^2 (3 - 2 x_j)), x_j = clip((|tau_c,j| / tau_max,j - 1 + w) / w, 0, 1), w = 0.1
                                                                  -       smooth freeze ("tanh") (B2')
-    zdot_i = g psi_i s_dz,i sat(s_dz,i / h_i) - l_i (z_hat_i - z0_i)   rad/s^3                  (B3)
-    z_hat_i(k+1) = max(z_hat_i(k) + dt zdot_i, 0),  z_hat(0) = 0  rad/s^2 forward Euler, z_hat >= 0  (B4)
+    r_i = max(|tau_c,i| / tau_max,i - 1, 0)                       -       excess over the rated torque ("sat")  (B5)
+    r_i = x^2 / (2 w) (x < w), x - w / 2 (x >= w), x = max(|tau_c,i| / tau_max,i - 1, 0)
+                                                                 -       C1 ramp ("tanh")  (B5')
+    zdot_i = g psi_i s_dz,i sat(s_dz,i / h_i) - l_i (z_hat_i - z0_i) - k_i r_i z_hat_i   rad/s^3          (B3)
+    z_hat_i(k+1) = min(max(z_hat_i(k) + dt zdot_i, 0), z_max,i),  z_hat(0) = 0   rad/s^2  forward Euler,
+             projected onto [0, z_max,i]                                                                (B4)
 
           Parameters, per joint: ``dead_zone`` delta (rad/s, >= 0): no adaptation while |s_i| <= delta_i,
           the measurement-noise level of s; ``tau_max`` (N m, > 0, inf allowed): the drive's rated torque,
@@ -39,12 +43,16 @@ Baselines behind the same interface (``CONTROLLERS``, dispatched by ``step`` on 
           interface limit). The freeze is one for all joints: M is not diagonal, so
           growing z_hat_j on an unsaturated joint j can pull a saturated joint's torque back under its limit
           and let it wind up again; frozen together, z_hat stops once any torque reaches its limit. ``leak`` l (1/s, >= 0): sigma-modification rate, z_hat relaxes to ``z_floor``
-          z0 (rad/s^2, >= 0) with time constant 1/l. delta = 0, tau_max = inf and l = 0 give eq. (13)
-          exactly (bit for bit). Defaults (``default_gains("basmc")``, docs/design.md says why): the
-          paper's b, h, psi, sigma; delta = 0.001 rad/s; tau_max = (3.7, 0.92, 0.25) N m; l = 0.005 1/s;
-          z0 = 0. Bound: under any s, z_hat_i stays below max(z_hat_i(0), z0_i + psi_i s_max sat(s_max / h_i)
-          / l_i) with s_max the largest |s_i|, and with the freeze it stops growing once any |tau_c,j| reaches
-          tau_max_j.
+          z0 (rad/s^2, >= 0) with time constant 1/l. ``backcalc`` k (1/s, >= 0): back-calculation, z_hat_i
+          shrinks at the rate k r_i while joint i's command exceeds its rated torque (by the fraction r_i): the
+          freeze stops windup, this undoes it, and neither acts while every command stays below tau_max.
+          ``z_max`` (rad/s^2, > 0, inf allowed): the projection's upper bound on z_hat_i. delta = 0,
+          tau_max = inf, l = 0, k = 0 and z_max = inf give eq. (13) exactly (bit for bit). Defaults
+          (``default_gains("basmc")``, docs/design.md says why): the paper's b, h, psi, sigma;
+          delta = 0.001 rad/s; tau_max = (3.7, 0.92, 0.25) N m; l = 0.005 1/s; z0 = 0; k = 10 1/s;
+          z_max = inf. Bound: under any s, z_hat_i stays below min(z_max,i, max(z_hat_i(0), z0_i + psi_i s_max
+          sat(s_max / h_i) / l_i)) with s_max the largest |s_i|, and with the freeze it stops growing once any
+          |tau_c,j| reaches tau_max_j.
 """
 
 from __future__ import annotations
@@ -68,7 +76,9 @@ SATURATIONS = {
 
 GAIN_FIELDS = ("b", "h", "psi", "sigma")
 #: The bounded law's own fields (``BoundedGains``), after GAIN_FIELDS.
-BOUNDED_FIELDS = ("leak", "z_floor", "dead_zone", "tau_max")
+BOUNDED_FIELDS = ("leak", "z_floor", "dead_zone", "tau_max", "backcalc", "z_max")
+#: basmc fields a gains file may leave out, and what that means (the law without that mechanism).
+OPTIONAL_BOUNDED = {"backcalc": 0.0, "z_max": None}
 #: Controllers behind ``step``, and the gain fields each one's JSON holds.
 CONTROLLERS = {"asmc": GAIN_FIELDS, "basmc": GAIN_FIELDS + BOUNDED_FIELDS, "smc": ("b", "h", "sigma"),
                "ctc": ("kp", "kd")}
@@ -116,7 +126,10 @@ class BoundedGains:
       dead_zone: delta of (B1), rad/s: no adaptation while |s_i| <= delta_i (0: no dead-zone).
       tau_max: the drive's rated torque of (B2), N m: z_hat stops growing (every joint) while any
         |tau_c,j| >= tau_max_j (inf: never frozen).
-      saturation: "sat" (hard forms B1, B2) or "tanh" (smooth forms B1', B2').
+      backcalc: back-calculation rate k of (B3), 1/s: z_hat_i shrinks at k r_i while |tau_c,i| exceeds
+        tau_max_i by the fraction r_i (0: off).
+      z_max: the projection's upper bound of (B4), rad/s^2 (inf: none).
+      saturation: "sat" (hard forms B1, B2, B5) or "tanh" (smooth forms B1', B2', B5').
       controller: static, "basmc".
     """
 
@@ -128,11 +141,13 @@ class BoundedGains:
     z_floor: jax.Array
     dead_zone: jax.Array
     tau_max: jax.Array
+    backcalc: jax.Array
+    z_max: jax.Array
     saturation: str = dataclasses.field(default="sat", metadata=dict(static=True))
     controller: str = dataclasses.field(default="basmc", metadata=dict(static=True))
 
     def to_json(self) -> dict:
-        """JSON object; an infinite tau_max entry is written as null (no limit)."""
+        """JSON object; an infinite tau_max or z_max entry is written as null (no limit)."""
         out = {"controller": "basmc"}
         out.update({k: [float(x) if np.isfinite(x) else None for x in np.asarray(getattr(self, k), np.float64)]
                     for k in CONTROLLERS["basmc"]})
@@ -179,20 +194,27 @@ def _bounded_vector(name, value, where, dtype, allow_zero: bool, allow_inf: bool
 
 
 def make_bounded_gains(b, h, psi, sigma, leak, z_floor, dead_zone, tau_max, saturation: str = "sat",
-                       dtype=np.float64, where: str = "gains") -> BoundedGains:
-    """Bounded ASMC gains: b, h, psi, sigma as ``make_gains``; leak (1/s), z_floor (rad/s^2) and dead_zone
-    (rad/s) each >= 0 and finite; tau_max (N m) > 0, inf allowed (None entries mean inf)."""
+                       dtype=np.float64, where: str = "gains", backcalc=0.0, z_max=None) -> BoundedGains:
+    """Bounded ASMC gains: b, h, psi, sigma as ``make_gains``; leak (1/s), z_floor (rad/s^2), dead_zone
+    (rad/s) and backcalc (1/s) each >= 0 and finite; tau_max (N m) and z_max (rad/s^2) > 0, inf allowed
+    (None entries mean inf). backcalc 0 and z_max None (the defaults here) leave those mechanisms off."""
     if saturation not in SATURATIONS:
         raise InputError(f"{where}.saturation: must be one of {sorted(SATURATIONS)}, got {saturation!r}")
     values = {name: _vector(name, v, where, dtype) for name, v in zip(GAIN_FIELDS, (b, h, psi, sigma))}
     values["leak"] = _bounded_vector("leak", leak, where, dtype, allow_zero=True)
     values["z_floor"] = _bounded_vector("z_floor", z_floor, where, dtype, allow_zero=True)
     values["dead_zone"] = _bounded_vector("dead_zone", dead_zone, where, dtype, allow_zero=True)
-    if isinstance(tau_max, (list, tuple)):
-        tau_max = [np.inf if x is None else x for x in tau_max]
-    values["tau_max"] = _bounded_vector("tau_max", np.inf if tau_max is None else tau_max, where, dtype,
-                                        allow_zero=False, allow_inf=True)
+    values["tau_max"] = _limit_vector("tau_max", tau_max, where, dtype)
+    values["backcalc"] = _bounded_vector("backcalc", backcalc, where, dtype, allow_zero=True)
+    values["z_max"] = _limit_vector("z_max", z_max, where, dtype)
     return BoundedGains(**values, saturation=saturation)
+
+
+def _limit_vector(name, value, where, dtype):
+    """A limit: a scalar or 3-vector, each entry > 0 or inf; None (or a None entry) means inf (no limit)."""
+    if isinstance(value, (list, tuple)):
+        value = [np.inf if x is None else x for x in value]
+    return _bounded_vector(name, np.inf if value is None else value, where, dtype, allow_zero=False, allow_inf=True)
 
 
 def make_gains(b, h, psi, sigma, saturation: str = "sat", dtype=np.float64, where: str = "gains",
@@ -239,8 +261,9 @@ def paper_gains(saturation: str = "sat", dtype=np.float64) -> Gains:
 
 
 #: Defaults of the bounded law (docs/design.md, "Bounded ASMC", says why): the rated torque of each drive
-#: (N m), the dead-zone (rad/s), the leak (1/s) and the floor (rad/s^2).
-BOUNDED_DEFAULTS = dict(leak=0.005, z_floor=0.0, dead_zone=0.001, tau_max=(3.7, 0.92, 0.25))
+#: (N m), the dead-zone (rad/s), the leak (1/s), the floor (rad/s^2), the back-calculation rate (1/s) and no
+#: projection bound (z_max None: inf).
+BOUNDED_DEFAULTS = dict(leak=0.005, z_floor=0.0, dead_zone=0.001, tau_max=(3.7, 0.92, 0.25), backcalc=10.0, z_max=None)
 
 
 def bounded_gains(saturation: str = "sat", dtype=np.float64) -> BoundedGains:
@@ -337,11 +360,23 @@ def basmc_step(gains: BoundedGains, nominal: RobotParams, state: ControllerState
     tau_c = m_hat @ accel + dynamics.bias_forces(nominal, q, qd)
     s_dz = dead_zone(s, gains.dead_zone, smooth)
     gate = growth_gate(tau_c, gains.tau_max, smooth)
-    # asmc_step's update with psi gated, minus the leak: delta = 0, tau_max = inf (gate 1) and leak = 0
-    # give eq. (13) bit for bit, also where XLA fuses the multiply-adds.
+    # asmc_step's update with psi gated, minus the leak and the back-calculation: delta = 0, tau_max = inf
+    # (gate 1, excess 0), leak = 0, backcalc = 0 and z_max = inf give eq. (13) bit for bit, also where XLA
+    # fuses the multiply-adds.
     z_next = state.z_hat + dt * (gains.psi * gate) * s_dz * sat(s_dz / gains.h)
     z_next = z_next - dt * gains.leak * (state.z_hat - gains.z_floor)
-    return tau_c, ControllerState(z_hat=jnp.maximum(z_next, 0.0))
+    z_next = z_next - dt * gains.backcalc * torque_excess(tau_c, gains.tau_max, smooth) * state.z_hat
+    return tau_c, ControllerState(z_hat=jnp.minimum(jnp.maximum(z_next, 0.0), gains.z_max))
+
+
+def torque_excess(tau_c, tau_max, smooth: bool):
+    """r of (B5) (hard: the fraction by which |tau_c,i| exceeds tau_max,i, 0 below) or of (B5') (the C1 ramp
+    ``dead_zone`` shape: quadratic over the first ``FREEZE_BAND`` of excess, then the excess less half the
+    band); 0 wherever tau_max is inf."""
+    x = jnp.maximum(jnp.abs(tau_c) / tau_max - 1.0, 0.0)
+    if not smooth:
+        return x
+    return jnp.where(x < FREEZE_BAND, x * x / (2 * FREEZE_BAND), x - FREEZE_BAND / 2)
 
 
 def ctc_step(gains: CTCGains, nominal: RobotParams, state: ControllerState, q, qd, ref: Reference, dt):
@@ -366,7 +401,8 @@ GAINS_KEYS = ("controller",) + GAIN_FIELDS + BOUNDED_FIELDS + ("saturation", "kp
 def gains_from_json(obj, where: str = "gains", dtype=np.float64):
     """Gains from ``{"controller": "asmc", "b": [3], "h": [3], "psi": [3], "sigma": [3], "saturation": "sat" | "tanh"}``
     (``controller`` defaults to "asmc"; "smc" takes b, h, sigma, saturation; "basmc" adds leak, z_floor,
-    dead_zone and tau_max to asmc's, tau_max entries may be null: no limit; "ctc" takes kp, kd)."""
+    dead_zone and tau_max to asmc's, and optionally backcalc (absent: 0) and z_max (absent: no bound); tau_max
+    and z_max entries may be null: no limit; "ctc" takes kp, kd)."""
     if not isinstance(obj, dict):
         raise InputError(f"{where}: must be a JSON object with keys {list(GAINS_KEYS)}")
     name = obj.get("controller", "asmc")
@@ -377,20 +413,25 @@ def gains_from_json(obj, where: str = "gains", dtype=np.float64):
     unknown = sorted(set(obj) - set(allowed))
     if unknown:
         raise InputError(f"{where}: unknown field(s) {unknown} for controller {name!r}; allowed: {list(allowed)}")
-    missing = [k for k in fields if k not in obj]
+    missing = [k for k in fields if k not in obj and not (name == "basmc" and k in OPTIONAL_BOUNDED)]
     if missing:
         raise InputError(f"{where}: missing field(s) {missing}")
     for k in fields:
+        if k not in obj:  # an optional basmc field, off
+            continue
         v = obj[k]
         ok = isinstance(v, list) and len(v) == 3 and all(
-            (isinstance(x, (int, float)) and not isinstance(x, bool)) or (x is None and k == "tau_max") for x in v)
+            (isinstance(x, (int, float)) and not isinstance(x, bool)) or (x is None and k in ("tau_max", "z_max"))
+            for x in v)
         if not ok:
-            what = "3 numbers (null: no limit)" if k == "tau_max" else "3 numbers"
+            what = "3 numbers (null: no limit)" if k in ("tau_max", "z_max") else "3 numbers"
             raise InputError(f"{where}.{k}: must be a list of {what}, got {v!r}")
     if name == "ctc":
         return make_ctc_gains(obj["kp"], obj["kd"], dtype, where)
     if name == "basmc":
-        return make_bounded_gains(*(obj[k] for k in CONTROLLERS["basmc"]), obj.get("saturation", "sat"), dtype, where)
+        extra = {k: obj.get(k, OPTIONAL_BOUNDED[k]) for k in OPTIONAL_BOUNDED}
+        return make_bounded_gains(*(obj[k] for k in CONTROLLERS["basmc"][:8]), obj.get("saturation", "sat"), dtype,
+                                  where, **extra)
     return make_gains(obj["b"], obj["h"], obj.get("psi", 0.0), obj["sigma"], obj.get("saturation", "sat"), dtype, where,
                       controller=name)
 

@@ -1,7 +1,7 @@
 """Gain tuning: config → gain space → scenario batches → loss → optimiser → held-out report.
 
 - ``config``: ``TuneConfig``, the validated JSON config of a run.
-- ``space``: theta = log(gains), (4, 3) for asmc or (6, 3) for basmc, boxed in each gain's search range.
+- ``space``: theta = log(gains), (4, 3) for asmc, (7, 3) for basmc or (3, 3) for smc, boxed in each gain's search range.
 - ``batches``: the training, validation and held-out scenario streams of a seed.
 - ``loss``: the per-scenario terms, their transforms and reductions, and ``loss_and_grad``.
 - ``gradient``: the Adam loop (``asmc tune``); ``cmaes``: the gradient-free baseline (``asmc tune-cmaes``);

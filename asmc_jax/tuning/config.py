@@ -107,10 +107,11 @@ class TuneConfig:
         transition of the stiff Coulomb friction) would otherwise set the whole step's direction.
       val_every: iterations between validation evaluations.
       controller: the law tuned, "asmc" (default: the paper's; theta (4, 3)), "basmc" (the bounded law:
-        also leak and dead_zone, theta (6, 3); z_floor and tau_max held at their defaults, ``space``) or
+        also leak, dead_zone and backcalc, theta (7, 3); z_floor, tau_max and z_max held at their defaults,
+        ``space``) or
         "smc" (the fixed-gain baseline: b, h, sigma, theta (3, 3); from ``default_gains("smc")``).
         The loss is normalised at the paper's ASMC gains under every one.
-      initial_gains: {"b", "h", "psi", "sigma"} (basmc: and "leak", "dead_zone"): numbers or lists of 3
+      initial_gains: {"b", "h", "psi", "sigma"} (basmc: and "leak", "dead_zone", "backcalc"): numbers or lists of 3
         (default: the paper's; basmc: ``controller.bounded_gains``'s).
       ranges: {"b": [lo, hi], ...} search ranges of the controller's tuned fields (default ``DEFAULT_RANGES``).
       dtype: "float32" (default) or "float64".

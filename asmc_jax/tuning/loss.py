@@ -1,6 +1,6 @@
 """The tuning loss and its gradient, over a batch of scenarios rolled out in MJX.
 
-The gains are tuned as theta = log(gains), shape (4, 3) for "asmc", (6, 3) for "basmc", (3, 3) for "smc" (``asmc_jax.tuning.space``;
+The gains are tuned as theta = log(gains), shape (4, 3) for "asmc", (7, 3) for "basmc", (3, 3) for "smc" (``asmc_jax.tuning.space``;
 the rollout's controller follows theta's rows). Loss over a batch of scenarios i = 1..N (per-scenario terms t_i,k from the rollout's
 ``metrics.Accumulator``: k = ise_p, tau_sq, tau_tv), with one of two per-scenario transforms:
 

@@ -4,14 +4,15 @@ every update, so a gain that ends at a bound is visible (``GainSpace.pinned``: w
 in log space, i.e. within 1% of the bound's value).
 
   "asmc"   rows b, h, psi, sigma: shape (4, 3), the paper's law (``Gains``).
-  "basmc"  rows b, h, psi, sigma, leak, dead_zone: shape (6, 3), the bounded law (``BoundedGains``). Its other
-           two fields are held at ``controller.BOUNDED_DEFAULTS``: z_floor (0 rad/s^2: a floor the leak pulls
-           z_hat towards; 0 cannot be log-parametrised) and tau_max (the drive's rated torque, N m: a property
-           of the hardware, not a tuning knob).
+  "basmc"  rows b, h, psi, sigma, leak, dead_zone, backcalc: shape (7, 3), the bounded law (``BoundedGains``).
+           Its other fields are held at ``controller.BOUNDED_DEFAULTS``: z_floor (0 rad/s^2: a floor the leak
+           pulls z_hat towards; 0 cannot be log-parametrised), tau_max (the drive's rated torque, N m: a
+           property of the hardware, not a tuning knob) and z_max (no bound by default: inf cannot be
+           log-parametrised either; the freeze and the back-calculation bound z_hat already).
   "smc"    rows b, h, sigma: shape (3, 3), the fixed-gain baseline (``Gains`` with controller "smc", psi = 0):
            tuned by the same tuner, it is the fair comparison for the adaptive laws.
 
-The controller is read from theta's number of rows where it is not given (3: smc, 4: asmc, 6: basmc).
+The controller is read from theta's number of rows where it is not given (3: smc, 4: asmc, 7: basmc).
 """
 
 from __future__ import annotations
@@ -30,17 +31,19 @@ from asmc_jax.control.controller import (
 )
 
 #: The rows of theta for each tunable controller (module doc).
-TUNED_FIELDS = {"asmc": GAIN_FIELDS, "basmc": GAIN_FIELDS + ("leak", "dead_zone"), "smc": ("b", "h", "sigma")}
+TUNED_FIELDS = {"asmc": GAIN_FIELDS, "basmc": GAIN_FIELDS + ("leak", "dead_zone", "backcalc"),
+                "smc": ("b", "h", "sigma")}
 #: basmc's fields held at their defaults (``BOUNDED_DEFAULTS``), not tuned (module doc says why).
-HELD_FIELDS = ("z_floor", "tau_max")
+HELD_FIELDS = ("z_floor", "tau_max", "z_max")
 
 #: Default search range [lo, hi] of each gain (same range on every joint).
 #: b: sliding-surface slope, 1/s; h: boundary layer, rad/s; psi: adaptation rate, 1/s^2;
 #: sigma: additive switching gain, rad/s^2. The paper's (15, 0.1, 60, 1) lies well inside each.
 #: basmc only: leak l, 1/s (time constants 1 s to 10^4 s; default 0.005); dead_zone delta, rad/s
-#: (default 0.001, the noise level of s; 0.05 rad/s is half the paper's boundary layer h).
+#: (default 0.001, the noise level of s; 0.05 rad/s is half the paper's boundary layer h); backcalc k, 1/s
+#: (default 10: z_hat halves in 70 ms at twice the rated torque).
 DEFAULT_RANGES = {"b": (1.0, 200.0), "h": (1e-3, 10.0), "psi": (1.0, 1e4), "sigma": (1e-2, 1e3),
-                  "leak": (1e-4, 1.0), "dead_zone": (1e-5, 0.05)}
+                  "leak": (1e-4, 1.0), "dead_zone": (1e-5, 0.05), "backcalc": (0.1, 1e3)}
 #: A gain counts as pinned at a bound when |log(gain) - log(bound)| <= PIN_TOL (within 1%).
 PIN_TOL = 0.01
 
@@ -74,7 +77,7 @@ class GainSpace:
 
 
 def controller_of(theta) -> str:
-    """The controller of a theta, from its number of rows (3: "smc", 4: "asmc", 6: "basmc")."""
+    """The controller of a theta, from its number of rows (3: "smc", 4: "asmc", 7: "basmc")."""
     rows = {len(v): k for k, v in TUNED_FIELDS.items()}
     n = np.shape(theta)[0]
     if n not in rows:
@@ -105,9 +108,15 @@ def gains_from_theta(theta, saturation: str = "tanh", controller: str | None = N
         return Gains(b=g[0], h=g[1], psi=g[2], sigma=g[3], saturation=saturation)
     if controller == "smc":
         return Gains(b=g[0], h=g[1], psi=jnp.zeros_like(g[0]), sigma=g[2], saturation=saturation, controller="smc")
-    held = {k: jnp.broadcast_to(jnp.asarray(BOUNDED_DEFAULTS[k], g.dtype), (3,)) for k in HELD_FIELDS}
-    return BoundedGains(b=g[0], h=g[1], psi=g[2], sigma=g[3], leak=g[4], dead_zone=g[5], **held,
+    held = {k: jnp.broadcast_to(jnp.asarray(_held(k), g.dtype), (3,)) for k in HELD_FIELDS}
+    return BoundedGains(b=g[0], h=g[1], psi=g[2], sigma=g[3], leak=g[4], dead_zone=g[5], backcalc=g[6], **held,
                         saturation=saturation)
+
+
+def _held(name):
+    """A held field's default as a number or 3 numbers (None, no limit, as inf)."""
+    value = BOUNDED_DEFAULTS[name]
+    return np.inf if value is None else value
 
 
 def gains_json(theta, saturation: str = "tanh", controller: str | None = None) -> dict:
@@ -122,7 +131,7 @@ def gains_json(theta, saturation: str = "tanh", controller: str | None = None) -
         out = {"controller": "smc"} | {k: [float(x) for x in g[r]] for r, k in enumerate(fields)}
     else:
         values = {k: g[r] for r, k in enumerate(fields)}
-        values.update({k: np.broadcast_to(np.asarray(BOUNDED_DEFAULTS[k], np.float64), (3,)) for k in HELD_FIELDS})
+        values.update({k: np.broadcast_to(np.asarray(_held(k), np.float64), (3,)) for k in HELD_FIELDS})
         out = {"controller": controller}  # BoundedGains.to_json's key order
         out.update({k: [float(x) if np.isfinite(x) else None for x in values[k]] for k in CONTROLLERS[controller]})
     out["saturation"] = saturation
