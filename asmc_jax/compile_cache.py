@@ -10,12 +10,21 @@ if set, else ``$XDG_CACHE_HOME/asmc-jax/xla`` (``~/.cache/asmc-jax/xla``). The v
 empty value) turns the cache off. JAX keys each entry on the program, the jax/jaxlib (XLA) version and
 the backend and its devices, so a code change simply compiles a new entry and stale ones are harmless
 (delete the folder to reclaim the space).
+
+A cache hit still traces the Python function before JAX can look the program up, and tracing MJX's RK4
+step takes seconds. ``cached_program`` therefore also keeps the traced program (``jax.export``) in the
+cache folder's ``programs/``, keyed on the package's source, the library versions, the caller's settings
+and the arguments' shapes; a repeated run deserialises it instead of tracing (the MJX driver does this for
+every rollout it compiles).
 """
 
 from __future__ import annotations
 
 import contextlib
+import hashlib
+import json
 import os
+import re
 import sys
 import tempfile
 from pathlib import Path
@@ -110,3 +119,99 @@ def compile_clock():
         yield totals
     finally:
         jax.monitoring.unregister_event_duration_listener(listener)
+
+
+# ------------------------------------------------------------------------------- traced programs
+
+#: The folder of traced programs, inside the compilation cache folder: a cache hit of the compiled program
+#: still traces the Python function first (MJX's RK4 step takes seconds), so the traced program itself is
+#: kept too (``jax.export``), and a later process only loads and deserialises it.
+PROGRAMS = "programs"
+
+
+def programs_dir() -> Path | None:
+    """Where ``cached_program`` keeps traced programs: ``PROGRAMS`` inside the folder JAX's persistent
+    compilation cache is using, None when that cache is off (then nothing is kept)."""
+    import jax
+
+    folder = jax.config.jax_compilation_cache_dir
+    return Path(folder) / PROGRAMS if folder else None
+
+
+def _source_digest() -> str:
+    """SHA-256 of every Python file of the package: a kept program is only reused by the code that traced it."""
+    root = Path(__file__).resolve().parent
+    h = hashlib.sha256()
+    for path in sorted(root.rglob("*.py")):
+        h.update(str(path.relative_to(root)).encode() + b"\0" + path.read_bytes() + b"\0")
+    return h.hexdigest()
+
+
+def _versions() -> dict:
+    import jax
+    import jaxlib
+    import mujoco
+
+    return {"jax": jax.__version__, "jaxlib": jaxlib.__version__, "mujoco": mujoco.__version__}
+
+
+def program_key(identity: dict, leaves, treedef) -> str:
+    """The file name of a traced program: SHA-256 of what it was traced from (``identity``: the caller's
+    static settings, JSON-serialisable), the package's source, the jax, jaxlib and mujoco versions, and the
+    arguments' tree, shapes, dtypes and shardings."""
+    import jax
+
+    signature = [(tuple(x.shape), str(x.dtype), str(getattr(x, "sharding", None))) for x in leaves]
+    # the tree's text names static NumPy arrays by their address (MJX wraps them): the model's digest in
+    # ``identity`` stands for their content
+    tree = re.sub(r" at 0x[0-9a-fA-F]+", "", str(treedef))
+    text = json.dumps({"identity": identity, "source": _source_digest(), "versions": _versions(),
+                       "x64": bool(jax.config.jax_enable_x64), "tree": tree, "leaves": signature},
+                      sort_keys=True, default=str)
+    return hashlib.sha256(text.encode()).hexdigest()
+
+
+def cached_program(fn, args, identity: dict, folder: Path | None, log=None):
+    """``fn`` (a jitted function) as a callable on arguments shaped like ``args``, whose traced program is
+    kept in ``folder`` (``jax.export``) and loaded from there by later processes, so they skip tracing; the
+    compiled program then comes from the persistent compilation cache. Results equal ``fn``'s bit for bit.
+
+    ``folder`` None, or a program that cannot be exported (``log`` gets one line why), returns ``fn``
+    itself. A kept file that cannot be read back is traced again and replaced; files are written atomically.
+    """
+    if folder is None:
+        return fn
+    import jax
+
+    from asmc_jax.io import WriteError, atomic_path
+
+    leaves, treedef = jax.tree_util.tree_flatten(args)
+    path = Path(folder) / f"{program_key(identity, leaves, treedef)}.jaxexport"
+    exported = None
+    if path.is_file():
+        try:
+            exported = jax.export.deserialize(bytearray(path.read_bytes()))
+        except Exception:  # damaged, or written by another jax: trace it again
+            exported = None
+    if exported is None:
+        flat = jax.jit(lambda *xs: fn(*jax.tree_util.tree_unflatten(treedef, xs)))
+        specs = [jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=x.sharding) for x in leaves]
+        try:
+            exported = jax.export.export(flat)(*specs)
+            blob = exported.serialize()
+        except Exception as exc:  # e.g. a custom call jax.export does not allow: run it the usual way
+            if log is not None:
+                log(f"compile cache: program not kept ({type(exc).__name__}: {str(exc).splitlines()[0][:200]})")
+            return fn
+        try:
+            with atomic_path(path) as tmp:
+                tmp.write_bytes(blob)
+        except WriteError as exc:
+            if log is not None:
+                log(f"compile cache: program not kept ({exc})")
+    call = jax.jit(exported.call)
+
+    def run(*a):
+        return call(*jax.tree_util.tree_leaves(a))
+
+    return run

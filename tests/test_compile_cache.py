@@ -101,3 +101,121 @@ def test_compile_clock_counts_compilation_and_nothing_else():
     frozen = dict(first)
     jax.jit(lambda x: x * 3.25 - 1.0)(4.0).block_until_ready()  # compiled after the block closed
     assert first == frozen
+
+
+def _traced_twice_function(counter):
+    import jax
+    import jax.numpy as jnp
+
+    def f(tree, scale):
+        counter.append(1)  # runs only while jax traces f
+        return {"sum": jnp.sum(tree["a"] * scale) + tree["b"][1], "vec": jnp.cos(tree["a"]) * tree["b"][0]}
+
+    return jax.jit(f)
+
+
+def _tree_args():
+    import jax.numpy as jnp
+
+    return ({"a": jnp.arange(6.0).reshape(2, 3), "b": (jnp.float32(2.0), jnp.float32(-1.5))}, jnp.float32(0.25))
+
+
+def test_kept_program_is_loaded_without_tracing_and_gives_the_same_results(tmp_path):
+    import numpy as np
+
+    args = _tree_args()
+    counter = []
+    want = _traced_twice_function(counter)(*args)
+    first = compile_cache.cached_program(_traced_twice_function(counter), args, {"x": 1}, tmp_path)
+    got1 = first(*args)
+    assert len(counter) == 2 and len(list(tmp_path.glob("*.jaxexport"))) == 1  # traced once more, to export
+    again = compile_cache.cached_program(_traced_twice_function(counter), args, {"x": 1}, tmp_path)
+    got2 = again(*args)
+    assert len(counter) == 2  # loaded: the Python function never ran
+    for got in (got1, got2):
+        assert set(got) == {"sum", "vec"}
+        np.testing.assert_array_equal(np.asarray(got["sum"]), np.asarray(want["sum"]))
+        np.testing.assert_array_equal(np.asarray(got["vec"]), np.asarray(want["vec"]))
+    # another identity or other shapes: another program
+    compile_cache.cached_program(_traced_twice_function(counter), args, {"x": 2}, tmp_path)
+    import jax.numpy as jnp
+
+    compile_cache.cached_program(_traced_twice_function(counter), ({**args[0], "a": jnp.ones(4)}, args[1]), {"x": 1},
+                                 tmp_path)
+    assert len(list(tmp_path.glob("*.jaxexport"))) == 3
+
+
+def test_damaged_program_is_traced_again_and_export_failure_falls_back(tmp_path, monkeypatch):
+    import jax
+    import numpy as np
+
+    args = _tree_args()
+    counter = []
+    compile_cache.cached_program(_traced_twice_function(counter), args, {}, tmp_path)
+    (path,) = tmp_path.glob("*.jaxexport")
+    path.write_bytes(b"not a program")
+    again = compile_cache.cached_program(_traced_twice_function(counter), args, {}, tmp_path)
+    assert len(counter) == 2 and len(jax.export.deserialize(bytearray(path.read_bytes())).in_avals) == 4
+    np.testing.assert_allclose(np.asarray(again(*args)["vec"]), np.cos(np.arange(6.0).reshape(2, 3)) * 2.0, rtol=1e-6)
+
+    def refuse(*a, **k):
+        raise ValueError("custom call not allowed\nsecond line")
+
+    monkeypatch.setattr(jax.export, "export", refuse)
+    lines = []
+    fn = _traced_twice_function(counter)
+    assert compile_cache.cached_program(fn, args, {"other": True}, tmp_path, log=lines.append) is fn
+    assert lines == ["compile cache: program not kept (ValueError: custom call not allowed)"]
+    assert compile_cache.cached_program(fn, args, {}, None) is fn  # no folder: nothing kept
+
+
+KEY_PROGRAM = """
+import jax, numpy as np
+from asmc_jax.control import controller
+from asmc_jax.drivers.mjx import MJXDriver
+from asmc_jax.model import robot
+from asmc_jax.scenario import plants, scenarios
+from asmc_jax.sim.step import SimConfig
+from asmc_jax import compile_cache
+m = robot.load_model()
+drv = MJXDriver(m, SimConfig(horizon=0.01), delay_buffer=1, programs=None)
+host = drv.host_plants(plants.plant_batch(m, scenarios.sample_batch(jax.random.key(0), 4, profile="realistic"), np.float32))
+args = (drv._params(drv.put_plants(host), controller.paper_gains()), drv.initial_carry(host), drv.ref)
+leaves, treedef = jax.tree_util.tree_flatten(args)
+print(compile_cache.program_key(drv._identity, leaves, treedef))
+"""
+
+
+def test_a_rollouts_program_key_is_the_same_in_every_process():
+    """The key of the driver's rollout depends on what it was traced from, not on object addresses (MJX's
+    model tree names static arrays by address)."""
+    keys = [_run({}, KEY_PROGRAM) for _ in range(2)]
+    assert all(k.returncode == 0 for k in keys), keys[0].stderr
+    assert keys[0].stdout.strip() == keys[1].stdout.strip() and len(keys[0].stdout.strip()) == 64
+
+
+def test_driver_loads_its_kept_rollout(tmp_path, mj_model, monkeypatch):
+    """A second driver (a later process, as far as JAX knows) runs the kept rollout without tracing it, with
+    the first one's results bit for bit (a kept program equals the plain jit's: the test above)."""
+    import jax
+    import numpy as np
+
+    from asmc_jax.control import controller
+    from asmc_jax.drivers import mjx as drivers_mjx
+    from asmc_jax.scenario import plants, scenarios
+    from asmc_jax.sim.step import SimConfig
+
+    sim = SimConfig(horizon=0.003, integrator="euler")
+    pb = plants.plant_batch(mj_model, scenarios.sample_batch(jax.random.key(3), 2, profile="realistic"), np.float32)
+    gains = controller.paper_gains()
+    kept = drivers_mjx.MJXDriver(mj_model, sim, delay_buffer=1, programs=tmp_path).submit(pb, gains, 2).result()
+    assert len(list(tmp_path.glob("*.jaxexport"))) == 1
+
+    def no_tracing(*a, **k):
+        raise AssertionError("the rollout was traced again")
+
+    monkeypatch.setattr(drivers_mjx, "rollout", no_tracing)
+    loaded = drivers_mjx.MJXDriver(mj_model, sim, delay_buffer=1, programs=tmp_path).submit(pb, gains, 2).result()
+    assert set(loaded) == set(kept) and np.isfinite(kept["iae_p"]).all()
+    for k in kept:
+        np.testing.assert_array_equal(loaded[k], kept[k], err_msg=k)

@@ -23,8 +23,10 @@ must feed the same chunk (the sweeps do, as chunks are drawn from the seed).
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import math
 import os
+import sys
 
 import jax
 import jax.numpy as jnp
@@ -32,6 +34,7 @@ import mujoco
 import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
+from asmc_jax import compile_cache
 from asmc_jax.control.controller import Gains
 from asmc_jax.control.trajectory import TrajectoryConfig
 from asmc_jax.model.robot import NOMINAL, RobotParams
@@ -67,12 +70,19 @@ class MJXDriver:
       devices: devices of the mesh (default ``jax.devices()``).
       delay_buffer: the least delay-buffer length of the carry: the largest ``delay_steps`` of all the
         batches to come, so that every batch has the same shapes and nothing recompiles.
+      programs: the folder where each traced rollout is kept for later processes
+        (``compile_cache.cached_program``); "auto" (default): the persistent compilation cache's
+        ``programs/`` while that cache is on; None: trace in every process.
     """
 
     def __init__(self, mj_model: mujoco.MjModel, sim: SimConfig, traj: TrajectoryConfig | None = None,
-                 nominal: RobotParams | None = None, dtype=jnp.float32, devices=None, delay_buffer: int = 0):
+                 nominal: RobotParams | None = None, dtype=jnp.float32, devices=None, delay_buffer: int = 0,
+                 programs="auto"):
         self.devices = list(devices or jax.devices())
         self.sim, self.dtype, self.delay_buffer = sim, dtype, int(delay_buffer)
+        self.programs = compile_cache.programs_dir() if programs == "auto" else programs
+        self._identity = {"model": _model_digest(mj_model), "sim": sim.to_json(), "dtype": jnp.dtype(dtype).name,
+                          "devices": [f"{d.platform}:{d.device_kind}" for d in self.devices]}
         self.mesh = Mesh(np.array(self.devices), ("batch",))
         self.replicated = NamedSharding(self.mesh, PartitionSpec())
         self.batch_sharding = NamedSharding(self.mesh, PartitionSpec("batch"))
@@ -151,6 +161,20 @@ class MJXDriver:
             self._compiled[key] = jax.jit(batched)
         return self._compiled[key]
 
+    def _call(self, flags: tuple, params: Params, carry, ref):
+        """``_fn(*flags)`` on these arguments, through the program kept on disk where there is a folder for it
+        (``programs``): one program per argument shapes, looked up once per process."""
+        fn = self._fn(*flags)
+        if self.programs is None:
+            return fn(params, carry, ref)
+        leaves, treedef = jax.tree_util.tree_flatten((params, carry, ref))
+        key = (flags, treedef, tuple((x.shape, x.dtype, x.sharding) for x in leaves))
+        if key not in self._compiled:
+            identity = {**self._identity, "flags": list(flags)}
+            self._compiled[key] = compile_cache.cached_program(fn, (params, carry, ref), identity, self.programs,
+                                                               log=lambda m: print(f"asmc: {m}", file=sys.stderr))
+        return self._compiled[key](params, carry, ref)
+
     def _params(self, plant, gains: Gains) -> Params:
         return Params(model=self.model, plant=plant, gains=self.gains(gains), nominal=self.nominal)
 
@@ -159,8 +183,8 @@ class MJXDriver:
         dispatch is asynchronous); ``.result()`` waits for it and drops the padding."""
         n = np.asarray(plant_batch.lam).shape[0]
         host = self.host_plants(plant_batch, size)
-        out, _ = self._fn(False, True, False)(self._params(self.put_plants(host), gains), self.initial_carry(host),
-                                               self.ref)
+        out, _ = self._call((False, True, False), self._params(self.put_plants(host), gains),
+                            self.initial_carry(host), self.ref)
         return PendingChunk(out, n)
 
     def run(self, plant_batch: plants.PlantParams, gains: Gains, record: bool = False,
@@ -182,11 +206,10 @@ class MJXDriver:
         k = sim.n_steps if chunk_seconds is None else chunk_length(
             sim.n_steps, max(1, int(round(chunk_seconds / sim.control_period))))
         carry = self._broadcast(self.initial_carry(host), host.lam.shape[0])
-        run = self._fn(record, False, True)
         pieces = []
         for start in range(0, sim.n_steps, k):
             ref_chunk = jax.tree_util.tree_map(lambda x: x[start:start + k], self.ref)
-            carry, out = run(params, carry, ref_chunk)
+            carry, out = self._call((record, False, True), params, carry, ref_chunk)
             jax.block_until_ready(carry.acc.n)
             if record:
                 pieces.append(jax.tree_util.tree_map(lambda x: np.asarray(x)[:n], out))
@@ -228,6 +251,13 @@ def simulate(mj_model: mujoco.MjModel, plant_batch: plants.PlantParams, gains: G
 
 
 # ------------------------------------------------------------------------------------ memory and sizes
+
+
+def _model_digest(mj_model: mujoco.MjModel) -> str:
+    """SHA-256 of the model's binary form: everything a traced rollout takes from it as constants."""
+    buf = np.zeros(mujoco.mj_sizeModel(mj_model), np.uint8)
+    mujoco.mj_saveModel(mj_model, None, buf)
+    return hashlib.sha256(buf.tobytes()).hexdigest()
 
 
 def carry_bytes_per_scenario(mj_model: mujoco.MjModel, sim: SimConfig, dtype=jnp.float32) -> int:
