@@ -1,0 +1,178 @@
+"""Where the closed loop's time goes on one device: the sweep's rollout against variants of it.
+
+Each variant is one compiled ``jit(vmap(rollout))`` of ``--steps`` control steps over a batch of sampled
+plants (realistic profile unless the variant says otherwise), timed as the best of two calls after the
+first (which compiles). Variants: the sweep's closed loop; with MJX's mass matrix sparse (factorised by
+MJX's own LDL, as C MuJoCo does, not a batched dense Cholesky), alone and with the friction step's 3x3
+solve in closed form; without a stage (explicit friction instead of the split's mass-matrix pass; the
+ideal profile; semi-implicit Euler instead of RK4); a bare ``mjx.step`` loop, dense and sparse;
+``mjx.forward`` alone.
+
+    python sweeps/profile_step.py --batch 16384 65536 --steps 400 --out runs/profile_step.json
+"""
+
+from __future__ import annotations
+
+import argparse
+import copy
+import dataclasses
+import json
+import os
+import time
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+
+from asmc_jax.control import controller
+from asmc_jax.drivers.mjx import MJXDriver
+from asmc_jax.model import robot
+from asmc_jax.model.robot import quiet_import
+from asmc_jax.scenario import plants, scenarios
+from asmc_jax.sim import metrics
+from asmc_jax.sim.scan import rollout
+from asmc_jax.sim.step import SimConfig
+
+with quiet_import():
+    from mujoco import mjx
+
+
+def timed(fn, *args):
+    t0 = time.perf_counter()
+    jax.block_until_ready(fn(*args))
+    first = time.perf_counter() - t0
+    best = float("inf")
+    for _ in range(2):
+        t0 = time.perf_counter()
+        jax.block_until_ready(fn(*args))
+        best = min(best, time.perf_counter() - t0)
+    return first, best
+
+
+def sparse(mj_model):
+    """A copy of the model whose MJX mass matrix is sparse (MJX factorises it by its own LDL, like C MuJoCo,
+    instead of a batched dense Cholesky)."""
+    out = copy.deepcopy(mj_model)
+    out.opt.jacobian = mujoco.mjtJacobian.mjJAC_SPARSE
+    return out
+
+
+def solve_spd3(a, b):
+    """x with a x = b for symmetric positive definite 3x3 a (..., 3, 3), b (..., 3): Cholesky in closed form,
+    elementwise (no batched library call)."""
+    l11 = jnp.sqrt(a[..., 0, 0])
+    l21, l31 = a[..., 1, 0] / l11, a[..., 2, 0] / l11
+    l22 = jnp.sqrt(a[..., 1, 1] - l21 * l21)
+    l32 = (a[..., 2, 1] - l31 * l21) / l22
+    l33 = jnp.sqrt(a[..., 2, 2] - l31 * l31 - l32 * l32)
+    y1 = b[..., 0] / l11
+    y2 = (b[..., 1] - l21 * y1) / l22
+    y3 = (b[..., 2] - l31 * y1 - l32 * y2) / l33
+    x3 = y3 / l33
+    x2 = (y2 - l32 * x3) / l22
+    x1 = (y1 - l21 * x2 - l31 * x3) / l11
+    return jnp.stack([x1, x2, x3], -1)
+
+
+def hand_solve(build):
+    """The closed loop with the friction step's 3x3 solve in closed form (patched while it is traced)."""
+    fn, args = build()
+    orig = plants.friction_velocity_step
+
+    def patched(mass_matrix, friction, qvel, dt, xp=jnp):
+        from asmc_jax.model import friction as fr
+        tau_f = fr.friction_torque(friction, qvel, xp)
+        damping = xp.maximum(fr.friction_slope(friction, qvel, xp), 0.0)
+        lhs = mass_matrix + dt * damping[..., :, None] * xp.eye(3)
+        return solve_spd3(lhs, -dt * tau_f)
+
+    def call(*a):
+        plants.friction_velocity_step = patched
+        try:
+            return fn(*a)
+        finally:
+            plants.friction_velocity_step = orig
+
+    return call, args
+
+
+def closed_loop(mj_model, sim, batch, profile):
+    driver = MJXDriver(mj_model, sim)
+    drawn = scenarios.sample_batch(jax.random.key(0), batch, profile=profile)
+    host = driver.host_plants(plants.plant_batch(mj_model, drawn, np.float32))
+    params = driver._params(driver.put_plants(host), controller.paper_gains())
+    carry0 = driver.initial_carry(host)
+
+    def one(p, plant):
+        carry, _ = rollout(dataclasses.replace(p, plant=plant), sim, carry0, driver.ref)
+        return metrics.finalize(carry.acc, sim)["ep_max"]
+
+    fn = jax.jit(lambda p: jax.vmap(one, in_axes=(None, 0))(dataclasses.replace(p, plant=None), p.plant))
+    return fn, (params,)
+
+
+def bare(mj_model, sim, batch, forward_only=False):
+    driver = MJXDriver(mj_model, sim)
+    drawn = scenarios.sample_batch(jax.random.key(0), batch, profile="ideal")
+    plant = driver.put_plants(driver.host_plants(plants.plant_batch(mj_model, drawn, np.float32)))
+    with quiet_import():
+        data0 = driver.replicate(mjx.make_data(driver.model, impl="jax"))
+    n = sim.n_steps * sim.physics_substeps * (4 if forward_only else 1)
+
+    def one(p):
+        model = plants.perturb(driver.model, p)
+
+        def body(d, _):
+            d = d.replace(ctrl=0.1 * jnp.sin(d.qpos) - 0.01 * d.qvel)
+            if forward_only:
+                d = mjx.forward(model, d)
+                return d.replace(qvel=d.qvel + 1e-6 * d.qacc), None
+            return mjx.step(model, d), None
+
+        d, _ = jax.lax.scan(body, data0, None, length=n)
+        return jnp.concatenate([d.qpos, d.qvel])
+
+    return jax.jit(jax.vmap(one)), (plant,)
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--batch", type=int, nargs="+", default=[1024])
+    ap.add_argument("--steps", type=int, default=200, help="control steps per rollout")
+    ap.add_argument("--variants", nargs="+", default=None)
+    ap.add_argument("--out", default="runs/profile_step.json")
+    args = ap.parse_args()
+    mj_model = robot.load_model()
+    base = SimConfig(horizon=args.steps * 1e-3)
+    variants = {
+        "closed_loop": lambda b: closed_loop(mj_model, base, b, "realistic"),
+        "explicit_friction": lambda b: closed_loop(mj_model, dataclasses.replace(base, friction="explicit"), b, "realistic"),
+        "ideal_profile": lambda b: closed_loop(mj_model, base, b, "ideal"),
+        "euler": lambda b: closed_loop(mj_model, dataclasses.replace(base, integrator="euler"), b, "realistic"),
+        "sparse_m": lambda b: closed_loop(sparse(mj_model), base, b, "realistic"),
+        "sparse_m_hand_solve": lambda b: hand_solve(lambda: closed_loop(sparse(mj_model), base, b, "realistic")),
+        "bare_mjx_step": lambda b: bare(mj_model, base, b),
+        "bare_mjx_step_sparse_m": lambda b: bare(sparse(mj_model), base, b),
+        "mjx_forward_x4": lambda b: bare(mj_model, base, b, forward_only=True),
+    }
+    chosen = args.variants or list(variants)
+    dev = jax.devices()[0]
+    record = {"device": f"{dev.platform}: {dev.device_kind}", "steps": args.steps, "xla_flags": os.environ.get("XLA_FLAGS", ""),
+              "results": []}
+    for b in args.batch:
+        for name in chosen:
+            fn, fargs = variants[name](b)
+            first, best = timed(fn, *fargs)
+            row = {"variant": name, "batch": b, "first_call_s": first, "best_s": best,
+                   "ms_per_control_step": 1e3 * best / args.steps,
+                   "control_steps_per_s": b * args.steps / best}
+            record["results"].append(row)
+            print(json.dumps(row), flush=True)
+            with open(args.out + ".tmp", "w") as f:
+                json.dump(record, f, indent=1)
+            os.replace(args.out + ".tmp", args.out)
+
+
+if __name__ == "__main__":
+    main()
