@@ -239,7 +239,9 @@ def test_mjx_cmaes_interrupted_and_resumed_is_bitwise_the_uninterrupted_run(mj_m
         cmaes.run(cfg, mj_model, out, on_generation=_interrupt_after(1), **kw)
     rec = _read(out / "cmaes.json")
     assert rec["outcome"] == "interrupted" and _strip(rec)["generations"] == _strip(ref)["generations"][:2]
-    assert _read(out / "gains.json") == ref["generations"][1]["best_gains"]
+    vals = [g["best_val_loss"] for g in rec["generations"]]
+    first_best = rec["generations"][int(np.argmin(vals))]
+    assert _read(out / "gains.json") == first_best["best_gains"] == rec["selected"]["gains"]
     np.random.seed(123)  # whatever else draws from numpy's global stream, the strategy keeps its own
     done = cmaes.run(cfg, mj_model, out, resume=True, **kw)
     assert _strip(done) == _strip(ref) and done["resumed_at_generations"] == [2]

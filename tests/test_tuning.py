@@ -379,6 +379,21 @@ def test_heldout_report_tables_and_figure(tmp_path, monkeypatch):
     assert (tmp_path / "heldout.png").stat().st_size > 0
 
 
+def test_cmaes_keeps_the_best_validated_candidate_not_the_best_trained():
+    """gains.json is the best-so-far candidate with the lowest validation loss (a later, better-trained one
+    that validates worse is not deployed); with no validation yet, the best by training."""
+    from asmc_jax.tuning.cmaes import selected
+
+    g = lambda gen, train, val, name: {"generation": gen, "best_so_far": train, "best_val_loss": val,
+                                        "best_gains": {"b": [name] * 3}}
+    hist = [g(0, 0.5, 0.4, 1.0), g(1, -0.3, -0.9, 2.0), g(2, -0.3, -0.9, 2.0), g(3, -1.5, 0.2, 3.0)]
+    sel = selected(hist, {"b": [3.0] * 3})
+    assert sel["gains"] == {"b": [2.0] * 3} and sel["generation"] == 1 and sel["val_loss"] == -0.9
+    assert sel["train_loss"] == -0.3
+    none = selected([{**h, "best_val_loss": None} for h in hist], {"b": [3.0] * 3})
+    assert none["gains"] == {"b": [3.0] * 3} and none["generation"] is None
+
+
 def test_cmaes_comparison_counts_rollouts_with_negative_losses():
     """The log transform's losses are negative once better than the paper's: the 0.1% tolerance is on |J|,
     and a record's tuples compare equal to a loaded history's lists."""

@@ -10,7 +10,8 @@ rollout of a scenario counts as one rollout (its wall time is a few forward roll
 
 Writes ``cmaes.json`` (per generation: rollouts, best and mean loss of the generation, best so far and its
 validation loss (evaluated whenever the best changes), the best gains, the wall time so far; the outcome),
-``gains.json`` (the best candidate so far), ``checkpoint.npz`` (the pickled strategy, with its own random
+``gains.json`` (of the best-so-far candidates, the one with the lowest validation loss: ``selected`` in
+cmaes.json, beside ``final_gains``, the best by training loss), ``checkpoint.npz`` (the pickled strategy, with its own random
 stream, the generation count and the config) and, at the end, ``loss_vs_rollouts.png`` (with ``--compare
 DIR``, the gradient run's training and validation loss on the same axes, and the rollout ratio of the
 tuning target). The first three are written as the run goes (every
@@ -127,7 +128,8 @@ def run(cfg: tn.TuneConfig, mj_model, out_dir, generations: int = 60, popsize: i
     shape = prob.theta0.shape
 
     def save(outcome: str, extra: dict | None = None) -> dict:
-        """The checkpoint (``done``), then cmaes.json and gains.json (the best candidate so far)."""
+        """The checkpoint (``done``), then cmaes.json and gains.json (``selected``: of the best-so-far
+        candidates, the one with the lowest validation loss)."""
         hist = gens[:done.n_generations]
         tune.write_checkpoint(out_dir, COMMAND, fp,
                               {"outcome": outcome, "next_generation": done.next_generation, "generations": hist,
@@ -138,8 +140,9 @@ def run(cfg: tn.TuneConfig, mj_model, out_dir, generations: int = 60, popsize: i
         rec = dict(record, outcome=outcome, popsize=hist[0]["popsize"] if hist else es.popsize, generations=hist,
                    final_best_loss=done.best if hist else None, final_gains=tn.gains_json(theta_best),
                    pinned=prob.space.pinned(theta_best), wall_s=time.perf_counter() - t_start, **(extra or {}))
+        rec["selected"] = selected(hist, rec["final_gains"])
         write_json_atomic(out_dir / "cmaes.json", rec)
-        write_json_atomic(out_dir / "gains.json", rec["final_gains"])
+        write_json_atomic(out_dir / "gains.json", rec["selected"]["gains"])
         return rec
 
     last_save = time.perf_counter()
@@ -205,9 +208,27 @@ def run(cfg: tn.TuneConfig, mj_model, out_dir, generations: int = 60, popsize: i
             f"rollouts against CMA-ES's {c['cmaes_rollouts']} (ratio {c['ratio']})")
     if figures:
         curve_figure(record, grad, out_dir / "loss_vs_rollouts.png")
-    log(f"cma-es: best loss {best:.4g} (validation {val_loss:.4g}) after {gens[-1]['rollouts']} rollouts; "
-        f"wrote {out_dir}/cmaes.json, gains.json, {tune.CHECKPOINT}" + (", loss_vs_rollouts.png" if figures else ""))
+    sel = record["selected"]
+    log(f"cma-es: best loss {best:.4g} (validation {val_loss:.4g}) after {gens[-1]['rollouts']} rollouts; gains.json: "
+        f"generation {sel['generation']}'s best (training {sel['train_loss']:.4g}, validation {sel['val_loss']:.4g}, "
+        f"the lowest validation loss); wrote {out_dir}/cmaes.json, gains.json, {tune.CHECKPOINT}"
+        + (", loss_vs_rollouts.png" if figures else ""))
     return record
+
+
+def selected(generations: list, final_gains: dict) -> dict:
+    """The candidate gains.json holds: of the best-so-far candidates (each validated when it became the best),
+    the one with the lowest validation loss, as ``asmc tune`` keeps its iterate with the lowest validation
+    loss: the best training loss of a small batch can be bought with the tail of scenarios it never saw.
+    Returns {"gains", "generation", "train_loss", "val_loss", "rule"}; without any validation yet, the best
+    candidate by training loss."""
+    rows = [g for g in generations if g.get("best_val_loss") is not None and g.get("best_gains") is not None]
+    if not rows:
+        return {"gains": final_gains, "generation": None, "train_loss": None, "val_loss": None,
+                "rule": "best training loss (no validation yet)"}
+    g = min(rows, key=lambda r: (r["best_val_loss"], r["generation"]))
+    return {"gains": g["best_gains"], "generation": g["generation"], "train_loss": g["best_so_far"],
+            "val_loss": g["best_val_loss"], "rule": "lowest validation loss among the best-so-far candidates"}
 
 
 def compare_runs(cma_record: dict, grad_history: dict) -> dict:
@@ -300,7 +321,8 @@ DESCRIPTION = """\
 CMA-ES on the log-gains, with the config, training scenarios, normalisation and
 box of asmc tune; each generation evaluates the whole population in one
 compiled forward call. Writes cmaes.json (per generation: rollouts, best and
-mean loss, best gains), gains.json (the best candidate), checkpoint.npz and
+mean loss, best gains), gains.json (of the best-so-far candidates, the one with
+the lowest validation loss), checkpoint.npz and
 loss_vs_rollouts.png (with --compare DIR, against that asmc tune run's training
 loss). The files are written as the run goes and on Ctrl-C; --resume continues
 a stopped run bitwise. --seed overrides the config's seed on purpose."""
