@@ -202,7 +202,9 @@ def figure(content: dict, path) -> Path:
     n_div = {(r["gains"], r["saturation"]): r["n_diverged"] for r in content["table"]}
     paper = {r["saturation"]: r["median"] for r in content["table"] if r["gains"] == "paper"}
     with style.context():
-        fig, axes = plt.subplots(1, 3, figsize=(14, 4.8), layout="constrained")
+        # one metric a row, the gains sets along a shared x axis: room for a dozen labelled boxes
+        fig, axes = plt.subplots(3, 1, figsize=(max(9.0, 1.25 * len(keys) + 2.5), 10.5), layout="constrained",
+                                 sharex=True)
         for ax, k in zip(axes, METRICS):
             data = [[x[k] for x in content["runs"] if (x["gains"], x["saturation"]) == key and not x["diverged"]]
                     for key in keys]
@@ -216,16 +218,16 @@ def figure(content: dict, path) -> Path:
                             label="paper's gains, median (same saturation)" if x == 1 else None)
                     ax.plot([x - 0.42, x + 0.42], [TARGETS[k] * ref] * 2, color=style.BLUE, linestyle="--",
                             linewidth=1.3, label=f"target: {TARGETS[k]:g} x the paper's median" if x == 1 else None)
-            labels = [f"{g}\n{s}\n{n_div[(g, s)]} div." for g, s in keys]
-            ax.set_xticks(range(1, len(keys) + 1), labels, fontsize=8)
-            for tick, key in zip(ax.get_xticklabels(), keys):
-                if n_div[key]:
-                    tick.set_color(style.VERMILLION)
-                    tick.set_fontweight("bold")
             ax.set_yscale("log")
             ax.set_ylabel(f"{k} ({UNITS[k]})")
             ax.grid(True, which="both", axis="y", alpha=0.3)
-            ax.legend(loc="best", fontsize=7)
+            ax.legend(loc="upper left", bbox_to_anchor=(1.0, 1.0), fontsize=8, frameon=False)
+        labels = [f"{g}\n{s}\n{n_div[(g, s)]} div." for g, s in keys]
+        axes[-1].set_xticks(range(1, len(keys) + 1), labels, fontsize=8.5)
+        for tick, key in zip(axes[-1].get_xticklabels(), keys):
+            if n_div[key]:
+                tick.set_color(style.VERMILLION)
+                tick.set_fontweight("bold")
         n_total = sum(n_div.values())
         fig.suptitle(f"{content['n']} held-out scenarios in C MuJoCo, {content['profile']} profile: boxes over the "
                      "runs that did not diverge; under each, its count of diverged runs ('div.', not drawn)"
