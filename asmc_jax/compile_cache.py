@@ -21,6 +21,7 @@ every rollout it compiles).
 from __future__ import annotations
 
 import contextlib
+import functools
 import hashlib
 import json
 import os
@@ -138,6 +139,7 @@ def programs_dir() -> Path | None:
     return Path(folder) / PROGRAMS if folder else None
 
 
+@functools.cache
 def _source_digest() -> str:
     """SHA-256 of every Python file of the package: a kept program is only reused by the code that traced it."""
     root = Path(__file__).resolve().parent
