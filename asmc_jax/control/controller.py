@@ -429,9 +429,8 @@ def gains_from_json(obj, where: str = "gains", dtype=np.float64):
     if name == "ctc":
         return make_ctc_gains(obj["kp"], obj["kd"], dtype, where)
     if name == "basmc":
-        extra = {k: obj.get(k, OPTIONAL_BOUNDED[k]) for k in OPTIONAL_BOUNDED}
-        return make_bounded_gains(*(obj[k] for k in CONTROLLERS["basmc"][:8]), obj.get("saturation", "sat"), dtype,
-                                  where, **extra)
+        values = {k: obj[k] if k in obj else OPTIONAL_BOUNDED[k] for k in fields}
+        return make_bounded_gains(**values, saturation=obj.get("saturation", "sat"), dtype=dtype, where=where)
     return make_gains(obj["b"], obj["h"], obj.get("psi", 0.0), obj["sigma"], obj.get("saturation", "sat"), dtype, where,
                       controller=name)
 

@@ -212,6 +212,15 @@ def reproduce(
     return content
 
 
+def _case_style(i: int) -> dict:
+    """Case i of the error figures by colour and marker (readable without colour); the engine or the profile
+    is then told by width and dash."""
+    from asmc_jax import style
+
+    return {"color": style.series(i)["color"], "marker": style.MARKERS[i % len(style.MARKERS)],
+            "markevery": (0.02 * i, 0.1), "markersize": 5}
+
+
 def draw_figures(run_dir, fig_dir=None, log=print) -> list[Path]:
     """Every figure of a reproduce folder from its saved series (nothing is simulated again), into
     ``fig_dir`` (default ``run_dir/figures``); returns the paths written.
@@ -225,7 +234,7 @@ def draw_figures(run_dir, fig_dir=None, log=print) -> list[Path]:
     """
     import json
 
-    from asmc_jax import plots, style
+    from asmc_jax import plots
     from asmc_jax.progress import progress
 
     run_dir = Path(run_dir)
@@ -254,9 +263,7 @@ def draw_figures(run_dir, fig_dir=None, log=print) -> list[Path]:
         for prof in profiles:
             both, styles = {}, {}
             for i, name in enumerate(names):
-                # the case by colour and marker (readable without colour), the engine by width and dash
-                case = {"color": style.series(i)["color"], "marker": style.MARKERS[i % len(style.MARKERS)],
-                        "markevery": (0.02 * i, 0.1), "markersize": 5}
+                case = _case_style(i)
                 for e in engines:
                     both[f"{name} ({e})"] = runs[prof][name][e]
                     styles[f"{name} ({e})"] = ({**case, "linestyle": "-", "linewidth": 2.2, "alpha": 0.45}
@@ -279,8 +286,7 @@ def draw_figures(run_dir, fig_dir=None, log=print) -> list[Path]:
                 for prof, kw in (("ideal", {"linestyle": "-", "linewidth": 1.8, "alpha": 0.55}),
                                  ("realistic", {"linestyle": "--", "linewidth": 0.9})):
                     mixed[f"{name} {prof}"] = runs[prof][name][eng]
-                    styles[f"{name} {prof}"] = {"color": style.series(i)["color"], "marker": style.MARKERS[i % len(style.MARKERS)],
-                                                "markevery": (0.02 * i, 0.1), "markersize": 5, **kw}
+                    styles[f"{name} {prof}"] = {**_case_style(i), **kw}
             paths.append(plots.comparison_figure(mixed, fig_dir / "errors_profiles.png", styles=styles,
                                                  title=f"errors under the ideal (solid) and the realistic (dashed) "
                                                        f"interface profile ({eng})"))

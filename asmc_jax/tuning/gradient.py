@@ -502,8 +502,8 @@ def loss_figure(record: dict, path) -> Path:
     ax.set_xlabel("iteration")
     extra = tail_terms(cfg)
     if cfg.get("transform", "linear") == "log":
-        what = (f"{cfg['reduce']} of weighted log-ratios (0 at the paper's gains)"
-                + (f" + {' + '.join(extra)}" if extra else "; 0 at the paper's gains"))
+        what = f"{cfg['reduce']} of weighted log-ratios" + (f" (0 at the paper's gains) + {' + '.join(extra)}" if extra
+                                                             else "; 0 at the paper's gains")
     else:
         ax.set_yscale("log")
         what = f"{cfg['reduce']}; 1 per term at the paper's gains" + (f", + {' + '.join(extra)}" if extra else "")

@@ -108,9 +108,9 @@ def gains_from_theta(theta, saturation: str = "tanh", controller: str | None = N
         return Gains(b=g[0], h=g[1], psi=g[2], sigma=g[3], saturation=saturation)
     if controller == "smc":
         return Gains(b=g[0], h=g[1], psi=jnp.zeros_like(g[0]), sigma=g[2], saturation=saturation, controller="smc")
+    tuned = {k: g[r] for r, k in enumerate(TUNED_FIELDS["basmc"])}
     held = {k: jnp.broadcast_to(jnp.asarray(_held(k), g.dtype), (3,)) for k in HELD_FIELDS}
-    return BoundedGains(b=g[0], h=g[1], psi=g[2], sigma=g[3], leak=g[4], dead_zone=g[5], backcalc=g[6], **held,
-                        saturation=saturation)
+    return BoundedGains(**tuned, **held, saturation=saturation)
 
 
 def _held(name):
