@@ -4,11 +4,13 @@ Each variant is one compiled ``jit(vmap(rollout))`` of ``--steps`` control steps
 plants (realistic profile unless the variant says otherwise), timed as the best of two calls after the
 first (which compiles). Variants: the sweep's closed loop; with MJX's mass matrix sparse (factorised by
 MJX's own LDL, as C MuJoCo does, not a batched dense Cholesky), alone and with the friction step's 3x3
-solve in closed form; without a stage (explicit friction instead of the split's mass-matrix pass; the
+solve in closed form; the closed-form solve with the dense mass matrix; without a stage (explicit friction instead of the split's mass-matrix pass; the
 ideal profile; semi-implicit Euler instead of RK4); a bare ``mjx.step`` loop, dense and sparse;
 ``mjx.forward`` alone.
 
-    python sweeps/profile_step.py --batch 16384 65536 --steps 400 --out runs/profile_step.json
+    python sweeps/profile_step.py --batch 16384 65536 --steps 400 --hlo --out runs/profile_step.json
+
+``--hlo`` adds each program's kernel count (fusions, and library calls by target) from XLA's compiled text.
 """
 
 from __future__ import annotations
@@ -18,6 +20,7 @@ import copy
 import dataclasses
 import json
 import os
+import re
 import time
 
 import jax
@@ -48,6 +51,15 @@ def timed(fn, *args):
         jax.block_until_ready(fn(*args))
         best = min(best, time.perf_counter() - t0)
     return first, best
+
+
+def hlo_stats(fn, args):
+    """Kernels of the compiled program: fusions and library calls (by target), from XLA's compiled text."""
+    text = fn.lower(*args).compile().as_text()
+    calls = {}
+    for target in re.findall(r'custom_call_target="([^"]+)"', text):
+        calls[target] = calls.get(target, 0) + 1
+    return {"fusions": len(re.findall(r"\bfusion\(", text)), "custom_calls": calls, "hlo_chars": len(text)}
 
 
 def sparse(mj_model):
@@ -87,14 +99,24 @@ def hand_solve(build):
         lhs = mass_matrix + dt * damping[..., :, None] * xp.eye(3)
         return solve_spd3(lhs, -dt * tau_f)
 
-    def call(*a):
-        plants.friction_velocity_step = patched
-        try:
-            return fn(*a)
-        finally:
-            plants.friction_velocity_step = orig
+    class Patched:
+        """fn with the closed-form solve swapped in while it is traced (calls and lowering)."""
 
-    return call, args
+        def __call__(self, *a):
+            return self._with(fn, *a)
+
+        def lower(self, *a):
+            return self._with(fn.lower, *a)
+
+        @staticmethod
+        def _with(f, *a):
+            plants.friction_velocity_step = patched
+            try:
+                return f(*a)
+            finally:
+                plants.friction_velocity_step = orig
+
+    return Patched(), args
 
 
 def closed_loop(mj_model, sim, batch, profile):
@@ -141,6 +163,7 @@ def main():
     ap.add_argument("--batch", type=int, nargs="+", default=[1024])
     ap.add_argument("--steps", type=int, default=200, help="control steps per rollout")
     ap.add_argument("--variants", nargs="+", default=None)
+    ap.add_argument("--hlo", action="store_true", help="count each program's kernels (fusions, library calls)")
     ap.add_argument("--out", default="runs/profile_step.json")
     args = ap.parse_args()
     mj_model = robot.load_model()
@@ -152,6 +175,7 @@ def main():
         "euler": lambda b: closed_loop(mj_model, dataclasses.replace(base, integrator="euler"), b, "realistic"),
         "sparse_m": lambda b: closed_loop(sparse(mj_model), base, b, "realistic"),
         "sparse_m_hand_solve": lambda b: hand_solve(lambda: closed_loop(sparse(mj_model), base, b, "realistic")),
+        "hand_solve": lambda b: hand_solve(lambda: closed_loop(mj_model, base, b, "realistic")),
         "bare_mjx_step": lambda b: bare(mj_model, base, b),
         "bare_mjx_step_sparse_m": lambda b: bare(sparse(mj_model), base, b),
         "mjx_forward_x4": lambda b: bare(mj_model, base, b, forward_only=True),
@@ -167,6 +191,8 @@ def main():
             row = {"variant": name, "batch": b, "first_call_s": first, "best_s": best,
                    "ms_per_control_step": 1e3 * best / args.steps,
                    "control_steps_per_s": b * args.steps / best}
+            if args.hlo:
+                row["hlo"] = hlo_stats(fn, fargs)
             record["results"].append(row)
             print(json.dumps(row), flush=True)
             with open(args.out + ".tmp", "w") as f:
