@@ -2,10 +2,11 @@
 
 Each variant is one compiled ``jit(vmap(rollout))`` of ``--steps`` control steps over a batch of sampled
 plants (realistic profile unless the variant says otherwise), timed as the best of two calls after the
-first (which compiles). Variants: the sweep's closed loop; with MJX's mass matrix sparse (factorised by
-MJX's own LDL, as C MuJoCo does, not a batched dense Cholesky), alone and with the friction step's 3x3
-solve in closed form; the closed-form solve with the dense mass matrix; without a stage (explicit friction instead of the split's mass-matrix pass; the
-ideal profile; semi-implicit Euler instead of RK4); a bare ``mjx.step`` loop, dense and sparse;
+first (which compiles). Variants: the sweep's closed loop (MJX's mass matrix sparse, factorised by MJX's
+own LDL as C MuJoCo does; the friction step's 3x3 solve in closed form); with the mass matrix dense (a
+batched Cholesky and triangular solves), alone and with the friction solve by a batched LU as well; the
+library solve alone; without a stage (explicit friction instead of the split's mass-matrix pass; the
+ideal profile; semi-implicit Euler instead of RK4); a bare ``mjx.step`` loop, sparse and dense;
 ``mjx.forward`` alone.
 
     python sweeps/profile_step.py --batch 16384 65536 --steps 400 --hlo --out runs/profile_step.json
@@ -62,45 +63,25 @@ def hlo_stats(fn, args):
     return {"fusions": len(re.findall(r"\bfusion\(", text)), "custom_calls": calls, "hlo_chars": len(text)}
 
 
-def sparse(mj_model):
-    """A copy of the model whose MJX mass matrix is sparse (MJX factorises it by its own LDL, like C MuJoCo,
-    instead of a batched dense Cholesky)."""
+def dense(mj_model):
+    """A copy of the model whose MJX mass matrix is dense (a batched Cholesky and triangular solves per
+    evaluation, MJX's default below 60 dofs; the driver's ``put_model`` makes it sparse otherwise)."""
     out = copy.deepcopy(mj_model)
-    out.opt.jacobian = mujoco.mjtJacobian.mjJAC_SPARSE
+    out.opt.jacobian = mujoco.mjtJacobian.mjJAC_DENSE
     return out
 
 
-def solve_spd3(a, b):
-    """x with a x = b for symmetric positive definite 3x3 a (..., 3, 3), b (..., 3): Cholesky in closed form,
-    elementwise (no batched library call)."""
-    l11 = jnp.sqrt(a[..., 0, 0])
-    l21, l31 = a[..., 1, 0] / l11, a[..., 2, 0] / l11
-    l22 = jnp.sqrt(a[..., 1, 1] - l21 * l21)
-    l32 = (a[..., 2, 1] - l31 * l21) / l22
-    l33 = jnp.sqrt(a[..., 2, 2] - l31 * l31 - l32 * l32)
-    y1 = b[..., 0] / l11
-    y2 = (b[..., 1] - l21 * y1) / l22
-    y3 = (b[..., 2] - l31 * y1 - l32 * y2) / l33
-    x3 = y3 / l33
-    x2 = (y2 - l32 * x3) / l22
-    x1 = (y1 - l21 * x2 - l31 * x3) / l11
-    return jnp.stack([x1, x2, x3], -1)
-
-
-def hand_solve(build):
-    """The closed loop with the friction step's 3x3 solve in closed form (patched while it is traced)."""
+def library_solve(build):
+    """The closed loop with the friction step's solve by ``jnp.linalg.solve`` (a batched LU) instead of the
+    closed-form Cholesky (patched while it is traced)."""
     fn, args = build()
-    orig = plants.friction_velocity_step
+    orig = plants.spd_solve
 
-    def patched(mass_matrix, friction, qvel, dt, xp=jnp):
-        from asmc_jax.model import friction as fr
-        tau_f = fr.friction_torque(friction, qvel, xp)
-        damping = xp.maximum(fr.friction_slope(friction, qvel, xp), 0.0)
-        lhs = mass_matrix + dt * damping[..., :, None] * xp.eye(3)
-        return solve_spd3(lhs, -dt * tau_f)
+    def lu(a, b, xp=jnp):
+        return xp.linalg.solve(a, b[..., None])[..., 0]
 
     class Patched:
-        """fn with the closed-form solve swapped in while it is traced (calls and lowering)."""
+        """fn with the library solve swapped in while it is traced (calls and lowering)."""
 
         def __call__(self, *a):
             return self._with(fn, *a)
@@ -110,11 +91,11 @@ def hand_solve(build):
 
         @staticmethod
         def _with(f, *a):
-            plants.friction_velocity_step = patched
+            plants.spd_solve = lu
             try:
                 return f(*a)
             finally:
-                plants.friction_velocity_step = orig
+                plants.spd_solve = orig
 
     return Patched(), args
 
@@ -173,11 +154,11 @@ def main():
         "explicit_friction": lambda b: closed_loop(mj_model, dataclasses.replace(base, friction="explicit"), b, "realistic"),
         "ideal_profile": lambda b: closed_loop(mj_model, base, b, "ideal"),
         "euler": lambda b: closed_loop(mj_model, dataclasses.replace(base, integrator="euler"), b, "realistic"),
-        "sparse_m": lambda b: closed_loop(sparse(mj_model), base, b, "realistic"),
-        "sparse_m_hand_solve": lambda b: hand_solve(lambda: closed_loop(sparse(mj_model), base, b, "realistic")),
-        "hand_solve": lambda b: hand_solve(lambda: closed_loop(mj_model, base, b, "realistic")),
+        "dense_m": lambda b: closed_loop(dense(mj_model), base, b, "realistic"),
+        "dense_m_library_solve": lambda b: library_solve(lambda: closed_loop(dense(mj_model), base, b, "realistic")),
+        "library_solve": lambda b: library_solve(lambda: closed_loop(mj_model, base, b, "realistic")),
         "bare_mjx_step": lambda b: bare(mj_model, base, b),
-        "bare_mjx_step_sparse_m": lambda b: bare(sparse(mj_model), base, b),
+        "bare_mjx_step_dense_m": lambda b: bare(dense(mj_model), base, b),
         "mjx_forward_x4": lambda b: bare(mj_model, base, b, forward_only=True),
     }
     chosen = args.variants or list(variants)
