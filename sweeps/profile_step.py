@@ -5,7 +5,7 @@ plants (realistic profile unless the variant says otherwise), timed as the best 
 first (which compiles). Variants: the sweep's closed loop (MJX's mass matrix sparse, factorised by MJX's
 own LDL as C MuJoCo does; the friction step's 3x3 solve in closed form); with the mass matrix dense (a
 batched Cholesky and triangular solves), alone and with the friction solve by a batched LU as well; the
-library solve alone; without a stage (explicit friction instead of the split's mass-matrix pass; the
+library solve alone; the physics substeps' scan unrolled; without a stage (explicit friction instead of the split's mass-matrix pass; the
 ideal profile; semi-implicit Euler instead of RK4); a bare ``mjx.step`` loop, sparse and dense;
 ``mjx.forward`` alone.
 
@@ -36,6 +36,7 @@ from asmc_jax.model.robot import quiet_import
 from asmc_jax.scenario import plants, scenarios
 from asmc_jax.sim import metrics
 from asmc_jax.sim.scan import rollout
+from asmc_jax.sim import step as step_module
 from asmc_jax.sim.step import SimConfig
 
 with quiet_import():
@@ -71,18 +72,12 @@ def dense(mj_model):
     return out
 
 
-def library_solve(build):
-    """The closed loop with the friction step's solve by ``jnp.linalg.solve`` (a batched LU) instead of the
-    closed-form Cholesky (patched while it is traced)."""
+def patched(build, owner, name, value):
+    """The variant ``build`` returns, with ``owner.name`` replaced by ``value`` while it is traced (calls
+    and lowering)."""
     fn, args = build()
-    orig = plants.spd_solve
-
-    def lu(a, b, xp=jnp):
-        return xp.linalg.solve(a, b[..., None])[..., 0]
 
     class Patched:
-        """fn with the library solve swapped in while it is traced (calls and lowering)."""
-
         def __call__(self, *a):
             return self._with(fn, *a)
 
@@ -91,13 +86,32 @@ def library_solve(build):
 
         @staticmethod
         def _with(f, *a):
-            plants.spd_solve = lu
+            orig = getattr(owner, name)
+            setattr(owner, name, value)
             try:
                 return f(*a)
             finally:
-                plants.spd_solve = orig
+                setattr(owner, name, orig)
 
     return Patched(), args
+
+
+def library_solve(build):
+    """The closed loop with the friction step's solve by ``jnp.linalg.solve`` (a batched LU) instead of the
+    closed-form Cholesky."""
+    return patched(build, plants, "spd_solve", lambda a, b, xp=jnp: xp.linalg.solve(a, b[..., None])[..., 0])
+
+
+def unrolled_substeps(build):
+    """The closed loop with the physics substeps' scan unrolled (no inner while loop)."""
+    scan = jax.lax.scan
+
+    def unrolled(f, init, xs=None, length=None, **kw):
+        if xs is None:  # the substeps' scan; the rollout's scans over the reference rows
+            kw["unroll"] = True
+        return scan(f, init, xs, length=length, **kw)
+
+    return patched(build, step_module.jax.lax, "scan", unrolled)
 
 
 def closed_loop(mj_model, sim, batch, profile):
@@ -157,6 +171,7 @@ def main():
         "dense_m": lambda b: closed_loop(dense(mj_model), base, b, "realistic"),
         "dense_m_library_solve": lambda b: library_solve(lambda: closed_loop(dense(mj_model), base, b, "realistic")),
         "library_solve": lambda b: library_solve(lambda: closed_loop(mj_model, base, b, "realistic")),
+        "unrolled_substeps": lambda b: unrolled_substeps(lambda: closed_loop(mj_model, base, b, "realistic")),
         "bare_mjx_step": lambda b: bare(mj_model, base, b),
         "bare_mjx_step_dense_m": lambda b: bare(dense(mj_model), base, b),
         "mjx_forward_x4": lambda b: bare(mj_model, base, b, forward_only=True),
