@@ -333,23 +333,27 @@ def test_basmc_gradients_match_finite_differences(field):
     with jax.enable_x64(True):
         nominal = robot.NOMINAL.astype(jnp.float64)
         q0 = jnp.asarray(rng.uniform(-1, 1, 3))
-        refs = [ct.Reference(q=q0 + 0.004 * (k % 7 - 3) * jnp.array([1.0, -1.0, 0.5]), qd=jnp.asarray(0.1 * np.sin(k) * np.ones(3)),
-                             qdd=jnp.zeros(3)) for k in range(30)]
+        k = np.arange(30)
+        refs = ct.Reference(q=q0 + 0.004 * (k[:, None] % 7 - 3) * jnp.array([1.0, -1.0, 0.5]),
+                            qd=jnp.asarray(0.1 * np.sin(k)[:, None] * np.ones(3)), qdd=jnp.zeros((30, 3)))
 
         def loss(x):
             g = ct.BoundedGains(b=jnp.full(3, 15.0), h=jnp.full(3, 0.1), psi=jnp.full(3, 60.0), sigma=jnp.ones(3),
                                 **{**{k: jnp.asarray(v) for k, v in base.items()}, field: x}, saturation="tanh")
-            st, total = ct.ControllerState(z_hat=jnp.array([1.0, 2.0, 0.5])), 0.0
-            for r in refs:
+
+            def step(st, r):
                 tau, st = ct.step(g, nominal, st, q0, jnp.zeros(3), r, 1e-3)
-                total = total + jnp.sum(st.z_hat) + jnp.sum(tau)
-            return total
+                return st, jnp.sum(st.z_hat) + jnp.sum(tau)
+
+            _, terms = jax.lax.scan(step, ct.ControllerState(z_hat=jnp.array([1.0, 2.0, 0.5])), refs)
+            return jnp.sum(terms)
 
         x0 = jnp.asarray(base[field])
-        grad = np.asarray(jax.grad(loss)(x0))
+        grad = np.asarray(jax.jit(jax.grad(loss))(x0))
         assert np.all(np.isfinite(grad))
         eps = 1e-6 * np.maximum(np.abs(np.asarray(x0)), 1e-3)
-        fd = np.array([(loss(x0.at[i].add(eps[i])) - loss(x0.at[i].add(-eps[i]))) / (2 * eps[i]) for i in range(3)])
+        value = jax.jit(loss)  # one compilation for the six evaluations
+        fd = np.array([(value(x0.at[i].add(eps[i])) - value(x0.at[i].add(-eps[i]))) / (2 * eps[i]) for i in range(3)])
         np.testing.assert_allclose(grad, fd, rtol=1e-5, atol=1e-8)
         assert np.any(np.abs(grad) > 1e-6)
 
