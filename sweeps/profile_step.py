@@ -2,11 +2,10 @@
 
 Each variant is one compiled ``jit(vmap(rollout))`` of ``--steps`` control steps over a batch of sampled
 plants (realistic profile unless the variant says otherwise), timed as the best of two calls after the
-first (which compiles). Variants: the sweep's closed loop (MJX's mass matrix sparse, factorised by MJX's
-own LDL as C MuJoCo does; the friction step's 3x3 solve in closed form); with the mass matrix dense (a
-batched Cholesky and triangular solves), alone and with the friction solve by a batched LU as well; the
-library solve alone; the physics substeps' scan unrolled; without a stage (explicit friction instead of the split's mass-matrix pass; the
-ideal profile; semi-implicit Euler instead of RK4); a bare ``mjx.step`` loop, sparse and dense;
+first (which compiles). Variants: the sweep's closed loop; with MJX's mass matrix sparse (factorised by
+MJX's own L^T D L as C MuJoCo does, not a batched dense Cholesky and triangular solves), alone and with the
+friction step's 3x3 solve in closed form instead of a batched LU; the closed-form solve alone; the physics substeps' scan unrolled; without a stage (explicit friction instead of the split's mass-matrix pass; the
+ideal profile; semi-implicit Euler instead of RK4); a bare ``mjx.step`` loop, dense and sparse;
 ``mjx.forward`` alone.
 
     python sweeps/profile_step.py --batch 16384 65536 --steps 400 --hlo --out runs/profile_step.json
@@ -35,8 +34,8 @@ from asmc_jax.model import robot
 from asmc_jax.model.robot import quiet_import
 from asmc_jax.scenario import plants, scenarios
 from asmc_jax.sim import metrics
-from asmc_jax.sim.scan import rollout
 from asmc_jax.sim import step as step_module
+from asmc_jax.sim.scan import rollout
 from asmc_jax.sim.step import SimConfig
 
 with quiet_import():
@@ -64,12 +63,30 @@ def hlo_stats(fn, args):
     return {"fusions": len(re.findall(r"\bfusion\(", text)), "custom_calls": calls, "hlo_chars": len(text)}
 
 
-def dense(mj_model):
-    """A copy of the model whose MJX mass matrix is dense (a batched Cholesky and triangular solves per
-    evaluation, MJX's default below 60 dofs; the driver's ``put_model`` makes it sparse otherwise)."""
+def sparse(mj_model):
+    """A copy of the model whose MJX mass matrix is sparse (MJX factorises it by its own L^T D L over the
+    tree, as C MuJoCo does, in elementwise operations, instead of a batched dense Cholesky and triangular
+    solves: MJX's default below 60 dofs)."""
     out = copy.deepcopy(mj_model)
-    out.opt.jacobian = mujoco.mjtJacobian.mjJAC_DENSE
+    out.opt.jacobian = mujoco.mjtJacobian.mjJAC_SPARSE
     return out
+
+
+def solve_spd3(a, b, xp=jnp):
+    """x with a x = b for symmetric positive definite 3x3 a (..., 3, 3), b (..., 3): Cholesky in closed form,
+    elementwise (no batched library call)."""
+    l11 = xp.sqrt(a[..., 0, 0])
+    l21, l31 = a[..., 1, 0] / l11, a[..., 2, 0] / l11
+    l22 = xp.sqrt(a[..., 1, 1] - l21 * l21)
+    l32 = (a[..., 2, 1] - l31 * l21) / l22
+    l33 = xp.sqrt(a[..., 2, 2] - l31 * l31 - l32 * l32)
+    y1 = b[..., 0] / l11
+    y2 = (b[..., 1] - l21 * y1) / l22
+    y3 = (b[..., 2] - l31 * y1 - l32 * y2) / l33
+    x3 = y3 / l33
+    x2 = (y2 - l32 * x3) / l22
+    x1 = (y1 - l21 * x2 - l31 * x3) / l11
+    return xp.stack([x1, x2, x3], -1)
 
 
 def patched(build, owner, name, value):
@@ -96,10 +113,16 @@ def patched(build, owner, name, value):
     return Patched(), args
 
 
-def library_solve(build):
-    """The closed loop with the friction step's solve by ``jnp.linalg.solve`` (a batched LU) instead of the
-    closed-form Cholesky."""
-    return patched(build, plants, "spd_solve", lambda a, b, xp=jnp: xp.linalg.solve(a, b[..., None])[..., 0])
+def closed_form_solve(build):
+    """The closed loop with the friction step's 3x3 solve in closed form (``solve_spd3``) instead of
+    ``linalg.solve`` (a batched LU)."""
+    def step(mass_matrix, friction, qvel, dt, xp=jnp):
+        from asmc_jax.model import friction as fr
+        tau_f = fr.friction_torque(friction, qvel, xp)
+        damping = xp.maximum(fr.friction_slope(friction, qvel, xp), 0.0)
+        return solve_spd3(mass_matrix + dt * damping[..., :, None] * xp.eye(3), -dt * tau_f, xp)
+
+    return patched(build, plants, "friction_velocity_step", step)
 
 
 def unrolled_substeps(build):
@@ -168,12 +191,12 @@ def main():
         "explicit_friction": lambda b: closed_loop(mj_model, dataclasses.replace(base, friction="explicit"), b, "realistic"),
         "ideal_profile": lambda b: closed_loop(mj_model, base, b, "ideal"),
         "euler": lambda b: closed_loop(mj_model, dataclasses.replace(base, integrator="euler"), b, "realistic"),
-        "dense_m": lambda b: closed_loop(dense(mj_model), base, b, "realistic"),
-        "dense_m_library_solve": lambda b: library_solve(lambda: closed_loop(dense(mj_model), base, b, "realistic")),
-        "library_solve": lambda b: library_solve(lambda: closed_loop(mj_model, base, b, "realistic")),
+        "sparse_m": lambda b: closed_loop(sparse(mj_model), base, b, "realistic"),
+        "sparse_m_closed_form_solve": lambda b: closed_form_solve(lambda: closed_loop(sparse(mj_model), base, b, "realistic")),
+        "closed_form_solve": lambda b: closed_form_solve(lambda: closed_loop(mj_model, base, b, "realistic")),
         "unrolled_substeps": lambda b: unrolled_substeps(lambda: closed_loop(mj_model, base, b, "realistic")),
         "bare_mjx_step": lambda b: bare(mj_model, base, b),
-        "bare_mjx_step_dense_m": lambda b: bare(dense(mj_model), base, b),
+        "bare_mjx_step_sparse_m": lambda b: bare(sparse(mj_model), base, b),
         "mjx_forward_x4": lambda b: bare(mj_model, base, b, forward_only=True),
     }
     chosen = args.variants or list(variants)
