@@ -3,7 +3,9 @@
 #   1. asmc sweep --n 100000 (10 s each, the default chunking) with an empty compilation cache: end to end;
 #   2. the identical sweep again: what the persistent cache leaves of compilation (resources.json);
 #   3. asmc bench --mjx-only: the closed loop beside the bare mjx.step loop of the same model, same batch;
-#   4. 1,000,000 scenarios x 1 s: peak host RSS at a million scenarios (a tenth of the 10 s sweep's work).
+#   4. 1,000,000 scenarios x 1 s: peak host RSS at a million scenarios (a tenth of the 10 s sweep's work);
+#   5. sweeps/profile_step.py: the closed loop against its variants (sparse mass matrix, closed-form friction
+#      solve, unrolled substeps, Euler) and the bare mjx.step loop, with each program's kernel count.
 # Each step has its own time limit, so the whole fits one 10-minute device call; the chunks and results
 # tables are removed afterwards, summary.json and resources.json kept beside each log.
 set -uo pipefail
@@ -13,7 +15,7 @@ N_BIG=${N_BIG:-1000000}
 BIG_HORIZON=${BIG_HORIZON:-1}
 BENCH_BATCH=${BENCH_BATCH:-65536}
 SWEEP_ARGS=${SWEEP_ARGS:-}  # more sweep flags (a CPU dry run of the script: --horizon 0.5)
-STEPS=${STEPS:-bench cold warm big}  # a subset where the device time is short
+STEPS=${STEPS:-cold warm bench big profile}  # a subset where the device time is short
 has() { [[ " $STEPS " == *" $1 "* ]]; }
 mkdir -p "$OUT"
 export ASMC_COMPILE_CACHE="$OUT/xla_cache"
@@ -21,9 +23,13 @@ rm -rf "$ASMC_COMPILE_CACHE"
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader > "$OUT/gpu.txt" 2>&1
 timed() {  # timed NAME LIMIT_S ARGS...: wall time and exit status of one asmc command, its log in OUT/NAME.log
   local name=$1 limit=$2; shift 2
+  timed_py "$name" "$limit" -m asmc_jax.cli "$@"
+}
+timed_py() {  # timed_py NAME LIMIT_S PYTHON_ARGS...: the same for any python3 command line
+  local name=$1 limit=$2; shift 2
   local t0 rc
   t0=$(date +%s.%N)
-  timeout -s INT "$limit" python3 -m asmc_jax.cli "$@" > "$OUT/$name.log" 2>&1
+  timeout -s INT "$limit" python3 "$@" > "$OUT/$name.log" 2>&1
   rc=$?
   echo "$name rc=$rc wall_s=$(awk "BEGIN {print $(date +%s.%N) - $t0}")" | tee -a "$OUT/timings.txt"
   tail -3 "$OUT/$name.log"
@@ -45,5 +51,8 @@ if has big; then
   timed sweep_big 170 sweep --n "$N_BIG" --horizon "$BIG_HORIZON" --no-figures --out "$OUT/sweep_big"
   keep sweep_big
 fi
+has profile && timed_py profile 240 sweeps/profile_step.py --batch "$BENCH_BATCH" --steps 400 --hlo --variants closed_loop \
+  sparse_m sparse_m_closed_form_solve closed_form_solve unrolled_substeps euler bare_mjx_step bare_mjx_step_sparse_m \
+  --out "$OUT/profile.json"
 du -sh "$ASMC_COMPILE_CACHE" > "$OUT/xla_cache_size.txt" 2>&1
 rm -rf "$ASMC_COMPILE_CACHE"
