@@ -1,8 +1,9 @@
 """Where the closed loop's time goes on one device: the sweep's rollout against variants of it.
 
 Each variant is one compiled ``jit(vmap(rollout))`` of ``--steps`` control steps over a batch of sampled
-plants (realistic profile unless the variant says otherwise), timed as the best of two calls after the
-first (which compiles). Variants: the sweep's closed loop; with MJX's mass matrix sparse (factorised by
+plants (realistic profile unless the variant says otherwise). All are built and called once (that call
+compiles), then called ``--rounds`` times in turn, interleaved, so that a slow spell of a shared machine
+falls on every variant alike; the best and the median of these calls are reported. Variants: the sweep's closed loop; with MJX's mass matrix sparse (factorised by
 MJX's own L^T D L as C MuJoCo does, not a batched dense Cholesky and triangular solves), alone and with the
 friction step's 3x3 solve in closed form instead of a batched LU; the closed-form solve alone; the physics substeps' scan unrolled; without a stage (explicit friction instead of the split's mass-matrix pass; the
 ideal profile; semi-implicit Euler instead of RK4); a bare ``mjx.step`` loop, dense and sparse;
@@ -42,16 +43,11 @@ with quiet_import():
     from mujoco import mjx
 
 
-def timed(fn, *args):
+def call_s(fn, args):
+    """Seconds of one call, to the results on the host."""
     t0 = time.perf_counter()
     jax.block_until_ready(fn(*args))
-    first = time.perf_counter() - t0
-    best = float("inf")
-    for _ in range(2):
-        t0 = time.perf_counter()
-        jax.block_until_ready(fn(*args))
-        best = min(best, time.perf_counter() - t0)
-    return first, best
+    return time.perf_counter() - t0
 
 
 def hlo_stats(fn, args):
@@ -181,6 +177,7 @@ def main():
     ap.add_argument("--batch", type=int, nargs="+", default=[1024])
     ap.add_argument("--steps", type=int, default=200, help="control steps per rollout")
     ap.add_argument("--variants", nargs="+", default=None)
+    ap.add_argument("--rounds", type=int, default=3, help="timed calls of each variant, interleaved")
     ap.add_argument("--hlo", action="store_true", help="count each program's kernels (fusions, library calls)")
     ap.add_argument("--out", default="runs/profile_step.json")
     args = ap.parse_args()
@@ -203,21 +200,31 @@ def main():
     dev = jax.devices()[0]
     record = {"device": f"{dev.platform}: {dev.device_kind}", "steps": args.steps, "xla_flags": os.environ.get("XLA_FLAGS", ""),
               "results": []}
-    for b in args.batch:
-        for name in chosen:
-            fn, fargs = variants[name](b)
-            first, best = timed(fn, *fargs)
-            row = {"variant": name, "batch": b, "first_call_s": first, "best_s": best,
-                   "ms_per_control_step": 1e3 * best / args.steps,
-                   "control_steps_per_s": b * args.steps / best}
-            if args.hlo:
-                row["hlo"] = hlo_stats(fn, fargs)
-            record["results"].append(row)
-            print(json.dumps(row), flush=True)
-            with open(args.out + ".tmp", "w") as f:
-                json.dump(record, f, indent=1)
-            os.replace(args.out + ".tmp", args.out)
+    def save():
+        with open(args.out + ".tmp", "w") as f:
+            json.dump(record, f, indent=1)
+        os.replace(args.out + ".tmp", args.out)
 
+    for b in args.batch:
+        built, rows = {}, {}
+        for name in chosen:  # first calls (they compile)
+            fn, fargs = variants[name](b)
+            rows[name] = {"variant": name, "batch": b, "first_call_s": call_s(fn, fargs), "calls_s": []}
+            if args.hlo:
+                rows[name]["hlo"] = hlo_stats(fn, fargs)
+            built[name] = fn, fargs
+            record["results"].append(rows[name])
+        # interleaved rounds, so that a slow spell of a shared machine falls on every variant alike
+        for _ in range(args.rounds):
+            for name, (fn, fargs) in built.items():
+                row = rows[name]
+                row["calls_s"].append(call_s(fn, fargs))
+                best = min(row["calls_s"])
+                row.update(best_s=best, median_s=float(np.median(row["calls_s"])),
+                           ms_per_control_step=1e3 * best / args.steps, control_steps_per_s=b * args.steps / best)
+            save()
+        for name in chosen:
+            print(json.dumps({k: v for k, v in rows[name].items() if k != "calls_s"}), flush=True)
 
 if __name__ == "__main__":
     main()
