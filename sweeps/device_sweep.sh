@@ -4,7 +4,7 @@
 #   2. the identical sweep again: what the persistent cache leaves of compilation (resources.json);
 #   3. asmc bench --mjx-only: the closed loop beside the bare mjx.step loop of the same model, same batch;
 #   4. 1,000,000 scenarios x 1 s: peak host RSS at a million scenarios (a tenth of the 10 s sweep's work);
-#   5. sweeps/profile_step.py: the closed loop against its variants (sparse mass matrix, closed-form friction
+#   5. sweeps/profile_step.py: the closed loop against its variants (dense mass matrix, library friction
 #      solve, unrolled substeps, Euler) and the bare mjx.step loop, with each program's kernel count.
 # Each step has its own time limit, so the whole fits one 10-minute device call; the chunks and results
 # tables are removed afterwards, summary.json and resources.json kept beside each log.
@@ -52,7 +52,7 @@ if has big; then
   keep sweep_big
 fi
 has profile && timed_py profile 240 sweeps/profile_step.py --batch "$BENCH_BATCH" --steps 400 --hlo --variants closed_loop \
-  sparse_m sparse_m_closed_form_solve closed_form_solve unrolled_substeps euler bare_mjx_step bare_mjx_step_sparse_m \
+  dense_m dense_m_library_solve library_solve unrolled_substeps euler bare_mjx_step bare_mjx_step_dense_m \
   --out "$OUT/profile.json"
 du -sh "$ASMC_COMPILE_CACHE" > "$OUT/xla_cache_size.txt" 2>&1
 rm -rf "$ASMC_COMPILE_CACHE"

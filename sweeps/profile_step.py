@@ -3,11 +3,13 @@
 Each variant is one compiled ``jit(vmap(rollout))`` of ``--steps`` control steps over a batch of sampled
 plants (realistic profile unless the variant says otherwise). All are built and called once (that call
 compiles), then called ``--rounds`` times in turn, interleaved, so that a slow spell of a shared machine
-falls on every variant alike; the best and the median of these calls are reported. Variants: the sweep's closed loop; with MJX's mass matrix sparse (factorised by
-MJX's own L^T D L as C MuJoCo does, not a batched dense Cholesky and triangular solves), alone and with the
-friction step's 3x3 solve in closed form instead of a batched LU; the closed-form solve alone; the physics substeps' scan unrolled; without a stage (explicit friction instead of the split's mass-matrix pass; the
-ideal profile; semi-implicit Euler instead of RK4); a bare ``mjx.step`` loop, dense and sparse;
-``mjx.forward`` alone.
+falls on every variant alike; the best and the median of these calls are reported. Variants: the sweep's
+closed loop (MJX's mass matrix sparse, factorised by MJX's own L^T D L as C MuJoCo does; the friction
+step's 3x3 solve in closed form: no library call); with the mass matrix dense (a batched Cholesky and
+triangular solves), alone and with the friction solve by a batched LU as well (the closed loop as it was);
+the library solve alone; the physics substeps' scan unrolled; without a stage (explicit friction instead
+of the split's mass-matrix pass; the ideal profile; semi-implicit Euler instead of RK4); a bare
+``mjx.step`` loop, sparse and dense; ``mjx.forward`` alone.
 
     python sweeps/profile_step.py --batch 16384 65536 --steps 400 --hlo --out runs/profile_step.json
 
@@ -59,30 +61,12 @@ def hlo_stats(fn, args):
     return {"fusions": len(re.findall(r"\bfusion\(", text)), "custom_calls": calls, "hlo_chars": len(text)}
 
 
-def sparse(mj_model):
-    """A copy of the model whose MJX mass matrix is sparse (MJX factorises it by its own L^T D L over the
-    tree, as C MuJoCo does, in elementwise operations, instead of a batched dense Cholesky and triangular
-    solves: MJX's default below 60 dofs)."""
+def dense(mj_model):
+    """A copy of the model whose MJX mass matrix is dense (a batched Cholesky and triangular solves per
+    evaluation: MJX's default below 60 dofs, which ``plants.put_model`` replaces by the sparse one)."""
     out = copy.deepcopy(mj_model)
-    out.opt.jacobian = mujoco.mjtJacobian.mjJAC_SPARSE
+    out.opt.jacobian = mujoco.mjtJacobian.mjJAC_DENSE
     return out
-
-
-def solve_spd3(a, b, xp=jnp):
-    """x with a x = b for symmetric positive definite 3x3 a (..., 3, 3), b (..., 3): Cholesky in closed form,
-    elementwise (no batched library call)."""
-    l11 = xp.sqrt(a[..., 0, 0])
-    l21, l31 = a[..., 1, 0] / l11, a[..., 2, 0] / l11
-    l22 = xp.sqrt(a[..., 1, 1] - l21 * l21)
-    l32 = (a[..., 2, 1] - l31 * l21) / l22
-    l33 = xp.sqrt(a[..., 2, 2] - l31 * l31 - l32 * l32)
-    y1 = b[..., 0] / l11
-    y2 = (b[..., 1] - l21 * y1) / l22
-    y3 = (b[..., 2] - l31 * y1 - l32 * y2) / l33
-    x3 = y3 / l33
-    x2 = (y2 - l32 * x3) / l22
-    x1 = (y1 - l21 * x2 - l31 * x3) / l11
-    return xp.stack([x1, x2, x3], -1)
 
 
 def patched(build, owner, name, value):
@@ -109,16 +93,10 @@ def patched(build, owner, name, value):
     return Patched(), args
 
 
-def closed_form_solve(build):
-    """The closed loop with the friction step's 3x3 solve in closed form (``solve_spd3``) instead of
-    ``linalg.solve`` (a batched LU)."""
-    def step(mass_matrix, friction, qvel, dt, xp=jnp):
-        from asmc_jax.model import friction as fr
-        tau_f = fr.friction_torque(friction, qvel, xp)
-        damping = xp.maximum(fr.friction_slope(friction, qvel, xp), 0.0)
-        return solve_spd3(mass_matrix + dt * damping[..., :, None] * xp.eye(3), -dt * tau_f, xp)
-
-    return patched(build, plants, "friction_velocity_step", step)
+def library_solve(build):
+    """The closed loop with the friction step's 3x3 solve by ``linalg.solve`` (a batched LU) instead of the
+    closed-form Cholesky (``plants.spd_solve``)."""
+    return patched(build, plants, "spd_solve", lambda a, b, xp=jnp: xp.linalg.solve(a, b[..., None])[..., 0])
 
 
 def unrolled_substeps(build):
@@ -188,12 +166,12 @@ def main():
         "explicit_friction": lambda b: closed_loop(mj_model, dataclasses.replace(base, friction="explicit"), b, "realistic"),
         "ideal_profile": lambda b: closed_loop(mj_model, base, b, "ideal"),
         "euler": lambda b: closed_loop(mj_model, dataclasses.replace(base, integrator="euler"), b, "realistic"),
-        "sparse_m": lambda b: closed_loop(sparse(mj_model), base, b, "realistic"),
-        "sparse_m_closed_form_solve": lambda b: closed_form_solve(lambda: closed_loop(sparse(mj_model), base, b, "realistic")),
-        "closed_form_solve": lambda b: closed_form_solve(lambda: closed_loop(mj_model, base, b, "realistic")),
+        "dense_m": lambda b: closed_loop(dense(mj_model), base, b, "realistic"),
+        "dense_m_library_solve": lambda b: library_solve(lambda: closed_loop(dense(mj_model), base, b, "realistic")),
+        "library_solve": lambda b: library_solve(lambda: closed_loop(mj_model, base, b, "realistic")),
         "unrolled_substeps": lambda b: unrolled_substeps(lambda: closed_loop(mj_model, base, b, "realistic")),
         "bare_mjx_step": lambda b: bare(mj_model, base, b),
-        "bare_mjx_step_sparse_m": lambda b: bare(sparse(mj_model), base, b),
+        "bare_mjx_step_dense_m": lambda b: bare(dense(mj_model), base, b),
         "mjx_forward_x4": lambda b: bare(mj_model, base, b, forward_only=True),
     }
     chosen = args.variants or list(variants)

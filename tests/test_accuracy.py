@@ -112,12 +112,15 @@ def test_tiny_run_reference_matches_c_engine_and_float32_twin(tmp_path, mj_model
     for k, v in rec["reference"][0]["stats"].items():
         assert v == pytest.approx(c_stats[k], rel=1e-4, abs=1e-12), k
     # float32 against float64: round-off, except in tau_tv, the torque's total variation, where the
-    # controller's switching amplifies it (seen: 1.3% on the median; 5e-5 at most elsewhere)
+    # controller's switching amplifies it (seen on the median of these 3 runs: 1.4% with MJX's dense mass
+    # matrix, 3.2% with the sparse one; 5e-5 at most elsewhere)
     rel = rec["rows"][0]["rel"]
     assert max(abs(v) for k, v in rel.items() if not k.startswith("tau_tv")) < 1e-4
-    assert max(abs(v) for k, v in rel.items() if k.startswith("tau_tv")) < acc.TOLERANCE
-    # the reference's own twin sets the float32 floor (nothing outside 2% here) and is no candidate
-    assert rec["floor"] == setting and rec["excluded"] == {"ideal": []} and rec["chosen"] is None
+    # what the reference's own twin does not reproduce within the tolerance is left out of the judgement,
+    # only that, and here only tau_tv; the twin sets the float32 floor and is no candidate
+    outside = [k for k, v in rel.items() if abs(v) > acc.TOLERANCE]
+    assert all(k.startswith("tau_tv") for k in outside)
+    assert rec["floor"] == setting and rec["excluded"] == {"ideal": outside} and rec["chosen"] is None
     on_disk = json.loads((tmp_path / "accuracy.json").read_text())
     text = (tmp_path / "accuracy.md").read_text()
     assert on_disk["floor"] == setting and "| euler 1 ms implicit | ideal | 1 (1) |" in text and "the floor" in text

@@ -1,5 +1,6 @@
 """Plant perturbations and the fault, checked against the analytic model with scaled parameters."""
 
+import copy
 import dataclasses
 
 import jax
@@ -80,3 +81,50 @@ def test_implicit_friction_force_is_exact(mj_model):
     qfrc, damping = plants.friction_forces(fr.TABLE2, w, "implicit", xp=np)
     np.testing.assert_allclose(qfrc - damping * w, -fr.friction_torque(fr.TABLE2, w, xp=np), rtol=1e-12, atol=1e-15)
     assert np.all(damping >= 0)
+
+
+def test_spd_solve_matches_lapack_in_both_engines():
+    """The closed-form Cholesky solve against LAPACK's LU (numpy), float64, for well- and ill-conditioned
+    symmetric positive definite 3x3 systems like (M + dt D) of the friction step."""
+    rng = np.random.default_rng(7)
+    a = rng.normal(size=(64, 3, 3))
+    a = a @ np.swapaxes(a, -1, -2) + np.diag([1e-4, 1e-2, 1.0])  # conditioning up to ~1e5
+    b = rng.normal(size=(64, 3))
+    want = np.linalg.solve(a, b[..., None])[..., 0]
+    np.testing.assert_allclose(plants.spd_solve(a, b, np), want, rtol=1e-9, atol=1e-12)
+    with jax.enable_x64(True):
+        got = np.asarray(plants.spd_solve(jnp.asarray(a), jnp.asarray(b)))
+    np.testing.assert_allclose(got, want, rtol=1e-9, atol=1e-12)
+
+
+def test_closed_loop_calls_no_library_kernel(mj_model):
+    """The MJX closed loop lowers to no custom call (no batched LAPACK / cuSOLVER factorisation or solve):
+    on the CPU, jaxlib's batched LAPACK kernels split a large batch over the thread pool that the calling
+    program occupies and never return (a chunk of 25,000 hung), and on a GPU each would be a library kernel
+    between the fused ones. The MJCF asking for a dense mass matrix brings MJX's Cholesky back."""
+    from asmc_jax.control import controller
+    from asmc_jax.drivers.mjx import MJXDriver
+    from asmc_jax.scenario.scenarios import sample_batch
+    from asmc_jax.sim import metrics
+    from asmc_jax.sim.scan import rollout
+    from asmc_jax.sim.step import SimConfig
+
+    sim = SimConfig(horizon=0.002, integrator="euler")  # Euler factorises M as RK4 does, in a smaller program
+
+    def lowered(model):
+        driver = MJXDriver(model, sim)
+        host = driver.host_plants(plants.plant_batch(model, sample_batch(jax.random.key(0), 4, profile="realistic")))
+        params = driver._params(driver.put_plants(host), controller.paper_gains())
+        carry0 = driver.initial_carry(host)
+
+        def one(p, plant):
+            carry, _ = rollout(dataclasses.replace(p, plant=plant), sim, carry0, driver.ref)
+            return metrics.finalize(carry.acc, sim)["ep_max"]
+
+        fn = jax.jit(lambda p: jax.vmap(one, in_axes=(None, 0))(dataclasses.replace(p, plant=None), p.plant))
+        return fn.lower(params).as_text()
+
+    assert "custom_call" not in lowered(mj_model)
+    dense = copy.deepcopy(mj_model)
+    dense.opt.jacobian = mujoco.mjtJacobian.mjJAC_DENSE
+    assert "lapack_spotrf_ffi" in lowered(dense)

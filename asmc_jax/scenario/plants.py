@@ -167,11 +167,18 @@ INTEGRATORS = {
 
 def put_model(model: mujoco.MjModel) -> mjx.Model:
     """The MJX (JAX implementation) version of a configured ``MjModel``, without the passive-force stages
-    where the model has no passive forces (``unused_passive``)."""
-    flags = unused_passive(model)
-    if flags:
-        model = copy.deepcopy(model)
-        model.opt.disableflags |= flags
+    where the model has no passive forces (``unused_passive``), and with a sparse mass matrix unless the
+    model asks for a dense one (``<option jacobian="dense"/>``).
+
+    Sparse: MJX factorises M by its own L^T D L over the kinematic tree, as C MuJoCo always does, in
+    elementwise operations that fuse with their neighbours. Dense (MJX's default below 60 dofs) calls a
+    batched Cholesky and two triangular solves per evaluation, library kernels between the fused ones: 8
+    Cholesky factorisations and 16 solves per control step under RK4. With no constraints, the option
+    changes nothing else in either engine."""
+    model = copy.deepcopy(model)
+    model.opt.disableflags |= unused_passive(model)
+    if model.opt.jacobian == mujoco.mjtJacobian.mjJAC_AUTO:
+        model.opt.jacobian = mujoco.mjtJacobian.mjJAC_SPARSE
     with quiet_import():
         return mjx.put_model(model, impl="jax")
 
@@ -206,7 +213,29 @@ def friction_velocity_step(mass_matrix, friction: fr.FrictionParams, qvel, dt, x
     tau_f = fr.friction_torque(friction, qvel, xp)
     damping = xp.maximum(fr.friction_slope(friction, qvel, xp), 0.0)
     lhs = mass_matrix + dt * damping[..., :, None] * xp.eye(3)
-    return xp.linalg.solve(lhs, -dt * tau_f[..., None])[..., 0]
+    return spd_solve(lhs, -dt * tau_f, xp)
+
+
+def spd_solve(a, b, xp=jnp):
+    """x with a x = b for symmetric positive definite ``a`` (..., n, n), ``b`` (..., n), small static n.
+
+    Cholesky and the two substitutions written out elementwise (unrolled over n at trace time): one fused
+    kernel on a GPU where a batched library factorisation and solve are several launches of kernels made
+    for large matrices, and the same arithmetic in both engines (``xp`` numpy or jax.numpy).
+    """
+    n = a.shape[-1]
+    low = [[None] * n for _ in range(n)]
+    for i in range(n):
+        for j in range(i + 1):
+            acc = a[..., i, j] - sum((low[i][k] * low[j][k] for k in range(j)), xp.zeros_like(a[..., i, j]))
+            low[i][j] = xp.sqrt(acc) if i == j else acc / low[j][j]
+    y = [None] * n
+    for i in range(n):
+        y[i] = (b[..., i] - sum((low[i][k] * y[k] for k in range(i)), xp.zeros_like(b[..., i]))) / low[i][i]
+    x = [None] * n
+    for i in reversed(range(n)):
+        x[i] = (y[i] - sum((low[k][i] * x[k] for k in range(i + 1, n)), xp.zeros_like(b[..., i]))) / low[i][i]
+    return xp.stack(x, axis=-1)
 
 
 def mjx_substep(model: mjx.Model, friction: fr.FrictionParams, data: mjx.Data, tau_a, mode: str) -> mjx.Data:
