@@ -105,24 +105,16 @@ def test_closed_loop_calls_no_library_kernel(mj_model):
     from asmc_jax.control import controller
     from asmc_jax.drivers.mjx import MJXDriver
     from asmc_jax.scenario.scenarios import sample_batch
-    from asmc_jax.sim import metrics
-    from asmc_jax.sim.scan import rollout
     from asmc_jax.sim.step import SimConfig
 
     sim = SimConfig(horizon=0.002, integrator="euler")  # Euler factorises M as RK4 does, in a smaller program
 
     def lowered(model):
-        driver = MJXDriver(model, sim)
+        """The program a sweep's chunk runs (``MJXDriver.submit``'s), lowered."""
+        driver = MJXDriver(model, sim, programs=None)
         host = driver.host_plants(plants.plant_batch(model, sample_batch(jax.random.key(0), 4, profile="realistic")))
         params = driver._params(driver.put_plants(host), controller.paper_gains())
-        carry0 = driver.initial_carry(host)
-
-        def one(p, plant):
-            carry, _ = rollout(dataclasses.replace(p, plant=plant), sim, carry0, driver.ref)
-            return metrics.finalize(carry.acc, sim)["ep_max"]
-
-        fn = jax.jit(lambda p: jax.vmap(one, in_axes=(None, 0))(dataclasses.replace(p, plant=None), p.plant))
-        return fn.lower(params).as_text()
+        return driver._fn(False, True, False).lower(params, driver.initial_carry(host), driver.ref).as_text()
 
     assert "custom_call" not in lowered(mj_model)
     dense = copy.deepcopy(mj_model)
