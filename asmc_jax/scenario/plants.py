@@ -171,10 +171,11 @@ def put_model(model: mujoco.MjModel) -> mjx.Model:
     model asks for a dense one (``<option jacobian="dense"/>``).
 
     Sparse: MJX factorises M by its own L^T D L over the kinematic tree, as C MuJoCo always does, in
-    elementwise operations that fuse with their neighbours. Dense (MJX's default below 60 dofs) calls a
-    batched Cholesky and two triangular solves per evaluation, library kernels between the fused ones: 8
-    Cholesky factorisations and 16 solves per control step under RK4. With no constraints, the option
-    changes nothing else in either engine."""
+    elementwise operations. Dense (MJX's default below 60 dofs) calls a batched Cholesky and two triangular
+    solves per evaluation (8 and 16 per control step under RK4), library kernels: on the CPU jaxlib's
+    batched LAPACK splits a large batch over the thread pool its caller occupies and hangs (chunks of
+    25,000 did); on a GPU each is a kernel of its own between the fused ones. With no constraints, the
+    option changes nothing else in either engine."""
     model = copy.deepcopy(model)
     model.opt.disableflags |= unused_passive(model)
     if model.opt.jacobian == mujoco.mjtJacobian.mjJAC_AUTO:
@@ -219,9 +220,9 @@ def friction_velocity_step(mass_matrix, friction: fr.FrictionParams, qvel, dt, x
 def spd_solve(a, b, xp=jnp):
     """x with a x = b for symmetric positive definite ``a`` (..., n, n), ``b`` (..., n), small static n.
 
-    Cholesky and the two substitutions written out elementwise (unrolled over n at trace time): one fused
-    kernel on a GPU where a batched library factorisation and solve are several launches of kernels made
-    for large matrices, and the same arithmetic in both engines (``xp`` numpy or jax.numpy).
+    Cholesky and the two substitutions written out elementwise (unrolled over n at trace time), so that the
+    closed loop calls no library kernel (see ``put_model``), with the same arithmetic in both engines
+    (``xp`` numpy or jax.numpy).
     """
     n = a.shape[-1]
     low = [[None] * n for _ in range(n)]
