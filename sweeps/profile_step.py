@@ -36,9 +36,7 @@ from asmc_jax.drivers.mjx import MJXDriver
 from asmc_jax.model import robot
 from asmc_jax.model.robot import quiet_import
 from asmc_jax.scenario import plants, scenarios
-from asmc_jax.sim import metrics
 from asmc_jax.sim import step as step_module
-from asmc_jax.sim.scan import rollout
 from asmc_jax.sim.step import SimConfig
 
 with quiet_import():
@@ -112,18 +110,13 @@ def unrolled_substeps(build):
 
 
 def closed_loop(mj_model, sim, batch, profile):
-    driver = MJXDriver(mj_model, sim)
+    """The program a sweep's chunk runs (``MJXDriver.submit``'s: the rollout and its metrics), not kept on
+    disk, so that every variant is traced here."""
+    driver = MJXDriver(mj_model, sim, programs=None)
     drawn = scenarios.sample_batch(jax.random.key(0), batch, profile=profile)
     host = driver.host_plants(plants.plant_batch(mj_model, drawn, np.float32))
     params = driver._params(driver.put_plants(host), controller.paper_gains())
-    carry0 = driver.initial_carry(host)
-
-    def one(p, plant):
-        carry, _ = rollout(dataclasses.replace(p, plant=plant), sim, carry0, driver.ref)
-        return metrics.finalize(carry.acc, sim)["ep_max"]
-
-    fn = jax.jit(lambda p: jax.vmap(one, in_axes=(None, 0))(dataclasses.replace(p, plant=None), p.plant))
-    return fn, (params,)
+    return driver._fn(False, True, False), (params, driver.initial_carry(host), driver.ref)
 
 
 def bare(mj_model, sim, batch, forward_only=False):
@@ -178,6 +171,7 @@ def main():
     dev = jax.devices()[0]
     record = {"device": f"{dev.platform}: {dev.device_kind}", "steps": args.steps, "xla_flags": os.environ.get("XLA_FLAGS", ""),
               "results": []}
+
     def save():
         with open(args.out + ".tmp", "w") as f:
             json.dump(record, f, indent=1)
