@@ -17,7 +17,8 @@ from __future__ import annotations
 import argparse
 import sys
 
-from asmc_jax import __version__, arguments, compile_cache
+from asmc_jax import __version__, compile_cache
+from asmc_jax.commands import arguments
 from asmc_jax.errors import InputError
 from asmc_jax.experiments import (
     accuracy,

@@ -222,7 +222,7 @@ def test_conflicting_or_unknown_input_is_one_line(tmp_path, capsys, argv, needle
 
 
 def test_typed_control_period_against_the_scenarios(tmp_path, capsys):
-    from asmc_jax import arguments
+    from asmc_jax.commands import arguments
     from asmc_jax.scenario import scenarios
 
     s = tmp_path / "s.json"
@@ -238,7 +238,7 @@ def test_typed_control_period_against_the_scenarios(tmp_path, capsys):
 
 
 def test_gains_by_name():
-    from asmc_jax import arguments
+    from asmc_jax.commands import arguments
 
     ref = json.loads((ROOT / "tuning" / "gains" / "tuned.json").read_text())
     gains = arguments.gains_from_args(cli.build_parser().parse_args(["validate", "--gains", "tuned"])).to_json()
@@ -248,7 +248,8 @@ def test_gains_by_name():
 
 
 def test_config_by_name():
-    from asmc_jax import arguments, tuning
+    from asmc_jax import tuning
+    from asmc_jax.commands import arguments
 
     args = cli.build_parser().parse_args(["tune", "--config", "smoke", "--seed", "7"])
     cfg = arguments.tune_config(args, "tune")

@@ -365,7 +365,7 @@ EXAMPLE = "asmc accuracy --n 256 --horizon 10 --out runs/accuracy"
 
 
 def add_arguments(parser) -> None:
-    from asmc_jax import arguments as a
+    from asmc_jax.commands import arguments as a
 
     a.add_out(parser, COMMAND, "accuracy.json, accuracy.md, metrics.npz, parts/")
     parser.add_argument("--n", type=int, default=256, help="number of sampled scenarios")
@@ -389,7 +389,7 @@ def add_arguments(parser) -> None:
 
 
 def main(args) -> int:
-    from asmc_jax import arguments as a
+    from asmc_jax.commands import arguments as a
     from asmc_jax.model import robot
 
     a.check_min(COMMAND, args, ("n",))

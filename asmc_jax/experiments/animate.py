@@ -227,7 +227,7 @@ def add_arguments(parser) -> None:
 
 
 def main(args) -> int:
-    from asmc_jax import arguments as a
+    from asmc_jax.commands import arguments as a
     from asmc_jax.errors import InputError
 
     try:

@@ -240,7 +240,7 @@ EXAMPLE = ("asmc bench --batch 1024 4096 --steps 1000 --profiles ideal realistic
 
 
 def add_arguments(parser) -> None:
-    from asmc_jax import arguments as a
+    from asmc_jax.commands import arguments as a
 
     a.add_out(parser, COMMAND, "bench.json")
     parser.add_argument("--batch", type=int, nargs="+", default=[1024], metavar="N",
@@ -271,7 +271,7 @@ def add_arguments(parser) -> None:
 
 
 def bench_tuning(args, model) -> dict:
-    from asmc_jax import arguments as a
+    from asmc_jax.commands import arguments as a
     from asmc_jax.tuning.benchmark import measure_all
 
     cfg = a.tune_config(args, COMMAND)
@@ -288,7 +288,7 @@ def bench_tuning(args, model) -> dict:
 
 
 def main(args) -> int:
-    from asmc_jax import arguments as a
+    from asmc_jax.commands import arguments as a
     from asmc_jax.model import robot
 
     a.check_min(COMMAND, args, ("batch", "steps", "grad_batch", "c_batch"))

@@ -99,14 +99,14 @@ EXAMPLE = "asmc convergence --integrator rk4 --substeps 2"
 
 
 def add_arguments(parser) -> None:
-    from asmc_jax import arguments as a
+    from asmc_jax.commands import arguments as a
 
     a.add_out(parser, COMMAND, "convergence.json, convergence.md")
     a.add_sim(parser)
 
 
 def main(args) -> int:
-    from asmc_jax import arguments as a
+    from asmc_jax.commands import arguments as a
     from asmc_jax.model import robot
 
     sim = a.sim_from_args(args)

@@ -151,7 +151,7 @@ EXAMPLE = "asmc envelope --n 256 --controllers asmc smc ctc --profiles ideal rea
 
 
 def add_arguments(parser) -> None:
-    from asmc_jax import arguments as a
+    from asmc_jax.commands import arguments as a
     from asmc_jax.control.controller import CONTROLLERS
 
     a.add_out(parser, COMMAND, "results.npz, summary.json, envelope.png")
@@ -169,7 +169,7 @@ def add_arguments(parser) -> None:
 
 
 def main(args) -> int:
-    from asmc_jax import arguments as a
+    from asmc_jax.commands import arguments as a
     from asmc_jax.model import robot
 
     a.check_min(COMMAND, args, ("n", "chunk_size"))

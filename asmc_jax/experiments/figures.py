@@ -194,7 +194,7 @@ def figures(out_dir, run_dir=None, tune_report=None, log=print, sweep=None, enve
 
 
 def add_arguments(parser) -> None:
-    from asmc_jax import arguments as a
+    from asmc_jax.commands import arguments as a
 
     a.add_out(parser, COMMAND, "the figures and manifest.json (docs/figures for the committed ones)")
     parser.add_argument("--from", dest="source", default=None, metavar="DIR",
@@ -215,7 +215,7 @@ def add_arguments(parser) -> None:
 
 
 def main(args) -> int:
-    from asmc_jax import arguments as a
+    from asmc_jax.commands import arguments as a
     from asmc_jax.errors import InputError
 
     source = args.source

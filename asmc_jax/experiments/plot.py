@@ -69,7 +69,7 @@ def plot(runs, out=None, log=print) -> list[Path]:
 
 
 def main(args) -> int:
-    from asmc_jax import arguments as a
+    from asmc_jax.commands import arguments as a
     from asmc_jax.errors import InputError
 
     try:

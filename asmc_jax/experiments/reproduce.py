@@ -358,7 +358,7 @@ EXAMPLE = "asmc reproduce --out runs/reproduce --realistic"
 
 
 def add_arguments(parser) -> None:
-    from asmc_jax import arguments as a
+    from asmc_jax.commands import arguments as a
 
     a.add_out(parser, COMMAND, "metrics.json, report.md, <case>_<engine>.npz, figures/")
     a.add_gains(parser)
@@ -374,7 +374,7 @@ def add_arguments(parser) -> None:
 
 
 def main(args) -> int:
-    from asmc_jax import arguments as a
+    from asmc_jax.commands import arguments as a
     from asmc_jax.model import robot
     from asmc_jax.scenario import scenarios
 

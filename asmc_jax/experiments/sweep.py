@@ -529,7 +529,7 @@ EXAMPLE = "asmc sweep --n 10000 --seed 1 --profile realistic"
 
 
 def add_arguments(parser) -> None:
-    from asmc_jax import arguments as a
+    from asmc_jax.commands import arguments as a
 
     a.add_out(parser, COMMAND, "sweep.json, chunks/, results.<format>, summary.json, resources.json, figures/")
     parser.add_argument("--n", type=int, default=1000, help="number of sampled scenarios (not with --scenarios)")
@@ -551,7 +551,7 @@ def add_arguments(parser) -> None:
 
 
 def main(args) -> int:
-    from asmc_jax import arguments as a
+    from asmc_jax.commands import arguments as a
     from asmc_jax.model import robot
     from asmc_jax.scenario import scenarios
 

@@ -136,7 +136,7 @@ EXAMPLE = "asmc validate --gains tuned --scenarios paper --engine both --profile
 
 
 def add_arguments(parser) -> None:
-    from asmc_jax import arguments as a
+    from asmc_jax.commands import arguments as a
 
     a.add_out(parser, COMMAND, "metrics.json (and <name>_<engine>.npz with --save-series)")
     a.add_gains(parser)
@@ -150,7 +150,7 @@ def add_arguments(parser) -> None:
 
 
 def main(args) -> int:
-    from asmc_jax import arguments as a
+    from asmc_jax.commands import arguments as a
     from asmc_jax.model import robot
     from asmc_jax.scenario import scenarios
 

@@ -18,7 +18,7 @@ EXAMPLE = "asmc scenarios --n 100 --seed 0 --out scenarios.json"
 
 
 def add_arguments(parser) -> None:
-    from asmc_jax import arguments as a
+    from asmc_jax.commands import arguments as a
 
     parser.add_argument("--n", type=int, required=True, help="number of scenarios")
     parser.add_argument("--out", required=True, metavar="FILE", help="scenario JSON file to write")
@@ -31,7 +31,7 @@ def add_arguments(parser) -> None:
 def main(args) -> int:
     import jax
 
-    from asmc_jax import arguments as a
+    from asmc_jax.commands import arguments as a
     from asmc_jax.scenario import scenarios
 
     cfg = a.sampling_from_args(args)

@@ -330,7 +330,7 @@ EXAMPLE = "asmc tune-cmaes --config smoke --generations 20 --compare runs/tune"
 
 
 def add_arguments(parser) -> None:
-    from asmc_jax import arguments as a
+    from asmc_jax.commands import arguments as a
 
     a.add_config(parser)
     a.add_out(parser, COMMAND, "cmaes.json, gains.json, checkpoint.npz, loss_vs_rollouts.png")
@@ -349,7 +349,7 @@ def add_arguments(parser) -> None:
 
 
 def main(args) -> int:
-    from asmc_jax import arguments as a
+    from asmc_jax.commands import arguments as a
     from asmc_jax.errors import InputError
     from asmc_jax.model import robot
 

@@ -554,7 +554,7 @@ EXAMPLE = "asmc tune --config smoke --out runs/tune"
 
 
 def add_arguments(parser) -> None:
-    from asmc_jax import arguments as a
+    from asmc_jax.commands import arguments as a
 
     a.add_config(parser)
     a.add_out(parser, COMMAND, "gains.json, last_gains.json, history.json, checkpoint.npz, loss.png")
@@ -576,7 +576,7 @@ def add_arguments(parser) -> None:
 def main(args) -> int:
     import json
 
-    from asmc_jax import arguments as a
+    from asmc_jax.commands import arguments as a
     from asmc_jax.model import robot
 
     cfg = a.tune_config(args, COMMAND)

@@ -253,7 +253,7 @@ EXAMPLE = "asmc tune-report --gains tuned mine=runs/tune/gains.json --n 64"
 
 
 def add_arguments(parser) -> None:
-    from asmc_jax import arguments as a
+    from asmc_jax.commands import arguments as a
     from asmc_jax import data
 
     parser.add_argument("--gains", nargs="+", required=True, metavar="[LABEL=]FILE|NAME",
@@ -290,7 +290,7 @@ def gains_sets(items) -> dict[str, Gains]:
 
 
 def main(args) -> int:
-    from asmc_jax import arguments as a
+    from asmc_jax.commands import arguments as a
     from asmc_jax.errors import InputError
     from asmc_jax.model import robot
 
