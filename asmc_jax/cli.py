@@ -20,7 +20,7 @@ import sys
 from asmc_jax import __version__, compile_cache
 from asmc_jax.commands import arguments
 from asmc_jax.errors import InputError
-from asmc_jax.experiments import (
+from asmc_jax.commands import (
     accuracy,
     animate,
     bench,
@@ -29,15 +29,17 @@ from asmc_jax.experiments import (
     figures,
     plot,
     reproduce,
+    scenarios,
     sweep,
+    tune,
+    tune_cmaes,
+    tune_report,
     validate,
 )
-from asmc_jax.scenario import draw
-from asmc_jax.tuning import cmaes, gradient, report
 
 #: The commands, in the order ``asmc --help`` lists them.
-COMMAND_MODULES = (reproduce, validate, plot, animate, figures, sweep, envelope, bench, convergence, accuracy, draw,
-                   gradient, cmaes, report)
+COMMAND_MODULES = (reproduce, validate, plot, animate, figures, sweep, envelope, bench, convergence, accuracy, scenarios,
+                   tune, tune_cmaes, tune_report)
 
 
 class HelpFormatter(argparse.ArgumentDefaultsHelpFormatter, argparse.RawDescriptionHelpFormatter):
