@@ -72,11 +72,29 @@ class SimConfig:
     settle_time: float = 1.0
     phase2_window: tuple[float, float] = (4.0, 10.0)
 
+    #: The most control samples one run may take (horizon / control period): 10^6 is 1,000 s at the 1 ms
+    #: default, 100 times the paper's run. The reference table and the recorded series grow with it, so a
+    #: larger run (a typo such as horizon 1e12 or control_period 1e-300) is refused before allocating.
+    #: (A class constant, not a field: it has no annotation.)
+    MAX_CONTROL_STEPS = 1_000_000
+
+    @staticmethod
+    def check_steps(horizon, control_period, where: str = "sim") -> None:
+        """horizon / control_period at most ``MAX_CONTROL_STEPS``, else a one-line error naming ``where``;
+        values that are not positive finite numbers are left to the other checks."""
+        ok = all(isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x) and x > 0
+                 for x in (horizon, control_period))
+        if ok and horizon / control_period > SimConfig.MAX_CONTROL_STEPS * (1 + 1e-9):
+            raise InputError(f"{where}: horizon {horizon:g} s / control_period {control_period:g} s = "
+                             f"{horizon / control_period:.3g} control steps; at most {SimConfig.MAX_CONTROL_STEPS:,} "
+                             "(MAX_CONTROL_STEPS) per run")
+
     def __post_init__(self):
         for name in ("horizon", "control_period", "max_joint_angle", "max_joint_speed"):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value) or value <= 0:
                 raise InputError(f"sim.{name}: must be a finite number > 0, got {value!r}")
+        self.check_steps(self.horizon, self.control_period)
         if isinstance(self.physics_substeps, bool) or not isinstance(self.physics_substeps, int) or self.physics_substeps < 1:
             raise InputError(f"sim.physics_substeps: must be an integer >= 1, got {self.physics_substeps!r}")
         if not isinstance(self.integrator, str) or self.integrator not in plants.INTEGRATORS:
@@ -235,7 +253,7 @@ def control_step(params: Params, sim: SimConfig, carry: Carry, x: RefSample, rec
     if record:
         out = dict(t=x.t, q=q, qd=qd, qdd=qdd_mean, q_des=x.q, qd_des=x.qd, qdd_des=x.qdd, p=p, p_des=x.p, v=v,
                    v_des=x.v, acc=a, acc_des=x.acc, phi=jnp.sum(q), phi_des=x.phi, tau_c=tau_c, tau_a=tau_a,
-                   z_hat=carry.ctrl.z_hat, q_meas=q_meas, qd_meas=qd_seen, tau_cmd=tau_cmd, saturated=saturated)
+                   z_hat=carry.ctrl.z_hat, q_meas=q_meas, qd_meas=qd_seen, tau_cmd=tau_cmd)
     return Carry(data=data_next, ctrl=ctrl, acc=acc, iface=istate), out
 
 
