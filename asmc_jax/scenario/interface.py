@@ -124,12 +124,6 @@ def check_profile(profile, where: str) -> str:
     return profile
 
 
-def check_seed(seed, where: str) -> int:
-    if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or not 0 <= seed < 2**32:
-        raise InputError(f"{where}: field 'seed' must be an integer in [0, 2^32), got {seed!r}")
-    return int(seed)
-
-
 def name_seed(name: str) -> int:
     """Default seed of a scenario: CRC-32 of its name (deterministic, and distinct names draw independent noise)."""
     return zlib.crc32(name.encode())
@@ -198,6 +192,10 @@ def params_batch(values: list[dict] | dict, seeds, dtype=np.float32) -> Interfac
 def resolve_sim(sim, scenarios):
     """``sim`` with the control period the scenarios name (all alike), or ``sim`` when none names one; a
     scenario whose delay is as long as the run is an error."""
+    for sc in scenarios:  # a scenario's own period, checked (``sim.check_steps``) before a time grid is built from it
+        period = sc.interface_values()["control_period"]
+        if period is not None:
+            sim.check_steps(sim.horizon, period, f"scenario {sc.name!r}")
     periods = {s.interface_values()["control_period"] for s in scenarios} - {None}
     if len(periods) > 1:
         raise InputError(f"scenarios: field 'control_period' differs between scenarios ({sorted(periods)} s); "

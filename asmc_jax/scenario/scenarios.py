@@ -28,9 +28,12 @@ import dataclasses
 import math
 from pathlib import Path
 
+import jax
+import jax.numpy as jnp
 import numpy as np
 
 from asmc_jax.errors import InputError
+from asmc_jax.io import read_json_input, write_json_atomic
 from asmc_jax.scenario import interface
 
 VECTOR_FIELDS = ("lambda", "mass_scale", "com_scale", "inertia_scale")
@@ -41,6 +44,31 @@ ALL_FIELDS = ("name",) + VECTOR_FIELDS + SCALAR_FIELDS + INTERFACE_FIELDS
 
 class ScenarioError(InputError):
     """A scenario or scenario file is malformed; the message names the scenario and the field."""
+
+
+#: Seeds (of a scenario's noise, of sampled scenarios, of tuning batches): integers in [0, 2^32).
+#: jax.random.key takes these exactly whether float64 is on or off; with it off, a larger seed would be cut
+#: to its low 32 bits (2^32 would draw what 0 draws), and beyond the int64 range it does not convert at all.
+SEED_LIMIT = 2**32
+
+
+def seed_error(seed) -> str | None:
+    """Why ``seed`` is not a seed (an integer in [0, 2^32), ``SEED_LIMIT``), or None where it is one."""
+    if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)):
+        return f"must be an integer in [0, 2^32), got {seed!r}"
+    if 0 <= seed < SEED_LIMIT:
+        return None
+    digits = str(seed)  # a huge integer shown by its first digits and its length
+    shown = digits if len(digits) <= 24 else f"{digits[:12]}... ({len(digits)} digits)"
+    return f"must be an integer in [0, 2^32), got {shown}"
+
+
+def check_seed(seed, where: str) -> int:
+    """``seed`` as an int, or a one-line error ``"{where}: must be an integer in [0, 2^32), got ..."``."""
+    error = seed_error(seed)
+    if error is not None:
+        raise InputError(f"{where}: {error}")
+    return int(seed)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -93,7 +121,10 @@ class Scenario:
                 raise ScenarioError(f"{where}: unknown interface field(s) {unknown}; allowed: {list(interface.FIELDS)}")
             checked = tuple(sorted((k, interface.check_field(k, v, where)) for k, v in items.items()))
             if self.seed is not None:
-                object.__setattr__(self, "seed", interface.check_seed(self.seed, where))
+                error = seed_error(self.seed)
+                if error is not None:
+                    raise ScenarioError(f"{where}: field 'seed' {error}")
+                object.__setattr__(self, "seed", int(self.seed))
         except ScenarioError:
             raise
         except InputError as exc:
@@ -185,8 +216,6 @@ def load_scenarios(source: str | Path) -> list[Scenario]:
     """Scenarios from a JSON file, or the paper's three cases for the name ``paper``."""
     if str(source) == "paper":
         return paper_cases()
-    from asmc_jax.io import read_json_input
-
     path = Path(source)
     data = read_json_input(path, "scenarios", ScenarioError)
     if not isinstance(data, list) or not data:
@@ -200,8 +229,6 @@ def load_scenarios(source: str | Path) -> list[Scenario]:
 
 
 def save_scenarios(scenarios: list[Scenario], path: str | Path) -> None:
-    from asmc_jax.io import write_json_atomic
-
     write_json_atomic(path, [s.to_json() for s in scenarios])
 
 
@@ -318,9 +345,6 @@ def sample_batch(key, n: int, cfg: SamplingConfig = SamplingConfig(), prefix: st
     a sweep can be drawn on its own and equals the same slice of a larger draw. Each gets the interface
     ``profile`` and its own noise ``seed``, a 32-bit draw from its own key.
     """
-    import jax
-    import jax.numpy as jnp
-
     if isinstance(n, bool) or not isinstance(n, int) or n < 1:
         raise ScenarioError(f"sampling: n must be an integer >= 1, got {n!r}")
 
