@@ -1,3 +1,46 @@
-"""Placeholder: re-exports the command from its old library module until it moves here."""
+"""``asmc reproduce``: the paper's simulation study in MJX and C MuJoCo (``experiments.reproduce``)."""
 
-from asmc_jax.experiments.reproduce import COMMAND, DESCRIPTION, EXAMPLE, HELP, add_arguments, main  # noqa: F401
+from __future__ import annotations
+
+from pathlib import Path
+
+from asmc_jax.commands import arguments as a
+from asmc_jax.experiments import reproduce
+from asmc_jax.model import robot
+from asmc_jax.scenario import scenarios
+
+COMMAND = "reproduce"
+HELP = "the paper's three cases (Section 5) in MJX and C MuJoCo: metrics, report, figures"
+DESCRIPTION = """\
+The paper's simulation study (Truc et al. 2022, Section 5) with MuJoCo MJX as
+the plant: the three cases (or a scenario file) in one vmapped MJX rollout and
+again in standard C MuJoCo with the same controller code. Writes metrics.json,
+report.md (our metrics beside the paper's), <case>_<engine>.npz time series and
+figures/. With --realistic, the cases also run under the realistic interface
+profile in both engines, and the ablation (each imperfection alone, MJX)."""
+EXAMPLE = "asmc reproduce --out runs/reproduce --realistic"
+
+
+def add_arguments(parser) -> None:
+    a.add_out(parser, COMMAND, "metrics.json, report.md, <case>_<engine>.npz, figures/")
+    a.add_gains(parser)
+    a.add_scenarios(parser)
+    parser.add_argument("--realistic", action="store_true",
+                        help="also run the cases under the realistic interface profile (both engines) beside the "
+                             "ideal ones, and the ablation (each imperfection alone, MJX)")
+    a.add_controller(parser)
+    a.add_precision(parser, "float64", "case 1's sub-micrometre errors sit at float32 round-off, and on a CPU "
+                                       "float64 costs no time (C MuJoCo is always float64)")
+    parser.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
+    a.add_sim(parser)
+
+
+def main(args) -> int:
+    sim = a.sim_from_args(args)
+    model = robot.load_model(args.model)
+    cases = scenarios.load_scenarios(args.scenarios)
+    gains = a.gains_from_args(args)
+    sim = a.resolve_sim(args, sim, cases)
+    reproduce.reproduce(Path(args.out), model, cases, gains, sim, figures=not args.no_figures, log=a.log,
+                        precision=args.precision, profile="realistic" if args.realistic else None)
+    return 0

@@ -1,3 +1,44 @@
-"""Placeholder: re-exports the command from its old library module until it moves here."""
+"""``asmc validate``: any gains on any scenarios in MJX and/or C MuJoCo (``experiments.validate``)."""
 
-from asmc_jax.experiments.validate import COMMAND, DESCRIPTION, EXAMPLE, HELP, add_arguments, main  # noqa: F401
+from __future__ import annotations
+
+from pathlib import Path
+
+from asmc_jax.commands import arguments as a
+from asmc_jax.drivers.engines import ENGINES
+from asmc_jax.experiments import validate
+from asmc_jax.model import robot
+from asmc_jax.scenario import scenarios
+
+COMMAND = "validate"
+HELP = "any gains on any scenarios in MJX and/or standard C MuJoCo, with their agreement"
+DESCRIPTION = """\
+Runs gains (the paper's, a committed set or a file) on scenarios (the paper's
+three cases or a scenario file) in MJX, in standard C MuJoCo, or both side by
+side. Writes metrics.json (one record per scenario and engine, the schema of
+asmc reproduce) and, with both engines, their agreement per scenario: q_maxdiff
+and the relative difference of every metric."""
+EXAMPLE = "asmc validate --gains tuned --scenarios paper --engine both --profile realistic"
+
+
+def add_arguments(parser) -> None:
+    a.add_out(parser, COMMAND, "metrics.json (and <name>_<engine>.npz with --save-series)")
+    a.add_gains(parser)
+    a.add_scenarios(parser)
+    parser.add_argument("--engine", choices=ENGINES + ("both",), default="both", help="plant engine(s)")
+    a.add_profile(parser)
+    a.add_controller(parser)
+    a.add_precision(parser, "float64", "C MuJoCo is always float64")
+    parser.add_argument("--save-series", action="store_true", help="also write <name>_<engine>.npz time series")
+    a.add_sim(parser)
+
+
+def main(args) -> int:
+    sim = a.sim_from_args(args)
+    model = robot.load_model(args.model)
+    cases = a.with_profile(scenarios.load_scenarios(args.scenarios), args.profile)
+    gains = a.gains_from_args(args)
+    sim = a.resolve_sim(args, sim, cases)
+    validate.validate(Path(args.out), model, cases, gains, sim, engine=args.engine, precision=args.precision,
+                      save_series=args.save_series, log=a.log)
+    return 0

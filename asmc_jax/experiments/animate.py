@@ -13,22 +13,15 @@ matplotlib drawing and says so in one log line. Nothing is simulated again.
 from __future__ import annotations
 
 import os
+import warnings
 from pathlib import Path
 
+import mujoco
 import numpy as np
 
-COMMAND = "animate"
-HELP = "a saved run as a GIF or MP4: the arm from above following the path, with a clock and the fault"
-DESCRIPTION = """\
-Animates a saved run (<name>_<engine>.npz of asmc reproduce or asmc validate
---save-series): the arm seen from above following the desired path, the tool
-trace, a clock with the trajectory's phase and the fault's onset, and e_p(t)
-with a cursor. --out FILE.gif (Pillow) or FILE.mp4 (needs ffmpeg). --fps
-frames per second of the clip, --speed simulated seconds per clip second;
-the frame count is about horizon * fps / speed. --renderer mujoco uses
-MuJoCo's renderer where an OpenGL context exists (MUJOCO_GL=egl or osmesa),
-else falls back to the matplotlib drawing with a log line."""
-EXAMPLE = "asmc animate runs/reproduce/case3_mjx.npz --out case3.gif"
+from asmc_jax import style
+from asmc_jax.model import robot
+from asmc_jax.sim import series as sr
 
 PHASES = ((0.0, "phase 1: O to A"), (3.0, "hold at A"), (4.0, "phase 2: A to B"))
 
@@ -44,8 +37,6 @@ def frame_indices(t: np.ndarray, fps: float, speed: float) -> np.ndarray:
 
 def arm_points(q: np.ndarray, a=None) -> np.ndarray:
     """Base, joint 2, joint 3 (the wrist, p) and the tool tip in the plane, (N, 4, 2), m."""
-    from asmc_jax.model import robot
-
     a = np.asarray(robot.NOMINAL.a if a is None else a, np.float64)
     phi = np.cumsum(np.asarray(q, np.float64), axis=-1)
     steps = a[None, :, None] * np.stack([np.cos(phi), np.sin(phi)], axis=-1)  # (N, 3, 2)
@@ -65,11 +56,6 @@ class _MujocoFrames:
     """Top-view frames of the arm from MuJoCo's renderer (raises where no OpenGL context exists)."""
 
     def __init__(self, model_path=None, size=(360, 360)):
-        import mujoco
-
-        from asmc_jax.model import robot
-
-        self.mujoco = mujoco
         self.model = robot.load_model(model_path)
         self.data = mujoco.MjData(self.model)
         self.renderer = mujoco.Renderer(self.model, size[0], size[1])
@@ -80,22 +66,24 @@ class _MujocoFrames:
 
     def __call__(self, q):
         self.data.qpos[:] = q
-        self.mujoco.mj_forward(self.model, self.data)
+        mujoco.mj_forward(self.model, self.data)
         self.renderer.update_scene(self.data, camera=self.camera)
         return self.renderer.render()
 
 
 def animate(run_path, out_path, fps: float = 20.0, speed: float = 1.0, dpi: int = 80, renderer: str = "matplotlib",
-            log=print) -> dict:
+            log=lambda msg: None) -> dict:
     """Write the clip (module docstring); returns {"path", "frames", "writer", "renderer"}.
     ValueError (one line) for a bad input or an output type this machine cannot write."""
-    import matplotlib
+    import matplotlib  # heavy: loaded when a clip is drawn
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
     from matplotlib import animation
 
-    from asmc_jax import plots, style
+    # deferred: matplotlib, as above, and the figures sit above the experiments layer
+    from asmc_jax.plots import common as plot_common
+    from asmc_jax.plots import run as run_plots
 
     out_path = Path(out_path)
     kind = out_path.suffix.lower()
@@ -105,15 +93,13 @@ def animate(run_path, out_path, fps: float = 20.0, speed: float = 1.0, dpi: int 
         raise ValueError(f"--fps and --speed must be > 0, got {fps:g} and {speed:g}")
     if kind == ".mp4" and not animation.FFMpegWriter.isAvailable():
         raise ValueError("--out .mp4 needs ffmpeg, which is not installed here: give a .gif file name instead")
-    s = plots._validated(plots.read_series(run_path), plots.RUN_KEYS, optional=plots.OPTIONAL_KEYS)
+    s = sr.checked(sr.load(run_path), sr.REQUIRED, optional=sr.MEASURED)
     t, q, p, p_des = s["t"], s["q"], s["p"], s["p_des"]
-    ep = plots.position_error(s)
+    ep = run_plots.position_error(s)
     idx = frame_indices(t, fps, speed)
     pts = arm_points(q)
     frames_mj = None
     if renderer == "mujoco":
-        import warnings
-
         try:
             with warnings.catch_warnings():  # GLFW warns before failing where there is no display
                 warnings.simplefilter("ignore")
@@ -137,7 +123,7 @@ def animate(run_path, out_path, fps: float = 20.0, speed: float = 1.0, dpi: int 
         else:
             reach = float(np.max(np.linalg.norm(pts, axis=-1)))
             ax.plot(p_des[:, 0], p_des[:, 1], **style.DESIRED, label="desired path", zorder=2)
-            for name, (x, y) in plots.POINTS.items():
+            for name, (x, y) in plot_common.POINTS.items():
                 ax.plot(x, y, "o", color=style.BLACK, markersize=3, zorder=3)
                 ax.annotate(name, (x, y), xytext=(5, 4), textcoords="offset points", fontsize=9, fontweight="bold")
             (trace,) = ax.plot([], [], color=style.VERMILLION, linewidth=1.6, label="tool point p, so far", zorder=4)
@@ -161,9 +147,9 @@ def animate(run_path, out_path, fps: float = 20.0, speed: float = 1.0, dpi: int 
                             color=style.PURPLE, fontweight="bold", zorder=8)
         ax.set_title(f"{Path(run_path).stem}: top view", fontsize=10)
 
-        ax_e.semilogy(t, plots._positive(ep), color=style.VERMILLION, linewidth=0.8)
-        plots._log_limits(ax_e, ep)
-        plots._time_axis(ax_e, t, "$e_p = |p_d - p|$ (m, log)")
+        ax_e.semilogy(t, plot_common.positive(ep), color=style.VERMILLION, linewidth=0.8)
+        plot_common.log_limits(ax_e, ep)
+        plot_common.time_axis(ax_e, t, "$e_p = |p_d - p|$ (m, log)")
         if fault_t is not None and t[0] < fault_t < t[-1]:
             ax_e.axvline(fault_t, **style.FAULT, label="fault onset")
             ax_e.legend(loc="upper right", fontsize=8)
@@ -211,27 +197,3 @@ def animate(run_path, out_path, fps: float = 20.0, speed: float = 1.0, dpi: int 
     size = out_path.stat().st_size
     log(f"animate: wrote {out_path} ({len(idx)} frames at {fps:g} fps, {size / 1e6:.2f} MB, {used})")
     return {"path": out_path, "frames": len(idx), "writer": type(writer).__name__, "renderer": used, "bytes": size}
-
-
-def add_arguments(parser) -> None:
-    parser.add_argument("run", metavar="RUN.npz", help="a run's time series")
-    parser.add_argument("--out", required=True, metavar="FILE", help="the clip: FILE.gif or FILE.mp4 (ffmpeg)")
-    parser.set_defaults(out_kind="file")
-    parser.add_argument("--fps", type=float, default=20.0, help="frames per second of the clip")
-    parser.add_argument("--speed", type=float, default=1.0, metavar="X",
-                        help="simulated seconds per second of the clip (2: twice as fast, half the frames)")
-    parser.add_argument("--dpi", type=int, default=80, help="resolution: the frame is 9.6 x 4.6 inches at this dpi")
-    parser.add_argument("--renderer", choices=("matplotlib", "mujoco"), default="matplotlib",
-                        help="who draws the arm: matplotlib (any CPU) or MuJoCo's renderer (needs an OpenGL context: "
-                             "MUJOCO_GL=egl or osmesa; falls back to matplotlib without one)")
-
-
-def main(args) -> int:
-    from asmc_jax.commands import arguments as a
-    from asmc_jax.errors import InputError
-
-    try:
-        animate(args.run, args.out, fps=args.fps, speed=args.speed, dpi=args.dpi, renderer=args.renderer, log=a.log)
-    except ValueError as exc:
-        raise InputError(f"animate: {exc}") from None
-    return 0

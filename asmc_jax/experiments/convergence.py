@@ -13,7 +13,6 @@ import time
 from pathlib import Path
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 
 from asmc_jax.control.controller import paper_gains
@@ -26,23 +25,22 @@ from asmc_jax.sim.step import SimConfig
 TOLERANCE = 0.05
 
 
-def _run(model, sim, dtype):
+def _run(model, sim, precision: str):
     cases = scenarios.paper_cases()
-    np_dtype = np.float64 if dtype == jnp.float64 else np.float32
-    batch = plants.plant_batch(model, cases, np_dtype)
-    result, _ = mjx.simulate(model, batch, paper_gains("sat"), sim, dtype=dtype)
+    batch = plants.plant_batch(model, cases, np.dtype(precision))
+    result, _ = mjx.simulate(model, batch, paper_gains("sat"), sim, dtype=mjx.DTYPES[precision])
     return {c.name: {k: float(result[k][i]) for k in mt.METRICS} for i, c in enumerate(cases)}
 
 
-def convergence(out_dir: Path, model, sim: SimConfig, log=print) -> dict:
+def convergence(out_dir: Path, model, sim: SimConfig, log=lambda msg: None) -> dict:
     halved = dataclasses.replace(sim, physics_substeps=2 * sim.physics_substeps)
     runs = {}
-    for label, dtype in (("float64", jnp.float64), ("float32", jnp.float32)):
+    for label in ("float64", "float32"):
         for key, cfg in (("base", sim), ("halved", halved)):
             log(f"convergence: {label}, physics timestep {cfg.physics_timestep * 1e3:g} ms ...")
             t0 = time.perf_counter()
-            with jax.enable_x64(dtype == jnp.float64):
-                runs[(label, key)] = _run(model, cfg, dtype)
+            with jax.enable_x64(label == "float64"):
+                runs[(label, key)] = _run(model, cfg, label)
             log(f"  {time.perf_counter() - t0:.1f} s")
     rows, worst = [], 0.0
     for case in runs[("float64", "base")]:
@@ -83,33 +81,3 @@ def markdown(c: dict) -> str:
                      f"{r['change_f64']:.2%} | {r['base_f32']:.4g} | {r['halved_f32']:.4g} | {r['change_f32']:.2%} | "
                      f"{r['f32_vs_f64']:.2%} |")
     return "\n".join(lines) + "\n"
-
-
-# ---------------------------------------------------------------------------------------------------
-# The command line: ``asmc convergence`` (asmc_jax.cli)
-
-COMMAND = "convergence"
-HELP = "timestep-convergence check of the paper's cases (float64 and float32)"
-DESCRIPTION = """\
-Runs the paper's three cases with the simulation flags and again with twice the
-physics substeps (the physics timestep halved, the control period unchanged),
-in float64 and in float32. Writes convergence.json and convergence.md; a
-relative change of 5% or more of any metric in float64 fails the check."""
-EXAMPLE = "asmc convergence --integrator rk4 --substeps 2"
-
-
-def add_arguments(parser) -> None:
-    from asmc_jax.commands import arguments as a
-
-    a.add_out(parser, COMMAND, "convergence.json, convergence.md")
-    a.add_sim(parser)
-
-
-def main(args) -> int:
-    from asmc_jax.commands import arguments as a
-    from asmc_jax.model import robot
-
-    sim = a.sim_from_args(args)
-    model = robot.load_model(args.model)
-    convergence(Path(args.out), model, sim, log=a.log)
-    return 0

@@ -22,29 +22,18 @@ from __future__ import annotations
 import hashlib
 import json
 import shutil
-import subprocess
 import tempfile
 from pathlib import Path
 
-COMMAND = "figures"
-HELP = "regenerate the committed figures in docs/figures from the runs behind them, with a manifest"
-DESCRIPTION = """\
-Regenerates the figures committed under docs/figures from the folders of the
-runs behind them, without simulating: errors.png and the case 3 figures (the
-clip case3.gif too) from an asmc reproduce --realistic folder (--from DIR;
-with no folder at all the reproduction runs first, about two minutes on 2 CPU
-cores), the sweep's envelope and distribution (--sweep), the three
-controllers' envelope (--envelope), the held-out tuning figure
-(--tune-report), the tuning loss (--tune) and CMA-ES against the gradient run
-(--cmaes, with --tune). Writes manifest.json beside them: per file the command
-behind its inputs, the commit and the sha256 of its inputs."""
-EXAMPLE = "asmc figures --out docs/figures --from runs/reproduce --sweep runs/sweep --envelope runs/envelope"
+from asmc_jax.experiments import animate, reproduce
+from asmc_jax.experiments import sweep as sw
+from asmc_jax.io import git_commit, write_json_atomic
 
 #: figures copied from the reproduce folder's figures/ (drawn by reproduce.draw_figures)
 REPRODUCE_FIGURES = ("errors.png", "errors_realistic.png", "case3_profiles.png", "case3_mjx_joints.png",
                      "case3_mjx_torques.png", "case3_realistic_mjx_torques.png")
 CLIP = ("case3_mjx.npz", "case3.gif")
-#: figures copied from a sweep's plots.sweep_figures (the fault-time figure only exists when fault times vary)
+#: figures copied from a sweep's plots.sweep.sweep_figures (the fault-time figure only exists when fault times vary)
 SWEEP_FIGURES = ("sweep_envelope.png", "sweep_ep_distribution.png", "sweep_fault_time.png")
 
 
@@ -52,19 +41,8 @@ def sha256(path) -> str:
     return hashlib.sha256(Path(path).read_bytes()).hexdigest()
 
 
-def git_commit() -> str | None:
-    try:
-        out = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True, timeout=10,
-                             cwd=Path(__file__).resolve().parent)
-        return out.stdout.strip() or None
-    except (OSError, subprocess.SubprocessError):
-        return None
-
-
 def _reproduce_figures(out_dir: Path, run_dir: Path, log) -> tuple[dict, dict]:
     """errors.png, the case 3 figures and the clip from a reproduce --realistic folder; (entries, its sim)."""
-    from asmc_jax.experiments import animate, reproduce
-
     meta = run_dir / "metrics.json"
     if not meta.is_file() or "realistic" not in json.loads(meta.read_text()):
         raise ValueError(f"{str(run_dir)!r} is not an asmc reproduce --realistic folder (its metrics.json has no "
@@ -95,31 +73,33 @@ def _record(folder: Path, name: str, what: str) -> dict:
 def _sweep_figures(out_dir: Path, results: Path, manifest: dict) -> dict:
     """sweep_envelope.png and sweep_ep_distribution.png from a sweep's results table and its sweep.json
     record (no simulation)."""
-    from asmc_jax import plots
-    from asmc_jax.experiments import sweep
+    # deferred: matplotlib (heavy), and the figures sit above the experiments layer
+    from asmc_jax.plots import sweep as sweep_plots
 
-    cols = sweep.read_table(results)
+    cols = sw.read_table(results)
     with tempfile.TemporaryDirectory() as tmp:
-        made = plots.sweep_figures(cols, Path(tmp))
+        made = sweep_plots.sweep_figures(cols, Path(tmp))
         entries = {}
         for path in made:
             if path.name in SWEEP_FIGURES:
                 shutil.copyfile(path, out_dir / path.name)
                 entries[path.name] = {
                     "from": f"asmc sweep --n {manifest.get('n')} --seed {manifest.get('seed')} "
-                            f"(profile {manifest.get('profile')}), then plots.sweep_figures",
+                            f"(profile {manifest.get('profile')}), then plots.sweep.sweep_figures",
                     "inputs": {results.name: sha256(results), "sweep_fingerprint": manifest.get("fingerprint")}}
     return entries
 
 
-def figures(out_dir, run_dir=None, tune_report=None, log=print, sweep=None, envelope=None, tune=None,
+def figures(out_dir, run_dir=None, tune_report=None, log=lambda msg: None, sweep=None, envelope=None, tune=None,
             cmaes=None) -> dict:
     """Draw the figures into ``out_dir`` from the folders given, without simulating, and update the manifest
     (figures drawn earlier from other folders stay listed); returns it. ``run_dir``: a reproduce --realistic
     folder; ``sweep``: a finished sweep; ``envelope``: an envelope folder; ``tune_report``: a tune-report
     folder; ``tune``: an asmc tune folder (its loss history); ``cmaes``: an asmc tune-cmaes folder, drawn
     against ``tune``. ValueError (one line) for a folder that lacks what a figure needs, before drawing."""
-    from asmc_jax.io import write_json_atomic
+    # deferred: matplotlib (heavy), and the figures sit above the experiments layer
+    from asmc_jax.plots import sweep as sweep_plots
+    from asmc_jax.plots import tuning as tuning_plots
 
     out_dir = Path(out_dir)
     sources = {"run_dir": run_dir, "sweep": sweep, "envelope": envelope, "tune_report": tune_report, "tune": tune,
@@ -136,9 +116,7 @@ def figures(out_dir, run_dir=None, tune_report=None, log=print, sweep=None, enve
     if tune_report is not None:
         records["tune_report"] = _record(Path(tune_report), "report.json", "asmc tune-report")
     if sweep is not None:
-        from asmc_jax.experiments.sweep import FORMATS
-
-        tables = [Path(sweep) / f"results.{fmt}" for fmt in FORMATS if (Path(sweep) / f"results.{fmt}").is_file()]
+        tables = [Path(sweep) / f"results.{fmt}" for fmt in sw.FORMATS if (Path(sweep) / f"results.{fmt}").is_file()]
         if not tables:
             raise ValueError(f"{str(sweep)!r}: no results.parquet or results.npz (not a finished asmc sweep folder)")
         records["sweep"] = _record(Path(sweep), "sweep.json", "asmc sweep")
@@ -153,30 +131,22 @@ def figures(out_dir, run_dir=None, tune_report=None, log=print, sweep=None, enve
     if sweep is not None:
         entries.update(_sweep_figures(out_dir, tables[0], records["sweep"]))
     if envelope is not None:
-        from asmc_jax.experiments import envelope as env
-
         results = Path(envelope) / "results.npz"
-        env.figure(results, out_dir / "envelope_controllers.png")
-        entries["envelope_controllers.png"] = {"from": "asmc envelope, then envelope.figure",
+        sweep_plots.envelope_figure(results, out_dir / "envelope_controllers.png")
+        entries["envelope_controllers.png"] = {"from": "asmc envelope, then plots.sweep.envelope_figure",
                                                "inputs": {"results.npz": sha256(results)}}
     if tune_report is not None:
-        from asmc_jax.tuning import report
-
-        report.figure(records["tune_report"], out_dir / "tuning_heldout.png")
-        entries["tuning_heldout.png"] = {"from": "asmc tune-report, then tuning.report.figure",
+        tuning_plots.heldout_figure(records["tune_report"], out_dir / "tuning_heldout.png")
+        entries["tuning_heldout.png"] = {"from": "asmc tune-report, then plots.tuning.heldout_figure",
                                          "inputs": {"report.json": sha256(Path(tune_report) / "report.json")}}
     if tune is not None:
-        from asmc_jax.tuning import gradient
-
-        gradient.loss_figure(records["tune"], out_dir / "tuning_loss.png")
-        entries["tuning_loss.png"] = {"from": f"{records['tune'].get('command')}, then tuning.gradient.loss_figure",
+        tuning_plots.loss_figure(records["tune"], out_dir / "tuning_loss.png")
+        entries["tuning_loss.png"] = {"from": f"{records['tune'].get('command')}, then plots.tuning.loss_figure",
                                       "inputs": {"history.json": sha256(Path(tune) / "history.json")}}
     if cmaes is not None:
-        from asmc_jax.tuning import cmaes as cm
-
-        cm.curve_figure(records["cmaes"], records["tune"], out_dir / "tuning_cmaes_vs_gradient.png")
+        tuning_plots.curve_figure(records["cmaes"], records["tune"], out_dir / "tuning_cmaes_vs_gradient.png")
         entries["tuning_cmaes_vs_gradient.png"] = {
-            "from": f"{records['cmaes'].get('command')}, then tuning.cmaes.curve_figure against {records['tune'].get('command')}",
+            "from": f"{records['cmaes'].get('command')}, then plots.tuning.curve_figure against {records['tune'].get('command')}",
             "inputs": {"cmaes.json": sha256(Path(cmaes) / "cmaes.json"),
                        "history.json": sha256(Path(tune) / "history.json")}}
     for name, e in entries.items():
@@ -191,49 +161,3 @@ def figures(out_dir, run_dir=None, tune_report=None, log=print, sweep=None, enve
     write_json_atomic(out_dir / "manifest.json", manifest)
     log(f"figures: {len(entries)} files and manifest.json in {out_dir}")
     return manifest
-
-
-def add_arguments(parser) -> None:
-    from asmc_jax.commands import arguments as a
-
-    a.add_out(parser, COMMAND, "the figures and manifest.json (docs/figures for the committed ones)")
-    parser.add_argument("--from", dest="source", default=None, metavar="DIR",
-                        help="an asmc reproduce --realistic folder to draw from; without it the reproduction runs "
-                             "first, into --work")
-    parser.add_argument("--work", default="runs/figures-reproduce", metavar="DIR",
-                        help="where the reproduction runs when --from is not given")
-    parser.add_argument("--tune-report", default=None, metavar="DIR",
-                        help="an asmc tune-report folder: also draw tuning_heldout.png from its report.json")
-    parser.add_argument("--sweep", default=None, metavar="DIR",
-                        help="a finished asmc sweep folder: also draw sweep_envelope.png, sweep_ep_distribution.png")
-    parser.add_argument("--envelope", default=None, metavar="DIR",
-                        help="an asmc envelope folder: also draw envelope_controllers.png")
-    parser.add_argument("--tune", default=None, metavar="DIR",
-                        help="an asmc tune folder: also draw tuning_loss.png (training and validation loss)")
-    parser.add_argument("--cmaes", default=None, metavar="DIR",
-                        help="an asmc tune-cmaes folder (with --tune): also draw tuning_cmaes_vs_gradient.png")
-
-
-def main(args) -> int:
-    from asmc_jax.commands import arguments as a
-    from asmc_jax.errors import InputError
-
-    source = args.source
-    others = {"sweep": args.sweep, "envelope": args.envelope, "tune_report": args.tune_report, "tune": args.tune,
-              "cmaes": args.cmaes}
-    if source is None and all(v is None for v in others.values()):
-        from asmc_jax.control.controller import paper_gains
-        from asmc_jax.experiments import reproduce
-        from asmc_jax.model import robot
-        from asmc_jax.scenario import scenarios
-        from asmc_jax.sim.step import SimConfig
-
-        a.log(f"figures: no --from; running asmc reproduce --realistic into {args.work}")
-        reproduce.reproduce(Path(args.work), robot.load_model(), scenarios.load_scenarios("paper"), paper_gains("sat"),
-                            SimConfig(), figures=False, log=a.log, profile="realistic")
-        source = args.work
-    try:
-        figures(Path(args.out), None if source is None else Path(source), log=a.log, **others)
-    except ValueError as exc:
-        raise InputError(f"figures: {exc}") from None
-    return 0

@@ -19,16 +19,23 @@ Every file is written atomically.
 from __future__ import annotations
 
 import dataclasses
+import json
+import time
 from pathlib import Path
 
+import jax
 import numpy as np
 
+from asmc_jax import style
 from asmc_jax.control.controller import Gains
 from asmc_jax.drivers import mjx
+from asmc_jax.experiments import validate as va
 from asmc_jax.io import write_json_atomic, write_text_atomic
-from asmc_jax.scenario import interface
+from asmc_jax.progress import progress
+from asmc_jax.scenario import interface, plants
 from asmc_jax.scenario.scenarios import Scenario
 from asmc_jax.sim import metrics as mt
+from asmc_jax.sim import series as sr
 from asmc_jax.sim.step import SimConfig
 
 #: The paper's reported numbers (Section 5.1, 5.3). None: not reported.
@@ -180,7 +187,7 @@ def reproduce(
     gains: Gains,
     sim: SimConfig,
     figures: bool = True,
-    log=print,
+    log=lambda msg: None,
     precision: str = "float64",
     engines=("mjx", "mujoco"),
     profile: str | None = None,
@@ -189,8 +196,6 @@ def reproduce(
 
     ``profile="realistic"``: also the realistic runs and the ablation (module docstring).
     """
-    from asmc_jax.experiments import validate as va
-
     out_dir = Path(out_dir)
     names = [s.name for s in scenarios]
     records, cross, series, walls = va.evaluate(mj_model, scenarios, gains, sim, engines, precision, True, log)
@@ -215,27 +220,23 @@ def reproduce(
 def _case_style(i: int) -> dict:
     """Case i of the error figures by colour and marker (readable without colour); the engine or the profile
     is then told by width and dash."""
-    from asmc_jax import style
-
     return {"color": style.series(i)["color"], "marker": style.MARKERS[i % len(style.MARKERS)],
             "markevery": (0.02 * i, 0.1), "markersize": 5}
 
 
-def draw_figures(run_dir, fig_dir=None, log=print) -> list[Path]:
+def draw_figures(run_dir, fig_dir=None, log=lambda msg: None) -> list[Path]:
     """Every figure of a reproduce folder from its saved series (nothing is simulated again), into
     ``fig_dir`` (default ``run_dir/figures``); returns the paths written.
 
-    Per case: the per-run figures of its MJX run (``plots.run_figures``: torques, joints, path, ...) and, with
+    Per case: the per-run figures of its MJX run (``plots.run.run_figures``: torques, joints, path, ...) and, with
     the realistic profile, of its realistic MJX run (``<case>_realistic_mjx_*.png``, with the measurement
     figure) and both profiles side by side (``<case>_profiles.png``). ``errors.png``: e_p and e_n of every
     ideal run in both engines; ``errors_realistic.png`` the same for the realistic runs;
     ``errors_profiles.png`` the MJX runs of both profiles. The C MuJoCo runs match MJX to round-off, so
     only their errors are drawn. Raises ValueError (one line) for a folder without metrics.json or a series.
     """
-    import json
-
-    from asmc_jax import plots
-    from asmc_jax.progress import progress
+    # deferred: matplotlib (heavy), and the figures sit above the experiments layer
+    from asmc_jax.plots import run as run_plots
 
     run_dir = Path(run_dir)
     fig_dir = run_dir / "figures" if fig_dir is None else Path(fig_dir)
@@ -246,7 +247,7 @@ def draw_figures(run_dir, fig_dir=None, log=print) -> list[Path]:
     names = [s["name"] for s in content["scenarios"]]
     engines = sorted({r["engine"] for r in content["runs"]}, key=lambda e: (e != "mjx", e))
     profiles = ["ideal"] + (["realistic"] if "realistic" in content else [])
-    load = lambda name, prof, eng: plots.read_series(  # noqa: E731
+    load = lambda name, prof, eng: sr.load(  # noqa: E731
         run_dir / f"{name}{'' if prof == 'ideal' else '_' + prof}_{eng}.npz")
     cases = [(n, p) for p in profiles for n in names]
     paths = []
@@ -257,7 +258,7 @@ def draw_figures(run_dir, fig_dir=None, log=print) -> list[Path]:
             tag = name if prof == "ideal" else f"{name}_{prof}"
             one = load(name, prof, "mjx") if "mjx" in engines else load(name, prof, engines[0])
             eng = "mjx" if "mjx" in engines else engines[0]
-            paths += plots.run_figures(one, f"{tag} ({eng})", fig_dir, f"{tag}_{eng}")
+            paths += run_plots.run_figures(one, f"{tag} ({eng})", fig_dir, f"{tag}_{eng}")
             runs[prof][name] = {e: (one if e == eng else load(name, prof, e)) for e in engines}
             bar.update(1)
         for prof in profiles:
@@ -273,13 +274,13 @@ def draw_figures(run_dir, fig_dir=None, log=print) -> list[Path]:
             what = "" if prof == "ideal" else f", {prof} interface profile"
             title = ("position and orientation errors" + what + ": MJX (wide, light) and C MuJoCo (dashed)"
                      if len(engines) == 2 else f"position and orientation errors{what} ({engines[0]})")
-            paths.append(plots.comparison_figure(both, fig_dir / file, styles=styles, title=title))
+            paths.append(run_plots.comparison_figure(both, fig_dir / file, styles=styles, title=title))
             bar.update(1)
         if len(profiles) == 2:
             eng = engines[0]
             mixed, styles = {}, {}
             for i, name in enumerate(names):
-                paths.append(plots.profile_figure(
+                paths.append(run_plots.profile_figure(
                     runs["ideal"][name][eng], runs["realistic"][name][eng], fig_dir / f"{name}_profiles.png",
                     f"{name} ({eng}): control torque under the ideal and the realistic interface profile"))
                 bar.update(1)
@@ -287,23 +288,15 @@ def draw_figures(run_dir, fig_dir=None, log=print) -> list[Path]:
                                  ("realistic", {"linestyle": "--", "linewidth": 0.9})):
                     mixed[f"{name} {prof}"] = runs[prof][name][eng]
                     styles[f"{name} {prof}"] = {**_case_style(i), **kw}
-            paths.append(plots.comparison_figure(mixed, fig_dir / "errors_profiles.png", styles=styles,
-                                                 title=f"errors under the ideal (solid) and the realistic (dashed) "
-                                                       f"interface profile ({eng})"))
+            paths.append(run_plots.comparison_figure(mixed, fig_dir / "errors_profiles.png", styles=styles,
+                                                     title=f"errors under the ideal (solid) and the realistic "
+                                                           f"(dashed) interface profile ({eng})"))
     log(f"figures: {len(paths)} files in {fig_dir}")
     return paths
 
 
 def _realistic(out_dir, mj_model, scenarios, gains, sim, engines, precision, log, content, ideal_records):
     """The realistic runs (both engines) and the ablation (MJX); fills ``content``, returns report lines."""
-    import time
-
-    import jax
-    import jax.numpy as jnp
-
-    from asmc_jax.experiments import validate as va
-    from asmc_jax.scenario import plants
-
     real = [s.with_interface("realistic") for s in scenarios]
     log("realistic interface profile:")
     records, cross, series, walls = va.evaluate(mj_model, real, gains, sim, engines, precision, True, log)
@@ -314,7 +307,7 @@ def _realistic(out_dir, mj_model, scenarios, gains, sim, engines, precision, log
     usage = torque_usage(series["mjx"], real)
     abl = ablation_cases(scenarios)
     log(f"ablation: {len(abl)} runs (each imperfection alone) in one vmapped MJX rollout; compiling...")
-    dtype = {"float64": jnp.float64, "float32": jnp.float32}[precision]
+    dtype = mjx.DTYPES[precision]
     start = time.perf_counter()
     with jax.enable_x64(precision == "float64"):
         res, _ = mjx.simulate(mj_model, plants.plant_batch(mj_model, abl, np.dtype(precision)), gains, sim,
@@ -340,49 +333,3 @@ def _realistic(out_dir, mj_model, scenarios, gains, sim, engines, precision, log
     lines += ["", f"Targets (paper's gains, realistic profile): none diverged: {'yes' if t['none_diverged'] else '**no**'}; "
               f"no torque limit exceeded: {'yes' if t['no_limit_exceeded'] else '**no**'} (largest use {max(usage):.2f})."]
     return lines
-
-
-# ---------------------------------------------------------------------------------------------------
-# The command line: ``asmc reproduce`` (asmc_jax.cli)
-
-COMMAND = "reproduce"
-HELP = "the paper's three cases (Section 5) in MJX and C MuJoCo: metrics, report, figures"
-DESCRIPTION = """\
-The paper's simulation study (Truc et al. 2022, Section 5) with MuJoCo MJX as
-the plant: the three cases (or a scenario file) in one vmapped MJX rollout and
-again in standard C MuJoCo with the same controller code. Writes metrics.json,
-report.md (our metrics beside the paper's), <case>_<engine>.npz time series and
-figures/. With --realistic, the cases also run under the realistic interface
-profile in both engines, and the ablation (each imperfection alone, MJX)."""
-EXAMPLE = "asmc reproduce --out runs/reproduce --realistic"
-
-
-def add_arguments(parser) -> None:
-    from asmc_jax.commands import arguments as a
-
-    a.add_out(parser, COMMAND, "metrics.json, report.md, <case>_<engine>.npz, figures/")
-    a.add_gains(parser)
-    a.add_scenarios(parser)
-    parser.add_argument("--realistic", action="store_true",
-                        help="also run the cases under the realistic interface profile (both engines) beside the "
-                             "ideal ones, and the ablation (each imperfection alone, MJX)")
-    a.add_controller(parser)
-    a.add_precision(parser, "float64", "case 1's sub-micrometre errors sit at float32 round-off, and on a CPU "
-                                       "float64 costs no time (C MuJoCo is always float64)")
-    parser.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
-    a.add_sim(parser)
-
-
-def main(args) -> int:
-    from asmc_jax.commands import arguments as a
-    from asmc_jax.model import robot
-    from asmc_jax.scenario import scenarios
-
-    sim = a.sim_from_args(args)
-    model = robot.load_model(args.model)
-    cases = scenarios.load_scenarios(args.scenarios)
-    gains = a.gains_from_args(args)
-    sim = a.resolve_sim(args, sim, cases)
-    reproduce(Path(args.out), model, cases, gains, sim, figures=not args.no_figures, log=a.log,
-              precision=args.precision, profile="realistic" if args.realistic else None)
-    return 0

@@ -15,19 +15,15 @@ import numpy as np
 
 from asmc_jax.control.controller import Gains
 from asmc_jax.drivers.engines import ENGINES, run_engine
-from asmc_jax.io import write_json_atomic, write_npz_atomic
+from asmc_jax.io import write_json_atomic
 from asmc_jax.scenario.scenarios import Scenario
 from asmc_jax.sim import metrics as mt
+from asmc_jax.sim import series as sr
 from asmc_jax.sim.step import SimConfig
 
 #: Agreement required between the engines: joint angles and relative metric differences.
 Q_MAXDIFF_TOL = 1e-4
 METRIC_REL_TOL = 0.05
-SERIES_KEYS = ("t", "q", "qd", "q_des", "qd_des", "qdd_des", "p", "p_des", "tau_c", "tau_a", "z_hat",
-               "qdd", "v", "v_des", "acc", "acc_des", "phi", "phi_des")
-#: Saved too where the engine records them: what the controller saw (q_meas, qd_meas: measured q and the
-#: estimated qdot, equal to q, qd on an ideal plant) and the command after delay and servo limit (tau_cmd).
-MEASURED_KEYS = ("q_meas", "qd_meas", "tau_cmd")
 
 
 def run_records(names, engine: str, result: dict) -> list[dict]:
@@ -58,7 +54,7 @@ def cross_engine(names, mjx_result, mjx_series, c_result, c_series) -> list[dict
     return out
 
 
-def evaluate(mj_model, scenarios, gains, sim, engines, precision="float64", keep_series=False, log=print):
+def evaluate(mj_model, scenarios, gains, sim, engines, precision="float64", keep_series=False, log=lambda msg: None):
     """Run ``engines``; return (records, cross_engine or None, series by engine, wall by engine)."""
     names = [s.name for s in scenarios]
     both = len(engines) == 2
@@ -89,15 +85,13 @@ def run_meta(scenarios: list[Scenario], gains: Gains) -> list[dict]:
 
 
 def write_series(out_dir: Path, names, engine: str, series: dict, meta: list[dict] | None = None) -> None:
-    """``<name>_<engine>.npz`` per run: SERIES_KEYS, MEASURED_KEYS where recorded, and ``meta[i]`` (``run_meta``)."""
-    keys = SERIES_KEYS + tuple(k for k in MEASURED_KEYS if k in series)
-    for i, name in enumerate(names):
-        write_npz_atomic(out_dir / f"{name}_{engine}.npz", **{k: np.asarray(series[k][i]) for k in keys},
-                         **(meta[i] if meta else {}))
+    """``<name>_<engine>.npz`` per run (``asmc_jax.sim.series``): its series and ``meta[i]`` (``run_meta``)."""
+    sr.save_batch(out_dir, names, engine, series, meta)
 
 
 def validate(out_dir: Path, mj_model, scenarios: list[Scenario], gains: Gains, sim: SimConfig,
-             engine: str = "both", precision: str = "float64", save_series: bool = False, log=print) -> dict:
+             engine: str = "both", precision: str = "float64", save_series: bool = False,
+             log=lambda msg: None) -> dict:
     engines = ENGINES if engine == "both" else (engine,)
     records, cross, series, walls = evaluate(mj_model, scenarios, gains, sim, engines, precision, save_series, log)
     out_dir = Path(out_dir)
@@ -119,46 +113,3 @@ def validate(out_dir: Path, mj_model, scenarios: list[Scenario], gains: Gains, s
         log(f"engines agree on {sum(c['agrees'] for c in cross)}/{len(cross)} scenarios; worst q_maxdiff "
             f"{agree['worst_q_maxdiff']:.3g} rad (tolerance {Q_MAXDIFF_TOL:g} rad, metrics {METRIC_REL_TOL:.0%})")
     return content
-
-
-# ---------------------------------------------------------------------------------------------------
-# The command line: ``asmc validate`` (asmc_jax.cli)
-
-COMMAND = "validate"
-HELP = "any gains on any scenarios in MJX and/or standard C MuJoCo, with their agreement"
-DESCRIPTION = """\
-Runs gains (the paper's, a committed set or a file) on scenarios (the paper's
-three cases or a scenario file) in MJX, in standard C MuJoCo, or both side by
-side. Writes metrics.json (one record per scenario and engine, the schema of
-asmc reproduce) and, with both engines, their agreement per scenario: q_maxdiff
-and the relative difference of every metric."""
-EXAMPLE = "asmc validate --gains tuned --scenarios paper --engine both --profile realistic"
-
-
-def add_arguments(parser) -> None:
-    from asmc_jax.commands import arguments as a
-
-    a.add_out(parser, COMMAND, "metrics.json (and <name>_<engine>.npz with --save-series)")
-    a.add_gains(parser)
-    a.add_scenarios(parser)
-    parser.add_argument("--engine", choices=ENGINES + ("both",), default="both", help="plant engine(s)")
-    a.add_profile(parser)
-    a.add_controller(parser)
-    a.add_precision(parser, "float64", "C MuJoCo is always float64")
-    parser.add_argument("--save-series", action="store_true", help="also write <name>_<engine>.npz time series")
-    a.add_sim(parser)
-
-
-def main(args) -> int:
-    from asmc_jax.commands import arguments as a
-    from asmc_jax.model import robot
-    from asmc_jax.scenario import scenarios
-
-    sim = a.sim_from_args(args)
-    model = robot.load_model(args.model)
-    cases = a.with_profile(scenarios.load_scenarios(args.scenarios), args.profile)
-    gains = a.gains_from_args(args)
-    sim = a.resolve_sim(args, sim, cases)
-    validate(Path(args.out), model, cases, gains, sim, engine=args.engine, precision=args.precision,
-             save_series=args.save_series, log=a.log)
-    return 0
