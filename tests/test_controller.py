@@ -1,14 +1,11 @@
 """ASMC (eqs. 9, 11, 13) against the paper's closed-loop identity (eq. 12) and its adaptation law."""
 
-import json
-
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
 from asmc_jax.control import controller as ct
-from asmc_jax.errors import InputError
 from asmc_jax.model import dynamics, robot
 
 
@@ -52,46 +49,9 @@ def test_adaptation_law():
         assert np.all(np.asarray(nxt.z_hat) >= 0.5)
 
 
-def test_paper_gains_and_json_round_trip(tmp_path):
-    g = ct.paper_gains()
-    assert g.to_json() == {"controller": "asmc", "b": [15.0] * 3, "h": [0.1] * 3, "psi": [60.0] * 3, "sigma": [1.0] * 3, "saturation": "sat"}
-    path = tmp_path / "g.json"
-    path.write_text(json.dumps(dict(g.to_json(), saturation="tanh")))
-    back = ct.load_gains(path)
-    assert back.saturation == "tanh" and back.to_json()["h"] == [0.1] * 3
-    assert ct.load_gains("paper").to_json() == g.to_json()
-
-
-@pytest.mark.parametrize("obj,match", [
-    ({"b": [15, 15, -1], "h": [0.1] * 3, "psi": [60] * 3, "sigma": [1] * 3}, r"b: every entry must be finite and > 0"),
-    ({"b": [15] * 3, "h": [0.0] * 3, "psi": [60] * 3, "sigma": [1] * 3}, r"\.h: every entry"),
-    ({"b": [15] * 3, "h": [0.1] * 3, "psi": [60] * 3, "sigma": [1, 1]}, r"sigma: must be a list of 3 numbers"),
-    ({"b": [15] * 3, "h": [0.1] * 3, "psi": [60] * 3}, r"missing field\(s\) \['sigma'\]"),
-    ({"b": [15] * 3, "h": [0.1] * 3, "psi": [60] * 3, "sigma": [1] * 3, "saturation": "sign"}, r"saturation: must be one of"),
-    ({"b": [15] * 3, "h": [0.1] * 3, "psi": [60] * 3, "sigma": [1] * 3, "gamma": 1}, r"unknown field\(s\) \['gamma'\]"),
-])
-def test_bad_gains_name_the_field(tmp_path, obj, match):
-    path = tmp_path / "bad.json"
-    path.write_text(json.dumps(obj))
-    with pytest.raises(InputError, match=match):
-        ct.load_gains(path)
-
-
-def test_gains_are_a_pytree_with_static_saturation():
-    g = ct.paper_gains("tanh")
-    leaves, treedef = jax.tree_util.tree_flatten(g)
-    assert len(leaves) == 4
-    assert jax.tree_util.tree_unflatten(treedef, leaves).saturation == "tanh"
-
-
-def test_baseline_controllers_and_gains_files(tmp_path):
-    """SMC: the ASMC law with z_hat frozen at 0; CTC: M (qdd_d + Kd edot + Kp e) + C qdot + G; gains files
-    name their controller, and a mismatch with the asked-for controller is an error naming the field."""
-    import jax
-
-    from asmc_jax.errors import InputError
-    from asmc_jax.model import dynamics
-
+def test_baseline_controllers():
+    """SMC: the ASMC law with z_hat frozen at 0; CTC: M (qdd_d + Kd edot + Kp e) + C qdot + G (their gains
+    files: tests/test_gains.py)."""
     with jax.enable_x64(True):
         nominal = robot.NOMINAL.astype(jnp.float64)
         q, qd = jnp.array([0.3, -0.5, 0.2]), jnp.array([0.1, 0.4, -0.2])
@@ -110,22 +70,6 @@ def test_baseline_controllers_and_gains_files(tmp_path):
         acc = ref.qdd + 30.0 * (ref.qd - qd) + 225.0 * (ref.q - q)
         np.testing.assert_allclose(tau, dynamics.mass_matrix(nominal, q) @ acc + dynamics.bias_forces(nominal, q, qd),
                                    rtol=1e-12)
-    for g in (ct.default_gains("smc"), ct.default_gains("ctc"), ct.paper_gains()):
-        path = tmp_path / f"{g.controller}.json"
-        path.write_text(json.dumps(g.to_json()))
-        back = ct.load_gains(path, controller=g.controller)
-        assert back.controller == g.controller and back.to_json() == g.to_json()
-    old = tmp_path / "old.json"
-    old.write_text(json.dumps({"b": [15] * 3, "h": [0.1] * 3, "psi": [60] * 3, "sigma": [1] * 3}))
-    assert ct.load_gains(old).controller == "asmc"
-    with pytest.raises(InputError, match="field 'controller' is 'asmc'"):
-        ct.load_gains(old, controller="ctc")
-    with pytest.raises(InputError, match="controller: must be one of"):
-        ct.load_gains("paper", controller="pid")
-    bad = tmp_path / "bad.json"
-    bad.write_text(json.dumps({"controller": "ctc", "kp": [1, 1, 1], "kd": [1, -1, 1]}))
-    with pytest.raises(InputError, match="kd: every entry must be finite and > 0"):
-        ct.load_gains(bad)
 
 
 # ---- bounded ASMC ("basmc") -------------------------------------------------------------------------
@@ -137,41 +81,49 @@ def _fixed_input():
     return nominal, q, qd, ref, ct.ControllerState(z_hat=jnp.array([0.5, 2.0, 7.0]))
 
 
-#: asmc_step's float64 output on _fixed_input with the paper's gains, recorded before basmc was added.
-_ASMC_BITS = {
-    "sat": (['0x1.3e51ffc4043b1p-2', '0x1.cb71c081da472p-4', '0x1.50eb1fd4eb368p-6'],
-            ['0x1.00c49ba5e3540p-1', '0x1.06872b020c49cp+1', '0x1.c5604189374bcp+2']),
-    "tanh": (['0x1.1efa852ed1a14p-2', '0x1.a750846256c05p-4', '0x1.2e980b9132f33p-6'],
-             ['0x1.00b5b63c76d02p-1', '0x1.06872af8fad07p+1', '0x1.c56041893743ap+2']),
-}
-
-
 @pytest.mark.parametrize("saturation", ["sat", "tanh"])
-def test_asmc_step_bitwise_unchanged(saturation):
-    """The paper's law: the recorded bits, and a hand-coded eqs. (11), (13)."""
+def test_asmc_step_is_eqs_11_and_13(saturation):
+    """The paper's law: exactly the same jnp operations written out by hand (both eager, one process), and
+    an independent NumPy float64 evaluation to a few ulps (NumPy and XLA may sum the 3x3 product in another
+    order, so bits may differ there without any change to the law)."""
     with jax.enable_x64(True):
         nominal, q, qd, ref, st = _fixed_input()
         g = ct.paper_gains(saturation)
         tau, nxt = ct.step(g, nominal, st, q, qd, ref, 1e-3)
-        assert [float(x).hex() for x in np.asarray(tau)] == _ASMC_BITS[saturation][0]
-        assert [float(x).hex() for x in np.asarray(nxt.z_hat)] == _ASMC_BITS[saturation][1]
         sat = ct.SATURATIONS[saturation]
         s = g.b * (ref.q - q) + (ref.qd - qd)
         sw = sat(s / g.h)
-        tau_hand = dynamics.mass_matrix(nominal, q) @ (g.b * (ref.qd - qd) + ref.qdd + (st.z_hat + g.sigma) * sw) \
-            + dynamics.bias_forces(nominal, q, qd)
+        m, bias = dynamics.mass_matrix(nominal, q), dynamics.bias_forces(nominal, q, qd)
+        tau_hand = m @ (g.b * (ref.qd - qd) + ref.qdd + (st.z_hat + g.sigma) * sw) + bias
         np.testing.assert_array_equal(tau, tau_hand)
         np.testing.assert_array_equal(nxt.z_hat, st.z_hat + 1e-3 * g.psi * s * sw)
+        s_np = 15.0 * (np.asarray(ref.q) - np.asarray(q)) + (np.asarray(ref.qd) - np.asarray(qd))
+        sw_np = np.clip(s_np / 0.1, -1, 1) if saturation == "sat" else np.tanh(s_np / 0.1)
+        acc = 15.0 * (np.asarray(ref.qd) - np.asarray(qd)) + np.asarray(ref.qdd) + (np.asarray(st.z_hat) + 1.0) * sw_np
+        np.testing.assert_allclose(tau, np.asarray(m) @ acc + np.asarray(bias), rtol=1e-13, atol=1e-15)
+        np.testing.assert_allclose(nxt.z_hat, np.asarray(st.z_hat) + 1e-3 * 60.0 * s_np * sw_np, rtol=1e-14)
 
 
 @pytest.mark.parametrize("saturation", ["sat", "tanh"])
 def test_basmc_with_its_mechanisms_off_is_asmc(saturation):
-    """leak 0, dead-zone 0, tau_max inf: bit for bit the paper's law, eagerly and under jit, over many steps."""
+    """delta 0, tau_max inf, leak 0, backcalc 0, z_max inf: bit for bit the paper's law, eagerly, under jit and
+    both in one compiled program, over many steps."""
     rng = np.random.default_rng(1)
     off = ct.make_bounded_gains(15.0, 0.1, 60.0, 1.0, 0.0, 0.0, 0.0, None, saturation)
     paper = ct.paper_gains(saturation)
+
+    @jax.jit
+    def both(ga, gb, nominal, sa, sb, q, qd, ref):
+        return ct.step(ga, nominal, sa, q, qd, ref, 1e-3), ct.step(gb, nominal, sb, q, qd, ref, 1e-3)
+
     with jax.enable_x64(True):
         nominal = robot.NOMINAL.astype(jnp.float64)
+        sa = sb = ct.init_state(jnp.float64)
+        for _ in range(20):
+            q, qd, ref = _random_case(rng)
+            (ta, sa), (tb, sb) = both(paper, off, nominal, sa, sb, q, qd, ref)
+            np.testing.assert_array_equal(ta, tb)
+            np.testing.assert_array_equal(sa.z_hat, sb.z_hat)
         for fn in (ct.step, jax.jit(ct.step)):
             sa = sb = ct.init_state(jnp.float64)
             for _ in range(20):
@@ -311,17 +263,6 @@ def test_basmc_projection_caps_z_hat():
     np.testing.assert_array_equal(nxt.z_hat, [z0[0], cap[1], grown[2]])
 
 
-def test_basmc_optional_fields_absent_mean_off(tmp_path):
-    """A basmc gains file written before backcalc and z_max existed loads with both off, and runs as before."""
-    old = {"controller": "basmc", "b": [15.0] * 3, "h": [0.1] * 3, "psi": [60.0] * 3, "sigma": [1.0] * 3,
-           "leak": [0.005] * 3, "z_floor": [0.0] * 3, "dead_zone": [0.001] * 3, "tau_max": [3.7, 0.92, 0.25]}
-    path = tmp_path / "old.json"
-    path.write_text(json.dumps(old))
-    g = ct.load_gains(path)
-    np.testing.assert_array_equal(g.backcalc, 0.0)
-    assert np.all(np.isinf(g.z_max)) and g.to_json()["z_max"] == [None] * 3
-
-
 @pytest.mark.parametrize("field", ["leak", "z_floor", "dead_zone", "tau_max", "backcalc", "z_max"])
 def test_basmc_gradients_match_finite_differences(field):
     """tanh: d(sum z_hat + sum tau_c over 30 steps)/d(field) against central differences, float64, with
@@ -369,39 +310,3 @@ def test_basmc_gradients_finite_at_s_zero_and_dead_zone_edge():
         g = jax.grad(lambda t, m: jnp.sum(ct.growth_gate(t, m, True)), argnums=(0, 1))(
             jnp.array([0.0, 0.95, 2.0]), jnp.array([jnp.inf, 1.0, 1.0]))
         assert all(np.all(np.isfinite(x)) for x in g)
-
-
-def test_basmc_gains_json_defaults_and_errors(tmp_path):
-    g = ct.default_gains("basmc")
-    assert isinstance(g, ct.BoundedGains) and g.controller == "basmc" and g.saturation == "sat"
-    assert g.to_json() == {"controller": "basmc", "b": [15.0] * 3, "h": [0.1] * 3, "psi": [60.0] * 3, "sigma": [1.0] * 3,
-                           "leak": [0.005] * 3, "z_floor": [0.0] * 3, "dead_zone": [0.001] * 3,
-                           "tau_max": [3.7, 0.92, 0.25], "backcalc": [10.0] * 3, "z_max": [None] * 3,
-                           "saturation": "sat"}
-    assert ct.load_gains("paper", controller="basmc").to_json() == g.to_json()
-    assert ct.paper_gains().to_json() == {"controller": "asmc", "b": [15.0] * 3, "h": [0.1] * 3, "psi": [60.0] * 3,
-                                          "sigma": [1.0] * 3, "saturation": "sat"}
-    nolim = ct.make_bounded_gains(15, 0.1, 60, 1, 0, 0, 0, [1.0, None, np.inf], "tanh")
-    path = tmp_path / "b.json"
-    path.write_text(json.dumps(nolim.to_json()))
-    assert json.loads(path.read_text())["tau_max"] == [1.0, None, None]
-    back = ct.load_gains(path, controller="basmc")
-    assert back.to_json() == nolim.to_json() and np.isinf(np.asarray(back.tau_max)[1])
-    assert len(jax.tree_util.tree_leaves(back)) == 10
-    good = g.to_json()
-    for field, bad, match in [("leak", [0.1, -1, 0.1], r"leak: every entry must be >= 0 and finite"),
-                              ("dead_zone", [0.1, None, 0.1], r"dead_zone: must be a list of 3 numbers"),
-                              ("z_floor", [0.1, float("nan"), 0.1], r"z_floor: every entry must be >= 0"),
-                              ("tau_max", [0.0, 1, 1], r"tau_max: every entry must be > 0 \(inf or null: no limit\)"),
-                              ("tau_max", [1, 1], r"tau_max: must be a list of 3 numbers \(null: no limit\)"),
-                              ("backcalc", [1, -1, 1], r"backcalc: every entry must be >= 0 and finite"),
-                              ("z_max", [1, 0, 1], r"z_max: every entry must be > 0 \(inf or null: no limit\)")]:
-        path.write_text(json.dumps({**good, field: bad}))
-        with pytest.raises(InputError, match=match):
-            ct.load_gains(path)
-    path.write_text(json.dumps({k: v for k, v in good.items() if k != "leak"}))
-    with pytest.raises(InputError, match=r"missing field\(s\) \['leak'\]"):
-        ct.load_gains(path)
-    with pytest.raises(InputError, match="field 'controller' is 'basmc'"):
-        path.write_text(json.dumps(good))
-        ct.load_gains(path, controller="asmc")

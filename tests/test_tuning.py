@@ -341,9 +341,9 @@ def test_heldout_report_tables_and_figure(tmp_path, monkeypatch):
                "lost": (ep > 1e-2) & ~diverged, "recovered": (ep <= 1e-3) & ~diverged}
         return res, None, 0.0
 
-    import asmc_jax.scenario.demand
+    import asmc_jax.sim.demand
     monkeypatch.setattr(asmc_jax.drivers.engines, "run_engine", fake_engine)
-    monkeypatch.setattr(asmc_jax.scenario.demand, "demand", lambda m, scen, sim: {
+    monkeypatch.setattr(asmc_jax.sim.demand, "demand", lambda m, scen, sim: {
         "demand_ratio": np.array([0.5, 1.2, 0.9, 2.0]), "feasible": np.array([True, False, True, False])})
     from asmc_jax.control.controller import default_gains
 
@@ -415,7 +415,7 @@ BASMC_PAPER = {"b": 15, "h": 0.1, "psi": 60, "sigma": 1}
 
 
 def test_asmc_theta_shape_and_values_unchanged():
-    """The default controller's gain space is the paper's (4, 3) log-gains, its gains JSON has no controller key."""
+    """The default controller's gain space is the paper's (4, 3) log-gains; its gains JSON names the law."""
     cfg = _tiny_config()
     assert cfg.controller == "asmc" and set(cfg.ranges) == set(cfg.initial_gains) == {"b", "h", "psi", "sigma"}
     theta = tn.theta_from_gains(cfg.initial_gains)
@@ -423,7 +423,7 @@ def test_asmc_theta_shape_and_values_unchanged():
     space = cfg.space()
     assert space.lo.shape == space.hi.shape == (4, 3) and space.fields == ("b", "h", "psi", "sigma")
     np.testing.assert_array_equal(space.lo[:, 0], np.log([1.0, 1e-3, 1.0, 1e-2]))
-    assert set(tn.gains_json(theta)) == {"b", "h", "psi", "sigma", "saturation"}
+    assert list(tn.gains_json(theta)) == ["controller", "b", "h", "psi", "sigma", "saturation"]
     assert type(tn.gains_from_theta(jnp.asarray(theta))).__name__ == "Gains"
 
 
@@ -432,8 +432,8 @@ def test_basmc_theta_round_trips_through_load_gains(tmp_path):
 
     cfg = _tiny_config(controller="basmc", initial_gains={**BASMC_PAPER, "leak": [0.01, 0.02, 0.5], "dead_zone": 2e-3, "backcalc": 10.0})
     theta = tn.theta_from_gains(cfg.initial_gains, "basmc")
-    assert theta.shape == (7, 3) and cfg.space().lo.shape == (7, 3) and tn.controller_of(theta) == "basmc"
-    g = tn.gains_json(theta)
+    assert theta.shape == (7, 3) and cfg.space().lo.shape == (7, 3) and cfg.space().controller == "basmc"
+    g = cfg.space().gains_json(theta)
     assert g["controller"] == "basmc" and g["z_floor"] == [0.0] * 3 and g["tau_max"] == [3.7, 0.92, 0.25] and g["z_max"] == [None] * 3
     (tmp_path / "gains.json").write_text(json.dumps(g))
     loaded = controller.load_gains(tmp_path / "gains.json", controller="basmc")
@@ -441,7 +441,7 @@ def test_basmc_theta_round_trips_through_load_gains(tmp_path):
     np.testing.assert_allclose(loaded.leak, [0.01, 0.02, 0.5], rtol=1e-12)
     np.testing.assert_allclose(tn.theta_from_gains(loaded), theta, rtol=0, atol=1e-12)
     assert loaded.to_json() == g
-    traced = tn.gains_from_theta(jnp.asarray(theta))
+    traced = cfg.space().gains(jnp.asarray(theta))
     assert isinstance(traced, controller.BoundedGains)
     np.testing.assert_allclose(np.asarray(traced.tau_max), [3.7, 0.92, 0.25], rtol=1e-6)
     # the default start is basmc's defaults
@@ -478,7 +478,7 @@ def test_packaged_basmc_smoke_config():
 def test_heldout_report_takes_bounded_gains(tmp_path, monkeypatch):
     """tune-report runs a basmc gains set under both saturations (``dataclasses.replace``) and records its JSON."""
     import asmc_jax.drivers.engines
-    import asmc_jax.scenario.demand
+    import asmc_jax.sim.demand
     from asmc_jax.control.controller import BoundedGains, bounded_gains
     from asmc_jax.tuning import report
 
@@ -493,7 +493,7 @@ def test_heldout_report_takes_bounded_gains(tmp_path, monkeypatch):
         return res, None, 0.0
 
     monkeypatch.setattr(asmc_jax.drivers.engines, "run_engine", fake_engine)
-    monkeypatch.setattr(asmc_jax.scenario.demand, "demand", lambda m, scen, sim: {
+    monkeypatch.setattr(asmc_jax.sim.demand, "demand", lambda m, scen, sim: {
         "demand_ratio": np.full(len(scen), 0.5), "feasible": np.ones(len(scen), bool)})
     g = bounded_gains("tanh")
     assert isinstance(report.dataclasses.replace(g, saturation="sat"), BoundedGains)
@@ -548,10 +548,10 @@ def test_smc_theta_round_trips_through_load_gains(tmp_path):
     theta = tn.theta_from_gains(cfg.initial_gains, "smc")
     d = controller.default_gains("smc")
     np.testing.assert_allclose(np.exp(theta), np.stack([d.b, d.h, d.sigma]), rtol=1e-12)
-    g = tn.gains_from_theta(jnp.asarray(theta))
+    g = cfg.space().gains(jnp.asarray(theta))
     assert g.controller == "smc" and np.all(np.asarray(g.psi) == 0)
     path = tmp_path / "smc.json"
-    path.write_text(json.dumps(tn.gains_json(theta)))
+    path.write_text(json.dumps(cfg.space().gains_json(theta)))
     back = controller.load_gains(str(path))
     assert back.controller == "smc" and back.saturation == "tanh"
     np.testing.assert_allclose(np.asarray(back.sigma), d.sigma, rtol=1e-12)

@@ -45,7 +45,6 @@ from asmc_jax.tuning.space import (
     PIN_TOL,
     TUNED_FIELDS,
     GainSpace,
-    controller_of,
     gains_from_theta,
     gains_json,
     theta_from_gains,
@@ -53,7 +52,7 @@ from asmc_jax.tuning.space import (
 
 __all__ = [
     "DEFAULT_RANGES", "DTYPES", "PIN_TOL", "PROFILES", "REDUCTIONS", "STREAMS", "TRANSFORMS", "TUNED_FIELDS", "GainSpace",
-    "LossData", "LossSpec", "TuneConfig", "apply_profile", "controller_of", "evaluate", "gains_from_theta", "gains_json",
+    "LossData", "LossSpec", "TuneConfig", "apply_profile", "evaluate", "gains_from_theta", "gains_json",
     "load_config", "log_ratios", "loss_and_grad", "make_loss_data", "n_worst", "noise_seeds", "normalisation",
     "profiled_batch", "reduce_losses", "reduce_terms", "reduce_weights", "sample_batch", "scenario_loss",
     "scenario_terms", "theta_from_gains",

@@ -138,7 +138,7 @@ def run(cfg: tn.TuneConfig, mj_model, out_dir, generations: int = 60, popsize: i
                               es=np.frombuffer(done.es, np.uint8), best_x=done.best_x)
         theta_best = done.best_x.reshape(shape)
         rec = dict(record, outcome=outcome, popsize=hist[0]["popsize"] if hist else es.popsize, generations=hist,
-                   final_best_loss=done.best if hist else None, final_gains=tn.gains_json(theta_best),
+                   final_best_loss=done.best if hist else None, final_gains=prob.space.gains_json(theta_best),
                    pinned=prob.space.pinned(theta_best), wall_s=time.perf_counter() - t_start, **(extra or {}))
         rec["selected"] = selected(hist, rec["final_gains"])
         write_json_atomic(out_dir / "cmaes.json", rec)
@@ -177,7 +177,7 @@ def run(cfg: tn.TuneConfig, mj_model, out_dir, generations: int = 60, popsize: i
                         "best_loss": float(fit[i]),
                         "mean_loss": float(np.mean(fit[np.isfinite(fit)])) if np.isfinite(fit).any() else None,
                         "best_so_far": best, "best_val_loss": best_val, "n_diverged_best": int(np.asarray(n_bad)[i]),
-                        "best_gains": tn.gains_json(best_x.reshape(shape)),
+                        "best_gains": prob.space.gains_json(best_x.reshape(shape)),
                         "elapsed_s": elapsed0 + time.perf_counter() - t_start}]
                     done = _Done(g + 1, pickle.dumps(es), best, best_x, len(gens))
                     bar.set_postfix(best=f"{best:.4g}")

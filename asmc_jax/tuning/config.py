@@ -11,14 +11,7 @@ import math
 
 import jax.numpy as jnp
 
-from asmc_jax.control.controller import (
-    BOUNDED_DEFAULTS,
-    GAIN_FIELDS,
-    default_gains,
-    make_bounded_gains,
-    make_gains,
-    paper_gains,
-)
+from asmc_jax.control import gains as gm
 from asmc_jax.errors import InputError
 from asmc_jax.scenario.scenarios import SamplingConfig, ScenarioError
 from asmc_jax.sim.step import SimConfig
@@ -109,10 +102,11 @@ class TuneConfig:
       controller: the law tuned, "asmc" (default: the paper's; theta (4, 3)), "basmc" (the bounded law:
         also leak, dead_zone and backcalc, theta (7, 3); z_floor, tau_max and z_max held at their defaults,
         ``space``) or
-        "smc" (the fixed-gain baseline: b, h, sigma, theta (3, 3); from ``default_gains("smc")``).
+        "smc" (the fixed-gain baseline: b, h, sigma, theta (3, 3); from ``gains.default_gains("smc")``).
         The loss is normalised at the paper's ASMC gains under every one.
-      initial_gains: {"b", "h", "psi", "sigma"} (basmc: and "leak", "dead_zone", "backcalc"): numbers or lists of 3
-        (default: the paper's; basmc: ``controller.bounded_gains``'s).
+      initial_gains: {"b", "h", "psi", "sigma"} (basmc: and "leak", "dead_zone", "backcalc"): numbers or lists of 3,
+        or a gains source of the law (``gains.load_gains``: "paper", a committed name or a path; its held
+        fields must be the law's defaults); default the law's defaults (``gains.LAWS``). Stored as the dict.
       ranges: {"b": [lo, hi], ...} search ranges of the controller's tuned fields (default ``DEFAULT_RANGES``).
       dtype: "float32" (default) or "float64".
     """
@@ -149,7 +143,7 @@ class TuneConfig:
     divergence_penalty: float = 30.0
     scenario_clip: float = 10.0
     val_every: int = 5
-    initial_gains: dict | None = None
+    initial_gains: dict | str | None = None
     ranges: dict | None = None
     dtype: str = "float32"
     controller: str = "asmc"
@@ -261,32 +255,34 @@ def _ranges(ranges, controller: str = "asmc") -> dict:
 
 
 def _initial(initial, ranges, controller: str = "asmc") -> dict:
-    fields = TUNED_FIELDS[controller]
+    """The tuned fields of the initial gains (tanh): the law's defaults, a gains source (``gains.load_gains``:
+    ``paper``, a committed name or a path, whose held fields must be the law's defaults) or a dict of exactly
+    the tuned fields; each inside its search range."""
+    law = gm.LAWS[controller]
+    fields = law.tuned
     if initial is None:
-        g = paper_gains("tanh").to_json()
-        if controller == "smc":
-            d = default_gains("smc")
-            g = make_gains(d.b, d.h, 0.0, d.sigma, "tanh", controller="smc").to_json()
-        if controller == "basmc":
-            g.update({k: [float(BOUNDED_DEFAULTS[k])] * 3 for k in fields[len(GAIN_FIELDS):]})
+        g = gm.default_gains(controller, saturation="tanh").to_json()
+    elif isinstance(initial, str):
+        try:
+            g = gm.load_gains(initial, controller=controller).to_json()
+        except InputError as exc:
+            raise InputError(f"tune.initial_gains: {exc}") from None
+        held = gm.default_gains(controller).to_json()
+        for k in law.held:
+            if g[k] != held[k]:
+                raise InputError(f"tune.initial_gains: {initial!r} has {k} = {g[k]}, but the tuner holds {k} at the "
+                                 f"law's default {held[k]}")
     else:
         if not isinstance(initial, dict) or set(initial) != set(fields):
             raise InputError(f"tune.initial_gains: must be an object with exactly the keys {list(fields)}"
                              + ("" if controller == "asmc" else f" (controller {controller!r})"))
-        for k in fields:  # make_gains would take the string "15" (np.asarray converts it) or a bool
+        for k in fields:  # the gains model would take the string "15" (np.asarray converts it) or a bool
             v = initial[k]
             items = v if isinstance(v, (list, tuple)) else [v]
             if any(isinstance(x, bool) or not isinstance(x, (int, float)) for x in items):
                 raise InputError(f"tune.initial_gains.{k}: must be a number or a list of 3 numbers, got {v!r}")
-        if controller == "asmc":
-            g = make_gains(*(initial[k] for k in GAIN_FIELDS), "tanh", where="tune.initial_gains").to_json()
-        elif controller == "smc":
-            g = make_gains(initial["b"], initial["h"], 0.0, initial["sigma"], "tanh", where="tune.initial_gains",
-                           controller="smc").to_json()
-        else:
-            held = {k: v for k, v in BOUNDED_DEFAULTS.items() if k not in fields}
-            g = make_bounded_gains(**{k: initial[k] for k in fields}, **held, saturation="tanh",
-                                   where="tune.initial_gains").to_json()
+        values = {**{k: law.defaults[k] for k in law.held}, **{k: initial[k] for k in fields}}
+        g = gm.make(controller, values, "tanh", where="tune.initial_gains").to_json()
     for k in fields:
         lo, hi = ranges[k]
         if any(not lo <= x <= hi for x in g[k]):

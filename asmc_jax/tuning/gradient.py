@@ -125,16 +125,17 @@ def prepare(cfg: tn.TuneConfig, mj_model, log=print) -> Problem:
     val = tn.make_loss_data(mj_model, val_sc, spec, dtype, weights)
     # the reference is the paper's ASMC gains under either controller (a basmc run is measured against it)
     theta_paper = replicate(jnp.asarray(tn.theta_from_gains(paper_gains("tanh")), dtype), train)
+    spec_paper = dataclasses.replace(spec, controller="asmc")
     log(f"tune: normalising at the paper's gains on {cfg.n_train} training scenarios x {cfg.horizon:g} s "
         f"(compiling the forward rollout)...")
-    ref = eval_fn(theta_paper, train, spec)
+    ref = eval_fn(theta_paper, train, spec_paper)
     try:
         norm_train = tn.normalisation(ref["terms"], ref["bad"], cfg.transform)
     except RuntimeError:
         raise RuntimeError("tune: every training scenario diverges under the paper's gains; cannot normalise") from None
     if cfg.transform == "log":
         # each validation scenario is normalised by its own terms at the paper's gains
-        ref_val = eval_fn(theta_paper, val, spec)
+        ref_val = eval_fn(theta_paper, val, spec_paper)
         norm_val = tn.normalisation(ref_val["terms"], ref_val["bad"], "log")
     else:
         # the validation batch is measured in the training batch's units
@@ -358,7 +359,7 @@ def run(cfg: tn.TuneConfig, mj_model, out_dir, log=print, problem: Problem | Non
         hist = hist + ([final_entry] if final_entry else [])
         best, by = best_entry(hist)
         last_theta = done.good_theta if final_theta is None else final_theta
-        last = tn.gains_json(last_theta)
+        last = prob.space.gains_json(last_theta)
         pinned = prob.space.pinned(last_theta)
         rec = dict(record, history=hist, outcome=outcome, stopped_at_iteration=stopped_at,
                    final_gains=best["gains"] if best else last, last_gains=last,
@@ -390,7 +391,7 @@ def run(cfg: tn.TuneConfig, mj_model, out_dir, log=print, problem: Problem | Non
                     entry = {"iteration": it, "rollouts": it * cfg.n_train, "loss": loss, "grad_norm": gnorm,
                              "n_diverged": int(np.asarray(aux["bad"]).sum()),
                              "n_scenario_clipped": int(np.asarray(aux.get("clipped", np.zeros(1))).sum()),
-                             "gains": tn.gains_json(np.asarray(theta))}
+                             "gains": prob.space.gains_json(np.asarray(theta))}
                     if "losses" in aux and prob.train_names:
                         losses_i = np.asarray(aux["losses"], np.float64)
                         worst = int(np.argmax(losses_i))
@@ -432,7 +433,7 @@ def run(cfg: tn.TuneConfig, mj_model, out_dir, log=print, problem: Problem | Non
                     final_theta = np.asarray(theta, np.float64)
                     final_entry = {"iteration": n_done, "rollouts": n_done * cfg.n_train, "loss": final_loss,
                                    "grad_norm": None, "n_diverged": int(np.asarray(final["bad"]).sum()),
-                                   "gains": tn.gains_json(final_theta),
+                                   "gains": prob.space.gains_json(final_theta),
                                    "val_loss": float(eval_fn(theta, prob.val, spec)["loss"]), "elapsed_s": elapsed()}
                 else:
                     stopped = cfg.iterations

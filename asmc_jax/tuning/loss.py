@@ -234,6 +234,8 @@ class LossSpec:
     lost_tol: float = 1e-3
     tail_weight: float = 0.0
     gradient: str = "reverse"
+    #: the law theta is read under (its rows: ``space.TUNED_FIELDS``)
+    controller: str = "asmc"
 
     @classmethod
     def from_config(cls, cfg: TuneConfig) -> "LossSpec":
@@ -244,7 +246,7 @@ class LossSpec:
                    budget_weight=float(cfg.budget_weight), budget_tau=float(cfg.budget_tau), budget_c=float(cfg.budget_c),
                    log_cap=None if cfg.log_cap is None else float(cfg.log_cap),
                    lost_weight=float(cfg.lost_weight), lost_tol=float(cfg.lost_tol),
-                   tail_weight=float(cfg.tail_weight), gradient=cfg.gradient)
+                   tail_weight=float(cfg.tail_weight), gradient=cfg.gradient, controller=cfg.controller)
 
 
 @jax.tree_util.register_dataclass
@@ -266,7 +268,7 @@ class LossData:
 
 def scenario_rollout_terms(theta, data: LossData, plant, spec: LossSpec):
     """(terms (3,), bad) of one scenario under gains exp(theta)."""
-    gains = gains_from_theta(theta, spec.saturation)
+    gains = gains_from_theta(theta, spec.saturation, spec.controller)
     params = Params(model=data.model, plant=plant, gains=gains, nominal=data.nominal)
     carry = checkpointed_rollout(params, spec.sim, data.carry0, data.ref, spec.chunk_steps, spec.remat_steps)
     return scenario_terms(carry.acc)

@@ -21,7 +21,7 @@ from pathlib import Path
 import numpy as np
 
 from asmc_jax import tuning as tn
-from asmc_jax.control.controller import Gains, paper_gains
+from asmc_jax.control.gains import Gains, default_gains, load_gains, paper_gains
 from asmc_jax.io import write_json_atomic, write_text_atomic
 from asmc_jax.scenario.scenarios import SamplingConfig
 from asmc_jax.sim.step import SimConfig
@@ -37,8 +37,6 @@ P90_METRICS = ("iae_p", "ep_max_after_1s")
 def baselines() -> dict:
     """The gains every report shows beside the paper's: the fixed-gain SMC baseline at its defaults (it cannot
     wind up: the reference a tuned adaptive law has to beat in the tail)."""
-    from asmc_jax.control.controller import default_gains
-
     return {"smc": default_gains("smc")}
 
 
@@ -272,7 +270,6 @@ def add_arguments(parser) -> None:
 def gains_sets(items) -> dict[str, Gains]:
     """``[LABEL=]FILE|NAME`` values to labelled gains; a repeated label, or a baseline's (``paper``, ``smc``), is
     an error."""
-    from asmc_jax.control import controller
     from asmc_jax.errors import InputError
 
     out = {}
@@ -285,7 +282,7 @@ def gains_sets(items) -> dict[str, Gains]:
                              "a gains file another LABEL=)")
         if label in out:
             raise InputError(f"tune-report: --gains: label {label!r} given twice; tell them apart with LABEL=")
-        out[label] = controller.load_gains(source)
+        out[label] = load_gains(source)
     return out
 
 
