@@ -22,6 +22,7 @@ import pytest
 
 from asmc_jax import tuning as tn
 from asmc_jax.errors import InputError
+from asmc_jax.run_folder import comparable
 from asmc_jax.tuning import cmaes
 from asmc_jax.tuning import gradient as tune
 
@@ -134,7 +135,7 @@ def test_interrupted_fake_run_leaves_a_usable_folder_and_resumes_bitwise(tmp_pat
     assert _strip(done) == _strip(ref) and done["resumed_at_iterations"] == [2, 5]
     elapsed = [h["elapsed_s"] for h in done["history"]]  # the wall-time clock continues across both resumes
     assert len(elapsed) == len(ref["history"]) and all(0 < a <= b for a, b in zip(elapsed, elapsed[1:]))
-    assert _read(out / "history.json") == tune._comparable(done)
+    assert _read(out / "history.json") == comparable(done)
     # a complete run resumes to itself
     assert tune.run(cfg, None, out, problem=problem(), resume=True, **QUIET) == _read(out / "history.json")
 
@@ -202,16 +203,16 @@ def test_cli_refuses_folders_before_compiling(tmp_path, capsys):
         (["tune", "--config", "smoke", "--out", str(tmp_path / "t"), "--checkpoint-every", "0"], "checkpoint_every"),
     ]
     saved = tmp_path / "saved"
-    tune.write_checkpoint(saved, "tune", dataclasses.replace(smoke, seed=9).to_json(),
-                          {"outcome": "interrupted", "next_iteration": 1, "history": []})
+    tune.folder(saved, dataclasses.replace(smoke, seed=9)).write_checkpoint(
+        {"outcome": "interrupted", "next_iteration": 1, "history": []})
     cases.append((["tune", "--config", "smoke", "--out", str(saved), "--resume"], "differs in seed"))
     cases.append((["tune", "--config", "smoke", "--out", str(saved), "--resume", "--seed", "9", "--iterations", "3"],
                   "differs in iterations"))
     cases.append((["tune-cmaes", "--config", "smoke", "--out", str(saved), "--resume", "--seed", "9"],
-                  "cannot be read (not a tune-cmaes checkpoint"))
+                  "checkpoint.npz belongs to a run of asmc tune, not tune-cmaes"))
     cmaes_dir = tmp_path / "cma"
-    tune.write_checkpoint(cmaes_dir, "tune-cmaes", cmaes.fingerprint(smoke, 60, None, 0.3),
-                          {"outcome": "interrupted", "next_generation": 1, "generations": [], "best": None})
+    cmaes.folder(cmaes_dir, smoke, 60, None, 0.3).write_checkpoint(
+        {"outcome": "interrupted", "next_generation": 1, "generations": [], "best": None})
     cases.append((["tune-cmaes", "--config", "smoke", "--out", str(cmaes_dir)], "already holds a run (checkpoint.npz)"))
     cases.append((["tune-cmaes", "--config", "smoke", "--out", str(cmaes_dir), "--resume", "--popsize", "6"],
                   "differs in popsize"))
