@@ -5,7 +5,7 @@ The package reads as the data flow, bottom to top (imports never run back up):
 the interface profile) → ``control`` (controllers, reference trajectory) → ``sim`` (the closed-loop
 step, its scan, the metrics) → ``drivers`` (the MJX driver; C MuJoCo in lockstep) → ``experiments``
 (reproduce, validate, sweep, envelope, bench, convergence) and ``tuning`` (config, loss, optimisers,
-held-out report) → ``plots`` → ``cli``.
+held-out report) → ``plots`` (figures: one run, sweeps and envelopes, tuning) → ``cli``.
 """
 
 from importlib import metadata as _metadata

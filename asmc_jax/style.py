@@ -3,7 +3,7 @@
 Colours are Okabe & Ito's eight (*Color Universal Design*, 2008), which stay apart under the common
 colour blindnesses (protan-, deutan-, tritanopia) and in greyscale print; every series also gets its own
 line style, so two curves read apart without colour at all. Figures take their colours from here and
-nowhere else (``asmc_jax.plots``, the tuning figures).
+nowhere else (``asmc_jax.plots``: one run, sweeps and envelopes, tuning).
 
 Roles, so that a colour means the same thing on every figure:
   actual (vermillion, solid) against desired (black, dashed); joints 1, 2, 3 (blue solid, vermillion
@@ -66,7 +66,7 @@ def rc() -> dict:
     """rcParams every figure is drawn under (``context``): the palette as the default colour cycle, so that
     ``"C0"``, ``"C1"``... and unstyled lines are Okabe-Ito too. The cycle holds colours only: a line drawn
     without a style stays solid (dashes come from ``series``, ``joint`` and the roles, where meant)."""
-    from cycler import cycler
+    from cycler import cycler  # deferred with matplotlib, whose dependency it is: loaded when a figure is drawn
 
     return {"axes.prop_cycle": cycler(color=list(PALETTE)),
             "image.cmap": SEQUENTIAL_CMAP, "legend.framealpha": 0.9, "savefig.facecolor": "white"}
@@ -75,7 +75,7 @@ def rc() -> dict:
 @contextlib.contextmanager
 def context():
     """Draw under ``rc()`` (a matplotlib rc_context: nothing global is changed)."""
-    import matplotlib.pyplot as plt
+    import matplotlib.pyplot as plt  # deferred: matplotlib (heavy), loaded when a figure is drawn
 
     with plt.rc_context(rc()):
         yield

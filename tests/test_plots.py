@@ -1,12 +1,18 @@
-"""Figures of a run (asmc_jax.plots, asmc plot): every file written, a PNG of plausible size; the servo limits,
-the boundary layer and the spike annotation where they belong; no label cut off; input validated."""
+"""Figures (asmc_jax.plots: run, sweep, tuning; asmc plot, asmc figures): every file written, a PNG of
+plausible size; the servo limits, the boundary layer and the spike annotation where they belong; the
+sliding variable from the run's own gains; no label cut off; input validated."""
 
 from __future__ import annotations
 
+import matplotlib.pyplot as plt
 import numpy as np
 import pytest
 
-from asmc_jax import cli, plots, style
+from asmc_jax import cli, style
+from asmc_jax.control.controller import make_gains, make_ctc_gains
+from asmc_jax.plots import run as run_plots
+from asmc_jax.plots import sweep as sweep_plots
+from asmc_jax.plots import tuning as tuning_plots
 
 N = 500
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
@@ -51,7 +57,7 @@ def _assert_png(path, min_bytes: int = 10_000):
 
 
 def test_run_figures_writes_pngs(tmp_path):
-    paths = plots.run_figures(_series(), "test run (synthetic)", tmp_path / "figs", "case9")
+    paths = run_plots.run_figures(_series(), "test run (synthetic)", tmp_path / "figs", "case9")
     names = {p.name for p in paths}
     expected = {f"case9_{k}.png" for k in ("torques", "joints", "path", "position", "velocity", "acceleration",
                                           "orientation", "angle", "adaptation")}
@@ -64,8 +70,8 @@ def test_run_figures_writes_pngs(tmp_path):
 
 
 def test_run_figures_rewrites_existing_files(tmp_path):
-    first = plots.run_figures(_series(200), "a", tmp_path, "r")
-    second = plots.run_figures(_series(200, scale=0.0), "b", tmp_path, "r")  # zero error: log panels must not fail
+    first = run_plots.run_figures(_series(200), "a", tmp_path, "r")
+    second = run_plots.run_figures(_series(200, scale=0.0), "b", tmp_path, "r")  # zero error: log panels must not fail
     assert first == second
     for p in second:
         _assert_png(p)
@@ -76,7 +82,7 @@ def test_missing_key_raises(tmp_path, key):
     series = _series()
     del series[key]
     with pytest.raises(ValueError, match=repr(key)):
-        plots.run_figures(series, "x", tmp_path, "x")
+        run_plots.run_figures(series, "x", tmp_path, "x")
     assert not list(tmp_path.iterdir())
 
 
@@ -84,21 +90,22 @@ def test_bad_shape_raises(tmp_path):
     series = _series()
     series["p"] = series["p"][:, :1]
     with pytest.raises(ValueError, match="'p'"):
-        plots.run_figures(series, "x", tmp_path, "x")
+        run_plots.run_figures(series, "x", tmp_path, "x")
 
 
 def test_error_helpers():
     s = {"p": np.array([[0.0, 0.0]]), "p_des": np.array([[3e-3, 4e-3]]),
          "phi": np.array([np.pi - 0.1]), "phi_des": np.array([-np.pi + 0.1])}
-    np.testing.assert_allclose(plots.position_error(s), [5e-3])
-    np.testing.assert_allclose(plots.orientation_error(s), [0.2], atol=1e-12)
-    assert plots.wrap_angle(np.pi) == pytest.approx(np.pi)  # (-pi, pi]
-    assert plots.wrap_angle(-np.pi) == pytest.approx(np.pi)
+    np.testing.assert_allclose(run_plots.position_error(s), [5e-3])
+    np.testing.assert_allclose(run_plots.orientation_error(s), [0.2], atol=1e-12)
+    at = lambda x: run_plots.orientation_error({"phi_des": np.array([x]), "phi": np.zeros(1)})  # noqa: E731
+    assert at(np.pi) == pytest.approx(np.pi) and at(-np.pi) == pytest.approx(np.pi)  # (-pi, pi]
+    assert at(1e-9) == 1e-9  # exact for small errors (metrics.wrap_angle in float64)
 
 
 def test_comparison_figure(tmp_path):
     runs = {"case1": _series(scale=0.01), "case2": _series(), "case3": _series(scale=2.0)}
-    out = plots.comparison_figure(runs, tmp_path / "sub" / "comparison.png")
+    out = run_plots.comparison_figure(runs, tmp_path / "sub" / "comparison.png")
     assert out == tmp_path / "sub" / "comparison.png"
     _assert_png(out)
 
@@ -107,9 +114,9 @@ def test_comparison_figure_missing_key(tmp_path):
     bad = _series()
     del bad["phi"]
     with pytest.raises(ValueError, match="'phi'"):
-        plots.comparison_figure({"ok": _series(), "bad": bad}, tmp_path / "c.png")
+        run_plots.comparison_figure({"ok": _series(), "bad": bad}, tmp_path / "c.png")
     with pytest.raises(ValueError):
-        plots.comparison_figure({}, tmp_path / "c.png")
+        run_plots.comparison_figure({}, tmp_path / "c.png")
 
 
 LIMIT = np.array([3.7, 0.92, 0.25])
@@ -131,7 +138,7 @@ def _realistic(n: int = N) -> dict:
 
 
 def test_torque_figure_limits_and_spike():
-    fig = plots.run_figure(_realistic(), "torques")
+    fig = run_plots.run_figure(_realistic(), "torques")
     try:
         axes = fig.axes
         for j in range(3):
@@ -148,15 +155,15 @@ def test_torque_figure_limits_and_spike():
         assert "off scale: -40" in notes and "singular start" in notes  # ... and the spike is named
         assert style.overflow(fig) == {}
     finally:
-        plots.plt.close(fig)
+        plt.close(fig)
 
 
 def test_joint_figure_sliding_variable_and_band():
     s = _realistic()
-    sv, e, ed = plots.sliding_variable(plots._validated(s, plots.RUN_KEYS, optional=plots.OPTIONAL_KEYS))
+    sv, e, ed = run_plots.sliding_variable(run_plots.checked_run(s))
     np.testing.assert_allclose(e, s["q_des"] - s["q_meas"])  # what the controller saw
     np.testing.assert_allclose(sv, 15.0 * e + (s["qd_des"] - s["qd_meas"]))
-    fig = plots.run_figure(s, "joints")
+    fig = run_plots.run_figure(s, "joints")
     try:
         ax = fig.axes[2]  # (c) s of joint 1
         band = ax.patches[0].get_path().get_extents().transformed(ax.patches[0].get_patch_transform())
@@ -164,11 +171,44 @@ def test_joint_figure_sliding_variable_and_band():
         assert any("|s| ≤ h" in t.get_text() for t in ax.texts)
         assert style.overflow(fig) == {}
     finally:
-        plots.plt.close(fig)
+        plt.close(fig)
+
+
+def _surface(fig, j=0):
+    """The sliding variable drawn on panel (c) of joint j, and the title."""
+    ax = fig.axes[4 * j + 2]
+    return ax.lines[0].get_ydata(), fig._suptitle.get_text()
+
+
+def test_joint_figure_uses_the_runs_own_gains():
+    """s = b e + edot with the b the run's file saved; a given gains set only where the file saved none;
+    neither: no s drawn, and the figure says why (no other gains assumed)."""
+    s = _realistic()
+    s.update(gain_b=np.array([7.5, 20.0, 3.0]), gain_h=np.array([0.2, 0.1, 0.05]))
+    e, ed = s["q_des"] - s["q_meas"], s["qd_des"] - s["qd_meas"]
+    other = make_gains(30.0, 0.4, 60.0, 1.0)
+    for given in (None, other):  # the file's own gains win over a given set
+        fig = run_plots.run_figure(s, "joints", gains=given)
+        sv, title = _surface(fig, 1)
+        np.testing.assert_array_equal(sv, 20.0 * e[:, 1] + ed[:, 1])
+        assert "b = (7.5, 20, 3) 1/s" in title
+        plt.close(fig)
+    del s["gain_b"], s["gain_h"]  # a file that saved no gains
+    fig = run_plots.run_figure(s, "joints", gains=other)
+    sv, title = _surface(fig)
+    np.testing.assert_array_equal(sv, 30.0 * e[:, 0] + ed[:, 0])
+    assert "b = (30, 30, 30) 1/s" in title
+    plt.close(fig)
+    for given in (None, make_ctc_gains(100.0, 20.0)):  # nothing, or a law without a sliding surface
+        fig = run_plots.run_figure(s, "joints", gains=given)
+        assert np.isnan(_surface(fig)[0]).all()
+        assert "b, h not saved with this run" in _surface(fig)[1]
+        assert style.overflow(fig) == {}
+        plt.close(fig)
 
 
 def test_profile_figure(tmp_path):
-    out = plots.profile_figure(_series(200), _realistic(200), tmp_path / "case_profiles.png", "both profiles")
+    out = run_plots.profile_figure(_series(200), _realistic(200), tmp_path / "case_profiles.png", "both profiles")
     _assert_png(out)
 
 
@@ -179,20 +219,20 @@ def test_palette_has_distinct_styles():
 
 def test_sweep_envelope_is_a_density_above_thousands(tmp_path, monkeypatch):
     figs = []
-    monkeypatch.setattr(plots, "save_figure", lambda fig, path: figs.append(fig) or path)
+    monkeypatch.setattr(sweep_plots, "save_figure", lambda fig, path: figs.append(fig) or path)
     rng = np.random.default_rng(0)
-    n = plots.DENSITY_MIN_POINTS + 500
+    n = sweep_plots.DENSITY_MIN_POINTS + 500
     lam = rng.uniform(0.3, 1.0, (n, 3))
     cols = {"diverged": np.zeros(n, bool), "ep_max_after_1s": 1e-3 / lam.min(1) * rng.uniform(0.5, 2, n),
             "lambda1": lam[:, 0], "lambda2": lam[:, 1], "lambda3": lam[:, 2], "fault_time": np.zeros(n)}
-    plots.sweep_figures(cols, tmp_path)
+    sweep_plots.sweep_figures(cols, tmp_path)
     from matplotlib.collections import PolyCollection
 
     envelope = figs[1]
     assert any(isinstance(c, PolyCollection) for c in envelope.axes[1].collections)  # hexbin, not 2,500 dots
     for fig in figs:
         assert style.overflow(fig) == {}
-        plots.plt.close(fig)
+        plt.close(fig)
 
 
 def _npz(path, series):
@@ -209,6 +249,16 @@ def test_plot_command_end_to_end(tmp_path, capsys):
     assert len(made) == 9 + 10 + 1
     for name in made:
         _assert_png(tmp_path / "figs" / name)
+
+
+def test_plot_command_gains_for_files_that_saved_none(tmp_path, monkeypatch):
+    """asmc plot --gains: the loader's gains set reaches the figures (which use it only where a file saved none)."""
+    got = []
+    monkeypatch.setattr(run_plots, "run_figures", lambda *args, gains=None: got.append(gains) or [])
+    run = _npz(tmp_path / "own_mjx.npz", _series(50))
+    assert cli.main(["plot", str(run), "--out", str(tmp_path / "figs")]) == 0
+    assert cli.main(["plot", str(run), "--out", str(tmp_path / "figs"), "--gains", "paper"]) == 0
+    assert got[0] is None and got[1].b.tolist() == [15.0, 15.0, 15.0] and got[1].h.tolist() == [0.1, 0.1, 0.1]
 
 
 @pytest.mark.parametrize("bad", ["missing", "foreign", "not_npz", "bad_shape"])
@@ -358,14 +408,12 @@ def test_cmaes_against_gradient_has_validation_and_wall_time_panels(tmp_path, mo
     wall times says so on panel (b) instead of drawing nothing silently. No text is cut off."""
     import json
 
-    from asmc_jax.tuning import cmaes
-
     tune, cma = _tune_folders(tmp_path, with_times)
     records = json.loads((cma / "cmaes.json").read_text()), json.loads((tune / "history.json").read_text())
-    _assert_png(cmaes.curve_figure(*records, tmp_path / "c.png"))
+    _assert_png(tuning_plots.curve_figure(*records, tmp_path / "c.png"))
     captured = []
-    monkeypatch.setattr(plots, "save_figure", lambda fig, path: captured.append(fig) or path)
-    cmaes.curve_figure(*records, tmp_path / "d.png")
+    monkeypatch.setattr(tuning_plots, "save_figure", lambda fig, path: captured.append(fig) or path)
+    tuning_plots.curve_figure(*records, tmp_path / "d.png")
     fig = captured[0]
     a, b = fig.axes
     assert len(a.get_lines()) == 4  # CMA-ES and gradient, training and validation
@@ -373,7 +421,7 @@ def test_cmaes_against_gradient_has_validation_and_wall_time_panels(tmp_path, mo
     texts = [t.get_text() for t in b.texts]
     assert with_times or any("not recorded for: CMA-ES, gradient (Adam)" in t for t in texts), texts
     _texts_inside(fig)
-    plots.plt.close(fig)
+    plt.close(fig)
 
 
 def test_figures_command_tuning_figures(tmp_path):

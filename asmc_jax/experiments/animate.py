@@ -83,7 +83,7 @@ def animate(run_path, out_path, fps: float = 20.0, speed: float = 1.0, dpi: int 
 
     # deferred: matplotlib, as above, and the figures sit above the experiments layer
     from asmc_jax.plots import common as plot_common
-    from asmc_jax.plots import run as run_plots
+    from asmc_jax.plots import run as run_plots  # deferred, as above
 
     out_path = Path(out_path)
     kind = out_path.suffix.lower()

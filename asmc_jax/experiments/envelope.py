@@ -109,31 +109,12 @@ def envelope(out_dir: Path, mj_model, n: int, seed: int, sampling, sim, controll
                 f"p90 {entry.get('p90', float('nan')):.3g} m, {entry['lost']} lost, {entry['not_recovered']} not "
                 f"recovered, {entry['infeasible']} infeasible, {entry['diverged']} diverged")
     write_json_atomic(out_dir / "summary.json", summary)
-    figure(out_dir / "results.npz", out_dir / "envelope.png")
+    # deferred: matplotlib (heavy), and the figures sit above the experiments layer
+    from asmc_jax.plots import sweep as sweep_plots
+
+    sweep_plots.envelope_figure(out_dir / "results.npz", out_dir / "envelope.png")
     log(f"wrote {out_dir}/results.npz, summary.json, envelope.png")
     return summary
-
-
-def figure(results_npz, out_path) -> Path:
-    """``envelope.png`` from an envelope's results.npz, without simulating: ep_max_after_1s against
-    min(lambda), one curve per controller, one panel per profile. ValueError (one line) for another file."""
-    from asmc_jax import plots
-
-    try:
-        with np.load(results_npz) as z:
-            table = {k: z[k] for k in ("controller", "profile", "index", "lam_min", "ep_max_after_1s", "diverged")}
-    except (OSError, ValueError, KeyError) as exc:
-        raise ValueError(f"{str(results_npz)!r} is not an asmc envelope results.npz ({str(exc).splitlines()[0]})") from None
-    curves = {}
-    for name in dict.fromkeys(table["controller"].tolist()):
-        for prof in dict.fromkeys(table["profile"].tolist()):
-            sel = (table["controller"] == name) & (table["profile"] == prof)
-            if sel.any():
-                curves[(name, prof)] = {"lam_min": table["lam_min"][sel], "ep_max_after_1s": table["ep_max_after_1s"][sel],
-                                        "diverged": table["diverged"][sel]}
-    n = len(np.unique(table["index"]))
-    return plots.envelope_comparison_figure(
-        curves, Path(out_path), title=f"fault-tolerance envelope, {n} sampled plants, default gains of each controller")
 
 
 # ---------------------------------------------------------------------------------------------------

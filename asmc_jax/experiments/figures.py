@@ -99,7 +99,7 @@ def figures(out_dir, run_dir=None, tune_report=None, log=lambda msg: None, sweep
     against ``tune``. ValueError (one line) for a folder that lacks what a figure needs, before drawing."""
     # deferred: matplotlib (heavy), and the figures sit above the experiments layer
     from asmc_jax.plots import sweep as sweep_plots
-    from asmc_jax.plots import tuning as tuning_plots
+    from asmc_jax.plots import tuning as tuning_plots  # deferred, as above
 
     out_dir = Path(out_dir)
     sources = {"run_dir": run_dir, "sweep": sweep, "envelope": envelope, "tune_report": tune_report, "tune": tune,

@@ -478,9 +478,10 @@ def finish(out_dir: Path, n_chunks: int, figures: bool, log=print, fmt: str = "p
         summary["fingerprint"] = fingerprint
     write_json_atomic(out_dir / "summary.json", summary)
     if figures:
-        from asmc_jax import plots
+        # deferred: matplotlib (heavy), and the figures sit above the experiments layer
+        from asmc_jax.plots import sweep as sweep_plots
 
-        plots.sweep_figures(cols, out_dir / "figures")
+        sweep_plots.sweep_figures(cols, out_dir / "figures")
     ep = summary["metrics"]["ep_max_after_1s"]
     tail = ", ".join(f"{v} {k.replace('_', ' ')}" for k, v in summary["counts"].items() if k != "diverged")
     log(f"sweep: {summary['n']} scenarios, {summary['diverged']} diverged" + (f", {tail}" if tail else "")

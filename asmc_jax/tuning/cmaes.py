@@ -207,7 +207,10 @@ def run(cfg: tn.TuneConfig, mj_model, out_dir, generations: int = 60, popsize: i
         log(f"cma-es: gradient tuning reaches CMA-ES's final loss {best:.4g} after {c['grad_rollouts_to_reach']} "
             f"rollouts against CMA-ES's {c['cmaes_rollouts']} (ratio {c['ratio']})")
     if figures:
-        curve_figure(record, grad, out_dir / "loss_vs_rollouts.png")
+        # deferred: matplotlib (heavy), and the figures sit above the tuning layer
+        from asmc_jax.plots import tuning as tuning_plots
+
+        tuning_plots.curve_figure(record, grad, out_dir / "loss_vs_rollouts.png")
     sel = record["selected"]
     log(f"cma-es: best loss {best:.4g} (validation {val_loss:.4g}) after {gens[-1]['rollouts']} rollouts; gains.json: "
         f"generation {sel['generation']}'s best (training {sel['train_loss']:.4g}, validation {sel['val_loss']:.4g}, "
@@ -246,70 +249,6 @@ def compare_runs(cma_record: dict, grad_history: dict) -> dict:
     return {"target_loss": target, "cmaes_rollouts": cma_rollouts, "cmaes_rollouts_to_within_0.1pct": cma_reach,
             "grad_rollouts_to_reach": reach, "ratio": None if reach is None else reach / cma_rollouts,
             "meets_one_fifth": None if reach is None else reach <= cma_rollouts / 5, "same_config": same}
-
-
-def curve_figure(record: dict, grad: dict | None, path) -> Path:
-    """CMA-ES against the gradient run, training and validation loss, (a) against rollouts spent on training,
-    (b) against wall time (compilation included). CMA-ES's validation curve is its best-so-far candidate's,
-    evaluated whenever that changes; records without per-generation validation or wall time say so."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    from asmc_jax import style
-    from asmc_jax.plots import save_figure
-
-    g = record["generations"]
-    cfg = record["config"]
-    runs = [("CMA-ES", style.VERMILLION, [(x["rollouts"], x.get("elapsed_s"), x["best_so_far"], x.get("best_val_loss"))
-                                          for x in g],
-             f"best so far (population {record['popsize']})")]
-    if grad is not None:
-        h = [x for x in grad["history"] if x["loss"] is not None]
-        # rollouts spent before the loss at iteration i was known: (i + 1) value-and-gradient passes
-        runs.append(("gradient (Adam)", style.BLUE, [((x["iteration"] + 1) * grad["n_train"], x.get("elapsed_s"),
-                                                      x["loss"], x.get("val_loss")) for x in h],
-                     "1 rollout = 1 value-and-gradient"))
-    with style.context():
-        fig, axes = plt.subplots(1, 2, figsize=(12, 4.8), layout="constrained", sharey=True)
-        for ax, col, xlabel in ((axes[0], 0, "rollouts spent on training (scenario simulations)"),
-                                (axes[1], 1, "wall time, compilation included (s)")):
-            missing = []
-            for name, color, rows, note in runs:
-                rows = [r for r in rows if r[col] is not None]
-                if not rows:
-                    missing.append(name)
-                    continue
-                ax.plot([r[col] for r in rows], [r[2] for r in rows], color=color, linestyle="-",
-                        label=f"{name} training, {note}")
-                val = [r for r in rows if r[3] is not None]
-                if val:
-                    ax.plot([r[col] for r in val], [r[3] for r in val], "o--", color=color, ms=3, mfc="white",
-                            label=f"{name} validation (last {val[-1][3]:.3g})")
-            if (col == 0 and record.get("final_val_loss") is not None
-                    and all(x.get("best_val_loss") is None for x in g)):  # a record from before per-generation validation
-                ax.plot([g[-1]["rollouts"]], [record["final_val_loss"]], "*", color=style.VERMILLION, ms=12, mec="black",
-                        label=f"CMA-ES validation, final best only: {record['final_val_loss']:.3g}")
-            if missing:
-                ax.text(0.02, 0.02, f"not recorded for: {', '.join(missing)}", transform=ax.transAxes, fontsize=8,
-                        color=style.GREY)
-            if col == 0:
-                ax.set_xscale("log")  # rollouts span decades; wall time reads best on a linear axis
-            ax.set_xlabel(xlabel)
-            ax.grid(True, which="both", alpha=0.3)
-            if ax.get_lines():
-                ax.legend(fontsize=7.5)
-        if cfg.get("transform", "linear") == "linear":
-            axes[0].set_yscale("log")  # the log transform's J is a log-ratio, negative once better than the paper's
-        plain_log = cfg.get("transform") == "log" and not tune.tail_terms(cfg)
-        axes[0].set_ylabel("loss J (lower is better; 0 = the paper's gains)" if plain_log
-                           else "loss J (lower is better)")
-        axes[0].set_title("(a) against rollouts", fontsize=10)
-        axes[1].set_title("(b) against wall time", fontsize=10)
-        fig.suptitle(f"CMA-ES against gradient tuning, {cfg['profile']} profile, {cfg['n_train']} training / "
-                     f"{cfg.get('n_val', '?')} validation scenarios x {cfg['horizon']:g} s", fontsize=11)
-        return save_figure(fig, Path(path))
 
 
 # ---------------------------------------------------------------------------------------------------

@@ -453,7 +453,10 @@ def run(cfg: tn.TuneConfig, mj_model, out_dir, log=print, problem: Problem | Non
     record = save(outcome, stopped_at=stopped if stopped is not None else budget_stop, final_entry=final_entry,
                   final_theta=final_theta, n_iter=n_done, timing=timing)
     if figures:
-        loss_figure(record, out_dir / "loss.png")
+        # deferred: matplotlib (heavy), and the figures sit above the tuning layer
+        from asmc_jax.plots import tuning as tuning_plots
+
+        tuning_plots.loss_figure(record, out_dir / "loss.png")
     history = record["history"]
     losses = [h["loss"] for h in history if h["loss"] is not None]
     trend = f"loss {losses[0]:.4g} -> {losses[-1]:.4g}" if losses else "no finite loss"
@@ -480,40 +483,6 @@ def tail_terms(cfg: dict) -> list[str]:
     any of them on, J is no longer 0 (log transform) or 1 per term (linear) at the paper's gains."""
     return [name for name, key in (("lost-path penalty", "lost_weight"), ("CVaR tail term", "tail_weight"))
             if cfg.get(key)]
-
-
-def loss_figure(record: dict, path) -> Path:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    from asmc_jax import style
-    from asmc_jax.plots import save_figure
-
-    h = record["history"]
-    it = [e["iteration"] for e in h if e["loss"] is not None]
-    loss = [e["loss"] for e in h if e["loss"] is not None]
-    val = [(e["iteration"], e["val_loss"]) for e in h if e.get("val_loss") is not None]
-    cfg = record["config"]
-    fig, ax = plt.subplots(figsize=(7, 4.2), constrained_layout=True)
-    ax.plot(it, loss, color=style.BLUE, linestyle="-", label=f"training ({record['n_train']} scenarios)")
-    if val:
-        ax.plot(*zip(*val), "o--", color=style.VERMILLION, ms=3, label=f"validation ({record['n_val']} scenarios)")
-    ax.set_xlabel("iteration")
-    extra = tail_terms(cfg)
-    if cfg.get("transform", "linear") == "log":
-        what = f"{cfg['reduce']} of weighted log-ratios" + (f" (0 at the paper's gains) + {' + '.join(extra)}" if extra
-                                                             else "; 0 at the paper's gains")
-    else:
-        ax.set_yscale("log")
-        what = f"{cfg['reduce']}; 1 per term at the paper's gains" + (f", + {' + '.join(extra)}" if extra else "")
-    ax.set_ylabel("loss J")
-    ax.set_title(f"gain tuning, {cfg['profile']} profile, {cfg['horizon']:g} s horizon, seed {cfg['seed']}\n"
-                 f"loss J: {what}", fontsize=10)
-    ax.grid(True, which="both", alpha=0.3)
-    ax.legend()
-    return save_figure(fig, Path(path))
 
 
 def memory_estimate(cfg: tn.TuneConfig, mj_model) -> dict:

@@ -95,7 +95,10 @@ def run(out_dir, mj_model, tuned: dict[str, Gains], n: int = 64, seed: int = 202
                "fault_fraction": 0.5, "scenarios": [s.to_json() for s in scen], "table": table, "runs": runs}
     write_json_atomic(out_dir / "report.json", content)
     write_text_atomic(out_dir / "report.md", markdown(content))
-    figure(content, out_dir / "heldout.png")
+    # deferred: matplotlib (heavy), and the figures sit above the tuning layer
+    from asmc_jax.plots import tuning as tuning_plots
+
+    tuning_plots.heldout_figure(content, out_dir / "heldout.png")
     log(f"wrote {out_dir}/report.md, report.json, heldout.png")
     return content
 
@@ -182,55 +185,6 @@ def markdown(content: dict) -> str:
 
 #: the tuning targets as ratios to the paper's gains' median (report.md): iae_p <= 0.5, torque and chattering <= 1
 TARGETS = {"iae_p": 0.5, "tau_rms": 1.0, "tau_tv": 1.0}
-
-
-def figure(content: dict, path) -> Path:
-    """Box plots of METRICS per gains x saturation over the non-diverged runs, each box with its count of
-    diverged runs under it (they cannot be drawn: no finite metric), the paper's gains' median under the
-    same saturation (dotted) and the target (TARGETS x that median, dashed)."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    from asmc_jax import style
-    from asmc_jax.plots import save_figure
-
-    keys = [(r["gains"], r["saturation"]) for r in content["table"]]
-    n_div = {(r["gains"], r["saturation"]): r["n_diverged"] for r in content["table"]}
-    paper = {r["saturation"]: r["median"] for r in content["table"] if r["gains"] == "paper"}
-    with style.context():
-        # one metric a row, the gains sets along a shared x axis: room for a dozen labelled boxes
-        fig, axes = plt.subplots(3, 1, figsize=(max(9.0, 1.25 * len(keys) + 2.5), 10.5), layout="constrained",
-                                 sharex=True)
-        for ax, k in zip(axes, METRICS):
-            data = [[x[k] for x in content["runs"] if (x["gains"], x["saturation"]) == key and not x["diverged"]]
-                    for key in keys]
-            ax.boxplot([d if d else [np.nan] for d in data], showfliers=True,
-                       medianprops=dict(color=style.VERMILLION, linewidth=1.6),
-                       flierprops=dict(marker=".", markersize=3, markerfacecolor=style.GREY, markeredgecolor=style.GREY))
-            for x, (g, sat) in enumerate(keys, start=1):
-                ref = paper.get(sat, {}).get(k)
-                if ref:
-                    ax.plot([x - 0.42, x + 0.42], [ref, ref], **style.LIMIT,
-                            label="paper's gains, median (same saturation)" if x == 1 else None)
-                    ax.plot([x - 0.42, x + 0.42], [TARGETS[k] * ref] * 2, color=style.BLUE, linestyle="--",
-                            linewidth=1.3, label=f"target: {TARGETS[k]:g} x the paper's median" if x == 1 else None)
-            ax.set_yscale("log")
-            ax.set_ylabel(f"{k} ({UNITS[k]})")
-            ax.grid(True, which="both", axis="y", alpha=0.3)
-            ax.legend(loc="upper left", bbox_to_anchor=(1.0, 1.0), fontsize=8, frameon=False)
-        labels = [f"{g}\n{s}\n{n_div[(g, s)]} div." for g, s in keys]
-        axes[-1].set_xticks(range(1, len(keys) + 1), labels, fontsize=8.5)
-        for tick, key in zip(axes[-1].get_xticklabels(), keys):
-            if n_div[key]:
-                tick.set_color(style.VERMILLION)
-                tick.set_fontweight("bold")
-        n_total = sum(n_div.values())
-        fig.suptitle(f"{content['n']} held-out scenarios in C MuJoCo, {content['profile']} profile: boxes over the "
-                     "runs that did not diverge; under each, its count of diverged runs ('div.', not drawn)"
-                     + (f", {n_total} in all" if n_total else ""), fontsize=11)
-    return save_figure(fig, Path(path))
 
 
 # ---------------------------------------------------------------------------------------------------

@@ -1,7 +1,7 @@
-"""Figures of one run (counterparts of Figs. 9-30 of Truc et al., Symmetry 2022) and a comparison figure.
+"""Figures of one run (counterparts of Figs. 9-30 of Truc et al., Symmetry 2022) and comparisons of runs.
 
-``run_figures(series, title, out_dir, prefix)`` writes, for one run (``series``: the dict of NumPy
-arrays of a rollout, see ``SERIES_KEYS``), these PNG files into ``out_dir``:
+``run_figures(series, title, out_dir, prefix, gains=None)`` writes, for one run (``series``: the dict of
+NumPy arrays of a rollout, ``asmc_jax.sim.series``), these PNG files into ``out_dir``:
 
 ==============================  =====================================================  ==============
 file                            shows                                                  paper figures
@@ -25,11 +25,21 @@ file                            shows                                           
 ``{prefix}_angle.png``          (a) angles of n (phi = q1+q2+q3) and of o (phi+pi/2),  28-30
                                 desired and actual, rad; (b) e_n = wrap(phi_d - phi),
                                 rad; (c) |e_n|, log
+``{prefix}_joints.png``         e, edot, the sliding variable s against the boundary   (none)
+                                layer +-h, z_hat, one row per joint
 ``{prefix}_adaptation.png``     adaptive switching gains z_hat, one row per joint,     (none)
                                 rad/s^2
+``{prefix}_measurement.png``    measured against true joint state, where the run       (none)
+                                saved what the controller saw and it differs
 ==============================  =====================================================  ==============
 
-``comparison_figure(runs, out_path)`` overlays e_p(t) and |e_n(t)| (both log scale) of several runs.
+``comparison_figure(runs, out_path)`` overlays e_p(t) and |e_n(t)| (both log scale) of several runs;
+``profile_figure(ideal, real, out_path, title)`` sets one case's torques under both interface profiles
+side by side.
+
+The sliding variable s of the joint-space figure is the controller's own (``controller.sliding_variable``)
+with the run's gains: the b and h its file saved (``series.META``), or ``gains`` (a gains set of
+``asmc_jax.control.gains``) for a file that saved none; with neither, panel (c) says so and draws no s.
 
 Every PNG is written atomically (``asmc_jax.io.atomic_path``). Errors are desired minus actual.
 Dotted vertical lines mark the trajectory's phases (phase 1 to 3 s, hold to 4 s, phase 2 to 10 s).
@@ -39,48 +49,25 @@ from __future__ import annotations
 
 from pathlib import Path
 
-import matplotlib
+import jax
+import matplotlib.pyplot as plt
+import numpy as np
+from numpy.lib.stride_tricks import sliding_window_view
 
-matplotlib.use("Agg")
+from asmc_jax import style
+from asmc_jax.control.controller import Gains, Reference
+from asmc_jax.control.controller import sliding_variable as controller_sliding_variable
+from asmc_jax.plots.common import PHASE_TIMES, POINTS, horizon_end, log_limits, positive, save_figure, time_axis
+from asmc_jax.sim import series as sr
+from asmc_jax.sim.metrics import wrap_angle
 
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
-
-from asmc_jax import style  # noqa: E402
-from asmc_jax.io import atomic_path  # noqa: E402
-
-DPI = 120
-
-#: key -> number of columns (None: a 1-D array), all of length N
-SERIES_KEYS: dict[str, int | None] = {
-    "t": None,
-    "q": 3, "q_des": 3, "qd": 3, "qd_des": 3, "qdd": 3, "qdd_des": 3,
-    "p": 2, "p_des": 2, "v": 2, "v_des": 2, "acc": 2, "acc_des": 2,
-    "phi": None, "phi_des": None,
-    "tau_c": 3, "tau_a": 3, "z_hat": 3,
-}
-SERIES_KEYS.update({"q_meas": 3, "qd_meas": 3, "tau_cmd": 3})
-#: keys that ``run_figures`` needs
-RUN_KEYS = ("t", "q", "q_des", "qd", "qd_des", "p", "p_des", "v", "v_des", "acc", "acc_des", "phi", "phi_des",
-            "tau_c", "tau_a", "z_hat")
-#: series drawn where present: what the controller saw, and its command after delay and limit
-OPTIONAL_KEYS = ("q_meas", "qd_meas", "tau_cmd")
-#: per-run values beside the series (asmc_jax.experiments.validate.run_meta): key -> shape ("str": a name)
-META_KEYS = {"gain_b": (3,), "gain_h": (3,), "lam": (3,), "fault_time": (), "torque_limit": (3,),
-             "profile": "str", "controller": "str"}
 #: keys that ``profile_figure`` needs per run
 PROFILE_KEYS = ("t", "tau_c", "z_hat")
-#: the paper's b (1/s) and h (rad/s), assumed for s where a run did not save its gains
-PAPER_B, PAPER_H = 15.0, 0.1
+#: keys that ``comparison_figure`` needs per run
+COMPARISON_KEYS = ("t", "p", "p_des", "phi", "phi_des")
 SPIKE_SKIP_S = 0.02  # the y-range of torques and errors is set from this time on (the singular start at O)
 ZOOM_S = 0.05  # the sample-by-sample window of the torque figures, s
 ENVELOPE_S = 0.05  # running max of |tau_c| against the servo limit, s
-#: keys that ``comparison_figure`` needs per run
-COMPARISON_KEYS = ("t", "p", "p_des", "phi", "phi_des")
-
-#: the trajectory's points (base frame, m) and phase boundaries (s)
-POINTS = {"O": (0.4, 0.0), "A": (0.36, 0.0), "B": (0.0, 0.36)}
-PHASE_TIMES = (3.0, 4.0)
 
 JOINT_COLORS = style.JOINT_COLORS
 AXIS_COLORS = style.AXIS_COLORS  # x, y: actual curves (light) and errors
@@ -89,52 +76,16 @@ DES_DASHES = ("--", "-.")
 DES_STYLE = style.DESIRED
 ACT = style.VERMILLION
 N_ARROWS = 25
-LOG_FLOOR_DECADES = 6  # a log panel shows at most this many decades below its maximum
 
 
 # ----------------------------------------------------------------------------------------------------------------
 # input
 # ----------------------------------------------------------------------------------------------------------------
 
-def _validated(series: dict, keys, what: str = "series", optional=()) -> dict[str, np.ndarray]:
-    """Float arrays of ``keys`` (and of those ``optional`` keys present) from ``series``, plus the run's
-    ``META_KEYS`` where present; ValueError naming a missing key or a bad shape."""
-    if not hasattr(series, "keys"):
-        raise ValueError(f"{what}: expected a dict of arrays, got {type(series).__name__}")
-    missing = [k for k in keys if k not in series]
-    if missing:
-        raise ValueError(f"{what}: missing key(s) {', '.join(repr(k) for k in missing)}")
-    present = list(keys) + [k for k in optional if k in series and k not in keys]
-    try:
-        out = {k: np.asarray(series[k], dtype=np.float64) for k in present}
-    except (TypeError, ValueError) as exc:
-        raise ValueError(f"{what}: a series is not numeric ({exc})") from None
-    n = out["t"].shape[0] if out["t"].ndim == 1 else None
-    if n is None or n < 2:
-        raise ValueError(f"{what}: key 't' must be a 1-D array of at least 2 samples, got shape {out['t'].shape}")
-    for k in present:
-        cols = SERIES_KEYS.get(k)
-        want = (n,) if cols is None else (n, cols)
-        if out[k].shape != want:
-            raise ValueError(f"{what}: key {k!r} has shape {out[k].shape}, expected {want}")
-    for k, shape in META_KEYS.items():
-        if k not in series:
-            continue
-        v = np.asarray(series[k])
-        if shape == "str":
-            out[k] = str(v)
-            continue
-        v = np.asarray(v, dtype=np.float64)
-        if v.shape != shape:
-            raise ValueError(f"{what}: key {k!r} has shape {v.shape}, expected {shape}")
-        out[k] = v
-    return out
-
-
-def wrap_angle(x):
-    """Wrap to (-pi, pi]."""
-    x = np.asarray(x, dtype=np.float64)
-    return np.pi - np.mod(np.pi - x, 2.0 * np.pi)
+def _wrapped(x) -> np.ndarray:
+    """``metrics.wrap_angle`` of a float64 NumPy array, as one: under x64, so no float32 round-off."""
+    with jax.enable_x64(True):
+        return np.asarray(wrap_angle(np.asarray(x, dtype=np.float64)))
 
 
 def position_error(s: dict) -> np.ndarray:
@@ -143,63 +94,30 @@ def position_error(s: dict) -> np.ndarray:
 
 
 def orientation_error(s: dict) -> np.ndarray:
-    """e_n = wrap(phi_des - phi) to (-pi, pi] per sample, rad."""
-    return wrap_angle(s["phi_des"] - s["phi"])
+    """e_n = wrap(phi_des - phi) to (-pi, pi] per sample (``metrics.wrap_angle``), rad."""
+    return _wrapped(s["phi_des"] - s["phi"])
+
+
+def run_gains(s: dict, gains=None):
+    """The gains the run's sliding surface is drawn with, or None: the b and h its file saved (``series.META``;
+    psi and sigma are not saved, NaN), else ``gains`` (a gains set of ``asmc_jax.control.gains``; one without
+    a sliding surface, ctc's, gives None)."""
+    if "gain_b" in s and "gain_h" in s:
+        nan = np.full(3, np.nan)
+        return Gains(b=s["gain_b"], h=s["gain_h"], psi=nan, sigma=nan)
+    return gains if hasattr(gains, "b") else None
+
+
+def checked_run(series: dict, gains=None) -> dict:
+    """The checked arrays of one run (``series.checked``), with under "gains" those of ``run_gains``."""
+    s = sr.checked(series, sr.REQUIRED, optional=sr.MEASURED)
+    s["gains"] = run_gains(s, gains)
+    return s
 
 
 # ----------------------------------------------------------------------------------------------------------------
 # drawing helpers
 # ----------------------------------------------------------------------------------------------------------------
-
-def save_figure(fig, path: Path) -> Path:
-    try:
-        with atomic_path(path, suffix=".png") as tmp:
-            fig.savefig(tmp, format="png", dpi=DPI)
-    finally:
-        plt.close(fig)
-    return path
-
-
-def _phases(ax, t):
-    for tp in PHASE_TIMES:
-        if t[0] < tp < t[-1]:
-            ax.axvline(tp, **style.PHASE, zorder=0)
-
-
-def _t_end(t) -> float:
-    """End of the horizon: samples are t_k = t_0 + k dt, k < N, so N dt (10 s, not 9.999 s)."""
-    end = t[0] + len(t) * (t[-1] - t[0]) / max(len(t) - 1, 1)
-    return float(np.round(end, 6))  # rounded: float32 times give 9.9999995
-
-
-def _time_axis(ax, t, ylabel: str, t_end: float | None = None):
-    ax.set_xlim(t[0], _t_end(t) if t_end is None else t_end)
-    ax.set_ylabel(ylabel)
-    ax.grid(True, alpha=0.35)
-    ax.grid(True, which="minor", alpha=0.12)
-    _phases(ax, t)
-
-
-def _positive(x):
-    """x with non-positive and non-finite values masked (for log axes)."""
-    x = np.asarray(x, dtype=np.float64)
-    return np.where(np.isfinite(x) & (x > 0), x, np.nan)
-
-
-def _log_limits(ax, *arrays):
-    """Log y-limits covering the data, at most LOG_FLOOR_DECADES decades below the maximum."""
-    vals = np.concatenate([np.ravel(_positive(a)) for a in arrays])
-    vals = vals[np.isfinite(vals)]
-    if vals.size == 0:
-        ax.set_ylim(1e-12, 1.0)
-        ax.text(0.5, 0.5, "error identically zero", transform=ax.transAxes, ha="center", va="center", color="0.4")
-        return
-    hi = vals.max()
-    lo = max(vals.min(), hi * 10.0 ** -LOG_FLOOR_DECADES)
-    if hi <= lo * 1.0001:
-        lo, hi = hi / 10.0, hi * 10.0
-    ax.set_ylim(lo / 1.5, hi * 2.0)
-
 
 def _annotate_max(ax, t, y, unit: str, color="black", fmt="{:.2e}"):
     """Mark the maximum of y (an error magnitude) with a dot and its value."""
@@ -296,9 +214,9 @@ def _fig_path(s, title):
     ax0.legend(loc="lower left")
     _path_zoom(ax0, s, t, ep)
 
-    ax1.semilogy(t, _positive(ep), color=ACT, linewidth=0.9, label="$e_p = |p_d - p|$")
-    _log_limits(ax1, ep)
-    _time_axis(ax1, t, "$e_p$ (m, log scale)")
+    ax1.semilogy(t, positive(ep), color=ACT, linewidth=0.9, label="$e_p = |p_d - p|$")
+    log_limits(ax1, ep)
+    time_axis(ax1, t, "$e_p$ (m, log scale)")
     _annotate_max(ax1, t, ep, "m", color=ACT)
     ax1.set_xlabel("time t (s)")
     ax1.set_title("(b) position error magnitude")
@@ -325,7 +243,7 @@ def _fig_cartesian(s, title, key, qty, unit, figs, noisy=False):
                  label=f"${qty}_{c}$ desired")
     if noisy:
         clipped = _robust_ylim(ax0, act, des)
-    _time_axis(ax0, t, f"${qty}$ ({unit})")
+    time_axis(ax0, t, f"${qty}$ ({unit})")
     ax0.set_title(f"(a) {'end-effector ' + {'p': 'position', 'v': 'velocity', 'a': 'acceleration'}[qty]}, "
                   "desired and actual" + ("  [y-range clipped to 99% of actual samples]" if clipped else ""))
     ax0.legend(loc="best", ncol=2, fontsize=9, framealpha=0.9)
@@ -335,19 +253,19 @@ def _fig_cartesian(s, title, key, qty, unit, figs, noisy=False):
                  label=f"$e_{{{qty},{c}}}$")
     ax1.axhline(0.0, color="0.3", linewidth=0.6)
     clipped_err = noisy and _robust_ylim(ax1, err, np.zeros(1))
-    _time_axis(ax1, t, f"error ({unit})")
+    time_axis(ax1, t, f"error ({unit})")
     ax1.set_title("(b) tracking error, desired - actual"
                   + ("  [y-range clipped to 99% of samples; see (c) for the peaks]" if clipped_err else ""))
     ax1.legend(loc="upper right", ncol=2, fontsize=9)
     ax1.ticklabel_format(axis="y", style="sci", scilimits=(-2, 3))
 
     for i, c in enumerate("xy"):
-        ax2.semilogy(t, _positive(np.abs(err[:, i])), color=AXIS_COLORS[i], linestyle=("-", "--")[i],
+        ax2.semilogy(t, positive(np.abs(err[:, i])), color=AXIS_COLORS[i], linestyle=("-", "--")[i],
                      linewidth=0.7, alpha=0.85,
                      label=f"$|e_{{{qty},{c}}}|$")
-    _log_limits(ax2, np.abs(err))
+    log_limits(ax2, np.abs(err))
     _annotate_max(ax2, t, np.linalg.norm(err, axis=1), unit)
-    _time_axis(ax2, t, f"|error| ({unit}, log scale)")
+    time_axis(ax2, t, f"|error| ({unit}, log scale)")
     ax2.set_title("(c) tracking error magnitude (log scale; dot: max of the norm)")
     ax2.legend(loc="lower right", ncol=2, fontsize=9)
     ax2.set_xlabel("time t (s)")
@@ -362,7 +280,7 @@ def _subsample(s, length: float, k: int = N_ARROWS) -> np.ndarray:
     Evenly in time would stack arrows at A (hold phase) and on the short segment OA; the turning term
     (2 arrow lengths per radian of phi_des) keeps several arrows where the end effector turns in place."""
     dp = np.linalg.norm(np.diff(s["p_des"], axis=0), axis=1)
-    dphi = np.abs(wrap_angle(np.diff(s["phi_des"])))
+    dphi = np.abs(_wrapped(np.diff(s["phi_des"])))
     prog = np.concatenate([[0.0], np.cumsum(np.nan_to_num(dp + 2.0 * length * dphi))])
     if not prog[-1] > 0:
         return np.unique(np.linspace(0, len(prog) - 1, k).round().astype(int))
@@ -466,21 +384,21 @@ def _fig_angle(s, title):
         ax0.plot(t, s["phi"] + off, color=col, linewidth=2.2, alpha=0.6, label=f"angle of ${name}$ (${sym}$) actual")
         ax0.plot(t, s["phi_des"] + off, color=col, linestyle="--", linewidth=1.3, zorder=4,
                  label=f"angle of ${name}$ desired")
-    _time_axis(ax0, t, "angle (rad)")
+    time_axis(ax0, t, "angle (rad)")
     ax0.set_title("(a) angles of the end-effector vectors n and o, desired and actual")
     ax0.legend(loc="center right", ncol=2, fontsize=9)
 
     ax1.plot(t, en, color=style.PURPLE, linewidth=0.8, label="$e_n = \\mathrm{wrap}(\\varphi_d - \\varphi)$")
     ax1.axhline(0.0, color="0.3", linewidth=0.6)
-    _time_axis(ax1, t, "$e_n$ (rad)")
+    time_axis(ax1, t, "$e_n$ (rad)")
     ax1.set_title("(b) orientation error, desired - actual (same for n and o)")
     ax1.legend(loc="upper right", fontsize=9)
     ax1.ticklabel_format(axis="y", style="sci", scilimits=(-2, 3))
 
-    ax2.semilogy(t, _positive(np.abs(en)), color=style.PURPLE, linewidth=0.7, label="$|e_n|$")
-    _log_limits(ax2, np.abs(en))
+    ax2.semilogy(t, positive(np.abs(en)), color=style.PURPLE, linewidth=0.7, label="$|e_n|$")
+    log_limits(ax2, np.abs(en))
     _annotate_max(ax2, t, np.abs(en), "rad", color=style.PURPLE)
-    _time_axis(ax2, t, "$|e_n|$ (rad, log scale)")
+    time_axis(ax2, t, "$|e_n|$ (rad, log scale)")
     ax2.set_title("(c) orientation error magnitude (log scale)")
     ax2.legend(loc="lower right", fontsize=9)
     ax2.set_xlabel("time t (s)")
@@ -497,7 +415,7 @@ def _mark_fault(ax, s):
 
 
 def _run_axis(ax, s, ylabel):
-    _time_axis(ax, s["t"], ylabel)
+    time_axis(ax, s["t"], ylabel)
     _mark_fault(ax, s)
 
 
@@ -614,30 +532,27 @@ def _fig_torques(s, title):
     return fig
 
 
-def _gains_bh(s):
-    """(b, h, note): the run's sliding-surface slope and boundary layer, or the paper's where not saved."""
-    b, h = s.get("gain_b"), s.get("gain_h")
-    if b is None or h is None:
-        return np.full(3, PAPER_B), np.full(3, PAPER_H), f"b, h not saved: the paper's {PAPER_B:g} 1/s, {PAPER_H:g} rad/s"
-    return b, h, ""
-
-
 def sliding_variable(s):
-    """(s, e, edot) per sample (N, 3) as the controller saw them: s = b e + edot, e = q_des - q, from the
-    measured q_meas, qd_meas where saved (the realistic profile), else the true q, qd; rad/s, rad, rad/s."""
-    b, _, _ = _gains_bh(s)
+    """(s, e, edot) per sample (N, 3) as the controller saw them: s = b e + edot (``controller.sliding_variable``
+    with the run's gains, ``run_gains``; NaN where the run has none), e = q_des - q, from the measured q_meas,
+    qd_meas where saved (the realistic profile), else the true q, qd; rad/s, rad, rad/s."""
     q = s.get("q_meas", s["q"])
     qd = s.get("qd_meas", s["qd"])
-    e = s["q_des"] - q
-    ed = s["qd_des"] - qd
-    return b * e + ed, e, ed
+    ref = Reference(q=s["q_des"], qd=s["qd_des"], qdd=s.get("qdd_des"))
+    e = ref.q - q
+    gains = s.get("gains")
+    if gains is None:
+        return np.full_like(e, np.nan), e, ref.qd - qd
+    sv, ed = controller_sliding_variable(gains, q, qd, ref)
+    return np.asarray(sv, np.float64), e, np.asarray(ed, np.float64)
 
 
 def _fig_joints(s, title):
     """Rows: joints. (a) e, (b) edot, (c) s against the boundary layer +-h, (d) z_hat."""
     t = s["t"]
     sv, e, ed = sliding_variable(s)
-    b, h, note = _gains_bh(s)
+    gains = s.get("gains")
+    b, h = (np.full(3, np.nan), np.full(3, np.nan)) if gains is None else (gains.b, gains.h)
     fig, axes = plt.subplots(3, 4, figsize=(17, 8.5), sharex=True, layout="constrained")
     after = t >= t[0] + 1.0
     for j in range(3):
@@ -661,6 +576,9 @@ def _fig_joints(s, title):
                     va="bottom", fontsize=8, bbox=dict(boxstyle="round,pad=0.2", fc="white", ec="0.7", alpha=0.9))
         if np.isfinite(h[j]):
             ax.legend(loc="best", fontsize=7.5)
+        if gains is None:
+            ax.text(0.5, 0.5, "the run's b, h not saved", transform=ax.transAxes, ha="center", va="center",
+                    color="0.4")
         ax = axes[j, 3]
         ax.plot(t, s["z_hat"][:, j], **kw)
         _run_axis(ax, s, f"$\\hat z_{{{j + 1}}}$ (rad/s²)")
@@ -672,8 +590,9 @@ def _fig_joints(s, title):
     for ax in axes[2]:
         ax.set_xlabel("time t (s)")
     seen = "measured q, q̇ (what the controller saw)" if "qd_meas" in s else "true q, q̇"
-    fig.suptitle(f"{title}: joint space, from the {seen}; b = ({', '.join(f'{x:g}' for x in b)}) 1/s"
-                 + (f" [{note}]" if note else "") + _fault_note(s))
+    surface = (f"b = ({', '.join(f'{x:g}' for x in b)}) 1/s" if gains is not None
+               else "b, h not saved with this run: s not drawn (asmc plot --gains gives them)")
+    fig.suptitle(f"{title}: joint space, from the {seen}; {surface}" + _fault_note(s))
     return fig
 
 
@@ -682,8 +601,6 @@ def _running_max(x, n):
     x = np.abs(np.asarray(x, np.float64))
     if n <= 1:
         return x
-    from numpy.lib.stride_tricks import sliding_window_view
-
     pad = np.concatenate([np.full(n - 1, np.nan), x])
     with np.errstate(all="ignore"):
         return np.nanmax(sliding_window_view(pad, n), axis=-1)
@@ -704,7 +621,7 @@ def _fig_adaptation(s, title):
         ax.ticklabel_format(axis="y", style="sci", scilimits=(-2, 3))
         ax = axes[j, 1]
         env = _running_max(s["tau_c"][:, j], n)
-        ax.semilogy(t, _positive(env), color=style.JOINT_COLORS[j], linewidth=0.9, label=f"|$\\tau_{{c,{j + 1}}}$|, max over {ENVELOPE_S * 1e3:g} ms")
+        ax.semilogy(t, positive(env), color=style.JOINT_COLORS[j], linewidth=0.9, label=f"|$\\tau_{{c,{j + 1}}}$|, max over {ENVELOPE_S * 1e3:g} ms")
         arrs = [env]
         if lim is not None and np.isfinite(lim[j]):
             ax.axhline(lim[j], **style.LIMIT, label=f"servo limit {lim[j]:.3g} N·m")
@@ -714,7 +631,7 @@ def _fig_adaptation(s, title):
             ax.text(0.01, 0.03, f"max |τ_c| / limit = {use:.2f} (from {SPIKE_SKIP_S * 1e3:g} ms on)",
                     transform=ax.transAxes, fontsize=8, va="bottom",
                     bbox=dict(boxstyle="round,pad=0.2", fc="white", ec="0.7", alpha=0.9))
-        _log_limits(ax, *arrs)
+        log_limits(ax, *arrs)
         _run_axis(ax, s, f"|$\\tau_{{c,{j + 1}}}$| (N·m, log)")
         ax.legend(loc="upper right", fontsize=8)
     axes[0, 0].set_title("(a) adaptive switching gains $\\hat z$ per joint")
@@ -768,8 +685,8 @@ def profile_figure(ideal: dict, real: dict, out_path, title: str) -> Path:
     """One case under both interface profiles, side by side; rows: joints. (a) tau_c ideal, (b) tau_c
     realistic (the same y-range per joint, servo limits dotted), (c) 50 ms of both, sample by sample: the
     chattering the profile adds; (d) z_hat of both. Writes ``out_path``."""
-    a = _validated(ideal, PROFILE_KEYS, "ideal run")
-    r = _validated(real, PROFILE_KEYS, "realistic run")
+    a = sr.checked(ideal, PROFILE_KEYS, "ideal run")
+    r = sr.checked(real, PROFILE_KEYS, "realistic run")
     lim = _limits(r)
     with style.context():
         fig, axes = plt.subplots(3, 4, figsize=(18, 8.5), width_ratios=[1, 1, 0.6, 0.8], layout="constrained")
@@ -825,22 +742,24 @@ FIGURES = {
 }
 
 
-def run_figure(series: dict, name: str, title: str = "run"):
-    """The matplotlib Figure ``name`` (a key of ``FIGURES``) of one run, unsaved (the caller closes it)."""
-    s = _validated(series, RUN_KEYS, optional=OPTIONAL_KEYS)
+def run_figure(series: dict, name: str, title: str = "run", gains=None):
+    """The matplotlib Figure ``name`` (a key of ``FIGURES``) of one run, unsaved (the caller closes it);
+    ``gains`` as in ``run_figures``."""
+    s = checked_run(series, gains)
     builder, _ = FIGURES[name]
     with style.context():
         return builder(s, title)
 
 
-def run_figures(series: dict, title: str, out_dir, prefix: str) -> list[Path]:
+def run_figures(series: dict, title: str, out_dir, prefix: str, gains=None) -> list[Path]:
     """Write the figures of one run (see the module docstring) into ``out_dir``; return their paths.
 
-    ``series``: dict of arrays (``SERIES_KEYS``; those of ``RUN_KEYS`` are required, ``OPTIONAL_KEYS`` and
-    ``META_KEYS`` used where present), ``title`` names the run in every figure title (e.g. "case2 (mjx)"),
-    ``prefix`` starts every file name. Raises ValueError naming a missing key or a wrongly shaped array.
+    ``series``: dict of arrays (``asmc_jax.sim.series``: those of ``REQUIRED``; ``MEASURED`` and ``META`` used
+    where present), ``title`` names the run in every figure title (e.g. "case2 (mjx)"), ``prefix`` starts
+    every file name; ``gains``: the run's gains set, used where its series saved no b and h (``run_gains``).
+    Raises ValueError naming a missing key or a wrongly shaped array.
     """
-    s = _validated(series, RUN_KEYS, optional=OPTIONAL_KEYS)
+    s = checked_run(series, gains)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     paths = []
@@ -853,29 +772,6 @@ def run_figures(series: dict, title: str, out_dir, prefix: str) -> list[Path]:
     return paths
 
 
-def read_series(path) -> dict:
-    """The arrays of a saved run (``<name>_<engine>.npz`` of asmc reproduce / validate --save-series, or any
-    npz with ``RUN_KEYS``), checked; ValueError in one line for a missing, unreadable or foreign file."""
-    path = Path(path)
-    if not path.is_file():
-        raise ValueError(f"{str(path)!r}: no such file")
-    try:
-        with np.load(path, allow_pickle=False) as z:
-            raw = {k: z[k] for k in z.files}
-    except Exception as exc:  # zipfile.BadZipFile, OSError, ValueError (pickled objects)
-        raise ValueError(f"{str(path)!r} is not a readable .npz of arrays ({type(exc).__name__}: {exc})") from None
-    missing = [k for k in RUN_KEYS if k not in raw]
-    if missing:
-        raise ValueError(f"{str(path)!r} is not a saved run: missing key(s) {', '.join(missing)} (a run's npz from "
-                         "asmc reproduce or asmc validate --save-series has them)")
-    _validated(raw, RUN_KEYS, what=repr(str(path)), optional=OPTIONAL_KEYS)
-    return raw
-
-
-# ----------------------------------------------------------------------------------------------------------------
-# comparison
-# ----------------------------------------------------------------------------------------------------------------
-
 def comparison_figure(runs: dict[str, dict], out_path, title: str = "comparison of runs",
                       styles: dict[str, dict] | None = None) -> Path:
     """Overlay e_p(t) and |e_n(t)| (log scales) of several runs, one line per run name; write ``out_path``.
@@ -885,7 +781,7 @@ def comparison_figure(runs: dict[str, dict], out_path, title: str = "comparison 
     """
     if not runs:
         raise ValueError("comparison_figure: no runs given")
-    data = {name: _validated(r, COMPARISON_KEYS, what=f"run {name!r}") for name, r in runs.items()}
+    data = {name: sr.checked(r, COMPARISON_KEYS, what=f"run {name!r}") for name, r in runs.items()}
     with style.context():
         fig, (ax0, ax1) = plt.subplots(2, 1, figsize=(11, 8), sharex=True, layout="constrained")
         _comparison_axes(fig, ax0, ax1, data, styles)
@@ -898,221 +794,20 @@ def _comparison_axes(fig, ax0, ax1, data, styles):
     t_lo, t_end = np.inf, -np.inf
     for k, (name, s) in enumerate(data.items()):
         t = s["t"]
-        t_lo, t_end = min(t_lo, t[0]), max(t_end, _t_end(t))
+        t_lo, t_end = min(t_lo, t[0]), max(t_end, horizon_end(t))
         ep, en = position_error(s), np.abs(orientation_error(s))
         eps.append(ep)
         ens.append(en)
         line = {**style.series(k), "linewidth": 0.9, **((styles or {}).get(name, {}))}
-        ax0.semilogy(t, _positive(ep), label=f"{name} (max {np.nanmax(ep):.2e} m)", **line)
-        ax1.semilogy(t, _positive(en), label=f"{name} (max {np.nanmax(en):.2e} rad)", **line)
+        ax0.semilogy(t, positive(ep), label=f"{name} (max {np.nanmax(ep):.2e} m)", **line)
+        ax1.semilogy(t, positive(en), label=f"{name} (max {np.nanmax(en):.2e} rad)", **line)
     tt = np.array([t_lo, t_end])
     for ax, arrs, lab, what in ((ax0, eps, "$e_p = |p_d - p|$ (m, log scale)", "(a) position error"),
                                 (ax1, ens, "$|e_n|$ (rad, log scale)", "(b) orientation error")):
-        _log_limits(ax, *arrs)
-        _time_axis(ax, tt, lab, t_end=t_end)
+        log_limits(ax, *arrs)
+        time_axis(ax, tt, lab, t_end=t_end)
         ax.set_title(what)
         ax.legend(loc="best", fontsize=9)
     ax1.set_xlabel("time t (s)")
 
 
-# ----------------------------------------------------------------------------------------------------------------
-# Monte Carlo sweeps
-# ----------------------------------------------------------------------------------------------------------------
-
-def _finite_ok(cols):
-    return ~np.asarray(cols["diverged"], bool) & np.isfinite(cols["ep_max_after_1s"])
-
-
-def _binned(x, y, edges):
-    """Per-bin p50, p90 and max of y over x; NaN where a bin is empty."""
-    idx = np.digitize(x, edges) - 1
-    out = np.full((3, len(edges) - 1), np.nan)
-    for b in range(len(edges) - 1):
-        v = y[idx == b]
-        if v.size:
-            out[:, b] = np.percentile(v, 50), np.percentile(v, 90), v.max()
-    return out
-
-
-#: above this many points a cloud is drawn as a density (hexbin of counts), not as dots
-DENSITY_MIN_POINTS = 2000
-
-
-def _cloud(ax, x, y, logy=True, label="scenarios", color=None):
-    """Scenarios as dots, or as a hexbin density where they number in the thousands; returns the
-    mappable of a density (for a colour bar) or None."""
-    if x.size >= DENSITY_MIN_POINTS:
-        ok = np.isfinite(x) & np.isfinite(y) & ((y > 0) if logy else True)
-        return ax.hexbin(x[ok], y[ok], gridsize=(45, 30), yscale="log" if logy else "linear", bins="log", mincnt=1,
-                         cmap=style.DENSITY_CMAP, linewidths=0.0, rasterized=True)
-    ax.scatter(x, y, s=5, alpha=0.35, color=color or style.BLUE, label=label, rasterized=True, linewidths=0)
-    return None
-
-
-#: percentile lines drawn over a cloud: name -> line properties (white-edged so they read on a density)
-_STAT_LINES = (("p50", dict(color=style.VERMILLION, linestyle="-", linewidth=2.0)),
-               ("p90", dict(color=style.BLACK, linestyle="--", linewidth=1.6)),
-               ("max", dict(color=style.BLACK, linestyle=":", linewidth=1.4)))
-
-
-def _stat_lines(ax, mid, stats, names=("p50", "p90", "max")):
-    import matplotlib.patheffects as pe
-
-    for row, (name, kw) in zip(stats, _STAT_LINES):
-        if name in names:
-            ax.plot(mid, row, label=name, path_effects=[pe.Stroke(linewidth=kw["linewidth"] + 2, foreground="white"),
-                                                        pe.Normal()], **kw)
-
-
-def sweep_figures(cols: dict, out_dir) -> list[Path]:
-    """Figures of a Monte Carlo sweep (``cols``: the columns of results.parquet).
-
-    ``sweep_ep_distribution.png``: histogram of ep_max_after_1s (log bins) with p50, p90, p99.
-    ``sweep_envelope.png``: (a) median ep_max_after_1s over a (lambda1, lambda2) grid; (b) ep_max_after_1s
-    against min(lambda) (a density where scenarios number in the thousands) with per-bin p50, p90 and
-    max: the fault-tolerance envelope.
-    ``sweep_fault_time.png``: ep_max_after_1s and iae_p against fault_time (when fault times vary).
-    Diverged scenarios are left out of the plots and counted in the titles.
-    """
-    with style.context():
-        return _sweep_figures(cols, Path(out_dir))
-
-
-def _sweep_figures(cols, out_dir):
-    ok = _finite_ok(cols)
-    n_div = int((~np.asarray(cols["diverged"], bool)).size - ok.sum())
-    ep = np.asarray(cols["ep_max_after_1s"])[ok]
-    paths = []
-    if ep.size == 0:
-        return paths
-    tag = f"{ok.sum()} scenarios" + (f", {n_div} diverged or non-finite (not shown)" if n_div else "")
-
-    fig, ax = plt.subplots(figsize=(9, 5), layout="constrained")
-    lo, hi = max(ep.min(), 1e-12), max(ep.max(), 1e-12) * 1.0001
-    bins = np.geomspace(lo, hi, 60) if hi > lo * 1.01 else 30
-    ax.hist(ep, bins=bins, color=style.SKY, edgecolor=style.BLUE, linewidth=0.3)
-    if hi > lo * 1.01:
-        ax.set_xscale("log")
-    for p, ls in zip((50, 90, 99), ("-", "--", ":")):
-        v = np.percentile(ep, p)
-        ax.axvline(v, color=style.BLACK, linestyle=ls, linewidth=1.3, label=f"p{p} = {v:.3g} m")
-    ax.set_xlabel("ep_max_after_1s: max position error from 1 s on (m)")
-    ax.set_ylabel("scenarios")
-    ax.set_title(f"distribution of the position error ({tag})", fontsize=10)
-    ax.legend()
-    ax.grid(alpha=0.3)
-    paths.append(save_figure(fig, out_dir / "sweep_ep_distribution.png"))
-
-    lam = np.stack([np.asarray(cols[f"lambda{j}"])[ok] for j in (1, 2, 3)], axis=1)
-    fig, (a0, a1) = plt.subplots(1, 2, figsize=(14, 5.6), layout="constrained")
-    edges = np.linspace(lam.min(), 1.0, 13)
-    grid = np.full((len(edges) - 1, len(edges) - 1), np.nan)
-    i1 = np.clip(np.digitize(lam[:, 0], edges) - 1, 0, len(edges) - 2)
-    i2 = np.clip(np.digitize(lam[:, 1], edges) - 1, 0, len(edges) - 2)
-    for a in range(len(edges) - 1):
-        for b in range(len(edges) - 1):
-            v = ep[(i1 == a) & (i2 == b)]
-            if v.size:
-                grid[b, a] = np.median(v)
-    from matplotlib.colors import LogNorm
-
-    finite = grid[np.isfinite(grid)]
-    norm = LogNorm(vmin=max(finite.min(), 1e-12), vmax=max(finite.max(), 1e-12) * 1.0001) if finite.size else None
-    im = a0.pcolormesh(edges, edges, grid, norm=norm, cmap=style.SEQUENTIAL_CMAP, shading="flat")
-    fig.colorbar(im, ax=a0, label="median ep_max_after_1s (m)")
-    a0.set_xlabel(r"$\lambda_1$ (joint 1 torque fraction)")
-    a0.set_ylabel(r"$\lambda_2$ (joint 2 torque fraction)")
-    a0.set_title("(a) median error over ($\\lambda_1$, $\\lambda_2$),\nthe other inputs marginalised", fontsize=10)
-    lmin = lam.min(axis=1)
-    dens = _cloud(a1, lmin, ep)
-    if dens is not None:
-        fig.colorbar(dens, ax=a1, label="scenarios per cell (log)")
-    e = np.linspace(lmin.min(), 1.0, 15)
-    _stat_lines(a1, 0.5 * (e[1:] + e[:-1]), _binned(lmin, ep, e))
-    a1.set_yscale("log")
-    a1.set_xlabel(r"min$_i\ \lambda_i$ (weakest actuator's torque fraction)")
-    a1.set_ylabel("ep_max_after_1s (m)")
-    a1.set_title("(b) fault-tolerance envelope: per-bin p50, p90, max", fontsize=10)
-    a1.legend(loc="upper right", fontsize=9)
-    for ax in (a0, a1):
-        ax.grid(alpha=0.3)
-    fig.suptitle(f"ASMC under torque degradation ({tag})")
-    paths.append(save_figure(fig, out_dir / "sweep_envelope.png"))
-
-    ft = np.asarray(cols["fault_time"])[ok]
-    if np.ptp(ft) > 0:
-        fig, axes = plt.subplots(1, 2, figsize=(13, 4.8), layout="constrained")
-        dense = ft.size >= DENSITY_MIN_POINTS
-        for ax, key, unit in zip(axes, ("ep_max_after_1s", "iae_p"), ("m", "m s")):
-            y = np.asarray(cols[key])[ok]
-            if dense:
-                _cloud(ax, ft, y)
-            else:
-                ax.scatter(ft, y, s=5, alpha=0.5, c=lmin, cmap=style.SEQUENTIAL_CMAP, rasterized=True, linewidths=0)
-            eb = np.linspace(ft.min(), ft.max(), 15)
-            _stat_lines(ax, 0.5 * (eb[1:] + eb[:-1]), _binned(ft, y, eb), names=("p50", "p90"))
-            ax.set_yscale("log")
-            ax.set_xlabel("fault_time (s): when the torque loss starts")
-            ax.set_ylabel(f"{key} ({unit})")
-            ax.grid(alpha=0.3)
-            ax.legend()
-        if dense:
-            fig.colorbar(axes[-1].collections[0], ax=axes, label="scenarios per cell (log)")
-        else:
-            sm = plt.cm.ScalarMappable(cmap=style.SEQUENTIAL_CMAP, norm=plt.Normalize(lmin.min(), lmin.max()))
-            fig.colorbar(sm, ax=axes, label=r"min$_i\ \lambda_i$")
-        fig.suptitle(f"abrupt faults: metrics against the fault time ({tag})")
-        paths.append(save_figure(fig, out_dir / "sweep_fault_time.png"))
-    return paths
-
-
-#: per controller: colour, the p50 and p90 line styles and a marker, so that each reads apart without colour
-CONTROLLER_STYLES = {"asmc": (style.BLUE, "-", "--", "o"), "smc": (style.VERMILLION, (0, (6, 2)), ":", "s"),
-                     "ctc": (style.GREEN, "-.", (0, (1, 1)), "^"), "basmc": (style.PURPLE, (0, (3, 1, 1, 1, 1, 1)), ":", "D")}
-
-
-def envelope_comparison_figure(curves: dict, out_path, title: str = "fault-tolerance envelope") -> Path:
-    """ep_max_after_1s against min(lambda), one curve per (controller, profile): binned p50 (thick, filled
-    markers) and p90 (thin, open markers), each controller its own colour, dash and marker
-    (``CONTROLLER_STYLES``); ideal in one panel and realistic in the other.
-
-    ``curves``: {(controller, profile): {"lam_min": (n,), "ep_max_after_1s": (n,), "diverged": (n,)}}.
-    Diverged scenarios are left out and counted in the legend.
-    """
-    with style.context():
-        return _envelope_comparison(curves, out_path, title)
-
-
-def _envelope_comparison(curves, out_path, title):
-    profiles = sorted({p for _, p in curves}, key=lambda p: (p != "ideal", p))
-    fig, axes = plt.subplots(1, len(profiles), figsize=(6.5 * len(profiles), 5), layout="constrained", squeeze=False,
-                             sharey=True)
-    lmins = np.concatenate([np.asarray(c["lam_min"]) for c in curves.values()])
-    edges = np.linspace(lmins.min(), 1.0, 11) if lmins.size and lmins.min() < 1.0 else np.array([0.0, 1.0])
-    mid = 0.5 * (edges[1:] + edges[:-1])
-    for ax, prof in zip(axes[0], profiles):
-        for k, ((ctrl, p), c) in enumerate(curves.items()):
-            if p != prof:
-                continue
-            ok = ~np.asarray(c["diverged"], bool) & np.isfinite(c["ep_max_after_1s"])
-            x, y = np.asarray(c["lam_min"])[ok], np.asarray(c["ep_max_after_1s"])[ok]
-            sk = style.series(k)
-            color, p50_style, p90_style, marker = CONTROLLER_STYLES.get(ctrl, (sk["color"], sk["linestyle"], ":", "x"))
-            n_div = int((~ok).sum())
-            if x.size:
-                ax.scatter(x, y, s=3, alpha=0.12, color=color, rasterized=True, linewidths=0)
-                st = _binned(x, y, edges)
-                label = ctrl.upper() + (f" ({n_div} diverged)" if n_div else "")
-                ax.plot(mid, st[0], color=color, linestyle=p50_style, linewidth=2, marker=marker, markersize=5,
-                        label=f"{label} p50")
-                ax.plot(mid, st[1], color=color, linestyle=p90_style, linewidth=1.2, marker=marker, markersize=5,
-                        markerfacecolor="white", label=f"{ctrl.upper()} p90")
-        if any(np.any(np.asarray(c["ep_max_after_1s"]) > 0) for (_, p), c in curves.items() if p == prof):
-            ax.set_yscale("log")
-        ax.set_xlabel(r"min$_i\ \lambda_i$ (weakest actuator's torque fraction)")
-        ax.set_title(f"{prof} interface profile")
-        ax.grid(alpha=0.3)
-        ax.legend(fontsize=8, ncol=2)
-    axes[0][0].set_ylabel("ep_max_after_1s (m)")
-    fig.suptitle(title)
-    return save_figure(fig, Path(out_path))

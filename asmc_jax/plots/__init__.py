@@ -1,0 +1,10 @@
+"""Figures, by subject, drawn from results and saved series (never the reverse: nothing below imports them).
+
+``run``     one run: the counterparts of the paper's Figs. 9-30, joint space, adaptation, measurement, and
+            the comparisons of runs (errors, both interface profiles)
+``sweep``   many runs: a Monte Carlo sweep's distribution and envelope, the controllers' envelope
+``tuning``  tuning runs: the loss of a gradient run, CMA-ES against it, the held-out report
+``common``  what they share (the PNG writer, time axes with the trajectory's phases, log scales)
+
+Colours and line styles come from ``asmc_jax.style``. Every PNG is written atomically.
+"""
