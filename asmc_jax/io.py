@@ -9,6 +9,8 @@ file and what the system said, never a traceback. A killed write can leave its t
 Input files (scenario, gains and config JSON) are read by ``read_json_input``: anything that is not the
 UTF-8 JSON these files hold (other bytes, nesting too deep to parse, an integer too large for the numbers
 the simulator takes, a list or object where a name is expected) is a one-line ``InputError``.
+
+Result records name the code that made them with ``git_commit``.
 """
 
 from __future__ import annotations
@@ -17,6 +19,7 @@ import contextlib
 import json
 import math
 import os
+import subprocess
 import tempfile
 from pathlib import Path
 
@@ -211,3 +214,18 @@ def read_json_input(path: str | Path, what: str, error=None):
         raise error(f"{what}: {path}: field {field!r} must be a number within +-2^63, got {shown}")
     _check_names(obj, path, what, error)
     return obj
+
+
+def git_commit() -> str | None:
+    """The commit of the package's checkout: its full hash, with "-dirty" appended when tracked files differ
+    from it; None outside a git checkout (an installed package) or without git."""
+    here = Path(__file__).resolve().parent
+    try:
+        head = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True, timeout=10, cwd=here)
+        if head.returncode != 0:
+            return None
+        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], capture_output=True,
+                               text=True, timeout=10, cwd=here)
+    except (OSError, subprocess.SubprocessError):
+        return None
+    return head.stdout.strip() + ("-dirty" if dirty.stdout.strip() else "")
