@@ -91,11 +91,13 @@ def test_bad_settings_are_one_line_errors(text, match):
         acc.Setting.parse(text)
 
 
-def test_tiny_run_reference_matches_c_engine_and_float32_twin(tmp_path, mj_model):
+def test_tiny_run_reference_matches_c_engine_and_float32_twin(tmp_path, mj_model, monkeypatch):
     """The float64 reference (MJX) against C MuJoCo on the same scenarios, statistic by statistic; the same
     setting in float32 within round-off of it (the float32 floor, never itself chosen). Implicit friction at the Table 2
     level (friction_scale 1): with split friction at 1 ms, or twice the friction, the engines' round-off
-    grows at the stiff Coulomb term's stick-slip transitions to ~0.4% of tau_tv (tests/test_mujoco_c.py)."""
+    grows at the stiff Coulomb term's stick-slip transitions to ~0.4% of tau_tv (tests/test_mujoco_c.py).
+    Then the folder as a run folder: refused without --resume, every part reused on --resume (nothing
+    runs), another seed refused naming the field before anything runs."""
     from asmc_jax.drivers import mujoco_c
     from asmc_jax.scenario.scenarios import SamplingConfig
     from asmc_jax.sim.step import SimConfig
@@ -126,3 +128,13 @@ def test_tiny_run_reference_matches_c_engine_and_float32_twin(tmp_path, mj_model
     assert on_disk["floor"] == setting and "| euler 1 ms implicit | ideal | 1 (1) |" in text and "the floor" in text
     with np.load(tmp_path / "metrics.npz") as z:
         np.testing.assert_array_equal(z[f"ideal/{setting}/float64/iae_p"] > 0, True)
+    kw = dict(n=3, sampling=sampling, profiles=("ideal",), settings=(setting,), reference=setting, log=lambda m: None,
+              command="test")
+    with pytest.raises(InputError, match=r"already holds a run \(2 of 2 runs in parts/\); pass --resume"):
+        acc.accuracy(tmp_path, mj_model, base, controller.paper_gains(), seed=5, **kw)
+    monkeypatch.setattr(acc, "run_setting", lambda *a: pytest.fail("a finished part ran again"))
+    acc.accuracy(tmp_path, mj_model, base, controller.paper_gains(), seed=5, resume=True, **kw)
+    again = json.loads((tmp_path / "accuracy.json").read_text())
+    assert {k: v for k, v in again.items() if k != "commit"} == {k: v for k, v in on_disk.items() if k != "commit"}
+    with pytest.raises(InputError, match=r"belongs to another run \(made with another configuration: differs in seed\)"):
+        acc.accuracy(tmp_path, mj_model, base, controller.paper_gains(), seed=6, resume=True, **kw)
