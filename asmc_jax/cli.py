@@ -3,8 +3,8 @@
 Each module in ``COMMAND_MODULES`` declares its command: ``COMMAND`` (the name), ``HELP`` (one line),
 ``DESCRIPTION`` (a paragraph), ``EXAMPLE`` (one command line), ``add_arguments(parser)`` and
 ``main(args) -> int``; the argument groups they share (simulation, sampling, profile, controller, gains,
-``--out``) are in ``asmc_jax.arguments``. Imports run one way: cli -> command modules -> arguments ->
-the library.
+``--out``) are in ``asmc_jax.commands.arguments``. Imports run one way: cli -> command modules ->
+arguments -> the library.
 
 Bad input (an unknown flag or choice, a missing or malformed model, scenario, gains or config file, a
 value out of range, flags that contradict each other) ends the command with one line
@@ -19,7 +19,6 @@ import sys
 
 from asmc_jax import __version__, compile_cache
 from asmc_jax.commands import arguments
-from asmc_jax.errors import InputError
 from asmc_jax.commands import (
     accuracy,
     animate,
@@ -36,6 +35,7 @@ from asmc_jax.commands import (
     tune_report,
     validate,
 )
+from asmc_jax.errors import InputError
 
 #: The commands, in the order ``asmc --help`` lists them.
 COMMAND_MODULES = (reproduce, validate, plot, animate, figures, sweep, envelope, bench, convergence, accuracy, scenarios,

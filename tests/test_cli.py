@@ -3,6 +3,7 @@ parser itself: version, help, choices, flags that conflict, gains and configs by
 
 import io
 import json
+import re
 import subprocess
 import sys
 import tomllib
@@ -11,7 +12,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from asmc_jax import cli
+from asmc_jax import cli, tuning
+from asmc_jax.errors import InputError
+from asmc_jax.scenario import scenarios
+from asmc_jax.sim.step import SimConfig
 
 
 def test_reproduce_end_to_end(tmp_path):
@@ -223,7 +227,6 @@ def test_conflicting_or_unknown_input_is_one_line(tmp_path, capsys, argv, needle
 
 def test_typed_control_period_against_the_scenarios(tmp_path, capsys):
     from asmc_jax.commands import arguments
-    from asmc_jax.scenario import scenarios
 
     s = tmp_path / "s.json"
     s.write_text(json.dumps([{"name": "slow", "control_period": 0.002}]))
@@ -248,13 +251,43 @@ def test_gains_by_name():
 
 
 def test_config_by_name():
-    from asmc_jax import tuning
     from asmc_jax.commands import arguments
 
     args = cli.build_parser().parse_args(["tune", "--config", "smoke", "--seed", "7"])
     cfg = arguments.tune_config(args, "tune")
     ref = tuning.load_config(ROOT / "tuning" / "configs" / "smoke.json")
     assert cfg.seed == 7 and cfg.n_train == ref.n_train and cfg.iterations == ref.iterations
+    assert tuning.load_config("smoke") == ref  # the library takes the name too
+    with pytest.raises(InputError, match="tune config 'nope' is neither a file nor one of .*smoke"):
+        tuning.load_config("nope")
+
+
+@pytest.mark.parametrize("argv,make,message", [
+    (["validate", "--horizon", "1e12"], lambda: SimConfig(horizon=1e12),
+     "sim: horizon 1e+12 s / control_period 0.001 s = 1e+15 control steps; at most 1,000,000 (MAX_CONTROL_STEPS)"),
+    (["scenarios", "--n", "2", "--seed", str(2**32)], lambda: scenarios.check_seed(2**32, "--seed"),
+     "--seed: must be an integer in [0, 2^32), got 4294967296"),
+    (["tune", "--config", "smoke", "--seed", "-1"], lambda: tuning.TuneConfig(seed=-1),
+     "tune.seed: must be an integer in [0, 2^32), got -1"),
+    (["tune-report", "--gains", "tuned", "--seed", "-1"], lambda: scenarios.check_seed(-1, "tune-report.seed"),
+     "tune-report.seed: must be an integer in [0, 2^32), got -1"),
+    (["tune-report", "--gains", "tuned", "--horizon", "2000"], lambda: SimConfig.check_steps(2000, 1e-3, "tune-report"),
+     "tune-report: horizon 2000 s / control_period 0.001 s"),
+])
+def test_library_callers_get_the_command_errors(tmp_path, capsys, argv, make, message):
+    """The rules on the values belong to the library's objects: the command and a caller from Python meet
+    the same one-line error."""
+    code, err = _run(argv + ["--out", str(tmp_path / "o.json" if argv[0] == "scenarios" else tmp_path / "o")], capsys)
+    _one_line(code, err, message)
+    with pytest.raises(InputError, match=re.escape(message)):
+        make()
+
+
+def test_scenario_seed_is_checked_by_the_same_rule():
+    with pytest.raises(scenarios.ScenarioError, match=re.escape("scenario 'a': field 'seed' must be an integer in "
+                                                                "[0, 2^32), got 4294967296")):
+        scenarios.Scenario("a", seed=2**32)
+    assert scenarios.Scenario("a", seed=np.int64(2**32 - 1)).seed == 2**32 - 1
 
 
 def test_bench_profiles_and_out_folder(tmp_path, monkeypatch):
@@ -284,8 +317,8 @@ def test_bench_writes_bench_json_in_its_folder(tmp_path, monkeypatch):
 
 def test_tune_report_takes_several_gains(tmp_path, monkeypatch):
     """--gains A B (space-separated, each [LABEL=]FILE|NAME), on a stand-in engine (no simulation)."""
-    import asmc_jax.drivers.engines
     from asmc_jax.sim.metrics import ALL_METRICS
+    from asmc_jax.tuning import report
 
     def fake_engine(engine, mj_model, scen, gains, sim, log=print):
         n = len(scen)
@@ -294,7 +327,7 @@ def test_tune_report_takes_several_gains(tmp_path, monkeypatch):
                    lost=np.zeros(n, bool))
         return res, None, 0.0
 
-    monkeypatch.setattr(asmc_jax.drivers.engines, "run_engine", fake_engine)
+    monkeypatch.setattr(report, "run_engine", fake_engine)
     g = tmp_path / "run1" / "gains.json"
     g.parent.mkdir()
     g.write_text(json.dumps({"b": [30, 30, 30], "h": [0.1] * 3, "psi": [60] * 3, "sigma": [1] * 3, "saturation": "tanh"}))

@@ -4,19 +4,24 @@ Each command module (``asmc_jax.cli.COMMAND_MODULES``) declares its own argument
 the simulation flags (``add_sim``), the sampling flags (``add_sampling``), the interface profile and the
 controller (``add_profile``, ``add_controller``), the gains (``add_gains``) and the output folder
 (``add_out``: ``runs/<command>`` by default). Imports run one way: cli -> command modules -> this module
--> the library, whose modules are imported inside the functions. Defaults are shown by the help
-formatter, never written into the help texts.
+-> the library. The rules on the values (step limits, seed ranges, config names) belong to the library's
+objects, which give the same one-line errors to a caller from Python; here they are only applied to the
+flags. Defaults are shown by the help formatter, never written into the help texts.
 """
 
 from __future__ import annotations
 
 import argparse
-import math
+import dataclasses
 import os
 import sys
 from pathlib import Path
 
+from asmc_jax import data, tuning
+from asmc_jax.control import controller
 from asmc_jax.errors import InputError
+from asmc_jax.scenario import interface, plants, scenarios
+from asmc_jax.sim.step import SimConfig
 
 
 def log(msg: str) -> None:
@@ -83,52 +88,22 @@ def check_out(args, command: str) -> None:
         raise InputError(f"{command} --out: cannot create {out!r}: {str(probe)!r} is not writable")
 
 
-#: Seeds of sampled scenarios: integers in [0, 2^32). jax.random.key takes these exactly whether float64 is
-#: on or off; with it off, a larger seed would be cut to its low 32 bits (2^32 would draw what 0 draws), and
-#: beyond the int64 range it does not convert at all.
-SEED_LIMIT = 2**32
-
-
 def seed_value(text: str) -> int:
-    """``type=`` of ``--seed``: an integer in [0, 2^32) (``SEED_LIMIT``), else argparse's one-line error."""
+    """``type=`` of ``--seed``: an integer in [0, 2^32) (``scenarios.seed_error``), else argparse's one-line
+    error."""
     try:
         value = int(text)
     except ValueError:
         raise argparse.ArgumentTypeError(f"must be an integer in [0, 2^32), got {text!r}") from None
-    if not 0 <= value < SEED_LIMIT:
-        raise argparse.ArgumentTypeError(f"must be an integer in [0, 2^32), got {text}")
+    error = scenarios.seed_error(value)
+    if error is not None:
+        raise argparse.ArgumentTypeError(error)
     return value
 
 
 def add_seed(p, default: int, help: str = "PRNG seed of the sampled scenarios") -> None:
     """``--seed``: an integer in [0, 2^32) (``seed_value``)."""
     p.add_argument("--seed", type=seed_value, default=default, metavar="N", help=help + ", in [0, 2^32)")
-
-
-def check_seed(args) -> None:
-    """``args.seed`` (where the command has one) in [0, 2^32), for commands that declare ``--seed`` with
-    ``type=int`` rather than ``add_seed``."""
-    seed = getattr(args, "seed", None)
-    if seed is not None and not 0 <= seed < SEED_LIMIT:
-        shown = str(seed) if len(str(seed)) <= 24 else f"{str(seed)[:12]}... ({len(str(seed))} digits)"
-        raise InputError(f"--seed: must be an integer in [0, 2^32), got {shown}")
-
-
-#: The most control samples one run may take (horizon / control period): 10^6 is 1,000 s at the 1 ms
-#: default, 100 times the paper's run. The reference table and the recorded series grow with it, so a
-#: larger run (a typo such as --horizon 1e12 or --control-period 1e-300) is refused before allocating.
-MAX_CONTROL_STEPS = 1_000_000
-
-
-def check_steps(horizon, control_period, where: str = "sim") -> None:
-    """horizon / control_period at most ``MAX_CONTROL_STEPS``; values that are not positive finite numbers
-    are left to ``SimConfig``'s own checks."""
-    ok = all(isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x) and x > 0
-             for x in (horizon, control_period))
-    if ok and horizon / control_period > MAX_CONTROL_STEPS * (1 + 1e-9):
-        raise InputError(f"{where}: horizon {horizon:g} s / control_period {control_period:g} s = "
-                         f"{horizon / control_period:.3g} control steps; at most {MAX_CONTROL_STEPS:,} "
-                         "(MAX_CONTROL_STEPS) per run")
 
 
 def add_model(p) -> None:
@@ -138,9 +113,6 @@ def add_model(p) -> None:
 
 def add_sim(p: argparse.ArgumentParser, horizon: bool = True) -> None:
     """The simulation flags (``SimConfig``), with ``--model``; ``horizon=False`` leaves out ``--horizon``."""
-    from asmc_jax.scenario import plants
-    from asmc_jax.sim.step import SimConfig
-
     d = SimConfig()
     g = p.add_argument_group("simulation")
     add_model(g)
@@ -157,9 +129,7 @@ def add_sim(p: argparse.ArgumentParser, horizon: bool = True) -> None:
 
 def add_sampling(p: argparse.ArgumentParser) -> None:
     """The distribution of sampled scenarios (``SamplingConfig``)."""
-    from asmc_jax.scenario.scenarios import SamplingConfig
-
-    d = SamplingConfig()
+    d = scenarios.SamplingConfig()
     g = p.add_argument_group("sampled scenarios")
     g.add_argument("--lam-lo", type=float, default=d.lam_lo, metavar="LO", help="lambda_i ~ U[LO, 1] per joint")
     g.add_argument("--scale-range", type=float, nargs=2, default=d.scale_range, metavar=("LO", "HI"),
@@ -174,9 +144,7 @@ SAMPLING_FLAGS = ("--lam-lo", "--scale-range", "--friction-range", "--fault-time
 
 
 def profile_names() -> tuple[str, ...]:
-    from asmc_jax.scenario.interface import PROFILES
-
-    return tuple(PROFILES)
+    return tuple(interface.PROFILES)
 
 
 def add_profile(p, what: str = "scenario") -> None:
@@ -187,16 +155,12 @@ def add_profile(p, what: str = "scenario") -> None:
 
 
 def add_controller(p) -> None:
-    from asmc_jax.control.controller import CONTROLLERS
-
-    p.add_argument("--controller", choices=tuple(CONTROLLERS), default=None,
+    p.add_argument("--controller", choices=tuple(controller.CONTROLLERS), default=None,
                    help="the controller; without it the one the gains file names (asmc for paper); with "
                         "--gains paper, that controller's standard gains")
 
 
 def gains_help() -> str:
-    from asmc_jax import data
-
     return ("'paper' (the paper's gains), the name of a committed gains file in tuning/gains/ (one of "
             f"{', '.join(data.gains_names())}), or a gains JSON file")
 
@@ -216,8 +180,6 @@ def add_precision(p, default: str, help: str = "") -> None:
 
 
 def add_config(p) -> None:
-    from asmc_jax import data
-
     p.add_argument("--config", default=None, metavar="NAME|FILE",
                    help="tuning config, required: a config JSON file, or the name of a canonical config in "
                         f"tuning/configs/ (one of {', '.join(data.config_names())})")
@@ -229,10 +191,7 @@ def add_config(p) -> None:
 
 def sim_from_args(args):
     """The ``SimConfig`` of the simulation flags (``--horizon`` where the command has it)."""
-    from asmc_jax.sim.step import SimConfig
-
     over = {"horizon": args.horizon} if hasattr(args, "horizon") else {}
-    check_steps(over.get("horizon", SimConfig.horizon), args.control_period)
     return SimConfig(control_period=args.control_period, physics_substeps=args.substeps, integrator=args.integrator,
                      friction=args.friction_integration, **over)
 
@@ -240,12 +199,6 @@ def sim_from_args(args):
 def resolve_sim(args, sim, cases):
     """``interface.resolve_sim``: the scenarios' control period where they name one; a typed
     ``--control-period`` that differs from it is an error, not silently replaced."""
-    from asmc_jax.scenario import interface
-
-    for case in cases:  # a scenario's own period, checked before the run's time grid is built from it
-        period = case.interface_values()["control_period"]
-        if period is not None:
-            check_steps(sim.horizon, period, f"scenario {case.name!r}")
     out = interface.resolve_sim(sim, cases)
     if out is not sim and given(args, "--control-period"):
         raise InputError(f"--control-period {sim.control_period:g} s conflicts with the scenarios' field "
@@ -254,9 +207,10 @@ def resolve_sim(args, sim, cases):
 
 
 def sampling_from_args(args):
-    from asmc_jax.scenario import scenarios
-
-    check_seed(args)  # the seed they are drawn from
+    """The ``SamplingConfig`` of the sampling flags, with ``--seed`` (where the command has one) checked:
+    the seed they are drawn from."""
+    if getattr(args, "seed", None) is not None:
+        scenarios.check_seed(args.seed, "--seed")
     return scenarios.SamplingConfig(lam_lo=args.lam_lo, scale_range=tuple(args.scale_range),
                                     friction_range=tuple(args.friction_range),
                                     fault_time_range=tuple(args.fault_time_range))
@@ -264,15 +218,11 @@ def sampling_from_args(args):
 
 def gains_from_args(args):
     """``--gains`` (and ``--controller`` where the command has it) through ``controller.load_gains``."""
-    from asmc_jax.control import controller
-
     return controller.load_gains(args.gains, controller=getattr(args, "controller", None))
 
 
 def with_profile(cases, profile):
     """The scenarios under ``profile`` (``--profile``), or unchanged without one."""
-    from asmc_jax.scenario import interface
-
     if profile is None:
         return cases
     interface.check_profile(profile, "--profile")
@@ -282,28 +232,15 @@ def with_profile(cases, profile):
 def tune_config(args, command: str):
     """The tuning config of ``--config NAME|FILE``, with ``--seed`` and ``--iterations`` (where the
     command has them) overriding the config's on purpose."""
-    import dataclasses
-    from pathlib import Path
-
-    from asmc_jax import data, tuning
-
-    names = data.config_names()
     if args.config is None:
-        raise InputError(f"{command}: --config is required: a config file, or one of {', '.join(names)}")
-    path = Path(args.config)
-    if not path.is_file():
-        if args.config not in names:
-            raise InputError(f"{command}: --config {args.config!r} is neither a file nor one of {', '.join(names)}")
-        path = data.config_path(args.config)
-    cfg = tuning.load_config(path)
+        raise InputError(f"{command}: --config is required: a config file, or one of {', '.join(data.config_names())}")
+    cfg = tuning.load_config(args.config, f"{command}: --config")
     over = {}
     if getattr(args, "seed", None) is not None:
         over["seed"] = args.seed
     if getattr(args, "iterations", None) is not None:
         over["iterations"] = args.iterations
-    cfg = dataclasses.replace(cfg, **over) if over else cfg
-    check_steps(cfg.horizon, cfg.sim().control_period, "tune")
-    return cfg
+    return dataclasses.replace(cfg, **over) if over else cfg
 
 
 def command_line() -> str:

@@ -1,3 +1,60 @@
-"""Placeholder: re-exports the command from its old library module until it moves here."""
+"""``asmc tune``: gradient-based gain tuning (``asmc_jax.tuning.gradient``) of a tuning config."""
 
-from asmc_jax.tuning.gradient import COMMAND, DESCRIPTION, EXAMPLE, HELP, add_arguments, main  # noqa: F401
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+from asmc_jax.commands import arguments as a
+from asmc_jax.errors import InputError
+from asmc_jax.model import robot
+from asmc_jax.tuning import gradient
+
+COMMAND = "tune"
+HELP = "gradient-based gain tuning through the MJX rollout (Adam on log-gains)"
+DESCRIPTION = """\
+Tunes the ASMC gains by gradient descent (Adam on the log-gains) through the
+differentiable MJX rollout, on the training scenarios of a tuning config, with
+a validation batch. Writes gains.json (the tuned gains, for --gains of the
+other commands), history.json (per iteration: loss, gradient norm, gains,
+validation loss; the outcome and checks), last_gains.json, checkpoint.npz and
+loss.png. gains.json holds the gains of the iteration with the lowest
+validation loss, last_gains.json the last ones. The files are written as the
+run goes and on Ctrl-C; --resume continues a stopped run bitwise. --seed and
+--iterations override the config's values on purpose."""
+EXAMPLE = "asmc tune --config smoke --out runs/tune"
+
+
+def add_arguments(parser) -> None:
+    a.add_config(parser)
+    a.add_out(parser, COMMAND, "gains.json, last_gains.json, history.json, checkpoint.npz, loss.png")
+    parser.add_argument("--seed", type=int, default=None, metavar="N", help="override the config's seed")
+    parser.add_argument("--iterations", type=int, default=None, metavar="N", help="override the config's iterations")
+    parser.add_argument("--max-minutes", type=float, default=None, metavar="MIN",
+                        help="wall-clock budget: stop after the iteration that spends it, keeping the gains; "
+                             "without it, no budget")
+    parser.add_argument("--resume", action="store_true",
+                        help="continue the stopped run in --out from its checkpoint (the same config only)")
+    parser.add_argument("--checkpoint-every", type=int, default=gradient.CHECKPOINT_EVERY, metavar="N",
+                        help=f"save the state every N iterations (and at least every {gradient.CHECKPOINT_SECONDS:.0f} s)")
+    parser.add_argument("--estimate-memory", action="store_true",
+                        help="only compile one train step and print XLA's memory analysis (JSON) to stdout")
+    parser.add_argument("--no-figures", action="store_true", help="skip loss.png")
+    a.add_model(parser)
+
+
+def main(args) -> int:
+    cfg = a.tune_config(args, COMMAND)
+    if args.max_minutes is not None and not args.max_minutes > 0:
+        raise InputError(f"tune.max_minutes: must be > 0, got {args.max_minutes}")
+    a.check_min(COMMAND, args, ["checkpoint_every"])
+    if not args.estimate_memory:  # a folder that cannot take this run fails now, before compiling
+        gradient.folder(Path(args.out), cfg).checkpointed("history.json", args.resume)
+    model = robot.load_model(args.model)
+    if args.estimate_memory:
+        print(json.dumps(gradient.memory_estimate(cfg, model)))
+        return 0
+    gradient.run(cfg, model, Path(args.out), log=a.log, command=a.command_line(), figures=not args.no_figures,
+                 max_seconds=None if args.max_minutes is None else 60 * args.max_minutes, resume=args.resume,
+                 checkpoint_every=args.checkpoint_every)
+    return 0

@@ -1,3 +1,61 @@
-"""Placeholder: re-exports the command from its old library module until it moves here."""
+"""``asmc tune-cmaes``: the gradient-free baseline (``asmc_jax.tuning.cmaes``) on a tuning config."""
 
-from asmc_jax.tuning.cmaes import COMMAND, DESCRIPTION, EXAMPLE, HELP, add_arguments, main  # noqa: F401
+from __future__ import annotations
+
+from pathlib import Path
+
+from asmc_jax.commands import arguments as a
+from asmc_jax.errors import InputError
+from asmc_jax.model import robot
+from asmc_jax.tuning import cmaes, gradient
+
+COMMAND = "tune-cmaes"
+HELP = "gradient-free baseline: CMA-ES on the same loss and training batch"
+DESCRIPTION = """\
+CMA-ES on the log-gains, with the config, training scenarios, normalisation and
+box of asmc tune; each generation evaluates the whole population in one
+compiled forward call. Writes cmaes.json (per generation: rollouts, best and
+mean loss, best gains), gains.json (of the best-so-far candidates, the one with
+the lowest validation loss), checkpoint.npz and
+loss_vs_rollouts.png (with --compare DIR, against that asmc tune run's training
+loss). The files are written as the run goes and on Ctrl-C; --resume continues
+a stopped run bitwise. --seed overrides the config's seed on purpose."""
+EXAMPLE = "asmc tune-cmaes --config smoke --generations 20 --compare runs/tune"
+
+
+def add_arguments(parser) -> None:
+    a.add_config(parser)
+    a.add_out(parser, COMMAND, "cmaes.json, gains.json, checkpoint.npz, loss_vs_rollouts.png")
+    parser.add_argument("--generations", type=int, default=60, metavar="N", help="CMA-ES generations")
+    parser.add_argument("--popsize", type=int, default=None, metavar="N",
+                        help="candidates per generation; without it cma's (11 for 12 gains)")
+    parser.add_argument("--sigma0", type=float, default=0.3, metavar="S", help="initial step size, in log-gain units")
+    parser.add_argument("--compare", default=None, metavar="DIR",
+                        help="an asmc tune output folder (same config) to plot against")
+    parser.add_argument("--seed", type=int, default=None, metavar="N", help="override the config's seed")
+    parser.add_argument("--resume", action="store_true",
+                        help="continue the stopped run in --out from its checkpoint (the same settings only)")
+    parser.add_argument("--checkpoint-every", type=int, default=gradient.CHECKPOINT_EVERY, metavar="N",
+                        help=f"save the state every N generations (and at least every {gradient.CHECKPOINT_SECONDS:.0f} s)")
+    a.add_model(parser)
+
+
+def main(args) -> int:
+    cfg = a.tune_config(args, COMMAND)
+    if args.generations < 1:
+        raise InputError(f"tune-cmaes.generations: must be an integer >= 1, got {args.generations}")
+    if args.popsize is not None and args.popsize < 2:
+        raise InputError(f"tune-cmaes.popsize: must be an integer >= 2, got {args.popsize}")
+    if not args.sigma0 > 0:
+        raise InputError(f"tune-cmaes.sigma0: must be > 0, got {args.sigma0}")
+    if args.compare and not (Path(args.compare) / "history.json").is_file():
+        raise InputError(f"tune-cmaes: --compare {args.compare}: no history.json there (an asmc tune output folder)")
+    a.check_min(COMMAND, args, ["checkpoint_every"])
+    # a folder that cannot take this run fails now, before compiling
+    cmaes.folder(Path(args.out), cfg, args.generations, args.popsize, args.sigma0).checkpointed("cmaes.json",
+                                                                                                 args.resume)
+    model = robot.load_model(args.model)
+    cmaes.run(cfg, model, Path(args.out), args.generations, args.popsize, args.sigma0,
+              compare=Path(args.compare) if args.compare else None, log=a.log, command=a.command_line(),
+              resume=args.resume, checkpoint_every=args.checkpoint_every)
+    return 0

@@ -1,4 +1,5 @@
-"""``asmc tune-cmaes``: the gradient-free baseline, CMA-ES (``cma``) on the same loss and training batch.
+"""The gradient-free baseline, CMA-ES (``cma``) on the same loss and training batch: ``run``, the loop of
+``asmc tune-cmaes`` (``asmc_jax.commands.tune_cmaes``).
 
 Same config, same training scenarios, same normalisation and the same box (``cma``'s ``bounds`` on
 theta = log gains) as ``asmc tune``. Each generation evaluates the whole population in ONE compiled
@@ -28,13 +29,19 @@ import pickle
 import time
 from pathlib import Path
 
+import cma
 import jax
 import jax.numpy as jnp
 import numpy as np
 
 from asmc_jax import tuning as tn
-from asmc_jax.io import remove_stale_temps, write_json_atomic
+from asmc_jax.io import git_commit, write_json_atomic
+from asmc_jax.run_folder import CHECKPOINT, Run, sigterm_as_interrupt
+from asmc_jax.progress import progress
 from asmc_jax.tuning import gradient as tune
+
+#: The run's name in its checkpoint (which it must match to be resumed) and in its errors.
+RUN_NAME = "tune-cmaes"
 
 
 def _population_losses(thetas, data, spec):
@@ -64,13 +71,15 @@ class _Done:
     n_generations: int
 
 
-def fingerprint(cfg: tn.TuneConfig, generations: int, popsize: int | None, sigma0: float) -> dict:
-    """What a ``--resume`` must match: the tuning config and the strategy's settings."""
-    return {**cfg.to_json(), "generations": generations, "popsize": popsize, "sigma0": sigma0}
+def folder(out_dir, cfg: tn.TuneConfig, generations: int, popsize: int | None, sigma0: float) -> Run:
+    """The run folder of a CMA-ES run: what a ``--resume`` must match is the tuning config (its comment aside)
+    and the strategy's settings."""
+    return Run(out_dir, RUN_NAME, {**cfg.to_json(), "generations": generations, "popsize": popsize, "sigma0": sigma0},
+               ignore=("comment",))
 
 
 def run(cfg: tn.TuneConfig, mj_model, out_dir, generations: int = 60, popsize: int | None = None,
-        sigma0: float = 0.3, compare: Path | None = None, log=print, command=None, resume: bool = False,
+        sigma0: float = 0.3, compare: Path | None = None, log=lambda msg: None, command=None, resume: bool = False,
         checkpoint_every: int = tune.CHECKPOINT_EVERY, checkpoint_seconds: float = tune.CHECKPOINT_SECONDS,
         figures: bool = True, on_generation=None) -> dict:
     """CMA-ES over ``generations``; returns (and writes) the record of ``cmaes.json``.
@@ -78,30 +87,26 @@ def run(cfg: tn.TuneConfig, mj_model, out_dir, generations: int = 60, popsize: i
     The state (the pickled strategy, with its own random stream, and the generations so far) is saved every
     ``checkpoint_every`` generations, or sooner once ``checkpoint_seconds`` have passed, and on
     KeyboardInterrupt or SIGTERM (outcome "interrupted", then the interrupt goes on); ``resume`` continues
-    it bitwise (``tune.check_folder``). ``on_generation(g)``: called after generation ``g`` (a test's hook).
+    it bitwise (``folder``: a folder of another run or command is refused). ``on_generation(g)``: called after generation ``g`` (a test's hook).
     """
-    import cma
-
-    from asmc_jax.progress import progress
-
     out_dir = Path(out_dir)
     t_start = time.perf_counter()
-    fp = fingerprint(cfg, generations, popsize, sigma0)
-    saved = tune.check_folder(out_dir, COMMAND, "cmaes.json", fp, resume)
-    remove_stale_temps(out_dir)  # what killed writes left
+    run_folder = folder(out_dir, cfg, generations, popsize, sigma0)
+    saved = run_folder.checkpointed("cmaes.json", resume)
+    run_folder.clean(log=log)
     if saved is not None and saved["state"]["outcome"] == "finished":
         try:
             previous = json.loads((out_dir / "cmaes.json").read_text())
         except (OSError, ValueError):
             previous = None
         if isinstance(previous, dict) and previous.get("outcome") == "finished":
-            log(f"cma-es: {out_dir} holds a complete run; nothing to resume")
+            run_folder.finished("outcome finished", log)
             return previous
     prob = tune.prepare(cfg, mj_model, log)
     dtype, spec = prob.dtype, prob.spec
     x0 = np.clip(prob.theta0, prob.space.lo, prob.space.hi).ravel()
     device = jax.devices()[0]  # for the record
-    record = {"config": cfg.to_json(), "command": command, "commit": tune.git_commit(),
+    record = {"config": cfg.to_json(), "command": command, "commit": git_commit(),
               "device": f"{device.platform}: {device.device_kind}", "sigma0": sigma0,
               "rollout_cost_note": "rollouts = candidates x training scenarios per generation (forward only)",
               "resumed_at_generations": []}
@@ -131,11 +136,10 @@ def run(cfg: tn.TuneConfig, mj_model, out_dir, generations: int = 60, popsize: i
         """The checkpoint (``done``), then cmaes.json and gains.json (``selected``: of the best-so-far
         candidates, the one with the lowest validation loss)."""
         hist = gens[:done.n_generations]
-        tune.write_checkpoint(out_dir, COMMAND, fp,
-                              {"outcome": outcome, "next_generation": done.next_generation, "generations": hist,
-                               "best": done.best, "device": record["device"],
-                               "resumed_at_generations": record["resumed_at_generations"]},
-                              es=np.frombuffer(done.es, np.uint8), best_x=done.best_x)
+        run_folder.write_checkpoint({"outcome": outcome, "next_generation": done.next_generation, "generations": hist,
+                                     "best": done.best, "device": record["device"],
+                                     "resumed_at_generations": record["resumed_at_generations"]},
+                                    es=np.frombuffer(done.es, np.uint8), best_x=done.best_x)
         theta_best = done.best_x.reshape(shape)
         rec = dict(record, outcome=outcome, popsize=hist[0]["popsize"] if hist else es.popsize, generations=hist,
                    final_best_loss=done.best if hist else None, final_gains=prob.space.gains_json(theta_best),
@@ -156,7 +160,7 @@ def run(cfg: tn.TuneConfig, mj_model, out_dir, generations: int = 60, popsize: i
         return float(tune.eval_fn(theta, prob.val, spec)["loss"])
 
     try:
-        with tune.sigterm_as_interrupt():
+        with sigterm_as_interrupt():
             with progress(generations, "cma-es", "gen", initial=done.next_generation) as bar:
                 for g in range(done.next_generation, generations):
                     xs = es.ask()
@@ -192,7 +196,7 @@ def run(cfg: tn.TuneConfig, mj_model, out_dir, generations: int = 60, popsize: i
     except KeyboardInterrupt:
         save("interrupted")
         log(f"cma-es: interrupted after {done.next_generation} of {generations} generations; wrote {out_dir}/"
-            f"cmaes.json, gains.json, {tune.CHECKPOINT}; continue with --resume")
+            f"cmaes.json, gains.json, {CHECKPOINT}; continue with --resume")
         raise
     extra = {"final_val_loss": val_loss}
     grad = None
@@ -214,7 +218,7 @@ def run(cfg: tn.TuneConfig, mj_model, out_dir, generations: int = 60, popsize: i
     sel = record["selected"]
     log(f"cma-es: best loss {best:.4g} (validation {val_loss:.4g}) after {gens[-1]['rollouts']} rollouts; gains.json: "
         f"generation {sel['generation']}'s best (training {sel['train_loss']:.4g}, validation {sel['val_loss']:.4g}, "
-        f"the lowest validation loss); wrote {out_dir}/cmaes.json, gains.json, {tune.CHECKPOINT}"
+        f"the lowest validation loss); wrote {out_dir}/cmaes.json, gains.json, {CHECKPOINT}"
         + (", loss_vs_rollouts.png" if figures else ""))
     return record
 
@@ -249,64 +253,3 @@ def compare_runs(cma_record: dict, grad_history: dict) -> dict:
     return {"target_loss": target, "cmaes_rollouts": cma_rollouts, "cmaes_rollouts_to_within_0.1pct": cma_reach,
             "grad_rollouts_to_reach": reach, "ratio": None if reach is None else reach / cma_rollouts,
             "meets_one_fifth": None if reach is None else reach <= cma_rollouts / 5, "same_config": same}
-
-
-# ---------------------------------------------------------------------------------------------------
-# The command line: ``asmc tune-cmaes`` (asmc_jax.cli)
-
-COMMAND = "tune-cmaes"
-HELP = "gradient-free baseline: CMA-ES on the same loss and training batch"
-DESCRIPTION = """\
-CMA-ES on the log-gains, with the config, training scenarios, normalisation and
-box of asmc tune; each generation evaluates the whole population in one
-compiled forward call. Writes cmaes.json (per generation: rollouts, best and
-mean loss, best gains), gains.json (of the best-so-far candidates, the one with
-the lowest validation loss), checkpoint.npz and
-loss_vs_rollouts.png (with --compare DIR, against that asmc tune run's training
-loss). The files are written as the run goes and on Ctrl-C; --resume continues
-a stopped run bitwise. --seed overrides the config's seed on purpose."""
-EXAMPLE = "asmc tune-cmaes --config smoke --generations 20 --compare runs/tune"
-
-
-def add_arguments(parser) -> None:
-    from asmc_jax.commands import arguments as a
-
-    a.add_config(parser)
-    a.add_out(parser, COMMAND, "cmaes.json, gains.json, checkpoint.npz, loss_vs_rollouts.png")
-    parser.add_argument("--generations", type=int, default=60, metavar="N", help="CMA-ES generations")
-    parser.add_argument("--popsize", type=int, default=None, metavar="N",
-                        help="candidates per generation; without it cma's (11 for 12 gains)")
-    parser.add_argument("--sigma0", type=float, default=0.3, metavar="S", help="initial step size, in log-gain units")
-    parser.add_argument("--compare", default=None, metavar="DIR",
-                        help="an asmc tune output folder (same config) to plot against")
-    parser.add_argument("--seed", type=int, default=None, metavar="N", help="override the config's seed")
-    parser.add_argument("--resume", action="store_true",
-                        help="continue the stopped run in --out from its checkpoint (the same settings only)")
-    parser.add_argument("--checkpoint-every", type=int, default=tune.CHECKPOINT_EVERY, metavar="N",
-                        help=f"save the state every N generations (and at least every {tune.CHECKPOINT_SECONDS:.0f} s)")
-    a.add_model(parser)
-
-
-def main(args) -> int:
-    from asmc_jax.commands import arguments as a
-    from asmc_jax.errors import InputError
-    from asmc_jax.model import robot
-
-    cfg = a.tune_config(args, COMMAND)
-    if args.generations < 1:
-        raise InputError(f"tune-cmaes.generations: must be an integer >= 1, got {args.generations}")
-    if args.popsize is not None and args.popsize < 2:
-        raise InputError(f"tune-cmaes.popsize: must be an integer >= 2, got {args.popsize}")
-    if not args.sigma0 > 0:
-        raise InputError(f"tune-cmaes.sigma0: must be > 0, got {args.sigma0}")
-    if args.compare and not (Path(args.compare) / "history.json").is_file():
-        raise InputError(f"tune-cmaes: --compare {args.compare}: no history.json there (an asmc tune output folder)")
-    a.check_min(COMMAND, args, ["checkpoint_every"])
-    # a folder that cannot take this run fails now, before compiling
-    tune.check_folder(Path(args.out), COMMAND, "cmaes.json", fingerprint(cfg, args.generations, args.popsize, args.sigma0),
-                      args.resume)
-    model = robot.load_model(args.model)
-    run(cfg, model, Path(args.out), args.generations, args.popsize, args.sigma0,
-        compare=Path(args.compare) if args.compare else None, log=a.log, command=a.command_line(),
-        resume=args.resume, checkpoint_every=args.checkpoint_every)
-    return 0

@@ -8,12 +8,15 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from pathlib import Path
 
 import jax.numpy as jnp
 
+from asmc_jax import data
 from asmc_jax.control import gains as gm
 from asmc_jax.errors import InputError
-from asmc_jax.scenario.scenarios import SamplingConfig, ScenarioError
+from asmc_jax.io import read_json_input
+from asmc_jax.scenario.scenarios import SamplingConfig, ScenarioError, check_seed
 from asmc_jax.sim.step import SimConfig
 from asmc_jax.tuning.space import DEFAULT_RANGES, TUNED_FIELDS, GainSpace
 
@@ -22,11 +25,6 @@ REDUCTIONS = ("mean", "cvar", "budget")
 GRADIENTS = ("reverse", "forward")
 TRANSFORMS = ("linear", "log")
 DTYPES = {"float32": jnp.float32, "float64": jnp.float64}
-
-
-#: Seeds are integers in [0, 2^32): jax.random.key takes them exactly in either precision (with float64 off,
-#: a larger seed is cut to its low 32 bits and would repeat a smaller one's draws).
-SEED_MAX = 2**32 - 1
 
 
 def _finite(value) -> bool:
@@ -150,10 +148,8 @@ class TuneConfig:
 
     def __post_init__(self):
         w = "tune"
-        if isinstance(self.seed, int) and not isinstance(self.seed, bool) and not 0 <= self.seed <= SEED_MAX:
-            digits = str(self.seed)
-            shown = digits if len(digits) <= 24 else f"{digits[:12]}... ({len(digits)} digits)"
-            raise InputError(f"{w}.seed: must be an integer in [0, 2^32), got {shown}")
+        if isinstance(self.seed, int) and not isinstance(self.seed, bool):
+            check_seed(self.seed, f"{w}.seed")
         _number(f"{w}.seed", self.seed, 0, integer=True)
         for name in ("n_train", "n_val", "iterations", "time_chunk_steps", "val_every", "physics_substeps"):
             _number(f"{w}.{name}", getattr(self, name), 1, integer=True)
@@ -161,6 +157,7 @@ class TuneConfig:
         if not isinstance(self.profile, str) or self.profile not in PROFILES:
             raise InputError(f"{w}.profile: must be one of {list(PROFILES)}, got {self.profile!r}")
         _number(f"{w}.horizon", self.horizon, 0.0, lo_open=True)
+        SimConfig.check_steps(self.horizon, SimConfig.control_period, w)
         _number(f"{w}.lr", self.lr, 0.0, lo_open=True)
         _number(f"{w}.clip", self.clip, 0.0, lo_open=True)
         for name in ("w_e", "w_tau", "w_c"):
@@ -291,7 +288,18 @@ def _initial(initial, ranges, controller: str = "asmc") -> dict:
     return {k: g[k] for k in fields}
 
 
-def load_config(path) -> TuneConfig:
-    from asmc_jax.io import read_json_input
+def config_file(source, where: str = "tune config") -> Path:
+    """The file of a tuning config: ``source`` itself where it is a file, else the canonical config of that
+    name (``tuning/configs/NAME.json``); anything else is a one-line error naming ``where``."""
+    path = Path(source)
+    if path.is_file():
+        return path
+    names = data.config_names()
+    if str(source) not in names:
+        raise InputError(f"{where} {str(source)!r} is neither a file nor one of {', '.join(names)}")
+    return data.config_path(str(source))
 
-    return TuneConfig.from_json(read_json_input(path, "tune config"))
+
+def load_config(source, where: str = "tune config") -> TuneConfig:
+    """The tuning config of ``source``: a config JSON file, or the name of a canonical config (``config_file``)."""
+    return TuneConfig.from_json(read_json_input(config_file(source, where), "tune config"))

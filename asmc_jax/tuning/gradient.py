@@ -1,6 +1,7 @@
-"""``asmc tune``: gradient-based gain tuning through the MJX rollout (Adam on log-gains, optax).
+"""Gradient-based gain tuning through the MJX rollout (Adam on log-gains, optax): ``run``, the loop of
+``asmc tune`` (``asmc_jax.commands.tune``).
 
-Writes into ``--out``, as it goes (atomically: every ``--checkpoint-every`` iterations, or sooner once
+Writes into ``out_dir``, as it goes (atomically: every ``--checkpoint-every`` iterations, or sooner once
 30 s have passed, on Ctrl-C and SIGTERM) and at the end:
   gains.json       the best gains so far, in the gains format of ``asmc validate`` (tanh saturation): those
                    of the evaluated iteration with the lowest validation loss (the later on a tie; by the
@@ -25,16 +26,11 @@ Reproducible from the config's seed: the scenarios, noise seeds and the optimisa
 
 from __future__ import annotations
 
-import contextlib
 import dataclasses
 import functools
 import json
 import math
-import signal
-import subprocess
-import threading
 import time
-import zipfile
 from pathlib import Path
 
 import jax
@@ -45,14 +41,15 @@ import optax
 from asmc_jax import tuning as tn
 from asmc_jax.control.controller import paper_gains
 from asmc_jax.errors import InputError
-from asmc_jax.io import _clean, remove_stale_temps, write_json_atomic, write_npz_atomic
+from asmc_jax.io import git_commit, write_json_atomic
+from asmc_jax.progress import progress
+from asmc_jax.run_folder import CHECKPOINT, Run, sigterm_as_interrupt
 
 #: Relative tolerance of "the validation loss does not rise over the last fifth".
 VAL_RISE_TOL = 1e-3
 
-#: The optimiser's state, saved as the run goes (``write_checkpoint``), what ``--resume`` continues from.
-CHECKPOINT = "checkpoint.npz"
-CHECKPOINT_FORMAT = 1
+#: The run's name in its checkpoint (which it must match to be resumed) and in its errors.
+RUN_NAME = "tune"
 #: Save every this many iterations, or sooner once this many seconds have passed since the last save.
 CHECKPOINT_EVERY = 5
 CHECKPOINT_SECONDS = 30.0
@@ -112,7 +109,7 @@ class Problem:
     val_names: list
 
 
-def prepare(cfg: tn.TuneConfig, mj_model, log=print) -> Problem:
+def prepare(cfg: tn.TuneConfig, mj_model, log=lambda msg: None) -> Problem:
     """Sample and profile the batches, build the data, normalise at the paper's gains (one forward run)."""
     spec = tn.LossSpec.from_config(cfg)
     dtype = tn.DTYPES[cfg.dtype]
@@ -154,19 +151,6 @@ def replicate(x, data: tn.LossData | None):
     return jax.device_put(x, jax.devices()[0] if data is None else data.weights.sharding)
 
 
-def git_commit() -> str | None:
-    try:
-        out = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True, timeout=10,
-                             cwd=Path(__file__).resolve().parent)
-        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], capture_output=True,
-                               text=True, timeout=10, cwd=Path(__file__).resolve().parent)
-        if out.returncode == 0:
-            return out.stdout.strip() + ("-dirty" if dirty.stdout.strip() else "")
-    except (OSError, subprocess.SubprocessError):
-        pass
-    return None
-
-
 def val_rise(history: list[dict], iterations: int) -> dict:
     """Item 6: does the validation loss rise over the last fifth of the iterations?
 
@@ -202,66 +186,10 @@ def best_entry(history: list[dict]) -> tuple[dict | None, str | None]:
     return best, key if best is not None else None
 
 
-@contextlib.contextmanager
-def sigterm_as_interrupt():
-    """Inside, SIGTERM raises KeyboardInterrupt as Ctrl-C does (main thread only), so that a run stopped
-    either way saves its state before it ends."""
-    if threading.current_thread() is not threading.main_thread():
-        yield
-        return
-
-    def handler(signum, frame):
-        raise KeyboardInterrupt(f"signal {signum}")
-
-    old = signal.signal(signal.SIGTERM, handler)
-    try:
-        yield
-    finally:
-        signal.signal(signal.SIGTERM, old)
-
-
-def _comparable(obj):
-    """As it reads back from JSON (tuples become lists, non-finite floats None)."""
-    return json.loads(json.dumps(_clean(obj)))
-
-
-def check_folder(out_dir: Path, command: str, record_name: str, fingerprint: dict, resume: bool) -> dict | None:
-    """Before anything is compiled: the saved state to continue from (``--resume``), or None to start afresh.
-
-    A folder holding a run (``record_name`` or the checkpoint) is refused without ``resume``; with it, the
-    checkpoint must exist, read back, and have been made with the same ``fingerprint`` (the config; any
-    other field named), else a one-line error. ``--resume`` on an empty or missing folder starts afresh.
-    """
-    ck, rec = out_dir / CHECKPOINT, out_dir / record_name
-    if not resume:
-        if ck.exists() or rec.exists():
-            raise InputError(f"{command}: {out_dir} already holds a run ({rec.name if rec.exists() else ck.name}); "
-                             "pass --resume to continue it, or choose a new --out")
-        return None
-    if not ck.exists():
-        if rec.exists():
-            raise InputError(f"{command} --resume: {out_dir} holds {rec.name} but no {CHECKPOINT}; nothing to resume")
-        return None
-    try:
-        with np.load(ck) as z:
-            arrays = {k: z[k] for k in z.files}
-        state = json.loads(str(arrays.pop("state")[()]))
-        if state.get("format") != CHECKPOINT_FORMAT or state.get("command") != command:
-            raise ValueError(f"not a {command} checkpoint of format {CHECKPOINT_FORMAT}")
-    except (OSError, ValueError, KeyError, TypeError, zipfile.BadZipFile) as exc:
-        raise InputError(f"{command} --resume: {ck} cannot be read ({exc}); start afresh in a new --out") from None
-    old, new = state.get("fingerprint", {}), _comparable(fingerprint)
-    diff = sorted(k for k in set(old) | set(new) if k != "comment" and old.get(k) != new.get(k))
-    if diff:
-        raise InputError(f"{command} --resume: {out_dir} was made with another configuration (differs in "
-                         f"{', '.join(diff)}); refusing to mix results")
-    return {"state": state, "arrays": arrays}
-
-
-def write_checkpoint(out_dir: Path, command: str, fingerprint: dict, state: dict, **arrays) -> None:
-    """``checkpoint.npz``, atomically: the arrays and, as one JSON string, the fingerprint and ``state``."""
-    blob = json.dumps(_clean({"format": CHECKPOINT_FORMAT, "command": command, "fingerprint": fingerprint, **state}))
-    write_npz_atomic(out_dir / CHECKPOINT, state=np.asarray(blob), **arrays)
+def folder(out_dir, cfg: tn.TuneConfig) -> Run:
+    """The run folder of a tuning run: its checkpoint must hold the same config (its comment aside) to be
+    resumed; the optimiser's state (``CHECKPOINT``) is saved as the run goes, what ``--resume`` continues from."""
+    return Run(out_dir, RUN_NAME, cfg.to_json(), ignore=("comment",))
 
 
 @dataclasses.dataclass(frozen=True)
@@ -276,7 +204,7 @@ class _Done:
     n_history: int
 
 
-def run(cfg: tn.TuneConfig, mj_model, out_dir, log=print, problem: Problem | None = None, command=None,
+def run(cfg: tn.TuneConfig, mj_model, out_dir, log=lambda msg: None, problem: Problem | None = None, command=None,
         figures: bool = True, max_seconds: float | None = None, resume: bool = False,
         checkpoint_every: int = CHECKPOINT_EVERY, checkpoint_seconds: float = CHECKPOINT_SECONDS,
         on_iteration=None) -> dict:
@@ -285,18 +213,17 @@ def run(cfg: tn.TuneConfig, mj_model, out_dir, log=print, problem: Problem | Non
     ``max_seconds``: a wall-clock budget for the loop (of this process: a resumed run starts it afresh);
     when it is spent the run stops after the current iteration, keeps its gains, and records the outcome
     "time budget" with the iterations done (``resume`` continues it).
-    ``resume``: continue the run saved in ``out_dir`` (``check_folder``); a complete one is returned as it is.
+    ``resume``: continue the run saved in ``out_dir`` (``folder``: a folder of another run or command is
+    refused); a complete one is returned as it is.
     The state is saved every ``checkpoint_every`` iterations, or sooner once ``checkpoint_seconds`` have
     passed since the last save, and on KeyboardInterrupt or SIGTERM (outcome "interrupted", then the
     interrupt goes on). ``on_iteration(i)``: called after iteration ``i`` is complete (a test's hook).
     """
-    from asmc_jax.progress import progress
-
     out_dir = Path(out_dir)
     t_start = time.perf_counter()
-    fingerprint = cfg.to_json()
-    saved = check_folder(out_dir, COMMAND, "history.json", fingerprint, resume)
-    remove_stale_temps(out_dir)  # what killed writes left
+    run_folder = folder(out_dir, cfg)
+    saved = run_folder.checkpointed("history.json", resume)
+    run_folder.clean(log=log)
     if saved is not None and saved["state"]["outcome"] in COMPLETE:
         # its history.json is returned as it is; where that is missing or another, the end is recomputed
         try:
@@ -304,7 +231,7 @@ def run(cfg: tn.TuneConfig, mj_model, out_dir, log=print, problem: Problem | Non
         except (OSError, ValueError):
             previous = None
         if isinstance(previous, dict) and previous.get("outcome") == saved["state"]["outcome"]:
-            log(f"tune: {out_dir} holds a complete run (outcome {previous['outcome']}); nothing to resume")
+            run_folder.finished(f"outcome {previous['outcome']}", log)
             return previous
     prob = problem or prepare(cfg, mj_model, log)
     spec, dtype = prob.spec, prob.dtype
@@ -351,11 +278,10 @@ def run(cfg: tn.TuneConfig, mj_model, out_dir, log=print, problem: Problem | Non
         ``final_entry``: the final evaluation or the non-finite iteration), gains.json and last_gains.json
         (``final_theta`` where the final evaluation was good, else ``done``'s last good gains)."""
         hist = history[:done.n_history]
-        write_checkpoint(out_dir, COMMAND, fingerprint,
-                         {"outcome": outcome, "next_iteration": done.next_iteration, "history": hist,
-                          "device": record["device"], "resumed_at_iterations": record["resumed_at_iterations"]},
-                         theta=np.asarray(done.theta), good_theta=done.good_theta,
-                         **{f"opt_{i}": np.asarray(x) for i, x in enumerate(jax.tree_util.tree_leaves(done.opt_state))})
+        run_folder.write_checkpoint({"outcome": outcome, "next_iteration": done.next_iteration, "history": hist,
+                                     "device": record["device"], "resumed_at_iterations": record["resumed_at_iterations"]},
+                                    theta=np.asarray(done.theta), good_theta=done.good_theta,
+                                    **{f"opt_{i}": np.asarray(x) for i, x in enumerate(jax.tree_util.tree_leaves(done.opt_state))})
         hist = hist + ([final_entry] if final_entry else [])
         best, by = best_entry(hist)
         last_theta = done.good_theta if final_theta is None else final_theta
@@ -504,62 +430,3 @@ def memory_estimate(cfg: tn.TuneConfig, mj_model) -> dict:
         out["error"] = repr(exc)
     return out
 
-
-# ---------------------------------------------------------------------------------------------------
-# The command line: ``asmc tune`` (asmc_jax.cli)
-
-COMMAND = "tune"
-HELP = "gradient-based gain tuning through the MJX rollout (Adam on log-gains)"
-DESCRIPTION = """\
-Tunes the ASMC gains by gradient descent (Adam on the log-gains) through the
-differentiable MJX rollout, on the training scenarios of a tuning config, with
-a validation batch. Writes gains.json (the tuned gains, for --gains of the
-other commands), history.json (per iteration: loss, gradient norm, gains,
-validation loss; the outcome and checks), last_gains.json, checkpoint.npz and
-loss.png. gains.json holds the gains of the iteration with the lowest
-validation loss, last_gains.json the last ones. The files are written as the
-run goes and on Ctrl-C; --resume continues a stopped run bitwise. --seed and
---iterations override the config's values on purpose."""
-EXAMPLE = "asmc tune --config smoke --out runs/tune"
-
-
-def add_arguments(parser) -> None:
-    from asmc_jax.commands import arguments as a
-
-    a.add_config(parser)
-    a.add_out(parser, COMMAND, "gains.json, last_gains.json, history.json, checkpoint.npz, loss.png")
-    parser.add_argument("--seed", type=int, default=None, metavar="N", help="override the config's seed")
-    parser.add_argument("--iterations", type=int, default=None, metavar="N", help="override the config's iterations")
-    parser.add_argument("--max-minutes", type=float, default=None, metavar="MIN",
-                        help="wall-clock budget: stop after the iteration that spends it, keeping the gains; "
-                             "without it, no budget")
-    parser.add_argument("--resume", action="store_true",
-                        help="continue the stopped run in --out from its checkpoint (the same config only)")
-    parser.add_argument("--checkpoint-every", type=int, default=CHECKPOINT_EVERY, metavar="N",
-                        help=f"save the state every N iterations (and at least every {CHECKPOINT_SECONDS:.0f} s)")
-    parser.add_argument("--estimate-memory", action="store_true",
-                        help="only compile one train step and print XLA's memory analysis (JSON) to stdout")
-    parser.add_argument("--no-figures", action="store_true", help="skip loss.png")
-    a.add_model(parser)
-
-
-def main(args) -> int:
-    import json
-
-    from asmc_jax.commands import arguments as a
-    from asmc_jax.model import robot
-
-    cfg = a.tune_config(args, COMMAND)
-    if args.max_minutes is not None and not args.max_minutes > 0:
-        raise InputError(f"tune.max_minutes: must be > 0, got {args.max_minutes}")
-    a.check_min(COMMAND, args, ["checkpoint_every"])
-    if not args.estimate_memory:  # a folder that cannot take this run fails now, before compiling
-        check_folder(Path(args.out), COMMAND, "history.json", cfg.to_json(), args.resume)
-    model = robot.load_model(args.model)
-    if args.estimate_memory:
-        print(json.dumps(memory_estimate(cfg, model)))
-        return 0
-    run(cfg, model, Path(args.out), log=a.log, command=a.command_line(), figures=not args.no_figures,
-        max_seconds=None if args.max_minutes is None else 60 * args.max_minutes, resume=args.resume,
-        checkpoint_every=args.checkpoint_every)
-    return 0

@@ -1,4 +1,5 @@
-"""``asmc tune-report``: tuned gains against the paper's on held-out scenarios, in standard C MuJoCo.
+"""Tuned gains against the paper's on held-out scenarios, in standard C MuJoCo: ``run``, what
+``asmc tune-report`` (``asmc_jax.commands.tune_report``) runs.
 
 Held-out scenarios (never seen by the tuner: their own seed, noise stream 2): lambda_i ~ U[0.4, 1],
 mass/com/inertia scales ~ U[0.85, 1.15], friction_scale ~ U[0.5, 2]; half of them with an abrupt fault
@@ -22,7 +23,10 @@ import numpy as np
 
 from asmc_jax import tuning as tn
 from asmc_jax.control.gains import Gains, default_gains, load_gains, paper_gains
+from asmc_jax.drivers.engines import run_engine
+from asmc_jax.errors import InputError
 from asmc_jax.io import write_json_atomic, write_text_atomic
+from asmc_jax.scenario import demand
 from asmc_jax.scenario.scenarios import SamplingConfig
 from asmc_jax.sim.step import SimConfig
 
@@ -57,10 +61,7 @@ def heldout_scenarios(n: int, seed: int, profile: str):
 
 
 def run(out_dir, mj_model, tuned: dict[str, Gains], n: int = 64, seed: int = 2024, profile: str = "realistic",
-        horizon: float = 10.0, log=print) -> dict:
-    from asmc_jax.drivers.engines import run_engine
-    from asmc_jax.scenario import demand
-
+        horizon: float = 10.0, log=lambda msg: None) -> dict:
     out_dir = Path(out_dir)
     sim = SimConfig(horizon=horizon)
     scen = heldout_scenarios(n, seed, profile)
@@ -187,45 +188,9 @@ def markdown(content: dict) -> str:
 TARGETS = {"iae_p": 0.5, "tau_rms": 1.0, "tau_tv": 1.0}
 
 
-# ---------------------------------------------------------------------------------------------------
-# The command line: ``asmc tune-report`` (asmc_jax.cli)
-
-COMMAND = "tune-report"
-HELP = "tuned gains against the paper's on held-out scenarios in C MuJoCo"
-DESCRIPTION = """\
-Runs each gains set, and the baselines (the paper's gains and the fixed-gain
-SMC at its defaults), with both saturations (tanh, what the tuner saw, and the
-paper's sat) on N held-out scenarios (their own seed, never seen by the tuner)
-in standard C MuJoCo. Writes report.json, report.md (medians and p90 of
-iae_p, tau_rms, tau_tv, ratios to the paper's gains, lost / not recovered /
-infeasible / diverged counts, the tuning targets) and heldout.png. Each --gains value is
-[LABEL=]FILE|NAME; the label defaults to the file's folder (for
-.../gains.json), its stem, or the name."""
-EXAMPLE = "asmc tune-report --gains tuned mine=runs/tune/gains.json --n 64"
-
-
-def add_arguments(parser) -> None:
-    from asmc_jax.commands import arguments as a
-    from asmc_jax import data
-
-    parser.add_argument("--gains", nargs="+", required=True, metavar="[LABEL=]FILE|NAME",
-                        help="the gains sets to compare with the paper's, space-separated: each a gains JSON file or "
-                             "the name of a committed gains file in tuning/gains/ (one of "
-                             f"{', '.join(data.gains_names())}), with an optional LABEL=")
-    a.add_out(parser, COMMAND, "report.md, report.json, heldout.png")
-    parser.add_argument("--n", type=int, default=64, help="held-out scenarios")
-    parser.add_argument("--seed", type=int, default=2024, metavar="N", help="PRNG seed of the held-out scenarios")
-    parser.add_argument("--profile", choices=a.profile_names(), default="realistic",
-                        help="interface profile of every held-out scenario")
-    parser.add_argument("--horizon", type=float, default=10.0, metavar="S", help="simulated time, s")
-    a.add_model(parser)
-
-
 def gains_sets(items) -> dict[str, Gains]:
     """``[LABEL=]FILE|NAME`` values to labelled gains; a repeated label, or a baseline's (``paper``, ``smc``), is
     an error."""
-    from asmc_jax.errors import InputError
-
     out = {}
     for item in items:
         label, _, source = item.rpartition("=")
@@ -239,20 +204,3 @@ def gains_sets(items) -> dict[str, Gains]:
         out[label] = load_gains(source)
     return out
 
-
-def main(args) -> int:
-    from asmc_jax.commands import arguments as a
-    from asmc_jax.errors import InputError
-    from asmc_jax.model import robot
-
-    if args.n < 1:
-        raise InputError(f"tune-report.n: must be an integer >= 1, got {args.n}")
-    if not 0 <= args.seed < 2**32:
-        raise InputError(f"tune-report.seed: must be an integer in [0, 2^32), got {args.seed}")
-    if not (math.isfinite(args.horizon) and args.horizon > 0):
-        raise InputError(f"tune-report.horizon: must be a finite number > 0, got {args.horizon}")
-    a.check_steps(args.horizon, 1e-3, "tune-report")
-    gains = gains_sets(args.gains)
-    model = robot.load_model(args.model)
-    run(Path(args.out), model, gains, n=args.n, seed=args.seed, profile=args.profile, horizon=args.horizon, log=a.log)
-    return 0
