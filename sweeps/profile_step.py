@@ -36,6 +36,7 @@ from asmc_jax.drivers.mjx import MJXDriver
 from asmc_jax.model import robot
 from asmc_jax.model.robot import quiet_import
 from asmc_jax.scenario import plants, scenarios
+from asmc_jax.sim import physics
 from asmc_jax.sim import step as step_module
 from asmc_jax.sim.step import SimConfig
 
@@ -61,7 +62,7 @@ def hlo_stats(fn, args):
 
 def dense(mj_model):
     """A copy of the model whose MJX mass matrix is dense (a batched Cholesky and triangular solves per
-    evaluation: MJX's default below 60 dofs, which ``plants.put_model`` replaces by the sparse one)."""
+    evaluation: MJX's default below 60 dofs, which ``physics.put_model`` replaces by the sparse one)."""
     out = copy.deepcopy(mj_model)
     out.opt.jacobian = mujoco.mjtJacobian.mjJAC_DENSE
     return out
@@ -93,8 +94,8 @@ def patched(build, owner, name, value):
 
 def library_solve(build):
     """The closed loop with the friction step's 3x3 solve by ``linalg.solve`` (a batched LU) instead of the
-    closed-form Cholesky (``plants.spd_solve``)."""
-    return patched(build, plants, "spd_solve", lambda a, b, xp=jnp: xp.linalg.solve(a, b[..., None])[..., 0])
+    closed-form Cholesky (``physics.spd_solve``)."""
+    return patched(build, physics, "spd_solve", lambda a, b, xp=jnp: xp.linalg.solve(a, b[..., None])[..., 0])
 
 
 def unrolled_substeps(build):

@@ -8,7 +8,8 @@ import pytest
 from asmc_jax.control.trajectory import TrajectoryConfig, reference_table
 from asmc_jax.model import dynamics
 from asmc_jax.model.robot import NOMINAL
-from asmc_jax.scenario import demand, interface, plants, scenarios
+from asmc_jax.scenario import interface, plants, scenarios
+from asmc_jax.sim import demand, physics
 from asmc_jax.scenario.scenarios import Scenario
 from asmc_jax.sim.step import SimConfig
 
@@ -43,7 +44,7 @@ def test_needed_torque_equals_mj_inverse_on_the_perturbed_plant(mj_model, basis)
     for s, tau in zip(cases, got):
         p = plants.plant_params(mj_model, s, np.float64)
         direct = demand.inverse_dynamics(plants.perturb_mujoco(mj_model, p), tab["q_des"], tab["qd_des"], tab["qdd_des"])
-        direct = direct - plants.friction_forces(p.friction, tab["qd_des"], "explicit", xp=np)[0]
+        direct = direct - physics.friction_forces(p.friction, tab["qd_des"], "explicit", xp=np)[0]
         np.testing.assert_allclose(tau, direct, rtol=0, atol=1e-10, err_msg=s.name)
 
 

@@ -11,6 +11,7 @@ import numpy as np
 from asmc_jax.model import dynamics, robot
 from asmc_jax.model.robot import quiet_import
 from asmc_jax.scenario import plants
+from asmc_jax.sim import physics
 from asmc_jax.scenario.scenarios import Scenario
 
 with quiet_import():
@@ -46,7 +47,7 @@ def test_perturbed_mujoco_mass_matrix_matches_scaled_analytic(mj_model):
 def test_perturbed_mjx_mass_matrix_matches_scaled_analytic(mj_model):
     with jax.enable_x64(True):
         pp = plants.plant_params(mj_model, SCEN, np.float64)
-        mx = plants.perturb(plants.put_model(mj_model), jax.tree_util.tree_map(jnp.asarray, pp))
+        mx = plants.perturb(physics.put_model(mj_model), jax.tree_util.tree_map(jnp.asarray, pp))
         with quiet_import():
             d = mjx.make_data(mx, impl="jax")
         q = jnp.array([0.3, -1.1, 2.0])
@@ -68,8 +69,8 @@ def test_only_link_bodies_change(mj_model):
 def test_fault_applies_from_fault_time(mj_model):
     pp = jax.tree_util.tree_map(jnp.asarray, plants.plant_params(mj_model, SCEN))
     tau = jnp.array([1.0, -2.0, 0.5])
-    np.testing.assert_allclose(np.asarray(plants.actuator_torque(pp.lam, pp.fault_time, tau, 0.1)), tau)
-    np.testing.assert_allclose(np.asarray(plants.actuator_torque(pp.lam, pp.fault_time, tau, 0.25)),
+    np.testing.assert_allclose(np.asarray(physics.actuator_torque(pp.lam, pp.fault_time, tau, 0.1)), tau)
+    np.testing.assert_allclose(np.asarray(physics.actuator_torque(pp.lam, pp.fault_time, tau, 0.25)),
                                np.array([0.9, -1.2, 0.15]), rtol=1e-6)
 
 
@@ -78,7 +79,7 @@ def test_implicit_friction_force_is_exact(mj_model):
     from asmc_jax.model import friction as fr
 
     w = np.array([0.004, -0.3, 1e-5])
-    qfrc, damping = plants.friction_forces(fr.TABLE2, w, "implicit", xp=np)
+    qfrc, damping = physics.friction_forces(fr.TABLE2, w, "implicit", xp=np)
     np.testing.assert_allclose(qfrc - damping * w, -fr.friction_torque(fr.TABLE2, w, xp=np), rtol=1e-12, atol=1e-15)
     assert np.all(damping >= 0)
 
@@ -91,9 +92,9 @@ def test_spd_solve_matches_lapack_in_both_engines():
     a = a @ np.swapaxes(a, -1, -2) + np.diag([1e-4, 1e-2, 1.0])  # conditioning up to ~1e5
     b = rng.normal(size=(64, 3))
     want = np.linalg.solve(a, b[..., None])[..., 0]
-    np.testing.assert_allclose(plants.spd_solve(a, b, np), want, rtol=1e-9, atol=1e-12)
+    np.testing.assert_allclose(physics.spd_solve(a, b, np), want, rtol=1e-9, atol=1e-12)
     with jax.enable_x64(True):
-        got = np.asarray(plants.spd_solve(jnp.asarray(a), jnp.asarray(b)))
+        got = np.asarray(physics.spd_solve(jnp.asarray(a), jnp.asarray(b)))
     np.testing.assert_allclose(got, want, rtol=1e-9, atol=1e-12)
 
 

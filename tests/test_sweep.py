@@ -120,7 +120,7 @@ def test_tail_columns_and_counts(uninterrupted, mj_model):
     """The results table has the tail metrics and the demand columns; summary.json counts them."""
     import jax
 
-    from asmc_jax.scenario import demand
+    from asmc_jax.sim import demand
 
     cols = _results(uninterrupted)
     assert {"sat_frac", "z_max", "ep_end_hold", "ep_end", "recovered", "lost", "demand_ratio", "feasible"} <= set(cols)
@@ -289,7 +289,7 @@ def test_results_are_the_chunks_in_order_and_the_worst_named(uninterrupted):
 def test_a_sampled_chunk_is_prepared_without_one_object_per_scenario(mj_model, monkeypatch):
     """A sampled chunk is drawn, converted and measured as columns: no Scenario is built (host memory
     grows by arrays, not objects), and every array equals the one-object-per-scenario path's."""
-    from asmc_jax.scenario import demand
+    from asmc_jax.sim import demand
 
     sim = rollout.SimConfig(horizon=1.5)
     spec = mc.SweepSpec(n=40, seed=3, sampling={"lam_lo": 0.3, "scale_range": (0.8, 1.2), "friction_range": (0.0, 2.0),

@@ -20,7 +20,8 @@ from pathlib import Path
 from asmc_jax import data, tuning
 from asmc_jax.control import controller
 from asmc_jax.errors import InputError
-from asmc_jax.scenario import interface, plants, scenarios
+from asmc_jax.scenario import interface, scenarios
+from asmc_jax.sim import physics
 from asmc_jax.sim.step import SimConfig
 
 
@@ -122,8 +123,8 @@ def add_sim(p: argparse.ArgumentParser, horizon: bool = True) -> None:
                    help="controller sample period, s")
     g.add_argument("--substeps", type=int, default=d.physics_substeps, metavar="N",
                    help="physics steps per control period")
-    g.add_argument("--integrator", choices=tuple(plants.INTEGRATORS), default=d.integrator, help="MuJoCo integrator")
-    g.add_argument("--friction-integration", choices=plants.FRICTION_MODES, default=d.friction,
+    g.add_argument("--integrator", choices=tuple(physics.INTEGRATORS), default=d.integrator, help="MuJoCo integrator")
+    g.add_argument("--friction-integration", choices=physics.FRICTION_MODES, default=d.friction,
                    help="how the joint friction enters each physics step (implicit: euler or implicitfast only)")
 
 

@@ -1,14 +1,14 @@
 """Standard C MuJoCo as the plant (``mujoco.MjModel`` / ``MjData`` / ``mj_step``), same controller code.
 
-The host loop below drives C MuJoCo with exactly the functions the MJX rollout uses: one jit-compiled
-call per control sample runs ``controller.step`` and ``plants.actuator_torque`` (ideal plants), or
-``rollout.controller_sample`` (encoder, noise from the same keys, velocity estimate, controller, delay,
-torque limit) for plants with an interface profile, whose current-loop lag and fault then run per physics
-substep as ``interface.lag_substep`` and ``plants.actuator_torque`` in NumPy; the friction is
-``plants.friction_forces`` with NumPy as the array module; the reference table, the model
-perturbation (``plants.plant_params``) and the metrics definitions are shared. Metrics are reduced from
-the recorded time series by ``metrics.from_series`` (tested equal to the MJX on-the-fly reduction; sat_frac
-from the recorded ``tau_cmd`` against each scenario's torque limit).
+The host loop below drives C MuJoCo with the stages of the MJX step (``asmc_jax.sim.step``): one
+jit-compiled call per control sample runs ``step.controller_sample`` (measure -> control -> actuate: for
+plants with an interface profile the encoder, noise from the same keys, velocity estimate, delay and
+torque limit; for ideal plants the controller alone), then per physics substep ``step.drive`` (the
+current-loop lag and the fault) in NumPy; the friction is ``physics.friction_forces`` with NumPy as the
+array module; the reference table, the model perturbation (``plants.plant_params``), the series
+(``asmc_jax.sim.series``) and the metrics definitions are shared. Metrics are reduced from the recorded
+time series by ``metrics.from_series`` (tested equal to the MJX on-the-fly reduction; sat_frac from the
+recorded ``tau_cmd`` against each scenario's torque limit).
 
 C MuJoCo computes in float64; the controller is compiled in float64 too (``jax.enable_x64``).
 """
@@ -22,36 +22,26 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 
-from asmc_jax.control import controller
 from asmc_jax.control.controller import ControllerState, Gains, Reference
 from asmc_jax.control.trajectory import TrajectoryConfig, reference_table
 from asmc_jax.model.robot import NOMINAL, RobotParams
 from asmc_jax.scenario import interface as itf
 from asmc_jax.scenario import plants
-from asmc_jax.sim import metrics
-from asmc_jax.sim.step import controller_sample, ee_kinematics
+from asmc_jax.sim import metrics, physics, series, step
 
 
-def _controller_sample(gains, nominal, lam, fault_time, z_hat, q, qd, ref_row, t, dt):
+def _sample(gains, nominal, iface, istate, z_hat, q, qd, ref_row, dt):
     ref = Reference(q=ref_row[0], qd=ref_row[1], qdd=ref_row[2])
-    tau_c, state = controller.step(gains, nominal, ControllerState(z_hat=z_hat), q, qd, ref, dt)
-    return tau_c, plants.actuator_torque(lam, fault_time, tau_c, t), state.z_hat
-
-
-def _interface_sample(gains, nominal, iface, istate, z_hat, q, qd, ref_row, dt):
-    ref = Reference(q=ref_row[0], qd=ref_row[1], qdd=ref_row[2])
-    tau_c, tau_cmd, ctrl, istate, q_meas, qd_seen = controller_sample(
+    tau_c, tau_cmd, _, ctrl, istate, q_meas, qd_seen = step.controller_sample(
         gains, nominal, iface, istate, ControllerState(z_hat=z_hat), q, qd, ref, dt)
     return tau_c, tau_cmd, ctrl.z_hat, istate, q_meas, qd_seen
 
 
 @functools.cache
-def _batch_step(interface: bool):
-    """The controller sample for a whole batch, jit-compiled on first use, once per process (per shapes
-    and dtypes): ideal plants, or plants with an interface profile."""
-    if interface:
-        return jax.jit(jax.vmap(_interface_sample, in_axes=(None, None, 0, 0, 0, 0, 0, None, None)))
-    return jax.jit(jax.vmap(_controller_sample, in_axes=(None, None, 0, 0, 0, 0, 0, None, None, None)))
+def _batch_sample():
+    """The controller sample for a whole batch, jit-compiled on first use, once per process (per shapes,
+    dtypes and whether the plants have an interface profile: ``iface`` None traces none of its stages)."""
+    return jax.jit(jax.vmap(_sample, in_axes=(None, None, 0, 0, 0, 0, 0, None, None)))
 
 
 def simulate(
@@ -66,7 +56,7 @@ def simulate(
 ):
     """Run a batch of plants (leading axis of ``plant_batch``) in C MuJoCo, in lockstep.
 
-    Same arguments and return value as ``asmc_jax.sim.step.simulate``: (metrics, series), metrics a dict
+    Same arguments and return value as ``asmc_jax.drivers.mjx.simulate``: (metrics, series), metrics a dict
     of NumPy arrays with a leading batch axis, series None or a dict of (batch, n_steps, ...) arrays.
     Every control sample makes one jit-compiled, vmapped controller call for the whole batch (the
     per-call overhead of JAX, ~0.2 ms, is paid once per sample, not once per scenario), then steps each
@@ -78,7 +68,7 @@ def simulate(
     table = reference_table(traj, sim.times())
     batch = np.asarray(plant_batch.lam).shape[0]
     plant_list = [jax.tree_util.tree_map(lambda x: np.asarray(x)[i], plant_batch) for i in range(batch)]
-    models = [plants.configure(plants.perturb_mujoco(mj_model, p), sim.physics_timestep, sim.integrator)
+    models = [physics.configure(plants.perturb_mujoco(mj_model, p), sim.physics_timestep, sim.integrator)
               for p in plant_list]
     datas = [mujoco.MjData(m) for m in models]
     friction = jax.tree_util.tree_map(lambda x: np.asarray(x, np.float64), plant_batch.friction)  # (batch, 3) each
@@ -92,56 +82,42 @@ def simulate(
     # such guard, so both engines count it as diverged (metrics.MAX_CONTROL)
     bad = (mujoco.mjtWarning.mjWARN_BADQPOS, mujoco.mjtWarning.mjWARN_BADQVEL, mujoco.mjtWarning.mjWARN_BADQACC,
            mujoco.mjtWarning.mjWARN_BADCTRL)
-    lam_np = np.asarray(plant_batch.lam, np.float64)
-    ft_np = np.asarray(plant_batch.fault_time, np.float64)
+    lam = np.asarray(plant_batch.lam, np.float64)
+    fault_time = np.asarray(plant_batch.fault_time, np.float64)
     with jax.enable_x64(True):
         nominal64 = (nominal or NOMINAL).astype(jnp.float64)
         gains64 = jax.tree_util.tree_map(lambda x: jnp.asarray(x, jnp.float64), gains)
-        lam = jnp.asarray(plant_batch.lam, jnp.float64)
-        fault_time = jnp.asarray(plant_batch.fault_time, jnp.float64)
         z_hat = jnp.zeros((batch, 3), jnp.float64)
-        iface = plant_batch.interface
+        iface, istate, lag = plant_batch.interface, None, None
         if iface is not None:
             iface = plants.cast_floats(iface, jnp.float64)
             istate = jax.vmap(lambda _: itf.init_state(itf.buffer_length(plant_batch.interface), jnp.float64))(
                 jnp.arange(batch))
-            beta, gamma = (np.asarray(x)[:, None] for x in itf.lag_coefficients(iface.time_constant, sim.physics_timestep))
-            tau_m = np.zeros((batch, 3))
+            lag = tuple(np.asarray(x)[:, None] for x in itf.lag_coefficients(iface.time_constant, sim.physics_timestep))
+        tau_m = np.zeros((batch, 3))
         for k in range(n):
             q = np.stack([d.qpos for d in datas])
             qd = np.stack([d.qvel for d in datas])
-            if iface is None:
-                tau_c, tau_a, z_next = _batch_step(False)(gains64, nominal64, lam, fault_time, z_hat, q, qd, ref_rows[k],
-                                                   times[k], dt)
-                tau_a = np.asarray(tau_a)
-                tau_cmd, q_meas, qd_seen = tau_c, q, qd
-            else:
-                tau_c, tau_cmd, z_next, istate, q_meas, qd_seen = _batch_step(True)(
-                    gains64, nominal64, iface, istate, z_hat, q, qd, ref_rows[k], dt)
-                tau_cmd_np, total = np.asarray(tau_cmd), np.zeros((batch, 3))
-            for _ in range(sim.physics_substeps):
-                if iface is not None:  # the current loop's exact lag, then the fault, as in the MJX substep
-                    mean, tau_m = itf.lag_substep(tau_m, tau_cmd_np, beta, gamma)
-                    applied = plants.actuator_torque(lam_np, ft_np, mean, times[k], xp=np)
-                    total += applied
-                    for i in np.flatnonzero(alive):
-                        datas[i].ctrl[:] = applied[i]
-                else:
-                    for i in np.flatnonzero(alive):
-                        datas[i].ctrl[:] = tau_a[i]
+            tau_c, tau_cmd, z_next, istate, q_meas, qd_seen = _batch_sample()(
+                gains64, nominal64, iface, istate, z_hat, q, qd, ref_rows[k], dt)
+            tau_cmd_np, total = np.asarray(tau_cmd), np.zeros((batch, 3))
+            for _ in range(sim.physics_substeps):  # as the MJX substep stage
+                applied, tau_m = step.drive(lam, fault_time, lag, times[k], tau_cmd_np, tau_m, xp=np)
+                total += applied
+                for i in np.flatnonzero(alive):
+                    datas[i].ctrl[:] = applied[i]
                 if sim.friction == "split":
                     if alive.any():
-                        plants.mujoco_split_step(models, datas, friction, alive)
+                        physics.mujoco_split_step(models, datas, friction, alive)
                     continue
                 qvel = np.stack([d.qvel for d in datas])
-                qfrc, damping = plants.friction_forces(friction, qvel, sim.friction, xp=np)
+                qfrc, damping = physics.friction_forces(friction, qvel, sim.friction, xp=np)
                 for i in np.flatnonzero(alive):
                     datas[i].qfrc_applied[:] = qfrc[i]
                     if sim.friction == "implicit":
                         models[i].dof_damping[:] = damping[i]
                     mujoco.mj_step(models[i], datas[i])
-            if iface is not None:
-                tau_a = total / sim.physics_substeps
+            tau_a = applied if lag is None else total / sim.physics_substeps
             for i in np.flatnonzero(alive):
                 if any(datas[i].warning[w].number for w in bad):
                     alive[i] = False  # MuJoCo reset this state; keep NaN from here on
@@ -155,27 +131,27 @@ def simulate(
             if progress is not None:
                 progress(1)
         qdd = (qd_next - qd_s) / dt
-        ee = jax.vmap(jax.vmap(lambda a, b, c: ee_kinematics(nominal64, a, b, c)))
+        ee = jax.vmap(jax.vmap(lambda a, b, c: step.ee_kinematics(nominal64, a, b, c)))
         p, v, a = (np.asarray(x) for x in ee(jnp.asarray(q_s), jnp.asarray(qd_s), jnp.asarray(qdd)))
     tile = lambda x: np.broadcast_to(x, (batch,) + x.shape)
-    series = dict(t=tile(times), q=q_s, qd=qd_s, qdd=qdd, q_des=tile(table["q_des"]), qd_des=tile(table["qd_des"]),
-                  qdd_des=tile(table["qdd_des"]), p=p, p_des=tile(table["p_des"]), v=v, v_des=tile(table["v_des"]),
-                  acc=a, acc_des=tile(table["acc_des"]), phi=q_s.sum(axis=-1), phi_des=tile(table["phi_des"]),
-                  tau_c=tau_c_s, tau_a=tau_a_s, z_hat=z_s, q_meas=qm_s, qd_meas=qdm_s, tau_cmd=tcmd_s)
+    recorded = series.of(t=tile(times), q=q_s, qd=qd_s, qdd=qdd, q_des=tile(table["q_des"]), qd_des=tile(table["qd_des"]),
+                         qdd_des=tile(table["qdd_des"]), p=p, p_des=tile(table["p_des"]), v=v, v_des=tile(table["v_des"]),
+                         acc=a, acc_des=tile(table["acc_des"]), phi=q_s.sum(axis=-1), phi_des=tile(table["phi_des"]),
+                         tau_c=tau_c_s, tau_a=tau_a_s, z_hat=z_s, q_meas=qm_s, qd_meas=qdm_s, tau_cmd=tcmd_s)
     limits = None if plant_batch.interface is None else np.asarray(plant_batch.interface.torque_limit, np.float64)
     results = []
     for i in range(batch):
-        one = {key: val[i] for key, val in series.items()}
+        one = {key: val[i] for key, val in recorded.items()}
         m = metrics.from_series(one, sim, torque_limit=None if limits is None else limits[i])
         m["diverged"] = _diverged(one, sim)
         m.update(metrics.flags(m, sim, xp=np))
         results.append(m)
     out = {key: np.asarray([r[key] for r in results]) for key in results[0]}
-    return out, (series if record else None)
+    return out, (recorded if record else None)
 
 
-def _diverged(series: dict, sim) -> bool:
-    finite = all(np.all(np.isfinite(series[k])) for k in ("q", "qd", "tau_c"))
-    bounded = (np.all(np.abs(series["q"]) <= sim.max_joint_angle) and np.all(np.abs(series["qd"]) <= sim.max_joint_speed)
-               and np.all(np.abs(series["tau_c"]) <= metrics.MAX_CONTROL))
+def _diverged(run: dict, sim) -> bool:
+    finite = all(np.all(np.isfinite(run[k])) for k in ("q", "qd", "tau_c"))
+    bounded = (np.all(np.abs(run["q"]) <= sim.max_joint_angle) and np.all(np.abs(run["qd"]) <= sim.max_joint_speed)
+               and np.all(np.abs(run["tau_c"]) <= metrics.MAX_CONTROL))
     return bool(not (finite and bounded))

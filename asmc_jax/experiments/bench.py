@@ -32,6 +32,7 @@ from asmc_jax.control import controller
 from asmc_jax.drivers.mjx import MJXDriver
 from asmc_jax.io import write_json_atomic
 from asmc_jax.scenario import plants, scenarios
+from asmc_jax.sim import physics
 from asmc_jax.sim.scan import rollout
 from asmc_jax.sim.step import Params, SimConfig
 
@@ -137,7 +138,7 @@ def bench_mujoco_closed(mj_model, sim, batch):
 def bench_rollout_open(mj_model, sim, batch):
     from mujoco import rollout as mj_rollout
 
-    model = plants.configure(mj_model, sim.physics_timestep, sim.integrator)
+    model = physics.configure(mj_model, sim.physics_timestep, sim.integrator)
     nthread = os.cpu_count() or 1
     datas = [mujoco.MjData(model) for _ in range(nthread)]
     data = mujoco.MjData(model)

@@ -83,7 +83,7 @@ def envelope(out_dir: Path, mj_model, n: int, seed: int, sampling, sim, controll
     for j in range(3):
         table[f"lambda{j + 1}"] = lam_all[:, j]
     table["lam_min"] = lam_all.min(axis=1)
-    from asmc_jax.scenario import demand
+    from asmc_jax.sim import demand
 
     need = demand.demand(mj_model, runs, sim)  # the plants' torque demand, before any controller
     table["demand_ratio"] = np.tile(need["demand_ratio"], len(controllers))

@@ -90,7 +90,8 @@ def scenario_slice(spec: SweepSpec, scenarios_from_file, start: int, stop: int):
 def prepare_chunk(spec: SweepSpec, scenarios_from_file, mj_model, sim, basis, start: int, stop: int):
     """(scenarios, plant arrays, torque demand) of scenarios start..stop-1, on the host: drawn, converted
     and measured as columns (``ScenarioBatch``), so memory grows with the chunk by arrays, not objects."""
-    from asmc_jax.scenario import demand, plants
+    from asmc_jax.scenario import plants
+    from asmc_jax.sim import demand
 
     chunk = scenario_slice(spec, scenarios_from_file, start, stop)
     return (chunk, plants.plant_batch(mj_model, chunk, np.dtype(spec.precision)),
@@ -99,7 +100,7 @@ def prepare_chunk(spec: SweepSpec, scenarios_from_file, mj_model, sim, basis, st
 
 def chunk_table(scenarios, start: int, result: dict, demand: dict | None = None) -> dict[str, np.ndarray]:
     """Columns of one chunk (a ``ScenarioBatch`` or a list of scenarios): index, name, inputs (one column per
-    joint/link), metrics, the flags diverged, recovered and lost, and (``demand``: ``scenario.demand.demand``
+    joint/link), metrics, the flags diverged, recovered and lost, and (``demand``: ``sim.demand.demand``
     of the chunk) demand_ratio and feasible."""
     inputs = scn.columns(scenarios)
     names = (scenarios.names() if isinstance(scenarios, scn.ScenarioBatch)
@@ -381,7 +382,7 @@ def run_sweep(out_dir: Path, spec: SweepSpec, mj_model, gains, sim, scenarios_fr
 
                 delay = PROFILES[spec.profile]["delay_steps"]
             driver = MJXDriver(mj_model, sim, dtype=dtype, delay_buffer=delay)
-            from asmc_jax.scenario import demand
+            from asmc_jax.sim import demand
 
             basis = demand.InverseBasis.build(mj_model, sim.times())  # once; each chunk's demand is then cheap
 

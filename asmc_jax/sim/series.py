@@ -65,6 +65,14 @@ META: dict[str, tuple[tuple[int, ...] | str, str]] = {
 }
 
 
+def of(**arrays) -> dict:
+    """The series of ``FIELDS`` as a dict in their order; ValueError unless exactly those names are given."""
+    if set(arrays) != set(NAMES):
+        raise ValueError(f"series: expected the names of FIELDS, missing {sorted(set(NAMES) - set(arrays))}, "
+                         f"unknown {sorted(set(arrays) - set(NAMES))}")
+    return {k: arrays[k] for k in NAMES}
+
+
 def shape(name: str, n_steps: int) -> tuple[int, ...]:
     """Shape of series ``name`` for one run of ``n_steps`` samples."""
     cols = FIELDS[name].columns

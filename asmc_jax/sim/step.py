@@ -1,19 +1,23 @@
-"""Closed-loop rollout: controller (ASMC or a baseline) + interface profile + MJX plant, one pure step
-scanned over time.
+"""The closed-loop step: controller (ASMC or a baseline) + interface profile + MJX plant, one pure function
+of one control period.
 
-``control_step(params, carry, x) -> (carry, record)`` is the single step function: the controller
-samples the plant at t_k = k T_c, its torque is held for ``physics_substeps`` MJX steps (zero-order
-hold), and the run's metrics are reduced on the fly (``asmc_jax.sim.metrics``). ``rollout`` is a
-``jax.lax.scan`` of it; nothing here is jit-compiled or vmapped: that happens at the call site (see
-``simulate``, the host-side driver, which vmaps over scenarios, jit-compiles, and scans in time chunks
-so it can show progress).
+``control_step(params, sim, carry, x) -> (carry, row)`` runs the period's stages in order:
+  measure   what the controller sees of q, qdot (the interface's encoder, noise, velocity estimate)
+  control   the controller's torque on it (``asmc_jax.control.controller.step``)
+  actuate   the command the drives receive (the interface's delay and torque limit)
+  substep   the physics substeps under the held command (current-loop lag, fault, ``asmc_jax.sim.physics``)
+  record    the metrics reduced on the fly (``asmc_jax.sim.metrics``) and the period's row of the series
+            (``asmc_jax.sim.series``)
+Ideal plants skip the interface's stages. The C MuJoCo driver runs the same measure -> control -> actuate
+(``controller_sample``) and ``drive``. ``asmc_jax.sim.scan.rollout`` scans the step over time; nothing here
+is jit-compiled or vmapped: the driver (``asmc_jax.drivers.mjx.MJXDriver``) does that.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import math
-from typing import Any
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -28,7 +32,7 @@ from asmc_jax.model import dynamics
 from asmc_jax.model.robot import RobotParams, quiet_import
 from asmc_jax.scenario import interface as itf
 from asmc_jax.scenario import plants
-from asmc_jax.sim import metrics
+from asmc_jax.sim import metrics, physics, series
 
 with quiet_import():
     from mujoco import mjx
@@ -44,7 +48,7 @@ class SimConfig:
       physics_substeps: physics steps per control period; the physics timestep is T_c / substeps.
       integrator: MuJoCo integrator, "rk4", "euler" (semi-implicit, implicit in damping) or
         "implicitfast".
-      friction: how the joint friction enters each physics step (``asmc_jax.scenario.plants``):
+      friction: how the joint friction enters each physics step (``asmc_jax.sim.physics``):
         "split" (default): the engine's step of the rigid body, then a linearly implicit Euler step of
         the friction alone; stable for any timestep, so the tangent dynamics (and gradients) stay
         bounded at stick. "explicit": -tau_f(qdot) held over the step as an applied force; linearly
@@ -97,10 +101,10 @@ class SimConfig:
         self.check_steps(self.horizon, self.control_period)
         if isinstance(self.physics_substeps, bool) or not isinstance(self.physics_substeps, int) or self.physics_substeps < 1:
             raise InputError(f"sim.physics_substeps: must be an integer >= 1, got {self.physics_substeps!r}")
-        if not isinstance(self.integrator, str) or self.integrator not in plants.INTEGRATORS:
-            raise InputError(f"sim.integrator: must be one of {sorted(plants.INTEGRATORS)}, got {self.integrator!r}")
-        if not isinstance(self.friction, str) or self.friction not in plants.FRICTION_MODES:
-            raise InputError(f"sim.friction: must be one of {list(plants.FRICTION_MODES)}, got {self.friction!r}")
+        if not isinstance(self.integrator, str) or self.integrator not in physics.INTEGRATORS:
+            raise InputError(f"sim.integrator: must be one of {sorted(physics.INTEGRATORS)}, got {self.integrator!r}")
+        if not isinstance(self.friction, str) or self.friction not in physics.FRICTION_MODES:
+            raise InputError(f"sim.friction: must be one of {list(physics.FRICTION_MODES)}, got {self.friction!r}")
         if self.friction == "implicit" and self.integrator == "rk4":
             raise InputError("sim.friction: 'implicit' needs integrator 'euler' or 'implicitfast' (rk4 treats damping explicitly)")
         steps = self.horizon / self.control_period
@@ -189,72 +193,119 @@ def ee_kinematics(nominal: RobotParams, q, qd, qdd):
     return p, v, a
 
 
-def controller_sample(gains, nominal: RobotParams, iface: itf.InterfaceParams, istate: itf.InterfaceState,
-                      ctrl: ControllerState, q, qd, ref: Reference, period):
-    """The controller's side of one sample with an interface profile (the same in MJX and C MuJoCo).
+class Period(NamedTuple):
+    """What one control period computes, stage by stage; the record stage reads it."""
 
-    Measure q (encoder, noise), estimate qdot, run the controller on what it sees, delay and limit its
-    torque. Returns (tau_c, tau_cmd, ctrl, istate, q_meas, qd_seen); the lag (``interface.lag_substep``)
-    and the fault act per physics substep.
-    """
-    q_meas, qd_seen, istate = itf.controller_inputs(iface, istate, q, qd, period)
-    tau_c, ctrl = controller.step(gains, nominal, ctrl, q_meas, qd_seen, ref, period)
-    tau_cmd, istate = itf.command(iface, istate, tau_c)
-    return tau_c, tau_cmd, ctrl, istate, q_meas, qd_seen
+    q: jax.Array  # (3,) true joint angles at t_k, rad
+    qd: jax.Array  # (3,) true joint speeds at t_k, rad/s
+    q_meas: jax.Array  # (3,) what the controller saw, rad
+    qd_seen: jax.Array  # (3,) rad/s
+    z_hat: jax.Array  # (3,) the controller's adaptive gain at t_k
+    tau_c: jax.Array  # (3,) controller torque, N m
+    tau_cmd: jax.Array  # (3,) command after delay and limit, N m
+    saturated: jax.Array  # () bool, the command at the torque limit
+    tau_a: jax.Array  # (3,) mean torque applied over the period, N m
+    qd_next: jax.Array  # (3,) true joint speeds at t_k+1, rad/s
 
 
-def control_step(params: Params, sim: SimConfig, carry: Carry, x: RefSample, record: bool = False):
-    """One control period: measure, command, hold for the physics substeps, reduce metrics.
-
-    Ideal plants (``params.plant.interface`` None): the controller sees the true q, qdot and its torque
-    reaches the plant at once. Otherwise the stages of ``asmc_jax.scenario.interface`` run in between; the metrics
-    are always those of the true motion.
-    """
-    data = carry.data
-    q, qd = data.qpos, data.qvel
-    ref = Reference(q=x.q, qd=x.qd, qdd=x.qdd)
-    iface = params.plant.interface
-    istate = carry.iface
+def measure(iface: itf.InterfaceParams | None, istate, q, qd, period):
+    """What the controller sees of the true (q, qdot): themselves on an ideal plant, else the interface's readings."""
     if iface is None:
-        tau_c, ctrl = controller.step(params.gains, params.nominal, carry.ctrl, q, qd, ref, sim.control_period)
-        tau_a = plants.actuator_torque(params.plant.lam, params.plant.fault_time, tau_c, x.t)
+        return q, qd, istate
+    return itf.controller_inputs(iface, istate, q, qd, period)
 
-        def substep(d, _):
-            return plants.mjx_substep(params.model, params.plant.friction, d, tau_a, sim.friction), None
 
-        data_next, _ = jax.lax.scan(substep, data, None, length=sim.physics_substeps)
-        q_meas, qd_seen, tau_cmd = q, qd, tau_c
-        saturated = jnp.zeros((), bool)  # no torque limit
+def control(gains, nominal: RobotParams, ctrl: ControllerState, q_meas, qd_seen, ref: Reference, period):
+    """The controller's torque tau_c (N m) on what it sees, and its next state."""
+    return controller.step(gains, nominal, ctrl, q_meas, qd_seen, ref, period)
+
+
+def actuate(iface: itf.InterfaceParams | None, istate, tau_c):
+    """The command the drives receive, (tau_cmd, interface state, at the torque limit): tau_c itself on an ideal
+    plant, else delayed and limited."""
+    if iface is None:
+        return tau_c, istate, jnp.zeros((), bool)
+    tau_cmd, istate = itf.command(iface, istate, tau_c)
+    return tau_cmd, istate, itf.at_limit(iface, tau_cmd)
+
+
+def controller_sample(gains, nominal: RobotParams, iface: itf.InterfaceParams | None, istate, ctrl: ControllerState,
+                      q, qd, ref: Reference, period):
+    """The controller's side of one sample, measure -> control -> actuate (the same in MJX and C MuJoCo).
+
+    Returns (tau_c, tau_cmd, saturated, ctrl, istate, q_meas, qd_seen); ``iface`` None: an ideal plant.
+    """
+    q_meas, qd_seen, istate = measure(iface, istate, q, qd, period)
+    tau_c, ctrl = control(gains, nominal, ctrl, q_meas, qd_seen, ref, period)
+    tau_cmd, istate, saturated = actuate(iface, istate, tau_c)
+    return tau_c, tau_cmd, saturated, ctrl, istate, q_meas, qd_seen
+
+
+def drive(lam, fault_time, lag, t, tau_cmd, tau_m, xp=jnp):
+    """(torque applied over one physics substep, lag state at its end): the current loop's lag of the held
+    command (``lag`` = (beta, gamma) of ``interface.lag_coefficients``; None: no lag), then the fault."""
+    if lag is None:
+        mean = tau_cmd
     else:
-        if istate is None:
-            raise ValueError("control_step: a plant with an interface profile needs init_carry(model, dtype, plant)")
-        tau_c, tau_cmd, ctrl, istate, q_meas, qd_seen = controller_sample(
-            params.gains, params.nominal, iface, istate, carry.ctrl, q, qd, ref, sim.control_period)
-        beta, gamma = itf.lag_coefficients(iface.time_constant, sim.physics_timestep)
+        mean, tau_m = itf.lag_substep(tau_m, tau_cmd, *lag)
+    return physics.actuator_torque(lam, fault_time, mean, t, xp=xp), tau_m
 
-        def substep(c, _):
-            d, tau_m, total = c
-            mean, end = itf.lag_substep(tau_m, tau_cmd, beta, gamma)
-            applied = plants.actuator_torque(params.plant.lam, params.plant.fault_time, mean, x.t)
-            d = plants.mjx_substep(params.model, params.plant.friction, d, applied, sim.friction)
-            return (d, end, total + applied), None
 
-        (data_next, tau_m, total), _ = jax.lax.scan(substep, (data, istate.tau_m, jnp.zeros_like(tau_c)), None,
-                                                    length=sim.physics_substeps)
-        tau_a = total / sim.physics_substeps
+def substep(params: Params, sim: SimConfig, t, tau_cmd, data, tau_m):
+    """The physics substeps of one control period under the held command: (data, tau_m, tau_a), tau_a the
+    applied torque's mean over the period (the held torque itself where no lag acts)."""
+    iface = params.plant.interface
+    lag = None if iface is None else itf.lag_coefficients(iface.time_constant, sim.physics_timestep)
+
+    def one(c, _):
+        d, tm, total = c
+        applied, tm = drive(params.plant.lam, params.plant.fault_time, lag, t, tau_cmd, tm)
+        d = physics.mjx_substep(params.model, params.plant.friction, d, applied, sim.friction)
+        return (d, tm, total + applied), applied
+
+    (data, tau_m, total), applied = jax.lax.scan(one, (data, tau_m, jnp.zeros_like(tau_cmd)), None,
+                                                 length=sim.physics_substeps)
+    return data, tau_m, applied[-1] if lag is None else total / sim.physics_substeps
+
+
+def record(params: Params, sim: SimConfig, acc: metrics.Accumulator, x: RefSample, period: Period, keep: bool):
+    """The period reduced into the metrics and, when ``keep``, its row of every series (``series.NAMES``)."""
+    qdd = (period.qd_next - period.qd) / sim.control_period
+    p, v, a = ee_kinematics(params.nominal, period.q, period.qd, qdd)
+    phi = jnp.sum(period.q)
+    sample = metrics.Sample(t=x.t, q=period.q, qd=period.qd, tau_c=period.tau_c, p=p, v=v, a=a, phi=phi,
+                            z_hat=period.z_hat, saturated=period.saturated)
+    acc = metrics.update(acc, sample, x, sim)
+    row = None
+    if keep:
+        row = series.of(t=x.t, q=period.q, qd=period.qd, qdd=qdd, q_des=x.q, qd_des=x.qd, qdd_des=x.qdd, p=p,
+                        p_des=x.p, v=v, v_des=x.v, acc=a, acc_des=x.acc, phi=phi, phi_des=x.phi, tau_c=period.tau_c,
+                        tau_a=period.tau_a, z_hat=period.z_hat, q_meas=period.q_meas, qd_meas=period.qd_seen,
+                        tau_cmd=period.tau_cmd)
+    return acc, row
+
+
+def control_step(params: Params, sim: SimConfig, carry: Carry, x: RefSample, keep: bool = False):
+    """One control period: measure -> control -> actuate -> substep -> record; returns (carry, series row or None).
+
+    Ideal plants (``params.plant.interface`` None) skip the interface's stages (the controller sees the
+    true q, qdot and its torque reaches the plant at once); the metrics are always those of the true motion.
+    """
+    iface, istate = params.plant.interface, carry.iface
+    if iface is not None and istate is None:
+        raise ValueError("control_step: a plant with an interface profile needs init_carry(model, dtype, plant)")
+    q, qd = carry.data.qpos, carry.data.qvel
+    ref = Reference(q=x.q, qd=x.qd, qdd=x.qdd)
+    tau_c, tau_cmd, saturated, ctrl, istate, q_meas, qd_seen = controller_sample(
+        params.gains, params.nominal, iface, istate, carry.ctrl, q, qd, ref, sim.control_period)
+    tau_m = jnp.zeros_like(tau_c) if istate is None else istate.tau_m
+    data, tau_m, tau_a = substep(params, sim, x.t, tau_cmd, carry.data, tau_m)
+    if istate is not None:
         istate = dataclasses.replace(istate, tau_m=tau_m)
-        saturated = itf.at_limit(iface, tau_cmd)
-    qdd_mean = (data_next.qvel - qd) / sim.control_period
-    p, v, a = ee_kinematics(params.nominal, q, qd, qdd_mean)
-    sample = metrics.Sample(t=x.t, q=q, qd=qd, tau_c=tau_c, p=p, v=v, a=a, phi=jnp.sum(q), z_hat=carry.ctrl.z_hat,
-                            saturated=saturated)
-    acc = metrics.update(carry.acc, sample, x, sim)
-    out = None
-    if record:
-        out = dict(t=x.t, q=q, qd=qd, qdd=qdd_mean, q_des=x.q, qd_des=x.qd, qdd_des=x.qdd, p=p, p_des=x.p, v=v,
-                   v_des=x.v, acc=a, acc_des=x.acc, phi=jnp.sum(q), phi_des=x.phi, tau_c=tau_c, tau_a=tau_a,
-                   z_hat=carry.ctrl.z_hat, q_meas=q_meas, qd_meas=qd_seen, tau_cmd=tau_cmd)
-    return Carry(data=data_next, ctrl=ctrl, acc=acc, iface=istate), out
+    period = Period(q=q, qd=qd, q_meas=q_meas, qd_seen=qd_seen, z_hat=carry.ctrl.z_hat, tau_c=tau_c, tau_cmd=tau_cmd,
+                    saturated=saturated, tau_a=tau_a, qd_next=data.qvel)
+    acc, row = record(params, sim, carry.acc, x, period, keep)
+    return Carry(data=data, ctrl=ctrl, acc=acc, iface=istate), row
 
 
 def init_carry(model: mjx.Model, dtype=jnp.float32, plant: plants.PlantParams | None = None,
@@ -275,4 +326,4 @@ def init_carry(model: mjx.Model, dtype=jnp.float32, plant: plants.PlantParams | 
 
 def put_configured(mj_model: mujoco.MjModel, sim: SimConfig) -> mjx.Model:
     """MJX model with the timestep and integrator of ``sim``."""
-    return plants.put_model(plants.configure(mj_model, sim.physics_timestep, sim.integrator))
+    return physics.put_model(physics.configure(mj_model, sim.physics_timestep, sim.integrator))

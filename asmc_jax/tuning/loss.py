@@ -254,7 +254,7 @@ class LossSpec:
 class LossData:
     """What the loss reads (traced): MJX model, plants (leading axis: scenario), nominal model, reference,
     initial carry, weights (3,), per-scenario normalisation (N, 3) (``normalisation``) and feasibility
-    (N,): 1 where the plant's demand ratio is at most 1 (``scenario.demand``), else 0."""
+    (N,): 1 where the plant's demand ratio is at most 1 (``sim.demand``), else 0."""
 
     model: Any
     plant: plants.PlantParams
@@ -335,7 +335,7 @@ def make_loss_data(mj_model, scenarios: list[Scenario], spec: LossSpec, dtype, w
     host = driver.host_plants(plants.plant_batch(mj_model, scenarios, np.dtype(jnp.dtype(dtype).name)), n)
     feasible = np.ones(n)
     if spec.lost_weight > 0:
-        from asmc_jax.scenario import demand
+        from asmc_jax.sim import demand
 
         feasible = demand.demand(mj_model, scenarios, spec.sim)["feasible"].astype(np.float64)
     rep = lambda x: driver.replicate(jnp.asarray(x, dtype))

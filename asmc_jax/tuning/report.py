@@ -26,8 +26,8 @@ from asmc_jax.control.gains import Gains, default_gains, load_gains, paper_gains
 from asmc_jax.drivers.engines import run_engine
 from asmc_jax.errors import InputError
 from asmc_jax.io import write_json_atomic, write_text_atomic
-from asmc_jax.scenario import demand
 from asmc_jax.scenario.scenarios import SamplingConfig
+from asmc_jax.sim import demand
 from asmc_jax.sim.step import SimConfig
 
 HELDOUT = SamplingConfig(lam_lo=0.4, scale_range=(0.85, 1.15), friction_range=(0.5, 2.0), fault_time_range=(1.0, 8.0))

@@ -6,7 +6,7 @@ perturbed plant's inverse dynamics along the reference table (``control.trajecto
   tau_needed(t) = mj_inverse(perturbed model; q_d, qdot_d, qddot_d)(t) + tau_f(qdot_d(t))   (N m)
 
 (C MuJoCo's ``qfrc_inverse`` on the model of ``plants.perturb_mujoco``, plus the scenario's friction at
-the desired speed, ``plants.friction_forces``). The degraded servos deliver lambda_i(t) of what they are
+the desired speed, ``physics.friction_forces``). The degraded servos deliver lambda_i(t) of what they are
 asked (lambda_i after the fault time, 1 before) and the command is limited to tau_limit,i, so
 
   demand_ratio      = max over t >= settle_time (1 s) and joints i of |tau_needed,i(t)| / (lambda_i(t) tau_limit,i)
@@ -43,6 +43,8 @@ import copy
 import dataclasses
 import functools
 
+import jax
+import jax.numpy as jnp
 import mujoco
 import numpy as np
 
@@ -50,8 +52,8 @@ from asmc_jax.control.trajectory import TrajectoryConfig, reference_table
 from asmc_jax.model import friction as fr
 from asmc_jax.model.robot import body_ids
 from asmc_jax.scenario import interface as itf
-from asmc_jax.scenario import plants
 from asmc_jax.scenario import scenarios as scn
+from asmc_jax.sim import physics
 
 #: Scale settings (s_m, s_c, s_I) of one body whose responses, minus tau_0, give A..D (``_PHI``: the
 #: parameter vector (s_m, s_m s_c, s_I, s_m s_c^2) of each, an invertible system).
@@ -109,7 +111,7 @@ class InverseBasis:
                 m.body_inertia[b] *= si
                 responses.append(inverse_dynamics(m, q, qd, qdd) - tau0)
             basis[j] = np.einsum("ps,snj->pnj", inv, np.stack(responses))
-        friction0 = -plants.friction_forces(fr.TABLE2, qd, "explicit", xp=np)[0]
+        friction0 = -physics.friction_forces(fr.TABLE2, qd, "explicit", xp=np)[0]
         return cls(times=times, qd_des=qd, tau0=tau0, basis=basis, friction0=friction0)
 
     def needed_torque(self, scenarios) -> np.ndarray:
@@ -139,13 +141,10 @@ def torque_limits(scenarios) -> np.ndarray:
 def _ratios_program():
     """The demand ratios of a block of scenarios, one compiled program (float64; XLA fuses the basis product
     with the max over time, so a block costs one pass over its (block, n, 3) torques, on the default device)."""
-    import jax
-    import jax.numpy as jnp
-
     def ratios(coef, scale, lam, fault, limit, basis, tau0, friction0, times, judged):
         b, (n, nv) = coef.shape[0], tau0.shape
         tau = tau0 + (coef @ basis).reshape(b, n, nv) + scale[:, None, None] * friction0
-        lam_t = jnp.where(times[None, :, None] >= fault[:, None, None], lam[:, None, :], 1.0)  # plants.actuator_torque
+        lam_t = jnp.where(times[None, :, None] >= fault[:, None, None], lam[:, None, :], 1.0)  # physics.actuator_torque
         r = jnp.max(jnp.abs(tau) / (lam_t * limit[:, None, :]), axis=2)  # (block, n)
         return jnp.max(r, axis=1), jnp.max(jnp.where(judged, r, 0.0), axis=1)
 
@@ -161,8 +160,6 @@ def demand(mj_model: mujoco.MjModel, scenarios, sim, traj: TrajectoryConfig | No
     once and pass it when calling per chunk). Scenarios are processed in blocks of ``block`` (padded to one
     shape: one compilation) to bound memory, in float64 whatever the sweep's precision.
     """
-    import jax
-
     if basis is None:
         basis = InverseBasis.build(mj_model, sim.times(), traj)
     cols = scn.columns(scenarios)
