@@ -115,9 +115,7 @@ def closed_loop(mj_model, sim, batch, profile):
     disk, so that every variant is traced here."""
     driver = MJXDriver(mj_model, sim, programs=None)
     drawn = scenarios.sample_batch(jax.random.key(0), batch, profile=profile)
-    host = driver.host_plants(plants.plant_batch(mj_model, drawn, np.float32))
-    params = driver._params(driver.put_plants(host), controller.paper_gains())
-    return driver._fn(False, True, False), (params, driver.initial_carry(host), driver.ref)
+    return driver.program(), driver.inputs(plants.plant_batch(mj_model, drawn, np.float32), controller.paper_gains())
 
 
 def bare(mj_model, sim, batch, forward_only=False):

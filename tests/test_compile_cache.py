@@ -179,10 +179,9 @@ from asmc_jax.sim.step import SimConfig
 from asmc_jax import compile_cache
 m = robot.load_model()
 drv = MJXDriver(m, SimConfig(horizon=0.01), delay_buffer=1, programs=None)
-host = drv.host_plants(plants.plant_batch(m, scenarios.sample_batch(jax.random.key(0), 4, profile="realistic"), np.float32))
-args = (drv._params(drv.put_plants(host), controller.paper_gains()), drv.initial_carry(host), drv.ref)
-leaves, treedef = jax.tree_util.tree_flatten(args)
-print(compile_cache.program_key(drv._identity, leaves, treedef))
+pb = plants.plant_batch(m, scenarios.sample_batch(jax.random.key(0), 4, profile="realistic"), np.float32)
+leaves, treedef = jax.tree_util.tree_flatten(drv.inputs(pb, controller.paper_gains()))
+print(compile_cache.program_key(drv.identity, leaves, treedef))
 """
 
 

@@ -113,9 +113,8 @@ def test_closed_loop_calls_no_library_kernel(mj_model):
     def lowered(model):
         """The program a sweep's chunk runs (``MJXDriver.submit``'s), lowered."""
         driver = MJXDriver(model, sim, programs=None)
-        host = driver.host_plants(plants.plant_batch(model, sample_batch(jax.random.key(0), 4, profile="realistic")))
-        params = driver._params(driver.put_plants(host), controller.paper_gains())
-        return driver._fn(False, True, False).lower(params, driver.initial_carry(host), driver.ref).as_text()
+        pb = plants.plant_batch(model, sample_batch(jax.random.key(0), 4, profile="realistic"))
+        return driver.lower(pb, controller.paper_gains()).as_text()
 
     assert "custom_call" not in lowered(mj_model)
     dense = copy.deepcopy(mj_model)

@@ -1,19 +1,23 @@
 """The MJX driver: every batched MJX run goes through ``MJXDriver``.
 
-It owns what a batch of rollouts needs on the devices (the configured MJX model, the nominal model, the
-reference table, the initial carry) and the one compiled function, ``jit(vmap(rollout))`` over the
-scenarios of a chunk, with the batch axis sharded over a 1-D ``jax.sharding.Mesh`` of the devices (one
-CPU, one GPU or eight: the same code). Its options:
+The batched rollout is written once, ``batched_rollout``: ``vmap`` over the scenarios of a batch of one
+scenario's ``asmc_jax.sim.scan.rollout`` (or its checkpointed form), a pure function. The driver
+jit-compiles it (``MJXDriver.program``) with the batch axis sharded over a 1-D ``jax.sharding.Mesh`` of
+the devices (one CPU, one GPU or eight: the same code); the tuning loss differentiates it under its own
+``jit``. The driver owns what a batch of rollouts needs on the devices (the configured MJX model, the
+nominal model, the reference table, the initial carry: ``inputs``) and its options:
 
 - ``run``: one batch, optionally in time chunks (the carry threaded between them, so a progress bar can
-  follow) and with the time series recorded; used by reproduce, validate and convergence.
+  follow) and with the time series recorded; used by reproduce, validate and convergence (``simulate``:
+  one batch through a fresh driver).
 - ``submit``: a fixed-size chunk of scenarios, metrics only (reduced inside the compiled scan, so memory
   per scenario is the carried state, not its time series), dispatched asynchronously so the host can
   prepare the next chunk; a short chunk is padded with copies of its last scenario, so every chunk has
   the same shape and nothing recompiles. Used by sweep, envelope and bench.
+- ``program`` / ``inputs`` / ``lower``: the compiled rollout itself and its arguments, for callers that
+  time, compile or inspect it (accuracy, bench, the profile script, the tests).
 - ``put_plants`` / ``initial_carry`` / ``replicate``: the same device placement for callers that
-  transform the rollout themselves (the tuning loss differentiates ``asmc_jax.sim.scan``'s checkpointed
-  rollout under its own ``jit``; the gradient benchmark).
+  transform the rollout themselves (the tuning loss, the gradient benchmark).
 
 Multi-host: call ``jax.distributed.initialize()`` on every host before building the driver (one process
 per host); ``jax.devices()`` then lists the devices of all hosts, the mesh spans them, and each process
@@ -27,6 +31,7 @@ import hashlib
 import math
 import os
 import sys
+from typing import Any
 
 import jax
 import jax.numpy as jnp
@@ -35,15 +40,16 @@ import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from asmc_jax import compile_cache
-from asmc_jax.control.controller import Gains
+from asmc_jax.control.gains import Gains
 from asmc_jax.control.trajectory import TrajectoryConfig
 from asmc_jax.model.robot import NOMINAL, RobotParams
 from asmc_jax.scenario import interface as itf
 from asmc_jax.scenario import plants
 from asmc_jax.sim import metrics
-from asmc_jax.sim.scan import chunk_length, rollout
+from asmc_jax.sim.scan import checkpointed_rollout, chunk_length, rollout
 from asmc_jax.sim.step import (
     Params,
+    RefSample,
     SimConfig,
     init_carry,
     make_reference,
@@ -55,6 +61,40 @@ from asmc_jax.sim.step import (
 MAX_CHUNK_PER_DEVICE = {"cpu": 1024, "gpu": 65536}
 #: Working memory per scenario, as a multiple of its carried state (temporaries of one step).
 MEMORY_FACTOR = 16
+#: The driver's float dtypes by name (a run's ``precision``, a tuning config's ``dtype``).
+DTYPES = {"float32": jnp.float32, "float64": jnp.float64}
+
+
+def batched_rollout(params: Params, sim: SimConfig, carry, ref: RefSample, *, record: bool = False,
+                    finalize: bool = False, batched_carry: bool = False, batched_gains: bool = False,
+                    chunk_steps: int | None = None, remat: bool = False):
+    """The rollouts of a batch of scenarios: ``vmap`` over the leading axis of ``params.plant`` (and of
+    ``params.gains`` where ``batched_gains``, of ``carry`` where ``batched_carry``; otherwise one value
+    broadcast to every scenario) of ``rollout`` over the reference rows ``ref``. Pure and not jit-compiled:
+    ``MJXDriver.program`` compiles it, the tuning loss differentiates it.
+
+    ``chunk_steps``: None, one scan over the rows; else ``checkpointed_rollout`` in ``jax.checkpoint``-ed
+    chunks of that many rows (reverse-mode memory bounded by a carry per chunk; no records). ``remat``:
+    ``jax.checkpoint`` each control step as well.
+
+    Returns:
+      (final, records): final the run metrics (``metrics.finalize``, each with a leading batch axis) where
+      ``finalize``, else the final carry (batched); records the time series where ``record``, else None.
+    """
+    if record and chunk_steps is not None:
+        raise ValueError("batched_rollout: a checkpointed rollout (chunk_steps) records no series")
+
+    def one(params, plant, gains, carry, ref):
+        params = dataclasses.replace(params, plant=plant, gains=gains)
+        if chunk_steps is None:
+            carry, out = rollout(params, sim, carry, ref, record, remat)
+        else:
+            carry, out = checkpointed_rollout(params, sim, carry, ref, chunk_steps, remat), None
+        return (metrics.finalize(carry.acc, sim) if finalize else carry), out
+
+    axes = (None, 0, 0 if batched_gains else None, 0 if batched_carry else None, None)
+    return jax.vmap(one, in_axes=axes)(dataclasses.replace(params, plant=None, gains=None), params.plant,
+                                       params.gains, carry, ref)
 
 
 class MJXDriver:
@@ -73,6 +113,9 @@ class MJXDriver:
       programs: the folder where each traced rollout is kept for later processes
         (``compile_cache.cached_program``); "auto" (default): the persistent compilation cache's
         ``programs/`` while that cache is on; None: trace in every process.
+
+    ``identity``: what a kept program is traced from besides its arguments (the model's digest, ``sim``,
+    the dtype, the devices): part of its key in ``programs``.
     """
 
     def __init__(self, mj_model: mujoco.MjModel, sim: SimConfig, traj: TrajectoryConfig | None = None,
@@ -81,8 +124,8 @@ class MJXDriver:
         self.devices = list(devices or jax.devices())
         self.sim, self.dtype, self.delay_buffer = sim, dtype, int(delay_buffer)
         self.programs = compile_cache.programs_dir() if programs == "auto" else programs
-        self._identity = {"model": _model_digest(mj_model), "sim": sim.to_json(), "dtype": jnp.dtype(dtype).name,
-                          "devices": [f"{d.platform}:{d.device_kind}" for d in self.devices]}
+        self.identity = {"model": _model_digest(mj_model), "sim": sim.to_json(), "dtype": jnp.dtype(dtype).name,
+                         "devices": [f"{d.platform}:{d.device_kind}" for d in self.devices]}
         self.mesh = Mesh(np.array(self.devices), ("batch",))
         self.replicated = NamedSharding(self.mesh, PartitionSpec())
         self.batch_sharding = NamedSharding(self.mesh, PartitionSpec("batch"))
@@ -114,7 +157,7 @@ class MJXDriver:
         size = self.padded_size(n) if size is None else size
         if not 0 < n <= size:
             raise ValueError(f"a batch holds 1 to {size} plants, got {n}")
-        np_dtype = np.dtype(jnp.dtype(self.dtype).name)
+        np_dtype = jnp.dtype(self.dtype)
         pad = size - n
 
         def prep(x):
@@ -143,48 +186,60 @@ class MJXDriver:
 
     # ------------------------------------------------------------------------------- the compiled rollout
 
-    def _fn(self, record: bool, finalize: bool, batched_carry: bool):
-        """``jit(vmap(rollout))`` over the scenario axis of ``params.plant`` (and of the carry where
-        ``batched_carry``); with ``finalize``, the run metrics instead of the carry."""
+    def program(self, record: bool = False, finalize: bool = True, batched_carry: bool = False):
+        """``jit(batched_rollout)`` with these options (one per option set, built once), called as
+        ``program(params, carry, ref)`` on ``inputs``. The defaults are the chunk program of ``submit``
+        (metrics only, every scenario starting from the one replicated carry); ``run`` scans
+        ``record=..., finalize=False, batched_carry=True`` over its time chunks."""
         key = (record, finalize, batched_carry)
         if key not in self._compiled:
             sim = self.sim
 
-            def one(params, plant, carry, ref):
-                carry, out = rollout(dataclasses.replace(params, plant=plant), sim, carry, ref, record)
-                return (metrics.finalize(carry.acc, sim) if finalize else carry), out
-
             def batched(params, carry, ref):
-                return jax.vmap(one, in_axes=(None, 0, 0 if batched_carry else None, None))(
-                    dataclasses.replace(params, plant=None), params.plant, carry, ref)
+                return batched_rollout(params, sim, carry, ref, record=record, finalize=finalize,
+                                       batched_carry=batched_carry)
 
             self._compiled[key] = jax.jit(batched)
         return self._compiled[key]
 
+    def inputs(self, plant_batch: plants.PlantParams, gains: Gains, size: int | None = None,
+               batched_carry: bool = False) -> tuple[Params, Any, RefSample]:
+        """(params, carry, ref): the arguments of ``program`` for a batch of plants (padded to ``size``,
+        ``host_plants``) under ``gains``, placed on the devices. The carry is one scenario's at rest
+        (replicated), or with ``batched_carry`` a copy of it per scenario, sharded like the plants."""
+        host = self.host_plants(plant_batch, size)
+        carry = self.initial_carry(host)
+        if batched_carry:
+            carry = self._broadcast(carry, host.lam.shape[0])
+        params = Params(model=self.model, plant=self.put_plants(host), gains=self.gains(gains), nominal=self.nominal)
+        return params, carry, self.ref
+
+    def lower(self, plant_batch: plants.PlantParams, gains: Gains, size: int | None = None, record: bool = False,
+              finalize: bool = True, batched_carry: bool = False) -> jax.stages.Lowered:
+        """``program(record, finalize, batched_carry)`` lowered for ``inputs(plant_batch, gains, size)``
+        (``.as_text()``: its StableHLO; ``.compile()``: the executable, called on the same inputs)."""
+        args = self.inputs(plant_batch, gains, size, batched_carry)
+        return self.program(record, finalize, batched_carry).lower(*args)
+
     def _call(self, flags: tuple, params: Params, carry, ref):
-        """``_fn(*flags)`` on these arguments, through the program kept on disk where there is a folder for it
-        (``programs``): one program per argument shapes, looked up once per process."""
-        fn = self._fn(*flags)
+        """``program(*flags)`` on these arguments, through the program kept on disk where there is a folder
+        for it (``programs``): one program per argument shapes, looked up once per process."""
+        fn = self.program(*flags)
         if self.programs is None:
             return fn(params, carry, ref)
         leaves, treedef = jax.tree_util.tree_flatten((params, carry, ref))
         key = (flags, treedef, tuple((x.shape, x.dtype, x.sharding) for x in leaves))
         if key not in self._compiled:
-            identity = {**self._identity, "flags": list(flags)}
+            identity = {**self.identity, "flags": list(flags)}
             self._compiled[key] = compile_cache.cached_program(fn, (params, carry, ref), identity, self.programs,
                                                                log=lambda m: print(f"asmc: {m}", file=sys.stderr))
         return self._compiled[key](params, carry, ref)
-
-    def _params(self, plant, gains: Gains) -> Params:
-        return Params(model=self.model, plant=plant, gains=self.gains(gains), nominal=self.nominal)
 
     def submit(self, plant_batch: plants.PlantParams, gains: Gains, size: int | None = None) -> "PendingChunk":
         """Start a chunk of up to ``size`` plants (full horizon, metrics only) and return at once (JAX
         dispatch is asynchronous); ``.result()`` waits for it and drops the padding."""
         n = np.asarray(plant_batch.lam).shape[0]
-        host = self.host_plants(plant_batch, size)
-        out, _ = self._call((False, True, False), self._params(self.put_plants(host), gains),
-                            self.initial_carry(host), self.ref)
+        out, _ = self._call((False, True, False), *self.inputs(plant_batch, gains, size))
         return PendingChunk(out, n)
 
     def run(self, plant_batch: plants.PlantParams, gains: Gains, record: bool = False,
@@ -201,11 +256,9 @@ class MJXDriver:
         """
         sim = self.sim
         n = np.asarray(plant_batch.lam).shape[0]
-        host = self.host_plants(plant_batch)
-        params = self._params(self.put_plants(host), gains)
+        params, carry, _ = self.inputs(plant_batch, gains, batched_carry=True)
         k = sim.n_steps if chunk_seconds is None else chunk_length(
             sim.n_steps, max(1, int(round(chunk_seconds / sim.control_period))))
-        carry = self._broadcast(self.initial_carry(host), host.lam.shape[0])
         pieces = []
         for start in range(0, sim.n_steps, k):
             ref_chunk = jax.tree_util.tree_map(lambda x: x[start:start + k], self.ref)

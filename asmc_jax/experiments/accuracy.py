@@ -106,13 +106,12 @@ def run_setting(mj_model, sim: SimConfig, gains, n: int, seed: int, sampling, pr
         plant_batch = draw_plants(mj_model, n, seed, sampling, profile, np.float64 if f64 else np.float32)
         driver = MJXDriver(mj_model, sim, dtype=jnp.float64 if f64 else jnp.float32,
                            delay_buffer=PROFILES[profile]["delay_steps"])
-        host = driver.host_plants(plant_batch)
-        params, carry = driver._params(driver.put_plants(host), gains), driver.initial_carry(host)
+        args = driver.inputs(plant_batch, gains)
         t0 = time.perf_counter()
-        compiled = driver._fn(False, True, False).lower(params, carry, driver.ref).compile()
+        compiled = driver.program().lower(*args).compile()
         compile_s = time.perf_counter() - t0
         t0 = time.perf_counter()
-        out, _ = compiled(params, carry, driver.ref)
+        out, _ = compiled(*args)
         jax.block_until_ready(out)
         run_s = time.perf_counter() - t0
     result = {k: np.asarray(v)[:n] for k, v in out.items()}

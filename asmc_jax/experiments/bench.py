@@ -19,6 +19,7 @@ second, in ``tuning``.
 
 from __future__ import annotations
 
+import dataclasses
 import os
 import time
 from pathlib import Path
@@ -29,12 +30,10 @@ import mujoco
 import numpy as np
 
 from asmc_jax.control import controller
-from asmc_jax.drivers.mjx import MJXDriver
+from asmc_jax.drivers.mjx import MJXDriver, batched_rollout
 from asmc_jax.io import write_json_atomic
 from asmc_jax.scenario import plants, scenarios
-from asmc_jax.sim import physics
-from asmc_jax.sim.scan import rollout
-from asmc_jax.sim.step import Params, SimConfig
+from asmc_jax.sim.step import SimConfig
 
 
 def _plants(mj_model, batch: int, dtype, profile: str = "ideal"):
@@ -105,19 +104,15 @@ def bench_bare_mjx(mj_model, sim, batch, profile: str = "ideal"):
 
 def bench_grad(mj_model, sim, batch):
     """Value and gradient of the mean ise_p over ``batch`` scenarios with respect to the gains, through the
-    driver's placement and the per-step checkpointed scan."""
+    driver's placement and its batched rollout with each control step checkpointed."""
     driver = MJXDriver(mj_model, sim)
-    host = driver.host_plants(_plants(mj_model, batch, np.float32))
-    plant, carry0 = driver.put_plants(host), driver.initial_carry(host)
-    gains = driver.gains(controller.paper_gains("tanh"))
+    params, carry0, ref = driver.inputs(_plants(mj_model, batch, np.float32), controller.paper_gains("tanh"))
 
     def loss(g):
-        def one(p):
-            carry, _ = rollout(Params(driver.model, p, g, driver.nominal), sim, carry0, driver.ref, remat=True)
-            return carry.acc.ise_p
+        carry, _ = batched_rollout(dataclasses.replace(params, gains=g), sim, carry0, ref, remat=True)
+        return jnp.mean(carry.acc.ise_p)
 
-        return jnp.mean(jax.vmap(one)(plant))
-
+    gains = params.gains
     fn = jax.jit(jax.value_and_grad(loss))
     first, best = _timed(lambda: fn(gains))
     value, grad = fn(gains)
@@ -138,7 +133,7 @@ def bench_mujoco_closed(mj_model, sim, batch):
 def bench_rollout_open(mj_model, sim, batch):
     from mujoco import rollout as mj_rollout
 
-    model = physics.configure(mj_model, sim.physics_timestep, sim.integrator)
+    model = plants.configure(mj_model, sim.physics_timestep, sim.integrator)
     nthread = os.cpu_count() or 1
     datas = [mujoco.MjData(model) for _ in range(nthread)]
     data = mujoco.MjData(model)
