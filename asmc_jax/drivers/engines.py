@@ -9,7 +9,6 @@ from __future__ import annotations
 import time
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 
 from asmc_jax.control.controller import Gains
@@ -31,7 +30,7 @@ def run_engine(engine: str, mj_model, scenarios: list[Scenario], gains: Gains, s
     n = len(scenarios)
     start = time.perf_counter()
     if engine == "mjx":
-        dtype = {"float64": jnp.float64, "float32": jnp.float32}[precision]
+        dtype = mjx.DTYPES[precision]
         batch = plants.plant_batch(mj_model, scenarios, np.dtype(precision))
         log(f"mjx ({precision}): {n} runs x {sim.horizon:g} s, one vmapped rollout; compiling...")
         with jax.enable_x64(precision == "float64"), progress(sim.n_steps, "mjx", "step", leave=False) as bar:

@@ -10,10 +10,9 @@ import dataclasses
 import math
 from pathlib import Path
 
-import jax.numpy as jnp
-
 from asmc_jax import data
 from asmc_jax.control import gains as gm
+from asmc_jax.drivers.mjx import DTYPES
 from asmc_jax.errors import InputError
 from asmc_jax.io import read_json_input
 from asmc_jax.scenario.scenarios import SamplingConfig, ScenarioError, check_seed
@@ -24,7 +23,6 @@ PROFILES = ("ideal", "realistic")
 REDUCTIONS = ("mean", "cvar", "budget")
 GRADIENTS = ("reverse", "forward")
 TRANSFORMS = ("linear", "log")
-DTYPES = {"float32": jnp.float32, "float64": jnp.float64}
 
 
 def _finite(value) -> bool:
