@@ -1,3 +1,85 @@
-"""Placeholder: re-exports the command from its old library module until it moves here."""
+"""``asmc sweep``: the Monte Carlo robustness sweep in MJX (``experiments.sweep``), chunked and resumable."""
 
-from asmc_jax.experiments.sweep import COMMAND, DESCRIPTION, EXAMPLE, HELP, add_arguments, main  # noqa: F401
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+
+import jax
+
+from asmc_jax.commands import arguments as a
+from asmc_jax.drivers.mjx import DTYPES, auto_chunk_size
+from asmc_jax.errors import InputError
+from asmc_jax.experiments import sweep
+from asmc_jax.model import robot
+from asmc_jax.scenario import scenarios
+
+COMMAND = "sweep"
+HELP = "Monte Carlo sweep over faults and plant perturbations (MJX, chunked, resumable)"
+DESCRIPTION = """\
+Runs N scenarios sampled from the seed (or the scenarios of a file) in chunks
+of one compiled, vmapped MJX rollout, sharded over all visible devices. Writes
+sweep.json (the configuration a --resume must match), chunks/, results.parquet
+(or .npz), summary.json, resources.json and figures/. A killed sweep loses at
+most the chunk in flight; --resume runs only the missing chunks (and reruns a
+damaged one), with the same results as an uninterrupted sweep. Each file
+records the sweep's fingerprint: a folder holding another sweep's is refused."""
+EXAMPLE = "asmc sweep --n 10000 --seed 1 --profile realistic"
+
+
+def add_arguments(parser) -> None:
+    a.add_out(parser, COMMAND, "sweep.json, chunks/, results.<format>, summary.json, resources.json, figures/")
+    parser.add_argument("--n", type=int, default=1000, help="number of sampled scenarios (not with --scenarios)")
+    a.add_seed(parser, 0)
+    parser.add_argument("--scenarios", default=None, metavar="paper|FILE",
+                        help="scenario JSON file (or 'paper') to run instead of sampling")
+    a.add_gains(parser)
+    a.add_profile(parser, "sampled or file scenario")
+    a.add_controller(parser)
+    parser.add_argument("--chunk-size", type=int, default=None, metavar="K",
+                        help="scenarios per compiled chunk; without it fitted to the devices (or, with --resume, "
+                             "the interrupted sweep's)")
+    parser.add_argument("--resume", action="store_true", help="continue an interrupted sweep in --out")
+    a.add_precision(parser, "float32")
+    parser.add_argument("--format", choices=sweep.FORMATS, default="parquet",
+                        help="results file format (npz: no pyarrow)")
+    parser.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
+    a.add_sampling(parser)
+    a.add_sim(parser)
+
+
+def main(args) -> int:
+    sim = a.sim_from_args(args)
+    model_path = Path(args.model) if args.model else robot.DEFAULT_MJCF
+    model = robot.load_model(model_path)
+    gains = a.gains_from_args(args)
+    from_file = None
+    if args.scenarios is not None:
+        if a.given(args, "--n"):
+            raise InputError("sweep: give either --n (sampled scenarios) or --scenarios FILE, not both")
+        a.refuse_with(args, COMMAND, ("--seed",) + a.SAMPLING_FLAGS, "--scenarios",
+                      "these flags shape sampled scenarios only")
+        from_file = a.with_profile(scenarios.load_scenarios(args.scenarios), args.profile)
+        sim = a.resolve_sim(args, sim, from_file)
+        n, sampling = len(from_file), None
+        file_hash = sweep.file_sha256(args.scenarios) if args.scenarios != "paper" else "paper"
+    else:
+        n = args.n
+        if n < 1:
+            raise InputError(f"sweep.n: must be an integer >= 1, got {n}")
+        sampling, file_hash = dataclasses.asdict(a.sampling_from_args(args)), None
+    chunk = args.chunk_size
+    if chunk is None and args.resume:
+        chunk = sweep.resumed_chunk_size(Path(args.out))
+    if chunk is None:
+        chunk = auto_chunk_size(n, model, sim, dtype=DTYPES[args.precision])
+    n_dev = len(jax.devices())
+    if chunk < 1 or chunk % n_dev:
+        raise InputError(f"sweep.chunk_size: must be a positive multiple of the device count ({n_dev}), got {chunk}")
+    spec = sweep.SweepSpec(n=n, seed=args.seed, sampling=sampling, scenario_file_sha256=file_hash,
+                           gains=gains.to_json(), sim=sim.to_json(), chunk_size=int(chunk), precision=args.precision,
+                           model_sha256=sweep.file_sha256(model_path), format=args.format,
+                           profile=args.profile or "ideal")
+    sweep.run_sweep(Path(args.out), spec, model, gains, sim, from_file, resume=args.resume,
+                    figures=not args.no_figures, log=a.log)
+    return 0

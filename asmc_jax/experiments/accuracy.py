@@ -14,7 +14,10 @@ run time (compilation excluded, both profiles summed) is the recommendation. Whe
 statistic that fails most often is named.
 
 Writes ``accuracy.json``, ``accuracy.md`` and ``metrics.npz`` (every run's per-scenario metrics);
-``parts/`` keeps each finished run, so ``--resume`` of a killed run redoes only the missing ones.
+``parts/`` keeps each finished run, so ``--resume`` of a killed run redoes only the missing ones (and a
+damaged one); as in every run folder (``asmc_jax.run_folder``), a part of another configuration (another n,
+seed, sampling, simulation or gains) is refused, naming the field, with or without ``--resume``, and a
+folder holding a run is refused without it.
 """
 
 from __future__ import annotations
@@ -22,13 +25,21 @@ from __future__ import annotations
 import dataclasses
 import json
 import time
+import zipfile
 from collections import Counter
 from pathlib import Path
 
+import jax
+import jax.numpy as jnp
 import numpy as np
 
+from asmc_jax.drivers.mjx import MJXDriver
 from asmc_jax.errors import InputError
-from asmc_jax.io import write_json_atomic, write_npz_atomic, write_text_atomic
+from asmc_jax.io import git_commit, write_json_atomic, write_npz_atomic, write_text_atomic
+from asmc_jax.run_folder import Record, Run
+from asmc_jax.scenario import plants
+from asmc_jax.scenario.interface import PROFILES
+from asmc_jax.scenario.scenarios import SamplingConfig, sample_batch
 from asmc_jax.sim import metrics as mt
 from asmc_jax.sim.step import SimConfig
 
@@ -84,23 +95,12 @@ DEFAULT_REFERENCE = "rk4:8:split"
 
 def draw_plants(mj_model, n: int, seed: int, sampling, profile: str, np_dtype):
     """The sweep's scenarios 0..n-1 of ``seed`` under ``profile``, as a plant batch."""
-    import jax
-
-    from asmc_jax.scenario import plants
-    from asmc_jax.scenario.scenarios import sample_batch
-
     return plants.plant_batch(mj_model, sample_batch(jax.random.key(seed), n, sampling, profile=profile), np_dtype)
 
 
 def run_setting(mj_model, sim: SimConfig, gains, n: int, seed: int, sampling, profile: str, precision: str) -> dict:
     """One batch of the sweep's scenarios under ``sim`` in MJX: per-scenario metrics and flags (NumPy),
     with the seconds of compilation and of the run (compiled ahead, so the run excludes it)."""
-    import jax
-    import jax.numpy as jnp
-
-    from asmc_jax.drivers.mjx import MJXDriver
-    from asmc_jax.scenario.interface import PROFILES
-
     f64 = precision == "float64"
     with jax.enable_x64(f64):
         plant_batch = draw_plants(mj_model, n, seed, sampling, profile, np.float64 if f64 else np.float32)
@@ -204,27 +204,35 @@ def _part_path(out_dir: Path, profile: str, setting: Setting, precision: str) ->
     return out_dir / "parts" / f"{profile}_{setting.key().replace(':', '_')}_{precision}.npz"
 
 
+#: The fields of a part's spec that its file name says (``_part_path``); the others are the run's fingerprint.
+PART_KEYS = ("profile", "setting", "precision")
+
+
 def _load_part(path: Path, spec: dict):
-    """A finished run saved in ``parts/`` whose spec matches, else None."""
+    """(what a finished run saved in ``parts/`` records, as a run folder ``Record``: the fields of its spec
+    that the whole run shares; its run, or None). One that cannot be read, or whose file name does not say
+    its spec's profile, setting and precision, is damaged: run again on ``--resume``."""
     try:
         with np.load(path) as z:
-            if json.loads(str(z["spec"][()])) != spec:
-                return None
-            return {"metrics": {k[2:]: z[k] for k in z.files if k.startswith("m_")},
-                    "compile_s": float(z["compile_s"]), "run_s": float(z["run_s"])}
-    except (OSError, KeyError, ValueError):
-        return None
+            saved = json.loads(str(z["spec"][()]))
+            if not isinstance(saved, dict):
+                raise ValueError("its spec is not a JSON object")
+            got = {"metrics": {k[2:]: z[k] for k in z.files if k.startswith("m_")},
+                   "compile_s": float(z["compile_s"]), "run_s": float(z["run_s"])}
+    except (OSError, KeyError, ValueError, zipfile.BadZipFile) as exc:
+        return Record(path, damaged=(str(exc).splitlines() or [type(exc).__name__])[0][:120], remade=True), None
+    if spec is not None and any(saved.get(k) != spec.get(k) for k in PART_KEYS):
+        return Record(path, damaged=f"it holds the run of {', '.join(str(saved.get(k)) for k in PART_KEYS)}",
+                      remade=True), None
+    return Record(path, fields={k: v for k, v in saved.items() if k not in PART_KEYS}), got
 
 
 def accuracy(out_dir: Path, mj_model, base: SimConfig, gains, n: int = 256, seed: int = 0, sampling=None,
              profiles=("ideal", "realistic"), settings=DEFAULT_SETTINGS, reference: str = DEFAULT_REFERENCE,
              reference_precision: str = "float64", precision: str = "float32", resume: bool = False,
-             command: str | None = None, log=print) -> dict:
+             command: str | None = None, log=lambda msg: None) -> dict:
     """Run the reference and every setting under every profile; write accuracy.json, accuracy.md and
     metrics.npz into ``out_dir``; return the record."""
-    from asmc_jax.scenario.scenarios import SamplingConfig
-    from asmc_jax.tuning.gradient import git_commit
-
     commit = git_commit()  # of the code that runs, read before it does
     sampling = sampling or SamplingConfig()
     out_dir = Path(out_dir)
@@ -235,11 +243,22 @@ def accuracy(out_dir: Path, mj_model, base: SimConfig, gains, n: int = 256, seed
     spec_base = json.loads(json.dumps(spec_base))
     runs, arrays = {}, {}
     plan = [(p, ref_setting, reference_precision) for p in profiles] + [(p, s, precision) for p in profiles for s in cands]
-    for i, (profile, setting, prec) in enumerate(plan):
+    specs = [{**spec_base, "profile": profile, "setting": setting.key(), "precision": prec}
+             for profile, setting, prec in plan]
+    paths = [_part_path(out_dir, profile, setting, prec) for profile, setting, prec in plan]
+    # every part there must be of this run (another setting's too: parts of one run are kept across a
+    # --resume with other --settings); accuracy.json only shows that a run is there
+    run_folder = Run(out_dir, "accuracy", spec_base)
+    by_path = dict(zip(paths, specs))
+    parts = {p: _load_part(p, by_path.get(p)) for p in sorted((out_dir / "parts").glob("*.npz"))}
+    records = [record for record, _ in parts.values()]
+    records += [Record(out_dir / "accuracy.json", marker=True)] if (out_dir / "accuracy.json").exists() else []
+    done = sum(parts.get(p, (None, None))[1] is not None for p in paths)
+    run_folder.check(records, resume, what=f"{done} of {len(plan)} runs in parts/", log=log)
+    run_folder.clean("parts", log=log)
+    for i, ((profile, setting, prec), spec, part) in enumerate(zip(plan, specs, paths)):
         sim = setting.sim(base)
-        spec = {**spec_base, "profile": profile, "setting": setting.key(), "precision": prec}
-        part = _part_path(out_dir, profile, setting, prec)
-        got = _load_part(part, spec) if resume and part.exists() else None
+        got = parts.get(part, (None, None))[1]
         if got is None:
             log(f"accuracy [{i + 1}/{len(plan)}]: {profile}, {setting.label(base.control_period)}, {prec}, "
                 f"{n} scenarios x {base.horizon:g} s ...")
@@ -344,63 +363,3 @@ def markdown(c: dict) -> str:
                      f"**{c['deciding']}** (outside in the most settings). The sweep's default: "
                      f"`{c['current_default']}`.")
     return "\n".join(lines) + "\n"
-
-
-# ---------------------------------------------------------------------------------------------------
-# The command line: ``asmc accuracy`` (asmc_jax.cli)
-
-COMMAND = "accuracy"
-HELP = "integrators and physics timesteps against a converged reference, on the sweep's statistics"
-DESCRIPTION = """\
-Samples --n scenarios from the sweep's distribution under each --profiles and
-runs every --settings (INTEGRATOR:SUBSTEPS:FRICTION) in MJX at --precision
-against the --reference setting in float64. Compares p50, p90, p99 of
-ep_max_after_1s, iae_p, tau_rms, tau_tv and the lost and diverged counts with
-the reference's, and names the cheapest setting (measured run seconds) within
-2% on all of them, leaving out those that the reference setting itself (when
-it is among --settings) does not reproduce within 2% at --precision. Writes accuracy.json, accuracy.md, metrics.npz and parts/
-(--resume reuses the finished runs there)."""
-EXAMPLE = "asmc accuracy --n 256 --horizon 10 --out runs/accuracy"
-
-
-def add_arguments(parser) -> None:
-    from asmc_jax.commands import arguments as a
-
-    a.add_out(parser, COMMAND, "accuracy.json, accuracy.md, metrics.npz, parts/")
-    parser.add_argument("--n", type=int, default=256, help="number of sampled scenarios")
-    a.add_seed(parser, 0)
-    a.add_gains(parser)
-    parser.add_argument("--profiles", nargs="+", choices=a.profile_names(), default=["ideal", "realistic"],
-                        metavar="NAME", help="interface profiles of the scenarios")
-    parser.add_argument("--settings", nargs="+", default=list(DEFAULT_SETTINGS), metavar="I:S:F",
-                        help="candidate settings, INTEGRATOR:SUBSTEPS:FRICTION")
-    parser.add_argument("--reference", default=DEFAULT_REFERENCE, metavar="I:S:F",
-                        help="the converged reference setting (run in float64)")
-    a.add_precision(parser, "float32", "of the candidates")
-    parser.add_argument("--resume", action="store_true", help="reuse the finished runs in --out/parts")
-    a.add_sampling(parser)
-    g = parser.add_argument_group("simulation")
-    a.add_model(g)
-    d = SimConfig()
-    g.add_argument("--horizon", type=float, default=d.horizon, metavar="S", help="simulated time, s")
-    g.add_argument("--control-period", type=float, default=d.control_period, metavar="S",
-                   help="controller sample period, s")
-
-
-def main(args) -> int:
-    from asmc_jax.commands import arguments as a
-    from asmc_jax.model import robot
-
-    a.check_min(COMMAND, args, ("n",))
-    a.check_steps(args.horizon, args.control_period)
-    base = SimConfig(horizon=args.horizon, control_period=args.control_period)
-    sampling = a.sampling_from_args(args)
-    gains = a.gains_from_args(args)
-    for s in [args.reference] + args.settings:
-        Setting.parse(s)
-    model = robot.load_model(args.model)
-    accuracy(Path(args.out), model, base, gains, n=args.n, seed=args.seed, sampling=sampling,
-             profiles=tuple(dict.fromkeys(args.profiles)), settings=tuple(dict.fromkeys(args.settings)),
-             reference=args.reference, precision=args.precision, resume=args.resume, command=a.command_line(),
-             log=a.log)
-    return 0

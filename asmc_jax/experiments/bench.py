@@ -28,12 +28,20 @@ import jax
 import jax.numpy as jnp
 import mujoco
 import numpy as np
+from mujoco import rollout as mj_rollout
 
 from asmc_jax.control import controller
+from asmc_jax.drivers import mujoco_c
 from asmc_jax.drivers.mjx import MJXDriver, batched_rollout
 from asmc_jax.io import write_json_atomic
+from asmc_jax.model.robot import quiet_import
 from asmc_jax.scenario import plants, scenarios
+from asmc_jax.sim import physics
 from asmc_jax.sim.step import SimConfig
+from asmc_jax.tuning.benchmark import measure_all
+
+with quiet_import():
+    from mujoco import mjx
 
 
 def _plants(mj_model, batch: int, dtype, profile: str = "ideal"):
@@ -74,11 +82,6 @@ def bench_bare_mjx(mj_model, sim, batch, profile: str = "ideal"):
     each scenario's mass properties, ``lax.scan`` over the same number of physics steps, a PD law on the
     hinges computed from the state in each step; no controller, friction, fault, interface or metrics.
     Returns (physics steps/s, compile and first run s, whether every final state is finite)."""
-    from asmc_jax.model.robot import quiet_import
-
-    with quiet_import():
-        from mujoco import mjx
-
     driver = MJXDriver(mj_model, sim)
     host = driver.host_plants(_plants(mj_model, batch, np.float32, profile))
     plant = driver.put_plants(host)
@@ -121,8 +124,6 @@ def bench_grad(mj_model, sim, batch):
 
 
 def bench_mujoco_closed(mj_model, sim, batch):
-    from asmc_jax.drivers import mujoco_c
-
     pb = _plants(mj_model, batch, np.float64)
     mujoco_c.simulate(mj_model, pb, controller.paper_gains(), SimConfig(horizon=0.01))  # compile the controller
     t0 = time.perf_counter()
@@ -131,9 +132,7 @@ def bench_mujoco_closed(mj_model, sim, batch):
 
 
 def bench_rollout_open(mj_model, sim, batch):
-    from mujoco import rollout as mj_rollout
-
-    model = plants.configure(mj_model, sim.physics_timestep, sim.integrator)
+    model = physics.configure(mj_model, sim.physics_timestep, sim.integrator)
     nthread = os.cpu_count() or 1
     datas = [mujoco.MjData(model) for _ in range(nthread)]
     data = mujoco.MjData(model)
@@ -151,7 +150,7 @@ def bench_rollout_open(mj_model, sim, batch):
 
 
 def bench(out_dir, mj_model, batch, steps: int, sim: SimConfig, c_batch: int | None = None,
-          grad_batch: int | None = None, log=print, profile: str = "ideal", mjx_only: bool = False) -> dict:
+          grad_batch: int | None = None, log=lambda msg: None, profile: str = "ideal", mjx_only: bool = False) -> dict:
     """Run every measurement; write the JSON record to ``out_dir/bench.json`` and return it.
 
     ``batch``: an MJX batch size, or a list of them: the MJX closed loop is measured at each (one
@@ -216,86 +215,15 @@ def bench(out_dir, mj_model, batch, steps: int, sim: SimConfig, c_batch: int | N
     return record
 
 
-# ---------------------------------------------------------------------------------------------------
-# The command line: ``asmc bench`` (asmc_jax.cli)
-
-COMMAND = "bench"
-HELP = "throughput: MJX closed loop, C MuJoCo closed loop, mujoco.rollout, gradients"
-DESCRIPTION = """\
-Physics steps per second, summed over the batch, of the MJX closed loop (at
-each --batch, the best reported) beside a bare mjx.step loop of the same model,
-batch and steps (a PD law on the hinges; closed_over_bare is the ratio), the
-same controller driving C MuJoCo, mujoco.rollout open loop (the C engine's
-ceiling) and the gradient of a tracking loss through the MJX rollout. Writes
-bench.json. The rollout length is --steps control steps (there is no
---horizon). --profiles ideal realistic measures the MJX closed loop ideal at
-every batch size, then realistic at the best, in the same process, with
-realistic_cost."""
-EXAMPLE = ("asmc bench --batch 1024 4096 --steps 1000 --profiles ideal realistic\n"
-           "  asmc bench --tuning --config realistic --gradient forward reverse --tune-batch 256 1024")
-
-
-def add_arguments(parser) -> None:
-    from asmc_jax.commands import arguments as a
-
-    a.add_out(parser, COMMAND, "bench.json")
-    parser.add_argument("--batch", type=int, nargs="+", default=[1024], metavar="N",
-                        help="MJX batch size, or several: each is measured and the best reported")
-    parser.add_argument("--steps", type=int, default=1000, metavar="N", help="control steps per rollout (its length)")
-    parser.add_argument("--profiles", nargs="+", choices=a.profile_names(), default=["ideal"], metavar="NAME",
-                        help="interface profiles of the MJX closed loop, ideal and/or realistic (both: ideal at "
-                             "every batch size, realistic at the best, with the cost of realistic against ideal)")
-    parser.add_argument("--grad-batch", type=int, default=None, metavar="N",
-                        help="batch of the gradient measurement; without it min(batch, 256)")
-    parser.add_argument("--c-batch", type=int, default=None, metavar="N",
-                        help="batch of the C MuJoCo closed loop; without it min(batch, 16)")
-    parser.add_argument("--mjx-only", action="store_true",
-                        help="measure only the MJX closed loop (e.g. to compare XLA flags)")
-    a.add_sim(parser, horizon=False)
-    g = parser.add_argument_group("tuning iteration (--tuning)")
-    g.add_argument("--tuning", action="store_true",
-                   help="measure only one iteration of a tuning config's loss and gradient (seconds per "
-                        "iteration, scenario-seconds of gradient per second) at each --gradient and --tune-batch")
-    g.add_argument("--config", default="realistic", metavar="NAME|FILE",
-                   help="tuning config whose loss is measured")
-    g.add_argument("--gradient", nargs="+", choices=("forward", "reverse"), default=["forward", "reverse"],
-                   metavar="MODE", help="gradient modes, forward and/or reverse")
-    g.add_argument("--tune-batch", type=int, nargs="+", default=[256], metavar="N",
-                   help="training batch sizes")
-    g.add_argument("--tune-horizon", type=float, default=None, metavar="S",
-                   help="horizon of each scenario, s; without it the config's")
-
-
-def bench_tuning(args, model) -> dict:
-    from asmc_jax.commands import arguments as a
-    from asmc_jax.tuning.benchmark import measure_all
-
-    cfg = a.tune_config(args, COMMAND)
-    horizon = cfg.horizon if args.tune_horizon is None else args.tune_horizon
-    if not horizon > 0:
-        raise a.InputError(f"bench.tune_horizon: must be > 0, got {horizon}")
+def bench_tuning(out_dir, mj_model, cfg, gradients, batches, horizon: float, config_name: str | None = None,
+                 log=lambda msg: None) -> dict:
+    """One iteration of the tuning loss of ``cfg`` at each gradient mode and batch size, each scenario
+    ``horizon`` seconds long (``tuning.benchmark.measure_all``); writes ``out_dir/bench.json`` and returns it.
+    ``config_name``: how the config was named, for the record."""
     dev = jax.devices()[0]
-    a.log(f"bench: tuning iteration of {args.config} on {dev.device_kind}")
-    records = measure_all(model, cfg, args.gradient, args.tune_batch, horizon, log=a.log)
-    record = {"device": f"{dev.platform}: {dev.device_kind}", "config": args.config, "tuning": records}
-    write_json_atomic(Path(args.out) / "bench.json", record)
-    a.log(f"wrote {Path(args.out) / 'bench.json'}")
+    log(f"bench: tuning iteration of {config_name} on {dev.device_kind}")
+    records = measure_all(mj_model, cfg, gradients, batches, horizon, log=log)
+    record = {"device": f"{dev.platform}: {dev.device_kind}", "config": config_name, "tuning": records}
+    write_json_atomic(Path(out_dir) / "bench.json", record)
+    log(f"wrote {Path(out_dir) / 'bench.json'}")
     return record
-
-
-def main(args) -> int:
-    from asmc_jax.commands import arguments as a
-    from asmc_jax.model import robot
-
-    a.check_min(COMMAND, args, ("batch", "steps", "grad_batch", "c_batch"))
-    if args.tuning:
-        a.check_min(COMMAND, args, ("tune_batch",))
-        bench_tuning(args, robot.load_model(args.model))
-        return 0
-    chosen = set(args.profiles)
-    profile = "both" if chosen == {"ideal", "realistic"} else chosen.pop()
-    sim = a.sim_from_args(args)
-    model = robot.load_model(args.model)
-    bench(args.out, model, args.batch, args.steps, sim, args.c_batch, args.grad_batch, log=a.log, profile=profile,
-          mjx_only=args.mjx_only)
-    return 0

@@ -9,16 +9,29 @@ one batch (ideal rows run the interface's identity stages). Output folder:
   summary.json       per (controller, profile): binned p50 / p90 of ep_max_after_1s against min(lambda),
                      overall p50 / p90 / max, the divergence count
   envelope.png       ep_max_after_1s against min(lambda), one curve per controller, ideal | realistic
+  run.json           the run's fingerprint (``folder``), written first: a folder holding another run, or
+                     another command's, is refused, naming the field; one holding this run is refused
+                     without ``resume``, and returned as it is with it once complete
 """
 
 from __future__ import annotations
 
 import dataclasses
+import json
 from pathlib import Path
 
+import jax
 import numpy as np
 
+from asmc_jax.control import controller
+from asmc_jax.drivers.mjx import DTYPES, MJXDriver, auto_chunk_size
 from asmc_jax.io import write_json_atomic, write_npz_atomic
+from asmc_jax.progress import progress
+from asmc_jax.run_folder import RECORD, Record, Run
+from asmc_jax.scenario import plants
+from asmc_jax.scenario.interface import PROFILES
+from asmc_jax.scenario.scenarios import sample
+from asmc_jax.sim import demand
 from asmc_jax.sim import metrics as mt
 
 N_BINS = 10
@@ -38,23 +51,37 @@ def binned_envelope(lam_min, ep, diverged, lo: float, n_bins: int = N_BINS) -> d
     return {"edges": edges.tolist(), "p50": p50, "p90": p90, "count": count}
 
 
+def folder(out_dir, n: int, seed: int, sampling, sim, controllers, profiles, chunk_size=None,
+           precision: str = "float32") -> Run:
+    """The run folder of an envelope: what its results depend on (the model aside: it is given as an object)."""
+    return Run(out_dir, "envelope", {
+        "n": n, "seed": seed, "sampling": dataclasses.asdict(sampling), "sim": sim.to_json(),
+        "controllers": list(controllers), "profiles": list(profiles), "chunk_size": chunk_size, "precision": precision,
+        "gains": {name: controller.default_gains(name).to_json() for name in controllers},
+        "results_version": mt.RESULTS_VERSION})
+
+
 def envelope(out_dir: Path, mj_model, n: int, seed: int, sampling, sim, controllers, profiles, chunk_size=None,
-             precision: str = "float32", log=print) -> dict:
-    import jax
-    import jax.numpy as jnp
-
-    from asmc_jax.control import controller
-    from asmc_jax.drivers.mjx import MJXDriver, auto_chunk_size
-    from asmc_jax.progress import progress
-    from asmc_jax.scenario import plants
-    from asmc_jax.scenario.interface import PROFILES
-    from asmc_jax.scenario.scenarios import sample
-
+             precision: str = "float32", resume: bool = False, log=lambda msg: None) -> dict:
+    """Run every controller on the same scenarios under every profile; write results.npz, summary.json and
+    envelope.png into ``out_dir``; return the summary. ``resume``: a complete run of the same fingerprint
+    (``folder``) in ``out_dir`` is returned as it is (an incomplete one is run again)."""
     out_dir = Path(out_dir)
+    run_folder = folder(out_dir, n, seed, sampling, sim, controllers, profiles, chunk_size, precision)
+    record = run_folder.read_record()  # written first; the results only show that a run is there
+    results = [out_dir / name for name in ("summary.json", "results.npz") if (out_dir / name).exists()]
+    if run_folder.check([Record(p, marker=True) for p in results], resume, unheld=[record] if record else []):
+        if record is None:
+            raise run_folder.nothing_to_resume(results[0].name, RECORD)
+        if len(results) == 2:
+            run_folder.finished("summary.json, results.npz", log)
+            return json.loads((out_dir / "summary.json").read_text())
+    run_folder.clean(log=log)
+    run_folder.write_record()
     drawn = sample(jax.random.key(seed), n, sampling)
     runs = [dataclasses.replace(s, profile=p) for p in profiles for s in drawn]
     total = len(runs)
-    dtype = {"float32": jnp.float32, "float64": jnp.float64}[precision]
+    dtype = DTYPES[precision]
     k = chunk_size or auto_chunk_size(total, mj_model, sim, dtype=dtype)
     n_dev = len(jax.devices())
     k = int(np.ceil(k / n_dev) * n_dev)
@@ -83,8 +110,6 @@ def envelope(out_dir: Path, mj_model, n: int, seed: int, sampling, sim, controll
     for j in range(3):
         table[f"lambda{j + 1}"] = lam_all[:, j]
     table["lam_min"] = lam_all.min(axis=1)
-    from asmc_jax.sim import demand
-
     need = demand.demand(mj_model, runs, sim)  # the plants' torque demand, before any controller
     table["demand_ratio"] = np.tile(need["demand_ratio"], len(controllers))
     table["feasible"] = np.tile(need["feasible"], len(controllers))
@@ -115,49 +140,3 @@ def envelope(out_dir: Path, mj_model, n: int, seed: int, sampling, sim, controll
     sweep_plots.envelope_figure(out_dir / "results.npz", out_dir / "envelope.png")
     log(f"wrote {out_dir}/results.npz, summary.json, envelope.png")
     return summary
-
-
-# ---------------------------------------------------------------------------------------------------
-# The command line: ``asmc envelope`` (asmc_jax.cli)
-
-COMMAND = "envelope"
-HELP = "fault-tolerance envelope of ASMC, SMC and CTC, ideal and realistic (MJX)"
-DESCRIPTION = """\
-The same N sampled scenarios under every controller's default gains and every
-interface profile, in MJX: one compiled rollout per controller, the profiles of
-the same scenarios in one batch. Writes results.npz (one row per run),
-summary.json (binned p50 / p90 of ep_max_after_1s against min(lambda), the
-divergence count) and envelope.png."""
-EXAMPLE = "asmc envelope --n 256 --controllers asmc smc ctc --profiles ideal realistic"
-
-
-def add_arguments(parser) -> None:
-    from asmc_jax.commands import arguments as a
-    from asmc_jax.control.controller import CONTROLLERS
-
-    a.add_out(parser, COMMAND, "results.npz, summary.json, envelope.png")
-    parser.add_argument("--n", type=int, default=256, help="number of sampled scenarios")
-    a.add_seed(parser, 0)
-    parser.add_argument("--controllers", nargs="+", choices=tuple(CONTROLLERS), default=list(CONTROLLERS),
-                        metavar="NAME", help=f"controllers, each one of {', '.join(CONTROLLERS)}")
-    parser.add_argument("--profiles", nargs="+", choices=a.profile_names(), default=list(a.profile_names()),
-                        metavar="NAME", help=f"interface profiles, each one of {', '.join(a.profile_names())}")
-    parser.add_argument("--chunk-size", type=int, default=None, metavar="K",
-                        help="scenarios per compiled chunk; without it fitted to the devices")
-    a.add_precision(parser, "float32")
-    a.add_sampling(parser)
-    a.add_sim(parser)
-
-
-def main(args) -> int:
-    from asmc_jax.commands import arguments as a
-    from asmc_jax.model import robot
-
-    a.check_min(COMMAND, args, ("n", "chunk_size"))
-    names = list(dict.fromkeys(args.controllers))
-    profiles = list(dict.fromkeys(args.profiles))
-    sim = a.sim_from_args(args)
-    model = robot.load_model(args.model)
-    envelope(Path(args.out), model, args.n, args.seed, a.sampling_from_args(args), sim, names, profiles,
-             chunk_size=args.chunk_size, precision=args.precision, log=a.log)
-    return 0

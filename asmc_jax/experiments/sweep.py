@@ -27,14 +27,23 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import json
+import resource
 import time
 from pathlib import Path
 
+import jax
 import numpy as np
 
+from asmc_jax.compile_cache import compile_clock
+from asmc_jax.drivers.mjx import DTYPES, MJXDriver
 from asmc_jax.errors import InputError
-from asmc_jax.io import WriteError, atomic_path, remove_stale_temps, write_json_atomic
+from asmc_jax.io import WriteError, atomic_path, write_json_atomic, write_npz_atomic
+from asmc_jax.progress import progress
+from asmc_jax.run_folder import Record, Run, digest
+from asmc_jax.scenario import plants
 from asmc_jax.scenario import scenarios as scn
+from asmc_jax.scenario.interface import PROFILES
+from asmc_jax.sim import demand
 from asmc_jax.sim import metrics as mt
 
 INPUT_COLUMNS = ("lam", "mass_scale", "com_scale", "inertia_scale")
@@ -64,8 +73,7 @@ class SweepSpec:
     def fingerprint(self) -> str:
         """SHA-256 of the spec (config, seed, scenario source, model, gains, chunking) and of the results'
         code version (``metrics.RESULTS_VERSION``): the same fingerprint, the same results."""
-        record = {"spec": self.to_json(), "results_version": mt.RESULTS_VERSION}
-        return hashlib.sha256(json.dumps(record, sort_keys=True).encode()).hexdigest()
+        return digest({"spec": self.to_json(), "results_version": mt.RESULTS_VERSION})
 
     def manifest(self) -> dict:
         """``sweep.json``: the spec, the results' code version and the fingerprint, as it reads back."""
@@ -81,8 +89,6 @@ def scenario_slice(spec: SweepSpec, scenarios_from_file, start: int, stop: int):
     """Scenarios start..stop-1: a slice of the file's list, or a ``ScenarioBatch`` drawn as columns."""
     if scenarios_from_file is not None:
         return scenarios_from_file[start:stop]
-    import jax
-
     return scn.sample_batch(jax.random.key(spec.seed), stop - start, scn.SamplingConfig(**spec.sampling), start=start,
                             profile=spec.profile)
 
@@ -90,9 +96,6 @@ def scenario_slice(spec: SweepSpec, scenarios_from_file, start: int, stop: int):
 def prepare_chunk(spec: SweepSpec, scenarios_from_file, mj_model, sim, basis, start: int, stop: int):
     """(scenarios, plant arrays, torque demand) of scenarios start..stop-1, on the host: drawn, converted
     and measured as columns (``ScenarioBatch``), so memory grows with the chunk by arrays, not objects."""
-    from asmc_jax.scenario import plants
-    from asmc_jax.sim import demand
-
     chunk = scenario_slice(spec, scenarios_from_file, start, stop)
     return (chunk, plants.plant_batch(mj_model, chunk, np.dtype(spec.precision)),
             demand.demand(mj_model, chunk, sim, basis=basis))
@@ -136,14 +139,12 @@ def write_table(path: Path, cols: dict[str, np.ndarray], meta: dict | None = Non
     """Write columns atomically as Parquet (pyarrow) or .npz, by the file's suffix; ``meta`` (the sweep's
     fingerprint, the chunk's rows) goes into the Parquet schema metadata, or an .npz entry ``META_KEY``."""
     if path.suffix == ".npz":
-        from asmc_jax.io import write_npz_atomic
-
         arrays = {k: (v.astype(str) if v.dtype == object else v) for k, v in cols.items()}
         if meta is not None:
             arrays[META_KEY] = np.array(json.dumps(meta))
         write_npz_atomic(path, **arrays)
         return
-    import pyarrow as pa
+    import pyarrow as pa  # optional: the npz format needs none
     import pyarrow.parquet as pq
 
     table = pa.table({k: pa.array(list(v) if v.dtype == object else v) for k, v in cols.items()})
@@ -225,142 +226,132 @@ def summarize(cols: dict[str, np.ndarray]) -> dict:
 
 def read_manifest(out_dir: Path) -> dict | None:
     """``sweep.json`` of ``out_dir`` (None where there is none); unreadable or not JSON: a one-line error."""
-    manifest = Path(out_dir) / "sweep.json"
+    record = _manifest_record(Path(out_dir))
+    if record is None:
+        return None
+    if record.damaged is not None:
+        raise Run(out_dir, "sweep", {}).damaged(record.path, record.damaged)
+    return record.fields
+
+
+def _manifest_record(out_dir: Path) -> Record | None:
+    """What ``sweep.json`` records (its fields), or why it cannot be read; None where there is none."""
+    manifest = out_dir / "sweep.json"
     if not manifest.exists():
         return None
     try:
         obj = json.loads(manifest.read_text())
     except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise InputError(f"sweep: {manifest} cannot be read ({str(exc).splitlines()[0]}): it is damaged; "
-                         "remove it (the chunks record their own sweep's fingerprint) or choose a new --out") from None
+        return Record(manifest, damaged=str(exc).splitlines()[0])
     if not isinstance(obj, dict):
-        raise InputError(f"sweep: {manifest} is not a sweep record (a JSON object); remove it or choose a new --out")
-    return obj
+        return Record(manifest, damaged="not a sweep record (a JSON object)")
+    return Record(manifest, fields=obj)
 
 
-def _short(fp) -> str:
-    return fp[:12] if isinstance(fp, str) else "none"
+def sweep_run(out_dir: Path, spec: SweepSpec) -> Run:
+    """The sweep as a run folder names it: its manifest's fields, compared field by field with a sweep.json,
+    and its fingerprint, which its chunks, results table and summary record."""
+    return Run(out_dir, "sweep", spec.manifest(), ignore=("fingerprint",), fingerprint=spec.fingerprint())
 
 
 def _chunk_name(c: int, fmt: str) -> str:
     return f"chunk_{c:06d}.{fmt}"
 
 
-def _verify_chunk(path: Path, fp: str, start: int, stop: int) -> tuple[str, str]:
-    """("ok" | "broken" | "foreign", why) of an existing chunk file: readable, of this sweep (its fingerprint),
-    with the rows start..stop-1."""
+def _chunk_record(path: Path, fp: str, start: int, stop: int) -> Record:
+    """What an existing chunk file records: its sweep's fingerprint; damaged (run again on ``--resume``)
+    where it cannot be read or, of this sweep, does not hold the rows start..stop-1."""
     try:
         cols, meta = read_table(path, with_meta=True)
     except Exception as exc:  # truncated or damaged: pyarrow, zipfile and numpy each raise their own
-        return "broken", f"unreadable: {(str(exc).splitlines() or [type(exc).__name__])[0][:120]}"
+        return Record(path, damaged=f"unreadable: {(str(exc).splitlines() or [type(exc).__name__])[0][:120]}",
+                      remade=True)
     if not isinstance(meta, dict) or "fingerprint" not in meta:
-        return "foreign", "it records no sweep fingerprint (written by an older asmc, or another program)"
+        return Record(path)  # records no fingerprint: refused
     if meta["fingerprint"] != fp:
-        return "foreign", f"its fingerprint is {_short(meta['fingerprint'])}, this sweep's {_short(fp)}"
+        return Record(path, digest=meta["fingerprint"])
     index = cols.get("index")
     if index is None or len(index) != stop - start or not np.array_equal(index, np.arange(start, stop)):
-        return "broken", f"it holds {0 if index is None else len(index)} rows, not scenarios {start}..{stop - 1}"
-    return "ok", ""
+        return Record(path, damaged=f"it holds {0 if index is None else len(index)} rows, not scenarios "
+                                    f"{start}..{stop - 1}", remade=True)
+    return Record(path, digest=fp)
 
 
-def _check_folder(out_dir: Path, spec: SweepSpec, resume: bool, log=print) -> list[int]:
-    """The chunks still to run in ``out_dir``, after checking that everything there belongs to this sweep.
+def _table_record(path: Path, read) -> Record:
+    """What a summary or results table records (its fingerprint); damaged where it cannot be read (it is
+    written again at the end of a resumed sweep)."""
+    try:
+        got = read(path)
+        if not isinstance(got, dict):
+            raise ValueError("not a sweep record")
+    except Exception as exc:  # pyarrow, zipfile, numpy and json each raise their own
+        return Record(path, damaged=(str(exc).splitlines() or [type(exc).__name__])[0][:120], remade=True)
+    return Record(path, digest=got.get("fingerprint"))
 
-    Refused, with one line naming the file: a ``sweep.json``, ``summary.json``, results table or chunk of
-    another sweep (another fingerprint), whatever else is missing, with or without ``--resume``; a folder
-    that already holds results of this sweep without ``--resume``. With ``--resume``, a chunk that cannot be
-    read or has the wrong rows (a damaged file) is run again, with a log line naming it. A folder whose only
-    record is this sweep's ``sweep.json`` (a start that stopped before its first chunk) starts afresh.
+
+def _check_folder(out_dir: Path, spec: SweepSpec, resume: bool, log=lambda msg: None) -> tuple[list[int], bool]:
+    """The chunks still to run in ``out_dir`` and whether the sweep there is complete (``Run.check``: every
+    file there must record this sweep's fingerprint).
+
+    Refused, with one line naming the file: another command's folder; a ``sweep.json``, ``summary.json``,
+    results table or chunk of another sweep (another fingerprint, or none), whatever else is missing, with or
+    without ``--resume``; a folder that already holds results of this sweep without ``--resume``. With
+    ``--resume``, a chunk that cannot be read or has the wrong rows (a damaged file) is run again, with a log
+    line naming it. A folder whose only record is this sweep's ``sweep.json`` (a start that stopped before
+    its first chunk) starts afresh. Complete: the summary and results of this sweep read back and no chunk
+    is left to run.
     """
+    run = sweep_run(out_dir, spec)
     fp, fmt = spec.fingerprint(), spec.format
     n_chunks = -(-spec.n // spec.chunk_size)
     chunk_dir = out_dir / "chunks"
     if chunk_dir.exists() and not chunk_dir.is_dir():
         raise InputError(f"sweep: {chunk_dir} is a file, not a folder; remove it or choose a new --out")
-    old = read_manifest(out_dir)
-    new = spec.manifest()
-    if old is not None and old != new:
-        diff = sorted(k for k in set(new) | set(old) if old.get(k) != new.get(k) and k != "fingerprint")
-        if resume:
-            raise InputError(f"sweep --resume: {out_dir} was made with another configuration (differs in {diff}); "
-                             "refusing to mix results")
-        raise InputError(f"sweep: {out_dir} holds another sweep (its sweep.json differs in {diff}); choose a new "
-                         "--out")
-    found = []  # results of this sweep already there
+    manifest = _manifest_record(out_dir)
+    records = []  # results of this sweep already there
     summary = out_dir / "summary.json"
     if summary.exists():
-        try:
-            got = json.loads(summary.read_text()).get("fingerprint")
-        except (OSError, UnicodeDecodeError, json.JSONDecodeError, AttributeError):
-            got = "unreadable"
-        if got != fp:
-            raise InputError(f"sweep: {summary} belongs to another sweep (fingerprint {_short(got)}, this sweep's "
-                             f"{_short(fp)}); refusing to mix results: choose a new --out")
-        found.append(summary.name)
-    for results in sorted(out_dir.glob("results.*")):
-        if results.suffix not in (".parquet", ".npz"):
-            continue
-        try:
-            got = (table_meta(results) or {}).get("fingerprint")
-        except Exception:  # damaged: rewritten at the end of a resumed sweep
-            got = fp if resume else "unreadable"
-        if got != fp:
-            raise InputError(f"sweep: {results} belongs to another sweep (fingerprint {_short(got)}, this sweep's "
-                             f"{_short(fp)}); refusing to mix results: choose a new --out")
-        found.append(results.name)
+        records.append(_table_record(summary, lambda p: json.loads(p.read_text())))
+    results = [p for p in sorted(out_dir.glob("results.*")) if p.suffix in (".parquet", ".npz")]
+    records += [_table_record(p, table_meta) for p in results]
     expected = {_chunk_name(c, fmt): c for c in range(n_chunks)}
-    todo, broken = [], []
     present = sorted(chunk_dir.glob("chunk_*")) if chunk_dir.is_dir() else []
     for path in present:
         if path.name not in expected:
-            raise InputError(f"sweep: {path} is not a chunk of this sweep ({n_chunks} chunks of {spec.chunk_size} "
-                             f"{fmt}); refusing to mix results: choose a new --out")
+            raise run.other_run(path, f"not one of this sweep's {n_chunks} chunks of {spec.chunk_size} {fmt}")
+    todo = []
     for c in range(n_chunks):
         path = chunk_dir / _chunk_name(c, fmt)
         if not path.exists():
             todo.append(c)
             continue
-        state, why = _verify_chunk(path, fp, c * spec.chunk_size, min(spec.n, (c + 1) * spec.chunk_size))
-        if state == "foreign":
-            raise InputError(f"sweep: {path} belongs to another sweep ({why}); refusing to mix results: choose a "
-                             "new --out")
-        if state == "broken":
-            broken.append((c, path, why))
+        records.append(_chunk_record(path, fp, c * spec.chunk_size, min(spec.n, (c + 1) * spec.chunk_size)))
+        if records[-1].damaged is not None:
             todo.append(c)
-        found.append(path.name)
-    if found and not resume:
-        raise InputError(f"sweep: {out_dir} already holds this sweep ({n_chunks - len(todo)} of {n_chunks} chunks "
-                         "done); pass --resume to continue it, or choose a new --out")
-    if resume and old is None and not found and out_dir.exists() and any(out_dir.iterdir()):
-        raise InputError(f"sweep --resume: {out_dir} holds no sweep.json and no chunks; nothing to resume")
-    if old is not None and not found and not resume:
+    held = run.check(records, resume, what=f"{n_chunks - len(todo)} of {n_chunks} chunks done", log=log,
+                     unheld=[manifest] if manifest is not None else [])
+    if manifest is not None and not held:
         log(f"sweep: {out_dir} holds this sweep's sweep.json and no results (a start that stopped before its "
             "first chunk); starting it")
-    for c, path, why in sorted(broken):
-        log(f"sweep: {path} is damaged ({why}); running chunk {c} again")
-    return sorted(todo)
+    done = {r.path.name for r in records if r.damaged is None}
+    complete = held and not todo and summary.name in done and f"results.{fmt}" in done
+    return sorted(todo), complete
 
 
 def run_sweep(out_dir: Path, spec: SweepSpec, mj_model, gains, sim, scenarios_from_file=None, resume: bool = False,
-              figures: bool = True, log=print, stop_after_chunks: int | None = None) -> dict | None:
+              figures: bool = True, log=lambda msg: None, stop_after_chunks: int | None = None) -> dict | None:
     """Run (or resume) a sweep; returns the summary, or None when stopped early by ``stop_after_chunks``."""
-    import jax
-    import jax.numpy as jnp
-
-    from asmc_jax.drivers.mjx import MJXDriver
-    from asmc_jax.progress import progress
-
     out_dir = Path(out_dir)
-    todo = _check_folder(out_dir, spec, resume, log)
+    todo, complete = _check_folder(out_dir, spec, resume, log)
+    if complete:
+        sweep_run(out_dir, spec).finished(f"results.{spec.format}, summary.json", log)
+        return json.loads((out_dir / "summary.json").read_text())
     chunk_dir = out_dir / "chunks"
     try:
         chunk_dir.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
         raise WriteError(f"cannot create {str(chunk_dir)!r}: {exc.strerror or exc}") from None
-    stale = remove_stale_temps(out_dir) + remove_stale_temps(chunk_dir)
-    if stale:
-        log(f"sweep: removed {len(stale)} temporary file(s) of killed writes ({', '.join(p.name for p in stale[:3])}"
-            + (", ..." if len(stale) > 3 else "") + ")")
+    sweep_run(out_dir, spec).clean("chunks", log=log)
     write_json_atomic(out_dir / "sweep.json", spec.manifest())
     fp = spec.fingerprint()
     k = spec.chunk_size
@@ -371,19 +362,13 @@ def run_sweep(out_dir: Path, spec: SweepSpec, mj_model, gains, sim, scenarios_fr
     log(f"sweep: {spec.n} scenarios x {sim.horizon:g} s in {n_chunks} chunks of {k} on {len(devices)} "
         f"{devices[0].platform} device(s); {len(todo)} chunk(s) to run")
     if todo:
-        from asmc_jax.compile_cache import compile_clock
-
-        dtype = {"float32": jnp.float32, "float64": jnp.float64}[spec.precision]
+        dtype = DTYPES[spec.precision]
         with jax.enable_x64(spec.precision == "float64"), compile_clock() as compiling:
             if scenarios_from_file is not None:
                 delay = max(s.interface_values()["delay_steps"] for s in scenarios_from_file)
             else:
-                from asmc_jax.scenario.interface import PROFILES
-
                 delay = PROFILES[spec.profile]["delay_steps"]
             driver = MJXDriver(mj_model, sim, dtype=dtype, delay_buffer=delay)
-            from asmc_jax.sim import demand
-
             basis = demand.InverseBasis.build(mj_model, sim.times())  # once; each chunk's demand is then cheap
 
             def prepare(c):
@@ -419,6 +404,12 @@ def run_sweep(out_dir: Path, spec: SweepSpec, mj_model, gains, sim, scenarios_fr
     return finish(out_dir, n_chunks, figures, log, spec.format, fingerprint=fp)
 
 
+def resumed_chunk_size(out_dir: Path) -> int | None:
+    """The chunk size of the sweep in ``out_dir`` (a resume without a chunk size keeps it): its sweep.json's,
+    else its first chunk's record; None where neither holds one."""
+    return (read_manifest(out_dir) or {}).get("chunk_size") or _chunk_size_on_disk(out_dir)
+
+
 def _chunk_size_on_disk(out_dir: Path) -> int | None:
     """The chunk size a resumed sweep without sweep.json used, as its chunk 0 records it."""
     for path in sorted((out_dir / "chunks").glob("chunk_000000.*")) if (out_dir / "chunks").is_dir() else []:
@@ -433,8 +424,6 @@ def _chunk_size_on_disk(out_dir: Path) -> int | None:
 
 def peak_memory(devices) -> dict:
     """Peak resident memory of this process (bytes) and the devices' peak in-use bytes where reported."""
-    import resource
-
     out = {"peak_host_rss_bytes": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024}
     peaks = []
     for d in devices:
@@ -449,7 +438,7 @@ def peak_memory(devices) -> dict:
     return out
 
 
-def finish(out_dir: Path, n_chunks: int, figures: bool, log=print, fmt: str = "parquet",
+def finish(out_dir: Path, n_chunks: int, figures: bool, log=lambda msg: None, fmt: str = "parquet",
            fingerprint: str | None = None) -> dict:
     """results.<fmt>, summary.json (both with the sweep's ``fingerprint``) and the figures, from the chunks.
 
@@ -512,87 +501,3 @@ def _concat_parquet(paths: list[Path], out: Path, meta: dict | None) -> list[str
             if writer is not None:
                 writer.close()
     return keys
-
-
-# ---------------------------------------------------------------------------------------------------
-# The command line: ``asmc sweep`` (asmc_jax.cli)
-
-COMMAND = "sweep"
-HELP = "Monte Carlo sweep over faults and plant perturbations (MJX, chunked, resumable)"
-DESCRIPTION = """\
-Runs N scenarios sampled from the seed (or the scenarios of a file) in chunks
-of one compiled, vmapped MJX rollout, sharded over all visible devices. Writes
-sweep.json (the configuration a --resume must match), chunks/, results.parquet
-(or .npz), summary.json, resources.json and figures/. A killed sweep loses at
-most the chunk in flight; --resume runs only the missing chunks (and reruns a
-damaged one), with the same results as an uninterrupted sweep. Each file
-records the sweep's fingerprint: a folder holding another sweep's is refused."""
-EXAMPLE = "asmc sweep --n 10000 --seed 1 --profile realistic"
-
-
-def add_arguments(parser) -> None:
-    from asmc_jax.commands import arguments as a
-
-    a.add_out(parser, COMMAND, "sweep.json, chunks/, results.<format>, summary.json, resources.json, figures/")
-    parser.add_argument("--n", type=int, default=1000, help="number of sampled scenarios (not with --scenarios)")
-    a.add_seed(parser, 0)
-    parser.add_argument("--scenarios", default=None, metavar="paper|FILE",
-                        help="scenario JSON file (or 'paper') to run instead of sampling")
-    a.add_gains(parser)
-    a.add_profile(parser, "sampled or file scenario")
-    a.add_controller(parser)
-    parser.add_argument("--chunk-size", type=int, default=None, metavar="K",
-                        help="scenarios per compiled chunk; without it fitted to the devices (or, with --resume, "
-                             "the interrupted sweep's)")
-    parser.add_argument("--resume", action="store_true", help="continue an interrupted sweep in --out")
-    a.add_precision(parser, "float32")
-    parser.add_argument("--format", choices=FORMATS, default="parquet", help="results file format (npz: no pyarrow)")
-    parser.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
-    a.add_sampling(parser)
-    a.add_sim(parser)
-
-
-def main(args) -> int:
-    from asmc_jax.commands import arguments as a
-    from asmc_jax.model import robot
-    from asmc_jax.scenario import scenarios
-
-    sim = a.sim_from_args(args)
-    model_path = Path(args.model) if args.model else robot.DEFAULT_MJCF
-    model = robot.load_model(model_path)
-    gains = a.gains_from_args(args)
-    from_file = None
-    if args.scenarios is not None:
-        if a.given(args, "--n"):
-            raise InputError("sweep: give either --n (sampled scenarios) or --scenarios FILE, not both")
-        a.refuse_with(args, COMMAND, ("--seed",) + a.SAMPLING_FLAGS, "--scenarios",
-                      "these flags shape sampled scenarios only")
-        from_file = a.with_profile(scenarios.load_scenarios(args.scenarios), args.profile)
-        sim = a.resolve_sim(args, sim, from_file)
-        n, sampling = len(from_file), None
-        file_hash = file_sha256(args.scenarios) if args.scenarios != "paper" else "paper"
-    else:
-        n = args.n
-        if n < 1:
-            raise InputError(f"sweep.n: must be an integer >= 1, got {n}")
-        sampling, file_hash = dataclasses.asdict(a.sampling_from_args(args)), None
-    chunk = args.chunk_size
-    if chunk is None and args.resume:  # the interrupted sweep's: its sweep.json, else its first chunk's record
-        chunk = (read_manifest(Path(args.out)) or {}).get("chunk_size") or _chunk_size_on_disk(Path(args.out))
-    if chunk is None:
-        import jax.numpy as jnp
-
-        from asmc_jax.drivers.mjx import auto_chunk_size
-
-        chunk = auto_chunk_size(n, model, sim, dtype=jnp.float32 if args.precision == "float32" else jnp.float64)
-    import jax
-
-    n_dev = len(jax.devices())
-    if chunk < 1 or chunk % n_dev:
-        raise InputError(f"sweep.chunk_size: must be a positive multiple of the device count ({n_dev}), got {chunk}")
-    spec = SweepSpec(n=n, seed=args.seed, sampling=sampling, scenario_file_sha256=file_hash, gains=gains.to_json(),
-                     sim=sim.to_json(), chunk_size=int(chunk), precision=args.precision,
-                     model_sha256=file_sha256(model_path), format=args.format, profile=args.profile or "ideal")
-    run_sweep(Path(args.out), spec, model, gains, sim, from_file, resume=args.resume, figures=not args.no_figures,
-              log=a.log)
-    return 0
