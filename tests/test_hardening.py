@@ -48,13 +48,16 @@ CASES = [  # argv (FILE:name is replaced by the file's path), the text the one l
      "(400 digits)"),
     (["validate", "--scenarios", "FILE:int5000.json"], "field '[0].fault_time' must be a number within +-2^63",
      "(5000 digits)"),
-    (["sweep", "--scenarios", "FILE:int_lambda.json"], "field '[0].lambda[1]' must be a number within +-2^63", ""),
+    (["sweep", "--scenarios", "FILE:int_lambda.json"], "field '[0].lambda[1]' must be a number within +-2^63",
+     "got 111111111111...(30 digits)"),
     (["validate", "--scenarios", "FILE:profile_list.json"], "field '[0].profile' must be a name (a string)",
      "got a list"),
     (["validate", "--scenarios", "FILE:period_tiny.json"], "scenario 'a': horizon 10 s / control_period", STEPS),
-    (["validate", "--gains", "FILE:gains_controller.json"], "field 'controller' must be a name (a string)", ""),
+    (["validate", "--gains", "FILE:gains_controller.json"], "field 'controller' must be a name (a string)",
+     'got a list: ["asmc"]'),
     (["reproduce", "--gains", "FILE:gains_saturation.json"], "field 'saturation' must be a name", "got an object"),
-    (["validate", "--gains", "FILE:gains_int400.json"], "field 'b[1]' must be a number within +-2^63", ""),
+    (["validate", "--gains", "FILE:gains_int400.json"], "field 'b[1]' must be a number within +-2^63",
+     "got 777777777777...(400 digits)"),
     (["validate", "--gains", "FILE:gains_latin1.json"], "gains: ", "is not UTF-8 text"),
     (["tune", "--config", "FILE:config_dtype.json"], "tune config: ", "field 'dtype' must be a name (a string)"),
     (["tune", "--config", "FILE:config_horizon.json"], "tune: horizon 1e+12 s / control_period 0.001 s", STEPS),
@@ -63,10 +66,12 @@ CASES = [  # argv (FILE:name is replaced by the file's path), the text the one l
     # MuJoCo's message is two lines; the second says what is wrong, and where
     (["validate", "--model", "FILE:model_unclosed.xml"], "is not valid MJCF: XML parse error",
      "XML_ERROR_MISMATCHED_ELEMENT ErrorID=14 (0xe) Line number=1"),
-    (["sweep", "--n", "2", "--seed", str(2**64)], "argument --seed: must be an integer in [0, 2^32)", ""),
-    (["envelope", "--n", "2", "--seed", "-1"], "argument --seed: must be an integer in [0, 2^32), got -1", ""),
-    (["scenarios", "--n", "2", "--seed", str(2**32)], "--seed: must be an integer in [0, 2^32)", ""),
-    (["tune", "--config", "smoke", "--seed", str(2**64)], "tune.seed: must be an integer in [0, 2^32)", ""),
+    (["sweep", "--n", "2", "--seed", str(2**64)], "argument --seed: must be an integer in [0, 2^32)",
+     "got 18446744073709551616"),
+    (["envelope", "--n", "2", "--seed", "-1"], "argument --seed: must be an integer in [0, 2^32)", "got -1"),
+    (["scenarios", "--n", "2", "--seed", str(2**32)], "--seed: must be an integer in [0, 2^32)", "got 4294967296"),
+    (["tune", "--config", "smoke", "--seed", str(2**64)], "tune.seed: must be an integer in [0, 2^32)",
+     "got 18446744073709551616"),
     (["validate", "--control-period", "1e-300"], "sim: horizon 10 s / control_period 1e-300 s", STEPS),
     (["reproduce", "--horizon", "1e12"], "sim: horizon 1e+12 s / control_period 0.001 s", STEPS),
     (["sweep", "--n", "2", "--horizon", "1e12"], "control steps", STEPS),
@@ -95,6 +100,7 @@ def test_bad_input_is_one_line(files, tmp_path, capsys, monkeypatch, argv, first
     err = capsys.readouterr().err
     assert code == 2, err
     assert err.startswith("asmc: error: ") and err.count("\n") == 1 and "Traceback" not in err, err
+    assert first and second  # an empty fragment is in every message
     assert first in err and second in err, err
     assert len(err) < 400, err  # a 5000-digit number is not echoed whole
     assert not out.exists()
