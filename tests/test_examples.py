@@ -5,6 +5,7 @@ import json
 from pathlib import Path
 
 import numpy as np
+import pytest
 
 from asmc_jax import data
 from asmc_jax.control import controller
@@ -23,29 +24,29 @@ def _load(relpath: str):
     return module
 
 
-def test_elbow_margin_against_a_direct_run(mj_model, capsys):
-    """The example's table (chunked driver, both controllers and profiles in one batch) equals a separate
-    single-scenario run of the same plant (the driver's time-chunked path), and its margin follows the table."""
+def test_elbow_margin_against_a_direct_run(mj_model):
+    """The example's table (chunked driver, one batch) equals a separate run of the same two plants (the
+    driver's time-chunked path), and its margin is the one those direct runs give: at 1 mm over 1.2 s the
+    elbow at lambda_2 = 0.2 loses the path and at lambda_2 = 1 tracks, so the margin is lambda_2 = 1."""
     ex = _load("sweeps/elbow_margin.py")
     lam2, table, margins = ex.elbow_margin(2, 1.2, controllers=("asmc",), profiles=("ideal",), tol=1e-3)
-    assert np.allclose(lam2, [0.2, 1.0])
-    weak = Scenario(name="weak", lam=(1.0, 0.2, 1.0), profile="ideal", seed=0)
-    direct, _ = mjx.simulate(mj_model, plants.plant_batch(mj_model, [weak]), controller.default_gains("asmc"),
+    np.testing.assert_allclose(lam2, [0.2, 1.0])
+    runs = [Scenario(name=f"lam2_{x}", lam=(1.0, x, 1.0), profile="ideal", seed=0) for x in (0.2, 1.0)]
+    direct, _ = mjx.simulate(mj_model, plants.plant_batch(mj_model, runs), controller.default_gains("asmc"),
                              SimConfig(horizon=1.2), chunk_seconds=0.4)
+    ep = direct["ep_max_after_1s"]
+    assert not direct["diverged"].any() and ep[0] > 2e-3 and ep[1] < 0.5e-3, ep  # clear of the 1 mm line
     # float32, another batch layout and time chunking: round-off of ~1e-7 grows at the stick-slip transitions
     # of this weak elbow (docs/engines.md), measured 1.2e-4 relative here
-    np.testing.assert_allclose(table["asmc", "ideal"][0], direct["ep_max_after_1s"][0], rtol=1e-3)
-    ep = table["asmc", "ideal"]
-    expected = 0.2 if ep[0] <= 1e-3 else 1.0 if ep[1] <= 1e-3 else None
-    assert margins["asmc", "ideal"] == expected
+    np.testing.assert_allclose(table["asmc", "ideal"], ep, rtol=1e-3)
+    assert margins == {("asmc", "ideal"): 1.0}
 
 
 def test_elbow_margin_rejects_a_horizon_before_the_metric_window(capsys):
     ex = _load("sweeps/elbow_margin.py")
-    try:
+    with pytest.raises(SystemExit) as stop:
         ex.main(["--n", "3", "--horizon", "0.5"])
-    except SystemExit as exc:
-        assert exc.code == 2
+    assert stop.value.code == 2
     assert "--horizon > 1 s" in capsys.readouterr().err
 
 
