@@ -46,8 +46,10 @@ dominated by a scenario whose terms are large. A scenario that diverges (``acc.d
 non-finite term) scores ``divergence_penalty`` (linear; log: sum_k w_k log(divergence_penalty)) with a
 zero gradient.
 
-Gradients, ``gradient`` "forward": per scenario, one jvp per entry of theta (12 for asmc), vmapped so a
-single forward pass carries every tangent (``scenario_jacobian``); no reverse sweep, no checkpoints, and
+The batch's rollouts are the MJX driver's ``asmc_jax.drivers.mjx.batched_rollout``, differentiated here.
+
+Gradients, ``gradient`` "forward": one jvp of the batch's terms per entry of theta (12 for asmc), vmapped
+so a single forward pass carries every tangent (``batch_jacobian``); no reverse sweep, no checkpoints, and
 the chain rule through ``reduce_terms`` as below. Measured on CPU (2 scenarios x 0.1 s, float64): it
 compiles in a third of the reverse pass's time and runs 4x faster. "reverse" (default): one reverse pass through the batch. ``jax.vjp`` of the batch's terms (N, 3) with respect to
 a per-scenario copy of theta (N, n, 3) runs the rollouts forward; J is a function of the terms matrix
@@ -74,12 +76,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from asmc_jax.drivers.mjx import MJXDriver
+from asmc_jax.drivers.mjx import MJXDriver, batched_rollout
 from asmc_jax.errors import InputError
 from asmc_jax.scenario import plants
 from asmc_jax.scenario.scenarios import Scenario
 from asmc_jax.sim.metrics import safe_norm
-from asmc_jax.sim.scan import checkpointed_rollout, chunk_length
+from asmc_jax.sim.scan import chunk_length
 from asmc_jax.sim.step import Params, RefSample, SimConfig
 from asmc_jax.tuning.config import TuneConfig
 from asmc_jax.tuning.space import gains_from_theta
@@ -266,28 +268,33 @@ class LossData:
     feasible: jax.Array
 
 
-def scenario_rollout_terms(theta, data: LossData, plant, spec: LossSpec):
-    """(terms (3,), bad) of one scenario under gains exp(theta)."""
-    gains = gains_from_theta(theta, spec.saturation, spec.controller)
-    params = Params(model=data.model, plant=plant, gains=gains, nominal=data.nominal)
-    carry = checkpointed_rollout(params, spec.sim, data.carry0, data.ref, spec.chunk_steps, spec.remat_steps)
-    return scenario_terms(carry.acc)
+def batch_terms(theta, data: LossData, spec: LossSpec):
+    """(terms (N, ``N_TERMS``), bad (N,)) of the batch's rollouts (``drivers.mjx.batched_rollout``,
+    checkpointed in chunks of ``spec.chunk_steps``) under gains exp(theta): one theta for every scenario,
+    or with a leading scenario axis (N,) + theta.shape, one per scenario (the reverse pass's copies)."""
+    per_scenario = theta.ndim == 3
+    to_gains = lambda th: gains_from_theta(th, spec.saturation, spec.controller)
+    gains = jax.vmap(to_gains)(theta) if per_scenario else to_gains(theta)
+    params = Params(model=data.model, plant=data.plant, gains=gains, nominal=data.nominal)
+    carry, _ = batched_rollout(params, spec.sim, data.carry0, data.ref, batched_gains=per_scenario,
+                               chunk_steps=spec.chunk_steps, remat=spec.remat_steps)
+    return jax.vmap(scenario_terms)(carry.acc)
 
 
 def evaluate(theta, data: LossData, spec: LossSpec):
     """Forward only: dict of J, per-scenario losses (N,), terms (N, 3) (ise_p, tau_sq, tau_tv), the end
     errors (N, 2) (|e_p| at the end of the hold and at the end, m) and bad (N,)."""
-    terms, bad = jax.vmap(lambda p: scenario_rollout_terms(theta, data, p, spec))(data.plant)
+    terms, bad = batch_terms(theta, data, spec)
     loss, losses = reduce_terms(terms, bad, data.weights, data.norm, spec, data.feasible)
     return dict(loss=loss, losses=losses, terms=terms[:, :3], ends=terms[:, 3:], bad=bad)
 
 
-def scenario_jacobian(theta, data: LossData, plant, spec: LossSpec):
-    """(terms (``N_TERMS``,), bad, d terms / d theta (``N_TERMS``,) + theta.shape) of one scenario in
-    forward mode: one jvp per entry of theta, vmapped, so one pass carries every tangent beside the
-    primal state (which the vmap leaves unbatched: it is computed once). No reverse sweep, no stored
-    trajectory: memory is that of a forward rollout with theta.size extra copies of the carry."""
-    f = lambda th: scenario_rollout_terms(th, data, plant, spec)
+def batch_jacobian(theta, data: LossData, spec: LossSpec):
+    """(terms (N, ``N_TERMS``), bad (N,), d terms / d theta (N, ``N_TERMS``) + theta.shape) in forward
+    mode: one jvp per entry of theta, vmapped, so one pass carries every tangent beside the primal state
+    (which the vmap leaves unbatched: it is computed once). No reverse sweep, no stored trajectory: memory
+    is that of a forward rollout with theta.size extra copies of the carry."""
+    f = lambda th: batch_terms(th, data, spec)
     basis = jnp.eye(theta.size, dtype=theta.dtype).reshape((theta.size,) + theta.shape)
     push = lambda t: jax.jvp(f, (theta,), (t,), has_aux=True)
     terms, tangents, bad = jax.vmap(push, out_axes=(None, 0, None))(basis)
@@ -298,16 +305,15 @@ def loss_and_grad(theta, data: LossData, spec: LossSpec):
     """(J, dJ/dtheta (theta's shape), aux): the batch's terms and their sensitivities, then the chain rule
     through ``reduce_terms`` (module doc), with each scenario's contribution masked where it is bad or
     non-finite and clipped. ``spec.gradient`` "reverse": one forward and one reverse pass (``jax.vjp``);
-    "forward": ``scenario_jacobian`` (the same gradient, to round-off)."""
+    "forward": ``batch_jacobian`` (the same gradient, to round-off)."""
     n = data.norm.shape[0]
     if spec.gradient == "forward":
-        terms, bad, jac = jax.vmap(lambda p: scenario_jacobian(theta, data, p, spec))(data.plant)
+        terms, bad, jac = batch_jacobian(theta, data, spec)
         jac = jnp.where(jnp.isfinite(jac), jac, jnp.zeros_like(jac))
         pull = lambda d: jnp.einsum("ik,ik...->i...", d, jac)
     else:
         thetas = jnp.broadcast_to(theta, (n,) + theta.shape)
-        batch = lambda ths: jax.vmap(lambda th, p: scenario_rollout_terms(th, data, p, spec))(ths, data.plant)
-        terms, pullback, bad = jax.vjp(batch, thetas, has_aux=True)
+        terms, pullback, bad = jax.vjp(lambda ths: batch_terms(ths, data, spec), thetas, has_aux=True)
         pull = lambda d: pullback(d)[0]
     (loss, losses), d_terms = jax.value_and_grad(reduce_terms, has_aux=True)(terms, bad, data.weights, data.norm,
                                                                              spec, data.feasible)
@@ -332,7 +338,7 @@ def make_loss_data(mj_model, scenarios: list[Scenario], spec: LossSpec, dtype, w
     n = len(scenarios)
     devices = jax.devices()
     driver = MJXDriver(mj_model, spec.sim, dtype=dtype, devices=devices if n % len(devices) == 0 else devices[:1])
-    host = driver.host_plants(plants.plant_batch(mj_model, scenarios, np.dtype(jnp.dtype(dtype).name)), n)
+    host = driver.host_plants(plants.plant_batch(mj_model, scenarios, jnp.dtype(dtype)), n)
     feasible = np.ones(n)
     if spec.lost_weight > 0:
         from asmc_jax.sim import demand
