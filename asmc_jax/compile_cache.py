@@ -30,6 +30,12 @@ import sys
 import tempfile
 from pathlib import Path
 
+import jax
+import jaxlib
+import mujoco
+
+from asmc_jax.io import WriteError, atomic_path
+
 ENV_VAR = "ASMC_COMPILE_CACHE"
 OFF = ("", "off")
 
@@ -85,8 +91,6 @@ def enable(path: str | os.PathLike | None = None, *,
     if reason is not None:
         print(f"asmc: warning: compilation cache off, cannot write {folder}: {reason}", file=sys.stderr)
         return None
-    import jax
-
     jax.config.update("jax_compilation_cache_dir", str(folder))
     jax.config.update("jax_persistent_cache_min_compile_time_secs", float(min_compile_seconds))
     jax.config.update("jax_persistent_cache_min_entry_size_bytes", -1)  # no size floor, no override
@@ -105,8 +109,6 @@ def compile_clock():
     """Seconds this process spends compiling inside the block, as a dict filled while it runs:
     {"trace": s, "lower": s, "compile": s, "total": s} (every program jax builds, from JAX's own monitoring
     events). A repeated run whose programs all come from the cache spends only trace, lower and load time."""
-    import jax
-
     totals = {"trace": 0.0, "lower": 0.0, "compile": 0.0, "total": 0.0}
 
     def listener(event, duration, **_):
@@ -133,8 +135,6 @@ PROGRAMS = "programs"
 def programs_dir() -> Path | None:
     """Where ``cached_program`` keeps traced programs: ``PROGRAMS`` inside the folder JAX's persistent
     compilation cache is using, None when that cache is off (then nothing is kept)."""
-    import jax
-
     folder = jax.config.jax_compilation_cache_dir
     return Path(folder) / PROGRAMS if folder else None
 
@@ -150,10 +150,6 @@ def _source_digest() -> str:
 
 
 def _versions() -> dict:
-    import jax
-    import jaxlib
-    import mujoco
-
     return {"jax": jax.__version__, "jaxlib": jaxlib.__version__, "mujoco": mujoco.__version__}
 
 
@@ -161,8 +157,6 @@ def program_key(identity: dict, leaves, treedef) -> str:
     """The file name of a traced program: SHA-256 of what it was traced from (``identity``: the caller's
     static settings, JSON-serialisable), the package's source, the jax, jaxlib and mujoco versions, and the
     arguments' tree, shapes, dtypes and shardings."""
-    import jax
-
     signature = [(tuple(x.shape), str(x.dtype), str(getattr(x, "sharding", None))) for x in leaves]
     # the tree's text names static NumPy arrays by their address (MJX wraps them): the model's digest in
     # ``identity`` stands for their content
@@ -183,10 +177,6 @@ def cached_program(fn, args, identity: dict, folder: Path | None, log=None):
     """
     if folder is None:
         return fn
-    import jax
-
-    from asmc_jax.io import WriteError, atomic_path
-
     leaves, treedef = jax.tree_util.tree_flatten(args)
     path = Path(folder) / f"{program_key(identity, leaves, treedef)}.jaxexport"
     exported = None

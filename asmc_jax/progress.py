@@ -11,6 +11,8 @@ from __future__ import annotations
 import sys
 import time
 
+from tqdm import tqdm
+
 #: Seconds between two plain progress lines.
 INTERVAL = 10.0
 
@@ -20,8 +22,6 @@ def progress(total: int, desc: str, unit: str = "it", *, initial: int = 0, leave
     """A progress report of ``total`` units (module docstring); ``tqdm_kwargs`` go to tqdm only."""
     stream = sys.stderr
     if _isatty(stream):
-        from tqdm import tqdm
-
         return tqdm(total=total, initial=initial, desc=desc, unit=unit, leave=leave, file=stream, **tqdm_kwargs)
     return PlainProgress(total, desc, unit, initial=initial, interval=interval, stream=stream, leave=leave)
 

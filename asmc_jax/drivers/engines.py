@@ -13,6 +13,7 @@ import numpy as np
 
 from asmc_jax.control.controller import Gains
 from asmc_jax.drivers import mjx, mujoco_c
+from asmc_jax.progress import progress
 from asmc_jax.scenario import plants
 from asmc_jax.scenario.scenarios import Scenario
 from asmc_jax.sim.step import SimConfig
@@ -23,8 +24,6 @@ ENGINES = ("mjx", "mujoco")
 def run_engine(engine: str, mj_model, scenarios: list[Scenario], gains: Gains, sim: SimConfig,
                precision: str = "float64", record: bool = False, log=print):
     """(metrics, series, wall seconds) of the scenarios in one engine, with a progress bar."""
-    from asmc_jax.progress import progress
-
     if engine not in ENGINES:
         raise ValueError(f"engine must be one of {ENGINES}")
     n = len(scenarios)
