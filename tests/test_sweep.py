@@ -86,6 +86,11 @@ def test_resume_refuses_another_config(uninterrupted, capsys):
     assert code == 2 and "made with another configuration" in err and "seed" in err
     code = cli.main(["sweep", "--out", str(uninterrupted)] + ARGS)
     assert code == 2 and "pass --resume" in capsys.readouterr().err
+    # a complete sweep resumes to itself: its summary as it is, nothing written
+    before = {p: p.stat().st_mtime_ns for p in uninterrupted.rglob("*")}
+    assert cli.main(["sweep", "--out", str(uninterrupted), "--resume"] + ARGS) == 0
+    assert "holds a complete run" in capsys.readouterr().err
+    assert {p: p.stat().st_mtime_ns for p in uninterrupted.rglob("*")} == before
 
 
 def test_sharding_over_four_cpu_devices_gives_the_same_results(tmp_path):
@@ -173,7 +178,7 @@ def test_damaged_chunk_is_rerun_and_stale_temporaries_removed(uninterrupted, tmp
     (out / ".summary.json.z3.tmp").write_text("{")
     assert cli.main(["sweep", "--out", str(out), "--resume"] + ARGS) == 0
     err = capsys.readouterr().err
-    assert "chunk_000001.parquet is damaged (unreadable" in err and "running chunk 1 again" in err
+    assert "chunk_000001.parquet is damaged (unreadable" in err and "it is made again" in err
     assert "1 chunk(s) to run" in err and "removed 2 temporary file(s)" in err
     assert (out / "chunks" / "chunk_000002.parquet").stat().st_mtime_ns == kept
     assert not list(out.rglob("*.tmp"))
@@ -197,13 +202,13 @@ def test_folder_of_another_sweep_is_refused_whatever_is_missing(uninterrupted, t
         for resume in ([], ["--resume"]):
             assert cli.main(["sweep", "--out", str(out)] + resume + _seed6()) == 2
             err = capsys.readouterr().err
-            assert f"{names} belongs to another sweep" in err and "refusing to mix results" in err, err
+            assert f"{names} belongs to another run" in err and "refusing to mix results" in err, err
             assert err.count("\n") == 1
         assert sorted(p.name for p in out.rglob("*")) == before
     # The same sweep with sweep.json gone: its chunks prove it; --resume finishes it (no chunk to run).
     out = _copy(uninterrupted, tmp_path / "same", drop=("sweep.json", "summary.json", "results.parquet"))
     assert cli.main(["sweep", "--out", str(out)] + ARGS) == 2
-    assert "already holds this sweep (3 of 3 chunks done); pass --resume" in capsys.readouterr().err
+    assert "already holds a run (3 of 3 chunks done); pass --resume" in capsys.readouterr().err
     assert cli.main(["sweep", "--out", str(out), "--resume"] + ARGS) == 0
     assert "0 chunk(s) to run" in capsys.readouterr().err
     assert json.loads((out / "summary.json").read_text())["fingerprint"] == json.loads(
@@ -228,11 +233,11 @@ def test_damaged_folder_records_are_one_line(uninterrupted, tmp_path, capsys, mo
     out = _copy(uninterrupted, tmp_path / "old", drop=("sweep.json", "summary.json", "results.parquet"))
     c0 = out / "chunks" / "chunk_000000.parquet"
     mc.write_table(c0, mc.read_table(c0))  # as written before chunks recorded their sweep
-    cases.append((out, ["--resume"], "chunk_000000.parquet belongs to another sweep (it records no sweep fingerprint",
+    cases.append((out, ["--resume"], "chunk_000000.parquet belongs to another run (it records no fingerprint",
                   ""))
     out = _copy(uninterrupted, tmp_path / "extra", drop=("sweep.json",))
     (out / "chunks" / "chunk_000003.parquet").write_bytes(b"")
-    cases.append((out, ["--resume"], "chunk_000003.parquet is not a chunk of this sweep (3 chunks of 8", ""))
+    cases.append((out, ["--resume"], "chunk_000003.parquet belongs to another run (not one of this sweep's 3 chunks of 8", ""))
     for out, extra, first, second in cases:
         assert cli.main(["sweep", "--out", str(out)] + extra + ARGS) == 2
         err = capsys.readouterr().err
@@ -259,11 +264,11 @@ def test_a_start_that_stopped_before_its_first_chunk_does_not_block(tmp_path):
 
     write_json_atomic(tmp_path / "sweep.json", spec.manifest())
     logs = []
-    assert mc._check_folder(tmp_path, spec, False, logs.append) == [0, 1]
+    assert mc._check_folder(tmp_path, spec, False, logs.append) == ([0, 1], False)
     assert "no results (a start that stopped before its first chunk); starting it" in logs[0]
-    assert mc._check_folder(tmp_path, spec, True, logs.append) == [0, 1]
+    assert mc._check_folder(tmp_path, spec, True, logs.append) == ([0, 1], False)
     other = mc.SweepSpec(**{**spec.to_json(), "seed": 2})
-    with pytest.raises(mc.InputError, match=r"holds another sweep \(its sweep.json differs in \['seed'\]\)"):
+    with pytest.raises(mc.InputError, match=r"sweep.json belongs to another run \(made with another configuration: differs in seed\)"):
         mc._check_folder(tmp_path, other, False)
     assert spec.fingerprint() != other.fingerprint()
 
