@@ -1,7 +1,7 @@
 """The tuning loss and its gradient, over a batch of scenarios rolled out in MJX.
 
 The gains are tuned as theta = log(gains), shape (4, 3) for "asmc", (7, 3) for "basmc", (3, 3) for "smc" (``asmc_jax.tuning.space``;
-the rollout's controller follows theta's rows). Loss over a batch of scenarios i = 1..N (per-scenario terms t_i,k from the rollout's
+the law is ``spec.controller``). Loss over a batch of scenarios i = 1..N (per-scenario terms t_i,k from the rollout's
 ``metrics.Accumulator``: k = ise_p, tau_sq, tau_tv), with one of two per-scenario transforms:
 
     "linear":  l_i = w_e ise_p,i / ref_e + w_tau tau_sq,i / ref_tau + w_c tau_tv,i / ref_c
@@ -80,6 +80,7 @@ from asmc_jax.drivers.mjx import MJXDriver, batched_rollout
 from asmc_jax.errors import InputError
 from asmc_jax.scenario import plants
 from asmc_jax.scenario.scenarios import Scenario
+from asmc_jax.sim import demand
 from asmc_jax.sim.metrics import safe_norm
 from asmc_jax.sim.scan import chunk_length
 from asmc_jax.sim.step import Params, RefSample, SimConfig
@@ -341,8 +342,6 @@ def make_loss_data(mj_model, scenarios: list[Scenario], spec: LossSpec, dtype, w
     host = driver.host_plants(plants.plant_batch(mj_model, scenarios, jnp.dtype(dtype)), n)
     feasible = np.ones(n)
     if spec.lost_weight > 0:
-        from asmc_jax.sim import demand
-
         feasible = demand.demand(mj_model, scenarios, spec.sim)["feasible"].astype(np.float64)
     rep = lambda x: driver.replicate(jnp.asarray(x, dtype))
     return LossData(model=driver.model, plant=driver.put_plants(host), nominal=driver.nominal, ref=driver.ref,
