@@ -8,7 +8,7 @@ import pytest
 from PIL import Image
 
 from asmc_jax import cli
-from asmc_jax.experiments import animate
+from asmc_jax.plots import animate
 from asmc_jax.model import robot
 
 

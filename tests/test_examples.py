@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from asmc_jax import data
-from asmc_jax.control import controller
+from asmc_jax.control import gains as gm
 from asmc_jax.drivers import mjx
 from asmc_jax.scenario import plants
 from asmc_jax.scenario.scenarios import Scenario
@@ -32,7 +32,7 @@ def test_elbow_margin_against_a_direct_run(mj_model):
     lam2, table, margins = ex.elbow_margin(2, 1.2, controllers=("asmc",), profiles=("ideal",), tol=1e-3)
     np.testing.assert_allclose(lam2, [0.2, 1.0])
     runs = [Scenario(name=f"lam2_{x}", lam=(1.0, x, 1.0), profile="ideal", seed=0) for x in (0.2, 1.0)]
-    direct, _ = mjx.simulate(mj_model, plants.plant_batch(mj_model, runs), controller.default_gains("asmc"),
+    direct, _ = mjx.simulate(mj_model, plants.plant_batch(mj_model, runs), gm.default_gains("asmc"),
                              SimConfig(horizon=1.2), chunk_seconds=0.4)
     ep = direct["ep_max_after_1s"]
     assert not direct["diverged"].any() and ep[0] > 2e-3 and ep[1] < 0.5e-3, ep  # clear of the 1 mm line
@@ -56,9 +56,9 @@ def test_tune_from_script_changes_the_packaged_config(tmp_path, monkeypatch, cap
     ex = _load("tuning/tune_from_script.py")
     seen = {}
 
-    def fake_run(cfg, mj_model, out_dir, figures=True, **kw):
+    def fake_run(cfg, mj_model, out_dir, **kw):
         seen.update(cfg=cfg, out=out_dir, nq=mj_model.nq)
-        gains = controller.paper_gains("tanh").to_json()
+        gains = gm.paper_gains("tanh").to_json()
         return {"outcome": "finished", "history": [{}], "final_gains": gains}
 
     monkeypatch.setattr(ex.gradient, "run", fake_run)

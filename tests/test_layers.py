@@ -163,3 +163,28 @@ def test_imports_run_one_way():
                     bad.append(f"{module}:{node.lineno} ({unit or 'helpers'}) imports {name} ({other or 'helpers'})")
                     break  # one line per import statement
     assert not bad, "imports against the layer order:\n" + "\n".join(bad)
+
+
+def test_applications_never_import_the_figures():
+    """experiments and tuning return results; the commands draw the figures from them. Not even an import
+    inside a function reaches asmc_jax.plots from there (deferring it would hide the data flowing upwards)."""
+    bad = []
+    for path, module, is_package in _modules():
+        if _unit(module) not in ("experiments", "tuning"):
+            continue
+        for node in _imports(_tree(path)):
+            if any(name == "asmc_jax.plots" or name.startswith("asmc_jax.plots.")
+                   for name in _imported(node, module, is_package)):
+                bad.append(f"{module}:{node.lineno}")
+    assert not bad, f"experiments or tuning import asmc_jax.plots: {bad}"
+
+
+def test_figures_never_import_the_commands():
+    bad = []
+    for path, module, is_package in _modules():
+        if _unit(module) != "plots":
+            continue
+        for node in _imports(_tree(path)):
+            if any(name.startswith(("asmc_jax.commands", "asmc_jax.cli")) for name in _imported(node, module, is_package)):
+                bad.append(f"{module}:{node.lineno}")
+    assert not bad, f"plots import the command layer: {bad}"

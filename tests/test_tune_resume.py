@@ -22,12 +22,13 @@ import pytest
 
 from asmc_jax import tuning as tn
 from asmc_jax.errors import InputError
+from asmc_jax.plots import tuning as tuning_plots
 from asmc_jax.run_folder import comparable
 from asmc_jax.tuning import cmaes
 from asmc_jax.tuning import gradient as tune
 
 SAMPLING = {"lam_lo": 0.3, "scale_range": [0.8, 1.2], "friction_range": [0.5, 2.0], "fault_time_range": [0.02, 0.08]}
-QUIET = dict(log=lambda m: None, figures=False)
+QUIET = dict(log=lambda m: None)
 
 
 def _config(**over):
@@ -98,7 +99,7 @@ def fake(monkeypatch):
 
 
 def test_interrupted_fake_run_leaves_a_usable_folder_and_resumes_bitwise(tmp_path, fake):
-    from asmc_jax.control import controller
+    from asmc_jax.control import gains as gm
 
     cfg, problem = fake
     ref = tune.run(cfg, None, tmp_path / "ref", problem=problem(), **QUIET)
@@ -114,8 +115,8 @@ def test_interrupted_fake_run_leaves_a_usable_folder_and_resumes_bitwise(tmp_pat
     assert rec["outcome"] == "interrupted" and rec["stopped_at_iteration"] == 2
     assert [h["iteration"] for h in rec["history"]] == [0, 1]
     assert _strip(rec)["history"] == _strip(ref)["history"][:2]
-    controller.load_gains(str(out / "gains.json"))
-    controller.load_gains(str(out / "last_gains.json"))
+    gm.load_gains(str(out / "gains.json"))
+    gm.load_gains(str(out / "last_gains.json"))
     assert (out / tune.CHECKPOINT).is_file()
     with pytest.raises(InputError, match="already holds a run"):
         tune.run(cfg, None, out, problem=problem(), **QUIET)
@@ -166,7 +167,8 @@ def test_nonfinite_first_loss_with_figures(tmp_path, monkeypatch):
     cfg = _config()
     prob = tune.Problem(cfg, tn.LossSpec.from_config(cfg), jnp.float32, None, None,
                         tn.theta_from_gains(cfg.initial_gains), cfg.space(), np.ones(3), [], [])
-    rec = tune.run(cfg, None, tmp_path, log=lambda m: None, problem=prob, figures=True)
+    rec = tune.run(cfg, None, tmp_path, log=lambda m: None, problem=prob)
+    tuning_plots.loss_figure(rec, tmp_path / "loss.png")  # what asmc tune draws from the record
     assert rec["outcome"] == "non-finite" and rec["best"] is None
     assert _read(tmp_path / "gains.json") == _read(tmp_path / "last_gains.json")
     for k in ("b", "h", "psi", "sigma"):  # the initial gains (through float32)
@@ -232,7 +234,7 @@ def test_cli_refuses_folders_before_compiling(tmp_path, capsys):
 
 def test_mjx_cmaes_interrupted_and_resumed_is_bitwise_the_uninterrupted_run(mj_model, tmp_path):
     cfg = _config()
-    kw = dict(generations=4, popsize=4, log=lambda m: None, figures=False)
+    kw = dict(generations=4, popsize=4, log=lambda m: None)
     ref = cmaes.run(cfg, mj_model, tmp_path / "ref", **kw)
     assert ref["outcome"] == "finished" and len(ref["generations"]) == 4
     out = tmp_path / "cut"

@@ -222,7 +222,7 @@ def test_nonfinite_loss_stops_with_the_last_good_gains(tmp_path, monkeypatch):
     monkeypatch.setattr(tune, "train_step", fake_step)
     monkeypatch.setattr(tune, "eval_fn", lambda theta, data, spec: {"loss": jnp.asarray(1.0), "bad": np.zeros(2, bool)})
     prob = tune.Problem(cfg, tn.LossSpec.from_config(cfg), jnp.float32, None, None, theta0, space, np.ones(3), [], [])
-    rec = tune.run(cfg, None, tmp_path, log=lambda m: None, problem=prob, figures=False)
+    rec = tune.run(cfg, None, tmp_path, log=lambda m: None, problem=prob)
     assert rec["outcome"] == "non-finite" and rec["stopped_at_iteration"] == 3
     saved = json.loads((tmp_path / "gains.json").read_text())
     np.testing.assert_allclose(np.log(saved["b"]), theta0[0] + 0.02, rtol=1e-6)  # iteration 2's gains
@@ -247,7 +247,7 @@ def test_nonfinite_loss_at_iteration_0_keeps_the_initial_gains(tmp_path, monkeyp
     monkeypatch.setattr(tune, "eval_fn", lambda theta, data, spec: {"loss": jnp.asarray(1.0), "bad": np.zeros(2, bool)})
     prob = tune.Problem(cfg, tn.LossSpec.from_config(cfg), jnp.float32, None, None, theta0, space, np.ones(3), [], [])
     lines = []
-    rec = tune.run(cfg, None, tmp_path, log=lines.append, problem=prob, figures=False)
+    rec = tune.run(cfg, None, tmp_path, log=lines.append, problem=prob)
     assert calls == [0]
     assert rec["outcome"] == "non-finite" and rec["stopped_at_iteration"] == 0
     saved = json.loads((tmp_path / "gains.json").read_text())
@@ -265,15 +265,16 @@ def test_nonfinite_loss_at_iteration_0_keeps_the_initial_gains(tmp_path, monkeyp
 
 @pytest.fixture(scope="module")
 def tiny(mj_model, tmp_path_factory):
+    from asmc_jax.plots import tuning as tuning_plots
     from asmc_jax.tuning import gradient as tune
 
     with jax.enable_x64(True):
         cfg = _tiny_config()
         prob = tune.prepare(cfg, mj_model, log=lambda m: None)
         out = tmp_path_factory.mktemp("tune")
-        a = tune.run(cfg, mj_model, out / "a", log=lambda m: None, problem=prob, figures=False)
-        b = tune.run(cfg, mj_model, out / "b", log=lambda m: None, problem=tune.prepare(cfg, mj_model, log=lambda m: None),
-                     figures=True)
+        a = tune.run(cfg, mj_model, out / "a", log=lambda m: None, problem=prob)
+        b = tune.run(cfg, mj_model, out / "b", log=lambda m: None, problem=tune.prepare(cfg, mj_model, log=lambda m: None))
+        tuning_plots.loss_figure(b, out / "b" / "loss.png")  # what asmc tune draws from the record
         yield cfg, prob, a, b, out
 
 
@@ -328,7 +329,8 @@ def test_heldout_report_tables_and_figure(tmp_path, monkeypatch):
     """tune-report's bookkeeping on a stand-in engine (closed-form metrics, no simulation): rows labelled by
     gains set and saturation, medians over non-diverged runs, ratios to the paper's, the targets."""
     import asmc_jax.drivers.engines
-    from asmc_jax.control.controller import make_gains
+    from asmc_jax.control.gains import make_gains
+    from asmc_jax.plots import tuning as tuning_plots
     from asmc_jax.tuning import report
 
     def fake_engine(engine, mj_model, scen, gains, sim, log=print):
@@ -345,11 +347,12 @@ def test_heldout_report_tables_and_figure(tmp_path, monkeypatch):
     monkeypatch.setattr(asmc_jax.drivers.engines, "run_engine", fake_engine)
     monkeypatch.setattr(asmc_jax.sim.demand, "demand", lambda m, scen, sim: {
         "demand_ratio": np.array([0.5, 1.2, 0.9, 2.0]), "feasible": np.array([True, False, True, False])})
-    from asmc_jax.control.controller import default_gains
+    from asmc_jax.control.gains import default_gains
 
     tuned = {"stiff": make_gains(30.0, 0.1, 60.0, 1.0, "tanh"), "soft": make_gains(7.5, 0.1, 60.0, 1.0, "tanh"),
              "bounded": default_gains("basmc")}
     content = report.run(tmp_path, None, tuned, n=4, horizon=0.1, log=lambda m: None)
+    tuning_plots.heldout_figure(content, tmp_path / "heldout.png")  # what asmc tune-report draws from it
     rows = {(r["gains"], r["saturation"]): r for r in content["table"]}
     assert set(rows) == {(g, s) for g in ("paper", "smc", "stiff", "soft", "bounded") for s in ("tanh", "sat")}
     assert rows[("smc", "sat")]["gain_values"]["sigma"] == [5.0, 20.0, 55.0] and rows[("smc", "sat")]["meets_targets"] is None
@@ -428,7 +431,7 @@ def test_asmc_theta_shape_and_values_unchanged():
 
 
 def test_basmc_theta_round_trips_through_load_gains(tmp_path):
-    from asmc_jax.control import controller
+    from asmc_jax.control import gains as gm
 
     cfg = _tiny_config(controller="basmc", initial_gains={**BASMC_PAPER, "leak": [0.01, 0.02, 0.5], "dead_zone": 2e-3, "backcalc": 10.0})
     theta = tn.theta_from_gains(cfg.initial_gains, "basmc")
@@ -436,13 +439,13 @@ def test_basmc_theta_round_trips_through_load_gains(tmp_path):
     g = cfg.space().gains_json(theta)
     assert g["controller"] == "basmc" and g["z_floor"] == [0.0] * 3 and g["tau_max"] == [3.7, 0.92, 0.25] and g["z_max"] == [None] * 3
     (tmp_path / "gains.json").write_text(json.dumps(g))
-    loaded = controller.load_gains(tmp_path / "gains.json", controller="basmc")
-    assert isinstance(loaded, controller.BoundedGains) and loaded.saturation == "tanh"
+    loaded = gm.load_gains(tmp_path / "gains.json", controller="basmc")
+    assert isinstance(loaded, gm.BoundedGains) and loaded.saturation == "tanh"
     np.testing.assert_allclose(loaded.leak, [0.01, 0.02, 0.5], rtol=1e-12)
     np.testing.assert_allclose(tn.theta_from_gains(loaded), theta, rtol=0, atol=1e-12)
     assert loaded.to_json() == g
     traced = cfg.space().gains(jnp.asarray(theta))
-    assert isinstance(traced, controller.BoundedGains)
+    assert isinstance(traced, gm.BoundedGains)
     np.testing.assert_allclose(np.asarray(traced.tau_max), [3.7, 0.92, 0.25], rtol=1e-6)
     # the default start is basmc's defaults
     assert _tiny_config(controller="basmc").initial_gains["leak"] == [0.005] * 3
@@ -479,7 +482,7 @@ def test_heldout_report_takes_bounded_gains(tmp_path, monkeypatch):
     """tune-report runs a basmc gains set under both saturations (``dataclasses.replace``) and records its JSON."""
     import asmc_jax.drivers.engines
     import asmc_jax.sim.demand
-    from asmc_jax.control.controller import BoundedGains, bounded_gains
+    from asmc_jax.control.gains import BoundedGains, bounded_gains
     from asmc_jax.tuning import report
 
     seen = []
@@ -542,17 +545,17 @@ def test_lost_penalty_against_numpy():
 def test_smc_theta_round_trips_through_load_gains(tmp_path):
     """The tuner's SMC space: theta (3, 3) of b, h, sigma from the baseline's defaults, psi held at 0, and
     its gains file read back by load_gains as the same SMC gains."""
-    from asmc_jax.control import controller
+    from asmc_jax.control import gains as gm
 
     cfg = _tiny_config(controller="smc")
     theta = tn.theta_from_gains(cfg.initial_gains, "smc")
-    d = controller.default_gains("smc")
+    d = gm.default_gains("smc")
     np.testing.assert_allclose(np.exp(theta), np.stack([d.b, d.h, d.sigma]), rtol=1e-12)
     g = cfg.space().gains(jnp.asarray(theta))
     assert g.controller == "smc" and np.all(np.asarray(g.psi) == 0)
     path = tmp_path / "smc.json"
     path.write_text(json.dumps(cfg.space().gains_json(theta)))
-    back = controller.load_gains(str(path))
+    back = gm.load_gains(str(path))
     assert back.controller == "smc" and back.saturation == "tanh"
     np.testing.assert_allclose(np.asarray(back.sigma), d.sigma, rtol=1e-12)
 

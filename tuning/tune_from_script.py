@@ -18,7 +18,7 @@ import dataclasses
 from pathlib import Path
 
 from asmc_jax import data, tuning
-from asmc_jax.control.controller import paper_gains
+from asmc_jax.control.gains import paper_gains
 from asmc_jax.model.robot import load_model
 from asmc_jax.tuning import gradient
 
@@ -38,7 +38,7 @@ def main(argv=None) -> int:
     if args.horizon is not None:
         changes["horizon"] = args.horizon
     cfg = dataclasses.replace(cfg, **changes)  # TuneConfig validates again: a bad value fails here, one line
-    record = gradient.run(cfg, load_model(), Path(args.out), figures=False)
+    record = gradient.run(cfg, load_model(), Path(args.out))
     paper = paper_gains("tanh").to_json()
     print(f"{record['outcome']} after {len(record['history'])} evaluations; gains (paper's in brackets):")
     for name in ("b", "h", "psi", "sigma"):

@@ -1,10 +1,9 @@
-"""``asmc animate``: a saved run as a GIF or MP4 (``experiments.animate``), nothing simulated."""
+"""``asmc animate``: a saved run as a GIF or MP4 (``plots.animate``), nothing simulated."""
 
 from __future__ import annotations
 
 from asmc_jax.commands import arguments as a
 from asmc_jax.errors import InputError
-from asmc_jax.experiments import animate
 
 COMMAND = "animate"
 HELP = "a saved run as a GIF or MP4: the arm from above following the path, with a clock and the fault"
@@ -34,6 +33,8 @@ def add_arguments(parser) -> None:
 
 
 def main(args) -> int:
+    from asmc_jax.plots import animate  # deferred: matplotlib loads in ~1 s, only when a figure is drawn
+
     try:
         animate.animate(args.run, args.out, fps=args.fps, speed=args.speed, dpi=args.dpi, renderer=args.renderer,
                         log=a.log)

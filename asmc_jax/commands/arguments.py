@@ -18,7 +18,7 @@ import sys
 from pathlib import Path
 
 from asmc_jax import data, tuning
-from asmc_jax.control import controller
+from asmc_jax.control import gains as gm
 from asmc_jax.errors import InputError
 from asmc_jax.scenario import interface, scenarios
 from asmc_jax.sim import physics
@@ -156,7 +156,7 @@ def add_profile(p, what: str = "scenario") -> None:
 
 
 def add_controller(p) -> None:
-    p.add_argument("--controller", choices=tuple(controller.CONTROLLERS), default=None,
+    p.add_argument("--controller", choices=tuple(gm.LAWS), default=None,
                    help="the controller; without it the one the gains file names (asmc for paper); with "
                         "--gains paper, that controller's standard gains")
 
@@ -218,8 +218,8 @@ def sampling_from_args(args):
 
 
 def gains_from_args(args):
-    """``--gains`` (and ``--controller`` where the command has it) through ``controller.load_gains``."""
-    return controller.load_gains(args.gains, controller=getattr(args, "controller", None))
+    """``--gains`` (and ``--controller`` where the command has it) through ``gains.load_gains``."""
+    return gm.load_gains(args.gains, controller=getattr(args, "controller", None))
 
 
 def with_profile(cases, profile):
@@ -247,3 +247,14 @@ def tune_config(args, command: str):
 def command_line() -> str:
     """The command as typed, for the records of tuning runs."""
     return " ".join(["asmc"] + sys.argv[1:])
+
+
+def file_identity(path):
+    """The identity of the file at ``path`` (None where there is none). Every result file is written atomically,
+    so a call that writes it gives it a new identity: a command draws the figures and says what it wrote only for
+    results its own call wrote, not after a ``--resume`` that found the run complete and wrote nothing."""
+    try:
+        st = Path(path).stat()
+    except FileNotFoundError:
+        return None
+    return st.st_dev, st.st_ino, st.st_mtime_ns

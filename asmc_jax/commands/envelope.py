@@ -5,7 +5,7 @@ from __future__ import annotations
 from pathlib import Path
 
 from asmc_jax.commands import arguments as a
-from asmc_jax.control.controller import CONTROLLERS
+from asmc_jax.control.gains import LAWS
 from asmc_jax.experiments import envelope
 from asmc_jax.model import robot
 
@@ -26,8 +26,8 @@ def add_arguments(parser) -> None:
     a.add_out(parser, COMMAND, "results.npz, summary.json, envelope.png, run.json")
     parser.add_argument("--n", type=int, default=256, help="number of sampled scenarios")
     a.add_seed(parser, 0)
-    parser.add_argument("--controllers", nargs="+", choices=tuple(CONTROLLERS), default=list(CONTROLLERS),
-                        metavar="NAME", help=f"controllers, each one of {', '.join(CONTROLLERS)}")
+    parser.add_argument("--controllers", nargs="+", choices=tuple(LAWS), default=list(LAWS),
+                        metavar="NAME", help=f"controllers, each one of {', '.join(LAWS)}")
     parser.add_argument("--profiles", nargs="+", choices=a.profile_names(), default=list(a.profile_names()),
                         metavar="NAME", help=f"interface profiles, each one of {', '.join(a.profile_names())}")
     parser.add_argument("--chunk-size", type=int, default=None, metavar="K",
@@ -45,7 +45,15 @@ def main(args) -> int:
     profiles = list(dict.fromkeys(args.profiles))
     sim = a.sim_from_args(args)
     model = robot.load_model(args.model)
-    envelope.envelope(Path(args.out), model, args.n, args.seed, a.sampling_from_args(args), sim, names, profiles,
+    out = Path(args.out)
+    before = a.file_identity(out / "summary.json")
+    envelope.envelope(out, model, args.n, args.seed, a.sampling_from_args(args), sim, names, profiles,
                       chunk_size=args.chunk_size, precision=args.precision, resume=args.resume,
                       log=a.log)
+    if a.file_identity(out / "summary.json") == before:  # a complete run, returned as it is
+        return 0
+    from asmc_jax.plots import sweep as sweep_plots  # deferred: matplotlib loads in ~1 s, only when a figure is drawn
+
+    sweep_plots.envelope_figure(out / "results.npz", out / "envelope.png")
+    a.log(f"wrote {out}/results.npz, summary.json, envelope.png")
     return 0

@@ -1,13 +1,14 @@
-"""``asmc figures``: the committed figures of docs/figures from the runs behind them (``experiments.figures``)."""
+"""``asmc figures``: the committed figures of docs/figures from the runs behind them (``plots.docs_figures``)."""
 
 from __future__ import annotations
 
 from pathlib import Path
 
 from asmc_jax.commands import arguments as a
-from asmc_jax.control.controller import paper_gains
+from asmc_jax.commands.reproduce import log_written
+from asmc_jax.control.gains import paper_gains
 from asmc_jax.errors import InputError
-from asmc_jax.experiments import figures, reproduce
+from asmc_jax.experiments import reproduce
 from asmc_jax.model import robot
 from asmc_jax.scenario import scenarios
 from asmc_jax.sim.step import SimConfig
@@ -52,11 +53,14 @@ def main(args) -> int:
               "cmaes": args.cmaes}
     if source is None and all(v is None for v in others.values()):
         a.log(f"figures: no --from; running asmc reproduce --realistic into {args.work}")
-        reproduce.reproduce(Path(args.work), robot.load_model(), scenarios.load_scenarios("paper"), paper_gains("sat"),
-                            SimConfig(), figures=False, log=a.log, profile="realistic")
+        content = reproduce.reproduce(Path(args.work), robot.load_model(), scenarios.load_scenarios("paper"),
+                                      paper_gains("sat"), SimConfig(), log=a.log, profile="realistic")
+        log_written(Path(args.work), content, figures=False)
         source = args.work
+    from asmc_jax.plots import docs_figures  # deferred: matplotlib loads in ~1 s, only when a figure is drawn
+
     try:
-        figures.figures(Path(args.out), None if source is None else Path(source), log=a.log, **others)
+        docs_figures.figures(Path(args.out), None if source is None else Path(source), log=a.log, **others)
     except ValueError as exc:
         raise InputError(f"figures: {exc}") from None
     return 0

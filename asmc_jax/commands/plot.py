@@ -1,10 +1,9 @@
-"""``asmc plot``: every per-run figure of saved time series (``experiments.plot``), nothing simulated."""
+"""``asmc plot``: every per-run figure of saved time series (``plots.saved``), nothing simulated."""
 
 from __future__ import annotations
 
 from asmc_jax.commands import arguments as a
 from asmc_jax.errors import InputError
-from asmc_jax.experiments import plot
 
 COMMAND = "plot"
 HELP = "every per-run figure of saved time series (reproduce, validate --save-series): no re-simulation"
@@ -32,8 +31,10 @@ def add_arguments(parser) -> None:
 
 
 def main(args) -> int:
+    from asmc_jax.plots import saved  # deferred: matplotlib loads in ~1 s, only when a figure is drawn
+
     try:
-        plot.plot(args.runs, args.out, log=a.log, gains=None if args.gains is None else a.gains_from_args(args))
+        saved.plot(args.runs, args.out, log=a.log, gains=None if args.gains is None else a.gains_from_args(args))
     except ValueError as exc:
         raise InputError(f"plot: {exc}") from None
     return 0

@@ -41,6 +41,18 @@ def main(args) -> int:
     cases = scenarios.load_scenarios(args.scenarios)
     gains = a.gains_from_args(args)
     sim = a.resolve_sim(args, sim, cases)
-    reproduce.reproduce(Path(args.out), model, cases, gains, sim, figures=not args.no_figures, log=a.log,
-                        precision=args.precision, profile="realistic" if args.realistic else None)
+    out = Path(args.out)
+    content = reproduce.reproduce(out, model, cases, gains, sim, log=a.log, precision=args.precision,
+                                  profile="realistic" if args.realistic else None)
+    if not args.no_figures:
+        from asmc_jax.plots import reproduce as reproduce_plots  # deferred: matplotlib loads in ~1 s, only when a figure is drawn
+
+        reproduce_plots.draw_figures(out, log=a.log)
+    log_written(out, content, figures=not args.no_figures)
     return 0
+
+
+def log_written(out: Path, content: dict, figures: bool) -> None:
+    """The last line of a reproduction: what it wrote into ``out`` (``content``: its metrics.json)."""
+    n_series = len(content["scenarios"]) * len({r["engine"] for r in content["runs"]})
+    a.log(f"wrote {out}/metrics.json, report.md, {n_series} time series" + (", figures/" if figures else ""))

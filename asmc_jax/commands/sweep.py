@@ -80,6 +80,18 @@ def main(args) -> int:
                            gains=gains.to_json(), sim=sim.to_json(), chunk_size=int(chunk), precision=args.precision,
                            model_sha256=sweep.file_sha256(model_path), format=args.format,
                            profile=args.profile or "ideal")
-    sweep.run_sweep(Path(args.out), spec, model, gains, sim, from_file, resume=args.resume,
-                    figures=not args.no_figures, log=a.log)
+    out = Path(args.out)
+    before = a.file_identity(out / "summary.json")
+    summary = sweep.run_sweep(out, spec, model, gains, sim, from_file, resume=args.resume, log=a.log)
+    if a.file_identity(out / "summary.json") == before:  # a complete run, returned as it is
+        return 0
+    if not args.no_figures:
+        from asmc_jax.plots import sweep as sweep_plots  # deferred: matplotlib loads in ~1 s, only when a figure is drawn
+
+        sweep_plots.sweep_figures(sweep.figure_columns(out, spec.format), out / "figures")
+    ep = summary["metrics"]["ep_max_after_1s"]
+    tail = ", ".join(f"{v} {k.replace('_', ' ')}" for k, v in summary["counts"].items() if k != "diverged")
+    a.log(f"sweep: {summary['n']} scenarios, {summary['diverged']} diverged" + (f", {tail}" if tail else "")
+          + f"; ep_max_after_1s p50 {ep.get('p50', float('nan')):.3g} m, p99 {ep.get('p99', float('nan')):.3g} m; "
+          f"wrote {out}/results.{spec.format}, summary.json" + ("" if args.no_figures else ", figures/"))
     return 0

@@ -54,7 +54,17 @@ def main(args) -> int:
     if args.estimate_memory:
         print(json.dumps(gradient.memory_estimate(cfg, model)))
         return 0
-    gradient.run(cfg, model, Path(args.out), log=a.log, command=a.command_line(), figures=not args.no_figures,
-                 max_seconds=None if args.max_minutes is None else 60 * args.max_minutes, resume=args.resume,
-                 checkpoint_every=args.checkpoint_every)
+    out = Path(args.out)
+    before = a.file_identity(out / "history.json")
+    record = gradient.run(cfg, model, out, log=a.log, command=a.command_line(),
+                          max_seconds=None if args.max_minutes is None else 60 * args.max_minutes,
+                          resume=args.resume, checkpoint_every=args.checkpoint_every)
+    if a.file_identity(out / "history.json") == before:  # a complete run, returned as it is
+        return 0
+    if not args.no_figures:
+        from asmc_jax.plots import tuning as tuning_plots  # deferred: matplotlib loads in ~1 s, only when a figure is drawn
+
+        tuning_plots.loss_figure(record, out / "loss.png")
+    a.log(f"wrote {out}/gains.json, last_gains.json, history.json, {gradient.CHECKPOINT}"
+          + ("" if args.no_figures else ", loss.png"))
     return 0

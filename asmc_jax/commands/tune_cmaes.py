@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 from asmc_jax.commands import arguments as a
@@ -55,7 +56,19 @@ def main(args) -> int:
     cmaes.folder(Path(args.out), cfg, args.generations, args.popsize, args.sigma0).checkpointed("cmaes.json",
                                                                                                  args.resume)
     model = robot.load_model(args.model)
-    cmaes.run(cfg, model, Path(args.out), args.generations, args.popsize, args.sigma0,
-              compare=Path(args.compare) if args.compare else None, log=a.log, command=a.command_line(),
-              resume=args.resume, checkpoint_every=args.checkpoint_every)
+    out, compare = Path(args.out), Path(args.compare) if args.compare else None
+    before = a.file_identity(out / "cmaes.json")
+    record = cmaes.run(cfg, model, out, args.generations, args.popsize, args.sigma0, compare=compare, log=a.log,
+                       command=a.command_line(), resume=args.resume, checkpoint_every=args.checkpoint_every)
+    if a.file_identity(out / "cmaes.json") == before:  # a complete run, returned as it is
+        return 0
+    from asmc_jax.plots import tuning as tuning_plots  # deferred: matplotlib loads in ~1 s, only when a figure is drawn
+
+    grad = None if compare is None else json.loads((compare / "history.json").read_text())
+    tuning_plots.curve_figure(record, grad, out / "loss_vs_rollouts.png")
+    sel = record["selected"]
+    a.log(f"cma-es: best loss {record['final_best_loss']:.4g} (validation {record['final_val_loss']:.4g}) after "
+          f"{record['generations'][-1]['rollouts']} rollouts; gains.json: generation {sel['generation']}'s best "
+          f"(training {sel['train_loss']:.4g}, validation {sel['val_loss']:.4g}, the lowest validation loss); "
+          f"wrote {out}/cmaes.json, gains.json, {gradient.CHECKPOINT}, loss_vs_rollouts.png")
     return 0

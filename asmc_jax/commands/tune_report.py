@@ -50,6 +50,11 @@ def main(args) -> int:
     SimConfig.check_steps(args.horizon, SimConfig.control_period, "tune-report")
     gains = report.gains_sets(args.gains)
     model = robot.load_model(args.model)
-    report.run(Path(args.out), model, gains, n=args.n, seed=args.seed, profile=args.profile, horizon=args.horizon,
-               log=a.log)
+    out = Path(args.out)
+    content = report.run(out, model, gains, n=args.n, seed=args.seed, profile=args.profile, horizon=args.horizon,
+                         log=a.log)
+    from asmc_jax.plots import tuning as tuning_plots  # deferred: matplotlib loads in ~1 s, only when a figure is drawn
+
+    tuning_plots.heldout_figure(content, out / "heldout.png")
+    a.log(f"wrote {out}/report.md, report.json, heldout.png")
     return 0

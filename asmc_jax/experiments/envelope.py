@@ -1,17 +1,18 @@
 """``asmc envelope``: the fault-tolerance envelope of ASMC, SMC and CTC side by side, ideal and realistic.
 
 The same ``n`` sampled scenarios (``scenarios.sample`` from the seed, each with its own noise seed) run
-under every controller's default gains (``controller.default_gains``) and every interface profile, in
+under every controller's default gains (``gains.default_gains``) and every interface profile, in
 MJX through the driver (``MJXDriver.submit``): one compiled rollout per controller, the profiles of the same scenarios in
 one batch (ideal rows run the interface's identity stages). Output folder:
 
   results.npz        per run: controller, profile, index, lambda1..3, lam_min, every metric, diverged
   summary.json       per (controller, profile): binned p50 / p90 of ep_max_after_1s against min(lambda),
                      overall p50 / p90 / max, the divergence count
-  envelope.png       ep_max_after_1s against min(lambda), one curve per controller, ideal | realistic
   run.json           the run's fingerprint (``folder``), written first: a folder holding another run, or
                      another command's, is refused, naming the field; one holding this run is refused
                      without ``resume``, and returned as it is with it once complete
+
+``asmc envelope`` then draws envelope.png from results.npz (``asmc_jax.plots.sweep.envelope_figure``).
 """
 
 from __future__ import annotations
@@ -23,7 +24,7 @@ from pathlib import Path
 import jax
 import numpy as np
 
-from asmc_jax.control import controller
+from asmc_jax.control import gains as gm
 from asmc_jax.drivers.mjx import DTYPES, MJXDriver, auto_chunk_size
 from asmc_jax.io import write_json_atomic, write_npz_atomic
 from asmc_jax.progress import progress
@@ -57,14 +58,14 @@ def folder(out_dir, n: int, seed: int, sampling, sim, controllers, profiles, chu
     return Run(out_dir, "envelope", {
         "n": n, "seed": seed, "sampling": dataclasses.asdict(sampling), "sim": sim.to_json(),
         "controllers": list(controllers), "profiles": list(profiles), "chunk_size": chunk_size, "precision": precision,
-        "gains": {name: controller.default_gains(name).to_json() for name in controllers},
+        "gains": {name: gm.default_gains(name).to_json() for name in controllers},
         "results_version": mt.RESULTS_VERSION})
 
 
 def envelope(out_dir: Path, mj_model, n: int, seed: int, sampling, sim, controllers, profiles, chunk_size=None,
              precision: str = "float32", resume: bool = False, log=lambda msg: None) -> dict:
-    """Run every controller on the same scenarios under every profile; write results.npz, summary.json and
-    envelope.png into ``out_dir``; return the summary. ``resume``: a complete run of the same fingerprint
+    """Run every controller on the same scenarios under every profile; write results.npz and summary.json
+    into ``out_dir``; return the summary. ``resume``: a complete run of the same fingerprint
     (``folder``) in ``out_dir`` is returned as it is (an incomplete one is run again)."""
     out_dir = Path(out_dir)
     run_folder = folder(out_dir, n, seed, sampling, sim, controllers, profiles, chunk_size, precision)
@@ -94,7 +95,7 @@ def envelope(out_dir: Path, mj_model, n: int, seed: int, sampling, sim, controll
     with jax.enable_x64(precision == "float64"), progress(total * len(controllers), "envelope", "run") as bar:
         driver = MJXDriver(mj_model, sim, dtype=dtype, delay_buffer=delay)
         for name in controllers:
-            gains = controller.default_gains(name)
+            gains = gm.default_gains(name)
             for start in range(0, total, k):
                 chunk = runs[start:start + k]
                 res = driver.submit(plants.plant_batch(mj_model, chunk, np.dtype(precision)), gains, k).result()
@@ -118,7 +119,7 @@ def envelope(out_dir: Path, mj_model, n: int, seed: int, sampling, sim, controll
                "horizon_s": sim.horizon}
     lo = float(min(sampling.lam_lo, table["lam_min"].min()))
     for name in controllers:
-        summary["controllers"][name] = {"gains": controller.default_gains(name).to_json(), "profiles": {}}
+        summary["controllers"][name] = {"gains": gm.default_gains(name).to_json(), "profiles": {}}
         for prof in profiles:
             sel = (table["controller"] == name) & (table["profile"] == prof)
             ep, div = table["ep_max_after_1s"][sel], table["diverged"][sel]
@@ -134,9 +135,4 @@ def envelope(out_dir: Path, mj_model, n: int, seed: int, sampling, sim, controll
                 f"p90 {entry.get('p90', float('nan')):.3g} m, {entry['lost']} lost, {entry['not_recovered']} not "
                 f"recovered, {entry['infeasible']} infeasible, {entry['diverged']} diverged")
     write_json_atomic(out_dir / "summary.json", summary)
-    # deferred: matplotlib (heavy), and the figures sit above the experiments layer
-    from asmc_jax.plots import sweep as sweep_plots
-
-    sweep_plots.envelope_figure(out_dir / "results.npz", out_dir / "envelope.png")
-    log(f"wrote {out_dir}/results.npz, summary.json, envelope.png")
     return summary

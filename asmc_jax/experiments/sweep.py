@@ -13,7 +13,8 @@ sharded over all visible devices). Output folder:
   resources.json           wall time of the run (compilation included), scenarios/s, seconds per chunk (the
                            first includes compilation), seconds spent compiling (trace, lower, XLA compile or
                            cache load: ``compile_cache.compile_clock``), peak host RSS and peak device memory
-  figures/*.png            distribution of ep_max_after_1s, the fault-tolerance envelope, metrics vs fault_time
+  figures/*.png            drawn by ``asmc sweep`` (``asmc_jax.plots.sweep.sweep_figures`` of ``figure_columns``):
+                           distribution of ep_max_after_1s, the fault-tolerance envelope, metrics vs fault_time
 
 A killed sweep loses at most the chunk in flight; ``--resume`` runs only the missing chunks. Every chunk
 has the same shape and its scenarios depend only on (seed, index), so an interrupted and resumed sweep
@@ -144,8 +145,8 @@ def write_table(path: Path, cols: dict[str, np.ndarray], meta: dict | None = Non
             arrays[META_KEY] = np.array(json.dumps(meta))
         write_npz_atomic(path, **arrays)
         return
-    import pyarrow as pa  # optional: the npz format needs none
-    import pyarrow.parquet as pq
+    import pyarrow as pa  # deferred: optional, the npz format needs none
+    import pyarrow.parquet as pq  # deferred: optional, the npz format needs none
 
     table = pa.table({k: pa.array(list(v) if v.dtype == object else v) for k, v in cols.items()})
     if meta is not None:
@@ -164,7 +165,7 @@ def read_table(path: Path, with_meta: bool = False, columns=None):
             if META_KEY in z.files:
                 meta = json.loads(str(z[META_KEY][()]))
     else:
-        import pyarrow.parquet as pq
+        import pyarrow.parquet as pq  # deferred: optional, the npz format needs none
 
         table = pq.read_table(path, columns=None if columns is None else list(columns))
         cols = {name: table.column(name).to_numpy(zero_copy_only=False) for name in table.column_names}
@@ -177,7 +178,7 @@ def table_meta(path: Path):
     """The ``META_KEY`` record of a results table, read without its columns where the format allows."""
     if path.suffix == ".npz":
         return read_table(path, with_meta=True)[1]
-    import pyarrow.parquet as pq
+    import pyarrow.parquet as pq  # deferred: optional, the npz format needs none
 
     raw = (pq.read_schema(path).metadata or {}).get(META_KEY.encode())
     return json.loads(raw) if raw is not None else None
@@ -339,7 +340,7 @@ def _check_folder(out_dir: Path, spec: SweepSpec, resume: bool, log=lambda msg: 
 
 
 def run_sweep(out_dir: Path, spec: SweepSpec, mj_model, gains, sim, scenarios_from_file=None, resume: bool = False,
-              figures: bool = True, log=lambda msg: None, stop_after_chunks: int | None = None) -> dict | None:
+              log=lambda msg: None, stop_after_chunks: int | None = None) -> dict | None:
     """Run (or resume) a sweep; returns the summary, or None when stopped early by ``stop_after_chunks``."""
     out_dir = Path(out_dir)
     todo, complete = _check_folder(out_dir, spec, resume, log)
@@ -401,7 +402,7 @@ def run_sweep(out_dir: Path, spec: SweepSpec, mj_model, gains, sim, scenarios_fr
             log(f"sweep: ran {spec.n - done_count} scenarios in {run_s:.1f} s ({resources['scenarios_per_s']:,.0f}/s, "
                 f"compilation included: {compiling['total']:.1f} s); peak host RSS "
                 f"{resources['peak_host_rss_bytes'] / 2**20:,.0f} MiB")
-    return finish(out_dir, n_chunks, figures, log, spec.format, fingerprint=fp)
+    return finish(out_dir, n_chunks, spec.format, fingerprint=fp)
 
 
 def resumed_chunk_size(out_dir: Path) -> int | None:
@@ -438,9 +439,8 @@ def peak_memory(devices) -> dict:
     return out
 
 
-def finish(out_dir: Path, n_chunks: int, figures: bool, log=lambda msg: None, fmt: str = "parquet",
-           fingerprint: str | None = None) -> dict:
-    """results.<fmt>, summary.json (both with the sweep's ``fingerprint``) and the figures, from the chunks.
+def finish(out_dir: Path, n_chunks: int, fmt: str = "parquet", fingerprint: str | None = None) -> dict:
+    """results.<fmt> and summary.json (both with the sweep's ``fingerprint``) from the chunks; returns the summary.
 
     Parquet results are written chunk by chunk (one row group each) and only their numeric columns are read
     back for the summary, so host memory stays flat in the number of scenarios; .npz ones are concatenated
@@ -459,7 +459,7 @@ def finish(out_dir: Path, n_chunks: int, figures: bool, log=lambda msg: None, fm
         write_table(results, cols, meta)
     summary = summarize(cols)
     if "name" not in cols:  # the worst scenarios' names, read for those rows only
-        import pyarrow.parquet as pq
+        import pyarrow.parquet as pq  # deferred: optional, the npz format needs none
 
         names = pq.read_table(results, columns=["name"]).column("name")
         for entry in summary["worst_by_ep_max_after_1s"]:
@@ -467,24 +467,24 @@ def finish(out_dir: Path, n_chunks: int, figures: bool, log=lambda msg: None, fm
     if fingerprint is not None:
         summary["fingerprint"] = fingerprint
     write_json_atomic(out_dir / "summary.json", summary)
-    if figures:
-        # deferred: matplotlib (heavy), and the figures sit above the experiments layer
-        from asmc_jax.plots import sweep as sweep_plots
-
-        sweep_plots.sweep_figures(cols, out_dir / "figures")
-    ep = summary["metrics"]["ep_max_after_1s"]
-    tail = ", ".join(f"{v} {k.replace('_', ' ')}" for k, v in summary["counts"].items() if k != "diverged")
-    log(f"sweep: {summary['n']} scenarios, {summary['diverged']} diverged" + (f", {tail}" if tail else "")
-        + "; ep_max_after_1s p50 "
-        f"{ep.get('p50', float('nan')):.3g} m, p99 {ep.get('p99', float('nan')):.3g} m; wrote {out_dir}/results.{fmt}, "
-        "summary.json" + (", figures/" if figures else ""))
     return summary
+
+
+def figure_columns(out_dir: Path, fmt: str = "parquet") -> dict:
+    """The columns of a finished sweep's results.<fmt> that its figures read (``plots.sweep.sweep_figures``):
+    every numeric one (a Parquet table's names stay on disk, so host memory stays flat)."""
+    results = Path(out_dir) / f"results.{fmt}"
+    if fmt != "parquet":
+        return read_table(results)
+    import pyarrow.parquet as pq  # deferred: optional, the npz format needs none
+
+    return read_table(results, columns=[k for k in pq.read_schema(results).names if k != "name"])
 
 
 def _concat_parquet(paths: list[Path], out: Path, meta: dict | None) -> list[str]:
     """Write the chunks' rows, in order, to one Parquet file (atomically, one chunk in memory at a time);
     the columns every chunk has (a chunk written before a column existed lacks it), in chunk 0's order."""
-    import pyarrow.parquet as pq
+    import pyarrow.parquet as pq  # deferred: optional, the npz format needs none
 
     schemas = [pq.read_schema(p) for p in paths]
     keys = [k for k in schemas[0].names if all(k in s.names for s in schemas)]

@@ -13,9 +13,9 @@ Writes ``cmaes.json`` (per generation: rollouts, best and mean loss of the gener
 validation loss (evaluated whenever the best changes), the best gains, the wall time so far; the outcome),
 ``gains.json`` (of the best-so-far candidates, the one with the lowest validation loss: ``selected`` in
 cmaes.json, beside ``final_gains``, the best by training loss), ``checkpoint.npz`` (the pickled strategy, with its own random
-stream, the generation count and the config) and, at the end, ``loss_vs_rollouts.png`` (with ``--compare
-DIR``, the gradient run's training and validation loss on the same axes, and the rollout ratio of the
-tuning target). The first three are written as the run goes (every
+stream, the generation count and the config); with ``compare`` (a gradient run's folder) the record holds
+the rollout ratio of the tuning target, and ``asmc tune-cmaes`` draws ``loss_vs_rollouts.png`` from it
+(``asmc_jax.plots.tuning.curve_figure``). The three are written as the run goes (every
 ``--checkpoint-every`` generations or 30 s, on Ctrl-C and SIGTERM); ``--resume`` continues a stopped run
 bitwise, and refuses a checkpoint made with another config or strategy setting, as ``asmc tune`` does.
 """
@@ -81,7 +81,7 @@ def folder(out_dir, cfg: tn.TuneConfig, generations: int, popsize: int | None, s
 def run(cfg: tn.TuneConfig, mj_model, out_dir, generations: int = 60, popsize: int | None = None,
         sigma0: float = 0.3, compare: Path | None = None, log=lambda msg: None, command=None, resume: bool = False,
         checkpoint_every: int = tune.CHECKPOINT_EVERY, checkpoint_seconds: float = tune.CHECKPOINT_SECONDS,
-        figures: bool = True, on_generation=None) -> dict:
+        on_generation=None) -> dict:
     """CMA-ES over ``generations``; returns (and writes) the record of ``cmaes.json``.
 
     The state (the pickled strategy, with its own random stream, and the generations so far) is saved every
@@ -210,16 +210,6 @@ def run(cfg: tn.TuneConfig, mj_model, out_dir, generations: int = 60, popsize: i
         c = record["comparison"]
         log(f"cma-es: gradient tuning reaches CMA-ES's final loss {best:.4g} after {c['grad_rollouts_to_reach']} "
             f"rollouts against CMA-ES's {c['cmaes_rollouts']} (ratio {c['ratio']})")
-    if figures:
-        # deferred: matplotlib (heavy), and the figures sit above the tuning layer
-        from asmc_jax.plots import tuning as tuning_plots
-
-        tuning_plots.curve_figure(record, grad, out_dir / "loss_vs_rollouts.png")
-    sel = record["selected"]
-    log(f"cma-es: best loss {best:.4g} (validation {val_loss:.4g}) after {gens[-1]['rollouts']} rollouts; gains.json: "
-        f"generation {sel['generation']}'s best (training {sel['train_loss']:.4g}, validation {sel['val_loss']:.4g}, "
-        f"the lowest validation loss); wrote {out_dir}/cmaes.json, gains.json, {CHECKPOINT}"
-        + (", loss_vs_rollouts.png" if figures else ""))
     return record
 
 

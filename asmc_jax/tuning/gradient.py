@@ -14,7 +14,7 @@ Writes into ``out_dir``, as it goes (atomically: every ``--checkpoint-every`` it
                    pinned-gain and validation-rise checks, timings
   checkpoint.npz   the optimiser's state after the last completed iteration: theta, the Adam state's
                    leaves, the iteration, the history so far, and the config it was made with
-  loss.png         training and validation loss against iteration (at the end)
+``asmc tune`` then draws loss.png from the record (``asmc_jax.plots.tuning.loss_figure``).
 
 ``--resume`` continues the run in ``--out`` from its checkpoint, bitwise as if never stopped on the same
 machine (the same history, timings aside, and the same gains); a checkpoint made with another config is
@@ -39,7 +39,7 @@ import numpy as np
 import optax
 
 from asmc_jax import tuning as tn
-from asmc_jax.control.controller import paper_gains
+from asmc_jax.control.gains import paper_gains
 from asmc_jax.errors import InputError
 from asmc_jax.io import git_commit, write_json_atomic
 from asmc_jax.progress import progress
@@ -205,7 +205,7 @@ class _Done:
 
 
 def run(cfg: tn.TuneConfig, mj_model, out_dir, log=lambda msg: None, problem: Problem | None = None, command=None,
-        figures: bool = True, max_seconds: float | None = None, resume: bool = False,
+        max_seconds: float | None = None, resume: bool = False,
         checkpoint_every: int = CHECKPOINT_EVERY, checkpoint_seconds: float = CHECKPOINT_SECONDS,
         on_iteration=None) -> dict:
     """The tuning loop; returns (and writes) the history record.
@@ -378,11 +378,6 @@ def run(cfg: tn.TuneConfig, mj_model, out_dir, log=lambda msg: None, problem: Pr
     outcome = "non-finite" if stopped is not None else "time budget" if budget_stop else "finished"
     record = save(outcome, stopped_at=stopped if stopped is not None else budget_stop, final_entry=final_entry,
                   final_theta=final_theta, n_iter=n_done, timing=timing)
-    if figures:
-        # deferred: matplotlib (heavy), and the figures sit above the tuning layer
-        from asmc_jax.plots import tuning as tuning_plots
-
-        tuning_plots.loss_figure(record, out_dir / "loss.png")
     history = record["history"]
     losses = [h["loss"] for h in history if h["loss"] is not None]
     trend = f"loss {losses[0]:.4g} -> {losses[-1]:.4g}" if losses else "no finite loss"
@@ -391,7 +386,6 @@ def run(cfg: tn.TuneConfig, mj_model, out_dir, log=lambda msg: None, problem: Pr
         f"pinned: {record['any_pinned']}; validation rises over the last fifth: {record['val_check'].get('rises')}")
     log(f"tune: gains.json holds the gains of iteration {best['iteration']} (lowest {best['by']})" if best else
         "tune: gains.json holds the initial gains (no finite loss)")
-    log(f"wrote {out_dir}/gains.json, last_gains.json, history.json, {CHECKPOINT}" + (", loss.png" if figures else ""))
     return record
 
 

@@ -9,8 +9,8 @@ gains set runs with both saturations, the smooth tanh (what the tuner saw) and t
 sat, through ``asmc_jax.drivers.engines.run_engine("mujoco", ...)`` (the same controller step driving mj_step).
 
 Writes ``report.json`` (per run records), ``report.md`` (median iae_p, tau_rms, tau_tv per gains x
-saturation, ratios to the paper's gains under the same saturation, the tuning targets) and
-``heldout.png`` (box plots of the three metrics).
+saturation, ratios to the paper's gains under the same saturation, the tuning targets); ``asmc tune-report``
+then draws ``heldout.png`` from report.json (``asmc_jax.plots.tuning.heldout_figure``).
 """
 
 from __future__ import annotations
@@ -96,11 +96,6 @@ def run(out_dir, mj_model, tuned: dict[str, Gains], n: int = 64, seed: int = 202
                "fault_fraction": 0.5, "scenarios": [s.to_json() for s in scen], "table": table, "runs": runs}
     write_json_atomic(out_dir / "report.json", content)
     write_text_atomic(out_dir / "report.md", markdown(content))
-    # deferred: matplotlib (heavy), and the figures sit above the tuning layer
-    from asmc_jax.plots import tuning as tuning_plots
-
-    tuning_plots.heldout_figure(content, out_dir / "heldout.png")
-    log(f"wrote {out_dir}/report.md, report.json, heldout.png")
     return content
 
 

@@ -21,6 +21,8 @@ import numpy as np
 
 from asmc_jax import style
 from asmc_jax.model import robot
+from asmc_jax.plots import common as plot_common
+from asmc_jax.plots import run as run_plots
 from asmc_jax.sim import series as sr
 
 PHASES = ((0.0, "phase 1: O to A"), (3.0, "hold at A"), (4.0, "phase 2: A to B"))
@@ -75,15 +77,11 @@ def animate(run_path, out_path, fps: float = 20.0, speed: float = 1.0, dpi: int 
             log=lambda msg: None) -> dict:
     """Write the clip (module docstring); returns {"path", "frames", "writer", "renderer"}.
     ValueError (one line) for a bad input or an output type this machine cannot write."""
-    import matplotlib  # heavy: loaded when a clip is drawn
+    import matplotlib  # deferred: matplotlib loads in ~1 s, only when a clip is drawn
 
     matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-    from matplotlib import animation
-
-    # deferred: matplotlib, as above, and the figures sit above the experiments layer
-    from asmc_jax.plots import common as plot_common
-    from asmc_jax.plots import run as run_plots  # deferred, as above
+    import matplotlib.pyplot as plt  # deferred, as above
+    from matplotlib import animation  # deferred, as above
 
     out_path = Path(out_path)
     kind = out_path.suffix.lower()

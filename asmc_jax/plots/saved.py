@@ -3,7 +3,7 @@
 Takes run files (``<name>_<engine>.npz`` of ``asmc reproduce`` or ``asmc validate --save-series``, or a
 user's own npz with the keys of ``asmc_jax.sim.series.REQUIRED``) or a reproduce folder (its metrics.json
 beside the series: then the whole figure set of ``asmc reproduce``, ``reproduce.draw_figures``), and
-writes the figures of ``asmc_jax.plots.run.run_figures`` for each: torques (tau_c, tau_a, servo limits,
+writes the figures of ``run.run_figures`` for each: torques (tau_c, tau_a, servo limits,
 chattering), joint space (e, edot, s against +-h, z_hat), path, position, velocity, acceleration,
 orientation, angle, adaptation, and, where the run saved what the controller measured, measured
 against true joint state. With several runs, ``errors.png`` compares their e_p and e_n. The sliding
@@ -15,7 +15,8 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from asmc_jax.experiments import reproduce
+from asmc_jax.plots import reproduce
+from asmc_jax.plots import run as run_plots
 from asmc_jax.sim import series as sr
 
 
@@ -23,9 +24,6 @@ def plot(runs, out=None, log=lambda msg: None, gains=None) -> list[Path]:
     """Figures of each run (module docstring); returns the paths written. ``gains``: a gains set, for the
     runs whose file saved no b and h. ValueError (one line) for a missing, unreadable or foreign input,
     before anything is drawn."""
-    # deferred: matplotlib (heavy), and the figures sit above the experiments layer
-    from asmc_jax.plots import run as run_plots
-
     folders, files = [], []
     for r in map(Path, runs):
         if r.is_dir():

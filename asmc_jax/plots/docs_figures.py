@@ -25,9 +25,11 @@ import shutil
 import tempfile
 from pathlib import Path
 
-from asmc_jax.experiments import animate, reproduce
 from asmc_jax.experiments import sweep as sw
 from asmc_jax.io import git_commit, write_json_atomic
+from asmc_jax.plots import animate, reproduce
+from asmc_jax.plots import sweep as sweep_plots
+from asmc_jax.plots import tuning as tuning_plots
 
 #: figures copied from the reproduce folder's figures/ (drawn by reproduce.draw_figures)
 REPRODUCE_FIGURES = ("errors.png", "errors_realistic.png", "case3_profiles.png", "case3_mjx_joints.png",
@@ -73,9 +75,6 @@ def _record(folder: Path, name: str, what: str) -> dict:
 def _sweep_figures(out_dir: Path, results: Path, manifest: dict) -> dict:
     """sweep_envelope.png and sweep_ep_distribution.png from a sweep's results table and its sweep.json
     record (no simulation)."""
-    # deferred: matplotlib (heavy), and the figures sit above the experiments layer
-    from asmc_jax.plots import sweep as sweep_plots
-
     cols = sw.read_table(results)
     with tempfile.TemporaryDirectory() as tmp:
         made = sweep_plots.sweep_figures(cols, Path(tmp))
@@ -97,10 +96,6 @@ def figures(out_dir, run_dir=None, tune_report=None, log=lambda msg: None, sweep
     folder; ``sweep``: a finished sweep; ``envelope``: an envelope folder; ``tune_report``: a tune-report
     folder; ``tune``: an asmc tune folder (its loss history); ``cmaes``: an asmc tune-cmaes folder, drawn
     against ``tune``. ValueError (one line) for a folder that lacks what a figure needs, before drawing."""
-    # deferred: matplotlib (heavy), and the figures sit above the experiments layer
-    from asmc_jax.plots import sweep as sweep_plots
-    from asmc_jax.plots import tuning as tuning_plots  # deferred, as above
-
     out_dir = Path(out_dir)
     sources = {"run_dir": run_dir, "sweep": sweep, "envelope": envelope, "tune_report": tune_report, "tune": tune,
                "cmaes": cmaes}
