@@ -145,6 +145,14 @@ def _parse_int(text: str):
     return value if -INT_LIMIT < value < INT_LIMIT else _HugeInt(text)
 
 
+def shown_integer(digits: str) -> str:
+    """An integer's digits as a one-line error shows them: whole up to 24 characters, else the first 12 and
+    the number of digits ("123456789012... (30 digits)")."""
+    if len(digits) <= 24:
+        return digits
+    return f"{digits[:12]}... ({len(digits.lstrip('-'))} digits)"
+
+
 def _find_huge(obj, where: str = ""):
     """(field path, digits) of the first ``_HugeInt`` in ``obj``, or None (iterative: no recursion limit)."""
     stack = [(obj, where)]
@@ -210,8 +218,7 @@ def read_json_input(path: str | Path, what: str, error=None):
         raise error(f"{what}: {path} is not valid JSON: {exc}") from None
     if huge:  # rare: found by a walk of the whole file
         field, digits = _find_huge(obj)
-        shown = digits if len(digits) <= 24 else f"{digits[:12]}...({len(digits.lstrip('-'))} digits)"
-        raise error(f"{what}: {path}: field {field!r} must be a number within +-2^63, got {shown}")
+        raise error(f"{what}: {path}: field {field!r} must be a number within +-2^63, got {shown_integer(digits)}")
     _check_names(obj, path, what, error)
     return obj
 

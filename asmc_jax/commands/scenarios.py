@@ -26,7 +26,7 @@ def add_arguments(parser) -> None:
     parser.add_argument("--n", type=int, required=True, help="number of scenarios")
     parser.add_argument("--out", required=True, metavar="FILE", help="scenario JSON file to write")
     parser.set_defaults(out_kind="file")
-    parser.add_argument("--seed", type=int, default=0, metavar="N", help="PRNG seed")
+    a.add_seed(parser, 0)
     parser.add_argument("--prefix", default="s", help="scenario name prefix: PREFIX0, PREFIX1, ...")
     a.add_sampling(parser)
 

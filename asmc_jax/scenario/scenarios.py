@@ -33,7 +33,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from asmc_jax.errors import InputError
-from asmc_jax.io import read_json_input, write_json_atomic
+from asmc_jax.io import read_json_input, shown_integer, write_json_atomic
 from asmc_jax.scenario import interface
 
 VECTOR_FIELDS = ("lambda", "mass_scale", "com_scale", "inertia_scale")
@@ -58,9 +58,7 @@ def seed_error(seed) -> str | None:
         return f"must be an integer in [0, 2^32), got {seed!r}"
     if 0 <= seed < SEED_LIMIT:
         return None
-    digits = str(seed)  # a huge integer shown by its first digits and its length
-    shown = digits if len(digits) <= 24 else f"{digits[:12]}... ({len(digits)} digits)"
-    return f"must be an integer in [0, 2^32), got {shown}"
+    return f"must be an integer in [0, 2^32), got {shown_integer(str(seed))}"
 
 
 def check_seed(seed, where: str) -> int:
