@@ -26,7 +26,7 @@ below. A scenario takes ``"profile"`` and any field overriding it; ``None`` (JSO
 stage off (exact positions, the true qdot, no limit, no lag).
 
 Static vs traced. The control period sets the time grid, so it is static: it belongs to
-``rollout.SimConfig``; a scenario may name it (``control_period``) but one run uses one period
+``asmc_jax.sim.step.SimConfig``; a scenario may name it (``control_period``) but one run uses one period
 (``resolve_sim``). The delay's buffer length is static (the carry's shape, the largest ``delay_steps``
 of the batch); each scenario's own d is traced, so one compiled rollout serves plants with different
 delays (the ablation of ``asmc reproduce``). Everything else is a traced per-scenario array of
