@@ -17,7 +17,7 @@ import argparse
 
 import numpy as np
 
-from asmc_jax.control import controller
+from asmc_jax.control import gains as gm
 from asmc_jax.drivers.mjx import MJXDriver
 from asmc_jax.model.robot import load_model
 from asmc_jax.scenario.plants import plant_batch
@@ -36,7 +36,7 @@ def elbow_margin(n: int, horizon: float, controllers=("asmc", "smc"), profiles=(
     plants = plant_batch(model, runs)
     table, margins = {}, {}
     for name in controllers:
-        res = driver.submit(plants, controller.default_gains(name), len(runs)).result()
+        res = driver.submit(plants, gm.default_gains(name), len(runs)).result()
         ep = np.where(res["diverged"], np.inf, res["ep_max_after_1s"]).reshape(len(profiles), n)
         for i, p in enumerate(profiles):
             table[name, p] = ep[i]

@@ -31,7 +31,7 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 
-from asmc_jax.control import controller
+from asmc_jax.control import gains as gm
 from asmc_jax.drivers.mjx import MJXDriver
 from asmc_jax.model import robot
 from asmc_jax.model.robot import quiet_import
@@ -115,7 +115,7 @@ def closed_loop(mj_model, sim, batch, profile):
     disk, so that every variant is traced here."""
     driver = MJXDriver(mj_model, sim, programs=None)
     drawn = scenarios.sample_batch(jax.random.key(0), batch, profile=profile)
-    return driver.program(), driver.inputs(plants.plant_batch(mj_model, drawn, np.float32), controller.paper_gains())
+    return driver.program(), driver.inputs(plants.plant_batch(mj_model, drawn, np.float32), gm.paper_gains())
 
 
 def bare(mj_model, sim, batch, forward_only=False):

@@ -6,7 +6,7 @@ import json
 import numpy as np
 import pytest
 
-from asmc_jax.control import controller
+from asmc_jax.control import gains as gm
 from asmc_jax.errors import InputError
 from asmc_jax.experiments import accuracy as acc
 from asmc_jax.sim import metrics as mt
@@ -104,10 +104,10 @@ def test_tiny_run_reference_matches_c_engine_and_float32_twin(tmp_path, mj_model
 
     base = SimConfig(horizon=1.1)
     setting, sampling = "euler:1:implicit", SamplingConfig(friction_range=(1.0, 1.0))
-    rec = acc.accuracy(tmp_path, mj_model, base, controller.paper_gains(), n=3, seed=5, sampling=sampling, profiles=("ideal",),
+    rec = acc.accuracy(tmp_path, mj_model, base, gm.paper_gains(), n=3, seed=5, sampling=sampling, profiles=("ideal",),
                        settings=(setting,), reference=setting, log=lambda m: None, command="test")
     pb = acc.draw_plants(mj_model, 3, 5, sampling, "ideal", np.float64)
-    c_res, _ = mujoco_c.simulate(mj_model, pb, controller.paper_gains(), acc.Setting.parse(setting).sim(base))
+    c_res, _ = mujoco_c.simulate(mj_model, pb, gm.paper_gains(), acc.Setting.parse(setting).sim(base))
     c_stats = acc.statistics(c_res)
     # 1e-4: round-off differences of the engines, grown over 1.1 s of the semi-implicit Euler loop at 1 ms
     # (seen: 1.3e-5 on ep_max_after_1s)
@@ -131,10 +131,10 @@ def test_tiny_run_reference_matches_c_engine_and_float32_twin(tmp_path, mj_model
     kw = dict(n=3, sampling=sampling, profiles=("ideal",), settings=(setting,), reference=setting, log=lambda m: None,
               command="test")
     with pytest.raises(InputError, match=r"already holds a run \(2 of 2 runs in parts/\); pass --resume"):
-        acc.accuracy(tmp_path, mj_model, base, controller.paper_gains(), seed=5, **kw)
+        acc.accuracy(tmp_path, mj_model, base, gm.paper_gains(), seed=5, **kw)
     monkeypatch.setattr(acc, "run_setting", lambda *a: pytest.fail("a finished part ran again"))
-    acc.accuracy(tmp_path, mj_model, base, controller.paper_gains(), seed=5, resume=True, **kw)
+    acc.accuracy(tmp_path, mj_model, base, gm.paper_gains(), seed=5, resume=True, **kw)
     again = json.loads((tmp_path / "accuracy.json").read_text())
     assert {k: v for k, v in again.items() if k != "commit"} == {k: v for k, v in on_disk.items() if k != "commit"}
     with pytest.raises(InputError, match=r"belongs to another run \(made with another configuration: differs in seed\)"):
-        acc.accuracy(tmp_path, mj_model, base, controller.paper_gains(), seed=6, resume=True, **kw)
+        acc.accuracy(tmp_path, mj_model, base, gm.paper_gains(), seed=6, resume=True, **kw)

@@ -171,7 +171,7 @@ def test_damaged_program_is_traced_again_and_export_failure_falls_back(tmp_path,
 
 KEY_PROGRAM = """
 import jax, numpy as np
-from asmc_jax.control import controller
+from asmc_jax.control import gains as gm
 from asmc_jax.drivers.mjx import MJXDriver
 from asmc_jax.model import robot
 from asmc_jax.scenario import plants, scenarios
@@ -180,7 +180,7 @@ from asmc_jax import compile_cache
 m = robot.load_model()
 drv = MJXDriver(m, SimConfig(horizon=0.01), delay_buffer=1, programs=None)
 pb = plants.plant_batch(m, scenarios.sample_batch(jax.random.key(0), 4, profile="realistic"), np.float32)
-leaves, treedef = jax.tree_util.tree_flatten(drv.inputs(pb, controller.paper_gains()))
+leaves, treedef = jax.tree_util.tree_flatten(drv.inputs(pb, gm.paper_gains()))
 print(compile_cache.program_key(drv.identity, leaves, treedef))
 """
 
@@ -199,14 +199,14 @@ def test_driver_loads_its_kept_rollout(tmp_path, mj_model, monkeypatch):
     import jax
     import numpy as np
 
-    from asmc_jax.control import controller
+    from asmc_jax.control import gains as gm
     from asmc_jax.drivers import mjx as drivers_mjx
     from asmc_jax.scenario import plants, scenarios
     from asmc_jax.sim.step import SimConfig
 
     sim = SimConfig(horizon=0.003, integrator="euler")
     pb = plants.plant_batch(mj_model, scenarios.sample_batch(jax.random.key(3), 2, profile="realistic"), np.float32)
-    gains = controller.paper_gains()
+    gains = gm.paper_gains()
     kept = drivers_mjx.MJXDriver(mj_model, sim, delay_buffer=1, programs=tmp_path).submit(pb, gains, 2).result()
     assert len(list(tmp_path.glob("*.jaxexport"))) == 1
 

@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from asmc_jax.control import controller as ct
+from asmc_jax.control import gains as gm
 from asmc_jax.model import dynamics, robot
 
 
@@ -20,7 +21,7 @@ def _random_case(rng):
 def test_sliding_dynamics_on_exact_plant(saturation):
     """With the plant equal to the nominal model and lambda = 1, sdot = -(Z_hat + Sigma) sat(s / h) (eq. 12, w = 0)."""
     rng = np.random.default_rng(0)
-    gains = ct.make_gains([15, 10, 20], [0.1, 0.05, 0.2], 60, [1, 2, 0.5], saturation)
+    gains = gm.make_gains([15, 10, 20], [0.1, 0.05, 0.2], 60, [1, 2, 0.5], saturation)
     nominal = robot.NOMINAL
     with jax.enable_x64(True):
         for _ in range(10):
@@ -37,7 +38,7 @@ def test_sliding_dynamics_on_exact_plant(saturation):
 
 
 def test_adaptation_law():
-    gains = ct.paper_gains()
+    gains = gm.paper_gains()
     with jax.enable_x64(True):
         q = jnp.zeros(3)
         ref = ct.Reference(q=jnp.array([0.001, -0.02, 0.0]), qd=jnp.zeros(3), qdd=jnp.zeros(3))
@@ -56,14 +57,14 @@ def test_baseline_controllers():
         nominal = robot.NOMINAL.astype(jnp.float64)
         q, qd = jnp.array([0.3, -0.5, 0.2]), jnp.array([0.1, 0.4, -0.2])
         ref = ct.Reference(q=jnp.array([0.31, -0.45, 0.1]), qd=jnp.array([0.0, 0.5, -0.1]), qdd=jnp.array([1.0, -2.0, 0.5]))
-        smc = ct.default_gains("smc")
+        smc = gm.default_gains("smc")
         tau, nxt = ct.step(smc, nominal, ct.init_state(jnp.float64), q, qd, ref, 1e-3)
         assert np.all(np.asarray(nxt.z_hat) == 0)
         s = smc.b * (ref.q - q) + (ref.qd - qd)
         acc = smc.b * (ref.qd - qd) + ref.qdd + smc.sigma * np.clip(s / smc.h, -1, 1)
         expected = dynamics.mass_matrix(nominal, q) @ acc + dynamics.bias_forces(nominal, q, qd)
         np.testing.assert_allclose(tau, expected, rtol=1e-12)
-        ctc = ct.default_gains("ctc")
+        ctc = gm.default_gains("ctc")
         np.testing.assert_array_equal(ctc.kp, 225.0)
         np.testing.assert_array_equal(ctc.kd, 30.0)
         tau, _ = ct.step(ctc, nominal, ct.init_state(jnp.float64), q, qd, ref, 1e-3)
@@ -88,9 +89,9 @@ def test_asmc_step_is_eqs_11_and_13(saturation):
     order, so bits may differ there without any change to the law)."""
     with jax.enable_x64(True):
         nominal, q, qd, ref, st = _fixed_input()
-        g = ct.paper_gains(saturation)
+        g = gm.paper_gains(saturation)
         tau, nxt = ct.step(g, nominal, st, q, qd, ref, 1e-3)
-        sat = ct.SATURATIONS[saturation]
+        sat = gm.SATURATIONS[saturation]
         s = g.b * (ref.q - q) + (ref.qd - qd)
         sw = sat(s / g.h)
         m, bias = dynamics.mass_matrix(nominal, q), dynamics.bias_forces(nominal, q, qd)
@@ -109,8 +110,8 @@ def test_basmc_with_its_mechanisms_off_is_asmc(saturation):
     """delta 0, tau_max inf, leak 0, backcalc 0, z_max inf: bit for bit the paper's law, eagerly, under jit and
     both in one compiled program, over many steps."""
     rng = np.random.default_rng(1)
-    off = ct.make_bounded_gains(15.0, 0.1, 60.0, 1.0, 0.0, 0.0, 0.0, None, saturation)
-    paper = ct.paper_gains(saturation)
+    off = gm.make_bounded_gains(15.0, 0.1, 60.0, 1.0, 0.0, 0.0, 0.0, None, saturation)
+    paper = gm.paper_gains(saturation)
 
     @jax.jit
     def both(ga, gb, nominal, sa, sb, q, qd, ref):
@@ -151,7 +152,7 @@ _jit_step = jax.jit(ct.step)
 @pytest.mark.parametrize("saturation", ["sat", "tanh"])
 def test_basmc_dead_zone(saturation):
     """No growth for |s| <= delta; above it, growth by the shrunk s_dz (hard: |s| - delta)."""
-    g = ct.make_bounded_gains(15.0, 0.1, 60.0, 1.0, 0.0, 0.0, 0.02, None, saturation)
+    g = gm.make_bounded_gains(15.0, 0.1, 60.0, 1.0, 0.0, 0.0, 0.02, None, saturation)
     z0 = [1.0, 2.0, 3.0]
     with jax.enable_x64(True):
         _, nxt = _at_s([0.02, -0.019, 0.0], z0, g)
@@ -164,7 +165,7 @@ def test_basmc_dead_zone(saturation):
 
 def test_basmc_leakage_decays_to_the_floor():
     """s = 0: z_hat - z0 shrinks by (1 - l dt) per step (forward Euler of exp(-l t)); z_hat >= 0 always."""
-    g = ct.make_bounded_gains(15.0, 0.1, 60.0, 1.0, [0.5, 2.0, 50.0], [1.0, 0.0, 4.0], 0.0, None)
+    g = gm.make_bounded_gains(15.0, 0.1, 60.0, 1.0, [0.5, 2.0, 50.0], [1.0, 0.0, 4.0], 0.0, None)
     with jax.enable_x64(True):
         z = np.array([10.0, 3.0, 0.0])
         for k in range(1, 1001):
@@ -174,7 +175,7 @@ def test_basmc_leakage_decays_to_the_floor():
             * (1 - 1e-3 * np.array([0.5, 2.0, 50.0])) ** 1000
         np.testing.assert_allclose(z, expected, rtol=1e-10)
         np.testing.assert_allclose(z[:2], [1 + 9 * np.exp(-0.5), 3 * np.exp(-2.0)], rtol=3e-3)  # exp(-l t), to O(l dt)
-        big = ct.make_bounded_gains(15.0, 0.1, 60.0, 1.0, 2000.0, 0.0, 0.0, None)  # l dt = 2: the clamp
+        big = gm.make_bounded_gains(15.0, 0.1, 60.0, 1.0, 2000.0, 0.0, 0.0, None)  # l dt = 2: the clamp
         _, nxt = _at_s([0.0, 0.0, 0.0], [1.0, 1.0, 1.0], big)
         np.testing.assert_array_equal(nxt.z_hat, 0.0)
 
@@ -185,13 +186,13 @@ def test_basmc_conditional_integration(saturation):
     below 0.9 tau_max (smooth)."""
     z0 = [5.0, 5.0, 5.0]
     s = [0.3, -0.3, 0.3]
-    paper = ct.make_bounded_gains(15.0, 0.1, 60.0, 1.0, 0.0, 0.0, 0.0, None, saturation)
+    paper = gm.make_bounded_gains(15.0, 0.1, 60.0, 1.0, 0.0, 0.0, 0.0, None, saturation)
     tau, free = _at_s(s, z0, paper)
     tau = np.abs(np.asarray(tau))
     for lim in ([tau[0], tau[1] * 2, tau[2] * 2], [tau[0] * 2, tau[1] * 0.5, tau[2] * 2]):  # at, above the limit
-        _, nxt = _at_s(s, z0, ct.make_bounded_gains(15.0, 0.1, 60.0, 1.0, 0.0, 0.0, 0.0, lim, saturation))
+        _, nxt = _at_s(s, z0, gm.make_bounded_gains(15.0, 0.1, 60.0, 1.0, 0.0, 0.0, 0.0, lim, saturation))
         np.testing.assert_array_equal(nxt.z_hat, z0)
-    _, nxt = _at_s(s, z0, ct.make_bounded_gains(15.0, 0.1, 60.0, 1.0, 0.0, 0.0, 0.0, tau / 0.89, saturation))
+    _, nxt = _at_s(s, z0, gm.make_bounded_gains(15.0, 0.1, 60.0, 1.0, 0.0, 0.0, 0.0, tau / 0.89, saturation))
     np.testing.assert_array_equal(nxt.z_hat, free.z_hat)  # every joint below 0.9 of its limit
     assert np.all(np.asarray(free.z_hat) > z0)
 
@@ -216,15 +217,15 @@ def test_basmc_bounded_under_persistent_error():
                 zs.append(z)
             return np.array(taus), np.array(zs)
 
-        _, z_paper = run(ct.paper_gains())
+        _, z_paper = run(gm.paper_gains())
         np.testing.assert_allclose(z_paper[-1], 1e-3 * n * 60 * np.abs(s), rtol=1e-9)  # linear growth, no bound
         leak = np.array([2.0, 1.0, 4.0])
-        _, z_leak = run(ct.make_bounded_gains(15.0, 0.1, 60.0, 1.0, leak, 0.5, 0.0, None))
+        _, z_leak = run(gm.make_bounded_gains(15.0, 0.1, 60.0, 1.0, leak, 0.5, 0.0, None))
         bound = 0.5 + 60 * np.abs(s) / leak
         assert np.all(z_leak <= bound + 1e-12)
         np.testing.assert_allclose(z_leak[-1], bound - bound * (1 - 1e-3 * leak) ** n, rtol=1e-9)  # from 0 to it
         tau_max = np.array([0.5, 0.2, 0.05])
-        taus, z_frz = run(ct.make_bounded_gains(15.0, 0.1, 60.0, 1.0, 0.0, 0.0, 0.0, tau_max))
+        taus, z_frz = run(gm.make_bounded_gains(15.0, 0.1, 60.0, 1.0, 0.0, 0.0, 0.0, tau_max))
         np.testing.assert_array_equal(z_frz[-1], z_frz[n // 2])  # stalled
         assert np.all(np.abs(taus) < tau_max + m @ (1e-3 * 60 * np.abs(s)))
         assert np.any(np.abs(taus[-1]) >= tau_max)
@@ -237,29 +238,29 @@ def test_basmc_back_calculation_undoes_windup(saturation):
     x^2 / 2w, x - w/2 for smooth) on top of the frozen growth; below every limit it does nothing."""
     z0 = np.array([5.0, 5.0, 5.0])
     s = [0.3, -0.3, 0.3]
-    off = ct.make_bounded_gains(15.0, 0.1, 60.0, 1.0, 0.0, 0.0, 0.0, None, saturation)
+    off = gm.make_bounded_gains(15.0, 0.1, 60.0, 1.0, 0.0, 0.0, 0.0, None, saturation)
     tau, free = _at_s(s, z0, off)
     tau = np.abs(np.asarray(tau))
     k = np.array([10.0, 20.0, 40.0])
     lim = np.array([tau[0] / 1.5, tau[1] * 2, tau[2] / 1.05])  # joint 1: 50% over, 2: below, 3: 5% over
-    _, nxt = _at_s(s, z0, ct.make_bounded_gains(15.0, 0.1, 60.0, 1.0, 0.0, 0.0, 0.0, lim, saturation, backcalc=k))
+    _, nxt = _at_s(s, z0, gm.make_bounded_gains(15.0, 0.1, 60.0, 1.0, 0.0, 0.0, 0.0, lim, saturation, backcalc=k))
     x = tau / lim - 1
     r = np.maximum(x, 0) if saturation == "sat" else np.where(x <= 0, 0, np.where(x < 0.1, x * x / 0.2, x - 0.05))
     np.testing.assert_allclose(nxt.z_hat, z0 - 1e-3 * k * r * z0, rtol=1e-12)  # growth frozen (a joint is over)
     assert nxt.z_hat[1] == z0[1] and nxt.z_hat[0] < nxt.z_hat[2] < z0[2]
-    _, below = _at_s(s, z0, ct.make_bounded_gains(15.0, 0.1, 60.0, 1.0, 0.0, 0.0, 0.0, tau * 2, "sat", backcalc=k))
-    _, plain = _at_s(s, z0, ct.make_bounded_gains(15.0, 0.1, 60.0, 1.0, 0.0, 0.0, 0.0, tau * 2, "sat"))
+    _, below = _at_s(s, z0, gm.make_bounded_gains(15.0, 0.1, 60.0, 1.0, 0.0, 0.0, 0.0, tau * 2, "sat", backcalc=k))
+    _, plain = _at_s(s, z0, gm.make_bounded_gains(15.0, 0.1, 60.0, 1.0, 0.0, 0.0, 0.0, tau * 2, "sat"))
     np.testing.assert_array_equal(below.z_hat, plain.z_hat)
 
 
 def test_basmc_projection_caps_z_hat():
     """z_hat never exceeds z_max: growth that would pass it stops there; below it the law is unchanged."""
     s, z0 = [0.3, -0.3, 0.3], np.array([5.0, 5.0, 5.0])
-    _, free = _at_s(s, z0, ct.make_bounded_gains(15.0, 0.1, 60.0, 1.0, 0.0, 0.0, 0.0, None))
+    _, free = _at_s(s, z0, gm.make_bounded_gains(15.0, 0.1, 60.0, 1.0, 0.0, 0.0, 0.0, None))
     grown = np.asarray(free.z_hat)
     assert np.all(grown > z0)
     cap = np.array([z0[0], (z0[1] + grown[1]) / 2, grown[2] * 2])
-    _, nxt = _at_s(s, z0, ct.make_bounded_gains(15.0, 0.1, 60.0, 1.0, 0.0, 0.0, 0.0, None, z_max=cap))
+    _, nxt = _at_s(s, z0, gm.make_bounded_gains(15.0, 0.1, 60.0, 1.0, 0.0, 0.0, 0.0, None, z_max=cap))
     np.testing.assert_array_equal(nxt.z_hat, [z0[0], cap[1], grown[2]])
 
 
@@ -279,7 +280,7 @@ def test_basmc_gradients_match_finite_differences(field):
                             qd=jnp.asarray(0.1 * np.sin(k)[:, None] * np.ones(3)), qdd=jnp.zeros((30, 3)))
 
         def loss(x):
-            g = ct.BoundedGains(b=jnp.full(3, 15.0), h=jnp.full(3, 0.1), psi=jnp.full(3, 60.0), sigma=jnp.ones(3),
+            g = gm.BoundedGains(b=jnp.full(3, 15.0), h=jnp.full(3, 0.1), psi=jnp.full(3, 60.0), sigma=jnp.ones(3),
                                 **{**{k: jnp.asarray(v) for k, v in base.items()}, field: x}, saturation="tanh")
 
             def step(st, r):

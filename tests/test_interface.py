@@ -10,7 +10,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from asmc_jax.control import controller
+from asmc_jax.control import gains as gm
 from asmc_jax.drivers import mjx, mujoco_c
 from asmc_jax.errors import InputError
 from asmc_jax.scenario import interface, plants, scenarios
@@ -199,7 +199,7 @@ MIXED = [
 @pytest.fixture(scope="module")
 def closed_loop(mj_model):
     pb = plants.plant_batch(mj_model, MIXED, np.float64)
-    gains = controller.paper_gains()
+    gains = gm.paper_gains()
     with jax.enable_x64(True):
         x_res, x_ser = mjx.simulate(mj_model, pb, gains, SIM, record=True, dtype=jnp.float64)
     c_res, c_ser = mujoco_c.simulate(mj_model, pb, gains, SIM, record=True)
@@ -216,7 +216,7 @@ def test_ideal_profile_reproduces_earlier_results_bitwise(mj_model, closed_loop)
     pb = plants.plant_batch(mj_model, [C1, C2, C3], np.float64)
     assert pb.interface is None
     with jax.enable_x64(True):
-        res, ser = mjx.simulate(mj_model, pb, controller.paper_gains(), SIM, record=True, dtype=jnp.float64)
+        res, ser = mjx.simulate(mj_model, pb, gm.paper_gains(), SIM, record=True, dtype=jnp.float64)
     x_res, x_ser, _, _ = closed_loop
     for k, want in base.items():
         if k in ("ep_max_after_1s", "en_max_phase2"):

@@ -5,7 +5,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from asmc_jax.control import controller
+from asmc_jax.control import gains as gm
 from asmc_jax.drivers import mjx, mujoco_c
 from asmc_jax.scenario import plants, scenarios
 from asmc_jax.scenario.scenarios import Scenario
@@ -22,7 +22,7 @@ BATCH = scenarios.paper_cases() + [Scenario("late", lam=(0.7, 0.5, 0.9), mass_sc
                          ids=["rk4-split", "rk4-explicit", "euler-implicit-friction"])
 def test_mjx_float64_matches_c_mujoco(mj_model, sim):
     pb = plants.plant_batch(mj_model, BATCH, np.float64)
-    gains = controller.paper_gains()
+    gains = gm.paper_gains()
     c_res, c_ser = mujoco_c.simulate(mj_model, pb, gains, sim, record=True)
     with jax.enable_x64(True):
         x_res, x_ser = mjx.simulate(mj_model, pb, gains, sim, record=True, dtype=jnp.float64)
@@ -47,15 +47,15 @@ def test_mjx_float32_within_issue_tolerance(mj_model):
     sim = rollout.SimConfig(horizon=0.4)
     pb32 = plants.plant_batch(mj_model, BATCH)
     pb64 = plants.plant_batch(mj_model, BATCH, np.float64)
-    _, c_ser = mujoco_c.simulate(mj_model, pb64, controller.paper_gains(), sim, record=True)
-    _, x_ser = mjx.simulate(mj_model, pb32, controller.paper_gains(), sim, record=True)
+    _, c_ser = mujoco_c.simulate(mj_model, pb64, gm.paper_gains(), sim, record=True)
+    _, x_ser = mjx.simulate(mj_model, pb32, gm.paper_gains(), sim, record=True)
     assert np.abs(x_ser["q"] - c_ser["q"]).max() <= 1e-4
 
 
 def test_c_engine_flags_divergence(mj_model):
     sim = rollout.SimConfig(horizon=2.0, control_period=0.05, physics_substeps=10)
     pb = plants.plant_batch(mj_model, scenarios.paper_cases()[:1], np.float64)
-    res, ser = mujoco_c.simulate(mj_model, pb, controller.make_gains(400.0, 0.1, 60.0, 1.0), sim, record=True)
+    res, ser = mujoco_c.simulate(mj_model, pb, gm.make_gains(400.0, 0.1, 60.0, 1.0), sim, record=True)
     assert res["diverged"].all()
 
 
@@ -64,9 +64,9 @@ def test_c_engine_tail_metrics_with_a_clipping_limit(mj_model):
     sim = rollout.SimConfig(horizon=0.3, integrator="euler")
     tight = [Scenario("tight", lam=(0.6, 0.6, 0.6), profile="realistic", overrides={"torque_limit": [0.6, 0.3, 0.1]})]
     pb = plants.plant_batch(mj_model, tight, np.float64)
-    c_res, c_ser = mujoco_c.simulate(mj_model, pb, controller.paper_gains(), sim, record=True)
+    c_res, c_ser = mujoco_c.simulate(mj_model, pb, gm.paper_gains(), sim, record=True)
     with jax.enable_x64(True):
-        x_res, _ = mjx.simulate(mj_model, pb, controller.paper_gains(), sim, dtype=jnp.float64)
+        x_res, _ = mjx.simulate(mj_model, pb, gm.paper_gains(), sim, dtype=jnp.float64)
     assert 0 < c_res["sat_frac"][0] < 1
     assert c_res["sat_frac"][0] == pytest.approx(np.mean(np.any(np.abs(c_ser["tau_cmd"][0]) >= [0.6, 0.3, 0.1], -1)))
     np.testing.assert_allclose(x_res["sat_frac"], c_res["sat_frac"], rtol=0, atol=2 / sim.n_steps)
@@ -78,11 +78,11 @@ def test_runaway_command_is_diverged_in_both_engines(mj_model):
     must flag the run diverged, and a sane run in the same batch stays untouched."""
     pb = plants.plant_batch(mj_model, [Scenario(name="a", lam=(0.9, 0.9, 0.9)), Scenario(name="b")])
     sim = rollout.SimConfig(horizon=0.02, integrator="euler")
-    runaway = controller.make_gains(15.0, 0.1, 60.0, 1e13)
+    runaway = gm.make_gains(15.0, 0.1, 60.0, 1e13)
     c_res, _ = mujoco_c.simulate(mj_model, pb, runaway, sim)
     assert c_res["diverged"].tolist() == [True, True]
     with jax.enable_x64(True):
         x_res, _ = mjx.simulate(mj_model, pb, runaway, sim, dtype=jnp.float64)
     assert x_res["diverged"].tolist() == [True, True]
-    sane, _ = mujoco_c.simulate(mj_model, pb, controller.paper_gains(), sim)
+    sane, _ = mujoco_c.simulate(mj_model, pb, gm.paper_gains(), sim)
     assert sane["diverged"].tolist() == [False, False]

@@ -103,7 +103,7 @@ def test_closed_loop_calls_no_library_kernel(mj_model):
     on the CPU, jaxlib's batched LAPACK kernels split a large batch over the thread pool that the calling
     program occupies and never return (a chunk of 25,000 hung), and on a GPU each would be a library kernel
     between the fused ones. The MJCF asking for a dense mass matrix brings MJX's Cholesky back."""
-    from asmc_jax.control import controller
+    from asmc_jax.control import gains as gm
     from asmc_jax.drivers.mjx import MJXDriver
     from asmc_jax.scenario.scenarios import sample_batch
     from asmc_jax.sim.step import SimConfig
@@ -114,7 +114,7 @@ def test_closed_loop_calls_no_library_kernel(mj_model):
         """The program a sweep's chunk runs (``MJXDriver.submit``'s), lowered."""
         driver = MJXDriver(model, sim, programs=None)
         pb = plants.plant_batch(model, sample_batch(jax.random.key(0), 4, profile="realistic"))
-        return driver.lower(pb, controller.paper_gains()).as_text()
+        return driver.lower(pb, gm.paper_gains()).as_text()
 
     assert "custom_call" not in lowered(mj_model)
     dense = copy.deepcopy(mj_model)

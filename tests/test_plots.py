@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from asmc_jax import cli, style
-from asmc_jax.control.controller import make_gains, make_ctc_gains
+from asmc_jax.control.gains import make_gains, make_ctc_gains
 from asmc_jax.plots import run as run_plots
 from asmc_jax.plots import sweep as sweep_plots
 from asmc_jax.plots import tuning as tuning_plots

@@ -5,7 +5,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from asmc_jax.control import controller
+from asmc_jax.control import gains as gm
 from asmc_jax.drivers import mjx
 from asmc_jax.errors import InputError
 from asmc_jax.scenario import plants, scenarios
@@ -22,14 +22,14 @@ def short_batch(mj_model):
     late = Scenario("late", lam=(0.6, 0.6, 0.6), fault_time=0.2)
     batch = [c1, c2, c3, late]
     pb = plants.plant_batch(mj_model, batch)
-    res, series = mjx.simulate(mj_model, pb, controller.paper_gains(), SHORT, record=True, chunk_seconds=0.2)
+    res, series = mjx.simulate(mj_model, pb, gm.paper_gains(), SHORT, record=True, chunk_seconds=0.2)
     return batch, res, series
 
 
 def test_case1_closed_loop_bound(mj_model):
     """Case 1 over the full 10 s stays below the paper's own errors (1.1e-5 m, 4.1e-5 rad)."""
     pb = plants.plant_batch(mj_model, scenarios.paper_cases()[:1])
-    res, _ = mjx.simulate(mj_model, pb, controller.paper_gains(), rollout.SimConfig())
+    res, _ = mjx.simulate(mj_model, pb, gm.paper_gains(), rollout.SimConfig())
     assert not res["diverged"][0]
     assert res["ep_max"][0] < 1.1e-5
     assert res["en_max"][0] < 4.1e-5
@@ -62,7 +62,7 @@ def test_records(short_batch):
 def test_batched_run_matches_single(mj_model, short_batch):
     batch, res, _ = short_batch
     pb = plants.plant_batch(mj_model, [batch[2]])
-    single, _ = mjx.simulate(mj_model, pb, controller.paper_gains(), SHORT, chunk_seconds=0.2)
+    single, _ = mjx.simulate(mj_model, pb, gm.paper_gains(), SHORT, chunk_seconds=0.2)
     for k in metrics.METRICS:
         assert single[k][0] == pytest.approx(res[k][2], rel=1e-5, abs=1e-12, nan_ok=True), k
 
@@ -71,10 +71,10 @@ def test_divergence_is_a_flag_not_a_crash(mj_model):
     """An unstable sampled loop (50 ms period, stiff gains) is flagged; the batch's other run is unaffected."""
     sim = rollout.SimConfig(horizon=2.0, control_period=0.05, physics_substeps=10)
     pb = plants.plant_batch(mj_model, scenarios.paper_cases()[:1] * 2)
-    stiff = controller.make_gains(400.0, 0.1, 60.0, 1.0)
+    stiff = gm.make_gains(400.0, 0.1, 60.0, 1.0)
     res, _ = mjx.simulate(mj_model, pb, stiff, sim)
     assert res["diverged"].all()
-    calm, _ = mjx.simulate(mj_model, pb, controller.make_gains(2.0, 0.1, 1.0, 1.0), sim)
+    calm, _ = mjx.simulate(mj_model, pb, gm.make_gains(2.0, 0.1, 1.0, 1.0), sim)
     assert not calm["diverged"].any()
 
 
@@ -117,7 +117,7 @@ def test_tail_metrics_match_numpy_reduction(mj_model):
     import jax
 
     with jax.enable_x64(True):
-        res, series = mjx.simulate(mj_model, pb, controller.paper_gains(), sim, record=True, dtype=jnp.float64)
+        res, series = mjx.simulate(mj_model, pb, gm.paper_gains(), sim, record=True, dtype=jnp.float64)
     limits = [None, np.array([0.6, 0.3, 0.1])]
     for i in range(len(batch)):
         one = {k: v[i] for k, v in series.items()}

@@ -15,7 +15,7 @@ import pytest
 from asmc_jax import data
 from asmc_jax import run_folder as rf
 from asmc_jax import tuning as tn
-from asmc_jax.control import controller
+from asmc_jax.control import gains as gm
 from asmc_jax.errors import InputError
 from asmc_jax.experiments import accuracy as acc
 from asmc_jax.experiments import envelope as env
@@ -173,7 +173,7 @@ def _cmaes(folder, seed):
 
 
 def _accuracy(folder, seed):
-    base, sampling, gains = SimConfig(horizon=0.1), SamplingConfig(), controller.paper_gains()
+    base, sampling, gains = SimConfig(horizon=0.1), SamplingConfig(), gm.paper_gains()
     part = folder / "parts" / "ideal_rk4_8_split_float64.npz"
 
     def write():

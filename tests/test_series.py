@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from asmc_jax.control import controller
+from asmc_jax.control import gains as gm
 from asmc_jax.drivers import mjx, mujoco_c
 from asmc_jax.scenario import plants, scenarios
 from asmc_jax.sim import series
@@ -18,7 +18,7 @@ def test_engines_record_the_declared_names(mj_model, engine, profile):
     cases = [c.with_interface(profile) for c in scenarios.paper_cases()[:2]]
     pb = plants.plant_batch(mj_model, cases, np.float64)
     simulate = mjx.simulate if engine == "mjx" else mujoco_c.simulate
-    _, rec = simulate(mj_model, pb, controller.paper_gains(), SIM, record=True)
+    _, rec = simulate(mj_model, pb, gm.paper_gains(), SIM, record=True)
     assert set(rec) == set(series.NAMES)
     for k in series.NAMES:
         assert np.shape(rec[k]) == (2,) + series.shape(k, SIM.n_steps), k

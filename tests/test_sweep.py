@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from asmc_jax import cli
-from asmc_jax.control import controller
+from asmc_jax.control import gains as gm
 from asmc_jax.drivers import mjx
 from asmc_jax.experiments import sweep as mc
 from asmc_jax.scenario import plants, scenarios
@@ -54,7 +54,7 @@ def test_batched_scenario_matches_its_single_run(uninterrupted, mj_model):
 
     cols = _results(uninterrupted)
     s = scenarios.sample(jax.random.key(5), 1, scenarios.SamplingConfig(fault_time_range=(0.0, 0.2)), start=13)[0]
-    single, _ = mjx.simulate(mj_model, plants.plant_batch(mj_model, [s]), controller.paper_gains(),
+    single, _ = mjx.simulate(mj_model, plants.plant_batch(mj_model, [s]), gm.paper_gains(),
                                  rollout.SimConfig(horizon=0.3))
     for k in ("ep_max", "iae_p", "tau_tv", "en_max"):
         assert cols[k][13] == pytest.approx(float(single[k][0]), rel=1e-5), k

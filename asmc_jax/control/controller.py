@@ -15,12 +15,8 @@ Baselines behind the same interface (their gains: ``gains.LAWS``; ``step`` dispa
 ``controller`` name):
   "asmc"  the law above (the paper's).
   "smc"   fixed-gain sliding mode control: the same law with the adaptation off (Psi = 0, z_hat = 0),
-          tau_c = M [B edot + qdd_d + Sigma sat(s / h)] + C qdot + G. Its default Sigma must cover the fault
-          from the start: ``default_gains("smc")`` takes the switching gain ASMC's adaptation reaches in case 3
-          (z_hat at 10 s, 3.5 / 18.3 / 51.3 rad/s^2) plus the paper's sigma = 1, rounded up: (5, 20, 55).
+          tau_c = M [B edot + qdd_d + Sigma sat(s / h)] + C qdot + G.
   "ctc"   computed-torque PD on the nominal model: tau_c = M (qdd_d + Kd edot + Kp e) + C qdot + G.
-          Default Kp = b^2, Kd = 2 b with b = 15 (225, 30): a critically damped double pole at -b, the
-          closed-loop bandwidth of ASMC's sliding surface s = B e + edot.
   "basmc" bounded ASMC: eqs. (9) and (11) unchanged, eq. (13) replaced by a bounded adaptation law
           (``BoundedGains``, ``basmc_step``):
 
@@ -37,22 +33,15 @@ Baselines behind the same interface (their gains: ``gains.LAWS``; ``step`` dispa
     z_hat_i(k+1) = min(max(z_hat_i(k) + dt zdot_i, 0), z_max,i),  z_hat(0) = 0   rad/s^2  forward Euler,
              projected onto [0, z_max,i]                                                                (B4)
 
-          Parameters, per joint: ``dead_zone`` delta (rad/s, >= 0): no adaptation while |s_i| <= delta_i,
-          the measurement-noise level of s; ``tau_max`` (N m, > 0, inf allowed): the drive's rated torque,
-          the growth of z_hat_i is frozen while |tau_c,i| >= tau_max_i (a controller setting, not the plant's
-          interface limit). The freeze is one for all joints: M is not diagonal, so
-          growing z_hat_j on an unsaturated joint j can pull a saturated joint's torque back under its limit
-          and let it wind up again; frozen together, z_hat stops once any torque reaches its limit. ``leak`` l (1/s, >= 0): sigma-modification rate, z_hat relaxes to ``z_floor``
-          z0 (rad/s^2, >= 0) with time constant 1/l. ``backcalc`` k (1/s, >= 0): back-calculation, z_hat_i
-          shrinks at the rate k r_i while joint i's command exceeds its rated torque (by the fraction r_i): the
-          freeze stops windup, this undoes it, and neither acts while every command stays below tau_max.
-          ``z_max`` (rad/s^2, > 0, inf allowed): the projection's upper bound on z_hat_i. delta = 0,
-          tau_max = inf, l = 0, k = 0 and z_max = inf give eq. (13) exactly (bit for bit). Defaults
-          (``default_gains("basmc")``, docs/design.md says why): the paper's b, h, psi, sigma;
-          delta = 0.001 rad/s; tau_max = (3.7, 0.92, 0.25) N m; l = 0.005 1/s; z0 = 0; k = 10 1/s;
-          z_max = inf. Bound: under any s, z_hat_i stays below min(z_max,i, max(z_hat_i(0), z0_i + psi_i s_max
-          sat(s_max / h_i) / l_i)) with s_max the largest |s_i|, and with the freeze it stops growing once any
-          |tau_c,j| reaches tau_max_j.
+          with delta = ``dead_zone``, tau_max, l = ``leak``, z0 = ``z_floor``, k = ``backcalc`` and z_max of
+          ``BoundedGains`` (their units, ranges and defaults: ``asmc_jax.control.gains``). The freeze is one
+          for all joints: M is not diagonal, so growing z_hat_j on an unsaturated joint j can pull a saturated
+          joint's torque back under its limit and let it wind up again; frozen together, z_hat stops once any
+          torque reaches its limit. The freeze stops windup, the back-calculation undoes it, and neither acts
+          while every command stays below tau_max. delta = 0, tau_max = inf, l = 0, k = 0 and z_max = inf give
+          eq. (13) exactly (bit for bit). Bound: under any s, z_hat_i stays below min(z_max,i, max(z_hat_i(0),
+          z0_i + psi_i s_max sat(s_max / h_i) / l_i)) with s_max the largest |s_i|, and with the freeze it
+          stops growing once any |tau_c,j| reaches tau_max_j.
 """
 
 from __future__ import annotations
@@ -62,21 +51,7 @@ import dataclasses
 import jax
 import jax.numpy as jnp
 
-from asmc_jax.control.gains import (  # noqa: F401 (the gains model's API, also reached through this module)
-    LAWS as CONTROLLERS,
-    SATURATIONS,
-    BoundedGains,
-    CTCGains,
-    Gains,
-    bounded_gains,
-    default_gains,
-    load_gains,
-    make_bounded_gains,
-    make_ctc_gains,
-    make_gains,
-    paper_gains,
-)
-from asmc_jax.control.gains import from_json as gains_from_json  # noqa: F401
+from asmc_jax.control.gains import SATURATIONS, BoundedGains, CTCGains, Gains
 from asmc_jax.model import dynamics
 from asmc_jax.model.robot import RobotParams
 

@@ -15,6 +15,17 @@ Each field is declared once, on its type (``_gain``): its unit, its allowed rang
 where a file leaves it out (only where that means "this mechanism off") and whether the tuner tunes it
 or holds it at the law's default. ``LAWS`` names each law's type, the fields it fixes and its defaults.
 
+Defaults (``default_gains``), per joint:
+  asmc   the paper's (Section 5): b = 15 1/s, h = 0.1 rad/s, psi = 60 1/s^2, sigma = 1 rad/s^2.
+  smc    its Sigma must cover the fault from the start: the switching gain ASMC's adaptation reaches in
+         case 3 (z_hat at 10 s, 3.5 / 18.3 / 51.3 rad/s^2) plus the paper's sigma = 1, rounded up:
+         sigma = (5, 20, 55) rad/s^2; b and h the paper's.
+  basmc  the paper's b, h, psi, sigma; dead_zone = 0.001 rad/s; tau_max = (3.7, 0.92, 0.25) N m (each
+         drive's rated torque, the realistic profile's servo limit); leak = 0.005 1/s; z_floor = 0;
+         backcalc = 10 1/s; z_max = inf (docs/design.md, "Bounded ASMC", says why).
+  ctc    Kp = b^2, Kd = 2 b with b = 15 (225 1/s^2, 30 1/s): a critically damped double pole at -b, the
+         closed-loop bandwidth of ASMC's sliding surface s = B e + edot.
+
 File format: ``{"controller": LAW, FIELD: [3 numbers], ..., "saturation": "sat" | "tanh"}`` (ctc has no
 saturation), written by ``to_json`` and read by ``from_json``; ``load_gains`` resolves ``paper``, a
 committed gains name or a path. ``to_json`` always writes "controller". Older files load to the same
@@ -135,12 +146,15 @@ class BoundedGains(Gains):
     """Bounded ASMC ("basmc") gains: ``Gains``' fields, then the bounded adaptation's, each per joint (3,).
 
     Attributes:
-      leak: sigma-modification rate l of (B3), 1/s (0: no leakage).
+      leak: sigma-modification rate l of (B3), 1/s (0: no leakage): z_hat relaxes to z_floor with time
+        constant 1/l.
       z_floor: z0, the value z_hat relaxes to under the leak, rad/s^2 (held by the tuner: 0 is not
         log-parametrisable).
-      dead_zone: delta of (B1), rad/s: no adaptation while |s_i| <= delta_i (0: no dead-zone).
+      dead_zone: delta of (B1), rad/s: no adaptation while |s_i| <= delta_i, the measurement-noise level
+        of s (0: no dead-zone).
       tau_max: the drive's rated torque of (B2), N m: z_hat stops growing (every joint) while any
-        |tau_c,j| >= tau_max_j (inf: never frozen; held by the tuner: a property of the hardware).
+        |tau_c,j| >= tau_max_j (inf: never frozen; held by the tuner: a property of the hardware). A
+        controller setting, not the plant's interface limit.
       backcalc: back-calculation rate k of (B3), 1/s: z_hat_i shrinks at k r_i while |tau_c,i| exceeds
         tau_max_i by the fraction r_i (0: off; a file without it: off).
       z_max: the projection's upper bound of (B4), rad/s^2 (inf: none; a file without it: none; held by
@@ -230,12 +244,8 @@ class Law:
         return ("controller",) + self.fields + (("saturation",) if self.saturated else ())
 
 
-#: The control laws behind ``controller.step``, by name. Defaults (controller.py's docstring says how each
-#: was chosen): asmc the paper's; smc the switching gain ASMC's adaptation reaches in case 3 plus the
-#: paper's sigma, rounded up; basmc the paper's with the bounded law's (docs/design.md, "Bounded ASMC":
-#: each drive's rated torque, the realistic profile's servo limit, N m; the dead-zone, rad/s; the leak,
-#: 1/s; the floor, rad/s^2; the back-calculation rate, 1/s; no projection bound); ctc a critically damped
-#: double pole at -15 1/s.
+#: The control laws behind ``controller.step``, by name, with their defaults (the module docstring says
+#: how each was chosen).
 LAWS = {
     "asmc": Law("asmc", Gains, PAPER),
     "basmc": Law("basmc", BoundedGains, {**PAPER, "leak": 0.005, "z_floor": 0.0, "dead_zone": 0.001,

@@ -11,7 +11,7 @@ import time
 import jax
 import numpy as np
 
-from asmc_jax.control.controller import Gains
+from asmc_jax.control.gains import Gains
 from asmc_jax.drivers import mjx, mujoco_c
 from asmc_jax.progress import progress
 from asmc_jax.scenario import plants

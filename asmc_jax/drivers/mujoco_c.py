@@ -22,7 +22,8 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 
-from asmc_jax.control.controller import ControllerState, Gains, Reference
+from asmc_jax.control.controller import ControllerState, Reference
+from asmc_jax.control.gains import Gains
 from asmc_jax.control.trajectory import TrajectoryConfig, reference_table
 from asmc_jax.model.robot import NOMINAL, RobotParams
 from asmc_jax.scenario import interface as itf

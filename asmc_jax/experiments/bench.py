@@ -30,7 +30,7 @@ import mujoco
 import numpy as np
 from mujoco import rollout as mj_rollout
 
-from asmc_jax.control import controller
+from asmc_jax.control import gains as gm
 from asmc_jax.drivers import mujoco_c
 from asmc_jax.drivers.mjx import MJXDriver, batched_rollout
 from asmc_jax.io import write_json_atomic
@@ -65,7 +65,7 @@ def _timed(fn, repeats: int = 2):
 def bench_mjx(mj_model, sim, batch, profile: str = "ideal"):
     driver = MJXDriver(mj_model, sim)
     pb = _plants(mj_model, batch, np.float32, profile)
-    gains = controller.paper_gains()
+    gains = gm.paper_gains()
     first, best = _timed(lambda: driver.submit(pb, gains, batch).result()["ep_max"])
     return batch * sim.n_steps * sim.physics_substeps / best, first
 
@@ -109,7 +109,7 @@ def bench_grad(mj_model, sim, batch):
     """Value and gradient of the mean ise_p over ``batch`` scenarios with respect to the gains, through the
     driver's placement and its batched rollout with each control step checkpointed."""
     driver = MJXDriver(mj_model, sim)
-    params, carry0, ref = driver.inputs(_plants(mj_model, batch, np.float32), controller.paper_gains("tanh"))
+    params, carry0, ref = driver.inputs(_plants(mj_model, batch, np.float32), gm.paper_gains("tanh"))
 
     def loss(g):
         carry, _ = batched_rollout(dataclasses.replace(params, gains=g), sim, carry0, ref, remat=True)
@@ -125,9 +125,9 @@ def bench_grad(mj_model, sim, batch):
 
 def bench_mujoco_closed(mj_model, sim, batch):
     pb = _plants(mj_model, batch, np.float64)
-    mujoco_c.simulate(mj_model, pb, controller.paper_gains(), SimConfig(horizon=0.01))  # compile the controller
+    mujoco_c.simulate(mj_model, pb, gm.paper_gains(), SimConfig(horizon=0.01))  # compile the controller
     t0 = time.perf_counter()
-    mujoco_c.simulate(mj_model, pb, controller.paper_gains(), sim)
+    mujoco_c.simulate(mj_model, pb, gm.paper_gains(), sim)
     return batch * sim.n_steps * sim.physics_substeps / (time.perf_counter() - t0)
 
 

@@ -15,7 +15,7 @@ from pathlib import Path
 import jax
 import numpy as np
 
-from asmc_jax.control.controller import paper_gains
+from asmc_jax.control.gains import paper_gains
 from asmc_jax.drivers import mjx
 from asmc_jax.io import write_json_atomic, write_text_atomic
 from asmc_jax.scenario import plants, scenarios

@@ -13,7 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
-from asmc_jax.control.controller import Gains
+from asmc_jax.control.gains import Gains
 from asmc_jax.drivers.engines import ENGINES, run_engine
 from asmc_jax.io import write_json_atomic
 from asmc_jax.scenario.scenarios import Scenario

@@ -55,8 +55,9 @@ import numpy as np
 from numpy.lib.stride_tricks import sliding_window_view
 
 from asmc_jax import style
-from asmc_jax.control.controller import Gains, Reference
+from asmc_jax.control.controller import Reference
 from asmc_jax.control.controller import sliding_variable as controller_sliding_variable
+from asmc_jax.control.gains import Gains
 from asmc_jax.plots.common import PHASE_TIMES, POINTS, horizon_end, log_limits, positive, save_figure, time_axis
 from asmc_jax.sim import series as sr
 from asmc_jax.sim.metrics import wrap_angle

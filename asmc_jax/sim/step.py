@@ -25,7 +25,8 @@ import mujoco
 import numpy as np
 
 from asmc_jax.control import controller
-from asmc_jax.control.controller import ControllerState, Gains, Reference, init_state
+from asmc_jax.control.controller import ControllerState, Reference, init_state
+from asmc_jax.control.gains import Gains
 from asmc_jax.control.trajectory import TrajectoryConfig, reference_table
 from asmc_jax.errors import InputError
 from asmc_jax.model import dynamics
