@@ -344,7 +344,7 @@ def test_heldout_report_tables_and_figure(tmp_path, monkeypatch):
         return res, None, 0.0
 
     import asmc_jax.sim.demand
-    monkeypatch.setattr(asmc_jax.drivers.engines, "run_engine", fake_engine)
+    monkeypatch.setattr(report, "run_engine", fake_engine)
     monkeypatch.setattr(asmc_jax.sim.demand, "demand", lambda m, scen, sim: {
         "demand_ratio": np.array([0.5, 1.2, 0.9, 2.0]), "feasible": np.array([True, False, True, False])})
     from asmc_jax.control.gains import default_gains
@@ -495,7 +495,7 @@ def test_heldout_report_takes_bounded_gains(tmp_path, monkeypatch):
                "recovered": np.ones(n, bool)}
         return res, None, 0.0
 
-    monkeypatch.setattr(asmc_jax.drivers.engines, "run_engine", fake_engine)
+    monkeypatch.setattr(report, "run_engine", fake_engine)
     monkeypatch.setattr(asmc_jax.sim.demand, "demand", lambda m, scen, sim: {
         "demand_ratio": np.full(len(scen), 0.5), "feasible": np.ones(len(scen), bool)})
     g = bounded_gains("tanh")
