@@ -25,7 +25,8 @@ from asmc_jax.plots import common as plot_common
 from asmc_jax.plots import run as run_plots
 from asmc_jax.sim import series as sr
 
-PHASES = ((0.0, "phase 1: O to A"), (plot_common.PHASE_TIMES[0], "hold at A"), (plot_common.PHASE_TIMES[1], "phase 2: A to B"))
+PHASES = ((0.0, "phase 1: O to A"), (plot_common.PHASE_TIMES[0], "hold at A"),
+          (plot_common.PHASE_TIMES[1], "phase 2: A to B"))
 
 
 def frame_indices(t: np.ndarray, fps: float, speed: float) -> np.ndarray:
