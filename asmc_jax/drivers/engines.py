@@ -22,7 +22,7 @@ ENGINES = ("mjx", "mujoco")
 
 
 def run_engine(engine: str, mj_model, scenarios: list[Scenario], gains: Gains, sim: SimConfig,
-               precision: str = "float64", record: bool = False, log=print):
+               precision: str = "float64", record: bool = False, log=lambda msg: None):
     """(metrics, series, wall seconds) of the scenarios in one engine, with a progress bar."""
     if engine not in ENGINES:
         raise ValueError(f"engine must be one of {ENGINES}")

@@ -30,7 +30,7 @@ from asmc_jax.tuning.space import theta_from_gains
 
 
 def measure(mj_model, cfg: TuneConfig, gradient: str, batch: int, horizon: float, repeats: int = 2,
-            log=print) -> dict:
+            log=lambda msg: None) -> dict:
     """One measurement (module doc) of ``cfg``'s loss with ``gradient`` mode, ``batch`` training
     scenarios and ``horizon`` seconds."""
     cfg = dataclasses.replace(cfg, gradient=gradient, n_train=batch, horizon=horizon)
@@ -61,6 +61,6 @@ def measure(mj_model, cfg: TuneConfig, gradient: str, batch: int, horizon: float
 
 
 def measure_all(mj_model, cfg: TuneConfig, gradients, batches, horizon: float, repeats: int = 2,
-                log=print) -> list[dict]:
+                log=lambda msg: None) -> list[dict]:
     """``measure`` at every (gradient, batch) pair, in this process (comparable timings)."""
     return [measure(mj_model, cfg, g, b, horizon, repeats, log) for g in gradients for b in batches]
