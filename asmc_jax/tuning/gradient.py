@@ -137,8 +137,7 @@ def prepare(cfg: tn.TuneConfig, mj_model, log=lambda msg: None) -> Problem:
     else:
         # the validation batch is measured in the training batch's units
         norm_val = np.broadcast_to(norm_train[0], (cfg.n_val, 3))
-    train = dataclasses.replace(train, norm=replicate(jnp.asarray(norm_train, dtype), train))
-    val = dataclasses.replace(val, norm=replicate(jnp.asarray(norm_val, dtype), val))
+    train, val = train.with_norm(norm_train), val.with_norm(norm_val)
     norm = norm_train.mean(axis=0)
     theta0 = tn.theta_from_gains(cfg.initial_gains, cfg.controller)
     return Problem(cfg, spec, dtype, train, val, theta0, cfg.space(), norm, [s.name for s in train_sc],

@@ -268,6 +268,12 @@ class LossData:
     norm: jax.Array
     feasible: jax.Array
 
+    def with_norm(self, norm) -> "LossData":
+        """This data normalised by ``norm`` ((N, 3), or (3,) for every scenario; ``normalisation``), placed
+        and typed as the current norms are, so that a jit-compiled loss fed both does not compile twice."""
+        norm = jnp.broadcast_to(jnp.asarray(norm, self.norm.dtype), self.norm.shape)
+        return dataclasses.replace(self, norm=jax.device_put(norm, self.norm.sharding))
+
 
 def batch_terms(theta, data: LossData, spec: LossSpec):
     """(terms (N, ``N_TERMS``), bad (N,)) of the batch's rollouts (``drivers.mjx.batched_rollout``,
