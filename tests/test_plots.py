@@ -351,7 +351,7 @@ def test_figures_command_draws_from_run_folders_and_records_them(tmp_path, capsy
 
 
 @pytest.mark.parametrize("flags,match", [
-    (["--cmaes", "{tmp}"], "give its asmc tune folder too"),
+    (["--compare", "{tmp}"], "no history.json"),
     (["--sweep", "{tmp}"], "no results.parquet or results.npz"),
     (["--envelope", "{tmp}"], "no results.npz"),
     (["--tune", "{tmp}"], "no history.json"),
@@ -410,10 +410,10 @@ def test_cmaes_against_gradient_has_validation_and_wall_time_panels(tmp_path, mo
 
     tune, cma = _tune_folders(tmp_path, with_times)
     records = json.loads((cma / "cmaes.json").read_text()), json.loads((tune / "history.json").read_text())
-    _assert_png(tuning_plots.curve_figure(*records, tmp_path / "c.png"))
+    _assert_png(tuning_plots.curve_figure(list(records), tmp_path / "c.png"))
     captured = []
     monkeypatch.setattr(tuning_plots, "save_figure", lambda fig, path: captured.append(fig) or path)
-    tuning_plots.curve_figure(*records, tmp_path / "d.png")
+    tuning_plots.curve_figure(list(records), tmp_path / "d.png")
     fig = captured[0]
     a, b = fig.axes
     assert len(a.get_lines()) == 4  # CMA-ES and gradient, training and validation
@@ -429,7 +429,7 @@ def test_figures_command_tuning_figures(tmp_path):
 
     tune, cma = _tune_folders(tmp_path)
     out = tmp_path / "figs"
-    assert cli.main(["figures", "--out", str(out), "--tune", str(tune), "--cmaes", str(cma)]) == 0
+    assert cli.main(["figures", "--out", str(out), "--tune", str(tune), "--compare", str(cma), str(tune)]) == 0
     files = json.loads((out / "manifest.json").read_text())["files"]
     assert set(files) == {"tuning_loss.png", "tuning_cmaes_vs_gradient.png"}
     assert files["tuning_cmaes_vs_gradient.png"]["from"].startswith("asmc tune-cmaes --config x")

@@ -241,7 +241,20 @@ def tune_config(args, command: str):
         over["seed"] = args.seed
     if getattr(args, "iterations", None) is not None:
         over["iterations"] = args.iterations
+    if getattr(args, "method", None) is not None:
+        over["method"] = args.method
+    if getattr(args, "init", None) is not None:
+        # a run folder (of tune or tune-cmaes) starts from the gains it kept
+        source = Path(args.init)
+        over["initial_gains"] = str(source / "gains.json") if source.is_dir() else args.init
     return dataclasses.replace(cfg, **over) if over else cfg
+
+
+def add_init(parser) -> None:
+    parser.add_argument("--init", default=None, metavar="GAINS|FOLDER",
+                        help="start from these gains instead of the config's initial_gains: a gains source (paper, "
+                             "a committed name or a gains file) or a tuning run's folder (its gains.json, e.g. a "
+                             "short tune-cmaes run: a hybrid of the global search and the gradient)")
 
 
 def command_line() -> str:

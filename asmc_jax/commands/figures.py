@@ -22,8 +22,8 @@ clip case3.gif too) from an asmc reproduce --realistic folder (--from DIR;
 with no folder at all the reproduction runs first, about two minutes on 2 CPU
 cores), the sweep's envelope and distribution (--sweep), the three
 controllers' envelope (--envelope), the held-out tuning figure
-(--tune-report), the tuning loss (--tune) and CMA-ES against the gradient run
-(--cmaes, with --tune). Writes manifest.json beside them: per file the command
+(--tune-report), the tuning loss (--tune) and tuners side by side on one
+config (--compare: tune and tune-cmaes folders). Writes manifest.json beside them: per file the command
 behind its inputs, the commit and the sha256 of its inputs."""
 EXAMPLE = "asmc figures --out docs/figures --from runs/reproduce --sweep runs/sweep --envelope runs/envelope"
 
@@ -43,14 +43,15 @@ def add_arguments(parser) -> None:
                         help="an asmc envelope folder: also draw envelope_controllers.png")
     parser.add_argument("--tune", default=None, metavar="DIR",
                         help="an asmc tune folder: also draw tuning_loss.png (training and validation loss)")
-    parser.add_argument("--cmaes", default=None, metavar="DIR",
-                        help="an asmc tune-cmaes folder (with --tune): also draw tuning_cmaes_vs_gradient.png")
+    parser.add_argument("--compare", default=None, nargs="+", metavar="DIR",
+                        help="asmc tune and tune-cmaes folders of one config: also draw tuning_cmaes_vs_gradient.png "
+                             "(their training and validation loss against rollouts and wall time)")
 
 
 def main(args) -> int:
     source = args.source
     others = {"sweep": args.sweep, "envelope": args.envelope, "tune_report": args.tune_report, "tune": args.tune,
-              "cmaes": args.cmaes}
+              "compare": args.compare}
     if source is None and all(v is None for v in others.values()):
         a.log(f"figures: no --from; running asmc reproduce --realistic into {args.work}")
         content = reproduce.reproduce(Path(args.work), robot.load_model(), scenarios.load_scenarios("paper"),

@@ -11,17 +11,21 @@ from asmc_jax.model import robot
 from asmc_jax.tuning import gradient
 
 COMMAND = "tune"
-HELP = "gradient-based gain tuning through the MJX rollout (Adam on log-gains)"
+HELP = "gradient-based gain tuning through the MJX rollout (trust region or Adam on log-gains)"
 DESCRIPTION = """\
-Tunes the ASMC gains by gradient descent (Adam on the log-gains) through the
-differentiable MJX rollout, on the training scenarios of a tuning config, with
-a validation batch. Writes gains.json (the tuned gains, for --gains of the
-other commands), history.json (per iteration: loss, gradient norm, gains,
-validation loss; the outcome and checks), last_gains.json, checkpoint.npz and
-loss.png. gains.json holds the gains of the iteration with the lowest
+Tunes the gains by gradient through the differentiable MJX rollout, on the
+training scenarios of a tuning config, with a validation batch. The default
+method, trust-region, takes checked steps: a model of the loss from each
+scenario's forward-mode Jacobian, minimised in a region that grows and
+shrinks, every candidate scored on the training batch and refused if the loss
+rises or a kept training scenario is lost; "adam" is plain Adam. Writes
+gains.json (the tuned gains, for --gains of the other commands), history.json
+(per iteration: loss, gradient norm, gains, validation loss, and for the trust
+region its radius and every candidate tried; the outcome and checks),
+last_gains.json, checkpoint.npz and loss.png. gains.json holds the gains of the iteration with the lowest
 validation loss, last_gains.json the last ones. The files are written as the
-run goes and on Ctrl-C; --resume continues a stopped run bitwise. --seed and
---iterations override the config's values on purpose."""
+run goes and on Ctrl-C; --resume continues a stopped run bitwise. --seed,
+--iterations, --method and --init override the config's values on purpose."""
 EXAMPLE = "asmc tune --config smoke --out runs/tune"
 
 
@@ -30,6 +34,8 @@ def add_arguments(parser) -> None:
     a.add_out(parser, COMMAND, "gains.json, last_gains.json, history.json, checkpoint.npz, loss.png")
     parser.add_argument("--seed", type=int, default=None, metavar="N", help="override the config's seed")
     parser.add_argument("--iterations", type=int, default=None, metavar="N", help="override the config's iterations")
+    parser.add_argument("--method", default=None, choices=("trust-region", "adam"), help="override the config's method")
+    a.add_init(parser)
     parser.add_argument("--max-minutes", type=float, default=None, metavar="MIN",
                         help="wall-clock budget: stop after the iteration that spends it, keeping the gains; "
                              "without it, no budget")

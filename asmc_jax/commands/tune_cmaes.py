@@ -34,6 +34,7 @@ def add_arguments(parser) -> None:
     parser.add_argument("--compare", default=None, metavar="DIR",
                         help="an asmc tune output folder (same config) to plot against")
     parser.add_argument("--seed", type=int, default=None, metavar="N", help="override the config's seed")
+    a.add_init(parser)
     parser.add_argument("--resume", action="store_true",
                         help="continue the stopped run in --out from its checkpoint (the same settings only)")
     parser.add_argument("--checkpoint-every", type=int, default=gradient.CHECKPOINT_EVERY, metavar="N",
@@ -65,7 +66,7 @@ def main(args) -> int:
     from asmc_jax.plots import tuning as tuning_plots  # deferred: matplotlib loads in ~1 s, only when a figure is drawn
 
     grad = None if compare is None else json.loads((compare / "history.json").read_text())
-    tuning_plots.curve_figure(record, grad, out / "loss_vs_rollouts.png")
+    tuning_plots.curve_figure([record] + ([] if grad is None else [grad]), out / "loss_vs_rollouts.png")
     sel = record["selected"]
     a.log(f"cma-es: best loss {record['final_best_loss']:.4g} (validation {record['final_val_loss']:.4g}) after "
           f"{record['generations'][-1]['rollouts']} rollouts; gains.json: generation {sel['generation']}'s best "

@@ -10,7 +10,7 @@ Each figure is drawn from the folder of the command that produced its data, with
   --envelope DIR     an ``asmc envelope`` folder: ``envelope_controllers.png``;
   --tune-report DIR  an ``asmc tune-report`` folder: ``tuning_heldout.png``;
   --tune DIR         an ``asmc tune`` folder: ``tuning_loss.png``;
-  --cmaes DIR        an ``asmc tune-cmaes`` folder, against --tune: ``tuning_cmaes_vs_gradient.png``.
+  --compare DIR...   asmc tune and tune-cmaes folders of one config: ``tuning_cmaes_vs_gradient.png``.
 
 ``manifest.json`` beside them names, per file, the command that made its inputs, the commit, the inputs (with
 their sha256) and the file's own sha256, so that a test can check a linked figure came from here; figures
@@ -90,24 +90,23 @@ def _sweep_figures(out_dir: Path, results: Path, manifest: dict) -> dict:
 
 
 def figures(out_dir, run_dir=None, tune_report=None, log=lambda msg: None, sweep=None, envelope=None, tune=None,
-            cmaes=None) -> dict:
+            compare=None) -> dict:
     """Draw the figures into ``out_dir`` from the folders given, without simulating, and update the manifest
     (figures drawn earlier from other folders stay listed); returns it. ``run_dir``: a reproduce --realistic
     folder; ``sweep``: a finished sweep; ``envelope``: an envelope folder; ``tune_report``: a tune-report
-    folder; ``tune``: an asmc tune folder (its loss history); ``cmaes``: an asmc tune-cmaes folder, drawn
-    against ``tune``. ValueError (one line) for a folder that lacks what a figure needs, before drawing."""
+    folder; ``tune``: an asmc tune folder (its loss history); ``compare``: asmc tune and tune-cmaes folders of
+    one config, drawn side by side. ValueError (one line) for a folder that lacks what a figure needs, before drawing."""
     out_dir = Path(out_dir)
     sources = {"run_dir": run_dir, "sweep": sweep, "envelope": envelope, "tune_report": tune_report, "tune": tune,
-               "cmaes": cmaes}
+               "compare": compare}
     if all(v is None for v in sources.values()):
         raise ValueError("nothing to draw: give a reproduce folder or at least one of the other folders")
-    if cmaes is not None and tune is None:
-        raise ValueError("a tune-cmaes folder is drawn against a gradient run: give its asmc tune folder too")
     records = {}  # every folder checked before anything is drawn
     if tune is not None:
         records["tune"] = _record(Path(tune), "history.json", "asmc tune")
-    if cmaes is not None:
-        records["cmaes"] = _record(Path(cmaes), "cmaes.json", "asmc tune-cmaes")
+    if compare is not None:
+        names = [("cmaes.json" if (Path(d) / "cmaes.json").is_file() else "history.json") for d in compare]
+        records["compare"] = [_record(Path(d), n, "asmc tune or tune-cmaes") for d, n in zip(compare, names)]
     if tune_report is not None:
         records["tune_report"] = _record(Path(tune_report), "report.json", "asmc tune-report")
     if sweep is not None:
@@ -138,12 +137,11 @@ def figures(out_dir, run_dir=None, tune_report=None, log=lambda msg: None, sweep
         tuning_plots.loss_figure(records["tune"], out_dir / "tuning_loss.png")
         entries["tuning_loss.png"] = {"from": f"{records['tune'].get('command')}, then plots.tuning.loss_figure",
                                       "inputs": {"history.json": sha256(Path(tune) / "history.json")}}
-    if cmaes is not None:
-        tuning_plots.curve_figure(records["cmaes"], records["tune"], out_dir / "tuning_cmaes_vs_gradient.png")
+    if compare is not None:
+        tuning_plots.curve_figure(records["compare"], out_dir / "tuning_cmaes_vs_gradient.png")
         entries["tuning_cmaes_vs_gradient.png"] = {
-            "from": f"{records['cmaes'].get('command')}, then plots.tuning.curve_figure against {records['tune'].get('command')}",
-            "inputs": {"cmaes.json": sha256(Path(cmaes) / "cmaes.json"),
-                       "history.json": sha256(Path(tune) / "history.json")}}
+            "from": "; ".join(str(r.get("command")) for r in records["compare"]) + "; then plots.tuning.curve_figure",
+            "inputs": {f"{d}/{n}": sha256(Path(d) / n) for d, n in zip(compare, names)}}
     for name, e in entries.items():
         e["sha256"] = sha256(out_dir / name)
     previous = {}

@@ -1,4 +1,4 @@
-"""Figures of tuning runs: the loss of a gradient run (``loss_figure``), CMA-ES against it
+"""Figures of tuning runs: the loss of a gradient run (``loss_figure``), tuners side by side on one config
 (``curve_figure``) and the held-out report's box plots (``heldout_figure``), each drawn from the run's
 record (history.json, cmaes.json, report.json) without simulating."""
 
@@ -42,21 +42,34 @@ def loss_figure(record: dict, path) -> Path:
     return save_figure(fig, Path(path))
 
 
-def curve_figure(record: dict, grad: dict | None, path) -> Path:
-    """CMA-ES against the gradient run, training and validation loss, (a) against rollouts spent on training,
-    (b) against wall time (compilation included). CMA-ES's validation curve is its best-so-far candidate's,
-    evaluated whenever that changes; records without per-generation validation or wall time say so."""
-    g = record["generations"]
-    cfg = record["config"]
-    runs = [("CMA-ES", style.VERMILLION, [(x["rollouts"], x.get("elapsed_s"), x["best_so_far"], x.get("best_val_loss"))
-                                          for x in g],
-             f"best so far (population {record['popsize']})")]
-    if grad is not None:
-        h = [x for x in grad["history"] if x["loss"] is not None]
-        # rollouts spent before the loss at iteration i was known: (i + 1) value-and-gradient passes
-        runs.append(("gradient (Adam)", style.BLUE, [((x["iteration"] + 1) * grad["n_train"], x.get("elapsed_s"),
-                                                      x["loss"], x.get("val_loss")) for x in h],
-                     "1 rollout = 1 value-and-gradient"))
+def run_curve(record: dict) -> tuple[str, list, str]:
+    """(kind, rows, note) of a tuning record: CMA-ES's cmaes.json or tune's history.json; each row (rollouts,
+    wall time s, training loss, validation loss or None), in order. CMA-ES's training loss is its best so far
+    and its validation that of the best-so-far candidate; the trust region's rollouts are its own count
+    (Jacobian passes as one rollout per tangent, every scored candidate), Adam's one value-and-gradient
+    rollout per training scenario."""
+    if "generations" in record:
+        rows = [(x["rollouts"], x.get("elapsed_s"), x["best_so_far"], x.get("best_val_loss")) for x in record["generations"]]
+        return f"CMA-ES (population {record['popsize']})", rows, "best so far"
+    h = [x for x in record["history"] if x["loss"] is not None]
+    if record.get("method") == "trust-region":
+        rows = [(x["rollouts"], x.get("elapsed_s"), x["loss"], x.get("val_loss")) for x in h]
+        return "trust region", rows, "forward-rollout equivalents"
+    # rollouts spent before the loss at iteration i was known: (i + 1) value-and-gradient passes
+    rows = [((x["iteration"] + 1) * record["n_train"], x.get("elapsed_s"), x["loss"], x.get("val_loss")) for x in h]
+    return "Adam", rows, "1 rollout = 1 value-and-gradient"
+
+
+def curve_figure(records: list, path, labels: list | None = None) -> Path:
+    """Tuning runs on one config side by side (``run_curve``: CMA-ES and gradient records), training and
+    validation loss, (a) against rollouts spent on training, (b) against wall time (compilation included).
+    ``labels``: one per record (default: the tuner's name); records without validation or wall time say so."""
+    colors = style.PALETTE
+    runs = []
+    for i, rec in enumerate(records):
+        kind, rows, note = run_curve(rec)
+        runs.append((labels[i] if labels else kind, colors[i % len(colors)], rows, note))
+    cfg = records[0]["config"]
     with style.context():
         fig, axes = plt.subplots(1, 2, figsize=(12, 4.8), layout="constrained", sharey=True)
         for ax, col, xlabel in ((axes[0], 0, "rollouts spent on training (scenario simulations)"),
@@ -68,15 +81,12 @@ def curve_figure(record: dict, grad: dict | None, path) -> Path:
                     missing.append(name)
                     continue
                 ax.plot([r[col] for r in rows], [r[2] for r in rows], color=color, linestyle="-",
-                        label=f"{name} training, {note}")
+                        label=f"{name} training ({note})" if col == 0 else f"{name} training")
                 val = [r for r in rows if r[3] is not None]
                 if val:
+                    best = min(r[3] for r in val)
                     ax.plot([r[col] for r in val], [r[3] for r in val], "o--", color=color, ms=3, mfc="white",
-                            label=f"{name} validation (last {val[-1][3]:.3g})")
-            if (col == 0 and record.get("final_val_loss") is not None
-                    and all(x.get("best_val_loss") is None for x in g)):  # a record from before per-generation validation
-                ax.plot([g[-1]["rollouts"]], [record["final_val_loss"]], "*", color=style.VERMILLION, ms=12, mec="black",
-                        label=f"CMA-ES validation, final best only: {record['final_val_loss']:.3g}")
+                            label=f"{name} validation (lowest {best:.3g})")
             if missing:
                 ax.text(0.02, 0.02, f"not recorded for: {', '.join(missing)}", transform=ax.transAxes, fontsize=8,
                         color=style.GREY)
@@ -85,7 +95,7 @@ def curve_figure(record: dict, grad: dict | None, path) -> Path:
             ax.set_xlabel(xlabel)
             ax.grid(True, which="both", alpha=0.3)
             if ax.get_lines():
-                ax.legend(fontsize=7.5)
+                ax.legend(fontsize=7)
         if cfg.get("transform", "linear") == "linear":
             axes[0].set_yscale("log")  # the log transform's J is a log-ratio, negative once better than the paper's
         plain_log = cfg.get("transform") == "log" and not gradient.tail_terms(cfg)
@@ -93,8 +103,9 @@ def curve_figure(record: dict, grad: dict | None, path) -> Path:
                            else "loss J (lower is better)")
         axes[0].set_title("(a) against rollouts", fontsize=10)
         axes[1].set_title("(b) against wall time", fontsize=10)
-        fig.suptitle(f"CMA-ES against gradient tuning, {cfg['profile']} profile, {cfg['n_train']} training / "
-                     f"{cfg.get('n_val', '?')} validation scenarios x {cfg['horizon']:g} s", fontsize=11)
+        fig.suptitle(f"tuners on one config: {cfg.get('controller', 'asmc')} law, {cfg['profile']} profile, "
+                     f"{cfg['n_train']} training / {cfg.get('n_val', '?')} validation scenarios x {cfg['horizon']:g} s",
+                     fontsize=11)
         return save_figure(fig, Path(path))
 
 

@@ -22,6 +22,7 @@ from asmc_jax.tuning.space import DEFAULT_RANGES, TUNED_FIELDS, GainSpace
 PROFILES = ("ideal", "realistic")
 REDUCTIONS = ("mean", "cvar", "budget")
 GRADIENTS = ("reverse", "forward")
+METHODS = ("trust-region", "adam")
 TRANSFORMS = ("linear", "log")
 
 
@@ -54,6 +55,27 @@ def _number(where, value, lo=None, hi=None, lo_open=False, integer=False):
 
 
 @dataclasses.dataclass(frozen=True)
+class TrustRegion:
+    """Settings of the trust region (``trust_region``; log units of the gains: 0.1 lets every gain move by up to 10.5%)."""
+
+    radius: float = 0.1
+    radius_max: float = 1.0
+    radius_min: float = 1e-3
+    max_tries: int = 6
+
+    def __post_init__(self):
+        for name in ("radius", "radius_max", "radius_min"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v <= 0:
+                raise InputError(f"tune.tr_{name}: must be a finite number > 0, got {v!r}")
+        if not self.radius_min <= self.radius <= self.radius_max:
+            raise InputError(f"tune.tr_radius: must lie in [tr_radius_min, tr_radius_max] = [{self.radius_min:g}, "
+                             f"{self.radius_max:g}], got {self.radius:g}")
+        if isinstance(self.max_tries, bool) or not isinstance(self.max_tries, int) or self.max_tries < 1:
+            raise InputError(f"tune.tr_max_tries: must be an integer >= 1, got {self.max_tries!r}")
+
+
+@dataclasses.dataclass(frozen=True)
 class TuneConfig:
     """A tuning run (validated at construction; ``from_json`` reads the config file format).
 
@@ -67,8 +89,14 @@ class TuneConfig:
       horizon: simulated seconds per rollout.
       integrator, physics_substeps: the plant's physics (``SimConfig``; default the project's RK4
         with 2 substeps of 0.5 ms under the 1 ms control period).
-      iterations, lr, clip: Adam steps on theta = log(gains), learning rate (log units per step), and
-        the global-norm gradient clip.
+      method: the optimiser on theta = log(gains): "trust-region" (default: checked steps on a model from
+        forward-mode Jacobians, ``trust_region``) or "adam" (optax; ``lr`` and ``clip``).
+      iterations: optimiser iterations (a trust-region iteration: one Jacobian pass and up to
+        ``tr_max_tries`` scored candidates).
+      lr, clip: Adam's learning rate (log units per step) and global-norm gradient clip.
+      tr_radius, tr_radius_max, tr_radius_min, tr_max_tries: the trust region's initial, largest and
+        smallest radius (log units: 0.1 lets each gain move by up to 10.5% per step) and the candidates
+        scored per iteration; a run whose region shrinks below tr_radius_min stops ("converged").
       w_e, w_tau, w_c: weights of the tracking, torque and chattering terms (> 0; see the module doc).
       transform: per-scenario loss, "linear" (default: terms over the batch means at the paper's gains)
         or "log" (log-ratios to the scenario's own terms at the paper's gains; module doc).
@@ -82,8 +110,9 @@ class TuneConfig:
         of the hold at A and at the end, each against lost_tol (``loss.lost_penalty``; never capped).
       tail_weight: weight (>= 0; default 0, off) of the CVaR (over the worst ceil(cvar_alpha N)
         scenarios) of the uncapped tracking log-ratio, added to the loss.
-      gradient: "reverse" (default: one vjp through the checkpointed rollout) or "forward" (one jvp per
-        tuned parameter, in one pass: no reverse sweep, no checkpoints; ``loss.loss_and_grad``).
+      gradient: Adam's gradient, "reverse" (default: one vjp through the checkpointed rollout) or "forward"
+        (one jvp per tuned parameter, in one pass: no reverse sweep, no checkpoints; ``loss.loss_and_grad``).
+        The trust-region method always runs forward mode: its model reads every scenario's Jacobian.
       time_chunk_steps: control steps per ``jax.checkpoint`` chunk (the largest divisor of the horizon's
         steps not above it is used).
       remat_steps: also checkpoint every control step inside a chunk (less memory, ~1.3x compute).
@@ -118,6 +147,11 @@ class TuneConfig:
     integrator: str = "rk4"
     physics_substeps: int = 2
     iterations: int = 120
+    method: str = "trust-region"
+    tr_radius: float = 0.1
+    tr_radius_max: float = 1.0
+    tr_radius_min: float = 1e-3
+    tr_max_tries: int = 6
     lr: float = 0.05
     clip: float = 1.0
     w_e: float = 1.0
@@ -156,6 +190,9 @@ class TuneConfig:
             raise InputError(f"{w}.profile: must be one of {list(PROFILES)}, got {self.profile!r}")
         _number(f"{w}.horizon", self.horizon, 0.0, lo_open=True)
         SimConfig.check_steps(self.horizon, SimConfig.control_period, w)
+        if not isinstance(self.method, str) or self.method not in METHODS:
+            raise InputError(f"{w}.method: must be one of {list(METHODS)}, got {self.method!r}")
+        self.trust_region()
         _number(f"{w}.lr", self.lr, 0.0, lo_open=True)
         _number(f"{w}.clip", self.clip, 0.0, lo_open=True)
         for name in ("w_e", "w_tau", "w_c"):
@@ -201,6 +238,9 @@ class TuneConfig:
                                      physics_substeps=self.physics_substeps)
         except InputError as exc:
             raise InputError(f"tune: {exc}") from None
+
+    def trust_region(self) -> TrustRegion:
+        return TrustRegion(self.tr_radius, self.tr_radius_max, self.tr_radius_min, self.tr_max_tries)
 
     def space(self) -> "GainSpace":
         return GainSpace.from_ranges(self.ranges, self.controller)

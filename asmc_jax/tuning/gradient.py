@@ -39,6 +39,7 @@ import numpy as np
 import optax
 
 from asmc_jax import tuning as tn
+from asmc_jax.tuning import trust_region as tr
 from asmc_jax.control.gains import paper_gains
 from asmc_jax.errors import InputError
 from asmc_jax.io import git_commit, write_json_atomic
@@ -54,13 +55,17 @@ RUN_NAME = "tune"
 CHECKPOINT_EVERY = 5
 CHECKPOINT_SECONDS = 30.0
 #: Outcomes of a complete run; "interrupted", "in progress" (killed hard) and "time budget" can be resumed.
-COMPLETE = ("finished", "non-finite")
+COMPLETE = ("finished", "non-finite", "converged")
 GAINS_NOTE = ("gains.json: the gains of the evaluated iteration with the lowest validation loss (training "
               "loss where none has a finite one; the later on a tie); last_gains.json: the last good gains")
 
 
 def make_optimizer(lr: float, clip: float) -> optax.GradientTransformation:
     return optax.chain(optax.clip_by_global_norm(clip), optax.adam(lr))
+
+
+def _grad_pass(theta, data, spec):
+    return tn.loss_and_grad(theta, data, spec)
 
 
 def _train_step(theta, opt_state, data, lo, hi, spec, lr, clip):
@@ -78,6 +83,8 @@ def compiled(name: str):
     pass, the loop and the memory estimate share their compilations)."""
     if name == "eval":
         return jax.jit(tn.evaluate, static_argnames=("spec",))
+    if name == "grad":
+        return jax.jit(_grad_pass, static_argnames=("spec",))
     return jax.jit(_train_step, static_argnames=("spec", "lr", "clip"))
 
 
@@ -90,6 +97,40 @@ def train_step(theta, opt_state, data, lo, hi, spec, lr, clip):
     """(theta, opt_state) -> (theta', opt_state', loss at theta, |grad| at theta, aux); aux holds the
     per-scenario losses, terms and bad flags, and the gradient dJ/dtheta (theta's shape) itself."""
     return compiled("train")(theta, opt_state, data, lo, hi, spec, lr, clip)
+
+
+#: The trust-region method's rollout count (%d: the entries of theta).
+ROLLOUTS_TRUST = ("forward-rollout equivalents spent when the entry's loss is known: a Jacobian pass costs the "
+                  "training scenarios x the %d entries of theta (one tangent each), every scored candidate the "
+                  "training scenarios")
+
+
+def init_state(cfg: tn.TuneConfig, theta, prob: "Problem"):
+    """The optimiser's state at the start: Adam's (optax, on the devices), or the trust region's (host
+    float64 scalars: the radius and the rollouts spent so far)."""
+    if cfg.method == "trust-region":
+        return {"radius": np.asarray(cfg.tr_radius, np.float64), "rollouts": np.asarray(0.0, np.float64)}
+    return replicate(make_optimizer(cfg.lr, cfg.clip).init(theta), prob.train)
+
+
+def trust_step(theta, state: dict, prob: "Problem", lo, hi):
+    """One trust-region iteration (``trust_region.step``) in the shape of ``train_step``'s outputs, plus the
+    record's extra fields (radius, every candidate tried, accepted or not)."""
+    cfg, spec = prob.cfg, prob.spec
+    loss, grad, aux = compiled("grad")(theta, prob.train, spec)
+    radius = float(state["radius"])
+    evaluate = lambda th: eval_fn(replicate(jnp.asarray(th, prob.dtype), prob.train), prob.train, spec)  # noqa: E731
+    res = tr.step(np.asarray(theta), radius, aux["all_terms"], aux["bad"], aux["jac"], float(loss), prob.train,
+                  spec, prob.space.lo, prob.space.hi, cfg.trust_region(), evaluate, prob.train_names)
+    scored = sum("loss" in t for t in res.tries)  # a try whose model predicted no decrease ran nothing
+    spent = float(state["rollouts"]) + cfg.n_train * (prob.theta0.size + scored)
+    accepted = next((t for t in res.tries if t["accepted"]), None)
+    extra = {"radius": radius, "next_radius": res.radius, "accepted": res.accepted, "tries": res.tries,
+             "predicted_decrease": accepted["predicted"] if accepted else None,
+             "actual_decrease": accepted["actual"] if accepted else None}
+    theta_next = replicate(jnp.asarray(res.theta, prob.dtype), prob.train) if res.accepted else theta
+    state = {"radius": np.asarray(res.radius, np.float64), "rollouts": np.asarray(spent, np.float64)}
+    return theta_next, state, loss, optax.global_norm(grad), aux, extra
 
 
 @dataclasses.dataclass
@@ -237,7 +278,8 @@ def run(cfg: tn.TuneConfig, mj_model, out_dir, log=lambda msg: None, problem: Pr
     device = jax.devices()[0]
     lo, hi = replicate((jnp.asarray(prob.space.lo, dtype), jnp.asarray(prob.space.hi, dtype)), prob.train)
     theta = replicate(prob.space.project(jnp.asarray(prob.theta0, dtype)), prob.train)
-    opt_state = replicate(make_optimizer(cfg.lr, cfg.clip).init(theta), prob.train)
+    trust = cfg.method == "trust-region"
+    opt_state = init_state(cfg, theta, prob)
     record = {
         "config": cfg.to_json(), "command": command, "commit": git_commit(),
         "device": f"{device.platform}: {device.device_kind}", "n_train": cfg.n_train, "n_val": cfg.n_val,
@@ -245,8 +287,10 @@ def run(cfg: tn.TuneConfig, mj_model, out_dir, log=lambda msg: None, problem: Pr
         "norm": {"ise_p_m2s": float(prob.norm[0]), "tau_sq_N2m2s": float(prob.norm[1]), "tau_tv_Nm": float(prob.norm[2])},
         "norm_note": ("batch means at the paper's gains" if cfg.transform == "linear" else
                       "mean over the training scenarios of each one's own terms at the paper's gains"),
-        "chunk_steps": spec.chunk_steps, "rollouts_per_iteration": cfg.n_train,
-        "rollout_cost_note": "one value-and-gradient rollout per training scenario per iteration counts as one rollout",
+        "method": cfg.method, "chunk_steps": spec.chunk_steps,
+        "rollouts_per_iteration": None if trust else cfg.n_train,
+        "rollout_cost_note": (ROLLOUTS_TRUST % prob.theta0.size if trust else
+                              "one value-and-gradient rollout per training scenario per iteration counts as one rollout"),
         "gains_note": GAINS_NOTE, "resumed_at_iterations": [],
     }
     history = []
@@ -263,7 +307,8 @@ def run(cfg: tn.TuneConfig, mj_model, out_dir, log=lambda msg: None, problem: Pr
             raise InputError(f"tune --resume: {out_dir / CHECKPOINT} holds another optimiser state; "
                              "start afresh in a new --out")
         leaves = [jnp.asarray(_restore(arr[f"opt_{i}"], t)) for i, t in enumerate(template)]
-        opt_state = replicate(jax.tree_util.tree_unflatten(treedef, leaves), prob.train)
+        opt_state = jax.tree_util.tree_unflatten(treedef, leaves)
+        opt_state = opt_state if trust else replicate(opt_state, prob.train)
         done = _Done(st["next_iteration"], theta, opt_state, np.asarray(arr["good_theta"], np.float64), len(history))
         log(f"tune: resuming {out_dir} at iteration {done.next_iteration} of {cfg.iterations}")
     start = done.next_iteration
@@ -298,7 +343,7 @@ def run(cfg: tn.TuneConfig, mj_model, out_dir, log=lambda msg: None, problem: Pr
         return rec
 
     stopped = None
-    budget_stop = None
+    budget_stop = converged = None
     final_entry = final_theta = None
     t_loop = time.perf_counter()
     first_step_s = None
@@ -308,12 +353,18 @@ def run(cfg: tn.TuneConfig, mj_model, out_dir, log=lambda msg: None, problem: Pr
             with progress(cfg.iterations, "tune", "it", initial=start) as bar:
                 for it in range(start, cfg.iterations):
                     t0 = time.perf_counter()
-                    theta_next, opt_next, loss, gnorm, aux = train_step(theta, opt_state, prob.train, lo, hi, spec,
-                                                                        cfg.lr, cfg.clip)
+                    if trust:
+                        theta_next, opt_next, loss, gnorm, aux, extra = trust_step(theta, opt_state, prob, lo, hi)
+                        # known once the Jacobian pass at theta is done: what was spent before, and that pass
+                        spent = float(opt_state["rollouts"]) + cfg.n_train * prob.theta0.size
+                    else:
+                        theta_next, opt_next, loss, gnorm, aux = train_step(theta, opt_state, prob.train, lo, hi, spec,
+                                                                            cfg.lr, cfg.clip)
+                        extra, spent = {}, it * cfg.n_train
                     loss, gnorm = float(loss), float(gnorm)
                     if first_step_s is None:
                         first_step_s = time.perf_counter() - t0
-                    entry = {"iteration": it, "rollouts": it * cfg.n_train, "loss": loss, "grad_norm": gnorm,
+                    entry = {"iteration": it, "rollouts": spent, "loss": loss, "grad_norm": gnorm,
                              "n_diverged": int(np.asarray(aux["bad"]).sum()),
                              "n_scenario_clipped": int(np.asarray(aux.get("clipped", np.zeros(1))).sum()),
                              "gains": prob.space.gains_json(np.asarray(theta))}
@@ -322,6 +373,7 @@ def run(cfg: tn.TuneConfig, mj_model, out_dir, log=lambda msg: None, problem: Pr
                         worst = int(np.argmax(losses_i))
                         entry["worst_scenario"] = {"name": prob.train_names[worst], "loss": float(losses_i[worst]),
                                                    "median_loss": float(np.median(losses_i))}
+                    entry.update(extra)
                     if it % cfg.val_every == 0:
                         entry["val_loss"] = val_loss if it == 0 else float(eval_fn(theta, prob.val, spec)["loss"])
                     entry["elapsed_s"] = elapsed()
@@ -335,9 +387,18 @@ def run(cfg: tn.TuneConfig, mj_model, out_dir, log=lambda msg: None, problem: Pr
                     history[done.n_history:] = [entry]
                     done = _Done(it + 1, theta_next, opt_next, np.asarray(theta, np.float64), len(history))
                     theta, opt_state = theta_next, opt_next
-                    bar.set_postfix(loss=f"{loss:.4g}", grad=f"{gnorm:.3g}", diverged=entry["n_diverged"],
-                                    clipped=entry["n_scenario_clipped"])
+                    if trust:
+                        bar.set_postfix(loss=f"{loss:.4g}", radius=f"{entry['radius']:.3g}",
+                                        tries=len(entry["tries"]), diverged=entry["n_diverged"])
+                    else:
+                        bar.set_postfix(loss=f"{loss:.4g}", grad=f"{gnorm:.3g}", diverged=entry["n_diverged"],
+                                        clipped=entry["n_scenario_clipped"])
                     bar.update(1)
+                    if trust and not entry["accepted"] and float(opt_next["radius"]) <= cfg.tr_radius_min:
+                        converged = it + 1
+                        log(f"tune: no step accepted at the smallest radius {cfg.tr_radius_min:g} after iteration "
+                            f"{it}; stopping (converged)")
+                        break
                     if it + 1 < cfg.iterations and ((it + 1) % checkpoint_every == 0
                                                     or time.perf_counter() - last_save >= checkpoint_seconds):
                         save("in progress")
@@ -349,14 +410,16 @@ def run(cfg: tn.TuneConfig, mj_model, out_dir, log=lambda msg: None, problem: Pr
                         budget_stop = it + 1
                         log(f"tune: time budget of {max_seconds:.0f} s spent after {budget_stop} iterations; stopping")
                         break
-            n_done = budget_stop or cfg.iterations
+            n_done = budget_stop or converged or cfg.iterations
             if stopped is None:
                 final = eval_fn(theta, prob.train, spec)
                 final_loss = float(final["loss"])
                 if _finite(final_loss):
                     # the final gains (theta after the last update) are the last good ones
                     final_theta = np.asarray(theta, np.float64)
-                    final_entry = {"iteration": n_done, "rollouts": n_done * cfg.n_train, "loss": final_loss,
+                    final_entry = {"iteration": n_done,
+                                   "rollouts": float(done.opt_state["rollouts"]) if trust else n_done * cfg.n_train,
+                                   "loss": final_loss,
                                    "grad_norm": None, "n_diverged": int(np.asarray(final["bad"]).sum()),
                                    "gains": prob.space.gains_json(final_theta),
                                    "val_loss": float(eval_fn(theta, prob.val, spec)["loss"]), "elapsed_s": elapsed()}
@@ -374,8 +437,9 @@ def run(cfg: tn.TuneConfig, mj_model, out_dir, log=lambda msg: None, problem: Pr
     n_here = done.n_history - len(saved["state"]["history"]) if saved is not None else done.n_history
     timing = {"total": time.perf_counter() - t_start, "loop": loop_s, "first_iteration_with_compile": first_step_s,
               "per_iteration_after_first": (loop_s - (first_step_s or 0)) / max(1, n_here - 1)}
-    outcome = "non-finite" if stopped is not None else "time budget" if budget_stop else "finished"
-    record = save(outcome, stopped_at=stopped if stopped is not None else budget_stop, final_entry=final_entry,
+    outcome = ("non-finite" if stopped is not None else "time budget" if budget_stop else
+               "converged" if converged else "finished")
+    record = save(outcome, stopped_at=stopped if stopped is not None else budget_stop or converged, final_entry=final_entry,
                   final_theta=final_theta, n_iter=n_done, timing=timing)
     history = record["history"]
     losses = [h["loss"] for h in history if h["loss"] is not None]

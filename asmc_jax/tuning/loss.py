@@ -81,6 +81,7 @@ from asmc_jax.errors import InputError
 from asmc_jax.scenario import plants
 from asmc_jax.scenario.scenarios import Scenario
 from asmc_jax.sim import demand
+from asmc_jax.sim import metrics
 from asmc_jax.sim.metrics import safe_norm
 from asmc_jax.sim.scan import chunk_length
 from asmc_jax.sim.step import Params, RefSample, SimConfig
@@ -88,19 +89,35 @@ from asmc_jax.tuning.config import TuneConfig
 from asmc_jax.tuning.space import gains_from_theta
 
 #: Terms per scenario: the three the budget weighs (ise_p, tau_sq, tau_tv), then the tracking errors at
-#: the end of the hold at A and at the end (|e_p|, m) that the lost-path penalty reads.
-N_TERMS = 5
+#: the end of the hold at A and at the end (|e_p|, m) that the lost-path penalty reads, then ep_max after
+#: 1 s (m), which only ``kept`` reads.
+N_TERMS = 6
 #: Sharpness beta of the lost-path hinge softplus(beta u) / beta (u in log units): 0.05 of slope where
 #: the error is a fifth of lost_tol, 0.95 where it is 5 times it.
 LOST_SHARPNESS = 2.0
 
 
 def scenario_terms(acc) -> tuple[jax.Array, jax.Array]:
-    """(terms (``N_TERMS``,): ise_p, tau_sq, tau_tv, |e_p| at the end of the hold, |e_p| at the end; bad:
-    diverged or non-finite) of one scenario's accumulator."""
-    terms = jnp.stack([acc.ise_p, acc.tau_sq, acc.tau_tv, safe_norm(acc.ep_end_hold), safe_norm(acc.ep_end)])
+    """(terms (``N_TERMS``,): ise_p, tau_sq, tau_tv, |e_p| at the end of the hold, |e_p| at the end, ep_max
+    after 1 s; bad: diverged or non-finite) of one scenario's accumulator."""
+    terms = jnp.stack([acc.ise_p, acc.tau_sq, acc.tau_tv, safe_norm(acc.ep_end_hold), safe_norm(acc.ep_end),
+                       acc.ep_max_after_1s])
     bad = acc.diverged | ~jnp.all(jnp.isfinite(terms))
     return terms, bad
+
+
+def kept(terms, bad, sim: SimConfig) -> np.ndarray:
+    """Host side: per scenario (N,), whether the run is kept, as the held-out report counts it
+    (``metrics.flags``): not diverged, not lost (ep_max after 1 s <= ``metrics.LOST_TOL``, where the horizon
+    reaches 1 s) and recovered (|e_p| <= ``metrics.RECOVERY_TOL`` at the end of the hold at A, where the
+    horizon covers it, and at the end)."""
+    terms, bad = np.asarray(terms, np.float64), np.asarray(bad, bool)
+    ok = ~bad & (terms[:, 4] <= metrics.RECOVERY_TOL)
+    if sim.horizon >= sim.phase2_window[0] - 1e-9:
+        ok &= terms[:, 3] <= metrics.RECOVERY_TOL
+    if metrics.window_reached(sim, sim.settle_time):
+        ok &= terms[:, 5] <= metrics.LOST_TOL
+    return ok
 
 
 def lost_penalty(terms, bad, horizon_s: float, tol_m: float, penalty):
@@ -249,7 +266,9 @@ class LossSpec:
                    budget_weight=float(cfg.budget_weight), budget_tau=float(cfg.budget_tau), budget_c=float(cfg.budget_c),
                    log_cap=None if cfg.log_cap is None else float(cfg.log_cap),
                    lost_weight=float(cfg.lost_weight), lost_tol=float(cfg.lost_tol),
-                   tail_weight=float(cfg.tail_weight), gradient=cfg.gradient, controller=cfg.controller)
+                   tail_weight=float(cfg.tail_weight),
+                   # the trust region's model reads every scenario's Jacobian: forward mode, whatever Adam would use
+                   gradient="forward" if cfg.method == "trust-region" else cfg.gradient, controller=cfg.controller)
 
 
 @jax.tree_util.register_dataclass
@@ -293,7 +312,7 @@ def evaluate(theta, data: LossData, spec: LossSpec):
     errors (N, 2) (|e_p| at the end of the hold and at the end, m) and bad (N,)."""
     terms, bad = batch_terms(theta, data, spec)
     loss, losses = reduce_terms(terms, bad, data.weights, data.norm, spec, data.feasible)
-    return dict(loss=loss, losses=losses, terms=terms[:, :3], ends=terms[:, 3:], bad=bad)
+    return dict(loss=loss, losses=losses, terms=terms[:, :3], ends=terms[:, 3:5], bad=bad, all_terms=terms)
 
 
 def batch_jacobian(theta, data: LossData, spec: LossSpec):
@@ -331,8 +350,11 @@ def loss_and_grad(theta, data: LossData, spec: LossSpec):
     clipped = norms > spec.scenario_clip
     scale = jnp.where(clipped, spec.scenario_clip / jnp.where(clipped, norms, 1.0), 1.0)
     grad = jnp.sum(grads * scale[:, None, None], axis=0)
-    return loss, grad, dict(losses=losses, terms=terms[:, :3], ends=terms[:, 3:], bad=bad, clipped=clipped,
-                            scenario_grad_norm=norms)
+    aux = dict(losses=losses, terms=terms[:, :3], ends=terms[:, 3:5], bad=bad, clipped=clipped,
+               scenario_grad_norm=norms, all_terms=terms)
+    if spec.gradient == "forward":
+        aux["jac"] = jac  # the trust region's model reads it
+    return loss, grad, aux
 
 
 def make_loss_data(mj_model, scenarios: list[Scenario], spec: LossSpec, dtype, weights=(1.0, 1.0, 1.0),

@@ -1,0 +1,193 @@
+"""Checked steps on the log-gains: a trust region around a model built from forward-mode Jacobians.
+
+The tuning loss is a composite J(theta) = f(r(theta)): the inner map r is each training scenario's terms
+through the rollout (``loss.batch_jacobian`` gives r and dr/dtheta in one forward-mode pass), the outer f is
+``loss.reduce_terms`` (log-ratios, soft cap, budget, CVaR, lost-path hinge: cheap, known in closed form). The
+model of J near theta keeps f exact and linearises only the inner map, in the log of the terms (the loss
+reads log-ratios, and exp keeps every term positive):
+
+    m(d) = f(exp(log r + (dr/dtheta / r) d)),   m(0) = J(theta)
+
+For f = |r|^2 / 2 this is the Gauss-Newton model (its minimiser, with no trust region, is the Gauss-Newton
+step); for the budget and the CVaR it keeps the kinks that a quadratic model would smear. Its curvature
+comes from f and from the exp, so it needs no Hessian of the rollout.
+
+Each iteration (``step``): minimise m over the box |d_k| <= radius (an infinity-norm trust region in log
+units: no gain moves by more than a factor exp(radius)) intersected with the search box, by L-BFGS-B
+(``scipy.optimize``); score the candidate on the training batch (one forward pass) and take it only when
+
+  - the loss falls, by at least ``ETA`` of the model's predicted decrease (rho = actual / predicted), and
+  - no training scenario that the current gains keep is lost by it (``loss.kept``: the held-out report's
+    lost and recovered, plus divergence, read from the rollout).
+
+A rejected candidate shrinks the radius by ``SHRINK`` and the model is minimised again (the Jacobian is
+still valid: theta has not moved), up to ``TrustRegion.max_tries`` candidates per iteration; a good
+agreement (rho > ``GOOD``) at the boundary of the region grows it by ``GROW``. So no accepted step raises the
+training loss, and a cliff (windup of one scenario) costs a rejected candidate, not the run.
+
+optimistix's Levenberg-Marquardt and dogleg solvers globalise a least-squares problem the same way, but do not
+fit here: J is not a sum of squares, the search box needs bounds, and the acceptance rule reads each
+scenario (a step that loses a robot is refused even where it lowers J); the model's minimisation is a
+bound-constrained problem of at most 21 variables, which L-BFGS-B solves exactly enough in milliseconds.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Callable
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from scipy import optimize
+
+from asmc_jax.tuning.config import TrustRegion
+from asmc_jax.tuning.loss import kept, reduce_terms
+
+#: Accept a candidate when its actual decrease is at least this share of the predicted one.
+ETA = 0.1
+#: Grow the radius when rho exceeds this and the step reached the region's boundary.
+GOOD = 0.75
+#: Radius factors: on a rejected candidate, and on a good step at the boundary.
+SHRINK = 0.25
+GROW = 2.0
+
+
+def solve_model(value_and_grad: Callable, n: int, lower: np.ndarray, upper: np.ndarray) -> tuple[np.ndarray, float, float]:
+    """(d, m(0), m(d)): a minimiser d (n,) of the model over the box [lower, upper] (which holds 0), by
+    L-BFGS-B from d = 0, given ``value_and_grad(d) -> (m(d), dm/dd)`` (float64); d = 0 where nothing better is
+    found."""
+    def fun(d):
+        v, g = value_and_grad(np.asarray(d, np.float64))
+        v = float(v)
+        if not np.isfinite(v):
+            return 1e300, np.zeros(n)
+        return v, np.nan_to_num(np.asarray(g, np.float64))
+
+    m0 = fun(np.zeros(n))[0]
+    res = optimize.minimize(fun, np.zeros(n), jac=True, method="L-BFGS-B",
+                            bounds=list(zip(np.asarray(lower, float), np.asarray(upper, float))),
+                            options={"maxiter": 500, "ftol": 1e-12, "gtol": 1e-10})
+    d = np.clip(np.asarray(res.x, np.float64), lower, upper)
+    md = fun(d)[0]
+    if not md < m0:
+        return np.zeros(n), m0, m0
+    return d, m0, md
+
+
+def trust_box(theta: np.ndarray, lo: np.ndarray, hi: np.ndarray, radius: float) -> tuple[np.ndarray, np.ndarray]:
+    """The bounds on a step d (flat) from theta: |d_k| <= radius, and theta + d inside [lo, hi]."""
+    th, lo, hi = (np.asarray(x, np.float64).ravel() for x in (theta, lo, hi))
+    return np.minimum(0.0, np.maximum(lo - th, -radius)), np.maximum(0.0, np.minimum(hi - th, radius))
+
+
+def decide(actual: float, predicted: float, n_lost: int, step_inf: float, radius: float,
+           settings: TrustRegion) -> tuple[bool, float, str]:
+    """(accepted, the next radius, why) for a candidate: ``actual`` and ``predicted`` decreases of the loss
+    (J(theta) - J(candidate), m(0) - m(d)), ``n_lost`` training scenarios the current gains keep and the
+    candidate loses, ``step_inf`` = max |d_k|."""
+    rho = actual / predicted if predicted > 0 else -np.inf
+    if n_lost > 0:
+        return False, max(radius * SHRINK, 0.0), f"loses {n_lost} kept training scenario(s)"
+    if not np.isfinite(actual) or actual <= 0:
+        return False, radius * SHRINK, "the loss does not fall"
+    if rho < ETA:
+        return False, radius * SHRINK, f"rho {rho:.3g} < {ETA:g}"
+    if rho > GOOD and step_inf >= 0.9 * radius:
+        return True, min(radius * GROW, settings.radius_max), "good agreement at the boundary: radius grows"
+    if rho < 1 - GOOD:
+        return True, radius * 0.5, "accepted, poor agreement: radius halves"
+    return True, radius, "accepted"
+
+
+def _model(d, log_terms, d_log_terms, bad, weights, norm, feasible, spec):
+    return reduce_terms(jnp.exp(log_terms + d_log_terms @ d), bad, weights, norm, spec, feasible)[0]
+
+
+#: The model's value and gradient in d, compiled once a process (its data are arguments, not constants).
+_model_value_and_grad = jax.jit(jax.value_and_grad(_model), static_argnames=("spec",))
+
+
+def loss_model(terms, bad, jac, data, spec) -> Callable:
+    """``value_and_grad(d) -> (m(d), dm/dd)`` (float64, host arrays) of the model of the tuning loss at theta
+    (module doc) from ``loss.batch_jacobian``'s terms (N, T), bad (N,) and d terms / d theta (N, T) +
+    theta.shape: ``loss.reduce_terms`` of the linearised log-terms, the bad scenarios held at their penalty
+    (their rows do not move), each scenario's d log terms / d theta clipped to norm ``spec.scenario_clip``."""
+    terms = np.asarray(terms, np.float64)
+    bad = np.asarray(bad, bool)
+    n, t = terms.shape
+    jac = np.asarray(jac, np.float64).reshape(n, t, -1)
+    still = bad[:, None] | ~np.isfinite(terms)
+    safe = np.where(still, 1.0, np.maximum(terms, 1e-30))
+    d_log = np.where(still[..., None] | ~np.isfinite(jac), 0.0, jac / safe[..., None])
+    # a scenario whose sensitivity explodes (a stick-slip transition of the stiff Coulomb friction: seen at
+    # 1e15 in float32) would make the model a cliff of its own: its rows are scaled down to the norm the
+    # gradient's scenarios are clipped to (``scenario_clip``)
+    norms = np.sqrt(np.sum(d_log**2, axis=(1, 2)))
+    d_log *= np.minimum(1.0, spec.scenario_clip / np.maximum(norms, 1e-300))[:, None, None]
+    host = lambda x: np.asarray(x, np.float64)  # noqa: E731
+    args = (np.log(safe), d_log, bad, host(data.weights), host(data.norm), host(data.feasible))
+
+    def value_and_grad(d):
+        with jax.enable_x64(True):
+            v, g = _model_value_and_grad(jnp.asarray(d, jnp.float64), *map(jnp.asarray, args), spec=spec)
+            return float(v), np.asarray(g, np.float64)
+
+    return value_and_grad
+
+
+@dataclasses.dataclass(frozen=True)
+class Step:
+    """One trust-region iteration: the accepted theta (the current one where every candidate was refused),
+    the next radius, and the record of every candidate tried."""
+
+    theta: np.ndarray
+    radius: float
+    accepted: bool
+    tries: list
+
+
+def step(theta, radius: float, terms, bad, jac, loss: float, data, spec, lo, hi, settings: TrustRegion,
+         evaluate: Callable, names=None) -> Step:
+    """One iteration from theta (module doc), given ``loss.batch_jacobian``'s terms, bad and Jacobian at theta
+    and J(theta) = ``loss``: minimise the model in the region, score each candidate with ``evaluate(theta')``
+    (``loss.evaluate``'s dict on the training batch), accept or shrink and retry. ``names``: the training
+    scenarios' names, for the record of a candidate that loses one."""
+    theta = np.asarray(theta, np.float64)
+    model = loss_model(terms, bad, jac, data, spec)
+    keep0 = _kept(terms, bad, spec)
+    tries = []
+    for _ in range(settings.max_tries):
+        lower, upper = trust_box(theta, lo, hi, radius)
+        d, m0, md = solve_model(model, theta.size, lower, upper)
+        predicted = m0 - md
+        if predicted <= 0:
+            tries.append({"radius": radius, "predicted": predicted, "actual": None, "rho": None, "accepted": False,
+                          "why": "the model predicts no decrease in the region"})
+            radius *= SHRINK
+            if radius < settings.radius_min:
+                break
+            continue
+        cand = theta + d.reshape(theta.shape)
+        out = evaluate(cand)
+        new_loss = float(out["loss"])
+        keep1 = _kept(out["all_terms"], out["bad"], spec)
+        lost = np.flatnonzero(keep0 & ~keep1)
+        actual = loss - new_loss if np.isfinite(new_loss) else -np.inf
+        ok, next_radius, why = decide(actual, predicted, len(lost), float(np.abs(d).max()), radius, settings)
+        rec = {"radius": radius, "step_inf": float(np.abs(d).max()), "predicted": predicted,
+               "actual": actual if np.isfinite(actual) else None, "rho": actual / predicted if np.isfinite(actual) else None,
+               "loss": new_loss if np.isfinite(new_loss) else None, "accepted": ok, "why": why}
+        if len(lost):
+            rec["lost"] = [names[i] if names is not None else int(i) for i in lost]
+        tries.append(rec)
+        if ok:
+            return Step(cand, max(next_radius, settings.radius_min), True, tries)
+        radius = next_radius
+        if radius < settings.radius_min:
+            break
+    return Step(theta, max(radius, settings.radius_min), False, tries)
+
+
+def _kept(terms, bad, spec) -> np.ndarray:
+    return kept(terms, bad, spec.sim)
