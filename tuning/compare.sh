@@ -35,9 +35,9 @@ job() {  # job NAME: one tuner for MINUTES, its log beside its folder
     adam) asmc tune --config "$CONFIG" --method adam --iterations 1000 --max-minutes "$MINUTES" --no-figures \
           --out "$OUT/adam" ;;
     cma8|cma16) timeout -s TERM "$seconds" python3 -m asmc_jax.cli tune-cmaes --config "$CONFIG" \
-          --popsize "${1#cma}" --generations 1000 --no-figures --out "$OUT/$1" ;;
+          --popsize "${1#cma}" --generations 1000 --out "$OUT/$1" ;;
     hybrid) timeout -s TERM "$((seconds / 3))" python3 -m asmc_jax.cli tune-cmaes --config "$CONFIG" --popsize 8 \
-          --generations 1000 --no-figures --out "$OUT/hybrid_cmaes"
+          --generations 1000 --out "$OUT/hybrid_cmaes"
         asmc tune --config "$CONFIG" --method trust-region --init "$OUT/hybrid_cmaes" --iterations 1000 \
           --max-minutes "$(python3 -c "print($MINUTES * 2 / 3)")" --no-figures --out "$OUT/hybrid" ;;
     *) echo "unknown job $1 (tr, adam, cma8, cma16, hybrid)" >&2; return 2 ;;
@@ -45,12 +45,13 @@ job() {  # job NAME: one tuner for MINUTES, its log beside its folder
 }
 
 slots=$((CORES / PAIR)); [ "$slots" -ge 1 ] || slots=1
+export CONFIG OUT MINUTES seconds
+export -f asmc job
 i=0
 for name in $JOBS; do
-  first=$(( FIRST_CORE + (i % slots) * PAIR ))
   if [ "$slots" -gt 1 ]; then
-    (taskset -c "$first-$((first + PAIR - 1))" bash -c "$(declare -f asmc job); CONFIG='$CONFIG' OUT='$OUT' \
-      MINUTES='$MINUTES' seconds='$seconds' job $name" > "$OUT/$name.log" 2>&1) &
+    first=$(( FIRST_CORE + (i % slots) * PAIR ))
+    taskset -c "$first-$((first + PAIR - 1))" bash -c 'job "$0"' "$name" > "$OUT/$name.log" 2>&1 &
   else
     job "$name" > "$OUT/$name.log" 2>&1
   fi
