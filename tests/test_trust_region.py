@@ -69,7 +69,7 @@ def _hand_built(curvature: float, end_error=lambda th: 1e-4):
 
 def test_a_step_that_raises_the_loss_is_refused_and_the_radius_shrinks():
     theta, terms, jac, data, spec, evaluate = _hand_built(curvature=100.0)
-    settings = tn.config.TrustRegion(radius=0.1)
+    settings = tn.config.TrustRegion(radius=0.1, steps=1)
     res = tr.step(theta, 0.1, terms, np.zeros(1, bool), jac, 0.0, data, spec, np.full((4, 3), -5.0),
                   np.full((4, 3), 5.0), settings, evaluate)
     first = res.tries[0]
@@ -88,9 +88,30 @@ def test_a_step_that_loses_a_kept_scenario_is_refused_though_the_loss_falls():
     end = lambda th: 5e-3 if abs(th[0, 0]) > 0.02 else 1e-4
     theta, terms, jac, data, spec, evaluate = _hand_built(curvature=0.0, end_error=end)
     res = tr.step(theta, 0.1, terms, np.zeros(1, bool), jac, 0.0, data, spec, np.full((4, 3), -5.0),
-                  np.full((4, 3), 5.0), tn.config.TrustRegion(radius=0.1), evaluate, names=["one"])
+                  np.full((4, 3), 5.0), tn.config.TrustRegion(radius=0.1, steps=1), evaluate, names=["one"])
     assert not res.tries[0]["accepted"] and res.tries[0]["lost"] == ["one"] and res.tries[0]["actual"] > 0
     assert res.accepted and abs(res.theta[0, 0]) <= 0.02
+
+
+def test_later_steps_use_the_secant_corrected_model():
+    """After a scored candidate, Broyden's update makes the model reproduce the measured log-terms along its
+    step exactly; the next steps (no new Jacobian) keep lowering the true loss, each checked."""
+    theta, terms, jac, data, spec, evaluate = _hand_built(curvature=100.0)
+    model = tr.loss_model(terms, np.zeros(1, bool), jac, data, spec)
+    d = np.zeros(12)
+    d[0] = -0.05
+    measured = evaluate((theta.ravel() + d).reshape(4, 3))["all_terms"]
+    model.secant(d, measured, np.zeros(1, bool))
+    np.testing.assert_allclose(model.log_terms + model.d_log @ d, np.log(measured), atol=1e-12)
+    # a milder curvature: log t0 = x + 2 x^2, least at x = -0.25, where one linear step from 0 cannot land
+    theta, terms, jac, data, spec, evaluate = _hand_built(curvature=2.0)
+    res = tr.step(theta, 0.1, terms, np.zeros(1, bool), jac, 0.0, data, spec, np.full((4, 3), -5.0),
+                  np.full((4, 3), 5.0), tn.config.TrustRegion(radius=0.1, steps=3, max_tries=8), evaluate)
+    taken = [t for t in res.tries if t["accepted"]]
+    assert len(taken) >= 2 and taken[-1]["secant"]
+    losses = [t["loss"] for t in taken]
+    assert all(b < a for a, b in zip(losses, losses[1:]))
+    assert -0.35 < res.theta[0, 0] < -0.15
 
 
 def test_decide_grows_on_good_agreement_at_the_boundary():
@@ -105,6 +126,7 @@ def test_decide_grows_on_good_agreement_at_the_boundary():
     ({"tr_radius": 0.0}, "tune.tr_radius: must be a finite number > 0"),
     ({"tr_radius": 2.0}, "tune.tr_radius: must lie in [tr_radius_min, tr_radius_max]"),
     ({"tr_max_tries": 0}, "tune.tr_max_tries: must be an integer >= 1"),
+    ({"tr_steps": 1.5}, "tune.tr_steps: must be an integer >= 1"),
     ({"method": "lbfgs"}, "tune.method: must be one of ['trust-region', 'adam']"),
 ])
 def test_bad_trust_region_config_is_a_one_line_error(over, message):
@@ -112,18 +134,45 @@ def test_bad_trust_region_config_is_a_one_line_error(over, message):
         _tiny_config(**over)
 
 
+#: The tail-safe loss's terms on the tiny batch (2 scenarios x 0.1 s, float64), tuned by the trust region.
+TAIL = dict(transform="log", reduce="budget", log_cap=2.0, lost_weight=1.0, tail_weight=1.0, cvar_alpha=0.5,
+            scenario_clip=1e9, method="trust-region", iterations=3)
+
+
 def test_model_slope_at_zero_is_the_loss_gradient(mj_model):
-    """On real rollouts (2 scenarios x 0.1 s, float64, the tail-safe loss's terms): the model's gradient at
-    d = 0 is dJ/dtheta of ``loss_and_grad`` (no scenario clipped), and m(0) = J(theta)."""
+    """On real rollouts: the model's gradient at d = 0 is dJ/dtheta of ``loss_and_grad`` (no scenario clipped),
+    and m(0) = J(theta)."""
     from asmc_jax.tuning import gradient as tune
 
     with jax.enable_x64(True):
-        cfg = _tiny_config(transform="log", reduce="budget", log_cap=2.0, lost_weight=1.0, tail_weight=1.0,
-                           cvar_alpha=0.5, scenario_clip=1e9)
-        prob = tune.prepare(cfg, mj_model)
+        prob = tune.prepare(_tiny_config(**TAIL), mj_model)
         theta = tune.replicate(jnp.asarray(prob.theta0 + 0.05, jnp.float64), prob.train)
         loss, grad, aux = tune.compiled("grad")(theta, prob.train, prob.spec)
         model = tr.loss_model(aux["all_terms"], aux["bad"], aux["jac"], prob.train, prob.spec)
         m0, g0 = model(np.zeros(theta.size))
     assert float(m0) == pytest.approx(float(loss), rel=1e-10, abs=1e-12)
     np.testing.assert_allclose(np.asarray(g0), np.asarray(grad).ravel(), rtol=1e-7, atol=1e-10)
+
+
+def test_trust_region_run_never_raises_the_training_loss_and_resumes_bitwise(mj_model, tmp_path):
+    """``tune.run`` with the trust region: the training loss of successive iterations never rises, every
+    iteration records its radius and candidates (each accepted one with actual >= ETA x predicted > 0), and a
+    run interrupted after iteration 0 and resumed is the uninterrupted run (timings aside)."""
+    from asmc_jax.tuning import gradient as tune
+    from test_tune_resume import _interrupt_after, _strip
+
+    with jax.enable_x64(True):
+        cfg = _tiny_config(**TAIL)
+        full = tune.run(cfg, mj_model, tmp_path / "full")
+        with pytest.raises(KeyboardInterrupt):
+            tune.run(cfg, mj_model, tmp_path / "part", on_iteration=_interrupt_after(0))
+        resumed = tune.run(cfg, mj_model, tmp_path / "part", resume=True)
+    assert full["method"] == "trust-region" and full["outcome"] in ("finished", "converged")
+    assert _strip(full) == _strip(resumed)
+    losses = [h["loss"] for h in full["history"]]
+    assert all(b <= a for a, b in zip(losses, losses[1:])) and losses[-1] < losses[0]
+    for h in full["history"][:-1]:
+        assert h["tries"] and h["radius"] > 0
+        for t in h["tries"]:
+            if t["accepted"]:
+                assert t["actual"] >= tr.ETA * t["predicted"] > 0

@@ -33,7 +33,7 @@ QUIET = dict(log=lambda m: None)
 
 def _config(**over):
     base = dict(seed=5, n_train=2, n_val=2, profile="ideal", horizon=0.1, iterations=4, lr=0.05, time_chunk_steps=50,
-                val_every=1, dtype="float32", sampling=SAMPLING, integrator="euler")
+                val_every=1, dtype="float32", sampling=SAMPLING, integrator="euler", method="adam")
     base.update(over)
     return tn.TuneConfig.from_json(base)
 

@@ -25,7 +25,7 @@ SMOKE_SAMPLING = {"lam_lo": 0.3, "scale_range": [0.8, 1.2], "friction_range": [0
 
 def _tiny_config(**over):
     base = dict(seed=3, n_train=2, n_val=2, profile="ideal", horizon=0.1, iterations=3, lr=0.05, time_chunk_steps=50,
-                val_every=1, dtype="float64", sampling=SMOKE_SAMPLING, integrator="euler")
+                val_every=1, dtype="float64", sampling=SMOKE_SAMPLING, integrator="euler", method="adam")
     base.update(over)
     return tn.TuneConfig.from_json(base)
 

@@ -27,7 +27,7 @@ def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--config", default="smoke", choices=data.config_names(), help="a packaged config")
     parser.add_argument("--seed", type=int, default=1, help="seed of the scenario batches and the run")
-    parser.add_argument("--iterations", type=int, default=None, help="Adam steps (default: the config's)")
+    parser.add_argument("--iterations", type=int, default=None, help="optimiser iterations (default: the config's)")
     parser.add_argument("--horizon", type=float, default=None, help="simulated seconds per rollout (default: the config's)")
     parser.add_argument("--out", default="runs/tune_from_script", help="output folder")
     args = parser.parse_args(argv)

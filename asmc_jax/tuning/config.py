@@ -61,7 +61,8 @@ class TrustRegion:
     radius: float = 0.1
     radius_max: float = 1.0
     radius_min: float = 1e-3
-    max_tries: int = 6
+    max_tries: int = 8
+    steps: int = 3
 
     def __post_init__(self):
         for name in ("radius", "radius_max", "radius_min"):
@@ -71,8 +72,10 @@ class TrustRegion:
         if not self.radius_min <= self.radius <= self.radius_max:
             raise InputError(f"tune.tr_radius: must lie in [tr_radius_min, tr_radius_max] = [{self.radius_min:g}, "
                              f"{self.radius_max:g}], got {self.radius:g}")
-        if isinstance(self.max_tries, bool) or not isinstance(self.max_tries, int) or self.max_tries < 1:
-            raise InputError(f"tune.tr_max_tries: must be an integer >= 1, got {self.max_tries!r}")
+        for name in ("max_tries", "steps"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int) or v < 1:
+                raise InputError(f"tune.tr_{name}: must be an integer >= 1, got {v!r}")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -94,9 +97,11 @@ class TuneConfig:
       iterations: optimiser iterations (a trust-region iteration: one Jacobian pass and up to
         ``tr_max_tries`` scored candidates).
       lr, clip: Adam's learning rate (log units per step) and global-norm gradient clip.
-      tr_radius, tr_radius_max, tr_radius_min, tr_max_tries: the trust region's initial, largest and
-        smallest radius (log units: 0.1 lets each gain move by up to 10.5% per step) and the candidates
-        scored per iteration; a run whose region shrinks below tr_radius_min stops ("converged").
+      tr_radius, tr_radius_max, tr_radius_min: the trust region's initial, largest and smallest radius (log
+        units: 0.1 lets each gain move by up to 10.5% per step); a run whose region shrinks below
+        tr_radius_min stops ("converged").
+      tr_max_tries, tr_steps: candidates scored, and steps accepted, per Jacobian pass (the steps after the
+        first on the model corrected by Broyden's secant update: one forward pass each).
       w_e, w_tau, w_c: weights of the tracking, torque and chattering terms (> 0; see the module doc).
       transform: per-scenario loss, "linear" (default: terms over the batch means at the paper's gains)
         or "log" (log-ratios to the scenario's own terms at the paper's gains; module doc).
@@ -151,7 +156,8 @@ class TuneConfig:
     tr_radius: float = 0.1
     tr_radius_max: float = 1.0
     tr_radius_min: float = 1e-3
-    tr_max_tries: int = 6
+    tr_max_tries: int = 8
+    tr_steps: int = 3
     lr: float = 0.05
     clip: float = 1.0
     w_e: float = 1.0
@@ -240,7 +246,7 @@ class TuneConfig:
             raise InputError(f"tune: {exc}") from None
 
     def trust_region(self) -> TrustRegion:
-        return TrustRegion(self.tr_radius, self.tr_radius_max, self.tr_radius_min, self.tr_max_tries)
+        return TrustRegion(self.tr_radius, self.tr_radius_max, self.tr_radius_min, self.tr_max_tries, self.tr_steps)
 
     def space(self) -> "GainSpace":
         return GainSpace.from_ranges(self.ranges, self.controller)

@@ -124,10 +124,10 @@ def trust_step(theta, state: dict, prob: "Problem", lo, hi):
                   spec, prob.space.lo, prob.space.hi, cfg.trust_region(), evaluate, prob.train_names)
     scored = sum("loss" in t for t in res.tries)  # a try whose model predicted no decrease ran nothing
     spent = float(state["rollouts"]) + cfg.n_train * (prob.theta0.size + scored)
-    accepted = next((t for t in res.tries if t["accepted"]), None)
-    extra = {"radius": radius, "next_radius": res.radius, "accepted": res.accepted, "tries": res.tries,
-             "predicted_decrease": accepted["predicted"] if accepted else None,
-             "actual_decrease": accepted["actual"] if accepted else None}
+    taken = [t for t in res.tries if t["accepted"]]
+    extra = {"radius": radius, "next_radius": res.radius, "accepted": res.accepted, "n_steps": len(taken),
+             "tries": res.tries, "predicted_decrease": sum(t["predicted"] for t in taken) if taken else None,
+             "actual_decrease": sum(t["actual"] for t in taken) if taken else None}
     theta_next = replicate(jnp.asarray(res.theta, prob.dtype), prob.train) if res.accepted else theta
     state = {"radius": np.asarray(res.radius, np.float64), "rollouts": np.asarray(spent, np.float64)}
     return theta_next, state, loss, optax.global_norm(grad), aux, extra

@@ -108,38 +108,77 @@ def _model(d, log_terms, d_log_terms, bad, weights, norm, feasible, spec):
 _model_value_and_grad = jax.jit(jax.value_and_grad(_model), static_argnames=("spec",))
 
 
-def loss_model(terms, bad, jac, data, spec) -> Callable:
-    """``value_and_grad(d) -> (m(d), dm/dd)`` (float64, host arrays) of the model of the tuning loss at theta
-    (module doc) from ``loss.batch_jacobian``'s terms (N, T), bad (N,) and d terms / d theta (N, T) +
-    theta.shape: ``loss.reduce_terms`` of the linearised log-terms, the bad scenarios held at their penalty
-    (their rows do not move), each scenario's d log terms / d theta clipped to norm ``spec.scenario_clip``."""
+def _log_rows(terms, bad):
+    """(log terms (N, T), frozen (N, T)): the log of each term, floored at 1e-30; frozen where the scenario is
+    bad or the term non-finite (held at log 1, it does not move)."""
     terms = np.asarray(terms, np.float64)
-    bad = np.asarray(bad, bool)
-    n, t = terms.shape
+    frozen = np.asarray(bad, bool)[:, None] | ~np.isfinite(terms)
+    return np.log(np.where(frozen, 1.0, np.maximum(terms, 1e-30))), frozen
+
+
+@dataclasses.dataclass
+class Model:
+    """The model of the tuning loss at a point (module doc): the log-terms (N, T) there, their derivatives
+    (N, T, n) with respect to the flat theta, the bad flags and the loss data's weights, norms and
+    feasibility (host, float64). ``value_and_grad(d)`` is (m(d), dm/dd); ``secant`` corrects the derivatives
+    along a step whose terms were measured, and ``move`` re-centres the model on an accepted step."""
+
+    log_terms: np.ndarray
+    d_log: np.ndarray
+    bad: np.ndarray
+    args: tuple
+    spec: object
+
+    def value_and_grad(self, d):
+        with jax.enable_x64(True):
+            v, g = _model_value_and_grad(jnp.asarray(d, jnp.float64), jnp.asarray(self.log_terms),
+                                         jnp.asarray(self.d_log), jnp.asarray(self.bad),
+                                         *map(jnp.asarray, self.args), spec=self.spec)
+            return float(v), np.asarray(g, np.float64)
+
+    __call__ = value_and_grad
+
+    def secant(self, d, terms, bad) -> None:
+        """Broyden's update of each scenario's rows from a step d (n,) whose terms (N, T) were measured: the
+        derivatives change by the least (in Frobenius norm) that makes log terms(theta + d) = log terms(theta)
+        + d_log d exact along d. Rows of a scenario that is bad at either end are left as they are."""
+        logs, frozen = _log_rows(terms, bad)
+        ok = ~(frozen | self.bad[:, None])[..., None]
+        miss = logs - self.log_terms - self.d_log @ d
+        dd = float(d @ d)
+        if dd > 0:
+            self.d_log = np.where(ok, self.d_log + miss[..., None] * d[None, None, :] / dd, self.d_log)
+
+    def move(self, terms, bad) -> None:
+        """Re-centre on an accepted step: its measured terms become the model's value at d = 0."""
+        self.log_terms, frozen = _log_rows(terms, bad)
+        self.bad = np.asarray(bad, bool)
+        self.d_log = np.where(frozen[..., None], 0.0, self.d_log)
+
+
+def loss_model(terms, bad, jac, data, spec) -> Model:
+    """The model of the tuning loss at theta (module doc) from ``loss.batch_jacobian``'s terms (N, T), bad
+    (N,) and d terms / d theta (N, T) + theta.shape: ``loss.reduce_terms`` of the linearised log-terms, the
+    bad scenarios held at their penalty (their rows do not move), each scenario's d log terms / d theta
+    clipped to norm ``spec.scenario_clip``."""
+    logs, frozen = _log_rows(terms, bad)
+    n, t = logs.shape
     jac = np.asarray(jac, np.float64).reshape(n, t, -1)
-    still = bad[:, None] | ~np.isfinite(terms)
-    safe = np.where(still, 1.0, np.maximum(terms, 1e-30))
-    d_log = np.where(still[..., None] | ~np.isfinite(jac), 0.0, jac / safe[..., None])
+    safe = np.exp(logs)
+    d_log = np.where(frozen[..., None] | ~np.isfinite(jac), 0.0, jac / safe[..., None])
     # a scenario whose sensitivity explodes (a stick-slip transition of the stiff Coulomb friction: seen at
     # 1e15 in float32) would make the model a cliff of its own: its rows are scaled down to the norm the
     # gradient's scenarios are clipped to (``scenario_clip``)
     norms = np.sqrt(np.sum(d_log**2, axis=(1, 2)))
     d_log *= np.minimum(1.0, spec.scenario_clip / np.maximum(norms, 1e-300))[:, None, None]
     host = lambda x: np.asarray(x, np.float64)  # noqa: E731
-    args = (np.log(safe), d_log, bad, host(data.weights), host(data.norm), host(data.feasible))
-
-    def value_and_grad(d):
-        with jax.enable_x64(True):
-            v, g = _model_value_and_grad(jnp.asarray(d, jnp.float64), *map(jnp.asarray, args), spec=spec)
-            return float(v), np.asarray(g, np.float64)
-
-    return value_and_grad
+    return Model(logs, d_log, np.asarray(bad, bool), (host(data.weights), host(data.norm), host(data.feasible)), spec)
 
 
 @dataclasses.dataclass(frozen=True)
 class Step:
-    """One trust-region iteration: the accepted theta (the current one where every candidate was refused),
-    the next radius, and the record of every candidate tried."""
+    """One trust-region iteration: theta after its accepted steps (the starting one where every candidate
+    was refused), the next radius, and the record of every candidate tried."""
 
     theta: np.ndarray
     radius: float
@@ -150,20 +189,23 @@ class Step:
 def step(theta, radius: float, terms, bad, jac, loss: float, data, spec, lo, hi, settings: TrustRegion,
          evaluate: Callable, names=None) -> Step:
     """One iteration from theta (module doc), given ``loss.batch_jacobian``'s terms, bad and Jacobian at theta
-    and J(theta) = ``loss``: minimise the model in the region, score each candidate with ``evaluate(theta')``
-    (``loss.evaluate``'s dict on the training batch), accept or shrink and retry. ``names``: the training
-    scenarios' names, for the record of a candidate that loses one."""
+    and J(theta) = ``loss``: minimise the model in the region, score the candidate with ``evaluate(theta')``
+    (``loss.evaluate``'s dict on the training batch), accept it or shrink the radius; up to
+    ``settings.steps`` accepted steps and ``settings.max_tries`` candidates per Jacobian. After every scored
+    candidate the model's derivatives take Broyden's secant correction along its step, and after an accepted
+    one the model moves there: the later steps cost one forward pass each, not a Jacobian. ``names``: the
+    training scenarios' names, for the record of a candidate that loses one."""
     theta = np.asarray(theta, np.float64)
     model = loss_model(terms, bad, jac, data, spec)
     keep0 = _kept(terms, bad, spec)
-    tries = []
+    tries, n_steps = [], 0
     for _ in range(settings.max_tries):
         lower, upper = trust_box(theta, lo, hi, radius)
         d, m0, md = solve_model(model, theta.size, lower, upper)
         predicted = m0 - md
         if predicted <= 0:
             tries.append({"radius": radius, "predicted": predicted, "actual": None, "rho": None, "accepted": False,
-                          "why": "the model predicts no decrease in the region"})
+                          "secant": n_steps > 0, "why": "the model predicts no decrease in the region"})
             radius *= SHRINK
             if radius < settings.radius_min:
                 break
@@ -171,22 +213,27 @@ def step(theta, radius: float, terms, bad, jac, loss: float, data, spec, lo, hi,
         cand = theta + d.reshape(theta.shape)
         out = evaluate(cand)
         new_loss = float(out["loss"])
-        keep1 = _kept(out["all_terms"], out["bad"], spec)
+        new_terms, new_bad = np.asarray(out["all_terms"], np.float64), np.asarray(out["bad"], bool)
+        keep1 = _kept(new_terms, new_bad, spec)
         lost = np.flatnonzero(keep0 & ~keep1)
         actual = loss - new_loss if np.isfinite(new_loss) else -np.inf
         ok, next_radius, why = decide(actual, predicted, len(lost), float(np.abs(d).max()), radius, settings)
         rec = {"radius": radius, "step_inf": float(np.abs(d).max()), "predicted": predicted,
                "actual": actual if np.isfinite(actual) else None, "rho": actual / predicted if np.isfinite(actual) else None,
-               "loss": new_loss if np.isfinite(new_loss) else None, "accepted": ok, "why": why}
+               "loss": new_loss if np.isfinite(new_loss) else None, "accepted": ok, "secant": n_steps > 0, "why": why}
         if len(lost):
             rec["lost"] = [names[i] if names is not None else int(i) for i in lost]
         tries.append(rec)
+        model.secant(d, new_terms, new_bad)
+        radius = max(next_radius, settings.radius_min) if ok else next_radius
         if ok:
-            return Step(cand, max(next_radius, settings.radius_min), True, tries)
-        radius = next_radius
-        if radius < settings.radius_min:
+            theta, loss, keep0, n_steps = cand, new_loss, keep1, n_steps + 1
+            model.move(new_terms, new_bad)
+            if n_steps >= settings.steps:
+                break
+        elif radius < settings.radius_min:
             break
-    return Step(theta, max(radius, settings.radius_min), False, tries)
+    return Step(theta, max(radius, settings.radius_min), n_steps > 0, tries)
 
 
 def _kept(terms, bad, spec) -> np.ndarray:
