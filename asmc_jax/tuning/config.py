@@ -61,8 +61,8 @@ class TrustRegion:
     radius: float = 0.1
     radius_max: float = 1.0
     radius_min: float = 1e-3
-    max_tries: int = 8
-    steps: int = 3
+    max_tries: int = 16
+    steps: int = 10
 
     def __post_init__(self):
         for name in ("radius", "radius_max", "radius_min"):
@@ -156,8 +156,8 @@ class TuneConfig:
     tr_radius: float = 0.1
     tr_radius_max: float = 1.0
     tr_radius_min: float = 1e-3
-    tr_max_tries: int = 8
-    tr_steps: int = 3
+    tr_max_tries: int = 16
+    tr_steps: int = 10
     lr: float = 0.05
     clip: float = 1.0
     w_e: float = 1.0

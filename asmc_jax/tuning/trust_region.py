@@ -193,12 +193,14 @@ def step(theta, radius: float, terms, bad, jac, loss: float, data, spec, lo, hi,
     (``loss.evaluate``'s dict on the training batch), accept it or shrink the radius; up to
     ``settings.steps`` accepted steps and ``settings.max_tries`` candidates per Jacobian. After every scored
     candidate the model's derivatives take Broyden's secant correction along its step, and after an accepted
-    one the model moves there: the later steps cost one forward pass each, not a Jacobian. ``names``: the
+    one the model moves there: the later steps cost one forward pass each, not a Jacobian. Two refusals in a
+    row on the corrected model end the iteration (the next one starts from a fresh Jacobian at the radius
+    the last accepted step earned). ``names``: the
     training scenarios' names, for the record of a candidate that loses one."""
     theta = np.asarray(theta, np.float64)
     model = loss_model(terms, bad, jac, data, spec)
     keep0 = _kept(terms, bad, spec)
-    tries, n_steps = [], 0
+    tries, n_steps, refused, kept_radius = [], 0, 0, radius
     for _ in range(settings.max_tries):
         lower, upper = trust_box(theta, lo, hi, radius)
         d, m0, md = solve_model(model, theta.size, lower, upper)
@@ -227,11 +229,17 @@ def step(theta, radius: float, terms, bad, jac, loss: float, data, spec, lo, hi,
         model.secant(d, new_terms, new_bad)
         radius = max(next_radius, settings.radius_min) if ok else next_radius
         if ok:
-            theta, loss, keep0, n_steps = cand, new_loss, keep1, n_steps + 1
+            theta, loss, keep0, n_steps, refused, kept_radius = cand, new_loss, keep1, n_steps + 1, 0, radius
             model.move(new_terms, new_bad)
             if n_steps >= settings.steps:
                 break
-        elif radius < settings.radius_min:
+            continue
+        refused += 1
+        if n_steps > 0 and refused >= 2:
+            # the secant model has gone stale: a fresh Jacobian, at the radius the last accepted step earned
+            radius = kept_radius
+            break
+        if radius < settings.radius_min:
             break
     return Step(theta, max(radius, settings.radius_min), n_steps > 0, tries)
 
