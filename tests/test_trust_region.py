@@ -72,13 +72,17 @@ def test_a_step_that_raises_the_loss_is_refused_and_the_radius_shrinks():
     settings = tn.config.TrustRegion(radius=0.1, steps=1)
     res = tr.step(theta, 0.1, terms, np.zeros(1, bool), jac, 0.0, data, spec, np.full((4, 3), -5.0),
                   np.full((4, 3), 5.0), settings, evaluate)
-    first = res.tries[0]
-    assert first["radius"] == pytest.approx(0.1) and not first["accepted"] and first["actual"] < 0
-    assert res.tries[1]["radius"] == pytest.approx(0.1 * tr.SHRINK)  # shrunk, then tried again
-    assert res.accepted and res.tries[-1]["accepted"] and len(res.tries) == 3
-    # the accepted step lowers the true loss, and no step outside the radius it was taken at
-    assert float(evaluate(res.theta)["loss"]) < 0.0
-    assert abs(res.theta[0, 0]) <= res.tries[-1]["radius"] + 1e-12
+    # the first stage scores the regions 0.25, 1 and 4 times the radius: every candidate raises the loss
+    first = res.tries[:3]
+    assert [t["radius"] for t in first] == pytest.approx([0.025, 0.1, 0.4])
+    assert all(not t["accepted"] and t["actual"] < 0 for t in first)
+    # then smaller regions, all below the smallest refused one; of those the rule accepts, the lowest loss is taken
+    second = res.tries[3:]
+    assert second and all(t["radius"] < 0.025 for t in second)  # 0.025's candidate is not scored again
+    taken = [t for t in second if t["accepted"]]
+    assert len(taken) == 1 and taken[0]["loss"] == min(t["loss"] for t in second if t["acceptable"])
+    assert res.accepted and float(evaluate(res.theta)["loss"]) < 0.0
+    assert abs(res.theta[0, 0]) <= taken[0]["radius"] + 1e-12
     np.testing.assert_array_equal(np.delete(res.theta.ravel(), 0), 0.0)
 
 

@@ -51,6 +51,9 @@ GOOD = 0.75
 #: Radius factors: on a rejected candidate, and on a good step at the boundary.
 SHRINK = 0.25
 GROW = 2.0
+#: The regions each stage scores, as factors of the radius: a candidate costs one forward pass of the
+#: training batch, a Jacobian one per entry of theta, so three sizes of step per model are cheap.
+RADII = (0.25, 1.0, 4.0)
 
 
 def solve_model(value_and_grad: Callable, n: int, lower: np.ndarray, upper: np.ndarray) -> tuple[np.ndarray, float, float]:
@@ -189,54 +192,68 @@ class Step:
 def step(theta, radius: float, terms, bad, jac, loss: float, data, spec, lo, hi, settings: TrustRegion,
          evaluate: Callable, names=None) -> Step:
     """One iteration from theta (module doc), given ``loss.batch_jacobian``'s terms, bad and Jacobian at theta
-    and J(theta) = ``loss``: minimise the model in the region, score the candidate with ``evaluate(theta')``
-    (``loss.evaluate``'s dict on the training batch), accept it or shrink the radius; up to
-    ``settings.steps`` accepted steps and ``settings.max_tries`` candidates per Jacobian. After every scored
-    candidate the model's derivatives take Broyden's secant correction along its step, and after an accepted
-    one the model moves there: the later steps cost one forward pass each, not a Jacobian. Two refusals in a
-    row on the corrected model end the iteration (the next one starts from a fresh Jacobian at the radius
-    the last accepted step earned). ``names``: the
-    training scenarios' names, for the record of a candidate that loses one."""
+    and J(theta) = ``loss``. Each stage minimises the model in regions of ``RADII`` times the radius and scores
+    each distinct candidate with ``evaluate(theta')`` (``loss.evaluate``'s dict on the training batch): a
+    candidate costs one forward pass, a Jacobian one per entry of theta, so a few radii per Jacobian are
+    cheap. Of the candidates the rule accepts, the one with the lowest loss is taken and sets the radius;
+    where none is, the radius shrinks below the smallest tried. A taken step corrects the model's
+    derivatives by Broyden's secant update along it, and the model moves there, so later stages need no
+    Jacobian. Up to ``settings.steps`` taken steps and ``settings.max_tries``
+    candidates per Jacobian; two stages in a row without a step on the corrected model end the iteration
+    (the next starts from a fresh Jacobian, at the radius the last step earned). ``names``: the training
+    scenarios' names, for the record of a candidate that loses one."""
     theta = np.asarray(theta, np.float64)
     model = loss_model(terms, bad, jac, data, spec)
     keep0 = _kept(terms, bad, spec)
-    tries, n_steps, refused, kept_radius = [], 0, 0, radius
-    for _ in range(settings.max_tries):
-        lower, upper = trust_box(theta, lo, hi, radius)
-        d, m0, md = solve_model(model, theta.size, lower, upper)
-        predicted = m0 - md
-        if predicted <= 0:
-            tries.append({"radius": radius, "predicted": predicted, "actual": None, "rho": None, "accepted": False,
-                          "secant": n_steps > 0, "why": "the model predicts no decrease in the region"})
-            radius *= SHRINK
-            if radius < settings.radius_min:
+    tries, n_steps, refused, kept_radius, seen = [], 0, 0, radius, []
+    while len(tries) < settings.max_tries and n_steps < settings.steps:
+        radii = sorted({min(max(radius * f, settings.radius_min), settings.radius_max) for f in RADII})
+        stage = []
+        for r in radii:
+            if len(tries) >= settings.max_tries:
                 break
-            continue
-        cand = theta + d.reshape(theta.shape)
-        out = evaluate(cand)
-        new_loss = float(out["loss"])
-        new_terms, new_bad = np.asarray(out["all_terms"], np.float64), np.asarray(out["bad"], bool)
-        keep1 = _kept(new_terms, new_bad, spec)
-        lost = np.flatnonzero(keep0 & ~keep1)
-        actual = loss - new_loss if np.isfinite(new_loss) else -np.inf
-        ok, next_radius, why = decide(actual, predicted, len(lost), float(np.abs(d).max()), radius, settings)
-        rec = {"radius": radius, "step_inf": float(np.abs(d).max()), "predicted": predicted,
-               "actual": actual if np.isfinite(actual) else None, "rho": actual / predicted if np.isfinite(actual) else None,
-               "loss": new_loss if np.isfinite(new_loss) else None, "accepted": ok, "secant": n_steps > 0, "why": why}
-        if len(lost):
-            rec["lost"] = [names[i] if names is not None else int(i) for i in lost]
-        tries.append(rec)
-        model.secant(d, new_terms, new_bad)
-        radius = max(next_radius, settings.radius_min) if ok else next_radius
-        if ok:
-            theta, loss, keep0, n_steps, refused, kept_radius = cand, new_loss, keep1, n_steps + 1, 0, radius
+            lower, upper = trust_box(theta, lo, hi, r)
+            d, m0, md = solve_model(model, theta.size, lower, upper)
+            predicted = m0 - md
+            if predicted <= 0:
+                tries.append({"radius": r, "predicted": predicted, "actual": None, "rho": None, "accepted": False,
+                              "secant": n_steps > 0, "why": "the model predicts no decrease in the region"})
+                continue
+            if any(np.allclose(d, e, rtol=0, atol=1e-9) for e in seen):
+                continue  # a candidate already scored from this point (its minimiser lies inside a smaller region)
+            seen.append(d)
+            cand = theta + d.reshape(theta.shape)
+            out = evaluate(cand)
+            new_loss = float(out["loss"])
+            new_terms, new_bad = np.asarray(out["all_terms"], np.float64), np.asarray(out["bad"], bool)
+            keep1 = _kept(new_terms, new_bad, spec)
+            lost = np.flatnonzero(keep0 & ~keep1)
+            actual = loss - new_loss if np.isfinite(new_loss) else -np.inf
+            ok, next_radius, why = decide(actual, predicted, len(lost), float(np.abs(d).max()), r, settings)
+            rec = {"radius": r, "step_inf": float(np.abs(d).max()), "predicted": predicted,
+                   "actual": actual if np.isfinite(actual) else None,
+                   "rho": actual / predicted if np.isfinite(actual) else None,
+                   "loss": new_loss if np.isfinite(new_loss) else None, "accepted": False, "acceptable": ok,
+                   "secant": n_steps > 0, "why": why}
+            if len(lost):
+                rec["lost"] = [names[i] if names is not None else int(i) for i in lost]
+            tries.append(rec)
+            stage.append((rec, d, cand, new_loss, new_terms, new_bad, keep1, next_radius))
+        good = [x for x in stage if x[0]["acceptable"]]
+        if good:
+            rec, d, cand, new_loss, new_terms, new_bad, keep1, next_radius = min(good, key=lambda x: x[3])
+            rec["accepted"] = True
+            theta, loss, keep0, n_steps, refused, seen = cand, new_loss, keep1, n_steps + 1, 0, []
+            radius = kept_radius = max(next_radius, settings.radius_min)
+            # Broyden along the step taken, then the model moves there (refused candidates leave it as it is:
+            # a far one would bend the derivatives at this point to fit where the loss is not)
+            model.secant(d, new_terms, new_bad)
             model.move(new_terms, new_bad)
-            if n_steps >= settings.steps:
-                break
             continue
         refused += 1
+        radius = radii[0] * SHRINK
         if n_steps > 0 and refused >= 2:
-            # the secant model has gone stale: a fresh Jacobian, at the radius the last accepted step earned
+            # the secant model has gone stale: a fresh Jacobian, at the radius the last step earned
             radius = kept_radius
             break
         if radius < settings.radius_min:
