@@ -138,7 +138,8 @@ def figures(out_dir, run_dir=None, tune_report=None, log=lambda msg: None, sweep
         entries["tuning_loss.png"] = {"from": f"{records['tune'].get('command')}, then plots.tuning.loss_figure",
                                       "inputs": {"history.json": sha256(Path(tune) / "history.json")}}
     if compare is not None:
-        tuning_plots.curve_figure(records["compare"], out_dir / "tuning_cmaes_vs_gradient.png")
+        labels = [f"{tuning_plots.run_curve(r)[0]}: {Path(d).name}" for r, d in zip(records["compare"], compare)]
+        tuning_plots.curve_figure(records["compare"], out_dir / "tuning_cmaes_vs_gradient.png", labels)
         entries["tuning_cmaes_vs_gradient.png"] = {
             "from": "; ".join(str(r.get("command")) for r in records["compare"]) + "; then plots.tuning.curve_figure",
             "inputs": {f"{d}/{n}": sha256(Path(d) / n) for d, n in zip(compare, names)}}
