@@ -98,8 +98,8 @@ class TuneConfig:
         ``tr_max_tries`` scored candidates).
       lr, clip: Adam's learning rate (log units per step) and global-norm gradient clip.
       tr_radius, tr_radius_max, tr_radius_min: the trust region's initial, largest and smallest radius (log
-        units: 0.1 lets each gain move by up to 10.5% per step); a run whose region shrinks below
-        tr_radius_min stops ("converged").
+        units: 0.1 lets each gain move by up to 10.5% per step); a region that shrinks below tr_radius_min
+        restarts at tr_radius once, and a run whose region collapses twice in a row stops ("converged").
       tr_max_tries, tr_steps: candidates scored, and steps accepted, per Jacobian pass (the steps after the
         first on the model corrected by Broyden's secant update: one forward pass each).
       w_e, w_tau, w_c: weights of the tracking, torque and chattering terms (> 0; see the module doc).

@@ -109,7 +109,8 @@ def init_state(cfg: tn.TuneConfig, theta, prob: "Problem"):
     """The optimiser's state at the start: Adam's (optax, on the devices), or the trust region's (host
     float64 scalars: the radius and the rollouts spent so far)."""
     if cfg.method == "trust-region":
-        return {"radius": np.asarray(cfg.tr_radius, np.float64), "rollouts": np.asarray(0.0, np.float64)}
+        return {"radius": np.asarray(cfg.tr_radius, np.float64), "rollouts": np.asarray(0.0, np.float64),
+                "restarted": np.asarray(0.0, np.float64)}
     return replicate(make_optimizer(cfg.lr, cfg.clip).init(theta), prob.train)
 
 
@@ -129,7 +130,14 @@ def trust_step(theta, state: dict, prob: "Problem", lo, hi):
              "tries": res.tries, "predicted_decrease": sum(t["predicted"] for t in taken) if taken else None,
              "actual_decrease": sum(t["actual"] for t in taken) if taken else None}
     theta_next = replicate(jnp.asarray(res.theta, prob.dtype), prob.train) if res.accepted else theta
-    state = {"radius": np.asarray(res.radius, np.float64), "rollouts": np.asarray(spent, np.float64)}
+    radius_next, restarted = res.radius, 0.0
+    if not res.accepted and res.radius <= cfg.tr_radius_min:
+        # the region collapsed (the loss is rough at that scale, or the secant steps took it down): once, the
+        # next iteration starts again from the initial radius; a second collapse in a row is convergence
+        extra["converged"] = bool(state["restarted"])
+        radius_next, restarted = cfg.tr_radius, 1.0
+    state = {"radius": np.asarray(radius_next, np.float64), "rollouts": np.asarray(spent, np.float64),
+             "restarted": np.asarray(restarted, np.float64)}
     return theta_next, state, loss, optax.global_norm(grad), aux, extra
 
 
@@ -394,10 +402,10 @@ def run(cfg: tn.TuneConfig, mj_model, out_dir, log=lambda msg: None, problem: Pr
                         bar.set_postfix(loss=f"{loss:.4g}", grad=f"{gnorm:.3g}", diverged=entry["n_diverged"],
                                         clipped=entry["n_scenario_clipped"])
                     bar.update(1)
-                    if trust and not entry["accepted"] and float(opt_next["radius"]) <= cfg.tr_radius_min:
+                    if trust and entry.get("converged"):
                         converged = it + 1
-                        log(f"tune: no step accepted at the smallest radius {cfg.tr_radius_min:g} after iteration "
-                            f"{it}; stopping (converged)")
+                        log(f"tune: no step accepted down to the smallest radius {cfg.tr_radius_min:g}, twice in a "
+                            f"row, after iteration {it}; stopping (converged)")
                         break
                     if it + 1 < cfg.iterations and ((it + 1) % checkpoint_every == 0
                                                     or time.perf_counter() - last_save >= checkpoint_seconds):
