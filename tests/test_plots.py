@@ -409,17 +409,22 @@ def test_cmaes_against_gradient_has_validation_and_wall_time_panels(tmp_path, mo
     import json
 
     tune, cma = _tune_folders(tmp_path, with_times)
-    records = json.loads((cma / "cmaes.json").read_text()), json.loads((tune / "history.json").read_text())
-    _assert_png(tuning_plots.curve_figure(list(records), tmp_path / "c.png"))
+    adam = json.loads((tune / "history.json").read_text())
+    # a trust-region record: its own rollout count (Jacobian passes and candidates), not Adam's
+    trust = dict(adam, method="trust-region",
+                 history=[dict(h, rollouts=400.0 * (i + 1)) for i, h in enumerate(adam["history"])])
+    records = [json.loads((cma / "cmaes.json").read_text()), adam, trust]
+    _assert_png(tuning_plots.curve_figure(records, tmp_path / "c.png"))
     captured = []
     monkeypatch.setattr(tuning_plots, "save_figure", lambda fig, path: captured.append(fig) or path)
-    tuning_plots.curve_figure(list(records), tmp_path / "d.png")
+    tuning_plots.curve_figure(records, tmp_path / "d.png")
     fig = captured[0]
     a, b = fig.axes
-    assert len(a.get_lines()) == 4  # CMA-ES and gradient, training and validation
-    assert len(b.get_lines()) == (4 if with_times else 0)
+    assert len(a.get_lines()) == 6  # CMA-ES, Adam and the trust region, training and validation
+    assert list(a.get_lines()[4].get_xdata()) == [400.0 * (i + 1) for i in range(12)]
+    assert len(b.get_lines()) == (6 if with_times else 0)
     texts = [t.get_text() for t in b.texts]
-    assert with_times or any("not recorded for: CMA-ES, gradient (Adam)" in t for t in texts), texts
+    assert with_times or any("not recorded for: CMA-ES (population 8), Adam, trust region" in t for t in texts), texts
     _texts_inside(fig)
     plt.close(fig)
 
