@@ -22,8 +22,8 @@ rises or a kept training scenario is lost; "adam" is plain Adam. Writes
 gains.json (the tuned gains, for --gains of the other commands), history.json
 (per iteration: loss, gradient norm, gains, validation loss, and for the trust
 region its radius and every candidate tried; the outcome and checks),
-last_gains.json, checkpoint.npz and loss.png. gains.json holds the gains of the iteration with the lowest
-validation loss, last_gains.json the last ones. The files are written as the
+last_gains.json, checkpoint.npz and loss.png. gains.json holds the gains of
+the iteration with the lowest validation loss, last_gains.json the last ones. The files are written as the
 run goes and on Ctrl-C; --resume continues a stopped run bitwise. --seed,
 --iterations, --method and --init override the config's values on purpose."""
 EXAMPLE = "asmc tune --config smoke --out runs/tune"
