@@ -64,10 +64,6 @@ def make_optimizer(lr: float, clip: float) -> optax.GradientTransformation:
     return optax.chain(optax.clip_by_global_norm(clip), optax.adam(lr))
 
 
-def _grad_pass(theta, data, spec):
-    return tn.loss_and_grad(theta, data, spec)
-
-
 def _train_step(theta, opt_state, data, lo, hi, spec, lr, clip):
     loss, grad, aux = tn.loss_and_grad(theta, data, spec)
     aux = dict(aux, grad=grad)
@@ -84,7 +80,7 @@ def compiled(name: str):
     if name == "eval":
         return jax.jit(tn.evaluate, static_argnames=("spec",))
     if name == "grad":
-        return jax.jit(_grad_pass, static_argnames=("spec",))
+        return jax.jit(tn.loss_and_grad, static_argnames=("spec",))
     return jax.jit(_train_step, static_argnames=("spec", "lr", "clip"))
 
 
@@ -124,9 +120,10 @@ def trust_step(theta, state: dict, prob: "Problem", lo, hi):
     res = tr.step(np.asarray(theta), radius, aux["all_terms"], aux["bad"], aux["jac"], float(loss), prob.train,
                   spec, prob.space.lo, prob.space.hi, cfg.trust_region(), evaluate, prob.train_names)
     scored = sum("loss" in t for t in res.tries)  # a try whose model predicted no decrease ran nothing
-    spent = float(state["rollouts"]) + cfg.n_train * (prob.theta0.size + scored)
+    at_loss = float(state["rollouts"]) + cfg.n_train * prob.theta0.size  # the Jacobian pass at theta done
+    spent = at_loss + cfg.n_train * scored
     taken = [t for t in res.tries if t["accepted"]]
-    extra = {"radius": radius, "next_radius": res.radius, "accepted": res.accepted, "n_steps": len(taken),
+    extra = {"rollouts": at_loss, "radius": radius, "next_radius": res.radius, "accepted": res.accepted, "n_steps": len(taken),
              "tries": res.tries, "predicted_decrease": sum(t["predicted"] for t in taken) if taken else None,
              "actual_decrease": sum(t["actual"] for t in taken) if taken else None}
     theta_next = replicate(jnp.asarray(res.theta, prob.dtype), prob.train) if res.accepted else theta
@@ -363,8 +360,7 @@ def run(cfg: tn.TuneConfig, mj_model, out_dir, log=lambda msg: None, problem: Pr
                     t0 = time.perf_counter()
                     if trust:
                         theta_next, opt_next, loss, gnorm, aux, extra = trust_step(theta, opt_state, prob, lo, hi)
-                        # known once the Jacobian pass at theta is done: what was spent before, and that pass
-                        spent = float(opt_state["rollouts"]) + cfg.n_train * prob.theta0.size
+                        spent = extra.pop("rollouts")
                     else:
                         theta_next, opt_next, loss, gnorm, aux = train_step(theta, opt_state, prob.train, lo, hi, spec,
                                                                             cfg.lr, cfg.clip)

@@ -108,16 +108,11 @@ def scenario_terms(acc) -> tuple[jax.Array, jax.Array]:
 
 def kept(terms, bad, sim: SimConfig) -> np.ndarray:
     """Host side: per scenario (N,), whether the run is kept, as the held-out report counts it
-    (``metrics.flags``): not diverged, not lost (ep_max after 1 s <= ``metrics.LOST_TOL``, where the horizon
-    reaches 1 s) and recovered (|e_p| <= ``metrics.RECOVERY_TOL`` at the end of the hold at A, where the
-    horizon covers it, and at the end)."""
+    (``metrics.flags`` of its terms): not bad (diverged or non-finite), not lost and recovered."""
     terms, bad = np.asarray(terms, np.float64), np.asarray(bad, bool)
-    ok = ~bad & (terms[:, 4] <= metrics.RECOVERY_TOL)
-    if sim.horizon >= sim.phase2_window[0] - 1e-9:
-        ok &= terms[:, 3] <= metrics.RECOVERY_TOL
-    if metrics.window_reached(sim, sim.settle_time):
-        ok &= terms[:, 5] <= metrics.LOST_TOL
-    return ok
+    f = metrics.flags({"ep_end_hold": terms[:, 3], "ep_end": terms[:, 4], "ep_max_after_1s": terms[:, 5],
+                       "diverged": bad}, sim, xp=np)
+    return ~bad & f["recovered"] & ~f["lost"]
 
 
 def lost_penalty(terms, bad, horizon_s: float, tol_m: float, penalty):

@@ -12,18 +12,21 @@ For f = |r|^2 / 2 this is the Gauss-Newton model (its minimiser, with no trust r
 step); for the budget and the CVaR it keeps the kinks that a quadratic model would smear. Its curvature
 comes from f and from the exp, so it needs no Hessian of the rollout.
 
-Each iteration (``step``): minimise m over the box |d_k| <= radius (an infinity-norm trust region in log
-units: no gain moves by more than a factor exp(radius)) intersected with the search box, by L-BFGS-B
-(``scipy.optimize``); score the candidate on the training batch (one forward pass) and take it only when
+Each iteration (``step``) starts from one Jacobian pass and goes in stages. A stage minimises m by L-BFGS-B
+(``scipy.optimize``) over boxes |d_k| <= r (an infinity-norm trust region in log units: no gain moves by
+more than a factor exp(r)), for r = ``RADII`` times the radius, each intersected with the search box, and
+scores each candidate on the training batch (one forward pass). The rule accepts a candidate only when
 
   - the loss falls, by at least ``ETA`` of the model's predicted decrease (rho = actual / predicted), and
   - no training scenario that the current gains keep is lost by it (``loss.kept``: the held-out report's
     lost and recovered, plus divergence, read from the rollout).
 
-A rejected candidate shrinks the radius by ``SHRINK`` and the model is minimised again (the Jacobian is
-still valid: theta has not moved), up to ``TrustRegion.max_tries`` candidates per iteration; a good
-agreement (rho > ``GOOD``) at the boundary of the region grows it by ``GROW``. So no accepted step raises the
-training loss, and a cliff (windup of one scenario) costs a rejected candidate, not the run.
+Of the accepted candidates the one with the lowest loss is taken: good agreement (rho > ``GOOD``) at the
+boundary of its region grows the radius by ``GROW``, poor agreement halves it. Where none is accepted the
+radius shrinks by ``SHRINK`` below the smallest region tried and the model is minimised again (the Jacobian
+still holds: theta has not moved). A taken step corrects the model by Broyden's secant update along it and
+moves the model there, so the next stage needs no new Jacobian. So no accepted step raises the training
+loss, and a cliff (windup of one scenario) costs refused candidates, not the run.
 
 optimistix's Levenberg-Marquardt and dogleg solvers globalise a least-squares problem the same way, but do not
 fit here: J is not a sum of squares, the search box needs bounds, and the acceptance rule reads each
@@ -85,17 +88,18 @@ def trust_box(theta: np.ndarray, lo: np.ndarray, hi: np.ndarray, radius: float) 
 
 
 def decide(actual: float, predicted: float, n_lost: int, step_inf: float, radius: float,
-           settings: TrustRegion) -> tuple[bool, float, str]:
-    """(accepted, the next radius, why) for a candidate: ``actual`` and ``predicted`` decreases of the loss
-    (J(theta) - J(candidate), m(0) - m(d)), ``n_lost`` training scenarios the current gains keep and the
-    candidate loses, ``step_inf`` = max |d_k|."""
+           settings: TrustRegion) -> tuple[bool, float | None, str]:
+    """(accepted, the next radius, why) for a candidate scored in a region of ``radius``: ``actual`` and
+    ``predicted`` decreases of the loss (J(theta) - J(candidate), m(0) - m(d)), ``n_lost`` training scenarios
+    the current gains keep and the candidate loses, ``step_inf`` = max |d_k|. A refused candidate has no
+    radius of its own (None): ``step`` shrinks below the smallest region of the stage."""
     rho = actual / predicted if predicted > 0 else -np.inf
     if n_lost > 0:
-        return False, max(radius * SHRINK, 0.0), f"loses {n_lost} kept training scenario(s)"
+        return False, None, f"loses {n_lost} kept training scenario(s)"
     if not np.isfinite(actual) or actual <= 0:
-        return False, radius * SHRINK, "the loss does not fall"
+        return False, None, "the loss does not fall"
     if rho < ETA:
-        return False, radius * SHRINK, f"rho {rho:.3g} < {ETA:g}"
+        return False, None, f"rho {rho:.3g} < {ETA:g}"
     if rho > GOOD and step_inf >= 0.9 * radius:
         return True, min(radius * GROW, settings.radius_max), "good agreement at the boundary: radius grows"
     if rho < 1 - GOOD:
@@ -204,7 +208,7 @@ def step(theta, radius: float, terms, bad, jac, loss: float, data, spec, lo, hi,
     scenarios' names, for the record of a candidate that loses one."""
     theta = np.asarray(theta, np.float64)
     model = loss_model(terms, bad, jac, data, spec)
-    keep0 = _kept(terms, bad, spec)
+    keep0 = kept(terms, bad, spec.sim)
     tries, n_steps, refused, kept_radius, seen = [], 0, 0, radius, []
     while len(tries) < settings.max_tries and n_steps < settings.steps:
         radii = sorted({min(max(radius * f, settings.radius_min), settings.radius_max) for f in RADII})
@@ -226,7 +230,7 @@ def step(theta, radius: float, terms, bad, jac, loss: float, data, spec, lo, hi,
             out = evaluate(cand)
             new_loss = float(out["loss"])
             new_terms, new_bad = np.asarray(out["all_terms"], np.float64), np.asarray(out["bad"], bool)
-            keep1 = _kept(new_terms, new_bad, spec)
+            keep1 = kept(new_terms, new_bad, spec.sim)
             lost = np.flatnonzero(keep0 & ~keep1)
             actual = loss - new_loss if np.isfinite(new_loss) else -np.inf
             ok, next_radius, why = decide(actual, predicted, len(lost), float(np.abs(d).max()), r, settings)
@@ -260,6 +264,3 @@ def step(theta, radius: float, terms, bad, jac, loss: float, data, spec, lo, hi,
             break
     return Step(theta, max(radius, settings.radius_min), n_steps > 0, tries)
 
-
-def _kept(terms, bad, spec) -> np.ndarray:
-    return kept(terms, bad, spec.sim)
