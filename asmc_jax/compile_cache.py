@@ -25,6 +25,7 @@ import functools
 import hashlib
 import json
 import os
+import pickle
 import re
 import sys
 import tempfile
@@ -161,16 +162,35 @@ def program_key(identity: dict, leaves, treedef) -> str:
     # the tree's text names static NumPy arrays by their address (MJX wraps them): the model's digest in
     # ``identity`` stands for their content
     tree = re.sub(r" at 0x[0-9a-fA-F]+", "", str(treedef))
-    text = json.dumps({"identity": identity, "source": _source_digest(), "versions": _versions(),
+    text = json.dumps({"format": PROGRAM_FORMAT, "identity": identity, "source": _source_digest(), "versions": _versions(),
                        "x64": bool(jax.config.jax_enable_x64), "tree": tree, "leaves": signature},
                       sort_keys=True, default=str)
     return hashlib.sha256(text.encode()).hexdigest()
+
+
+#: The layout of a kept program's file; part of every key, so a file of another layout is never read.
+PROGRAM_FORMAT = 2
+
+
+def _read_kept(path: Path):
+    """(exported, out_tree) from a kept program's file, None when there is none or it cannot be read."""
+    if not path.is_file():
+        return None
+    try:
+        kept = pickle.loads(path.read_bytes())
+        return jax.export.deserialize(bytearray(kept["program"])), kept["out_tree"]
+    except Exception:  # damaged, or written by another jax: trace it again
+        return None
 
 
 def cached_program(fn, args, identity: dict, folder: Path | None, log=None):
     """``fn`` (a jitted function) as a callable on arguments shaped like ``args``, whose traced program is
     kept in ``folder`` (``jax.export``) and loaded from there by later processes, so they skip tracing; the
     compiled program then comes from the persistent compilation cache. Results equal ``fn``'s bit for bit.
+
+    The program is exported on flat leaves in and out: ``jax.export`` cannot serialise the tree of a pytree
+    type it does not know (MJX's ``Data`` and ``Contact`` in a rollout's carry), so the output's tree is
+    pickled beside the program (its classes are imported back by name, from the versions in the key).
 
     ``folder`` None, or a program that cannot be exported (``log`` gets one line why), returns ``fn``
     itself. A kept file that cannot be read back is traced again and replaced; files are written atomically.
@@ -179,31 +199,34 @@ def cached_program(fn, args, identity: dict, folder: Path | None, log=None):
         return fn
     leaves, treedef = jax.tree_util.tree_flatten(args)
     path = Path(folder) / f"{program_key(identity, leaves, treedef)}.jaxexport"
-    exported = None
-    if path.is_file():
-        try:
-            exported = jax.export.deserialize(bytearray(path.read_bytes()))
-        except Exception:  # damaged, or written by another jax: trace it again
-            exported = None
-    if exported is None:
-        flat = jax.jit(lambda *xs: fn(*jax.tree_util.tree_unflatten(treedef, xs)))
+    kept = _read_kept(path)
+    if kept is None:
+        out_trees = []
+
+        def flat(*xs):
+            out, out_tree = jax.tree_util.tree_flatten(fn(*jax.tree_util.tree_unflatten(treedef, xs)))
+            out_trees.append(out_tree)  # known once traced
+            return out
+
         specs = [jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=x.sharding) for x in leaves]
         try:
-            exported = jax.export.export(flat)(*specs)
-            blob = exported.serialize()
+            exported = jax.export.export(jax.jit(flat))(*specs)
+            blob = pickle.dumps({"program": exported.serialize(), "out_tree": out_trees[-1]})
         except Exception as exc:  # e.g. a custom call jax.export does not allow: run it the usual way
             if log is not None:
                 log(f"compile cache: program not kept ({type(exc).__name__}: {str(exc).splitlines()[0][:200]})")
             return fn
+        kept = exported, out_trees[-1]
         try:
             with atomic_path(path) as tmp:
                 tmp.write_bytes(blob)
         except WriteError as exc:
             if log is not None:
                 log(f"compile cache: program not kept ({exc})")
+    exported, out_tree = kept
     call = jax.jit(exported.call)
 
     def run(*a):
-        return call(*jax.tree_util.tree_leaves(a))
+        return jax.tree_util.tree_unflatten(out_tree, call(*jax.tree_util.tree_leaves(a)))
 
     return run

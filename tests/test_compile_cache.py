@@ -155,7 +155,8 @@ def test_damaged_program_is_traced_again_and_export_failure_falls_back(tmp_path,
     (path,) = tmp_path.glob("*.jaxexport")
     path.write_bytes(b"not a program")
     again = compile_cache.cached_program(_traced_twice_function(counter), args, {}, tmp_path)
-    assert len(counter) == 2 and len(jax.export.deserialize(bytearray(path.read_bytes())).in_avals) == 4
+    exported, out_tree = compile_cache._read_kept(path)  # replaced by a readable program
+    assert len(counter) == 2 and len(exported.in_avals) == 4 and out_tree.num_leaves == 2
     np.testing.assert_allclose(np.asarray(again(*args)["vec"]), np.cos(np.arange(6.0).reshape(2, 3)) * 2.0, rtol=1e-6)
 
     def refuse(*a, **k):
@@ -218,3 +219,38 @@ def test_driver_loads_its_kept_rollout(tmp_path, mj_model, monkeypatch):
     assert set(loaded) == set(kept) and np.isfinite(kept["iae_p"]).all()
     for k in kept:
         np.testing.assert_array_equal(loaded[k], kept[k], err_msg=k)
+
+
+def test_driver_keeps_its_recording_rollout(tmp_path, mj_model, monkeypatch):
+    """``run``'s chunk program returns the carry (MJX's Data and Contact, pytree types jax.export cannot
+    name): it is kept too, and a second driver loads it without tracing, series and metrics bit for bit."""
+    import jax
+    import numpy as np
+
+    from asmc_jax.control import gains as gm
+    from asmc_jax.drivers import mjx as drivers_mjx
+    from asmc_jax.scenario import plants, scenarios
+    from asmc_jax.sim.step import SimConfig
+
+    sim = SimConfig(horizon=0.004, integrator="euler")
+    pb = plants.plant_batch(mj_model, scenarios.sample_batch(jax.random.key(4), 2, profile="ideal"), np.float32)
+    lines = []
+    monkeypatch.setattr(drivers_mjx.sys, "stderr", type("Err", (), {"write": lambda self, m: lines.append(m),
+                                                                     "flush": lambda self: None})())
+    first = drivers_mjx.MJXDriver(mj_model, sim, programs=tmp_path).run(pb, gm.paper_gains(), record=True,
+                                                                       chunk_seconds=0.002)
+    kept = sorted(tmp_path.glob("*.jaxexport"))
+    # one program for every chunk (the carry comes back sharded as it went in), no "program not kept" line
+    assert len(kept) == 1 and not "".join(lines), lines
+
+    def no_tracing(*a, **k):
+        raise AssertionError("the rollout was traced again")
+
+    monkeypatch.setattr(drivers_mjx, "rollout", no_tracing)
+    again = drivers_mjx.MJXDriver(mj_model, sim, programs=tmp_path).run(pb, gm.paper_gains(), record=True,
+                                                                       chunk_seconds=0.002)
+    assert sorted(tmp_path.glob("*.jaxexport")) == kept
+    for got, want in zip(again, first):
+        assert set(got) == set(want)
+        for k in want:
+            np.testing.assert_array_equal(got[k], want[k], err_msg=k)

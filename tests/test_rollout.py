@@ -67,6 +67,27 @@ def test_batched_run_matches_single(mj_model, short_batch):
         assert single[k][0] == pytest.approx(res[k][2], rel=1e-5, abs=1e-12, nan_ok=True), k
 
 
+def test_chunked_run_compiles_its_chunk_program_once(mj_model):
+    """The chunks after the first reuse the first one's traced and compiled program."""
+    import jax
+
+    names = []
+
+    def listener(event, duration, **kw):
+        if event in ("/jax/core/compile/jaxpr_trace_duration", "/jax/core/compile/backend_compile_duration"):
+            names.append((event.rsplit("/", 1)[-1], kw.get("fun_name")))
+
+    pb = plants.plant_batch(mj_model, scenarios.paper_cases()[:2])
+    jax.monitoring.register_event_duration_secs_listener(listener)
+    try:
+        drv = mjx.MJXDriver(mj_model, rollout.SimConfig(horizon=0.02, integrator="euler"), programs=None)
+        drv.run(pb, gm.paper_gains(), record=True, chunk_seconds=0.005)
+    finally:
+        jax.monitoring.unregister_event_duration_listener(listener)
+    assert names.count(("jaxpr_trace_duration", "batched")) == 1, names
+    assert names.count(("backend_compile_duration", "jit(batched)")) == 1, names
+
+
 def test_divergence_is_a_flag_not_a_crash(mj_model):
     """An unstable sampled loop (50 ms period, stiff gains) is flagged; the batch's other run is unaffected."""
     sim = rollout.SimConfig(horizon=2.0, control_period=0.05, physics_substeps=10)

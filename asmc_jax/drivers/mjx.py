@@ -263,6 +263,9 @@ class MJXDriver:
         for start in range(0, sim.n_steps, k):
             ref_chunk = jax.tree_util.tree_map(lambda x: x[start:start + k], self.ref)
             carry, out = self._call((record, False, True), params, carry, ref_chunk)
+            # back in the sharding it went in with: a program returns it replicated on one device, and a kept
+            # program (``programs``) keyed on the new sharding would be traced and kept a second time
+            carry = jax.device_put(carry, self.batch_sharding)
             jax.block_until_ready(carry.acc.n)
             if record:
                 pieces.append(jax.tree_util.tree_map(lambda x: np.asarray(x)[:n], out))
