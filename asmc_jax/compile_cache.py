@@ -211,12 +211,16 @@ def cached_program(fn, args, identity: dict, folder: Path | None, log=None):
         specs = [jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=x.sharding) for x in leaves]
         try:
             exported = jax.export.export(jax.jit(flat))(*specs)
-            blob = pickle.dumps({"program": exported.serialize(), "out_tree": out_trees[-1]})
+            blob_program = exported.serialize()
+            blob = pickle.dumps({"program": blob_program, "out_tree": out_trees[-1]})
         except Exception as exc:  # e.g. a custom call jax.export does not allow: run it the usual way
             if log is not None:
                 log(f"compile cache: program not kept ({type(exc).__name__}: {str(exc).splitlines()[0][:200]})")
             return fn
-        kept = exported, out_trees[-1]
+        # run the program as read back, as a later process does: calling the in-memory ``Exported`` leaves
+        # JAX's caches in a state where a later trace at the other precision (``jax.enable_x64``) of
+        # MJX's RK4 step fails to lower
+        kept = jax.export.deserialize(bytearray(blob_program)), out_trees[-1]
         try:
             with atomic_path(path) as tmp:
                 tmp.write_bytes(blob)

@@ -254,3 +254,29 @@ def test_driver_keeps_its_recording_rollout(tmp_path, mj_model, monkeypatch):
         assert set(got) == set(want)
         for k in want:
             np.testing.assert_array_equal(got[k], want[k], err_msg=k)
+
+
+MIXED_PRECISION = """
+import sys, jax, jax.numpy as jnp, numpy as np
+from asmc_jax.control import gains as gm
+from asmc_jax.drivers.mjx import MJXDriver
+from asmc_jax.model import robot
+from asmc_jax.scenario import plants, scenarios
+from asmc_jax.sim.step import SimConfig
+m = robot.load_model()
+pb = plants.plant_batch(m, scenarios.paper_cases()[:1])
+sim = SimConfig(horizon=0.002)  # the RK4 step
+a = MJXDriver(m, sim, programs=sys.argv[1]).submit(pb, gm.paper_gains()).result()
+with jax.enable_x64(True):
+    b = MJXDriver(m, sim, dtype=jnp.float64, programs=None).submit(pb, gm.paper_gains()).result()
+print(np.isfinite(a["iae_p"]).all(), np.isfinite(b["iae_p"]).all())
+"""
+
+
+def test_a_kept_program_leaves_the_other_precision_traceable(tmp_path):
+    """A float32 rollout run through a kept program, then a float64 one traced in the same process (a
+    script, or a test worker, that switches jax.enable_x64): both run."""
+    proc = subprocess.run([sys.executable, "-c", MIXED_PRECISION, str(tmp_path)], capture_output=True, text=True,
+                          timeout=600, env={**os.environ, "ASMC_COMPILE_CACHE": "off"})
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    assert proc.stdout.split() == ["True", "True"] and len(list(tmp_path.glob("*.jaxexport"))) == 1
