@@ -1,7 +1,10 @@
 """asmc sweep: resume equals uninterrupted (even after a kill), sharding over CPU devices, batched == single."""
 
+import contextlib
+import io
 import json
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -29,8 +32,22 @@ def _results(out):
 @pytest.fixture(scope="module")
 def uninterrupted(tmp_path_factory):
     out = tmp_path_factory.mktemp("sweep") / "full"
-    assert cli.main(["sweep", "--out", str(out)] + ARGS) == 0
+    err = io.StringIO()
+    with contextlib.redirect_stderr(err):
+        assert cli.main(["sweep", "--out", str(out)] + ARGS) == 0
+    (out.parent / "stderr.txt").write_text(err.getvalue())
     return out
+
+
+def test_a_short_sweep_says_what_it_could_not_measure(uninterrupted):
+    """At 0.3 s the ep_max_after_1s window is never reached: the last line says so (no 'nan' headline), names
+    no figures folder it did not write, and gives the rate in digits that read (not '0/s')."""
+    err = (uninterrupted.parent / "stderr.txt").read_text()
+    last = [line for line in err.splitlines() if line.startswith("sweep: 24 scenarios")][-1]
+    assert "ep_max_after_1s undefined (it needs a horizon above 1 s, got 0.3 s)" in last and "nan" not in last
+    assert "figures" not in last and not (uninterrupted / "figures").exists()
+    rate = re.search(r"ran 24 scenarios in [0-9.]+ s \(([0-9.,]+)/s", err).group(1)
+    assert float(rate.replace(",", "")) > 0
 
 
 def test_outputs(uninterrupted):

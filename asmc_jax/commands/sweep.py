@@ -85,13 +85,20 @@ def main(args) -> int:
     summary = sweep.run_sweep(out, spec, model, gains, sim, from_file, resume=args.resume, log=a.log)
     if a.file_identity(out / "summary.json") == before:  # a complete run, returned as it is
         return 0
+    figures = []
     if not args.no_figures:
         from asmc_jax.plots import sweep as sweep_plots  # deferred: matplotlib loads in ~1 s, only when a figure is drawn
 
-        sweep_plots.sweep_figures(sweep.figure_columns(out, spec.format), out / "figures")
+        figures = sweep_plots.sweep_figures(sweep.figure_columns(out, spec.format), out / "figures")
     ep = summary["metrics"]["ep_max_after_1s"]
     tail = ", ".join(f"{v} {k.replace('_', ' ')}" for k, v in summary["counts"].items() if k != "diverged")
+    if "p50" in ep:
+        headline = f"ep_max_after_1s p50 {ep['p50']:.3g} m, p99 {ep['p99']:.3g} m"
+    elif sim.horizon <= sim.settle_time:  # the window starts at settle_time: no value, and no figure of it
+        headline = f"ep_max_after_1s undefined (it needs a horizon above {sim.settle_time:g} s, got {sim.horizon:g} s)"
+    else:
+        headline = "ep_max_after_1s: no run has a finite value"
     a.log(f"sweep: {summary['n']} scenarios, {summary['diverged']} diverged" + (f", {tail}" if tail else "")
-          + f"; ep_max_after_1s p50 {ep.get('p50', float('nan')):.3g} m, p99 {ep.get('p99', float('nan')):.3g} m; "
-          f"wrote {out}/results.{spec.format}, summary.json" + ("" if args.no_figures else ", figures/"))
+          + f"; {headline}; wrote {out}/results.{spec.format}, summary.json"
+          + (f", {len(figures)} figures in figures/" if figures else ""))
     return 0

@@ -399,7 +399,7 @@ def run_sweep(out_dir: Path, spec: SweepSpec, mj_model, gains, sim, scenarios_fr
                          "chunk_seconds": chunk_seconds, "compile_seconds": dict(compiling),
                          **peak_memory(devices)}
             write_json_atomic(out_dir / "resources.json", resources)
-            log(f"sweep: ran {spec.n - done_count} scenarios in {run_s:.1f} s ({resources['scenarios_per_s']:,.0f}/s, "
+            log(f"sweep: ran {spec.n - done_count} scenarios in {run_s:.1f} s ({_rate(resources['scenarios_per_s'])}/s, "
                 f"compilation included: {compiling['total']:.1f} s); peak host RSS "
                 f"{resources['peak_host_rss_bytes'] / 2**20:,.0f} MiB")
     return finish(out_dir, n_chunks, spec.format, fingerprint=fp)
@@ -437,6 +437,11 @@ def peak_memory(devices) -> dict:
     if peaks:
         out["peak_device_bytes"] = max(peaks)
     return out
+
+
+def _rate(per_s: float) -> str:
+    """A rate to read: whole numbers from 10 up, two significant digits below (0.34, not 0)."""
+    return f"{per_s:,.0f}" if per_s >= 10 else f"{per_s:.2g}"
 
 
 def finish(out_dir: Path, n_chunks: int, fmt: str = "parquet", fingerprint: str | None = None) -> dict:
