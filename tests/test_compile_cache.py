@@ -223,7 +223,8 @@ def test_driver_loads_its_kept_rollout(tmp_path, mj_model, monkeypatch):
 
 def test_driver_keeps_its_recording_rollout(tmp_path, mj_model, monkeypatch):
     """``run``'s chunk program returns the carry (MJX's Data and Contact, pytree types jax.export cannot
-    name): it is kept too, and a second driver loads it without tracing, series and metrics bit for bit."""
+    name): it is kept too, and a second driver loads it without tracing; series and metrics are bit for bit
+    the plain jit's."""
     import jax
     import numpy as np
 
@@ -234,6 +235,8 @@ def test_driver_keeps_its_recording_rollout(tmp_path, mj_model, monkeypatch):
 
     sim = SimConfig(horizon=0.004, integrator="euler")
     pb = plants.plant_batch(mj_model, scenarios.sample_batch(jax.random.key(4), 2, profile="ideal"), np.float32)
+    plain = drivers_mjx.MJXDriver(mj_model, sim, programs=None).run(pb, gm.paper_gains(), record=True,
+                                                                  chunk_seconds=0.002)
     lines = []
     monkeypatch.setattr(drivers_mjx.sys, "stderr", type("Err", (), {"write": lambda self, m: lines.append(m),
                                                                      "flush": lambda self: None})())
@@ -250,7 +253,7 @@ def test_driver_keeps_its_recording_rollout(tmp_path, mj_model, monkeypatch):
     again = drivers_mjx.MJXDriver(mj_model, sim, programs=tmp_path).run(pb, gm.paper_gains(), record=True,
                                                                        chunk_seconds=0.002)
     assert sorted(tmp_path.glob("*.jaxexport")) == kept
-    for got, want in zip(again, first):
+    for got, want in [*zip(first, plain), *zip(again, plain)]:
         assert set(got) == set(want)
         for k in want:
             np.testing.assert_array_equal(got[k], want[k], err_msg=k)
@@ -267,15 +270,15 @@ m = robot.load_model()
 pb = plants.plant_batch(m, scenarios.paper_cases()[:1])
 sim = SimConfig(horizon=0.002)  # the RK4 step
 a = MJXDriver(m, sim, programs=sys.argv[1]).submit(pb, gm.paper_gains()).result()
-with jax.enable_x64(True):
-    b = MJXDriver(m, sim, dtype=jnp.float64, programs=None).submit(pb, gm.paper_gains()).result()
-print(np.isfinite(a["iae_p"]).all(), np.isfinite(b["iae_p"]).all())
+with jax.enable_x64(True):  # lowering is where it broke: no need to compile it
+    text = MJXDriver(m, sim, dtype=jnp.float64, programs=None).lower(pb, gm.paper_gains()).as_text()
+print(np.isfinite(a["iae_p"]).all(), "xf64>" in text)
 """
 
 
 def test_a_kept_program_leaves_the_other_precision_traceable(tmp_path):
-    """A float32 rollout run through a kept program, then a float64 one traced in the same process (a
-    script, or a test worker, that switches jax.enable_x64): both run."""
+    """A float32 rollout run through a kept program, then a float64 one traced and lowered in the same
+    process (a script, or a test worker, that switches jax.enable_x64)."""
     proc = subprocess.run([sys.executable, "-c", MIXED_PRECISION, str(tmp_path)], capture_output=True, text=True,
                           timeout=600, env={**os.environ, "ASMC_COMPILE_CACHE": "off"})
     assert proc.returncode == 0, proc.stderr[-2000:]
