@@ -27,7 +27,8 @@ CORES=${CORES:-$(nproc)}
 FIRST_CORE=${FIRST_CORE:-0}
 mkdir -p "$OUT"
 export JAX_PLATFORMS=${JAX_PLATFORMS:-cpu}
-asmc() { timeout -s TERM "$seconds" python3 -m asmc_jax.cli "$@"; }
+asmc_for() { local s=$1; shift; timeout -s TERM "$s" python3 -m asmc_jax.cli "$@"; }  # asmc_for SECONDS ARGS...
+asmc() { asmc_for "$seconds" "$@"; }
 seconds=$(python3 -c "print(round($MINUTES * 60))")
 
 job() {  # job NAME: one tuner for MINUTES, its log beside its folder
@@ -40,18 +41,17 @@ job() {  # job NAME: one tuner for MINUTES, its log beside its folder
           --out "$OUT/adam" ;;
     cma8|cma16) asmc tune-cmaes --config "$CONFIG" \
           --popsize "${1#cma}" --generations 1000 --out "$OUT/$1" ;;
-    hybrid) timeout -s TERM "$((seconds / 3))" python3 -m asmc_jax.cli tune-cmaes --config "$CONFIG" --popsize 8 \
-          --generations 1000 --out "$OUT/hybrid_cmaes"
-        timeout -s TERM "$((seconds * 2 / 3))" python3 -m asmc_jax.cli tune --config "$CONFIG" --method trust-region \
-          --init "$OUT/hybrid_cmaes" --iterations 1000 \
-          --max-minutes "$(python3 -c "print($MINUTES * 2 / 3)")" --no-figures --out "$OUT/hybrid" ;;
+    hybrid) asmc_for "$((seconds / 3))" tune-cmaes --config "$CONFIG" --popsize 8 --generations 1000 \
+          --out "$OUT/hybrid_cmaes"
+        asmc_for "$((seconds * 2 / 3))" tune --config "$CONFIG" --method trust-region --init "$OUT/hybrid_cmaes" \
+          --iterations 1000 --max-minutes "$(python3 -c "print($MINUTES * 2 / 3)")" --no-figures --out "$OUT/hybrid" ;;
     *) echo "unknown job $1 (tr, tr:GAINS, adam, cma8, cma16, hybrid)" >&2; return 2 ;;
   esac
 }
 
 slots=$((CORES / PAIR)); [ "$slots" -ge 1 ] || slots=1
 export CONFIG OUT MINUTES seconds
-export -f asmc job
+export -f asmc_for asmc job
 i=0
 for name in $JOBS; do
   if [ "$slots" -gt 1 ]; then
