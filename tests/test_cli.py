@@ -110,6 +110,15 @@ def test_validate_end_to_end(tmp_path, capsys):
     for c in content["cross_engine"]:
         assert c["q_maxdiff"] < 2e-5 and c["agrees"] is True and "tau_tv_rel_diff" in c
     assert content["agreement"]["all_agree"] is True
+    # what it found, without a line of Python: the counts and a row per scenario, in the terminal and report.md
+    err = capsys.readouterr().err
+    lost = {e: sum(r["lost"] for r in content["runs"] if r["engine"] == e) for e in ("mjx", "mujoco")}
+    assert f"validate: mujoco: {lost['mujoco']} lost," in err and "validate: engines agree on 2/2 scenarios" in err
+    assert [line.split()[0] for line in err.splitlines() if line.endswith("rad)") and "agree (" in line] == ["weak2", "late"]
+    report = (out / "report.md").read_text()
+    for r in content["runs"]:  # the 1 s window is beyond 0.3 s: a dash, not nan
+        assert f"| {r['name']} | {r['engine']} | {r['ep_max'] * 1e3:.3g} | – |" in report
+    assert "| weak2 | " in report.split("## MJX against C MuJoCo")[1] and "nan" not in report
     code = cli.main(["validate", "--engine", "mujoco", "--out", str(tmp_path / "c"), "--horizon", "0.1"])
     assert code == 0
     content = json.loads((tmp_path / "c" / "metrics.json").read_text())
@@ -400,3 +409,14 @@ def test_unwritable_out_fails_before_anything_runs(tmp_path, capsys, monkeypatch
 def test_scenarios_out_is_a_file(tmp_path, capsys):
     code, err = _run(["scenarios", "--n", "2", "--out", str(tmp_path)], capsys)
     assert code == 2 and "scenarios --out: " in err and "is a folder; give a file name" in err
+
+
+def test_scenarios_are_drawn_under_the_profile_asked_for(tmp_path, capsys):
+    """--profile realistic writes the same draw as without it, each scenario under the realistic profile."""
+    assert cli.main(["scenarios", "--n", "3", "--seed", "4", "--out", str(tmp_path / "i.json")]) == 0
+    assert cli.main(["scenarios", "--n", "3", "--seed", "4", "--profile", "realistic", "--out", str(tmp_path / "r.json")]) == 0
+    assert "3 scenarios" in capsys.readouterr().err
+    ideal = scenarios.load_scenarios(str(tmp_path / "i.json"))
+    real = scenarios.load_scenarios(str(tmp_path / "r.json"))
+    assert [s.profile for s in ideal] == ["ideal"] * 3 and [s.profile for s in real] == ["realistic"] * 3
+    assert [s.with_interface("ideal") for s in real] == ideal

@@ -17,9 +17,10 @@ DESCRIPTION = """\
 Draws N random scenarios from the seed (faults lambda_i, mass / com / inertia
 scales, friction scale, fault time, each with its own noise seed) and writes
 them to a scenario JSON file, named PREFIX0, PREFIX1, ... The same seed and
-sampling flags give the scenarios of asmc sweep --n N (whose default profile,
-ideal, these keep)."""
-EXAMPLE = "asmc scenarios --n 100 --seed 0 --out scenarios.json"
+sampling flags give the scenarios of asmc sweep --n N. --profile realistic
+writes them under the realistic interface profile (the one the recommended
+gains were tuned for); without it they are ideal, as a sweep's default."""
+EXAMPLE = "asmc scenarios --n 64 --seed 1 --profile realistic --out runs/s64.json"
 
 
 def add_arguments(parser) -> None:
@@ -29,11 +30,12 @@ def add_arguments(parser) -> None:
     a.add_seed(parser, 0)
     parser.add_argument("--prefix", default="s", help="scenario name prefix: PREFIX0, PREFIX1, ...")
     a.add_sampling(parser)
+    a.add_profile(parser, "drawn scenario")
 
 
 def main(args) -> int:
     cfg = a.sampling_from_args(args)
-    drawn = scenarios.sample(jax.random.key(args.seed), args.n, cfg, args.prefix)
+    drawn = a.with_profile(scenarios.sample(jax.random.key(args.seed), args.n, cfg, args.prefix), args.profile)
     scenarios.save_scenarios(drawn, args.out)
-    a.log(f"wrote {len(drawn)} scenarios to {args.out} (seed {args.seed})")
+    a.log(f"wrote {len(drawn)} scenarios to {args.out} (seed {args.seed}, {args.profile or 'ideal'} profile)")
     return 0

@@ -15,14 +15,16 @@ HELP = "any gains on any scenarios in MJX and/or standard C MuJoCo, with their a
 DESCRIPTION = """\
 Runs gains (the paper's, a committed set or a file) on scenarios (the paper's
 three cases or a scenario file) in MJX, in standard C MuJoCo, or both side by
-side. Writes metrics.json (one record per scenario and engine, the schema of
-asmc reproduce) and, with both engines, their agreement per scenario: q_maxdiff
-and the relative difference of every metric."""
-EXAMPLE = "asmc validate --gains tuned --scenarios paper --engine both --profile realistic"
+side. Prints and writes to report.md a row per scenario (tracking, torque,
+lost / recovered / diverged) and, with both engines, their agreement: q_maxdiff,
+the worst metric's relative difference and, where they part, when and why (an
+encoder count flip, chattering, round-off growth, divergence). metrics.json
+holds every record (the schema of asmc reproduce)."""
+EXAMPLE = "asmc validate --gains basmc_cmaes_tv09 --scenarios paper --engine both --profile realistic"
 
 
 def add_arguments(parser) -> None:
-    a.add_out(parser, COMMAND, "metrics.json (and <name>_<engine>.npz with --save-series)")
+    a.add_out(parser, COMMAND, "metrics.json, report.md (and <name>_<engine>.npz with --save-series)")
     a.add_gains(parser)
     a.add_scenarios(parser)
     parser.add_argument("--engine", choices=ENGINES + ("both",), default="both", help="plant engine(s)")

@@ -147,11 +147,12 @@ def report_markdown(records: list[dict], gains: Gains, sim: SimConfig, walls: di
         lines += ["", "## MJX against C MuJoCo", "",
                   "q_maxdiff: max over time and joints of |q_mjx - q_mujoco|; then the largest relative difference "
                   "of any metric. Required: q_maxdiff <= 1e-4 rad and every metric within 5%.", "",
-                  "| run | q_maxdiff (rad) | worst metric | its relative difference | agrees |", "|---|---|---|---|---|"]
+                  "| run | q_maxdiff (rad) | worst metric | its relative difference | agrees | why they part |",
+                  "|---|---|---|---|---|---|"]
         for c in cross:
             worst = max(mt.METRICS, key=lambda k: c[f"{k}_rel_diff"])
             lines.append(f"| {c['name']} | {c['q_maxdiff']:.3g} | {worst} | {c[f'{worst}_rel_diff']:.2e} | "
-                         f"{'yes' if c['agrees'] else '**no**'} |")
+                         f"{'yes' if c['agrees'] else '**no**'} | {c.get('reason') or '–'} |")
     lines += extra or []
     lines += ["", NOTES]
     return "\n".join(lines) + "\n"

@@ -3,8 +3,9 @@
 Writes ``DIR/metrics.json`` in the schema of ``asmc reproduce`` (one record per scenario and engine)
 and, with both engines, a ``cross_engine`` list: per scenario ``q_maxdiff`` (max over time and joints of
 |q_mjx - q_mujoco|, rad), the relative difference of every metric, |mjx - mujoco| / |mujoco|
-(``metrics.relative_change``: NaN in both engines agrees), and whether the flags recovered and lost are the
-same (``recovered_same``, ``lost_same``).
+(``metrics.relative_change``: NaN in both engines agrees), whether the flags recovered and lost are the
+same (``recovered_same``, ``lost_same``) and, where the engines part, when and why (``parting``). Beside it,
+``DIR/report.md``: the per-scenario table of what a user compares (``markdown``).
 """
 
 from __future__ import annotations
@@ -15,7 +16,7 @@ import numpy as np
 
 from asmc_jax.control.gains import Gains
 from asmc_jax.drivers.engines import ENGINES, run_engine
-from asmc_jax.io import write_json_atomic
+from asmc_jax.io import write_json_atomic, write_text_atomic
 from asmc_jax.scenario.scenarios import Scenario
 from asmc_jax.sim import metrics as mt
 from asmc_jax.sim import series as sr
@@ -24,6 +25,11 @@ from asmc_jax.sim.step import SimConfig
 #: Agreement required between the engines: joint angles and relative metric differences.
 Q_MAXDIFF_TOL = 1e-4
 METRIC_REL_TOL = 0.05
+#: Chattering, for ``parting``: tau_c changes sign on at least this fraction of the control samples of the
+#: window before the engines part (a sliding mode switching at the sample rate flips on about half of them).
+CHATTER_FRACTION = 0.25
+#: That window, s.
+CHATTER_WINDOW = 0.1
 
 
 def run_records(names, engine: str, result: dict) -> list[dict]:
@@ -37,7 +43,53 @@ def run_records(names, engine: str, result: dict) -> list[dict]:
     return out
 
 
-def cross_engine(names, mjx_result, mjx_series, c_result, c_series) -> list[dict]:
+def parting(mjx_run: dict, c_run: dict, mjx_diverged: bool, c_diverged: bool, encoder_step: float,
+            tol: float = Q_MAXDIFF_TOL) -> dict:
+    """When and why two engines' runs of one scenario part (the series of ``asmc_jax.sim.series``, one run
+    each): ``t_part`` (s, the first sample where max_j |q_mjx - q_mujoco| > ``tol``; None: never) and
+    ``reason``, the first that applies of
+      - "diverged in <engine> only" / "diverged in both";
+      - "an encoder count flip at t = ... s (joint j)": the controllers' readings differ by a count (of
+        ``encoder_step`` rad) at or before ``t_part``, while the true angles were still within ``tol``;
+      - "chattering: tau_c of joint j changes sign on N% of the samples in the 0.1 s before": round-off
+        amplified by a sliding mode switching near the sample rate;
+      - "round-off grows to ... rad by t = ... s": the closed loop amplifies round-off with no switching;
+      - "" where q never parts by more than ``tol``.
+    """
+    if mjx_diverged or c_diverged:
+        which = "both" if mjx_diverged and c_diverged else ("mjx" if mjx_diverged else "mujoco") + " only"
+        return {"t_part": None, "reason": f"diverged in {which}"}
+    t = np.asarray(c_run["t"], np.float64)
+    diff = np.abs(np.asarray(mjx_run["q"], np.float64) - np.asarray(c_run["q"], np.float64))
+    over = np.flatnonzero(np.nanmax(diff, axis=-1) > tol)
+    if not over.size:
+        return {"t_part": None, "reason": ""}
+    k = int(over[0])
+    joint = int(np.argmax(diff[k]))
+    if encoder_step > 0 and "q_meas" in mjx_run and "q_meas" in c_run:
+        read = np.abs(np.asarray(mjx_run["q_meas"], np.float64) - np.asarray(c_run["q_meas"], np.float64))
+        # a count apart where the true angles are not (a position within round-off of a count boundary)
+        flip = (read[: k + 1] >= 0.5 * encoder_step) & (diff[: k + 1] < 0.5 * encoder_step)
+        flips = np.flatnonzero(flip.any(axis=-1))
+        if flips.size:
+            f = int(flips[0])
+            return {"t_part": float(t[k]), "reason": f"an encoder count flip at t = {t[f]:.3f} s "
+                                                     f"(joint {int(np.argmax(flip[f])) + 1})"}
+    n = max(2, int(round(CHATTER_WINDOW / max(t[1] - t[0], 1e-12))) if t.size > 1 else 2)
+    tau = np.asarray(c_run["tau_c"], np.float64)[max(0, k - n): k + 1]
+    flips = np.mean(np.signbit(tau[1:]) != np.signbit(tau[:-1]), axis=0) if len(tau) > 1 else np.zeros(3)
+    j = int(np.argmax(flips))
+    if flips[j] >= CHATTER_FRACTION:
+        return {"t_part": float(t[k]), "reason": f"chattering: tau_c of joint {j + 1} changes sign on "
+                                                 f"{flips[j]:.0%} of the samples in the {CHATTER_WINDOW:g} s before"}
+    return {"t_part": float(t[k]), "reason": f"round-off grows to {np.nanmax(diff):.2g} rad by t = "
+                                             f"{t[int(np.nanargmax(np.nanmax(diff, axis=-1)))]:.2f} s "
+                                             f"(first above {tol:g} rad at {t[k]:.2f} s, joint {joint + 1})"}
+
+
+def cross_engine(names, mjx_result, mjx_series, c_result, c_series, encoder_steps=None) -> list[dict]:
+    """Per scenario, the agreement record (module doc). ``encoder_steps``: (N,) each scenario's encoder count,
+    rad (0: exact positions), for ``parting``'s reasons."""
     out = []
     for i, name in enumerate(names):
         diff = np.abs(np.asarray(mjx_series["q"][i], np.float64) - c_series["q"][i])
@@ -50,8 +102,21 @@ def cross_engine(names, mjx_result, mjx_series, c_result, c_series) -> list[dict
         rec["agrees"] = bool(rec["q_maxdiff"] <= Q_MAXDIFF_TOL
                              and all(rec[f"{k}_rel_diff"] <= METRIC_REL_TOL for k in mt.ALL_METRICS)
                              and rec["recovered_same"] and rec["lost_same"])
+        step = 0.0 if encoder_steps is None else float(encoder_steps[i])
+        rec.update(parting(sr.run_of(mjx_series, i), sr.run_of(c_series, i), bool(mjx_result["diverged"][i]),
+                           bool(c_result["diverged"][i]), step))
+        if not rec["agrees"] and not rec["reason"]:  # q within tolerance: a metric or a flag parts
+            worst = max(mt.ALL_METRICS, key=lambda k: rec[f"{k}_rel_diff"])
+            rec["reason"] = (f"{worst} differs by {rec[f'{worst}_rel_diff']:.1%}" if rec[f"{worst}_rel_diff"] > METRIC_REL_TOL
+                             else "the lost or recovered flag differs")
         out.append(rec)
     return out
+
+
+def encoder_steps(scenarios: list[Scenario]) -> np.ndarray:
+    """(N,) each scenario's encoder count, rad (0: exact positions)."""
+    counts = [s.interface_values()["encoder_counts"] for s in scenarios]
+    return np.array([0.0 if c is None else 2 * np.pi / c for c in counts])
 
 
 def evaluate(mj_model, scenarios, gains, sim, engines, precision="float64", keep_series=False, log=lambda msg: None):
@@ -65,7 +130,8 @@ def evaluate(mj_model, scenarios, gains, sim, engines, precision="float64", keep
         results[engine], series[engine], walls[engine] = res, ser, wall
     cross = None
     if both:
-        cross = cross_engine(names, results["mjx"], series["mjx"], results["mujoco"], series["mujoco"])
+        cross = cross_engine(names, results["mjx"], series["mjx"], results["mujoco"], series["mujoco"],
+                             encoder_steps(scenarios))
     return records, cross, series, walls
 
 
@@ -107,9 +173,104 @@ def validate(out_dir: Path, mj_model, scenarios: list[Scenario], gains: Gains, s
         for eng in engines:
             write_series(out_dir, [s.name for s in scenarios], eng, series[eng], run_meta(scenarios, gains))
     write_json_atomic(out_dir / "metrics.json", content)
-    log(f"wrote {out_dir}/metrics.json ({len(records)} records)")
-    if cross is not None:
-        agree = content["agreement"]
-        log(f"engines agree on {sum(c['agrees'] for c in cross)}/{len(cross)} scenarios; worst q_maxdiff "
-            f"{agree['worst_q_maxdiff']:.3g} rad (tolerance {Q_MAXDIFF_TOL:g} rad, metrics {METRIC_REL_TOL:.0%})")
+    write_text_atomic(out_dir / "report.md", markdown(content))
+    for line in summary_lines(content):
+        log(line)
+    log(f"wrote {out_dir}/metrics.json ({len(records)} records), report.md")
     return content
+
+
+#: The per-run columns of the report: (metric, header, scale to the unit shown, format).
+COLUMNS = (("ep_max", "ep_max (mm)", 1e3, ".3g"), ("ep_max_after_1s", "ep_max after 1 s (mm)", 1e3, ".3g"),
+           ("iae_p", "iae_p (m s)", 1.0, ".3g"), ("tau_rms", "tau_rms (N m)", 1.0, ".3g"),
+           ("tau_tv", "tau_tv (N m)", 1.0, ".3g"), ("sat_frac", "sat_frac", 1.0, ".2f"))
+
+
+def _cell(value: float, scale: float, fmt: str) -> str:
+    return "–" if value is None or value != value else format(value * scale, fmt)  # NaN: the window is not reached
+
+
+def _flag(rec: dict, key: str) -> str:
+    return "**yes**" if key in ("lost", "diverged") and rec[key] else "yes" if rec[key] else "no"
+
+
+def counts(records: list[dict]) -> dict[str, dict[str, int]]:
+    """Per engine: runs, lost, not recovered and diverged."""
+    out = {}
+    for r in records:
+        c = out.setdefault(r["engine"], {"runs": 0, "lost": 0, "not recovered": 0, "diverged": 0})
+        c["runs"] += 1
+        c["lost"] += bool(r["lost"])
+        c["not recovered"] += not r["recovered"] and not r["diverged"]
+        c["diverged"] += bool(r["diverged"])
+    return out
+
+
+def _count_line(engine: str, c: dict) -> str:
+    return f"{engine}: {c['lost']} lost, {c['not recovered']} not recovered, {c['diverged']} diverged of {c['runs']}"
+
+
+def markdown(content: dict) -> str:
+    """report.md: every run's metrics and flags, the counts per engine and, with both engines, their agreement
+    per scenario with when and why they part."""
+    gains, sim, records = content["gains"], content["sim"], content["runs"]
+    profiles = sorted({s["profile"] for s in content["scenarios"]})
+    lines = ["# asmc validate", "",
+             f"Gains: `{gains}`. {len(content['scenarios'])} scenarios ({', '.join(profiles)} profile), horizon "
+             f"{sim['horizon']:g} s; MJX in {content['precision']}, C MuJoCo in float64. Wall time: "
+             + ", ".join(f"{e} {w:.1f} s" for e, w in content["wall_s"].items()) + " (compilation included).", "",
+             "Lost: e_p above 10 mm after the first second without diverging. Recovered: e_p at most 1 mm at the end "
+             "of the hold at A and at the end of the run. –: the run ends before the metric's window.", "",
+             "## Runs", "", "| scenario | engine | " + " | ".join(h for _, h, _, _ in COLUMNS)
+             + " | lost | recovered | diverged |", "|---|---|" + "---|" * (len(COLUMNS) + 3)]
+    for r in records:
+        lines.append(f"| {r['name']} | {r['engine']} | " + " | ".join(_cell(r[k], sc, f) for k, _, sc, f in COLUMNS)
+                     + f" | {_flag(r, 'lost')} | {_flag(r, 'recovered')} | {_flag(r, 'diverged')} |")
+    lines += [""] + [f"- {_count_line(e, c)}" for e, c in counts(records).items()]
+    cross = content.get("cross_engine")
+    if cross:
+        lines += ["", "## MJX against C MuJoCo", "",
+                  f"Required: q_maxdiff <= {Q_MAXDIFF_TOL:g} rad (max over time and joints of |q_mjx - q_mujoco|), "
+                  f"every metric within {METRIC_REL_TOL:.0%} and the same lost and recovered flags. Parts at: the "
+                  "first sample beyond the q tolerance.", "",
+                  "| scenario | q_maxdiff (rad) | parts at (s) | worst metric | its relative difference | agrees | why they part |",
+                  "|---|---|---|---|---|---|---|"]
+        for c in cross:
+            worst = max(mt.ALL_METRICS, key=lambda k: c[f"{k}_rel_diff"])
+            at = "–" if c["t_part"] is None else f"{c['t_part']:.3f}"
+            lines.append(f"| {c['name']} | {c['q_maxdiff']:.2g} | {at} | {worst} | {c[f'{worst}_rel_diff']:.2g} | "
+                         f"{'yes' if c['agrees'] else '**no**'} | {c['reason'] or '–'} |")
+    return "\n".join(lines) + "\n"
+
+
+#: Runs listed in the terminal (all of them are in report.md).
+TERMINAL_ROWS = 20
+
+
+def summary_lines(content: dict) -> list[str]:
+    """What the command prints: the counts per engine, one line per scenario (C MuJoCo's metrics where it ran,
+    with the engines' agreement), then the agreement overall."""
+    records, cross = content["runs"], content.get("cross_engine")
+    lines = [f"validate: {_count_line(e, c)}" for e, c in counts(records).items()]
+    engine = "mujoco" if any(r["engine"] == "mujoco" for r in records) else "mjx"
+    rows = [r for r in records if r["engine"] == engine]
+    agree = {c["name"]: c for c in cross or []}
+    width = max(len(r["name"]) for r in rows)
+    lines.append(f"  {'scenario':{width}s}  ep_max after 1 s (mm)  iae_p (m s)  tau_rms (N m)  flags ({engine})"
+                 + ("  engines" if cross else ""))
+    for r in rows[:TERMINAL_ROWS]:
+        flags = ", ".join(k for k in ("lost", "diverged") if r[k]) or ("recovered" if r["recovered"] else "not recovered")
+        line = (f"  {r['name']:{width}s}  {_cell(r['ep_max_after_1s'], 1e3, '.3g'):>21s}  {r['iae_p']:>11.3g}  "
+                f"{r['tau_rms']:>13.3g}  {flags}")
+        if cross:
+            c = agree[r["name"]]
+            line += f"  {'agree' if c['agrees'] else 'part: ' + c['reason']} (q_maxdiff {c['q_maxdiff']:.2g} rad)"
+        lines.append(line)
+    if len(rows) > TERMINAL_ROWS:
+        lines.append(f"  ... {len(rows) - TERMINAL_ROWS} more in report.md")
+    if cross:
+        a = content["agreement"]
+        lines.append(f"validate: engines agree on {sum(c['agrees'] for c in cross)}/{len(cross)} scenarios; worst "
+                     f"q_maxdiff {a['worst_q_maxdiff']:.3g} rad (tolerance {Q_MAXDIFF_TOL:g} rad, metrics "
+                     f"{METRIC_REL_TOL:.0%})")
+    return lines
