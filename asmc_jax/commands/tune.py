@@ -8,7 +8,8 @@ from pathlib import Path
 from asmc_jax.commands import arguments as a
 from asmc_jax.errors import InputError
 from asmc_jax.model import robot
-from asmc_jax.tuning import gradient
+from asmc_jax.io import write_text_atomic
+from asmc_jax.tuning import gradient, summary
 
 COMMAND = "tune"
 HELP = "gradient-based gain tuning through the MJX rollout (trust region or Adam on log-gains)"
@@ -19,7 +20,9 @@ method, trust-region, takes checked steps: a model of the loss from each
 scenario's forward-mode Jacobian, minimised in a region that grows and
 shrinks, every candidate scored on the training batch and refused if the loss
 rises or a kept training scenario is lost; "adam" is plain Adam. Writes
-gains.json (the tuned gains, for --gains of the other commands), history.json
+gains.json (the tuned gains, for --gains of the other commands), report.md
+(which iterate gains.json keeps and why, its training and validation loss
+against the initial gains' and the last iterate's), history.json
 (per iteration: loss, gradient norm, gains, validation loss, and for the trust
 region its radius and every candidate tried; the outcome and checks),
 last_gains.json, checkpoint.npz and loss.png. gains.json holds the gains of
@@ -31,7 +34,7 @@ EXAMPLE = "asmc tune --config smoke --out runs/tune"
 
 def add_arguments(parser) -> None:
     a.add_config(parser)
-    a.add_out(parser, COMMAND, "gains.json, last_gains.json, history.json, checkpoint.npz, loss.png")
+    a.add_out(parser, COMMAND, "gains.json, last_gains.json, history.json, report.md, checkpoint.npz, loss.png")
     parser.add_argument("--seed", type=int, default=None, metavar="N", help="override the config's seed")
     parser.add_argument("--iterations", type=int, default=None, metavar="N", help="override the config's iterations")
     parser.add_argument("--method", default=None, choices=("trust-region", "adam"), help="override the config's method")
@@ -71,6 +74,10 @@ def main(args) -> int:
         from asmc_jax.plots import tuning as tuning_plots  # deferred: matplotlib loads in ~1 s, only when a figure is drawn
 
         tuning_plots.loss_figure(record, out / "loss.png")
-    a.log(f"wrote {out}/gains.json, last_gains.json, history.json, {gradient.CHECKPOINT}"
+    lines, report = summary.tune_summary(record)
+    write_text_atomic(out / "report.md", report)
+    for line in lines:
+        a.log(line)
+    a.log(f"wrote {out}/gains.json, last_gains.json, history.json, report.md, {gradient.CHECKPOINT}"
           + ("" if args.no_figures else ", loss.png"))
     return 0

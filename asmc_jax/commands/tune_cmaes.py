@@ -8,7 +8,8 @@ from pathlib import Path
 from asmc_jax.commands import arguments as a
 from asmc_jax.errors import InputError
 from asmc_jax.model import robot
-from asmc_jax.tuning import cmaes, gradient
+from asmc_jax.io import write_text_atomic
+from asmc_jax.tuning import cmaes, gradient, summary
 
 COMMAND = "tune-cmaes"
 HELP = "gradient-free baseline: CMA-ES on the same loss and training batch"
@@ -17,7 +18,8 @@ CMA-ES on the log-gains, with the config, training scenarios, normalisation and
 box of asmc tune; each generation evaluates the whole population in one
 compiled forward call. Writes cmaes.json (per generation: rollouts, best and
 mean loss, best gains), gains.json (of the best-so-far candidates, the one with
-the lowest validation loss), checkpoint.npz and
+the lowest validation loss), report.md (which candidate gains.json keeps and
+why, against the initial gains' validation loss), checkpoint.npz and
 loss_vs_rollouts.png (with --compare DIR, against that asmc tune run's training
 loss). The files are written as the run goes and on Ctrl-C; --resume continues
 a stopped run bitwise. --seed overrides the config's seed on purpose."""
@@ -26,7 +28,7 @@ EXAMPLE = "asmc tune-cmaes --config smoke --generations 20 --compare runs/tune"
 
 def add_arguments(parser) -> None:
     a.add_config(parser)
-    a.add_out(parser, COMMAND, "cmaes.json, gains.json, checkpoint.npz, loss_vs_rollouts.png")
+    a.add_out(parser, COMMAND, "cmaes.json, gains.json, report.md, checkpoint.npz, loss_vs_rollouts.png")
     parser.add_argument("--generations", type=int, default=60, metavar="N", help="CMA-ES generations")
     parser.add_argument("--popsize", type=int, default=None, metavar="N",
                         help="candidates per generation; without it cma's (11 for 12 gains)")
@@ -67,9 +69,9 @@ def main(args) -> int:
 
     grad = None if compare is None else json.loads((compare / "history.json").read_text())
     tuning_plots.curve_figure([record] + ([] if grad is None else [grad]), out / "loss_vs_rollouts.png")
-    sel = record["selected"]
-    a.log(f"cma-es: best loss {record['final_best_loss']:.4g} (validation {record['final_val_loss']:.4g}) after "
-          f"{record['generations'][-1]['rollouts']} rollouts; gains.json: generation {sel['generation']}'s best "
-          f"(training {sel['train_loss']:.4g}, validation {sel['val_loss']:.4g}, the lowest validation loss); "
-          f"wrote {out}/cmaes.json, gains.json, {gradient.CHECKPOINT}, loss_vs_rollouts.png")
+    lines, report = summary.cmaes_summary(record)
+    write_text_atomic(out / "report.md", report)
+    for line in lines:
+        a.log(line)
+    a.log(f"wrote {out}/cmaes.json, gains.json, report.md, {gradient.CHECKPOINT}, loss_vs_rollouts.png")
     return 0

@@ -138,6 +138,7 @@ def run(cfg: tn.TuneConfig, mj_model, out_dir, generations: int = 60, popsize: i
         hist = gens[:done.n_generations]
         run_folder.write_checkpoint({"outcome": outcome, "next_generation": done.next_generation, "generations": hist,
                                      "best": done.best, "device": record["device"],
+                                     "initial_val_loss": record["initial_val_loss"],
                                      "resumed_at_generations": record["resumed_at_generations"]},
                                     es=np.frombuffer(done.es, np.uint8), best_x=done.best_x)
         theta_best = done.best_x.reshape(shape)
@@ -158,6 +159,9 @@ def run(cfg: tn.TuneConfig, mj_model, out_dir, generations: int = 60, popsize: i
         """The validation loss of candidate ``x`` (the gradient run's validation batch and loss)."""
         theta = tune.replicate(jnp.asarray(np.reshape(x, shape), dtype), prob.val)
         return float(tune.eval_fn(theta, prob.val, spec)["loss"])
+
+    # the starting point's validation loss, for the summary (the population is scored, the mean is not)
+    record["initial_val_loss"] = validate(x0) if saved is None else saved["state"].get("initial_val_loss")
 
     try:
         with sigterm_as_interrupt():

@@ -445,19 +445,6 @@ def run(cfg: tn.TuneConfig, mj_model, out_dir, log=lambda msg: None, problem: Pr
                "converged" if converged else "finished")
     record = save(outcome, stopped_at=stopped if stopped is not None else budget_stop or converged, final_entry=final_entry,
                   final_theta=final_theta, n_iter=n_done, timing=timing)
-    history = record["history"]
-    losses = [h["loss"] for h in history if h["loss"] is not None]
-    trend = f"loss {losses[0]:.4g} -> {losses[-1]:.4g}" if losses else "no finite loss"
-    best = record["best"]
-    if trust:
-        tries = [t for h in history for t in h.get("tries", [])]
-        n_ok = sum(t["accepted"] for t in tries)
-        trend += (f" ({sum('tries' in h for h in history)} Jacobian passes, {n_ok} steps accepted, "
-                  f"{len(tries) - n_ok} candidates refused)")
-    log(f"tune: {record['outcome']}; {trend} over {len(history)} evaluations; "
-        f"pinned: {record['any_pinned']}; validation rises over the last fifth: {record['val_check'].get('rises')}")
-    log(f"tune: gains.json holds the gains of iteration {best['iteration']} (lowest {best['by']})" if best else
-        "tune: gains.json holds the initial gains (no finite loss)")
     return record
 
 
