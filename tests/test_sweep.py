@@ -59,6 +59,12 @@ def test_outputs(uninterrupted):
     m = summary["metrics"]["iae_p"]
     assert m["p50"] <= m["p90"] <= m["p99"] <= m["max"] == pytest.approx(cols["iae_p"].max())
     assert len(summary["worst_by_ep_max_after_1s"]) == 10
+    # the same for a reader: counts, percentiles with units (the 1 s window is beyond 0.3 s: dashes), worst runs
+    report = (uninterrupted / "report.md").read_text()
+    c = summary["counts"]
+    assert f"24 scenarios: 0 diverged, {c['lost']} lost, {c['not_recovered']} not recovered" in report
+    assert "| ep_max_after_1s | m | – | – | – | – |" in report and "nan" not in report
+    assert f"| iae_p | m s | {m['p50']:.3g} | {m['p90']:.3g} | {m['p99']:.3g} | {m['max']:.3g} |" in report
     # The inputs are the seeded draw.
     import jax
 

@@ -20,7 +20,7 @@ DESCRIPTION = """\
 Runs N scenarios sampled from the seed (or the scenarios of a file) in chunks
 of one compiled, vmapped MJX rollout, sharded over all visible devices. Writes
 sweep.json (the configuration a --resume must match), chunks/, results.parquet
-(or .npz), summary.json, resources.json and figures/. A killed sweep loses at
+(or .npz), summary.json, report.md, resources.json and figures/. A killed sweep loses at
 most the chunk in flight; --resume runs only the missing chunks (and reruns a
 damaged one), with the same results as an uninterrupted sweep. Each file
 records the sweep's fingerprint: a folder holding another sweep's is refused."""
@@ -28,7 +28,7 @@ EXAMPLE = "asmc sweep --n 10000 --seed 1 --profile realistic"
 
 
 def add_arguments(parser) -> None:
-    a.add_out(parser, COMMAND, "sweep.json, chunks/, results.<format>, summary.json, resources.json, figures/")
+    a.add_out(parser, COMMAND, "sweep.json, chunks/, results.<format>, summary.json, report.md, resources.json, figures/")
     parser.add_argument("--n", type=int, default=1000, help="number of sampled scenarios (not with --scenarios)")
     a.add_seed(parser, 0)
     parser.add_argument("--scenarios", default=None, metavar="paper|FILE",
@@ -99,6 +99,6 @@ def main(args) -> int:
     else:
         headline = "ep_max_after_1s: no run has a finite value"
     a.log(f"sweep: {summary['n']} scenarios, {summary['diverged']} diverged" + (f", {tail}" if tail else "")
-          + f"; {headline}; wrote {out}/results.{spec.format}, summary.json"
+          + f"; {headline}; wrote {out}/results.{spec.format}, summary.json, report.md"
           + (f", {len(figures)} figures in figures/" if figures else ""))
     return 0

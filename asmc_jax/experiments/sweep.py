@@ -10,6 +10,7 @@ sharded over all visible devices). Output folder:
   results.parquet          all chunks, in scenario order (written at the end); ``--format npz`` writes
                            .npz files instead (no pyarrow needed)
   summary.json             p50, p90, p99 and max of every metric, the divergence count, the worst scenarios
+  report.md                the same for a reader: the tail counts, the headline metrics' percentiles, the worst runs
   resources.json           wall time of the run (compilation included), scenarios/s, seconds per chunk (the
                            first includes compilation), seconds spent compiling (trace, lower, XLA compile or
                            cache load: ``compile_cache.compile_clock``), peak host RSS and peak device memory
@@ -38,7 +39,7 @@ import numpy as np
 from asmc_jax.compile_cache import compile_clock
 from asmc_jax.drivers.mjx import DTYPES, MJXDriver
 from asmc_jax.errors import InputError
-from asmc_jax.io import WriteError, atomic_path, write_json_atomic, write_npz_atomic
+from asmc_jax.io import WriteError, atomic_path, write_json_atomic, write_npz_atomic, write_text_atomic
 from asmc_jax.progress import progress
 from asmc_jax.run_folder import Record, Run, digest
 from asmc_jax.scenario import plants
@@ -471,8 +472,40 @@ def finish(out_dir: Path, n_chunks: int, fmt: str = "parquet", fingerprint: str 
             entry["name"] = names[entry["index"]].as_py()
     if fingerprint is not None:
         summary["fingerprint"] = fingerprint
+    write_text_atomic(out_dir / "report.md", markdown(summary))  # before summary.json, which marks the sweep done
     write_json_atomic(out_dir / "summary.json", summary)
     return summary
+
+
+#: The report's headline rows: what a user reads first, tails beside medians.
+REPORT_METRICS = ("ep_max_after_1s", "iae_p", "tau_rms", "tau_tv", "ep_max", "sat_frac", "z_max", "demand_ratio")
+
+
+def markdown(summary: dict) -> str:
+    """report.md of a sweep: the tail counts, p50 / p90 / p99 / max of the headline metrics over the runs that
+    did not diverge, and the worst runs by ep_max_after_1s."""
+    c = summary["counts"]
+    lines = ["# asmc sweep", "", f"{summary['n']} scenarios: " + ", ".join(f"{v} {k.replace('_', ' ')}" for k, v in c.items()) + ".",
+             "Lost: ep_max after 1 s above 10 mm without diverging; not recovered: e_p above 1 mm at the end of the hold "
+             "at A or of the run (diverged runs included); infeasible: the plant's demand ratio above 1. Percentiles "
+             "over the runs that did not diverge; –: no run reaches the metric's window.", "",
+             "| metric | unit | p50 | p90 | p99 | max |", "|---|---|---|---|---|---|"]
+    for key in REPORT_METRICS:
+        m = summary["metrics"].get(key)
+        if m is None:
+            continue
+        vals = " | ".join(f"{m[k]:.3g}" if k in m else "–" for k in ("p50", "p90", "p99", "max"))
+        lines.append(f"| {key} | {m['unit']} | {vals} |")
+    worst = [w for w in summary.get("worst_by_ep_max_after_1s", []) if w["diverged"] or w["ep_max_after_1s"] == w["ep_max_after_1s"]]
+    if worst:
+        lines += ["", "## The worst runs by ep_max after 1 s", "",
+                  "| index | name | ep_max after 1 s (mm) | lambda | friction scale | fault time (s) |", "|---|---|---|---|---|---|"]
+        for w in worst:
+            lam = ", ".join(f"{w[k]:.2f}" for k in ("lambda1", "lambda2", "lambda3") if k in w)
+            ep = "diverged" if w["diverged"] else f"{w['ep_max_after_1s'] * 1e3:.3g}"
+            lines.append(f"| {w['index']} | {w.get('name', '')} | {ep} | {lam} | {w.get('friction_scale', float('nan')):.2f} | "
+                         f"{w.get('fault_time', float('nan')):.2f} |")
+    return "\n".join(lines) + "\n"
 
 
 def figure_columns(out_dir: Path, fmt: str = "parquet") -> dict:
