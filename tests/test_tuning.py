@@ -340,7 +340,9 @@ def test_heldout_report_tables_and_figure(tmp_path, monkeypatch):
         ep = np.array([1e-4, 2e-3, 3e-2, 4e-4][:n]) / scale
         res = {"iae_p": np.full(n, 1e-3 / scale) * np.arange(1, n + 1), "tau_rms": np.full(n, 0.2 * scale),
                "tau_tv": np.full(n, 100.0 * scale), "diverged": diverged, "ep_max_after_1s": ep,
-               "lost": (ep > 1e-2) & ~diverged, "recovered": (ep <= 1e-3) & ~diverged}
+               "lost": (ep > 1e-2) & ~diverged, "recovered": (ep <= 1e-3) & ~diverged,
+               # the stiff set rings in its last run: a limit cycle that no median shows
+               "oscillating": (np.arange(n) == n - 1) & (scale == 2), "tau_osc": np.full(n, 0.01), "tau_osc_hz": np.full(n, 7.0)}
         return res, None, 0.0
 
     import asmc_jax.sim.demand
@@ -368,7 +370,9 @@ def test_heldout_report_tables_and_figure(tmp_path, monkeypatch):
     assert (stiff["n_lost"], stiff["n_not_recovered"], stiff["n_diverged"]) == (1, 1, 0)
     assert (rows[("soft", "tanh")]["n_lost"], rows[("soft", "tanh")]["n_not_recovered"]) == (1, 2)  # ep x 2
     assert rows[("stiff", "tanh")]["meets_targets"] is False  # twice the torque, by hand:
-    assert rows[("stiff", "tanh")]["missed_targets"] == ["tau_rms 2.00x > 1x", "tau_tv 2.00x > 1x"]
+    assert rows[("stiff", "tanh")]["missed_targets"] == ["tau_rms 2.00x > 1x", "tau_tv 2.00x > 1x",
+                                                         "1 oscillating > paper's 0"]
+    assert rows[("stiff", "tanh")]["n_oscillating"] == 1 and rows[("soft", "tanh")]["n_oscillating"] == 0
     # half the gains: half the torque, twice the error, and every tail target missed
     assert rows[("soft", "tanh")]["missed_targets"] == ["iae_p 2.00x > 0.5x"] + [
         m for m in rows[("soft", "tanh")]["missed_targets"] if m.startswith("p90 iae_p")]
@@ -379,6 +383,7 @@ def test_heldout_report_tables_and_figure(tmp_path, monkeypatch):
     assert rows[("soft", "sat")]["ratio_to_paper"]["tau_tv"] == pytest.approx(0.5) and rows[("soft", "sat")]["n_diverged"] == 1
     md = (tmp_path / "report.md").read_text()
     assert "| stiff | tanh |" in md and "| paper | sat |" in md and "| lost | not recovered | infeasible |" in md
+    assert "| diverged | oscillating | targets met |" in md
     assert (tmp_path / "heldout.png").stat().st_size > 0
 
 
@@ -492,7 +497,8 @@ def test_heldout_report_takes_bounded_gains(tmp_path, monkeypatch):
         seen.append((type(gains).__name__, gains.saturation))
         res = {"iae_p": np.full(n, 1e-3), "tau_rms": np.full(n, 0.2), "tau_tv": np.full(n, 100.0),
                "diverged": np.zeros(n, bool), "ep_max_after_1s": np.full(n, 1e-4), "lost": np.zeros(n, bool),
-               "recovered": np.ones(n, bool)}
+               "recovered": np.ones(n, bool), "oscillating": np.zeros(n, bool), "tau_osc": np.zeros(n),
+               "tau_osc_hz": np.full(n, np.nan)}
         return res, None, 0.0
 
     monkeypatch.setattr(report, "run_engine", fake_engine)

@@ -77,9 +77,9 @@ def test_report_lists_every_run_and_counts_lost_and_not_recovered():
     content = {"gains": {"controller": "asmc"}, "sim": {"horizon": 0.5}, "precision": "float64", "wall_s": {"mjx": 1.0},
                "scenarios": [{"profile": "ideal"}] * 3, "runs": runs}
     md = va.markdown(content)
-    assert "| b | mjx | 0.1 | 50 | 0.0001 |" in md and "| **yes** | no | no |" in md
+    assert "| b | mjx | 0.1 | 50 | 0.0001 |" in md and "| **yes** | no | no | – |" in md
     assert "| c | mjx | 0.1 | – |" in md  # the 1 s window is not reached: missing, not nan
-    assert "- mjx: 1 lost, 1 not recovered, 0 diverged of 3" in md and "nan" not in md
+    assert "- mjx: 1 lost, 1 not recovered, 0 diverged, 0 oscillating of 3" in md and "nan" not in md
     lines = va.summary_lines(content)
-    assert lines[0] == "validate: mjx: 1 lost, 1 not recovered, 0 diverged of 3"
+    assert lines[0] == "validate: mjx: 1 lost, 1 not recovered, 0 diverged, 0 oscillating of 3"
     assert any(line.split()[:2] == ["b", "50"] and line.endswith("lost") for line in lines)

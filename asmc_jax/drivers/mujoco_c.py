@@ -28,7 +28,7 @@ from asmc_jax.control.trajectory import TrajectoryConfig, reference_table
 from asmc_jax.model.robot import NOMINAL, RobotParams
 from asmc_jax.scenario import interface as itf
 from asmc_jax.scenario import plants
-from asmc_jax.sim import metrics, physics, series, step
+from asmc_jax.sim import metrics, oscillation, physics, series, step
 
 
 def _sample(gains, nominal, iface, istate, z_hat, q, qd, ref_row, dt):
@@ -144,6 +144,7 @@ def simulate(
     for i in range(batch):
         one = {key: val[i] for key, val in recorded.items()}
         m = metrics.from_series(one, sim, torque_limit=None if limits is None else limits[i])
+        m.update(oscillation.from_series(one, sim.settle_time))
         m["diverged"] = _diverged(one, sim)
         m.update(metrics.flags(m, sim, xp=np))
         results.append(m)

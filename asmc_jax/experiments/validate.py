@@ -19,6 +19,7 @@ from asmc_jax.drivers.engines import ENGINES, run_engine
 from asmc_jax.io import write_json_atomic, write_text_atomic
 from asmc_jax.scenario.scenarios import Scenario
 from asmc_jax.sim import metrics as mt
+from asmc_jax.sim import oscillation as osc
 from asmc_jax.sim import series as sr
 from asmc_jax.sim.step import SimConfig
 
@@ -37,8 +38,8 @@ def run_records(names, engine: str, result: dict) -> list[dict]:
     out = []
     for i, name in enumerate(names):
         rec = {"name": name, "engine": engine}
-        rec.update({k: float(result[k][i]) for k in mt.ALL_METRICS if k in result})
-        rec.update({k: bool(result[k][i]) for k in mt.FLAGS if k in result})
+        rec.update({k: float(result[k][i]) for k in mt.ALL_METRICS + osc.SERIES_METRICS if k in result})
+        rec.update({k: bool(result[k][i]) for k in mt.FLAGS + ("oscillating",) if k in result})
         out.append(rec)
     return out
 
@@ -183,7 +184,8 @@ def validate(out_dir: Path, mj_model, scenarios: list[Scenario], gains: Gains, s
 #: The per-run columns of the report: (metric, header, scale to the unit shown, format).
 COLUMNS = (("ep_max", "ep_max (mm)", 1e3, ".3g"), ("ep_max_after_1s", "ep_max after 1 s (mm)", 1e3, ".3g"),
            ("iae_p", "iae_p (m s)", 1.0, ".3g"), ("tau_rms", "tau_rms (N m)", 1.0, ".3g"),
-           ("tau_tv", "tau_tv (N m)", 1.0, ".3g"), ("sat_frac", "sat_frac", 1.0, ".2f"))
+           ("tau_tv", "tau_tv (N m)", 1.0, ".3g"), ("sat_frac", "sat_frac", 1.0, ".2f"),
+           ("tau_osc", "tau_osc (N m)", 1.0, ".2g"), ("tau_osc_hz", "at (Hz)", 1.0, ".3g"))
 
 
 def _cell(value: float, scale: float, fmt: str) -> str:
@@ -191,15 +193,18 @@ def _cell(value: float, scale: float, fmt: str) -> str:
 
 
 def _flag(rec: dict, key: str) -> str:
-    return "**yes**" if key in ("lost", "diverged") and rec[key] else "yes" if rec[key] else "no"
+    if key not in rec:
+        return "–"  # oscillating: the run recorded no series
+    return "**yes**" if key in ("lost", "diverged", "oscillating") and rec[key] else "yes" if rec[key] else "no"
 
 
 def counts(records: list[dict]) -> dict[str, dict[str, int]]:
     """Per engine: runs, lost, not recovered and diverged."""
     out = {}
     for r in records:
-        c = out.setdefault(r["engine"], {"runs": 0, "lost": 0, "not recovered": 0, "diverged": 0})
+        c = out.setdefault(r["engine"], {"runs": 0, "lost": 0, "not recovered": 0, "diverged": 0, "oscillating": 0})
         c["runs"] += 1
+        c["oscillating"] += bool(r.get("oscillating"))
         c["lost"] += bool(r["lost"])
         c["not recovered"] += not r["recovered"] and not r["diverged"]
         c["diverged"] += bool(r["diverged"])
@@ -207,7 +212,8 @@ def counts(records: list[dict]) -> dict[str, dict[str, int]]:
 
 
 def _count_line(engine: str, c: dict) -> str:
-    return f"{engine}: {c['lost']} lost, {c['not recovered']} not recovered, {c['diverged']} diverged of {c['runs']}"
+    return (f"{engine}: {c['lost']} lost, {c['not recovered']} not recovered, {c['diverged']} diverged, "
+            f"{c['oscillating']} oscillating of {c['runs']}")
 
 
 def markdown(content: dict) -> str:
@@ -220,12 +226,15 @@ def markdown(content: dict) -> str:
              f"{sim['horizon']:g} s; MJX in {content['precision']}, C MuJoCo in float64. Wall time: "
              + ", ".join(f"{e} {w:.1f} s" for e, w in content["wall_s"].items()) + " (compilation included).", "",
              "Lost: e_p above 10 mm after the first second without diverging. Recovered: e_p at most 1 mm at the end "
-             "of the hold at A and at the end of the run. –: the run ends before the metric's window.", "",
+             "of the hold at A and at the end of the run. tau_osc: the amplitude of the strongest 2-50 Hz sinusoid in "
+             "tau_c after 1 s, on the joint where it is largest against the drive's rated torque; oscillating: at "
+             f"least {osc.OSC_TOL:.0%} of that torque. –: the run ends before the metric's window (or, for "
+             "tau_osc, recorded no series).", "",
              "## Runs", "", "| scenario | engine | " + " | ".join(h for _, h, _, _ in COLUMNS)
-             + " | lost | recovered | diverged |", "|---|---|" + "---|" * (len(COLUMNS) + 3)]
+             + " | lost | recovered | diverged | oscillating |", "|---|---|" + "---|" * (len(COLUMNS) + 4)]
     for r in records:
-        lines.append(f"| {r['name']} | {r['engine']} | " + " | ".join(_cell(r[k], sc, f) for k, _, sc, f in COLUMNS)
-                     + f" | {_flag(r, 'lost')} | {_flag(r, 'recovered')} | {_flag(r, 'diverged')} |")
+        lines.append(f"| {r['name']} | {r['engine']} | " + " | ".join(_cell(r.get(k), sc, f) for k, _, sc, f in COLUMNS)
+                     + " | " + " | ".join(_flag(r, k) for k in ("lost", "recovered", "diverged", "oscillating")) + " |")
     lines += [""] + [f"- {_count_line(e, c)}" for e, c in counts(records).items()]
     cross = content.get("cross_engine")
     if cross:
@@ -260,6 +269,8 @@ def summary_lines(content: dict) -> list[str]:
                  + ("  engines" if cross else ""))
     for r in rows[:TERMINAL_ROWS]:
         flags = ", ".join(k for k in ("lost", "diverged") if r[k]) or ("recovered" if r["recovered"] else "not recovered")
+        if r.get("oscillating"):
+            flags += f", oscillating ({r['tau_osc']:.2g} N m at {r['tau_osc_hz']:.3g} Hz)"
         line = (f"  {r['name']:{width}s}  {_cell(r['ep_max_after_1s'], 1e3, '.3g'):>21s}  {r['iae_p']:>11.3g}  "
                 f"{r['tau_rms']:>13.3g}  {flags}")
         if cross:

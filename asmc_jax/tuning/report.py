@@ -78,12 +78,15 @@ def run(out_dir, mj_model, tuned: dict[str, Gains], n: int = 64, seed: int = 202
                 runs.append({"gains": label, "saturation": sat, "name": s.name, "diverged": bool(res["diverged"][i]),
                              **{k: float(res[k][i]) for k in METRICS + ("ep_max_after_1s",)},
                              "recovered": bool(res["recovered"][i]), "lost": bool(res["lost"][i]),
+                             "tau_osc": float(res["tau_osc"][i]), "tau_osc_hz": float(res["tau_osc_hz"][i]),
+                             "oscillating": bool(res["oscillating"][i]),
                              "demand_ratio": float(need["demand_ratio"][i]), "feasible": bool(need["feasible"][i])})
             ok = ~np.asarray(res["diverged"])
             summary[(label, sat)] = {"median": {k: float(np.median(res[k][ok])) if ok.any() else None for k in METRICS},
                                      "p90": {k: tail_percentile(res[k], ~ok, 90) for k in P90_METRICS},
                                      "n_diverged": int((~ok).sum()), "n_lost": int(np.sum(res["lost"])),
                                      "n_not_recovered": int(np.sum(~np.asarray(res["recovered"], bool))),
+                                     "n_oscillating": int(np.sum(res["oscillating"])),
                                      "n_infeasible": int(infeasible.sum()),
                                      "gain_values": gs.to_json(), "wall_s": wall}
     table = [{"gains": lab, "saturation": sat, **v} for (lab, sat), v in summary.items()]
@@ -142,6 +145,8 @@ def check_targets(row: dict, summary: dict, runs: list[dict]) -> tuple[bool | No
         if bad > ref:
             missed.append(f"lost or diverged {bad} > paper's {ref}")
         no_worse("iae_p", paper, "paper")
+    if row.get("n_oscillating", 0) > paper.get("n_oscillating", 0):  # a limit cycle that the medians average away
+        missed.append(f"{row['n_oscillating']} oscillating > paper's {paper.get('n_oscillating', 0)}")
     return not missed, missed
 
 
@@ -156,12 +161,14 @@ def markdown(content: dict) -> str:
              "no larger than SMC's. "
              "p90: 90th percentile over all runs, the diverged ranked worst ('diverged' where it falls on one). Counts over all runs: lost (ep_max_after_1s > 10 mm, "
              "not diverged), not recovered (e_p > 1 mm at the end of the hold at A or of the run; diverged runs "
-             "included), infeasible (the plant's demand ratio above 1: no gains can track it), diverged.",
+             "included), infeasible (the plant's demand ratio above 1: no gains can track it), diverged, oscillating "
+             "(a sustained 2-50 Hz sinusoid in tau_c after 1 s of at least 5% of some drive's rated torque; a tuned set "
+             "with more oscillating runs than the paper's gains misses its targets).",
              "",
              "| gains | saturation | median iae_p (m s) | median tau_rms (N m) | median tau_tv (N m) | iae_p ratio | "
              "tau_rms ratio | tau_tv ratio | p90 iae_p (m s) | p90 ep_max_after_1s (m) | lost | not recovered | infeasible | "
-             "diverged | targets met |",
-             "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+             "diverged | oscillating | targets met |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     f = lambda x, spec=".4g": "–" if x is None else format(x, spec)
     def tail(r, k):
         x = r.get("p90", {}).get(k, 0)
@@ -175,7 +182,7 @@ def markdown(content: dict) -> str:
                      f"{f(q['iae_p'], '.3f')} | {f(q['tau_rms'], '.3f')} | {f(q['tau_tv'], '.3f')} | "
                      f"{tail(r, 'iae_p')} | {tail(r, 'ep_max_after_1s')} | "
                      f"{r.get('n_lost', '–')} | {r.get('n_not_recovered', '–')} | {r.get('n_infeasible', '–')} | "
-                     f"{r['n_diverged']} | {met} |")
+                     f"{r['n_diverged']} | {r.get('n_oscillating', '–')} | {met} |")
     return "\n".join(lines) + "\n"
 
 
