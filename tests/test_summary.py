@@ -4,8 +4,8 @@ does not read as a failure when gains.json holds a better one."""
 
 from asmc_jax.tuning import summary
 
-GAINS = {"controller": "asmc", "b": [15.0, 16.0, 17.0], "h": [0.1] * 3, "psi": [60.0] * 3, "sigma": [1.0] * 3,
-         "saturation": "tanh"}
+GAINS = {"controller": "basmc", "b": [15.0, 16.0, 17.0], "h": [0.1] * 3, "psi": [60.0] * 3, "sigma": [1.0] * 3,
+         "z_max": [None] * 3, "saturation": "tanh"}  # z_max None: no cap
 
 
 def _tune_record(**over):
@@ -25,14 +25,17 @@ def test_the_kept_iterate_is_named_with_its_losses_against_the_initial_and_the_l
             "validation 4.77 -> 2.46 (initial -> kept)") in lines
     assert "tune: the last iterate (2, in last_gains.json): training 8.133, validation 6.1" in lines
     assert "| **kept** (gains.json) | 1 | 2 | 2.46 |" in md and "| last (last_gains.json) | 2 | 8.133 | 6.1 |" in md
-    assert "| b | 15 | 16 | 17 |" in md and "`asmc tune --config smoke`" in md
+    assert "| b | 15 | 16 | 17 |" in md and "| z_max | none | none | none |" in md and "`asmc tune --config smoke`" in md
 
 
 def test_warnings_appear_only_when_they_hold():
     quiet, _ = summary.tune_summary(_tune_record())
-    loud, _ = summary.tune_summary(_tune_record(any_pinned=True, val_check={"rises": True}))
-    assert not any("pinned" in x or "overfitted" in x for x in quiet)
-    assert any("pinned" in x for x in loud) and any("overfitted" in x for x in loud)
+    rise = {"rises": True, "from_iteration": 1, "to_iteration": 2, "val_loss_from": 2.46, "val_loss_to": 6.1}
+    loud, _ = summary.tune_summary(_tune_record(any_pinned=True, val_check=rise))
+    assert not any("pinned" in x or "rose" in x for x in quiet)
+    assert any("pinned" in x for x in loud)
+    assert "tune: the validation loss rose over the last fifth of the iterations (2.46 at iteration 1 -> 6.1 at 2): " \
+           "past there the steps fit the training batch only" in loud
 
 
 def test_a_run_without_a_finite_loss_keeps_the_initial_gains():

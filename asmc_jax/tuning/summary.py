@@ -24,7 +24,7 @@ def _gains_table(gains: dict) -> list[str]:
     rows = [(k, v) for k, v in gains.items() if isinstance(v, list)]
     scalars = ", ".join(f"{k} `{v}`" for k, v in gains.items() if not isinstance(v, list))
     lines = [f"Gains ({scalars}):", "", "| field | joint 1 | joint 2 | joint 3 |", "|---|---|---|---|"]
-    lines += [f"| {k} | " + " | ".join(f"{x:.4g}" for x in v) + " |" for k, v in rows]
+    lines += [f"| {k} | " + " | ".join("none" if x is None else f"{x:.4g}" for x in v) + " |" for k, v in rows]
     return lines
 
 
@@ -62,8 +62,11 @@ def tune_summary(record: dict) -> tuple[list[str], str]:
     facts.append(kept)
     if record.get("any_pinned"):
         facts.append("some gains end at an edge of their search range (history.json: pinned)")
-    if (record.get("val_check") or {}).get("rises"):
-        facts.append("the validation loss rises over the last fifth of the iterations: the training batch is overfitted")
+    check = record.get("val_check") or {}
+    if check.get("rises"):
+        facts.append(f"the validation loss rose over the last fifth of the iterations ({_loss(check['val_loss_from'])} "
+                     f"at iteration {check['from_iteration']} -> {_loss(check['val_loss_to'])} at "
+                     f"{check['to_iteration']}): past there the steps fit the training batch only")
     if best and last and last.get("iteration") != best.get("iteration"):
         facts.append(f"the last iterate ({last['iteration']}, in last_gains.json): training {_loss(last.get('loss'))}, "
                      f"validation {_loss(last.get('val_loss'))}")
