@@ -162,7 +162,7 @@ def test_envelope_end_to_end(tmp_path):
         for i, name in enumerate(("ideal", "realistic")):
             sel = slice(3 * i, 3 * i + 3)
             assert prof[name]["lost"] == int(z["lost"][sel].sum())
-            assert prof[name]["not_recovered"] == int((~z["recovered"][sel]).sum())
+            assert prof[name]["not_recovered"] is None  # 0.05 s ends before the hold at A: no verdict
             assert prof[name]["infeasible"] == int((~z["feasible"][sel]).sum())
     assert (out / "envelope.png").is_file()
 

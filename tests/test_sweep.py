@@ -62,7 +62,8 @@ def test_outputs(uninterrupted):
     # the same for a reader: counts, percentiles with units (the 1 s window is beyond 0.3 s: dashes), worst runs
     report = (uninterrupted / "report.md").read_text()
     c = summary["counts"]
-    assert f"24 scenarios: 0 diverged, {c['lost']} lost, {c['not_recovered']} not recovered" in report
+    assert "not_recovered" not in c  # 0.3 s ends before the hold at A does: no recovery verdict, no count
+    assert f"24 scenarios: 0 diverged, {c['lost']} lost" in report and "not recovered" not in report.split("\n")[2]
     assert "| ep_max_after_1s | m | – | – | – | – |" in report and "nan" not in report
     assert f"| iae_p | m s | {m['p50']:.3g} | {m['p90']:.3g} | {m['p99']:.3g} | {m['max']:.3g} |" in report
     # The inputs are the seeded draw.
@@ -157,8 +158,8 @@ def test_tail_columns_and_counts(uninterrupted, mj_model):
     need = demand.demand(mj_model, drawn, rollout.SimConfig(horizon=0.3))
     np.testing.assert_array_equal(cols["demand_ratio"], need["demand_ratio"])
     summary = json.loads((uninterrupted / "summary.json").read_text())
+    # 0.3 s ends before the hold at A: the table keeps each run's flag, the summary gives no recovery count
     assert summary["counts"] == {"diverged": 0, "lost": int(cols["lost"].sum()),
-                                 "not_recovered": int((~cols["recovered"]).sum()),
                                  "infeasible": int((~cols["feasible"]).sum())}
     assert summary["lost"] == summary["counts"]["lost"]
 
@@ -178,6 +179,8 @@ def test_summarize_hand_built_table():
     # Older tables without the new columns still summarise.
     old = {k: cols[k] for k in ("index", "name", "ep_max_after_1s", "diverged")}
     assert mc.summarize(old)["counts"] == {"diverged": 1}
+    # runs that end before the hold at A: no recovery verdict, so no count of them
+    assert mc.summarize(cols, recovery_verdict=False)["counts"] == {"diverged": 1, "lost": 1, "infeasible": 1}
 
 
 def _copy(src, dst, drop=()):

@@ -353,7 +353,7 @@ def test_heldout_report_tables_and_figure(tmp_path, monkeypatch):
 
     tuned = {"stiff": make_gains(30.0, 0.1, 60.0, 1.0, "tanh"), "soft": make_gains(7.5, 0.1, 60.0, 1.0, "tanh"),
              "bounded": default_gains("basmc")}
-    content = report.run(tmp_path, None, tuned, n=4, horizon=0.1, log=lambda m: None)
+    content = report.run(tmp_path, None, tuned, n=4, horizon=4.5, log=lambda m: None)  # reaches the hold: a recovery verdict
     tuning_plots.heldout_figure(content, tmp_path / "heldout.png")  # what asmc tune-report draws from it
     rows = {(r["gains"], r["saturation"]): r for r in content["table"]}
     assert set(rows) == {(g, s) for g in ("paper", "smc", "stiff", "soft", "bounded") for s in ("tanh", "sat")}

@@ -125,14 +125,18 @@ def envelope(out_dir: Path, mj_model, n: int, seed: int, sampling, sim, controll
             ep, div = table["ep_max_after_1s"][sel], table["diverged"][sel]
             ok = ~div & np.isfinite(ep)
             entry = {"diverged": int(div.sum()), "lost": int(table["lost"][sel].sum()),
-                     "not_recovered": int((~table["recovered"][sel]).sum()),
+                     # None: the runs end before the hold at A, so they have no recovery verdict
+                     "not_recovered": int((~table["recovered"][sel]).sum()) if mt.reaches_hold_end(sim) else None,
                      "infeasible": int((~table["feasible"][sel]).sum()),
                      "binned_ep_max_after_1s": binned_envelope(table["lam_min"][sel], ep, div, lo)}
             if ok.any():
                 entry.update({f"p{p}": float(np.percentile(ep[ok], p)) for p in (50, 90, 99)}, max=float(ep[ok].max()))
             summary["controllers"][name]["profiles"][prof] = entry
-            log(f"  {name:4s} {prof:9s}: ep_max_after_1s p50 {entry.get('p50', float('nan')):.3g} m, "
-                f"p90 {entry.get('p90', float('nan')):.3g} m, {entry['lost']} lost, {entry['not_recovered']} not "
-                f"recovered, {entry['infeasible']} infeasible, {entry['diverged']} diverged")
+            head = (f"ep_max_after_1s p50 {entry['p50']:.3g} m, p90 {entry['p90']:.3g} m" if "p50" in entry else
+                    "ep_max_after_1s undefined (the runs end before 1 s)" if not mt.window_reached(sim, sim.settle_time)
+                    else "ep_max_after_1s: no finite value")
+            rec = ("no recovery verdict" if entry["not_recovered"] is None else f"{entry['not_recovered']} not recovered")
+            log(f"  {name:4s} {prof:9s}: {head}, {entry['lost']} lost, {rec}, {entry['infeasible']} infeasible, "
+                f"{entry['diverged']} diverged")
     write_json_atomic(out_dir / "summary.json", summary)
     return summary

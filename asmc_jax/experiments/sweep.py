@@ -185,13 +185,13 @@ def table_meta(path: Path):
     return json.loads(raw) if raw is not None else None
 
 
-def tail_counts(cols: dict[str, np.ndarray]) -> dict:
+def tail_counts(cols: dict[str, np.ndarray], recovery_verdict: bool = True) -> dict:
     """Counts of the runs a median hides: lost, not recovered (diverged runs included), infeasible (demand
     ratio above 1), diverged; a count whose column the table lacks (older results) is left out."""
     out = {"diverged": int(np.sum(cols["diverged"]))}
     if "lost" in cols:
         out["lost"] = int(np.sum(cols["lost"]))
-    if "recovered" in cols:
+    if "recovered" in cols and recovery_verdict:  # no verdict for runs that end before the hold at A
         out["not_recovered"] = int(np.sum(~np.asarray(cols["recovered"], bool)))
     if "feasible" in cols:
         out["infeasible"] = int(np.sum(~np.asarray(cols["feasible"], bool)))
@@ -201,11 +201,11 @@ def tail_counts(cols: dict[str, np.ndarray]) -> dict:
 SUMMARY_COLUMNS = mt.ALL_METRICS + ("demand_ratio",)
 
 
-def summarize(cols: dict[str, np.ndarray]) -> dict:
+def summarize(cols: dict[str, np.ndarray], recovery_verdict: bool = True) -> dict:
     """Percentiles over the scenarios that did not diverge, the tail counts (``tail_counts``: also as
     top-level keys), the worst scenarios."""
     ok = ~cols["diverged"]
-    counts = tail_counts(cols)
+    counts = tail_counts(cols, recovery_verdict)
     summary = {"n": int(len(ok)), **counts, "counts": counts, "metrics": {}}
     for key in SUMMARY_COLUMNS:
         if key not in cols:
@@ -403,7 +403,7 @@ def run_sweep(out_dir: Path, spec: SweepSpec, mj_model, gains, sim, scenarios_fr
             log(f"sweep: ran {spec.n - done_count} scenarios in {run_s:.1f} s ({_rate(resources['scenarios_per_s'])}/s, "
                 f"compilation included: {compiling['total']:.1f} s); peak host RSS "
                 f"{resources['peak_host_rss_bytes'] / 2**20:,.0f} MiB")
-    return finish(out_dir, n_chunks, spec.format, fingerprint=fp)
+    return finish(out_dir, n_chunks, spec.format, fingerprint=fp, recovery_verdict=mt.reaches_hold_end(sim))
 
 
 def resumed_chunk_size(out_dir: Path) -> int | None:
@@ -445,7 +445,8 @@ def _rate(per_s: float) -> str:
     return f"{per_s:,.0f}" if per_s >= 10 else f"{per_s:.2g}"
 
 
-def finish(out_dir: Path, n_chunks: int, fmt: str = "parquet", fingerprint: str | None = None) -> dict:
+def finish(out_dir: Path, n_chunks: int, fmt: str = "parquet", fingerprint: str | None = None,
+           recovery_verdict: bool = True) -> dict:
     """results.<fmt> and summary.json (both with the sweep's ``fingerprint``) from the chunks; returns the summary.
 
     Parquet results are written chunk by chunk (one row group each) and only their numeric columns are read
@@ -463,7 +464,7 @@ def finish(out_dir: Path, n_chunks: int, fmt: str = "parquet", fingerprint: str 
         cols = {key: np.concatenate([p[key] for p in parts]) for key in parts[0] if all(key in p for p in parts)}
         del parts
         write_table(results, cols, meta)
-    summary = summarize(cols)
+    summary = summarize(cols, recovery_verdict)
     if "name" not in cols:  # the worst scenarios' names, read for those rows only
         import pyarrow.parquet as pq  # deferred: optional, the npz format needs none
 

@@ -33,13 +33,16 @@ CHATTER_FRACTION = 0.25
 CHATTER_WINDOW = 0.1
 
 
-def run_records(names, engine: str, result: dict) -> list[dict]:
-    """metrics.json run records from a batch of metrics (leading axis: run)."""
+def run_records(names, engine: str, result: dict, sim: SimConfig | None = None) -> list[dict]:
+    """metrics.json run records from a batch of metrics (leading axis: run). ``recovered`` is None (no verdict)
+    where ``sim``'s horizon ends before the hold at A does (``metrics.reaches_hold_end``)."""
     out = []
     for i, name in enumerate(names):
         rec = {"name": name, "engine": engine}
         rec.update({k: float(result[k][i]) for k in mt.ALL_METRICS + osc.SERIES_METRICS if k in result})
         rec.update({k: bool(result[k][i]) for k in mt.FLAGS + ("oscillating",) if k in result})
+        if sim is not None and not mt.reaches_hold_end(sim):
+            rec["recovered"] = None
         out.append(rec)
     return out
 
@@ -110,6 +113,9 @@ def cross_engine(names, mjx_result, mjx_series, c_result, c_series, encoder_step
             worst = max(mt.ALL_METRICS, key=lambda k: rec[f"{k}_rel_diff"])
             rec["reason"] = (f"{worst} differs by {rec[f'{worst}_rel_diff']:.1%}" if rec[f"{worst}_rel_diff"] > METRIC_REL_TOL
                              else "the lost or recovered flag differs")
+        if rec["reason"] and c_result.get("oscillating") is not None and bool(c_result["oscillating"][i]):
+            # a limit cycle amplifies round-off as switching does (oscillation.from_series)
+            rec["reason"] += f"; the loop oscillates ({float(c_result['tau_osc_hz'][i]):.3g} Hz)"
         out.append(rec)
     return out
 
@@ -127,7 +133,7 @@ def evaluate(mj_model, scenarios, gains, sim, engines, precision="float64", keep
     records, series, walls, results = [], {}, {}, {}
     for engine in engines:
         res, ser, wall = run_engine(engine, mj_model, scenarios, gains, sim, precision, record=both or keep_series, log=log)
-        records += run_records(names, engine, res)
+        records += run_records(names, engine, res, sim)
         results[engine], series[engine], walls[engine] = res, ser, wall
     cross = None
     if both:
@@ -193,27 +199,32 @@ def _cell(value: float, scale: float, fmt: str) -> str:
 
 
 def _flag(rec: dict, key: str) -> str:
-    if key not in rec:
-        return "–"  # oscillating: the run recorded no series
+    if rec.get(key) is None:
+        return "–"  # oscillating: the run recorded no series; recovered: the run ends before the hold at A
     return "**yes**" if key in ("lost", "diverged", "oscillating") and rec[key] else "yes" if rec[key] else "no"
 
 
 def counts(records: list[dict]) -> dict[str, dict[str, int]]:
-    """Per engine: runs, lost, not recovered and diverged."""
+    """Per engine: runs, lost, not recovered (diverged runs included; None where no run has a verdict), diverged
+    and oscillating."""
     out = {}
     for r in records:
         c = out.setdefault(r["engine"], {"runs": 0, "lost": 0, "not recovered": 0, "diverged": 0, "oscillating": 0})
         c["runs"] += 1
         c["oscillating"] += bool(r.get("oscillating"))
         c["lost"] += bool(r["lost"])
-        c["not recovered"] += not r["recovered"] and not r["diverged"]
+        if r["recovered"] is None:
+            c["not recovered"] = None
+        elif c["not recovered"] is not None:
+            c["not recovered"] += not r["recovered"]
         c["diverged"] += bool(r["diverged"])
     return out
 
 
 def _count_line(engine: str, c: dict) -> str:
-    return (f"{engine}: {c['lost']} lost, {c['not recovered']} not recovered, {c['diverged']} diverged, "
-            f"{c['oscillating']} oscillating of {c['runs']}")
+    rec = ("no recovery verdict (the runs end before the hold at A)" if c["not recovered"] is None
+           else f"{c['not recovered']} not recovered")
+    return f"{engine}: {c['lost']} lost, {rec}, {c['diverged']} diverged, {c['oscillating']} oscillating of {c['runs']}"
 
 
 def markdown(content: dict) -> str:
@@ -226,7 +237,8 @@ def markdown(content: dict) -> str:
              f"{sim['horizon']:g} s; MJX in {content['precision']}, C MuJoCo in float64. Wall time: "
              + ", ".join(f"{e} {w:.1f} s" for e, w in content["wall_s"].items()) + " (compilation included).", "",
              "Lost: e_p above 10 mm after the first second without diverging. Recovered: e_p at most 1 mm at the end "
-             "of the hold at A and at the end of the run. tau_osc: the amplitude of the strongest 2-50 Hz sinusoid in "
+             "of the hold at A and at the end of the run (no verdict, –, for a run that ends before the hold does; "
+             "a lost run can recover). tau_osc: the amplitude of the strongest 2-50 Hz sinusoid in "
              "tau_c after 1 s, on the joint where it is largest against the drive's rated torque; oscillating: at "
              f"least {osc.OSC_TOL:.0%} of that torque. –: the run ends before the metric's window (or, for "
              "tau_osc, recorded no series).", "",
@@ -268,7 +280,8 @@ def summary_lines(content: dict) -> list[str]:
     lines.append(f"  {'scenario':{width}s}  ep_max after 1 s (mm)  iae_p (m s)  tau_rms (N m)  flags ({engine})"
                  + ("  engines" if cross else ""))
     for r in rows[:TERMINAL_ROWS]:
-        flags = ", ".join(k for k in ("lost", "diverged") if r[k]) or ("recovered" if r["recovered"] else "not recovered")
+        flags = ", ".join(k for k in ("lost", "diverged") if r[k]) or {True: "recovered", False: "not recovered",
+                                                                       None: "tracking"}[r["recovered"]]
         if r.get("oscillating"):
             flags += f", oscillating ({r['tau_osc']:.2g} N m at {r['tau_osc_hz']:.3g} Hz)"
         line = (f"  {r['name']:{width}s}  {_cell(r['ep_max_after_1s'], 1e3, '.3g'):>21s}  {r['iae_p']:>11.3g}  "

@@ -195,8 +195,10 @@ def window_reached(sim, start: float) -> bool:
 WINDOWED = {"ep_max_after_1s": lambda sim: sim.settle_time, "en_max_phase2": lambda sim: sim.phase2_window[0]}
 
 
-def _reaches_hold_end(sim) -> bool:
-    """Static: the horizon covers the hold at A (its last sample is before ``phase2_window[0]``)."""
+def reaches_hold_end(sim) -> bool:
+    """Static: the horizon covers the hold at A (its last sample is before ``phase2_window[0]``). A run that
+    does not has no recovery verdict where results are reported (its ``recovered`` flag, computed at its end
+    only, steers the tuning loss on short horizons, not a user's reading)."""
     return sim.horizon >= sim.phase2_window[0] - 1e-9
 
 
@@ -204,7 +206,7 @@ def flags(m: dict, sim, xp=jnp) -> dict:
     """``recovered`` and ``lost`` from ep_end_hold, ep_end, ep_max_after_1s and diverged (NaN compares
     False: a NaN error is neither recovered nor lost)."""
     end_ok = m["ep_end"] <= RECOVERY_TOL
-    recovered = (m["ep_end_hold"] <= RECOVERY_TOL) & end_ok if _reaches_hold_end(sim) else end_ok
+    recovered = (m["ep_end_hold"] <= RECOVERY_TOL) & end_ok if reaches_hold_end(sim) else end_ok
     lost = (m["ep_max_after_1s"] > LOST_TOL) & ~xp.asarray(m["diverged"], bool)
     return {"recovered": recovered, "lost": lost}
 
@@ -224,7 +226,7 @@ def finalize(acc: Accumulator, sim) -> dict:
     # The error vectors are kept and their norms taken here: keeping e_p itself in the carry changes how
     # XLA fuses the other reductions of e_p (iae_p moved by one ulp).
     hold = jnp.linalg.norm(acc.ep_end_hold, axis=-1)
-    out["ep_end_hold"] = hold if _reaches_hold_end(sim) else jnp.full_like(hold, jnp.nan)
+    out["ep_end_hold"] = hold if reaches_hold_end(sim) else jnp.full_like(hold, jnp.nan)
     out["ep_end"] = jnp.linalg.norm(acc.ep_end, axis=-1)
     out.update(flags(out, sim))
     return {k: out[k] for k in ALL_METRICS + FLAGS}

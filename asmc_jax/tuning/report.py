@@ -28,6 +28,7 @@ from asmc_jax.errors import InputError
 from asmc_jax.io import write_json_atomic, write_text_atomic
 from asmc_jax.scenario.scenarios import SamplingConfig
 from asmc_jax.sim import demand
+from asmc_jax.sim import metrics as mt
 from asmc_jax.sim.step import SimConfig
 
 HELDOUT = SamplingConfig(lam_lo=0.4, scale_range=(0.85, 1.15), friction_range=(0.5, 2.0), fault_time_range=(1.0, 8.0))
@@ -64,6 +65,7 @@ def run(out_dir, mj_model, tuned: dict[str, Gains], n: int = 64, seed: int = 202
         horizon: float = 10.0, log=lambda msg: None) -> dict:
     out_dir = Path(out_dir)
     sim = SimConfig(horizon=horizon)
+    verdict = mt.reaches_hold_end(sim)  # a run that ends before the hold at A has no recovery verdict
     scen = heldout_scenarios(n, seed, profile)
     need = demand.demand(mj_model, scen, sim)  # the plants' own torque demand: the same for every gains set
     infeasible = ~np.asarray(need["feasible"], bool)
@@ -77,7 +79,7 @@ def run(out_dir, mj_model, tuned: dict[str, Gains], n: int = 64, seed: int = 202
             for i, s in enumerate(scen):
                 runs.append({"gains": label, "saturation": sat, "name": s.name, "diverged": bool(res["diverged"][i]),
                              **{k: float(res[k][i]) for k in METRICS + ("ep_max_after_1s",)},
-                             "recovered": bool(res["recovered"][i]), "lost": bool(res["lost"][i]),
+                             "recovered": bool(res["recovered"][i]) if verdict else None, "lost": bool(res["lost"][i]),
                              "tau_osc": float(res["tau_osc"][i]), "tau_osc_hz": float(res["tau_osc_hz"][i]),
                              "oscillating": bool(res["oscillating"][i]),
                              "demand_ratio": float(need["demand_ratio"][i]), "feasible": bool(need["feasible"][i])})
@@ -85,7 +87,7 @@ def run(out_dir, mj_model, tuned: dict[str, Gains], n: int = 64, seed: int = 202
             summary[(label, sat)] = {"median": {k: float(np.median(res[k][ok])) if ok.any() else None for k in METRICS},
                                      "p90": {k: tail_percentile(res[k], ~ok, 90) for k in P90_METRICS},
                                      "n_diverged": int((~ok).sum()), "n_lost": int(np.sum(res["lost"])),
-                                     "n_not_recovered": int(np.sum(~np.asarray(res["recovered"], bool))),
+                                     "n_not_recovered": int(np.sum(~np.asarray(res["recovered"], bool))) if verdict else None,
                                      "n_oscillating": int(np.sum(res["oscillating"])),
                                      "n_infeasible": int(infeasible.sum()),
                                      "gain_values": gs.to_json(), "wall_s": wall}
@@ -181,7 +183,7 @@ def markdown(content: dict) -> str:
         lines.append(f"| {r['gains']} | {r['saturation']} | {f(m['iae_p'])} | {f(m['tau_rms'])} | {f(m['tau_tv'])} | "
                      f"{f(q['iae_p'], '.3f')} | {f(q['tau_rms'], '.3f')} | {f(q['tau_tv'], '.3f')} | "
                      f"{tail(r, 'iae_p')} | {tail(r, 'ep_max_after_1s')} | "
-                     f"{r.get('n_lost', '–')} | {r.get('n_not_recovered', '–')} | {r.get('n_infeasible', '–')} | "
+                     f"{r.get('n_lost', '–')} | {f(r.get('n_not_recovered'), 'd')} | {r.get('n_infeasible', '–')} | "
                      f"{r['n_diverged']} | {r.get('n_oscillating', '–')} | {met} |")
     return "\n".join(lines) + "\n"
 
