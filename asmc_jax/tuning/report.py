@@ -71,11 +71,17 @@ def run(out_dir, mj_model, tuned: dict[str, Gains], n: int = 64, seed: int = 202
     infeasible = ~np.asarray(need["feasible"], bool)
     sets = {"paper": paper_gains("sat"), **baselines(), **tuned}
     runs, summary = [], {}
+    batches, spent = len(sets) * len(SATURATIONS), 0.0
     for label, g in sets.items():
         for sat in SATURATIONS:
             gs = dataclasses.replace(g, saturation=sat)
             log(f"tune-report: {label} gains, {sat} saturation, {n} held-out scenarios in C MuJoCo")
             res, _, wall = run_engine("mujoco", mj_model, scen, gs, sim, log=log)
+            spent += wall
+            left = batches - len(summary) - 1
+            if left:  # every batch is the same scenarios and horizon: the time of those done so far predicts the rest
+                log(f"tune-report: {len(summary) + 1} of {batches} batches done, about {spent / (len(summary) + 1) * left / 60:.1f} "
+                    "min left")
             for i, s in enumerate(scen):
                 runs.append({"gains": label, "saturation": sat, "name": s.name, "diverged": bool(res["diverged"][i]),
                              **{k: float(res[k][i]) for k in METRICS + ("ep_max_after_1s",)},
