@@ -249,6 +249,13 @@ def test_plot_command_end_to_end(tmp_path, capsys):
     assert len(made) == 9 + 10 + 1
     for name in made:
         _assert_png(tmp_path / "figs" / name)
+    # and what each run shows, in a line, from its series (e_p by hand: the stand-in's error norm)
+    err = capsys.readouterr().err
+    s = _series(200)
+    ep = np.linalg.norm(s["p_des"] - s["p"], axis=1)
+    line = next(x for x in err.splitlines() if x.startswith("plot: case9_mjx.npz: ep_max"))
+    assert f"ep_max {ep.max() * 1e3:.3g} mm, after 1 s {ep[s['t'] >= 1].max() * 1e3:.3g} mm" in line
+    assert "oscillating" not in line  # smooth, slow torques
 
 
 def test_plot_command_gains_for_files_that_saved_none(tmp_path, monkeypatch):

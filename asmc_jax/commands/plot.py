@@ -2,8 +2,15 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
+import numpy as np
+
 from asmc_jax.commands import arguments as a
 from asmc_jax.errors import InputError
+from asmc_jax.sim import metrics, oscillation
+from asmc_jax.sim import series as sr
+from asmc_jax.sim.step import SimConfig
 
 COMMAND = "plot"
 HELP = "every per-run figure of saved time series (reproduce, validate --save-series): no re-simulation"
@@ -37,4 +44,23 @@ def main(args) -> int:
         saved.plot(args.runs, args.out, log=a.log, gains=None if args.gains is None else a.gains_from_args(args))
     except ValueError as exc:
         raise InputError(f"plot: {exc}") from None
+    for run in args.runs:
+        if Path(run).suffix == ".npz":
+            a.log(f"plot: {Path(run).name}: {findings(sr.load(run))}")
     return 0
+
+
+def findings(run: dict) -> str:
+    """What a saved run shows, in one line: its tracking and torque metrics and any oscillation, reduced from
+    the series as C MuJoCo's are (``metrics.from_series``, ``oscillation.from_series``)."""
+    t = np.asarray(run["t"], np.float64)
+    period = float(t[1] - t[0]) if t.size > 1 else SimConfig().control_period
+    sim = SimConfig(horizon=round(t.size * period, 9), control_period=period)
+    m = {**metrics.from_series(run, sim), **oscillation.from_series(run, sim.settle_time)}
+    after = m["ep_max_after_1s"]
+    line = (f"ep_max {m['ep_max'] * 1e3:.3g} mm, after 1 s "
+            + ("undefined (under 1 s)" if after != after else f"{after * 1e3:.3g} mm")
+            + f", iae_p {m['iae_p']:.3g} m s, tau_rms {m['tau_rms']:.3g} N m, tau_tv {m['tau_tv']:.3g} N m")
+    if m["oscillating"]:
+        line += f"; oscillating: {m['tau_osc']:.2g} N m at {m['tau_osc_hz']:.3g} Hz in tau_c"
+    return line
