@@ -165,6 +165,8 @@ def test_envelope_end_to_end(tmp_path):
             assert prof[name]["not_recovered"] is None  # 0.05 s ends before the hold at A: no verdict
             assert prof[name]["infeasible"] == int((~z["feasible"][sel]).sum())
     assert (out / "envelope.png").is_file()
+    report = (out / "report.md").read_text()  # 0.05 s: no window after 1 s, no recovery verdict, no nan
+    assert "| ctc | ideal | – | – | – | – |" in report and "| ctc | realistic |" in report and "nan" not in report
 
 
 ROOT = Path(__file__).resolve().parents[1]

@@ -16,14 +16,16 @@ The same N sampled scenarios under every controller's default gains and every
 interface profile, in MJX: one compiled rollout per controller, the profiles of
 the same scenarios in one batch. Writes results.npz (one row per run),
 summary.json (binned p50 / p90 of ep_max_after_1s against min(lambda), the
-divergence count), envelope.png and run.json (the configuration). A folder
+tail counts), report.md (per controller and profile: p50 / p90 / p99 / max of
+ep_max_after_1s beside lost, not recovered, infeasible and diverged),
+envelope.png and run.json (the configuration). A folder
 holding another run is refused, naming the field that differs; one holding
 this run is refused without --resume, and returned as it is with it."""
 EXAMPLE = "asmc envelope --n 256 --controllers asmc smc ctc --profiles ideal realistic"
 
 
 def add_arguments(parser) -> None:
-    a.add_out(parser, COMMAND, "results.npz, summary.json, envelope.png, run.json")
+    a.add_out(parser, COMMAND, "results.npz, summary.json, report.md, envelope.png, run.json")
     parser.add_argument("--n", type=int, default=256, help="number of sampled scenarios")
     a.add_seed(parser, 0)
     parser.add_argument("--controllers", nargs="+", choices=tuple(LAWS), default=list(LAWS),
@@ -55,5 +57,5 @@ def main(args) -> int:
     from asmc_jax.plots import sweep as sweep_plots  # deferred: matplotlib loads in ~1 s, only when a figure is drawn
 
     sweep_plots.envelope_figure(out / "results.npz", out / "envelope.png")
-    a.log(f"wrote {out}/results.npz, summary.json, envelope.png")
+    a.log(f"wrote {out}/results.npz, summary.json, report.md, envelope.png")
     return 0

@@ -26,7 +26,7 @@ import numpy as np
 
 from asmc_jax.control import gains as gm
 from asmc_jax.drivers.mjx import DTYPES, MJXDriver, auto_chunk_size
-from asmc_jax.io import write_json_atomic, write_npz_atomic
+from asmc_jax.io import write_json_atomic, write_npz_atomic, write_text_atomic
 from asmc_jax.progress import progress
 from asmc_jax.run_folder import RECORD, Record, Run
 from asmc_jax.scenario import plants
@@ -138,5 +138,24 @@ def envelope(out_dir: Path, mj_model, n: int, seed: int, sampling, sim, controll
             rec = ("no recovery verdict" if entry["not_recovered"] is None else f"{entry['not_recovered']} not recovered")
             log(f"  {name:4s} {prof:9s}: {head}, {entry['lost']} lost, {rec}, {entry['infeasible']} infeasible, "
                 f"{entry['diverged']} diverged")
+    write_text_atomic(out_dir / "report.md", markdown(summary))
     write_json_atomic(out_dir / "summary.json", summary)
     return summary
+
+
+def markdown(summary: dict) -> str:
+    """report.md of an envelope: per controller and profile, ep_max after 1 s (p50 / p90 / p99 / max over the
+    runs that did not diverge) beside the counts of lost, not recovered, infeasible and diverged runs."""
+    lines = ["# asmc envelope", "",
+             f"{summary['n']} sampled plants (seed {summary['seed']}) x {summary['horizon_s']:g} s per controller and "
+             f"profile, MJX in {summary['precision']}. Lost: ep_max after 1 s above 10 mm without diverging; not "
+             "recovered: e_p above 1 mm at the end of the hold at A or of the run (diverged runs included; – where the "
+             "runs end before the hold does); infeasible: the plant's demand ratio above 1.", "",
+             "| controller | profile | p50 ep_max after 1 s (mm) | p90 | p99 | max | lost | not recovered | infeasible | "
+             "diverged |", "|---|---|---|---|---|---|---|---|---|---|"]
+    for name, c in summary["controllers"].items():
+        for prof, e in c["profiles"].items():
+            pct = " | ".join(f"{e[k] * 1e3:.3g}" if k in e else "–" for k in ("p50", "p90", "p99", "max"))
+            nr = "–" if e["not_recovered"] is None else e["not_recovered"]
+            lines.append(f"| {name} | {prof} | {pct} | {e['lost']} | {nr} | {e['infeasible']} | {e['diverged']} |")
+    return "\n".join(lines) + "\n"
