@@ -42,6 +42,11 @@ def test_reproduce_end_to_end(tmp_path):
         np.testing.assert_allclose(z["tau_a"], 0.9 * z["tau_c"], rtol=1e-12, atol=1e-15)
     report = (out / "report.md").read_text()
     assert "| case2 | mjx | ep_max (m) |" in report and "ratio" in report
+    # what it found, in the terminal: each paper number against ours (C MuJoCo's run), the engines' agreement
+    c2 = next(r for r in content["runs"] if r["name"] == "case2" and r["engine"] == "mujoco")
+    assert f"  case2: ep_max {c2['ep_max']:.2g} m ({c2['ep_max'] / 6.6e-4:.2f}x" in proc.stderr
+    assert "en_max_phase2 – (the run ends before its window)" in proc.stderr
+    assert "reproduce: engines agree on 3/3 cases" in proc.stderr
     figs = sorted(p.name for p in (out / "figures").glob("*.png"))
     assert "case3_mjx_torques.png" in figs and "errors.png" in figs and len(figs) == 28
     assert (out / "case1_mujoco.npz").is_file()

@@ -48,6 +48,8 @@ def main(args) -> int:
         from asmc_jax.plots import reproduce as reproduce_plots  # deferred: matplotlib loads in ~1 s, only when a figure is drawn
 
         reproduce_plots.draw_figures(out, log=a.log)
+    for line in reproduce.summary_lines(content):
+        a.log(line)
     log_written(out, content, figures=not args.no_figures)
     return 0
 

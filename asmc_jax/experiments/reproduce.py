@@ -158,6 +158,36 @@ def report_markdown(records: list[dict], gains: Gains, sim: SimConfig, walls: di
     return "\n".join(lines) + "\n"
 
 
+def summary_lines(content: dict) -> list[str]:
+    """What ``asmc reproduce`` prints: per case (C MuJoCo's run where it ran) each metric the paper reports,
+    ours against the paper's with the ratio and whether it is within the factor-3 target, then the engines'
+    agreement."""
+    records = content["runs"]
+    engine = "mujoco" if any(r["engine"] == "mujoco" for r in records) else "mjx"
+    lines = [f"reproduce: ours against the paper's (Section 5; {engine}; target: within {TARGET_RATIO:g}x)"]
+    for rec in (r for r in records if r["engine"] == engine):
+        ref = PAPER.get(rec["name"])
+        if ref is None:
+            continue
+        cells = []
+        for key, paper_value in ref.items():
+            if paper_value is None:
+                continue
+            ours = rec[key]
+            if ours is None or ours != ours:
+                cells.append(f"{key} – (the run ends before its window)")
+            else:
+                ratio = ours / paper_value
+                cells.append(f"{key} {ours:.2g} {mt.METRIC_UNITS[key]} ({ratio:.2f}x{'' if ratio <= TARGET_RATIO else ', outside'})")
+        lines.append(f"  {rec['name']}: " + ", ".join(cells))
+    cross = content.get("cross_engine")
+    if cross:
+        worst = max(c["q_maxdiff"] for c in cross)
+        lines.append(f"reproduce: engines agree on {sum(c['agrees'] for c in cross)}/{len(cross)} cases; worst q_maxdiff "
+                     f"{worst:.2g} rad")
+    return lines
+
+
 NOTES = """## Reading the comparison
 
 * **Case 1 is far below the paper.** With the nominal plant and no friction, the controller's
