@@ -34,12 +34,13 @@ from asmc_jax.commands import (
     tune_cmaes,
     tune_report,
     validate,
+    worst_case,
 )
 from asmc_jax.errors import InputError
 
 #: The commands, in the order ``asmc --help`` lists them.
 COMMAND_MODULES = (reproduce, validate, plot, animate, figures, sweep, envelope, bench, convergence, accuracy, scenarios,
-                   tune, tune_cmaes, tune_report)
+                   worst_case, tune, tune_cmaes, tune_report)
 
 
 class HelpFormatter(argparse.ArgumentDefaultsHelpFormatter, argparse.RawDescriptionHelpFormatter):

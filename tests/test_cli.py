@@ -177,7 +177,7 @@ def test_envelope_end_to_end(tmp_path):
 ROOT = Path(__file__).resolve().parents[1]
 #: The commands of the target CLI (docs' list), an independent reference for the registry.
 COMMANDS = ("reproduce", "validate", "plot", "animate", "figures", "sweep", "envelope", "bench", "convergence", "accuracy",
-            "scenarios", "tune", "tune-cmaes", "tune-report")
+            "scenarios", "worst-case", "tune", "tune-cmaes", "tune-report")
 
 
 def test_version_is_the_pyproject_version():
@@ -340,7 +340,7 @@ def test_tune_report_takes_several_gains(tmp_path, monkeypatch):
         n = len(scen)
         res = {k: np.ones(n) for k in ALL_METRICS}
         res.update(iae_p=np.full(n, float(gains.b[0])), diverged=np.zeros(n, bool), recovered=np.ones(n, bool),
-                   lost=np.zeros(n, bool))
+                   lost=np.zeros(n, bool), tau_osc=np.zeros(n), tau_osc_hz=np.full(n, np.nan), oscillating=np.zeros(n, bool))
         return res, None, 0.0
 
     monkeypatch.setattr(report, "run_engine", fake_engine)

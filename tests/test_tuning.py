@@ -256,8 +256,12 @@ def test_nonfinite_loss_at_iteration_0_keeps_the_initial_gains(tmp_path, monkeyp
         np.testing.assert_allclose(np.log(saved[k]), theta0[i], rtol=1e-6)
     assert [h["loss"] for h in json.loads((tmp_path / "history.json").read_text())["history"]] == [None]
     assert any("non-finite at iteration 0" in m and "initial gains" in m for m in lines)
-    summary = [m for m in lines if m.startswith("tune: non-finite;")]
-    assert len(summary) == 1 and "no finite loss" in summary[0] and "\n" not in summary[0]
+    # what asmc tune then prints: the initial gains kept, with no loss to show
+    from asmc_jax.tuning import summary
+
+    said, _ = summary.tune_summary(rec)
+    assert said[0] == "tune: outcome: non-finite after 1 evaluations (adam)"
+    assert "tune: gains.json holds the initial gains (no finite loss)" in said
 
 
 # ------------------------------------------------------------------------ compiled: float64, tiny batch

@@ -60,8 +60,27 @@ from asmc_jax.sim import physics
 _SETTINGS = ((2.0, 1.0, 1.0), (1.0, 2.0, 1.0), (1.0, 3.0, 1.0), (1.0, 1.0, 2.0))
 
 
-def _phi(sm, sc, si):
-    return np.stack([sm, sm * sc, si, sm * sc**2], axis=-1)
+def _phi(sm, sc, si, xp=np):
+    return xp.stack([sm, sm * sc, si, sm * sc**2], axis=-1)
+
+
+def coefficients(mass_scale, com_scale, inertia_scale, xp=np):
+    """(batch, nbody * 4) the scale parameters of ``InverseBasis.basis``, minus 1, of scenarios with these
+    (batch, nbody) scales (``xp``: numpy, or jax.numpy where they are traced)."""
+    coef = _phi(mass_scale, com_scale, inertia_scale, xp) - 1.0  # (batch, nbody, 4)
+    return coef.reshape(coef.shape[0], -1)
+
+
+def ratios(coef, scale, lam, fault, limit, basis, tau0, friction0, times, judged):
+    """(demand_ratio_full, demand_ratio) of a block of scenarios (module doc), in JAX: ``coef`` (b, nbody * 4),
+    ``scale`` (b,) friction scales, ``lam`` (b, 3), ``fault`` (b,) s, ``limit`` (b, 3) N m; the rest the
+    ``InverseBasis`` (basis reshaped to (nbody * 4, n * 3)) and ``judged`` (n,) the samples of the window.
+    Differentiable in the scenario's values (a max over time and joints)."""
+    b, (n, nv) = coef.shape[0], tau0.shape
+    tau = tau0 + (coef @ basis).reshape(b, n, nv) + scale[:, None, None] * friction0
+    lam_t = jnp.where(times[None, :, None] >= fault[:, None, None], lam[:, None, :], 1.0)  # physics.actuator_torque
+    r = jnp.max(jnp.abs(tau) / (lam_t * limit[:, None, :]), axis=2)  # (block, n)
+    return jnp.max(r, axis=1), jnp.max(jnp.where(judged, r, 0.0), axis=1)
 
 
 def inverse_dynamics(model: mujoco.MjModel, q, qd, qdd) -> np.ndarray:
@@ -125,8 +144,7 @@ class InverseBasis:
 
 def _coefficients(cols) -> np.ndarray:
     """(batch, nbody * 4) the scale parameters of ``InverseBasis.basis``, minus 1, of each scenario."""
-    coef = _phi(cols["mass_scale"], cols["com_scale"], cols["inertia_scale"]) - 1.0  # (batch, nbody, 4)
-    return coef.reshape(len(coef), -1)
+    return coefficients(cols["mass_scale"], cols["com_scale"], cols["inertia_scale"])
 
 
 def torque_limits(scenarios) -> np.ndarray:
@@ -141,13 +159,6 @@ def torque_limits(scenarios) -> np.ndarray:
 def _ratios_program():
     """The demand ratios of a block of scenarios, one compiled program (float64; XLA fuses the basis product
     with the max over time, so a block costs one pass over its (block, n, 3) torques, on the default device)."""
-    def ratios(coef, scale, lam, fault, limit, basis, tau0, friction0, times, judged):
-        b, (n, nv) = coef.shape[0], tau0.shape
-        tau = tau0 + (coef @ basis).reshape(b, n, nv) + scale[:, None, None] * friction0
-        lam_t = jnp.where(times[None, :, None] >= fault[:, None, None], lam[:, None, :], 1.0)  # physics.actuator_torque
-        r = jnp.max(jnp.abs(tau) / (lam_t * limit[:, None, :]), axis=2)  # (block, n)
-        return jnp.max(r, axis=1), jnp.max(jnp.where(judged, r, 0.0), axis=1)
-
     return jax.jit(ratios)
 
 

@@ -1,0 +1,153 @@
+"""``asmc worst-case``: the faults and plant errors inside a box that hurt a gains set most, found by gradient
+ascent through the MJX rollout (``experiments.worst_case``), then re-run in MJX and C MuJoCo."""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import jax
+import numpy as np
+
+from asmc_jax.commands import arguments as a
+from asmc_jax.drivers.mjx import DTYPES
+from asmc_jax.errors import InputError
+from asmc_jax.experiments import validate
+from asmc_jax.experiments import worst_case as wc
+from asmc_jax.io import write_json_atomic, write_text_atomic
+from asmc_jax.model import robot
+from asmc_jax.scenario import scenarios
+
+COMMAND = "worst-case"
+HELP = "the feasible faults and plant errors that hurt a gains set most, by gradient ascent through the rollout"
+DESCRIPTION = """\
+Searches the box of faults and plant errors a user must tolerate (by default the
+sweep's: lambda_i in [0.3, 1], mass scales in [0.8, 1.2], friction scale in
+[0, 2]) for the plants on which these gains track worst: projected Adam ascent
+on log ep_max_after_1s from --starts random points at once (vmapped), with
+forward-mode gradients through the MJX rollout. Only plants that the drives
+can physically track count (demand ratio <= --margin): the search says where
+these gains fail, not where any controller must. The worst point of each
+start is written to scenarios.json (the format of --scenarios), re-run in MJX
+and in C MuJoCo (validate/: metrics.json and report.md, both engines), and
+reported with the search's trace in worst_case.json and report.md. Each step
+costs about one rollout per varied value and start."""
+EXAMPLE = "asmc worst-case --gains basmc_cmaes_tv09 --starts 8 --steps 10 --horizon 10"
+
+
+def add_arguments(parser) -> None:
+    d = wc.WorstCaseSpec()
+    a.add_out(parser, COMMAND, "worst_case.json, scenarios.json, report.md, validate/")
+    a.add_gains(parser)
+    a.add_controller(parser)
+    parser.add_argument("--starts", type=int, default=d.starts, metavar="N", help="starts searched at once")
+    parser.add_argument("--steps", type=int, default=d.steps, metavar="N", help="ascent steps")
+    parser.add_argument("--step-size", type=float, default=d.step_size, metavar="X",
+                        help="Adam's step, as a fraction of each value's box width")
+    a.add_seed(parser, d.seed, "PRNG seed of the starts")
+    parser.add_argument("--vary", nargs="+", choices=tuple(wc.SIZES), default=list(d.vary),
+                        help="the scenario values searched (the others stay at 1)")
+    parser.add_argument("--lam-range", type=float, nargs=2, default=list(wc.DEFAULT_BOX["lam"]), metavar=("LO", "HI"),
+                        help="the box of every lambda_i")
+    parser.add_argument("--scale-range", type=float, nargs=2, default=list(wc.DEFAULT_BOX["mass_scale"]),
+                        metavar=("LO", "HI"), help="the box of every varied scale (mass, com, inertia)")
+    parser.add_argument("--friction-range", type=float, nargs=2, default=list(wc.DEFAULT_BOX["friction_scale"]),
+                        metavar=("LO", "HI"), help="the box of the friction scale")
+    parser.add_argument("--margin", type=float, default=d.margin, metavar="R",
+                        help="the largest demand ratio a plant may have (1: its drives can just follow the path)")
+    parser.add_argument("--fault-time", type=float, default=d.fault_time, metavar="S",
+                        help="when the fault starts, s (0: a constant fault); not searched")
+    a.add_profile(parser, "searched scenario")
+    parser.add_argument("--engine", choices=("both", "mjx"), default="both",
+                        help="re-run the worst scenarios in both engines, or in MJX only")
+    a.add_precision(parser, "float32", "the search; the re-run is float64")
+    a.add_sim(parser)
+
+
+def main(args) -> int:
+    sim = a.sim_from_args(args)
+    box = (("lam", tuple(args.lam_range)), ("mass_scale", tuple(args.scale_range)),
+           ("com_scale", tuple(args.scale_range)), ("inertia_scale", tuple(args.scale_range)),
+           ("friction_scale", tuple(args.friction_range)))
+    spec = wc.WorstCaseSpec(starts=args.starts, steps=args.steps, step_size=args.step_size, seed=args.seed,
+                            vary=tuple(args.vary), box=box, margin=args.margin, fault_time=args.fault_time,
+                            profile=args.profile or wc.WorstCaseSpec.profile)
+    if args.fault_time >= sim.horizon:
+        raise InputError(f"worst-case.fault_time: must be before the horizon {sim.horizon:g} s, got {args.fault_time:g}")
+    gains = a.gains_from_args(args)
+    model = robot.load_model(args.model)
+    out = Path(args.out)
+    d = spec.bounds()[0].size
+    a.log(f"worst-case: {spec.starts} starts x {spec.steps} steps over {d} values ({', '.join(spec.vary)}), "
+          f"{sim.horizon:g} s each, {spec.profile} profile: about {(spec.steps + 1) * spec.starts * d:,} "
+          "rollout-equivalents; compiling the forward-mode rollout...")
+    start = time.perf_counter()
+    dtype = DTYPES[args.precision]
+    with jax.enable_x64(args.precision == "float64"):
+        problem = wc.Problem(model, gains, sim, spec, dtype)
+        result = wc.search(problem, log=a.log)
+    result["wall_s"] = time.perf_counter() - start
+    worst = wc.worst_scenarios(result, spec)
+    if not worst:
+        raise InputError("worst-case: no start kept a feasible iterate (every one left the margin)")
+    out.mkdir(parents=True, exist_ok=True)
+    scenarios.save_scenarios(worst, out / "scenarios.json")
+    a.log(f"worst-case: searched in {result['wall_s']:.0f} s; re-running the {len(worst)} worst in "
+          + ("MJX and C MuJoCo" if args.engine == "both" else "MJX"))
+    checked = validate.validate(out / "validate", model, worst, gains, sim, engine=args.engine, log=a.log)
+    content = {"spec": spec.to_json(), "sim": sim.to_json(), "gains": gains.to_json(), "command": a.command_line(),
+               **result, "worst": [s.to_json() for s in worst], "rerun": checked["runs"]}
+    write_json_atomic(out / "worst_case.json", content)
+    write_text_atomic(out / "report.md", report(content))
+    for line in findings(content):
+        a.log(line)
+    a.log(f"wrote {out}/worst_case.json, scenarios.json, report.md, validate/")
+    return 0
+
+
+def _rerun(content: dict, engine: str) -> dict:
+    return {r["name"]: r for r in content["rerun"] if r["engine"] == engine}
+
+
+def findings(content: dict) -> list[str]:
+    """Per worst scenario: where the search started and what it reached, and the re-run's ep_max_after_1s."""
+    trace, lines = content["trace"], []
+    c, m = _rerun(content, "mujoco"), _rerun(content, "mjx")
+    order = sorted((b for b in content["best"] if b is not None), key=lambda b: -b["ep_max_after_1s"])
+    for k, b in enumerate(order):
+        name = f"worst{k}"
+        first = trace[0]["ep_max_after_1s"][b["start"]]
+        again = c.get(name) or m.get(name)
+        lines.append(f"  {name} (start {b['start']}, step {b['step']}): ep_max_after_1s {first * 1e3:.3g} -> "
+                     f"{b['ep_max_after_1s'] * 1e3:.3g} mm in the search, {again['ep_max_after_1s'] * 1e3:.3g} mm "
+                     f"re-run ({again['engine']}), demand ratio {b['demand_ratio']:.2f}"
+                     + (", lost" if again["lost"] else ""))
+    return lines
+
+
+def report(content: dict) -> str:
+    """report.md: the search, the worst point of each start and its re-run in both engines."""
+    spec, trace = content["spec"], content["trace"]
+    c, m = _rerun(content, "mujoco"), _rerun(content, "mjx")
+    lines = ["# asmc worst-case", "", f"Command: `{content['command']}`. Gains `{content['gains']}`.", "",
+             f"{spec['starts']} starts x {spec['steps']} steps of projected Adam (step {spec['step_size']:g} of each box "
+             f"width) on log ep_max_after_1s over {', '.join(spec['vary'])} in the box {spec['box']}, demand ratio <= "
+             f"{spec['margin']:g}; {spec['profile']} profile, fault from {spec['fault_time']:g} s, "
+             f"{content['sim']['horizon']:g} s runs; {content['rollout_equivalents']:,} rollout-equivalents in "
+             f"{content['wall_s']:.0f} s.", "",
+             "| scenario | start | step | ep_max after 1 s at the start (mm) | found (mm) | MJX re-run (mm) | C MuJoCo (mm) | "
+             "lost (C) | demand ratio | lambda | friction scale |", "|---|---|---|---|---|---|---|---|---|---|---|"]
+    order = sorted((b for b in content["best"] if b is not None), key=lambda b: -b["ep_max_after_1s"])
+    cell = lambda r: "–" if r is None else f"{r['ep_max_after_1s'] * 1e3:.3g}"  # noqa: E731
+    for k, (b, s) in enumerate(zip(order, content["worst"])):
+        name = f"worst{k}"
+        lost = "–" if name not in c else ("**yes**" if c[name]["lost"] else "no")
+        lines.append(f"| {name} | {b['start']} | {b['step']} | {trace[0]['ep_max_after_1s'][b['start']] * 1e3:.3g} | "
+                     f"{b['ep_max_after_1s'] * 1e3:.3g} | {cell(m.get(name))} | {cell(c.get(name))} | {lost} | "
+                     f"{b['demand_ratio']:.2f} | {', '.join(f'{x:.2f}' for x in s['lambda'])} | {s['friction_scale']:.2f} |")
+    eps = np.array([t["ep_max_after_1s"] for t in trace]) * 1e3
+    lines += ["", "## The search, per step (ep_max after 1 s, mm)", "",
+              "| step | " + " | ".join(f"start {i}" for i in range(eps.shape[1])) + " |",
+              "|---|" + "---|" * eps.shape[1]]
+    lines += [f"| {t['step']} | " + " | ".join(f"{x:.3g}" for x in row) + " |" for t, row in zip(trace, eps)]
+    return "\n".join(lines) + "\n"

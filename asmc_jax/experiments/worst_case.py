@@ -1,0 +1,253 @@
+"""Which fault and plant error, inside the box a user must tolerate, hurts a set of gains most?
+(``asmc worst-case``.)
+
+Monte Carlo finds a 1e-3 tail with 1e5 rollouts; the rollout is differentiable in the scenario too, so the
+worst case can be climbed to. Projected gradient ascent over the scenario's values, from ``starts`` points
+at once (vmapped), each normalised to the unit cube of its box (so one step size fits lambda, the scales and
+the friction):
+
+  maximise  J(x) = log ep_max_after_1s(x) - penalty * relu(demand_ratio(x) - margin)
+  over      x in the box (by default the sweep's: lambda_i in [0.3, 1], scales in [0.8, 1.2], friction scale
+            in [0, 2]), each step projected back onto it
+
+ep_max_after_1s is the metric the lost flag reads; its log makes a step from 0.5 mm to 1 mm count as much as
+one from 5 to 10 mm. The demand ratio (``sim.demand``: the plant's true torque need along the path over what
+its faulty drives deliver) keeps the search among plants that some controller could track: without it
+the answer is "every lambda at its floor", which says nothing about these gains. The gradient is forward
+mode (one tangent per varied value: about one rollout each), the ratio's exactly (it is linear in the
+plant's inertial parameters and friction). The fault time is fixed (``fault_time``; 0: a constant fault),
+not searched: a step in time is not a smooth parameter of the rollout.
+
+``search`` returns every start's trace and its worst feasible iterate; ``worst_scenarios`` turns those into
+scenarios of the ``asmc validate`` file format, which the command re-runs in both engines.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+
+from asmc_jax.control.gains import Gains
+from asmc_jax.drivers.mjx import MJXDriver, batched_rollout
+from asmc_jax.errors import InputError
+from asmc_jax.model import friction as fr
+from asmc_jax.model.robot import body_ids
+from asmc_jax.scenario import interface as itf
+from asmc_jax.scenario import plants
+from asmc_jax.scenario.scenarios import Scenario, check_seed
+from asmc_jax.sim import demand
+from asmc_jax.sim.step import Params, SimConfig
+
+#: The scenario values that can vary and their lengths (the ``Scenario`` fields of the same names).
+SIZES = {"lam": 3, "mass_scale": 3, "com_scale": 3, "inertia_scale": 3, "friction_scale": 1}
+#: The sweep's sampling box (``asmc sweep``'s defaults).
+DEFAULT_BOX = {"lam": (0.3, 1.0), "mass_scale": (0.8, 1.2), "com_scale": (0.8, 1.2), "inertia_scale": (0.8, 1.2),
+               "friction_scale": (0.0, 2.0)}
+#: Varied by default: the fault, the masses and the friction (7 values); the centre-of-mass and inertia
+#: scales stay at 1 unless asked for (each varied value costs about one rollout per step).
+DEFAULT_VARY = ("lam", "mass_scale", "friction_scale")
+
+
+@dataclasses.dataclass(frozen=True)
+class WorstCaseSpec:
+    """The search (module doc). ``step_size``: Adam's step, in units of each value's box width; ``box``:
+    (lo, hi) per varied value (the others stay at 1); ``margin``: the demand ratio above which a plant counts
+    as one no controller could track; ``penalty``: the weight of the ratio's excess in J."""
+
+    starts: int = 8
+    steps: int = 10
+    step_size: float = 0.1
+    seed: int = 0
+    vary: tuple[str, ...] = DEFAULT_VARY
+    box: tuple[tuple[str, tuple[float, float]], ...] = tuple(DEFAULT_BOX.items())
+    margin: float = 1.0
+    penalty: float = 10.0
+    fault_time: float = 0.0
+    profile: str = "realistic"
+
+    def __post_init__(self):
+        for name, lo in (("starts", 1), ("steps", 1)):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int) or v < lo:
+                raise InputError(f"worst-case.{name}: must be an integer >= {lo}, got {v!r}")
+        for name in ("step_size", "margin", "penalty"):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
+                raise InputError(f"worst-case.{name}: must be a finite number > 0, got {v!r}")
+        check_seed(self.seed, "worst-case.seed")
+        if not self.vary or any(v not in SIZES for v in self.vary) or len(set(self.vary)) != len(self.vary):
+            raise InputError(f"worst-case.vary: must be distinct names among {list(SIZES)}, got {list(self.vary)}")
+        box = dict(self.box)
+        for name in self.vary:
+            lo, hi = box.get(name, DEFAULT_BOX[name])
+            if name == "lam":
+                ok, rule = 0 < lo < hi <= 1, "0 < lo < hi <= 1"
+            elif name == "friction_scale":
+                ok, rule = 0 <= lo < hi < math.inf, "0 <= lo < hi"
+            else:
+                ok, rule = 0 < lo < hi < math.inf, "0 < lo < hi"
+            if not ok:
+                raise InputError(f"worst-case.box.{name}: must be [lo, hi] with {rule}, got [{lo}, {hi}]")
+        if not (math.isfinite(self.fault_time) and self.fault_time >= 0):
+            raise InputError(f"worst-case.fault_time: must be a finite number >= 0 s, got {self.fault_time!r}")
+        itf.check_profile(self.profile, "worst-case.profile")
+
+    def bounds(self) -> tuple[np.ndarray, np.ndarray]:
+        """(lo, hi), each (d,): the box of the varied values, in the order of ``vary``."""
+        box = dict(self.box)
+        lo = np.concatenate([np.full(SIZES[v], box.get(v, DEFAULT_BOX[v])[0], np.float64) for v in self.vary])
+        hi = np.concatenate([np.full(SIZES[v], box.get(v, DEFAULT_BOX[v])[1], np.float64) for v in self.vary])
+        return lo, hi
+
+    def values(self, x) -> dict:
+        """The scenario values of one point ``x`` (d,) of the box (traced or NumPy): every field of ``SIZES``,
+        the unvaried ones at 1."""
+        xp = jnp if isinstance(x, jax.Array) else np
+        out, k = {}, 0
+        for name, size in SIZES.items():
+            if name in self.vary:
+                out[name] = x[k:k + size]
+                k += size
+            else:
+                out[name] = xp.ones(size, x.dtype)
+        return out
+
+    def to_json(self) -> dict:
+        return {**dataclasses.asdict(self), "vary": list(self.vary), "box": {k: list(v) for k, v in self.box}}
+
+
+class Problem:
+    """The compiled objective of one gains set on one simulation: J, its gradient in the unit cube and what it
+    reads (ep_max_after_1s, m; the demand ratio), for a batch of points."""
+
+    def __init__(self, mj_model, gains: Gains, sim: SimConfig, spec: WorstCaseSpec, dtype=jnp.float32):
+        if sim.horizon <= sim.settle_time:
+            raise InputError(f"worst-case: the horizon must exceed {sim.settle_time:g} s, the start of the window "
+                             f"of ep_max_after_1s, got {sim.horizon:g} s")
+        self.spec, self.sim, self.dtype = spec, sim, dtype
+        self.lo, self.hi = spec.bounds()
+        driver = MJXDriver(mj_model, sim, dtype=dtype, devices=jax.devices()[:1])
+        nominal = Scenario(name="worst", fault_time=spec.fault_time, profile=spec.profile, seed=0)
+        host = driver.host_plants(plants.plant_batch(mj_model, [nominal], jnp.dtype(dtype)), 1)
+        basis = demand.InverseBasis.build(mj_model, sim.times())
+        judged = basis.times >= sim.settle_time - 1e-9
+        n = basis.tau0.shape[0]
+        f = lambda a: jnp.asarray(a, dtype)  # noqa: E731
+        shared = (f(basis.basis.reshape(-1, n * 3)), f(basis.tau0), f(basis.friction0), f(basis.times),
+                  jnp.asarray(judged))
+        limit = f(demand.torque_limits([nominal]))
+        ids = np.asarray(body_ids(mj_model))
+        base = jax.tree_util.tree_map(jnp.asarray, host)
+        carry0, ref, model, nom = driver.initial_carry(host), driver.ref, driver.model, driver.nominal
+        g = driver.gains(gains)
+        span = f(self.hi - self.lo)
+        lo = f(self.lo)
+
+        def plant_of(v):
+            """The plant of scenario values ``v`` (traced), as ``plants.plant_batch`` builds it: batch of 1."""
+            mass = base.body_mass.at[:, ids].multiply(v["mass_scale"])
+            ipos = base.body_ipos.at[:, ids].multiply(v["com_scale"][:, None])
+            inertia = base.body_inertia.at[:, ids].multiply(v["inertia_scale"][:, None])
+            s = v["friction_scale"]
+            t2 = base.friction
+            friction = fr.FrictionParams(t2.tau_brk * s, t2.w_brk, t2.tau_c * s, t2.k_v * s)
+            return dataclasses.replace(base, body_mass=mass, body_ipos=ipos, body_inertia=inertia,
+                                       lam=v["lam"][None], friction=friction)
+
+        def one(u):
+            """(J, (ep_max_after_1s, demand ratio)) at the unit-cube point ``u`` (d,)."""
+            v = spec.values(lo + span * u)
+            params = Params(model=model, plant=plant_of(v), gains=g, nominal=nom)
+            m, _ = batched_rollout(params, sim, carry0, ref, finalize=True)
+            ep = m["ep_max_after_1s"][0]
+            coef = demand.coefficients(v["mass_scale"][None], v["com_scale"][None], v["inertia_scale"][None], xp=jnp)
+            _, ratio = demand.ratios(coef, v["friction_scale"], v["lam"][None], f(spec.fault_time)[None], limit, *shared)
+            j = jnp.log(ep) - spec.penalty * jax.nn.relu(ratio[0] - spec.margin)
+            return j, (ep, ratio[0])
+
+        def value_and_grad(u):
+            """J and dJ/du in forward mode: one tangent per varied value, vmapped (no stored trajectory)."""
+            push = lambda t: jax.jvp(one, (u,), (t,), has_aux=True)  # noqa: E731
+            j, dj, aux = jax.vmap(push, out_axes=(None, 0, None))(jnp.eye(u.size, dtype=u.dtype))
+            return j, dj, aux
+
+        self.value = jax.jit(jax.vmap(one))
+        self.value_and_grad = jax.jit(jax.vmap(value_and_grad))
+
+        def ratio_only(u):
+            v = spec.values(lo + span * u)
+            coef = demand.coefficients(v["mass_scale"][None], v["com_scale"][None], v["inertia_scale"][None], xp=jnp)
+            return demand.ratios(coef, v["friction_scale"], v["lam"][None], f(spec.fault_time)[None], limit, *shared)[1][0]
+
+        self.ratio = jax.jit(jax.vmap(ratio_only))
+
+    def point(self, u) -> np.ndarray:
+        """The box point (d,) of a unit-cube point."""
+        return self.lo + (self.hi - self.lo) * np.asarray(u, np.float64)
+
+
+def feasible_starts(problem: Problem, key, n: int, tries: int = 64) -> np.ndarray:
+    """(n, d) unit-cube points drawn uniformly from the box whose demand ratio is within the margin (drawn in
+    rounds of 4 n; an InputError where ``tries`` rounds do not find n: the box holds too few feasible plants)."""
+    d = problem.lo.size
+    found = []
+    for i in range(tries):
+        u = np.asarray(jax.random.uniform(jax.random.fold_in(key, i), (4 * n, d)), np.float64)
+        ok = np.asarray(problem.ratio(jnp.asarray(u, problem.dtype))) <= problem.spec.margin
+        found += list(u[ok])
+        if len(found) >= n:
+            return np.stack(found[:n])
+    raise InputError(f"worst-case: only {len(found)} of {n} starts found with a demand ratio within "
+                     f"{problem.spec.margin:g} in {tries * 4 * n} draws: widen the box or raise --margin")
+
+
+def search(problem: Problem, log=lambda msg: None) -> dict:
+    """Projected Adam ascent from feasible random starts (module doc). Returns {"trace": per step, per start
+    J, ep_max_after_1s (m), the demand ratio and the point; "best": per start the step and point of its
+    highest J among its feasible iterates; "rollout_equivalents": one per varied value, per start and step}."""
+    spec = problem.spec
+    u = jnp.asarray(feasible_starts(problem, jax.random.key(spec.seed), spec.starts), problem.dtype)
+    opt = optax.adam(spec.step_size)
+    state = opt.init(u)
+    trace = []
+    best = [None] * spec.starts
+    for step in range(spec.steps + 1):
+        j, dj, (ep, ratio) = problem.value_and_grad(u)
+        j, dj, ep, ratio = (np.asarray(a, np.float64) for a in (j, dj, ep, ratio))
+        dj = np.where(np.isfinite(dj), dj, 0.0)  # a diverged start: no direction from it
+        pts = np.asarray(u, np.float64)
+        trace.append({"step": step, "J": j.tolist(), "ep_max_after_1s": ep.tolist(), "demand_ratio": ratio.tolist(),
+                      "point": [problem.point(p).tolist() for p in pts]})
+        for i in range(spec.starts):
+            if ratio[i] <= spec.margin and np.isfinite(j[i]) and (best[i] is None or j[i] > best[i]["J"]):
+                best[i] = {"start": i, "step": step, "J": float(j[i]), "ep_max_after_1s": float(ep[i]),
+                           "demand_ratio": float(ratio[i]), "point": problem.point(pts[i]).tolist()}
+        log(f"worst-case: step {step}/{spec.steps}: worst ep_max_after_1s {np.nanmax(ep) * 1e3:.3g} mm "
+            f"(start {int(np.nanargmax(ep))}), median {np.nanmedian(ep) * 1e3:.3g} mm")
+        if step == spec.steps:
+            break
+        updates, state = opt.update(jnp.asarray(-dj, problem.dtype), state, u)  # ascent: Adam minimises -J
+        u = jnp.clip(optax.apply_updates(u, updates), 0.0, 1.0)  # projected back onto the box
+    d = problem.lo.size
+    return {"trace": trace, "best": best, "rollout_equivalents": (spec.steps + 1) * spec.starts * d}
+
+
+def worst_scenarios(result: dict, spec: WorstCaseSpec, count: int | None = None) -> list[Scenario]:
+    """The starts' worst feasible points, worst first (by ep_max_after_1s), as scenarios named worst0, worst1,
+    ... under the search's profile and fault time (``count``: the first so many)."""
+    found = sorted((b for b in result["best"] if b is not None), key=lambda b: -b["ep_max_after_1s"])
+    out = []
+    for k, b in enumerate(found[:count]):
+        v = spec.values(np.asarray(b["point"], np.float64))
+        out.append(Scenario(name=f"worst{k}", lam=tuple(float(x) for x in v["lam"]),
+                            mass_scale=tuple(float(x) for x in v["mass_scale"]),
+                            com_scale=tuple(float(x) for x in v["com_scale"]),
+                            inertia_scale=tuple(float(x) for x in v["inertia_scale"]),
+                            friction_scale=float(v["friction_scale"][0]), fault_time=spec.fault_time,
+                            profile=spec.profile, seed=0))
+    return out
