@@ -18,10 +18,11 @@ from asmc_jax.scenario import plants, scenarios
 from asmc_jax.sim import demand
 from asmc_jax.sim.step import SimConfig
 
-#: One small problem for every compiled test here (one program, compiled once): the fault alone, the paper's
-#: gains, 1.2 s of semi-implicit Euler (the window of ep_max_after_1s is 1 to 1.2 s), ideal profile.
+#: One small problem for every compiled test here (one program, compiled once): the fault and the link masses
+#: (6 values), the paper's gains, 1.2 s of semi-implicit Euler (the window of ep_max_after_1s is 1 to 1.2 s),
+#: ideal profile.
 SIM = SimConfig(horizon=1.2, integrator="euler")
-ARGS = ["--gains", "paper", "--starts", "2", "--steps", "2", "--vary", "lam", "--horizon", "1.2", "--integrator",
+ARGS = ["--gains", "paper", "--starts", "2", "--steps", "2", "--vary", "lam", "mass_scale", "--horizon", "1.2", "--integrator",
         "euler", "--profile", "ideal", "--precision", "float64", "--seed", "3", "--step-size", "0.2"]
 
 
@@ -52,19 +53,20 @@ def test_a_horizon_without_the_window_is_refused_before_compiling(mj_model):
 @pytest.fixture(scope="module")
 def problem(mj_model):
     with jax.enable_x64(True):
-        spec = wc.WorstCaseSpec(starts=2, steps=2, vary=("lam",), profile="ideal", seed=3, step_size=0.2)
+        spec = wc.WorstCaseSpec(starts=2, steps=2, vary=("lam", "mass_scale"), profile="ideal", seed=3, step_size=0.2)
         yield wc.Problem(mj_model, gm.paper_gains("sat"), SIM, spec, jnp.float64)
 
 
 def test_gradient_matches_central_differences_float64(problem):
-    """dJ/du of the forward-mode pass against central differences of J, at two interior points."""
+    """dJ/du of the forward-mode pass (the fault and the masses) against central differences of J, at two
+    interior points."""
     with jax.enable_x64(True):
-        u = jnp.asarray([[0.3, 0.6, 0.5], [0.8, 0.2, 0.4]])
+        u = jnp.asarray([[0.3, 0.6, 0.5, 0.2, 0.7, 0.5], [0.8, 0.2, 0.4, 0.6, 0.3, 0.9]])
         j, dj, _ = problem.value_and_grad(u)
         eps = 1e-5
         fd = np.zeros_like(np.asarray(dj))
-        for k in range(3):
-            e = jnp.zeros(3).at[k].set(eps)
+        for k in range(6):
+            e = jnp.zeros(6).at[k].set(eps)
             fd[:, k] = (np.asarray(problem.value(u + e)[0]) - np.asarray(problem.value(u - e)[0])) / (2 * eps)
     np.testing.assert_allclose(np.asarray(j), np.asarray(problem.value(u)[0]), rtol=1e-12)
     assert np.abs(np.asarray(dj) - fd).max() <= 1e-3 * np.abs(fd).max(), (np.asarray(dj), fd)
@@ -73,10 +75,10 @@ def test_gradient_matches_central_differences_float64(problem):
 def test_demand_ratio_is_the_sweeps(problem, mj_model):
     """The search's traced demand ratio at a point equals sim.demand's for that point as a scenario."""
     with jax.enable_x64(True):
-        u = np.array([[0.1, 0.9, 0.3]])
+        u = np.array([[0.1, 0.9, 0.3, 0.0, 1.0, 0.6]])
         got = float(problem.ratio(jnp.asarray(u))[0])
-    lam = problem.point(u[0])
-    s = scenarios.Scenario(name="p", lam=tuple(lam), profile="ideal")
+    x = problem.point(u[0])
+    s = scenarios.Scenario(name="p", lam=tuple(x[:3]), mass_scale=tuple(x[3:]), profile="ideal")
     assert got == pytest.approx(float(demand.demand(mj_model, [s], SIM)["demand_ratio"][0]), rel=1e-9)
 
 
@@ -84,7 +86,7 @@ def test_command_finds_worse_feasible_plants_and_both_engines_confirm_them(tmp_p
     out = tmp_path / "wc"
     assert cli.main(["worst-case", "--out", str(out)] + ARGS) == 0
     content = json.loads((out / "worst_case.json").read_text())
-    lo, hi = np.full(3, 0.3), np.full(3, 1.0)
+    lo, hi = np.r_[np.full(3, 0.3), np.full(3, 0.8)], np.r_[np.full(3, 1.0), np.full(3, 1.2)]
     for t in content["trace"]:  # projected: every iterate in the box
         pts = np.asarray(t["point"])
         assert np.all(pts >= lo - 1e-12) and np.all(pts <= hi + 1e-12)
@@ -92,7 +94,7 @@ def test_command_finds_worse_feasible_plants_and_both_engines_confirm_them(tmp_p
     assert all(b["demand_ratio"] <= 1.0 for b in content["best"])  # the worst feasible iterate of each start
     # the ascent found worse plants than it started from (two steps of 0.2 box widths)
     assert max(b["ep_max_after_1s"] / start_ep[b["start"]] for b in content["best"]) > 1.05
-    assert content["rollout_equivalents"] == 3 * 2 * 3  # (steps + 1) x starts x varied values
+    assert content["rollout_equivalents"] == 3 * 2 * 6  # (steps + 1) x starts x varied values
     worst = scenarios.load_scenarios(str(out / "scenarios.json"))
     assert [s.name for s in worst] == ["worst0", "worst1"] and all(s.profile == "ideal" for s in worst)
     # an independent run of the driver on the written scenario finds what the search found

@@ -150,9 +150,12 @@ class Problem:
 
         def plant_of(v):
             """The plant of scenario values ``v`` (traced), as ``plants.plant_batch`` builds it: batch of 1."""
-            mass = base.body_mass.at[:, ids].multiply(v["mass_scale"])
-            ipos = base.body_ipos.at[:, ids].multiply(v["com_scale"][:, None])
-            inertia = base.body_inertia.at[:, ids].multiply(v["inertia_scale"][:, None])
+            # per-body scales, 1 on the bodies that are not links (a scatter of values, not a scaled scatter:
+            # jvp has no rule for the latter)
+            per_body = lambda x: jnp.ones(base.body_mass.shape[-1], x.dtype).at[ids].set(x)  # noqa: E731
+            mass = base.body_mass * per_body(v["mass_scale"])
+            ipos = base.body_ipos * per_body(v["com_scale"])[:, None]
+            inertia = base.body_inertia * per_body(v["inertia_scale"])[:, None]
             s = v["friction_scale"]
             t2 = base.friction
             friction = fr.FrictionParams(t2.tau_brk * s, t2.w_brk, t2.tau_c * s, t2.k_v * s)
