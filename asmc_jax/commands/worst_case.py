@@ -28,9 +28,10 @@ on log ep_max_after_1s from --starts random points at once (vmapped), with
 forward-mode gradients through the MJX rollout. Only plants that the drives
 can physically track count (demand ratio <= --margin): the search says where
 these gains fail, not where any controller must. The worst point of each
-start is written to scenarios.json (the format of --scenarios), re-run in MJX
-and in C MuJoCo (validate/: metrics.json and report.md, both engines), and
-reported with the search's trace in worst_case.json and report.md. Each step
+start is written to scenarios.json (the format of --scenarios) and to
+worst_case.json with the search's trace, then re-run in MJX and in C MuJoCo
+(validate/: metrics.json and report.md, both engines) and reported in
+report.md. Each step
 costs about one rollout per varied value and start."""
 EXAMPLE = "asmc worst-case --gains basmc_cmaes_tv09 --starts 8 --steps 10 --horizon 10"
 
@@ -60,7 +61,7 @@ def add_arguments(parser) -> None:
     a.add_profile(parser, "searched scenario")
     parser.add_argument("--engine", choices=("both", "mjx"), default="both",
                         help="re-run the worst scenarios in both engines, or in MJX only")
-    a.add_precision(parser, "float32", "the search; the re-run is float64")
+    a.add_precision(parser, "float32", "the search and the MJX re-run (C MuJoCo is always float64)")
     a.add_sim(parser)
 
 
@@ -92,11 +93,16 @@ def main(args) -> int:
         raise InputError("worst-case: no start kept a feasible iterate (every one left the margin)")
     out.mkdir(parents=True, exist_ok=True)
     scenarios.save_scenarios(worst, out / "scenarios.json")
+    content = {"spec": spec.to_json(), "sim": sim.to_json(), "gains": gains.to_json(), "command": a.command_line(),
+               "precision": args.precision, **result, "worst": [s.to_json() for s in worst], "rerun": []}
+    write_json_atomic(out / "worst_case.json", content)  # the search kept, whatever becomes of the re-run
     a.log(f"worst-case: searched in {result['wall_s']:.0f} s; re-running the {len(worst)} worst in "
           + ("MJX and C MuJoCo" if args.engine == "both" else "MJX"))
-    checked = validate.validate(out / "validate", model, worst, gains, sim, engine=args.engine, log=a.log)
-    content = {"spec": spec.to_json(), "sim": sim.to_json(), "gains": gains.to_json(), "command": a.command_line(),
-               **result, "worst": [s.to_json() for s in worst], "rerun": checked["runs"]}
+    # MJX at the search's precision: a process that traced MJX's RK4 step in one precision cannot lower it in
+    # the other (its cached tril), and the re-run is to confirm what the search saw
+    checked = validate.validate(out / "validate", model, worst, gains, sim, engine=args.engine, precision=args.precision,
+                                log=a.log)
+    content["rerun"] = checked["runs"]
     write_json_atomic(out / "worst_case.json", content)
     write_text_atomic(out / "report.md", report(content))
     for line in findings(content):
