@@ -162,16 +162,20 @@ class Problem:
             return dataclasses.replace(base, body_mass=mass, body_ipos=ipos, body_inertia=inertia,
                                        lam=v["lam"][None], friction=friction)
 
+        def ratio_of(v):
+            """The demand ratio of scenario values ``v`` (traced; ``sim.demand.ratios``)."""
+            coef = demand.coefficients(v["mass_scale"][None], v["com_scale"][None], v["inertia_scale"][None], xp=jnp)
+            return demand.ratios(coef, v["friction_scale"], v["lam"][None], f(spec.fault_time)[None], limit, *shared)[1][0]
+
         def one(u):
             """(J, (ep_max_after_1s, demand ratio)) at the unit-cube point ``u`` (d,)."""
             v = spec.values(lo + span * u)
             params = Params(model=model, plant=plant_of(v), gains=g, nominal=nom)
             m, _ = batched_rollout(params, sim, carry0, ref, finalize=True)
             ep = m["ep_max_after_1s"][0]
-            coef = demand.coefficients(v["mass_scale"][None], v["com_scale"][None], v["inertia_scale"][None], xp=jnp)
-            _, ratio = demand.ratios(coef, v["friction_scale"], v["lam"][None], f(spec.fault_time)[None], limit, *shared)
-            j = jnp.log(ep) - spec.penalty * jax.nn.relu(ratio[0] - spec.margin)
-            return j, (ep, ratio[0])
+            ratio = ratio_of(v)
+            j = jnp.log(ep) - spec.penalty * jax.nn.relu(ratio - spec.margin)
+            return j, (ep, ratio)
 
         def value_and_grad(u):
             """J and dJ/du in forward mode: one tangent per varied value, vmapped (no stored trajectory)."""
@@ -182,12 +186,7 @@ class Problem:
         self.value = jax.jit(jax.vmap(one))
         self.value_and_grad = jax.jit(jax.vmap(value_and_grad))
 
-        def ratio_only(u):
-            v = spec.values(lo + span * u)
-            coef = demand.coefficients(v["mass_scale"][None], v["com_scale"][None], v["inertia_scale"][None], xp=jnp)
-            return demand.ratios(coef, v["friction_scale"], v["lam"][None], f(spec.fault_time)[None], limit, *shared)[1][0]
-
-        self.ratio = jax.jit(jax.vmap(ratio_only))
+        self.ratio = jax.jit(jax.vmap(lambda u: ratio_of(spec.values(lo + span * u))))
 
     def point(self, u) -> np.ndarray:
         """The box point (d,) of a unit-cube point."""
