@@ -10,11 +10,20 @@ Bad input (an unknown flag or choice, a missing or malformed model, scenario, ga
 value out of range, flags that contradict each other) ends the command with one line
 ``asmc: error: ...`` naming the flag or field and the allowed values, exit code 2, before anything is
 compiled.
+
+Ctrl-C (SIGINT) or SIGTERM stops a command within a few seconds whatever it is doing, with exit code 130 or
+143 (128 + the signal): it is raised at the command's next Python line (a tuner saves its checkpoint first);
+a process still inside XLA (a compilation or a computation, which Python cannot interrupt) ``STOP_GRACE``
+seconds later ends there, its folder as a kill leaves it (every result file is written atomically:
+resumable). Called with no ``argv`` (the command line), ``main`` owns the process: it ends it with
+``os._exit`` after an interrupt, skipping the interpreter's teardown, where XLA's threads still running
+crash it; called with ``argv`` (from Python) it returns the code.
 """
 
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 
 from asmc_jax import __version__, compile_cache
@@ -37,10 +46,20 @@ from asmc_jax.commands import (
     worst_case,
 )
 from asmc_jax.errors import InputError
+from asmc_jax.run_folder import exit_code, stop_on_signals
 
 #: The commands, in the order ``asmc --help`` lists them.
 COMMAND_MODULES = (reproduce, validate, plot, animate, figures, sweep, envelope, bench, convergence, accuracy, scenarios,
                    worst_case, tune, tune_cmaes, tune_report)
+
+
+#: Seconds a command has, after Ctrl-C or SIGTERM, to stop by itself (a tuner writes its checkpoint) before
+#: the process ends where it is.
+STOP_GRACE = 3.0
+
+
+def _interrupted(signum=None) -> None:
+    print("asmc: interrupted", file=sys.stderr, flush=True)
 
 
 class HelpFormatter(argparse.ArgumentDefaultsHelpFormatter, argparse.RawDescriptionHelpFormatter):
@@ -96,6 +115,7 @@ def _typed_flags(argv) -> frozenset[str]:
 
 
 def main(argv=None) -> int:
+    owns_process = argv is None  # the command line: an interrupt ends the process (module doc)
     argv = sys.argv[1:] if argv is None else list(argv)
     parser = build_parser()
     try:
@@ -109,14 +129,18 @@ def main(argv=None) -> int:
         compile_cache.enable()
     commands = {module.COMMAND: module for module in COMMAND_MODULES}
     try:
-        arguments.check_out(args, args.command)  # an unwritable --out fails now, not after the whole job
-        return commands[args.command].main(args)
+        with stop_on_signals(STOP_GRACE if owns_process else None, _interrupted):
+            arguments.check_out(args, args.command)  # an unwritable --out fails now, not after the whole job
+            return commands[args.command].main(args)
     except InputError as exc:  # ModelError, ScenarioError and config errors: one line, no traceback
         print(f"asmc: error: {exc}", file=sys.stderr)
         return 2
-    except KeyboardInterrupt:
-        print("asmc: interrupted", file=sys.stderr)
-        return 130
+    except KeyboardInterrupt as exc:
+        _interrupted()
+        if owns_process:
+            sys.stdout.flush()
+            os._exit(exit_code(exc))
+        return exit_code(exc)
 
 
 if __name__ == "__main__":

@@ -169,16 +169,30 @@ def program_key(identity: dict, leaves, treedef) -> str:
 
 
 #: The layout of a kept program's file; part of every key, so a file of another layout is never read.
-PROGRAM_FORMAT = 2
+PROGRAM_FORMAT = 3
 
 
-def _read_kept(path: Path):
-    """(exported, out_tree) from a kept program's file, None when there is none or it cannot be read."""
+def _fits(exported, out_tree, key: str | None, kept_key, specs) -> bool:
+    """Whether a kept program is the one this call asks for: the file names the key it was kept under (a file
+    copied or renamed to another key, or a key shared by another program, is not it), it takes arguments of
+    the call's shapes and dtypes, and its outputs are as many as the tree it is unflattened to."""
+    if key is not None and kept_key != key:
+        return False
+    if specs is not None and [(tuple(a.shape), a.dtype) for a in exported.in_avals] != [
+            (tuple(x.shape), x.dtype) for x in specs]:
+        return False
+    return len(exported.out_avals) == out_tree.num_leaves
+
+
+def _read_kept(path: Path, key: str | None = None, specs=None):
+    """(exported, out_tree) from a kept program's file; None when there is none, it cannot be read, or it does
+    not fit the call (``_fits``: ``key``, the arguments ``specs``)."""
     if not path.is_file():
         return None
     try:
         kept = pickle.loads(path.read_bytes())
-        return jax.export.deserialize(bytearray(kept["program"])), kept["out_tree"]
+        exported, out_tree = jax.export.deserialize(bytearray(kept["program"])), kept["out_tree"]
+        return (exported, out_tree) if _fits(exported, out_tree, key, kept.get("key"), specs) else None
     except Exception:  # damaged, or written by another jax: trace it again
         return None
 
@@ -193,13 +207,16 @@ def cached_program(fn, args, identity: dict, folder: Path | None, log=None):
     pickled beside the program (its classes are imported back by name, from the versions in the key).
 
     ``folder`` None, or a program that cannot be exported (``log`` gets one line why), returns ``fn``
-    itself. A kept file that cannot be read back is traced again and replaced; files are written atomically.
+    itself. A kept file that cannot be read back, or that does not fit the call (it names another key, or
+    takes other shapes or dtypes), is traced again and replaced; files are written atomically.
     """
     if folder is None:
         return fn
     leaves, treedef = jax.tree_util.tree_flatten(args)
-    path = Path(folder) / f"{program_key(identity, leaves, treedef)}.jaxexport"
-    kept = _read_kept(path)
+    key = program_key(identity, leaves, treedef)
+    path = Path(folder) / f"{key}.jaxexport"
+    specs = [jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=x.sharding) for x in leaves]
+    kept = _read_kept(path, key, specs)
     if kept is None:
         out_trees = []
 
@@ -208,11 +225,10 @@ def cached_program(fn, args, identity: dict, folder: Path | None, log=None):
             out_trees.append(out_tree)  # known once traced
             return out
 
-        specs = [jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=x.sharding) for x in leaves]
         try:
             exported = jax.export.export(jax.jit(flat))(*specs)
             blob_program = exported.serialize()
-            blob = pickle.dumps({"program": blob_program, "out_tree": out_trees[-1]})
+            blob = pickle.dumps({"program": blob_program, "out_tree": out_trees[-1], "key": key})
         except Exception as exc:  # e.g. a custom call jax.export does not allow: run it the usual way
             if log is not None:
                 log(f"compile cache: program not kept ({type(exc).__name__}: {str(exc).splitlines()[0][:200]})")

@@ -7,8 +7,9 @@ file and what the system said, never a traceback. A killed write can leave its t
 (``.NAME.*.tmp``); ``remove_stale_temps`` clears them from a folder before a run writes into it.
 
 Input files (scenario, gains and config JSON) are read by ``read_json_input``: anything that is not the
-UTF-8 JSON these files hold (other bytes, nesting too deep to parse, an integer too large for the numbers
-the simulator takes, a list or object where a name is expected) is a one-line ``InputError``.
+UTF-8 JSON these files hold (other bytes, nesting too deep to parse, a key given twice, an integer too large
+for the numbers the simulator takes, a list or object where a name is expected) is a one-line ``InputError``.
+Names that become file names are checked by ``file_name_error``.
 
 Result records name the code that made them with ``git_commit``.
 """
@@ -123,6 +124,27 @@ def write_npz_atomic(path: str | Path, **arrays) -> None:
         np.savez_compressed(f, **arrays)
 
 
+#: The longest name (in UTF-8 bytes) that becomes part of a file name: with the longest suffix a command adds
+#: ("_realistic_mujoco_acceleration.png") it stays within the 255 bytes most file systems allow.
+NAME_BYTES = 200
+
+
+def file_name_error(name: str) -> str | None:
+    """Why ``name`` (a label, such as a scenario's) cannot be the start of a file name inside an output folder,
+    or None where it can: a path separator, a NUL or another control character, a name that is only dots or
+    starts with one (".." climbs out of the folder, "." hides the file), or more than ``NAME_BYTES`` bytes."""
+    if not isinstance(name, str) or not name:
+        return "must be a non-empty string"
+    bad = sorted({c for c in name if c in "/\\" or ord(c) < 32 or ord(c) == 127})
+    if bad:
+        return f"must not hold {', '.join(repr(c) for c in bad)}: it names files, and a path separator leaves the folder"
+    if name.startswith("."):
+        return "must not start with '.': it names files ('..' leaves the folder, '.' hides the file)"
+    if len(name.encode("utf-8", "surrogatepass")) > NAME_BYTES:
+        return f"must be at most {NAME_BYTES} bytes long: it names files"
+    return None
+
+
 #: Integers in input files must lie in (-INT_LIMIT, INT_LIMIT): they become float64 or int64 numbers.
 INT_LIMIT = 2**63
 #: Fields that hold a name (a string) wherever they appear in an input file: a list or an object there is an
@@ -184,8 +206,8 @@ def _check_names(obj, path, what, error) -> None:
 
 def read_json_input(path: str | Path, what: str, error=None):
     """Parse a JSON input file; a missing or unreadable file, bytes that are not UTF-8, bad or too deeply
-    nested JSON, an integer beyond +-2^63 (``INT_LIMIT``) or a list or object where a name is expected
-    (``NAME_FIELDS``) raises ``error`` (an InputError) naming ``what`` and the field."""
+    nested JSON, a key given twice in one object, an integer beyond +-2^63 (``INT_LIMIT``) or a list or object
+    where a name is expected (``NAME_FIELDS``) raises ``error`` (an InputError) naming ``what`` and the field."""
     error = error or InputError
     path = Path(path)
     if not path.is_file():
@@ -199,7 +221,7 @@ def read_json_input(path: str | Path, what: str, error=None):
     except UnicodeDecodeError as exc:
         raise error(f"{what}: {path} is not UTF-8 text (byte {exc.start}: {exc.reason}); "
                     "input files are UTF-8 JSON") from None
-    huge = []
+    huge, repeated = [], []
 
     def parse_int(digits):
         value = _parse_int(digits)
@@ -207,8 +229,15 @@ def read_json_input(path: str | Path, what: str, error=None):
             huge.append(value)
         return value
 
+    def unique_keys(pairs):  # a key given twice: JSON keeps the last silently
+        obj = dict(pairs)
+        if len(obj) < len(pairs) and not repeated:
+            seen = set()
+            repeated.append(next(k for k, _ in pairs if k in seen or seen.add(k)))
+        return obj
+
     try:
-        obj = json.loads(text, parse_int=parse_int)
+        obj = json.loads(text, parse_int=parse_int, object_pairs_hook=unique_keys)
     except json.JSONDecodeError as exc:
         raise error(f"{what}: {path} is not valid JSON: {exc}") from None
     except RecursionError:
@@ -216,6 +245,9 @@ def read_json_input(path: str | Path, what: str, error=None):
                     "hundreds of levels deep); input files are a few levels deep") from None
     except ValueError as exc:  # e.g. a number beyond Python's int-string limit
         raise error(f"{what}: {path} is not valid JSON: {exc}") from None
+    if repeated:
+        raise error(f"{what}: {path}: key {repeated[0][:60]!r} appears twice in one object (only the last would "
+                    "count); give each key once")
     if huge:  # rare: found by a walk of the whole file
         field, digits = _find_huge(obj)
         raise error(f"{what}: {path}: field {field!r} must be a number within +-2^63, got {shown_integer(digits)}")

@@ -17,18 +17,24 @@ tune-cmaes, accuracy, envelope) reads what its files record into ``Record``s and
   returned as it is: ``Run.finished``); ``--resume`` on a folder holding no run starts afresh.
 
 The state of a long run is saved with ``Run.write_checkpoint`` (atomic, through ``asmc_jax.io``) and read
-back by ``Run.read_checkpoint``; inside ``sigterm_as_interrupt`` a SIGTERM stops the run as Ctrl-C does,
-so that it saves first. ``Run.clean`` removes the temporary files that killed writes left.
+back by ``Run.read_checkpoint``; inside ``stop_on_signals`` Ctrl-C and SIGTERM stop the run at its next line
+(``Interrupted``), so that it saves first, and the command line ends a process that does not stop within a few
+seconds. ``Run.clean`` removes the temporary files that killed writes left.
 """
 
 from __future__ import annotations
 
+import _thread
 import contextlib
 import dataclasses
 import hashlib
 import json
+import os
 import signal
+import socket
+import sys
 import threading
+import time
 import zipfile
 from pathlib import Path
 
@@ -44,7 +50,43 @@ CHECKPOINT_FORMAT = 1
 RECORD = "run.json"
 #: Files (or folders) only one command writes into its folder: a folder holding one belongs to that command.
 MARKERS = {"sweep.json": "sweep", "chunks": "sweep", "history.json": "tune", "cmaes.json": "tune-cmaes",
-           "accuracy.json": "accuracy", "parts": "accuracy"}
+           "accuracy.json": "accuracy", "parts": "accuracy", "bench.json": "bench",
+           "convergence.json": "convergence", "worst_case.json": "worst-case", "report.json": "tune-report",
+           "manifest.json": "figures"}
+#: Files that more than one command writes (validate's and reproduce's metrics.json), and ``RECORD``: the
+#: command that wrote one is its field "command".
+NAMED = (RECORD, "metrics.json")
+
+
+def foreign(command: str, path, other: str) -> InputError:
+    """``command`` asked to write into a folder where ``path`` shows a run of asmc ``other``."""
+    return InputError(f"{command}: {path} belongs to a run of asmc {other}, not {command}; refusing to mix results: "
+                      "choose a new --out")
+
+
+def owners(folder) -> list[tuple[Path, str]]:
+    """(file, command) for each file in ``folder`` that shows which command's results it holds (``MARKERS``,
+    and the field "command" of ``NAMED`` files); [] for a folder that holds none (or no folder)."""
+    folder = Path(folder)
+    if not folder.is_dir():
+        return []
+    out = [(folder / name, command) for name, command in MARKERS.items() if (folder / name).exists()]
+    for name in NAMED:
+        try:
+            obj = json.loads((folder / name).read_text())
+        except (OSError, UnicodeDecodeError, ValueError):  # none, or unreadable: it names no command
+            continue
+        if isinstance(obj, dict) and isinstance(obj.get("command"), str):
+            out.append((folder / name, obj["command"]))
+    return out
+
+
+def refuse_foreign(folder, command: str) -> None:
+    """Before ``command`` writes into ``folder``: refuse a folder holding another command's results (``owners``),
+    which its files would overwrite or mix with. Every command with an output folder checks it here."""
+    for path, other in owners(folder):
+        if other != command:
+            raise foreign(command, path, other)
 
 
 def comparable(obj):
@@ -108,8 +150,7 @@ class Run:
 
     def foreign(self, path, other: str) -> InputError:
         """A file of another command's run."""
-        return InputError(f"{self.command}: {path} belongs to a run of asmc {other}, not {self.command}; "
-                          "refusing to mix results: choose a new --out")
+        return foreign(self.command, path, other)
 
     def other_run(self, path, why: str) -> InputError:
         """A file of another run of this command (``why``: what differs)."""
@@ -157,15 +198,8 @@ class Run:
                                               "program)")
 
     def refuse_other_commands(self) -> None:
-        """A folder holding another command's files (``MARKERS``, or a ``RECORD`` naming another command)."""
-        if not self.folder.is_dir():
-            return
-        for name, other in MARKERS.items():
-            if other != self.command and (self.folder / name).exists():
-                raise self.foreign(self.folder / name, other)
-        record = self.read_record()
-        if record is not None and record.command not in (None, self.command):
-            raise self.foreign(record.path, record.command)
+        """A folder holding another command's files (``refuse_foreign``)."""
+        refuse_foreign(self.folder, self.command)
 
     def check(self, records, resume: bool, what: str | None = None, log=lambda message: None, unheld=()) -> bool:
         """Before anything is compiled: whether ``folder`` holds this run (then ``resume`` continues it), after
@@ -259,19 +293,135 @@ class Run:
         return saved
 
 
+class Interrupted(KeyboardInterrupt):
+    """A run stopped by the signal ``signum`` (SIGINT: Ctrl-C; SIGTERM: a kill or a batch system's limit)
+    inside ``stop_on_signals``; a process it ends exits with ``exit_code``, 128 + signum (130, 143)."""
+
+    def __init__(self, signum: int):
+        super().__init__(f"signal {signum}")
+        self.signum = signum
+
+    @property
+    def exit_code(self) -> int:
+        return 128 + self.signum
+
+
+#: The signals that stop a run.
+STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)
+
+
+def exit_code(exc: KeyboardInterrupt) -> int:
+    """The exit status of a process that an interrupt ends: 128 + its signal, 130 (Ctrl-C) where it names none."""
+    return exc.exit_code if isinstance(exc, Interrupted) else 128 + signal.SIGINT
+
+
+_active = []  # the stop_on_signals in charge (one at a time: the outermost)
+
+
+def _take_pending_signals() -> None:
+    """Nothing: calling a Python function lets the interpreter run the handlers of signals already taken."""
+
+
 @contextlib.contextmanager
-def sigterm_as_interrupt():
-    """Inside, SIGTERM raises KeyboardInterrupt as Ctrl-C does (main thread only), so that a run stopped
-    either way saves its state before it ends."""
-    if threading.current_thread() is not threading.main_thread():
+def stop_on_signals(exit_after: float | None = None, last_words=lambda signum: None):
+    """Inside, SIGINT and SIGTERM raise ``Interrupted`` in the main thread at its next Python line, so that a
+    run stopped either way saves its state (a checkpoint) before it ends.
+
+    Python swallows an exception raised where it cannot propagate (a gc callback such as JAX's, a
+    finaliser: "Exception ignored in ..."); an interrupt lost there is raised again at a later line, or
+    when the block ends.
+
+    ``exit_after`` (seconds; the command line's use, never a library's: it ends the process): a process
+    still running that long after the signal (in an XLA compilation or computation, which Python cannot
+    interrupt, or past a handler that kept it running) calls ``last_words(signum)`` and ends with
+    ``os._exit(128 + signum)``; so does a second signal, at once. Result files are written atomically (and
+    temporary files of killed writes removed by ``Run.clean``), so the folder is left as a kill leaves it:
+    its last complete files, resumable.
+
+    Nested, the outermost is in charge; outside the main thread nothing is installed."""
+    if threading.current_thread() is not threading.main_thread() or _active:
         yield
         return
+    lock = threading.Lock()  # orders a raise-again against the end of the block
+    done = threading.Event()  # the block is left: nothing is raised again, the watchdog stops
+    swallowed = []  # signals whose interrupt Python swallowed, not raised again yet
 
     def handler(signum, frame):
-        raise KeyboardInterrupt(f"signal {signum}")
+        if done.is_set():  # taken while the block ends: raised after it (below)
+            swallowed.append(signum)
+            return
+        swallowed.clear()
+        raise Interrupted(signum)
 
-    old = signal.signal(signal.SIGTERM, handler)
+    def again(signum):
+        time.sleep(0.01)  # let the main thread leave the callback that swallowed it
+        with lock:
+            if not done.is_set():
+                _thread.interrupt_main(signum)
+
+    previous_hook = sys.unraisablehook
+
+    def unraisable(info):
+        if isinstance(info.exc_value, Interrupted):
+            swallowed.append(info.exc_value.signum)
+            # from another thread: raised from this hook, it would be swallowed once more
+            threading.Thread(target=again, args=(info.exc_value.signum,), daemon=True).start()
+            return
+        previous_hook(info)
+
+    old = {s: signal.signal(s, handler) for s in STOP_SIGNALS}
+    sys.unraisablehook = unraisable
+    wake_w = old_fd = None
+    if exit_after is not None:
+        # the C-level handler writes each signal's number here at once, even while the main thread is inside
+        # XLA and Python's handler cannot run; the watchdog thread reads it
+        wake_r, wake_w = socket.socketpair()
+        wake_w.setblocking(False)
+        old_fd = signal.set_wakeup_fd(wake_w.fileno(), warn_on_full_buffer=False)
+
+        def watchdog():
+            signum = deadline = None
+            with wake_r:
+                while not done.is_set():
+                    wait = 0.2 if deadline is None else min(0.2, deadline - time.monotonic())
+                    wake_r.settimeout(max(0.01, wait))
+                    try:
+                        got = wake_r.recv(16)
+                    except TimeoutError:
+                        got = b""
+                    except OSError:
+                        return
+                    stops = [b for b in got if b in STOP_SIGNALS]
+                    if stops:  # the first starts the clock, a second stops it at once
+                        signum, deadline = (stops[0], time.monotonic() + exit_after) if signum is None else \
+                            (signum, time.monotonic())
+                    if deadline is not None and time.monotonic() >= deadline and not done.is_set():
+                        last_words(signum)
+                        with contextlib.suppress(Exception):
+                            sys.stdout.flush()
+                            sys.stderr.flush()
+                        os._exit(128 + signum)
+
+        threading.Thread(target=watchdog, name="asmc-stop-watchdog", daemon=True).start()
+    _active.append(True)
+
+    def end():
+        with lock:
+            done.set()
+        _take_pending_signals()  # one tripped before ``done`` runs ``handler`` now, not Python's default later
+        _active.clear()
+        if old_fd is not None:
+            signal.set_wakeup_fd(old_fd)
+            wake_w.close()
+        for s, h in old.items():
+            signal.signal(s, h)
+        sys.unraisablehook = previous_hook
+
     try:
         yield
-    finally:
-        signal.signal(signal.SIGTERM, old)
+    except BaseException:
+        end()
+        raise
+    end()
+    if swallowed:
+        raise Interrupted(swallowed[0])

@@ -41,11 +41,9 @@ def test_reproduce_end_to_end(tmp_path):
         assert z["q"].shape == (1200, 3) and z["p"].shape == (1200, 2)
         np.testing.assert_allclose(z["tau_a"], 0.9 * z["tau_c"], rtol=1e-12, atol=1e-15)
     report = (out / "report.md").read_text()
-    assert "| case2 | mjx | ep_max (m) |" in report and "ratio" in report
-    # what it found, in the terminal: each paper number against ours (C MuJoCo's run), the engines' agreement
-    c2 = next(r for r in content["runs"] if r["name"] == "case2" and r["engine"] == "mujoco")
-    assert f"  case2: ep_max {c2['ep_max']:.2g} m ({c2['ep_max'] / 6.6e-4:.2f}x" in proc.stderr
-    assert "en_max_phase2 – (the run ends before its window)" in proc.stderr
+    # a 1.2 s run is not the paper's 10 s set-up: its numbers are not set against the paper's
+    assert content["paper_cases"] == [] and "| case2 | mjx | ep_max (m) |" not in report and "| case2 | mjx | " in report
+    assert "no run to compare" in proc.stderr and "  case2: ep_max" not in proc.stderr
     assert "reproduce: engines agree on 3/3 cases" in proc.stderr
     figs = sorted(p.name for p in (out / "figures").glob("*.png"))
     assert "case3_mjx_torques.png" in figs and "errors.png" in figs and len(figs) == 28
@@ -427,3 +425,35 @@ def test_scenarios_are_drawn_under_the_profile_asked_for(tmp_path, capsys):
     real = scenarios.load_scenarios(str(tmp_path / "r.json"))
     assert [s.profile for s in ideal] == ["ideal"] * 3 and [s.profile for s in real] == ["realistic"] * 3
     assert [s.with_interface("ideal") for s in real] == ideal
+
+
+@pytest.mark.parametrize("sig,code", [("SIGINT", 130), ("SIGTERM", 143)])
+def test_a_signal_while_compiling_stops_the_command_at_once(tmp_path, sig, code):
+    """Ctrl-C or SIGTERM while XLA compiles (no compilation cache: a compile of tens of seconds) ends the
+    command within a few seconds with 128 + the signal and the one line 'asmc: interrupted', not a crash in
+    XLA's threads at the interpreter's teardown, and leaves --out as it was (here: not there)."""
+    import os
+    import signal
+    import time
+
+    scen = tmp_path / "s1.json"
+    scen.write_text(json.dumps([{"name": "one", "lambda": [1, 0.5, 1]}]))
+    out = tmp_path / "v"
+    proc = subprocess.Popen([sys.executable, "-m", "asmc_jax.cli", "--no-compile-cache", "validate", "--engine", "mjx",
+                             "--horizon", "0.1", "--scenarios", str(scen), "--out", str(out)],
+                            stderr=subprocess.PIPE, text=True, env={**os.environ, "PYTHONFAULTHANDLER": "1"})
+    try:
+        for line in proc.stderr:
+            if "compiling" in line:
+                break
+        time.sleep(1.0)  # inside XLA's compilation
+        t0 = time.monotonic()
+        proc.send_signal(getattr(signal, sig))
+        assert proc.wait(timeout=30) == code
+        assert time.monotonic() - t0 < 5
+        err = proc.stderr.read()
+        assert err == "asmc: interrupted\n", err
+        assert not out.exists()
+    finally:
+        if proc.poll() is None:
+            proc.kill()

@@ -170,6 +170,37 @@ def test_damaged_program_is_traced_again_and_export_failure_falls_back(tmp_path,
     assert compile_cache.cached_program(fn, args, {}, None) is fn  # no folder: nothing kept
 
 
+def test_a_kept_program_that_does_not_fit_the_call_is_traced_again(tmp_path):
+    """A file under this call's key that holds another program (copied or renamed there: one traced for other
+    shapes, as a --chunk-size 4 program under a --chunk-size 2 sweep's key, or for other static settings) is
+    traced again and replaced, never called: it failed with a shape mismatch on every run until the cache was
+    deleted, or silently ran the other program."""
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
+
+    def key_of(identity, args):
+        leaves, treedef = jax.tree_util.tree_flatten(args)
+        return tmp_path / f"{compile_cache.program_key(identity, leaves, treedef)}.jaxexport"
+
+    counter = []
+    small = _tree_args()
+    big = ({**small[0], "a": jnp.arange(12.0).reshape(4, 3)}, small[1])
+    compile_cache.cached_program(_traced_twice_function(counter), big, {"chunk": 4}, tmp_path)
+    key_of({"chunk": 2}, small).write_bytes(key_of({"chunk": 4}, big).read_bytes())
+    got = compile_cache.cached_program(_traced_twice_function(counter), small, {"chunk": 2}, tmp_path)(*small)
+    np.testing.assert_allclose(np.asarray(got["vec"]), np.cos(np.arange(6.0).reshape(2, 3)) * 2.0, rtol=1e-6)
+    assert compile_cache._read_kept(key_of({"chunk": 2}, small))[0].in_avals[0].shape == (2, 3)  # replaced
+
+    def scaled(by):
+        return jax.jit(lambda tree, scale: {"sum": jnp.sum(tree["a"]) * by})
+
+    compile_cache.cached_program(scaled(2.0), small, {"by": 2}, tmp_path)  # same shapes, another setting
+    key_of({"by": 3}, small).write_bytes(key_of({"by": 2}, small).read_bytes())
+    got = compile_cache.cached_program(scaled(3.0), small, {"by": 3}, tmp_path)(*small)
+    assert float(got["sum"]) == 45.0
+
+
 KEY_PROGRAM = """
 import jax, numpy as np
 from asmc_jax.control import gains as gm

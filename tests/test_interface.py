@@ -90,6 +90,19 @@ def test_lag_step_response():
     assert interface.lag_coefficients(np.float64(0.0), dt, xp=np) == (0.0, 0.0)  # no lag: the command itself
 
 
+@pytest.mark.parametrize("tc", [0.5e-3, 0.1, interface.MAX_ACTUATOR_TIME_CONSTANT])
+def test_lag_mean_keeps_float32_precision_up_to_the_longest_lag(tc):
+    """gamma = (T/dt)(1 - exp(-dt/T)) of an MJX run (float32) equals its float64 value to float32's round-off
+    for every lag a profile may name: 1 - exp(-dt/T) loses the digits of dt/T << 1, which left the lag out of
+    MJX (gamma 1.19, then 0) while C MuJoCo (float64) kept it."""
+    dt = 0.5e-3 / 2
+    reference = (tc / dt) * (1.0 - math.exp(-dt / tc))  # float64: 1e-13 relative at dt/T = 2.5e-4
+    beta, gamma = interface.lag_coefficients(jnp.float32(tc), dt)
+    assert gamma.dtype == jnp.float32
+    np.testing.assert_allclose(float(gamma), reference, rtol=3e-7)
+    np.testing.assert_allclose(float(beta), math.exp(-dt / tc), rtol=3e-7)
+
+
 def test_delay_buffer():
     """A step in the command at sample 3 comes out exactly d samples later; d = 0 passes through."""
     for d, length in ((0, 0), (1, 1), (2, 3), (3, 3)):
@@ -125,6 +138,7 @@ def test_limit_and_ideal_identities():
 @pytest.mark.parametrize("field,value,match", [
     ("noise_std", -1e-5, "'noise_std' must be >= 0"), ("control_period", 0.0, "'control_period' must be > 0"),
     ("actuator_time_constant", -1e-3, "'actuator_time_constant' must be > 0"),
+    ("actuator_time_constant", 1e4, "'actuator_time_constant' must be > 0 and at most 1 s"),
     ("velocity_cutoff_hz", 0, "'velocity_cutoff_hz' must be > 0"), ("delay_steps", -1, "'delay_steps' must be >= 0"),
     ("delay_steps", 1.5, "'delay_steps' must be an integer"), ("encoder_counts", 1, "'encoder_counts' must be >= 2"),
     ("torque_limit", [1.0, 0.0, 1.0], "'torque_limit' must be > 0"), ("torque_limit", [1, 2], "'torque_limit' must be a number or a list of 3"),

@@ -1,11 +1,14 @@
 """The run folder (``asmc_jax.run_folder``): refuse or resume, a folder of another command or another run,
-checkpoints, stale temporaries and SIGTERM; and the same mismatch answered the same way by every command
+checkpoints, stale temporaries, Ctrl-C and SIGTERM; and the same mismatch answered the same way by every command
 that writes one (sweep, tune, tune-cmaes, accuracy, envelope). Nothing here is compiled."""
 
 import dataclasses
+import gc
 import json
 import os
 import signal
+import subprocess
+import sys
 import threading
 import time
 
@@ -20,6 +23,7 @@ from asmc_jax.errors import InputError
 from asmc_jax.experiments import accuracy as acc
 from asmc_jax.experiments import envelope as env
 from asmc_jax.experiments import sweep as mc
+from asmc_jax.model import robot
 from asmc_jax.scenario.scenarios import SamplingConfig
 from asmc_jax.sim.step import SimConfig
 from asmc_jax.tuning import cmaes
@@ -129,20 +133,80 @@ def test_stale_temporaries_are_removed_and_named(tmp_path):
 
 def test_sigterm_is_an_interrupt_inside_and_nothing_outside():
     before = signal.getsignal(signal.SIGTERM)
-    with pytest.raises(KeyboardInterrupt, match="signal"):
-        with rf.sigterm_as_interrupt():
+    with pytest.raises(KeyboardInterrupt, match="signal") as caught:
+        with rf.stop_on_signals():
             os.kill(os.getpid(), signal.SIGTERM)
             time.sleep(5)  # the handler raises as soon as the signal is taken
     assert signal.getsignal(signal.SIGTERM) is before
+    assert rf.exit_code(caught.value) == 143  # 128 + SIGTERM, as a shell reports a process it ended
     seen = []
 
     def other_thread():  # signal handlers belong to the main thread: left alone
-        with rf.sigterm_as_interrupt():
+        with rf.stop_on_signals():
             seen.append(signal.getsignal(signal.SIGTERM))
     t = threading.Thread(target=other_thread)
     t.start()
     t.join()
     assert seen == [before]
+
+
+
+def test_an_interrupt_that_python_swallows_is_raised_again():
+    """Ctrl-C taken inside a gc callback (JAX registers one) is swallowed there by Python ("Exception
+    ignored in ..."); inside stop_on_signals it is raised again at the next line of the run, so the run stops."""
+    ran = []
+
+    def callback(phase, info):
+        if phase == "start" and not ran:
+            ran.append(phase)
+            signal.raise_signal(signal.SIGINT)  # the handler runs here, inside the callback
+
+    with pytest.raises(KeyboardInterrupt) as caught:
+        with rf.stop_on_signals():
+            gc.callbacks.append(callback)
+            try:
+                gc.collect()
+                for _ in range(10_000):  # lines where it can be raised again
+                    pass
+            finally:
+                gc.callbacks.remove(callback)
+    assert ran and rf.exit_code(caught.value) == 130
+    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
+
+
+@pytest.mark.parametrize("second", [False, True])
+def test_a_process_that_keeps_running_after_a_signal_is_ended(tmp_path, second):
+    """With exit_after (the command line's use), a process still running that long after SIGTERM (here one
+    that swallows every interrupt, as a long XLA call keeps Python's handler from running) ends with 143 and
+    its last words; a second signal ends it at once."""
+    script = tmp_path / "stubborn.py"
+    script.write_text(
+        "import time\n"
+        "from asmc_jax.run_folder import stop_on_signals\n"
+        "with stop_on_signals(%s, lambda s: print('last words', s, flush=True)):\n"
+        "    ready = False\n"
+        "    while True:\n"
+        "        try:\n"
+        "            if not ready:\n"
+        "                ready = True\n"
+        "                print('ready', flush=True)\n"
+        "            time.sleep(10)\n"
+        "        except KeyboardInterrupt:\n"
+        "            pass\n" % (30.0 if second else 1.0))
+    proc = subprocess.Popen([sys.executable, str(script)], stdout=subprocess.PIPE, text=True)
+    try:
+        assert proc.stdout.readline() == "ready\n"
+        t0 = time.monotonic()
+        proc.send_signal(signal.SIGTERM)
+        if second:
+            time.sleep(0.5)
+            proc.send_signal(signal.SIGINT)
+        assert proc.wait(timeout=20) == 143
+        assert time.monotonic() - t0 < (5 if second else 10)
+        assert proc.stdout.read() == "last words 15\n"
+    finally:
+        if proc.poll() is None:
+            proc.kill()
 
 
 # ------------------------------------------------------------------ every client, the same answer
@@ -160,14 +224,14 @@ def _sweep(folder, seed):
 
 def _tune(folder, seed):
     cfg = dataclasses.replace(tn.load_config(data.config_path("smoke")), seed=seed)
-    run = tune.folder(folder, cfg)
+    run = tune.folder(folder, cfg, robot.load_model())
     return (lambda: run.write_checkpoint({"outcome": "interrupted"}),
             lambda resume: run.checkpointed("history.json", resume), folder / rf.CHECKPOINT)
 
 
 def _cmaes(folder, seed):
     cfg = dataclasses.replace(tn.load_config(data.config_path("smoke")), seed=seed)
-    run = cmaes.folder(folder, cfg, 60, None, 0.3)
+    run = cmaes.folder(folder, cfg, robot.load_model(), 60, None, 0.3)
     return (lambda: run.write_checkpoint({"outcome": "interrupted"}),
             lambda resume: run.checkpointed("cmaes.json", resume), folder / rf.CHECKPOINT)
 
@@ -178,20 +242,21 @@ def _accuracy(folder, seed):
 
     def write():
         spec = {"n": 3, "seed": seed, "sampling": dataclasses.asdict(sampling), "sim": dataclasses.asdict(base),
-                "gains": gains.to_json(), "profile": "ideal", "setting": "rk4:8:split", "precision": "float64"}
+                "gains": gains.to_json(), "model_sha256": robot.model_digest(robot.load_model()), "profile": "ideal", "setting": "rk4:8:split", "precision": "float64"}
         acc.write_npz_atomic(part, spec=np.array(json.dumps(spec)), compile_s=0.0, run_s=0.0)
 
-    def check(resume):  # refused before anything runs: no model is needed
-        acc.accuracy(folder, None, base, gains, n=3, seed=seed, sampling=sampling, profiles=("ideal",),
+    def check(resume):  # refused before anything runs
+        acc.accuracy(folder, robot.load_model(), base, gains, n=3, seed=seed, sampling=sampling, profiles=("ideal",),
                      resume=resume, log=lambda m: None)
 
     return write, check, part
 
 
 def _envelope(folder, seed):
+    model = robot.load_model()
     args = (3, seed, SamplingConfig(), SimConfig(horizon=0.1), ["asmc"], ["ideal"])
-    return (lambda: env.folder(folder, *args).write_record(),
-            lambda resume: env.envelope(folder, None, *args, resume=resume), folder / rf.RECORD)
+    return (lambda: env.folder(folder, model, *args).write_record(),
+            lambda resume: env.envelope(folder, model, *args, resume=resume), folder / rf.RECORD)
 
 
 @pytest.mark.parametrize("client", [_sweep, _tune, _cmaes, _accuracy, _envelope])

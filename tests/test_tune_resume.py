@@ -22,6 +22,7 @@ import pytest
 
 from asmc_jax import tuning as tn
 from asmc_jax.errors import InputError
+from asmc_jax.model import robot
 from asmc_jax.plots import tuning as tuning_plots
 from asmc_jax.run_folder import comparable
 from asmc_jax.tuning import cmaes
@@ -98,11 +99,11 @@ def fake(monkeypatch):
     return cfg, problem
 
 
-def test_interrupted_fake_run_leaves_a_usable_folder_and_resumes_bitwise(tmp_path, fake):
+def test_interrupted_fake_run_leaves_a_usable_folder_and_resumes_bitwise(mj_model, tmp_path, fake):
     from asmc_jax.control import gains as gm
 
     cfg, problem = fake
-    ref = tune.run(cfg, None, tmp_path / "ref", problem=problem(), **QUIET)
+    ref = tune.run(cfg, mj_model, tmp_path / "ref", problem=problem(), **QUIET)
     assert ref["outcome"] == "finished" and ref["best"]["iteration"] == 2 and ref["best"]["by"] == "val_loss"
     assert ref["final_gains"] == ref["history"][2]["gains"] != ref["last_gains"] == ref["history"][-1]["gains"]
     assert _read(tmp_path / "ref" / "gains.json") == ref["final_gains"]
@@ -110,7 +111,7 @@ def test_interrupted_fake_run_leaves_a_usable_folder_and_resumes_bitwise(tmp_pat
 
     out = tmp_path / "cut"
     with pytest.raises(KeyboardInterrupt):
-        tune.run(cfg, None, out, problem=problem(), on_iteration=_interrupt_after(1), **QUIET)
+        tune.run(cfg, mj_model, out, problem=problem(), on_iteration=_interrupt_after(1), **QUIET)
     rec = _read(out / "history.json")  # Ctrl-C after 2 iterations: history, gains, checkpoint
     assert rec["outcome"] == "interrupted" and rec["stopped_at_iteration"] == 2
     assert [h["iteration"] for h in rec["history"]] == [0, 1]
@@ -119,7 +120,7 @@ def test_interrupted_fake_run_leaves_a_usable_folder_and_resumes_bitwise(tmp_pat
     gm.load_gains(str(out / "last_gains.json"))
     assert (out / tune.CHECKPOINT).is_file()
     with pytest.raises(InputError, match="already holds a run"):
-        tune.run(cfg, None, out, problem=problem(), **QUIET)
+        tune.run(cfg, mj_model, out, problem=problem(), **QUIET)
 
     (out / ".history.json.killed.tmp").write_text("{")  # a write killed midway
     # stopped again (by SIGTERM this time), then resumed to the end
@@ -128,38 +129,38 @@ def test_interrupted_fake_run_leaves_a_usable_folder_and_resumes_bitwise(tmp_pat
             os.kill(os.getpid(), signal.SIGTERM)
     before = signal.getsignal(signal.SIGTERM)
     with pytest.raises(KeyboardInterrupt):
-        tune.run(cfg, None, out, problem=problem(), resume=True, on_iteration=term, **QUIET)
+        tune.run(cfg, mj_model, out, problem=problem(), resume=True, on_iteration=term, **QUIET)
     assert _read(out / "history.json")["stopped_at_iteration"] == 5
     assert not list(out.glob(".*.tmp"))
     assert signal.getsignal(signal.SIGTERM) is before  # the run's handler is gone again
-    done = tune.run(cfg, None, out, problem=problem(), resume=True, **QUIET)
+    done = tune.run(cfg, mj_model, out, problem=problem(), resume=True, **QUIET)
     assert _strip(done) == _strip(ref) and done["resumed_at_iterations"] == [2, 5]
     elapsed = [h["elapsed_s"] for h in done["history"]]  # the wall-time clock continues across both resumes
     assert len(elapsed) == len(ref["history"]) and all(0 < a <= b for a, b in zip(elapsed, elapsed[1:]))
     assert _read(out / "history.json") == comparable(done)
     # a complete run resumes to itself
-    assert tune.run(cfg, None, out, problem=problem(), resume=True, **QUIET) == _read(out / "history.json")
+    assert tune.run(cfg, mj_model, out, problem=problem(), resume=True, **QUIET) == _read(out / "history.json")
 
 
-def test_periodic_checkpoints_and_time_budget_resume(tmp_path, fake):
+def test_periodic_checkpoints_and_time_budget_resume(mj_model, tmp_path, fake):
     cfg, problem = fake
-    ref = tune.run(cfg, None, tmp_path / "ref", problem=problem(), **QUIET)
+    ref = tune.run(cfg, mj_model, tmp_path / "ref", problem=problem(), **QUIET)
     seen = []
 
     def look(i):  # after iteration i: the state saved at i + 1 = 3 (every 3 iterations)
         if (tmp_path / "a" / tune.CHECKPOINT).exists():
             seen.append((i, _read(tmp_path / "a" / "history.json")["outcome"],
                          len(_read(tmp_path / "a" / "history.json")["history"])))
-    tune.run(cfg, None, tmp_path / "a", problem=problem(), checkpoint_every=3, on_iteration=look, **QUIET)
+    tune.run(cfg, mj_model, tmp_path / "a", problem=problem(), checkpoint_every=3, on_iteration=look, **QUIET)
     assert seen[0] == (2, "in progress", 3)
 
-    budget = tune.run(cfg, None, tmp_path / "b", problem=problem(), max_seconds=0.0, **QUIET)
+    budget = tune.run(cfg, mj_model, tmp_path / "b", problem=problem(), max_seconds=0.0, **QUIET)
     assert budget["outcome"] == "time budget" and budget["history"][-1]["grad_norm"] is None
-    done = tune.run(cfg, None, tmp_path / "b", problem=problem(), resume=True, **QUIET)
+    done = tune.run(cfg, mj_model, tmp_path / "b", problem=problem(), resume=True, **QUIET)
     assert _strip(done) == _strip(ref)
 
 
-def test_nonfinite_first_loss_with_figures(tmp_path, monkeypatch):
+def test_nonfinite_first_loss_with_figures(mj_model, tmp_path, monkeypatch):
     """A NaN loss at iteration 0: outcome non-finite, the initial gains, the files and the figure, no crash."""
     monkeypatch.setattr(tune, "train_step", lambda theta, opt_state, *a: (
         theta, opt_state, jnp.asarray(jnp.nan), jnp.asarray(1.0), {"bad": np.zeros(2, bool)}))
@@ -167,7 +168,7 @@ def test_nonfinite_first_loss_with_figures(tmp_path, monkeypatch):
     cfg = _config()
     prob = tune.Problem(cfg, tn.LossSpec.from_config(cfg), jnp.float32, None, None,
                         tn.theta_from_gains(cfg.initial_gains), cfg.space(), np.ones(3), [], [])
-    rec = tune.run(cfg, None, tmp_path, log=lambda m: None, problem=prob)
+    rec = tune.run(cfg, mj_model, tmp_path, log=lambda m: None, problem=prob)
     tuning_plots.loss_figure(rec, tmp_path / "loss.png")  # what asmc tune draws from the record
     assert rec["outcome"] == "non-finite" and rec["best"] is None
     assert _read(tmp_path / "gains.json") == _read(tmp_path / "last_gains.json")
@@ -205,7 +206,8 @@ def test_cli_refuses_folders_before_compiling(tmp_path, capsys):
         (["tune", "--config", "smoke", "--out", str(tmp_path / "t"), "--checkpoint-every", "0"], "checkpoint_every"),
     ]
     saved = tmp_path / "saved"
-    tune.folder(saved, dataclasses.replace(smoke, seed=9)).write_checkpoint(
+    model = robot.load_model()
+    tune.folder(saved, dataclasses.replace(smoke, seed=9), model).write_checkpoint(
         {"outcome": "interrupted", "next_iteration": 1, "history": []})
     cases.append((["tune", "--config", "smoke", "--out", str(saved), "--resume"], "differs in seed"))
     cases.append((["tune", "--config", "smoke", "--out", str(saved), "--resume", "--seed", "9", "--iterations", "3"],
@@ -213,7 +215,7 @@ def test_cli_refuses_folders_before_compiling(tmp_path, capsys):
     cases.append((["tune-cmaes", "--config", "smoke", "--out", str(saved), "--resume", "--seed", "9"],
                   "checkpoint.npz belongs to a run of asmc tune, not tune-cmaes"))
     cmaes_dir = tmp_path / "cma"
-    cmaes.folder(cmaes_dir, smoke, 60, None, 0.3).write_checkpoint(
+    cmaes.folder(cmaes_dir, smoke, model, 60, None, 0.3).write_checkpoint(
         {"outcome": "interrupted", "next_generation": 1, "generations": [], "best": None})
     cases.append((["tune-cmaes", "--config", "smoke", "--out", str(cmaes_dir)], "already holds a run (checkpoint.npz)"))
     cases.append((["tune-cmaes", "--config", "smoke", "--out", str(cmaes_dir), "--resume", "--popsize", "6"],

@@ -204,7 +204,7 @@ def test_gain_space_round_trip_and_pinned():
     assert np.allclose(np.exp(clipped[0]), 200) and np.allclose(np.exp(clipped[1]), 10)
 
 
-def test_nonfinite_loss_stops_with_the_last_good_gains(tmp_path, monkeypatch):
+def test_nonfinite_loss_stops_with_the_last_good_gains(mj_model, tmp_path, monkeypatch):
     """A fake train step whose loss turns NaN at iteration 3: stop there, keep iteration 2's gains."""
     from asmc_jax.tuning import gradient as tune
 
@@ -222,14 +222,14 @@ def test_nonfinite_loss_stops_with_the_last_good_gains(tmp_path, monkeypatch):
     monkeypatch.setattr(tune, "train_step", fake_step)
     monkeypatch.setattr(tune, "eval_fn", lambda theta, data, spec: {"loss": jnp.asarray(1.0), "bad": np.zeros(2, bool)})
     prob = tune.Problem(cfg, tn.LossSpec.from_config(cfg), jnp.float32, None, None, theta0, space, np.ones(3), [], [])
-    rec = tune.run(cfg, None, tmp_path, log=lambda m: None, problem=prob)
+    rec = tune.run(cfg, mj_model, tmp_path, log=lambda m: None, problem=prob)
     assert rec["outcome"] == "non-finite" and rec["stopped_at_iteration"] == 3
     saved = json.loads((tmp_path / "gains.json").read_text())
     np.testing.assert_allclose(np.log(saved["b"]), theta0[0] + 0.02, rtol=1e-6)  # iteration 2's gains
     assert json.loads((tmp_path / "history.json").read_text())["history"][-1]["loss"] is None
 
 
-def test_nonfinite_loss_at_iteration_0_keeps_the_initial_gains(tmp_path, monkeypatch):
+def test_nonfinite_loss_at_iteration_0_keeps_the_initial_gains(mj_model, tmp_path, monkeypatch):
     """A fake train step whose first loss is NaN: outcome "non-finite" at iteration 0, the initial gains
     written, and a final log line without losses (there is no finite one)."""
     from asmc_jax.tuning import gradient as tune
@@ -247,7 +247,7 @@ def test_nonfinite_loss_at_iteration_0_keeps_the_initial_gains(tmp_path, monkeyp
     monkeypatch.setattr(tune, "eval_fn", lambda theta, data, spec: {"loss": jnp.asarray(1.0), "bad": np.zeros(2, bool)})
     prob = tune.Problem(cfg, tn.LossSpec.from_config(cfg), jnp.float32, None, None, theta0, space, np.ones(3), [], [])
     lines = []
-    rec = tune.run(cfg, None, tmp_path, log=lines.append, problem=prob)
+    rec = tune.run(cfg, mj_model, tmp_path, log=lines.append, problem=prob)
     assert calls == [0]
     assert rec["outcome"] == "non-finite" and rec["stopped_at_iteration"] == 0
     saved = json.loads((tmp_path / "gains.json").read_text())

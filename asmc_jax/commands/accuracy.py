@@ -52,7 +52,7 @@ def main(args) -> int:
     a.check_min(COMMAND, args, ("n",))
     SimConfig.check_steps(args.horizon, args.control_period)
     base = SimConfig(horizon=args.horizon, control_period=args.control_period)
-    sampling = a.sampling_from_args(args)
+    sampling = a.sampling_from_args(args, base.horizon)
     gains = a.gains_from_args(args)
     for s in [args.reference] + args.settings:
         accuracy.Setting.parse(s)

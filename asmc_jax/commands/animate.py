@@ -13,7 +13,8 @@ Animates a saved run (<name>_<engine>.npz of asmc reproduce or asmc validate
 trace, a clock with the trajectory's phase and the fault's onset, and e_p(t)
 with a cursor. --out FILE.gif (Pillow) or FILE.mp4 (needs ffmpeg). --fps
 frames per second of the clip, --speed simulated seconds per clip second;
-the frame count is about horizon * fps / speed. --renderer mujoco uses
+the frame count is about horizon * fps / speed, at most 20,000 (a GIF's frames
+are held in memory: at most 1e9 pixels in all). --renderer mujoco uses
 MuJoCo's renderer where an OpenGL context exists (MUJOCO_GL=egl or osmesa),
 else falls back to the matplotlib drawing with a log line."""
 EXAMPLE = "asmc animate runs/reproduce/case3_mjx.npz --out case3.gif"
@@ -26,7 +27,8 @@ def add_arguments(parser) -> None:
     parser.add_argument("--fps", type=float, default=20.0, help="frames per second of the clip")
     parser.add_argument("--speed", type=float, default=1.0, metavar="X",
                         help="simulated seconds per second of the clip (2: twice as fast, half the frames)")
-    parser.add_argument("--dpi", type=int, default=80, help="resolution: the frame is 9.6 x 4.6 inches at this dpi")
+    parser.add_argument("--dpi", type=int, default=80,
+                        help="resolution: the frame is 9.6 x 4.6 inches at this dpi, in [20, 600]")
     parser.add_argument("--renderer", choices=("matplotlib", "mujoco"), default="matplotlib",
                         help="who draws the arm: matplotlib (any CPU) or MuJoCo's renderer (needs an OpenGL context: "
                              "MUJOCO_GL=egl or osmesa; falls back to matplotlib without one)")

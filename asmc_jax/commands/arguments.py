@@ -17,7 +17,7 @@ import os
 import sys
 from pathlib import Path
 
-from asmc_jax import data, tuning
+from asmc_jax import data, run_folder, tuning
 from asmc_jax.control import gains as gm
 from asmc_jax.errors import InputError
 from asmc_jax.scenario import interface, scenarios
@@ -65,13 +65,16 @@ def add_out(p: argparse.ArgumentParser, command: str, contents: str = "") -> Non
     """``--out``: the output folder, ``runs/<command>`` unless given."""
     p.add_argument("--out", default=f"runs/{command}", metavar="DIR",
                    help="output folder" + (f": {contents}" if contents else ""))
-    p.set_defaults(out_kind="folder")
+    p.set_defaults(out_kind="folder", out_results=True)
 
 
 def check_out(args, command: str) -> None:
     """``--out`` can be written, checked before anything runs (``asmc_jax.cli.main``): a folder (``add_out``)
-    must not be a file, a file (``out_kind`` "file") must not be a folder, and the nearest existing folder
-    above it must be a writable folder. Nothing is created here, so a later bad input leaves no folder."""
+    must not be a file, a file (``out_kind`` "file") must not be a folder or a symbolic link (the atomic write
+    would replace the link, not write through it), no part of it may be a symbolic link to nothing (creating
+    it fails only at the end), and the nearest existing folder above it must be a writable folder. A results
+    folder (``add_out``) must not hold another command's results (``run_folder.refuse_foreign``). Nothing is
+    created here, so a later bad input leaves no folder."""
     kind, out = getattr(args, "out_kind", None), getattr(args, "out", None)
     if kind is None or out is None:
         return
@@ -80,13 +83,23 @@ def check_out(args, command: str) -> None:
         raise InputError(f"{command} --out: {out!r} is a file; give a folder")
     if kind == "file" and path.is_dir():
         raise InputError(f"{command} --out: {out!r} is a folder; give a file name")
-    probe = (path if kind == "folder" else path.parent).absolute()
+    if kind == "file" and path.is_symlink():
+        raise InputError(f"{command} --out: {out!r} is a symbolic link (to {os.readlink(path)!r}); give the file "
+                         "itself, or a new name")
+    probe = path.absolute()
     while not probe.exists():
+        if probe.is_symlink():  # a link to nothing: mkdir would fail with "File exists" after the whole run
+            raise InputError(f"{command} --out: cannot create {out!r}: {str(probe)!r} is a symbolic link to "
+                             f"{os.readlink(probe)!r}, which does not exist")
+        probe = probe.parent
+    if kind == "file" and probe == path.absolute():
         probe = probe.parent
     if not probe.is_dir():
         raise InputError(f"{command} --out: cannot create {out!r}: {str(probe)!r} is a file, not a folder")
     if not os.access(probe, os.W_OK | os.X_OK):
         raise InputError(f"{command} --out: cannot create {out!r}: {str(probe)!r} is not writable")
+    if getattr(args, "out_results", False):
+        run_folder.refuse_foreign(path, command)
 
 
 def seed_value(text: str) -> int:
@@ -204,17 +217,22 @@ def resolve_sim(args, sim, cases):
     if out is not sim and given(args, "--control-period"):
         raise InputError(f"--control-period {sim.control_period:g} s conflicts with the scenarios' field "
                          f"'control_period' {out.control_period:g} s; give one of them")
+    scenarios.check_fault_times(out.horizon, cases)
     return out
 
 
-def sampling_from_args(args):
+def sampling_from_args(args, horizon: float | None = None):
     """The ``SamplingConfig`` of the sampling flags, with ``--seed`` (where the command has one) checked:
-    the seed they are drawn from."""
+    the seed they are drawn from; with the runs' ``horizon``, a ``--fault-time-range`` that reaches it is
+    refused (``scenarios.check_fault_times``)."""
     if getattr(args, "seed", None) is not None:
         scenarios.check_seed(args.seed, "--seed")
-    return scenarios.SamplingConfig(lam_lo=args.lam_lo, scale_range=tuple(args.scale_range),
-                                    friction_range=tuple(args.friction_range),
-                                    fault_time_range=tuple(args.fault_time_range))
+    out = scenarios.SamplingConfig(lam_lo=args.lam_lo, scale_range=tuple(args.scale_range),
+                                   friction_range=tuple(args.friction_range),
+                                   fault_time_range=tuple(args.fault_time_range))
+    if horizon is not None:
+        scenarios.check_fault_times(horizon, fault_time_range=out.fault_time_range, where="--fault-time-range")
+    return out
 
 
 def gains_from_args(args):

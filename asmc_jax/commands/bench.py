@@ -18,7 +18,8 @@ ceiling) and the gradient of a tracking loss through the MJX rollout. Writes
 bench.json. The rollout length is --steps control steps (there is no
 --horizon). --profiles ideal realistic measures the MJX closed loop ideal at
 every batch size, then realistic at the best, in the same process, with
-realistic_cost."""
+realistic_cost. --tuning measures a tuning iteration instead; the flags of one
+mode are refused in the other."""
 EXAMPLE = ("asmc bench --batch 1024 4096 --steps 1000 --profiles ideal realistic\n"
            "  asmc bench --tuning --config realistic --gradient forward reverse --tune-batch 256 1024")
 
@@ -52,7 +53,20 @@ def add_arguments(parser) -> None:
                    help="horizon of each scenario, s; without it the config's")
 
 
+#: The flags of each mode: typed in the other, they would be silently ignored.
+CLOSED_LOOP_FLAGS = ("--batch", "--steps", "--profiles", "--grad-batch", "--c-batch", "--mjx-only", "--control-period",
+                     "--substeps", "--integrator", "--friction-integration")
+TUNING_FLAGS = ("--config", "--gradient", "--tune-batch", "--tune-horizon")
+
+
 def main(args) -> int:
+    if args.tuning:
+        a.refuse_with(args, COMMAND, CLOSED_LOOP_FLAGS, "--tuning",
+                      "a tuning iteration takes its batch, horizon and physics from --config, --tune-batch and "
+                      "--tune-horizon")
+    else:
+        a.refuse_with(args, COMMAND, TUNING_FLAGS, "the closed-loop benchmark (no --tuning)",
+                      "only --tuning measures a tuning iteration")
     a.check_min(COMMAND, args, ("batch", "steps", "grad_batch", "c_batch"))
     if args.tuning:
         a.check_min(COMMAND, args, ("tune_batch",))

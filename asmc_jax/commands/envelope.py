@@ -49,7 +49,7 @@ def main(args) -> int:
     model = robot.load_model(args.model)
     out = Path(args.out)
     before = a.file_identity(out / "summary.json")
-    envelope.envelope(out, model, args.n, args.seed, a.sampling_from_args(args), sim, names, profiles,
+    envelope.envelope(out, model, args.n, args.seed, a.sampling_from_args(args, sim.horizon), sim, names, profiles,
                       chunk_size=args.chunk_size, precision=args.precision, resume=args.resume,
                       log=a.log)
     if a.file_identity(out / "summary.json") == before:  # a complete run, returned as it is

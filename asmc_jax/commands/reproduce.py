@@ -56,5 +56,5 @@ def main(args) -> int:
 
 def log_written(out: Path, content: dict, figures: bool) -> None:
     """The last line of a reproduction: what it wrote into ``out`` (``content``: its metrics.json)."""
-    n_series = len(content["scenarios"]) * len({r["engine"] for r in content["runs"]})
+    n_series = len(content["runs"]) + len(content.get("realistic", {}).get("runs", []))  # one file per run
     a.log(f"wrote {out}/metrics.json, report.md, {n_series} time series" + (", figures/" if figures else ""))

@@ -37,8 +37,8 @@ def add_arguments(parser) -> None:
     a.add_profile(parser, "sampled or file scenario")
     a.add_controller(parser)
     parser.add_argument("--chunk-size", type=int, default=None, metavar="K",
-                        help="scenarios per compiled chunk; without it fitted to the devices (or, with --resume, "
-                             "the interrupted sweep's)")
+                        help="scenarios per compiled chunk (one larger than the sweep is cut to it); without it "
+                             "fitted to the devices (or, with --resume, the interrupted sweep's)")
     parser.add_argument("--resume", action="store_true", help="continue an interrupted sweep in --out")
     a.add_precision(parser, "float32")
     parser.add_argument("--format", choices=sweep.FORMATS, default="parquet",
@@ -67,7 +67,7 @@ def main(args) -> int:
         n = args.n
         if n < 1:
             raise InputError(f"sweep.n: must be an integer >= 1, got {n}")
-        sampling, file_hash = dataclasses.asdict(a.sampling_from_args(args)), None
+        sampling, file_hash = dataclasses.asdict(a.sampling_from_args(args, sim.horizon)), None
     chunk = args.chunk_size
     if chunk is None and args.resume:
         chunk = sweep.resumed_chunk_size(Path(args.out))
@@ -76,9 +76,13 @@ def main(args) -> int:
     n_dev = len(jax.devices())
     if chunk < 1 or chunk % n_dev:
         raise InputError(f"sweep.chunk_size: must be a positive multiple of the device count ({n_dev}), got {chunk}")
+    whole = -(-n // n_dev) * n_dev  # every scenario in one chunk: a larger one would only be padding
+    if chunk > whole:
+        a.log(f"sweep: --chunk-size {chunk} is more than the sweep's {n} scenarios; chunks of {whole}")
+        chunk = whole
     spec = sweep.SweepSpec(n=n, seed=args.seed, sampling=sampling, scenario_file_sha256=file_hash,
                            gains=gains.to_json(), sim=sim.to_json(), chunk_size=int(chunk), precision=args.precision,
-                           model_sha256=sweep.file_sha256(model_path), format=args.format,
+                           model_sha256=robot.model_digest(model), format=args.format,
                            profile=args.profile or "ideal")
     out = Path(args.out)
     before = a.file_identity(out / "summary.json")

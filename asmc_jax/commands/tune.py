@@ -57,9 +57,9 @@ def main(args) -> int:
     if args.max_minutes is not None and not args.max_minutes > 0:
         raise InputError(f"tune.max_minutes: must be > 0, got {args.max_minutes}")
     a.check_min(COMMAND, args, ["checkpoint_every"])
-    if not args.estimate_memory:  # a folder that cannot take this run fails now, before compiling
-        gradient.folder(Path(args.out), cfg).checkpointed("history.json", args.resume)
     model = robot.load_model(args.model)
+    if not args.estimate_memory:  # a folder that cannot take this run fails now, before compiling
+        gradient.folder(Path(args.out), cfg, model).checkpointed("history.json", args.resume)
     if args.estimate_memory:
         print(json.dumps(gradient.memory_estimate(cfg, model)))
         return 0

@@ -2,11 +2,9 @@
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 from asmc_jax.commands import arguments as a
-from asmc_jax.errors import InputError
 from asmc_jax.model import robot
 from asmc_jax.io import write_text_atomic
 from asmc_jax.tuning import cmaes, gradient, summary
@@ -46,19 +44,14 @@ def add_arguments(parser) -> None:
 
 def main(args) -> int:
     cfg = a.tune_config(args, COMMAND)
-    if args.generations < 1:
-        raise InputError(f"tune-cmaes.generations: must be an integer >= 1, got {args.generations}")
-    if args.popsize is not None and args.popsize < 2:
-        raise InputError(f"tune-cmaes.popsize: must be an integer >= 2, got {args.popsize}")
-    if not args.sigma0 > 0:
-        raise InputError(f"tune-cmaes.sigma0: must be > 0, got {args.sigma0}")
-    if args.compare and not (Path(args.compare) / "history.json").is_file():
-        raise InputError(f"tune-cmaes: --compare {args.compare}: no history.json there (an asmc tune output folder)")
+    cmaes.check_settings(args.generations, args.popsize, args.sigma0)
+    # a comparison that cannot be made fails now, not after the run
+    grad = None if args.compare is None else gradient.read_history(args.compare, "tune-cmaes: --compare")
     a.check_min(COMMAND, args, ["checkpoint_every"])
     # a folder that cannot take this run fails now, before compiling
-    cmaes.folder(Path(args.out), cfg, args.generations, args.popsize, args.sigma0).checkpointed("cmaes.json",
-                                                                                                 args.resume)
     model = robot.load_model(args.model)
+    cmaes.folder(Path(args.out), cfg, model, args.generations, args.popsize, args.sigma0).checkpointed("cmaes.json",
+                                                                                                        args.resume)
     out, compare = Path(args.out), Path(args.compare) if args.compare else None
     before = a.file_identity(out / "cmaes.json")
     record = cmaes.run(cfg, model, out, args.generations, args.popsize, args.sigma0, compare=compare, log=a.log,
@@ -67,7 +60,6 @@ def main(args) -> int:
         return 0
     from asmc_jax.plots import tuning as tuning_plots  # deferred: matplotlib loads in ~1 s, only when a figure is drawn
 
-    grad = None if compare is None else json.loads((compare / "history.json").read_text())
     tuning_plots.curve_figure([record] + ([] if grad is None else [grad]), out / "loss_vs_rollouts.png")
     lines, report = summary.cmaes_summary(record)
     write_text_atomic(out / "report.md", report)

@@ -33,7 +33,11 @@ def run_engine(engine: str, mj_model, scenarios: list[Scenario], gains: Gains, s
     start = time.perf_counter()
     if engine == "mjx":
         dtype = mjx.DTYPES[precision]
-        batch = plants.plant_batch(mj_model, scenarios, np.dtype(precision))
+        # float64 here: the driver casts to the run's precision; each value must fit it (checked before the
+        # rollout is traced, as the driver checks every batch)
+        batch = plants.plant_batch(mj_model, scenarios, np.float64)
+        mjx.check_representable(batch, np.dtype(precision), "plants")
+        mjx.check_representable(gains, np.dtype(precision), "gains")
         log(f"mjx ({precision}): {n} runs x {sim.horizon:g} s, one vmapped rollout; compiling...")
         with jax.enable_x64(precision == "float64"), progress(sim.n_steps, "mjx", "step", leave=False) as bar:
             result, series = mjx.simulate(mj_model, batch, gains, sim, record=record, progress=bar.update,

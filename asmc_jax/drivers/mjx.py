@@ -27,7 +27,6 @@ must feed the same chunk (the sweeps do, as chunks are drawn from the seed).
 from __future__ import annotations
 
 import dataclasses
-import hashlib
 import math
 import os
 import sys
@@ -42,7 +41,8 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec
 from asmc_jax import compile_cache
 from asmc_jax.control.gains import Gains
 from asmc_jax.control.trajectory import TrajectoryConfig
-from asmc_jax.model.robot import NOMINAL, RobotParams
+from asmc_jax.errors import InputError
+from asmc_jax.model.robot import NOMINAL, RobotParams, model_digest
 from asmc_jax.scenario import interface as itf
 from asmc_jax.scenario import plants
 from asmc_jax.sim import metrics
@@ -124,7 +124,7 @@ class MJXDriver:
         self.devices = list(devices or jax.devices())
         self.sim, self.dtype, self.delay_buffer = sim, dtype, int(delay_buffer)
         self.programs = compile_cache.programs_dir() if programs == "auto" else programs
-        self.identity = {"model": _model_digest(mj_model), "sim": sim.to_json(), "dtype": jnp.dtype(dtype).name,
+        self.identity = {"model": model_digest(mj_model), "sim": sim.to_json(), "dtype": jnp.dtype(dtype).name,
                          "devices": [f"{d.platform}:{d.device_kind}" for d in self.devices]}
         self.mesh = Mesh(np.array(self.devices), ("batch",))
         self.replicated = NamedSharding(self.mesh, PartitionSpec())
@@ -158,6 +158,7 @@ class MJXDriver:
         if not 0 < n <= size:
             raise ValueError(f"a batch holds 1 to {size} plants, got {n}")
         np_dtype = jnp.dtype(self.dtype)
+        check_representable(plant_batch, np_dtype, "plants")
         pad = size - n
 
         def prep(x):
@@ -181,7 +182,8 @@ class MJXDriver:
         return self._carry0[key]
 
     def gains(self, gains: Gains) -> Gains:
-        """The gains in the driver's dtype, replicated."""
+        """The gains in the driver's dtype, replicated (``check_representable`` first)."""
+        check_representable(gains, jnp.dtype(self.dtype), "gains")
         return self.replicate(jax.tree_util.tree_map(lambda x: jnp.asarray(x, self.dtype), gains))
 
     # ------------------------------------------------------------------------------- the compiled rollout
@@ -306,14 +308,31 @@ def simulate(mj_model: mujoco.MjModel, plant_batch: plants.PlantParams, gains: G
     return MJXDriver(mj_model, sim, traj, nominal, dtype).run(plant_batch, gains, record=record, chunk_seconds=chunk_seconds, progress=progress)
 
 
+def check_representable(tree, dtype, where: str) -> None:
+    """A one-line error where a finite nonzero value of ``tree`` (host arrays, e.g. gains or plants) cannot be
+    held in ``dtype``: it would become 0 or inf (h = 1e-300 passes "finite and > 0" and is 0 in float32,
+    so every MJX run divides by it) or a subnormal (flushed to 0 by XLA on CPU). Integer leaves (keys) and
+    inf or 0 themselves (a limit off, a stage off) pass."""
+    dtype = np.dtype(dtype)
+    if not np.issubdtype(dtype, np.floating):
+        return
+    info = np.finfo(dtype)
+    for path, leaf in jax.tree_util.tree_flatten_with_path(tree)[0]:
+        x = np.asarray(leaf)
+        if not np.issubdtype(x.dtype, np.floating) or np.finfo(x.dtype).bits <= info.bits:
+            continue
+        x = x.astype(np.float64)
+        size = np.abs(x)
+        bad = np.isfinite(x) & (x != 0) & ((size < info.tiny) | (size > info.max))
+        if bad.any():
+            value = float(x[bad][0])
+            field = jax.tree_util.keystr(path).lstrip(".")
+            raise InputError(f"{where}.{field}: {value:g} cannot be held in {dtype.name} (its numbers lie within "
+                             f"{float(info.tiny):.3g} to {float(info.max):.3g} in magnitude; 0 where a field may be "
+                             "off); give another value or --precision float64")
+
+
 # ------------------------------------------------------------------------------------ memory and sizes
-
-
-def _model_digest(mj_model: mujoco.MjModel) -> str:
-    """SHA-256 of the model's binary form: everything a traced rollout takes from it as constants."""
-    buf = np.zeros(mujoco.mj_sizeModel(mj_model), np.uint8)
-    mujoco.mj_saveModel(mj_model, None, buf)
-    return hashlib.sha256(buf.tobytes()).hexdigest()
 
 
 def carry_bytes_per_scenario(mj_model: mujoco.MjModel, sim: SimConfig, dtype=jnp.float32) -> int:

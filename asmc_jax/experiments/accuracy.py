@@ -36,6 +36,7 @@ import numpy as np
 from asmc_jax.drivers.mjx import MJXDriver
 from asmc_jax.errors import InputError
 from asmc_jax.io import git_commit, write_json_atomic, write_npz_atomic, write_text_atomic
+from asmc_jax.model.robot import model_digest
 from asmc_jax.run_folder import Record, Run
 from asmc_jax.scenario import plants
 from asmc_jax.scenario.interface import PROFILES
@@ -239,7 +240,7 @@ def accuracy(out_dir: Path, mj_model, base: SimConfig, gains, n: int = 256, seed
     ref_setting = Setting.parse(reference)
     cands = [Setting.parse(s) for s in settings]
     spec_base = {"n": n, "seed": seed, "sampling": dataclasses.asdict(sampling), "sim": dataclasses.asdict(base),
-                 "gains": gains.to_json()}
+                 "gains": gains.to_json(), "model_sha256": model_digest(mj_model)}
     spec_base = json.loads(json.dumps(spec_base))
     runs, arrays = {}, {}
     plan = [(p, ref_setting, reference_precision) for p in profiles] + [(p, s, precision) for p in profiles for s in cands]

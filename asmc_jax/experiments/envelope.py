@@ -27,6 +27,7 @@ import numpy as np
 from asmc_jax.control import gains as gm
 from asmc_jax.drivers.mjx import DTYPES, MJXDriver, auto_chunk_size
 from asmc_jax.io import write_json_atomic, write_npz_atomic, write_text_atomic
+from asmc_jax.model.robot import model_digest
 from asmc_jax.progress import progress
 from asmc_jax.run_folder import RECORD, Record, Run
 from asmc_jax.scenario import plants
@@ -52,11 +53,12 @@ def binned_envelope(lam_min, ep, diverged, lo: float, n_bins: int = N_BINS) -> d
     return {"edges": edges.tolist(), "p50": p50, "p90": p90, "count": count}
 
 
-def folder(out_dir, n: int, seed: int, sampling, sim, controllers, profiles, chunk_size=None,
+def folder(out_dir, mj_model, n: int, seed: int, sampling, sim, controllers, profiles, chunk_size=None,
            precision: str = "float32") -> Run:
-    """The run folder of an envelope: what its results depend on (the model aside: it is given as an object)."""
+    """The run folder of an envelope: what its results depend on, the robot (its content hash) included."""
     return Run(out_dir, "envelope", {
-        "n": n, "seed": seed, "sampling": dataclasses.asdict(sampling), "sim": sim.to_json(),
+        "model_sha256": model_digest(mj_model), "n": n, "seed": seed, "sampling": dataclasses.asdict(sampling),
+        "sim": sim.to_json(),
         "controllers": list(controllers), "profiles": list(profiles), "chunk_size": chunk_size, "precision": precision,
         "gains": {name: gm.default_gains(name).to_json() for name in controllers},
         "results_version": mt.RESULTS_VERSION})
@@ -68,7 +70,7 @@ def envelope(out_dir: Path, mj_model, n: int, seed: int, sampling, sim, controll
     into ``out_dir``; return the summary. ``resume``: a complete run of the same fingerprint
     (``folder``) in ``out_dir`` is returned as it is (an incomplete one is run again)."""
     out_dir = Path(out_dir)
-    run_folder = folder(out_dir, n, seed, sampling, sim, controllers, profiles, chunk_size, precision)
+    run_folder = folder(out_dir, mj_model, n, seed, sampling, sim, controllers, profiles, chunk_size, precision)
     record = run_folder.read_record()  # written first; the results only show that a run is there
     results = [out_dir / name for name in ("summary.json", "results.npz") if (out_dir / name).exists()]
     if run_folder.check([Record(p, marker=True) for p in results], resume, unheld=[record] if record else []):
@@ -85,7 +87,7 @@ def envelope(out_dir: Path, mj_model, n: int, seed: int, sampling, sim, controll
     dtype = DTYPES[precision]
     k = chunk_size or auto_chunk_size(total, mj_model, sim, dtype=dtype)
     n_dev = len(jax.devices())
-    k = int(np.ceil(k / n_dev) * n_dev)
+    k = int(np.ceil(min(k, total) / n_dev) * n_dev)  # a chunk beyond the runs would only be padding
     delay = max(PROFILES[p]["delay_steps"] for p in profiles)
     lam = np.array([s.lam for s in runs])
     cols = {key: [] for key in ("controller", "profile", "index")}

@@ -25,13 +25,16 @@ from pathlib import Path
 import jax
 import numpy as np
 
-from asmc_jax.control.gains import Gains
+from asmc_jax.control.gains import Gains, paper_gains
 from asmc_jax.drivers import mjx
+from asmc_jax.errors import InputError
 from asmc_jax.experiments import validate as va
 from asmc_jax.io import write_json_atomic, write_text_atomic
+from asmc_jax.run_folder import refuse_foreign
 from asmc_jax.scenario import interface, plants
-from asmc_jax.scenario.scenarios import Scenario
+from asmc_jax.scenario.scenarios import Scenario, paper_cases
 from asmc_jax.sim import metrics as mt
+from asmc_jax.sim import series as sr
 from asmc_jax.sim.step import SimConfig
 
 #: The paper's reported numbers (Section 5.1, 5.3). None: not reported.
@@ -42,6 +45,8 @@ PAPER = {
 }
 #: Reproduction target: each reproduced number at most this multiple of the paper's.
 TARGET_RATIO = 3.0
+NOT_PAPER = ("Only the paper's cases as it ran them are compared (their plant and fault, the paper's gains, a 1 ms "
+             "control period and a 10 s horizon).")
 
 #: The ablation of the realistic profile: each imperfection alone (name, the overrides on the ideal profile).
 _R = interface.PROFILES["realistic"]
@@ -54,6 +59,19 @@ ABLATION = (
     ("lag", dict(actuator_time_constant=_R["actuator_time_constant"])),
 )
 ABLATION_METRICS = ("ep_max_after_1s", "iae_p", "tau_tv")
+
+
+def paper_runs(scenarios: list[Scenario], gains: Gains, sim: SimConfig) -> list[str]:
+    """The names of ``scenarios`` that are the paper's cases as the paper ran them: a case of ``PAPER`` with
+    the plant, fault and interface of ``scenarios.paper_cases()``, under the paper's gains, its 1 ms control
+    period and its 10 s horizon. Only these are set against the paper's numbers: another plant, other gains or
+    another horizon under a case's name would be compared with numbers it never produced."""
+    paper = {s.name: s.to_json() for s in paper_cases()}
+    default = SimConfig()
+    if (gains.to_json() != paper_gains().to_json() or sim.horizon != default.horizon
+            or sim.control_period != default.control_period):
+        return []
+    return [s.name for s in scenarios if s.name in PAPER and s.to_json() == paper.get(s.name)]
 
 
 def ablation_cases(scenarios: list[Scenario]) -> list[Scenario]:
@@ -104,8 +122,10 @@ def profile_markdown(ideal: list[dict], real: list[dict], usage: list[float], ab
 
 
 def report_markdown(records: list[dict], gains: Gains, sim: SimConfig, walls: dict,
-                    precision: str = "float64", cross: list[dict] | None = None, extra: list[str] | None = None) -> str:
-    """report.md: our metrics beside the paper's, with ratios and the factor-3 target."""
+                    precision: str = "float64", cross: list[dict] | None = None, extra: list[str] | None = None,
+                    paper_names=()) -> str:
+    """report.md: our metrics beside the paper's, with ratios and the factor-3 target, for the runs named in
+    ``paper_names`` (``paper_runs``: the paper's cases as the paper ran them)."""
     gj = gains.to_json()
     desc = (f"Controller `{gj['controller']}`: " + ", ".join(f"{k} = {v}" for k, v in gj.items()
                                                            if k not in ("controller", "saturation"))
@@ -120,13 +140,13 @@ def report_markdown(records: list[dict], gains: Gains, sim: SimConfig, walls: di
         "",
         "## Against the paper",
         "",
-        f"Ratio = ours / paper; the target is ratio <= {TARGET_RATIO:g}.",
+        f"Ratio = ours / paper; the target is ratio <= {TARGET_RATIO:g}. " + NOT_PAPER,
         "",
         "| run | engine | metric | ours | paper | ratio | within target |",
         "|---|---|---|---|---|---|---|",
     ]
     for rec in records:
-        ref = PAPER.get(rec["name"])
+        ref = PAPER.get(rec["name"]) if rec["name"] in paper_names else None
         if ref is None:
             continue
         for key, paper_value in ref.items():
@@ -162,11 +182,13 @@ def summary_lines(content: dict) -> list[str]:
     """What ``asmc reproduce`` prints: per case (C MuJoCo's run where it ran) each metric the paper reports,
     ours against the paper's with the ratio and whether it is within the factor-3 target, then the engines'
     agreement."""
-    records = content["runs"]
+    records, paper_names = content["runs"], content.get("paper_cases", ())
     engine = "mujoco" if any(r["engine"] == "mujoco" for r in records) else "mjx"
     lines = [f"reproduce: ours against the paper's (Section 5; {engine}; target: within {TARGET_RATIO:g}x)"]
+    if not paper_names:
+        lines.append("  no run to compare: " + NOT_PAPER)
     for rec in (r for r in records if r["engine"] == engine):
-        ref = PAPER.get(rec["name"])
+        ref = PAPER.get(rec["name"]) if rec["name"] in paper_names else None
         if ref is None:
             continue
         cells = []
@@ -223,19 +245,29 @@ def reproduce(
     ``profile="realistic"``: also the realistic runs and the ablation (module docstring).
     """
     out_dir = Path(out_dir)
+    refuse_foreign(out_dir, "reproduce")  # before the runs: their files would mix with another command's
     names = [s.name for s in scenarios]
+    saved = [(n, f"scenario {n!r}") for n in names]
+    if profile == "realistic":
+        saved += [(f"{n}_realistic", f"scenario {n!r} under the realistic profile") for n in names]
+    clash = sr.clashes(saved)
+    if clash:  # one run's series would silently replace the other's
+        file, first, second = clash[0]
+        raise InputError(f"reproduce: {first} and {second} would both be saved as {file}_<engine>.npz; rename one")
     records, cross, series, walls = va.evaluate(mj_model, scenarios, gains, sim, engines, precision, True, log)
     for engine in engines:
         va.write_series(out_dir, names, engine, series[engine], va.run_meta(scenarios, gains))
-    content = {"gains": gains.to_json(), "sim": sim.to_json(), "precision": precision,
-               "scenarios": [s.to_json() for s in scenarios], "runs": records, "wall_s": walls}
+    content = {"command": "reproduce", "gains": gains.to_json(), "sim": sim.to_json(), "precision": precision,
+               "scenarios": [s.to_json() for s in scenarios], "runs": records, "wall_s": walls,
+               "paper_cases": paper_runs(scenarios, gains, sim)}
     if cross is not None:
         content["cross_engine"] = cross
     extra = None
     if profile == "realistic":
         extra = _realistic(out_dir, mj_model, scenarios, gains, sim, engines, precision, log, content, records)
     write_json_atomic(out_dir / "metrics.json", content)
-    write_text_atomic(out_dir / "report.md", report_markdown(records, gains, sim, walls, precision, cross, extra))
+    write_text_atomic(out_dir / "report.md", report_markdown(records, gains, sim, walls, precision, cross, extra,
+                                                            content["paper_cases"]))
     return content
 
 

@@ -17,6 +17,7 @@ import numpy as np
 from asmc_jax.control.gains import Gains
 from asmc_jax.drivers.engines import ENGINES, run_engine
 from asmc_jax.io import write_json_atomic, write_text_atomic
+from asmc_jax.run_folder import refuse_foreign
 from asmc_jax.scenario.scenarios import Scenario
 from asmc_jax.sim import metrics as mt
 from asmc_jax.sim import oscillation as osc
@@ -165,10 +166,11 @@ def write_series(out_dir: Path, names, engine: str, series: dict, meta: list[dic
 def validate(out_dir: Path, mj_model, scenarios: list[Scenario], gains: Gains, sim: SimConfig,
              engine: str = "both", precision: str = "float64", save_series: bool = False,
              log=lambda msg: None) -> dict:
+    refuse_foreign(out_dir, "validate")  # before the runs: their metrics.json would replace another command's
     engines = ENGINES if engine == "both" else (engine,)
     records, cross, series, walls = evaluate(mj_model, scenarios, gains, sim, engines, precision, save_series, log)
     out_dir = Path(out_dir)
-    content = {"gains": gains.to_json(), "sim": sim.to_json(), "precision": precision,
+    content = {"command": "validate", "gains": gains.to_json(), "sim": sim.to_json(), "precision": precision,
                "scenarios": [s.to_json() for s in scenarios], "runs": records,
                "wall_s": walls}
     if cross is not None:

@@ -35,7 +35,6 @@ import optax
 from asmc_jax.control.gains import Gains
 from asmc_jax.drivers.mjx import MJXDriver, batched_rollout
 from asmc_jax.errors import InputError
-from asmc_jax.model import friction as fr
 from asmc_jax.model.robot import body_ids
 from asmc_jax.scenario import interface as itf
 from asmc_jax.scenario import plants
@@ -150,17 +149,10 @@ class Problem:
 
         def plant_of(v):
             """The plant of scenario values ``v`` (traced), as ``plants.plant_batch`` builds it: batch of 1."""
-            # per-body scales, 1 on the bodies that are not links (a scatter of values, not a scaled scatter:
-            # jvp has no rule for the latter)
-            per_body = lambda x: jnp.ones(base.body_mass.shape[-1], x.dtype).at[ids].set(x)  # noqa: E731
-            mass = base.body_mass * per_body(v["mass_scale"])
-            ipos = base.body_ipos * per_body(v["com_scale"])[:, None]
-            inertia = base.body_inertia * per_body(v["inertia_scale"])[:, None]
-            s = v["friction_scale"]
-            t2 = base.friction
-            friction = fr.FrictionParams(t2.tau_brk * s, t2.w_brk, t2.tau_c * s, t2.k_v * s)
-            return dataclasses.replace(base, body_mass=mass, body_ipos=ipos, body_inertia=inertia,
-                                       lam=v["lam"][None], friction=friction)
+            mass, ipos, inertia = plants.inertial(base.body_mass, base.body_ipos, base.body_inertia, ids,
+                                                  v["mass_scale"], v["com_scale"], v["inertia_scale"])
+            return dataclasses.replace(base, body_mass=mass, body_ipos=ipos, body_inertia=inertia, lam=v["lam"][None],
+                                       friction=plants.scaled_friction(base.friction, v["friction_scale"]))
 
         def ratio_of(v):
             """The demand ratio of scenario values ``v`` (traced; ``sim.demand.ratios``)."""

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+import hashlib
 import io
 from pathlib import Path
 
@@ -159,6 +160,16 @@ def check_model(model: mujoco.MjModel, where: str = "model") -> None:
             raise ModelError(f"{where}: actuator {i} must drive joint {i} with gear 1")
     if np.any(model.body_mass[body_ids(model)] <= 0):
         raise ModelError(f"{where}: link masses must be positive")
+
+
+def model_digest(model: mujoco.MjModel) -> str:
+    """SHA-256 of the compiled model's binary form: every number a simulation takes from the robot (masses,
+    inertias, joints, options), whatever files it was built from. A run's fingerprint holds it, so that a
+    run is never continued on another robot; a MuJoCo version that compiles the same file differently
+    counts as another model."""
+    buf = np.zeros(mujoco.mj_sizeModel(model), np.uint8)
+    mujoco.mj_saveModel(model, None, buf)
+    return hashlib.sha256(buf.tobytes()).hexdigest()
 
 
 def body_ids(model: mujoco.MjModel) -> np.ndarray:

@@ -12,6 +12,7 @@ matplotlib drawing and says so in one log line. Nothing is simulated again.
 
 from __future__ import annotations
 
+import math
 import os
 import warnings
 from pathlib import Path
@@ -25,14 +26,48 @@ from asmc_jax.plots import common as plot_common
 from asmc_jax.plots import run as run_plots
 from asmc_jax.sim import series as sr
 
+#: The frame, inches (the figure's size), and the resolutions and frame counts a clip may have: a frame of
+#: 9.6 x 4.6 inches is 192 x 92 pixels at the lowest dpi and 5760 x 2760 at the highest; 20,000 frames are
+#: 1000 s of clip at 20 fps. A GIF's frames are held in memory (4 bytes a pixel) until it is written: at most
+#: GIF_PIXELS pixels in all (4 GB).
+FRAME_INCHES = (9.6, 4.6)
+DPI_RANGE = (20, 600)
+MAX_FRAMES = 20_000
+GIF_PIXELS = 10**9
+
 PHASES = ((0.0, "phase 1: O to A"), (plot_common.PHASE_TIMES[0], "hold at A"),
           (plot_common.PHASE_TIMES[1], "phase 2: A to B"))
+
+
+def frame_count(duration: float, fps: float, speed: float) -> float:
+    """Frames of a clip of ``duration`` simulated seconds (``frame_indices`` draws at most this many)."""
+    return max(2.0, math.floor(duration * fps / speed) + 1.0)
+
+
+def check_clip(duration: float, fps: float, speed: float, dpi, gif_frames: int = 0) -> None:
+    """ValueError (one line, naming the flag and its range) for a clip that cannot be drawn: --fps or --speed
+    not a finite number > 0, --dpi outside ``DPI_RANGE``, more than ``MAX_FRAMES`` frames of a run of
+    ``duration`` s, or a GIF of ``gif_frames`` beyond ``GIF_PIXELS``; checked before anything is drawn."""
+    if not (math.isfinite(fps) and math.isfinite(speed) and fps > 0 and speed > 0):
+        raise ValueError(f"--fps and --speed must be finite numbers > 0, got {fps:g} and {speed:g}")
+    lo, hi = DPI_RANGE
+    if isinstance(dpi, bool) or not isinstance(dpi, (int, np.integer)) or not lo <= dpi <= hi:
+        raise ValueError(f"--dpi must be an integer in [{lo}, {hi}], got {dpi}")
+    frames = frame_count(duration, fps, speed)
+    if frames > MAX_FRAMES:
+        raise ValueError(f"--speed {speed:g} at --fps {fps:g} makes {frames:.3g} frames of this {duration:.3g} s run; at "
+                         f"most {MAX_FRAMES:,}: raise --speed (or lower --fps) to at least {duration * fps / MAX_FRAMES:.3g} "
+                         "simulated seconds per clip second")
+    pixels = gif_frames * FRAME_INCHES[0] * FRAME_INCHES[1] * dpi**2
+    if pixels > GIF_PIXELS:
+        raise ValueError(f"a GIF of {gif_frames} frames at --dpi {dpi} holds {pixels:.3g} pixels in memory, more than "
+                         f"{GIF_PIXELS:.0e}: lower --dpi or the frame count (--fps, --speed), or write an .mp4")
 
 
 def frame_indices(t: np.ndarray, fps: float, speed: float) -> np.ndarray:
     """Sample indices of the frames: one every speed / fps simulated seconds, the last sample included."""
     t = np.asarray(t, np.float64)
-    n = max(2, int(np.floor((t[-1] - t[0]) * fps / speed)) + 1)
+    n = int(frame_count(t[-1] - t[0], fps, speed))
     want = t[0] + np.arange(n) * speed / fps
     idx = np.clip(np.searchsorted(t, want), 0, len(t) - 1)
     return np.unique(np.append(idx, len(t) - 1))
@@ -88,14 +123,15 @@ def animate(run_path, out_path, fps: float = 20.0, speed: float = 1.0, dpi: int 
     kind = out_path.suffix.lower()
     if kind not in (".gif", ".mp4"):
         raise ValueError(f"--out {str(out_path)!r}: give a .gif or an .mp4 file name")
-    if not (fps > 0 and speed > 0):
-        raise ValueError(f"--fps and --speed must be > 0, got {fps:g} and {speed:g}")
+    check_clip(0.0, fps, speed, dpi)  # the flags alone, before the run is read
     if kind == ".mp4" and not animation.FFMpegWriter.isAvailable():
         raise ValueError("--out .mp4 needs ffmpeg, which is not installed here: give a .gif file name instead")
     s = sr.checked(sr.load(run_path), sr.REQUIRED, optional=sr.MEASURED)
     t, q, p, p_des = s["t"], s["q"], s["p"], s["p_des"]
+    check_clip(float(t[-1] - t[0]), fps, speed, dpi)
     ep = run_plots.position_error(s)
     idx = frame_indices(t, fps, speed)
+    check_clip(float(t[-1] - t[0]), fps, speed, dpi, gif_frames=len(idx) if kind == ".gif" else 0)
     pts = arm_points(q)
     frames_mj = None
     if renderer == "mujoco":
@@ -114,7 +150,7 @@ def animate(run_path, out_path, fps: float = 20.0, speed: float = 1.0, dpi: int 
     fault_t = float(ft) if ft is not None else None
 
     with style.context():
-        fig, (ax, ax_e) = plt.subplots(1, 2, figsize=(9.6, 4.6), width_ratios=[1.05, 1], layout="constrained")
+        fig, (ax, ax_e) = plt.subplots(1, 2, figsize=FRAME_INCHES, width_ratios=[1.05, 1], layout="constrained")
         if frames_mj is not None:
             img = ax.imshow(frames_mj(q[idx[0]]))
             ax.set_axis_off()

@@ -30,8 +30,10 @@ from asmc_jax.io import git_commit, write_json_atomic
 from asmc_jax.plots import animate, reproduce
 from asmc_jax.plots import sweep as sweep_plots
 from asmc_jax.plots import tuning as tuning_plots
+from asmc_jax.tuning import gradient
 
 #: figures copied from the reproduce folder's figures/ (drawn by reproduce.draw_figures)
+CASE = "case3"  # the case the committed figures show
 REPRODUCE_FIGURES = ("errors.png", "errors_realistic.png", "case3_profiles.png", "case3_mjx_joints.png",
                      "case3_mjx_torques.png", "case3_realistic_mjx_torques.png")
 CLIP = ("case3_mjx.npz", "case3.gif")
@@ -43,12 +45,31 @@ def sha256(path) -> str:
     return hashlib.sha256(Path(path).read_bytes()).hexdigest()
 
 
-def _reproduce_figures(out_dir: Path, run_dir: Path, log) -> tuple[dict, dict]:
-    """errors.png, the case 3 figures and the clip from a reproduce --realistic folder; (entries, its sim)."""
-    meta = run_dir / "metrics.json"
-    if not meta.is_file() or "realistic" not in json.loads(meta.read_text()):
+def _check_reproduce_folder(run_dir: Path) -> None:
+    """ValueError (one line) unless ``run_dir`` is a reproduce --realistic folder of the paper's case 3 with every
+    series its figures read: checked before anything is drawn."""
+    content = _record(run_dir, "metrics.json", "asmc reproduce --realistic")
+    if not isinstance(content, dict) or "realistic" not in content:
         raise ValueError(f"{str(run_dir)!r} is not an asmc reproduce --realistic folder (its metrics.json has no "
                          "'realistic' runs)")
+    names = [s.get("name") for s in content.get("scenarios", []) if isinstance(s, dict)]
+    if CASE not in names:
+        raise ValueError(f"{str(run_dir)!r}: no scenario {CASE!r} among {names[:5]} (the committed figures show the "
+                         "paper's case 3: run asmc reproduce --realistic with --scenarios paper)")
+    engines = sorted({r.get("engine") for r in content.get("runs", []) if isinstance(r, dict)} - {None})
+    for name in names:
+        for prof in ("", "_realistic"):
+            for eng in engines:
+                if not (run_dir / f"{name}{prof}_{eng}.npz").is_file():
+                    raise ValueError(f"{str(run_dir)!r}: no {name}{prof}_{eng}.npz, a series its metrics.json lists")
+    if not (run_dir / CLIP[0]).is_file():
+        raise ValueError(f"{str(run_dir)!r}: no {CLIP[0]} (the clip's series: a reproduce run with the MJX engine)")
+
+
+def _reproduce_figures(out_dir: Path, run_dir: Path, log) -> tuple[dict, dict]:
+    """errors.png, the case 3 figures and the clip from a reproduce --realistic folder (``_check_reproduce_folder``);
+    (entries, its sim)."""
+    meta = run_dir / "metrics.json"
     tmp = run_dir / "figures"
     reproduce.draw_figures(run_dir, tmp, log=log)
     entries = {}
@@ -101,12 +122,15 @@ def figures(out_dir, run_dir=None, tune_report=None, log=lambda msg: None, sweep
                "compare": compare}
     if all(v is None for v in sources.values()):
         raise ValueError("nothing to draw: give a reproduce folder or at least one of the other folders")
-    records = {}  # every folder checked before anything is drawn
+    records = {}  # every folder checked before anything is drawn (or the output folder made)
+    if run_dir is not None:
+        _check_reproduce_folder(Path(run_dir))
     if tune is not None:
-        records["tune"] = _record(Path(tune), "history.json", "asmc tune")
+        records["tune"] = gradient.read_history(tune, "--tune")
     if compare is not None:
         names = [("cmaes.json" if (Path(d) / "cmaes.json").is_file() else "history.json") for d in compare]
-        records["compare"] = [_record(Path(d), n, "asmc tune or tune-cmaes") for d, n in zip(compare, names)]
+        records["compare"] = [_record(Path(d), n, "asmc tune or tune-cmaes") if n == "cmaes.json"
+                              else gradient.read_history(d, "--compare") for d, n in zip(compare, names)]
     if tune_report is not None:
         records["tune_report"] = _record(Path(tune_report), "report.json", "asmc tune-report")
     if sweep is not None:

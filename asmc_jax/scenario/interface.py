@@ -64,6 +64,11 @@ REALISTIC_COUNTS = 2**17
 #: White measurement noise of the ablation's "noise" run and a common opt-in: one count (std), rad.
 ONE_COUNT_NOISE = 2 * math.pi / REALISTIC_COUNTS
 
+#: The longest current-loop lag a profile may name, s: a drive's current loop settles in milliseconds (the
+#: realistic profile's 0.5 ms); a lag of a second is already a thousand control periods, a slow actuator
+#: model rather than a current loop.
+MAX_ACTUATOR_TIME_CONSTANT = 1.0
+
 PROFILES = {
     # The paper's assumptions: every stage is the identity.
     "ideal": dict(control_period=None, delay_steps=0, encoder_counts=None, noise_std=0.0, velocity_cutoff_hz=None,
@@ -113,7 +118,13 @@ def check_field(name: str, value, where: str):
         if not isinstance(vec, (list, tuple, np.ndarray)) or len(vec) != 3:
             raise InputError(f"{where}: field 'torque_limit' must be a number or a list of 3 numbers (N m), got {value!r}")
         return tuple(_positive(x, where, name) for x in vec)
-    if name in ("control_period", "velocity_cutoff_hz", "actuator_time_constant"):
+    if name == "actuator_time_constant":
+        value = _positive(value, where, name)
+        if value > MAX_ACTUATOR_TIME_CONSTANT:
+            raise InputError(f"{where}: field 'actuator_time_constant' must be > 0 and at most "
+                             f"{MAX_ACTUATOR_TIME_CONSTANT:g} s (a current loop's lag; null: none), got {value!r}")
+        return value
+    if name in ("control_period", "velocity_cutoff_hz"):
         return _positive(value, where, name)
     raise InputError(f"{where}: unknown interface field {name!r}; allowed: {list(FIELDS)}")
 
@@ -195,7 +206,7 @@ def resolve_sim(sim, scenarios):
     for sc in scenarios:  # a scenario's own period, checked (``sim.check_steps``) before a time grid is built from it
         period = sc.interface_values()["control_period"]
         if period is not None:
-            sim.check_steps(sim.horizon, period, f"scenario {sc.name!r}")
+            sim.check_steps(sim.horizon, period, f"scenario {sc.name!r}", sim.physics_substeps)
     periods = {s.interface_values()["control_period"] for s in scenarios} - {None}
     if len(periods) > 1:
         raise InputError(f"scenarios: field 'control_period' differs between scenarios ({sorted(periods)} s); "
@@ -312,11 +323,13 @@ def at_limit(p: InterfaceParams, tau_cmd, xp=jnp):
 def lag_coefficients(time_constant, dt, xp=jnp):
     """(beta, gamma) of the exact first-order lag over a substep dt under a held input:
     end = cmd + (start - cmd) beta, mean over the substep = cmd + (start - cmd) gamma, with beta = exp(-dt/T),
-    gamma = (T/dt)(1 - beta); both 0 where T = 0 (no lag; double where keeps gradients finite)."""
+    gamma = (T/dt)(1 - beta); both 0 where T = 0 (no lag; double where keeps gradients finite). Both engines
+    take them from here. 1 - beta is -expm1(-dt/T): for T >> dt, 1 - exp(-dt/T) in float32 cancels to the
+    last bits (gamma 1.19 at T = 1e4 s, 0 from 1e5 s) where expm1 keeps full precision."""
     on = time_constant > 0
     t = xp.where(on, time_constant, 1.0)
-    beta = xp.exp(-dt / t)
-    return xp.where(on, beta, 0.0), xp.where(on, (t / dt) * (1.0 - beta), 0.0)
+    x = -dt / t
+    return xp.where(on, xp.exp(x), 0.0), xp.where(on, -xp.expm1(x) / -x, 0.0)
 
 
 def lag_substep(tau_m, tau_cmd, beta, gamma):

@@ -72,15 +72,11 @@ def plant_batch(model: mujoco.MjModel, scenarios, dtype=np.float32) -> PlantPara
     ids = body_ids(model)
     cols = scn.columns(scenarios)
     b = len(cols["lam"])
-    mass = np.tile(np.array(model.body_mass, np.float64), (b, 1))
-    ipos = np.tile(np.array(model.body_ipos, np.float64), (b, 1, 1))
-    inertia = np.tile(np.array(model.body_inertia, np.float64), (b, 1, 1))
-    mass[:, ids] *= cols["mass_scale"]
-    ipos[:, ids] *= cols["com_scale"][:, :, None]
-    inertia[:, ids] *= cols["inertia_scale"][:, :, None]
-    scale = cols["friction_scale"][:, None]
-    friction = fr.FrictionParams(*(np.broadcast_to(np.asarray(x), (b, 3)) for x in
-                                   (fr.TABLE2.tau_brk * scale, fr.TABLE2.w_brk, fr.TABLE2.tau_c * scale, fr.TABLE2.k_v * scale)))
+    mass, ipos, inertia = inertial(np.array(model.body_mass, np.float64), np.array(model.body_ipos, np.float64),
+                                   np.array(model.body_inertia, np.float64), ids, cols["mass_scale"],
+                                   cols["com_scale"], cols["inertia_scale"], xp=np)
+    friction = jax.tree_util.tree_map(lambda x: np.broadcast_to(np.asarray(x), (b, 3)),
+                                      scaled_friction(fr.TABLE2, cols["friction_scale"][:, None]))
     cast = lambda x: np.ascontiguousarray(x, dtype)
     values = scn.interface_rows(scenarios)
     iface = None
@@ -91,6 +87,29 @@ def plant_batch(model: mujoco.MjModel, scenarios, dtype=np.float32) -> PlantPara
         lam=cast(cols["lam"]), fault_time=cast(cols["fault_time"]),
         friction=jax.tree_util.tree_map(cast, friction), interface=iface,
     )
+
+
+def per_body(scale, nbody: int, ids, xp=jnp):
+    """(..., nbody) factors: ``scale`` (..., 3) on the link bodies ``ids``, exactly 1 on the others. A gather
+    and a select, not a scaled scatter (which jvp has no rule for), so it is differentiable in ``scale``."""
+    link_of, is_link = np.zeros(nbody, np.int64), np.zeros(nbody, bool)
+    link_of[np.asarray(ids)] = np.arange(len(ids))
+    is_link[np.asarray(ids)] = True
+    return xp.where(is_link, scale[..., link_of], 1.0)
+
+
+def inertial(body_mass, body_ipos, body_inertia, ids, mass_scale, com_scale, inertia_scale, xp=jnp):
+    """The scenario's mass properties (``Scenario`` doc: each link's mass, centre of mass and inertia scaled),
+    from the model's ``body_mass`` (nbody,), ``body_ipos`` and ``body_inertia`` (nbody, 3) and scales (..., 3):
+    (mass (..., nbody), ipos (..., nbody, 3), inertia (..., nbody, 3)). NumPy or traced (``xp``)."""
+    n = body_mass.shape[-1]
+    return (body_mass * per_body(mass_scale, n, ids, xp), body_ipos * per_body(com_scale, n, ids, xp)[..., None],
+            body_inertia * per_body(inertia_scale, n, ids, xp)[..., None])
+
+
+def scaled_friction(table: fr.FrictionParams, scale) -> fr.FrictionParams:
+    """Table 2 friction with every torque (tau_brk, tau_C, k_v) times ``scale``; the breakaway speed kept."""
+    return fr.FrictionParams(table.tau_brk * scale, table.w_brk, table.tau_c * scale, table.k_v * scale)
 
 
 def perturb(model: mjx.Model, plant: PlantParams) -> mjx.Model:

@@ -33,7 +33,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from asmc_jax.errors import InputError
-from asmc_jax.io import read_json_input, shown_integer, write_json_atomic
+from asmc_jax.io import file_name_error, read_json_input, shown_integer, write_json_atomic
 from asmc_jax.scenario import interface
 
 VECTOR_FIELDS = ("lambda", "mass_scale", "com_scale", "inertia_scale")
@@ -92,6 +92,9 @@ class Scenario:
         where = f"scenario {self.name!r}"
         if not isinstance(self.name, str) or not self.name:
             raise ScenarioError(f"scenario: field 'name' must be a non-empty string, got {self.name!r}")
+        bad_name = file_name_error(self.name)  # a run's files are named after it (``series.path``)
+        if bad_name is not None:
+            raise ScenarioError(f"{where}: field 'name' {bad_name}")
         for field, key in (("lam", "lambda"), ("mass_scale",) * 2, ("com_scale",) * 2, ("inertia_scale",) * 2):
             vec = _vector(getattr(self, field), where, key)
             if key == "lambda":
@@ -224,6 +227,21 @@ def load_scenarios(source: str | Path) -> list[Scenario]:
     if dup:
         raise ScenarioError(f"scenarios: names must be unique, repeated: {dup}")
     return scenarios
+
+
+def check_fault_times(horizon: float, cases=(), fault_time_range=None,
+                      where: str = "sampling.fault_time_range") -> None:
+    """Refuse a fault that cannot act within a run of ``horizon`` seconds: a scenario of ``cases`` with a fault
+    (a lambda below 1) whose fault_time is at or after the horizon, or a ``fault_time_range`` (of sampled
+    scenarios, named ``where``) that reaches it. Such a run would report a healthy plant as the faulty one."""
+    for s in cases:
+        if s.fault_time >= horizon and any(x < 1.0 for x in s.lam):
+            raise ScenarioError(f"scenario {s.name!r}: field 'fault_time' {s.fault_time:g} s is not before the horizon "
+                                f"{horizon:g} s, so the fault never acts; give a fault_time below {horizon:g} s")
+    if fault_time_range is not None and fault_time_range[1] >= horizon:
+        lo, hi = fault_time_range
+        raise ScenarioError(f"{where}: [{lo:g}, {hi:g}] s reaches the horizon {horizon:g} s, so a "
+                            f"fault drawn there never acts; keep hi below {horizon:g} s")
 
 
 def save_scenarios(scenarios: list[Scenario], path: str | Path) -> None:

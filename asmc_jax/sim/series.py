@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
-from asmc_jax.io import write_npz_atomic
+from asmc_jax.io import file_name_error, write_npz_atomic
 
 
 @dataclasses.dataclass(frozen=True)
@@ -85,8 +85,26 @@ def run_of(batch: dict, i: int) -> dict[str, np.ndarray]:
 
 
 def path(out_dir, name: str, engine: str) -> Path:
-    """A run's file: ``out_dir/<name>_<engine>.npz``."""
+    """A run's file: ``out_dir/<name>_<engine>.npz``; ValueError for a name that would leave ``out_dir``
+    (``io.file_name_error``: scenarios refuse such names when they are read)."""
+    error = file_name_error(name)
+    if error is not None:
+        raise ValueError(f"run name {name[:60]!r} {error}")
     return Path(out_dir) / f"{name}_{engine}.npz"
+
+
+def clashes(runs) -> list[tuple[str, str, str]]:
+    """(saved name, label, other label) for every two of ``runs`` ((saved name, label) pairs: the name ``path``
+    takes, and what the run is) that would write one file: a scenario "a" under the realistic profile, saved
+    as "a_realistic", beside a scenario named "a_realistic". (Two engines never share a file: the engine ends
+    the name.)"""
+    seen, out = {}, []
+    for name, label in runs:
+        if name in seen:
+            out.append((name, seen[name], label))
+        else:
+            seen[name] = label
+    return out
 
 
 def save(file, run: dict, meta: dict | None = None) -> None:

@@ -82,26 +82,37 @@ class SimConfig:
     #: larger run (a typo such as horizon 1e12 or control_period 1e-300) is refused before allocating.
     #: (A class constant, not a field: it has no annotation.)
     MAX_CONTROL_STEPS = 1_000_000
+    #: The most physics steps one run may take (control steps x physics substeps): 10^7 is the longest run
+    #: at 10 substeps, or the paper's 10 s at 1 us, 500 times its default 2 x 10^4. Every engine's time grows
+    #: with it (C MuJoCo's lockstep loop takes a few thousand split-friction steps a second: about an hour
+    #: here), so a typo such as --substeps 100000000 is refused instead of running for weeks with no output.
+    MAX_PHYSICS_STEPS = 10_000_000
 
     @staticmethod
-    def check_steps(horizon, control_period, where: str = "sim") -> None:
-        """horizon / control_period at most ``MAX_CONTROL_STEPS``, else a one-line error naming ``where``;
-        values that are not positive finite numbers are left to the other checks."""
+    def check_steps(horizon, control_period, where: str = "sim", substeps=1) -> None:
+        """horizon / control_period at most ``MAX_CONTROL_STEPS`` and, times ``substeps``, at most
+        ``MAX_PHYSICS_STEPS``, else a one-line error naming ``where``; values that are not positive finite
+        numbers (or a positive integer ``substeps``) are left to the other checks."""
         ok = all(isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x) and x > 0
                  for x in (horizon, control_period))
         if ok and horizon / control_period > SimConfig.MAX_CONTROL_STEPS * (1 + 1e-9):
             raise InputError(f"{where}: horizon {horizon:g} s / control_period {control_period:g} s = "
                              f"{horizon / control_period:.3g} control steps; at most {SimConfig.MAX_CONTROL_STEPS:,} "
                              "(MAX_CONTROL_STEPS) per run")
+        if (ok and isinstance(substeps, int) and not isinstance(substeps, bool) and substeps >= 1
+                and round(horizon / control_period) * substeps > SimConfig.MAX_PHYSICS_STEPS):
+            raise InputError(f"{where}: horizon {horizon:g} s / control_period {control_period:g} s x {substeps:,} "
+                             f"physics substeps = {round(horizon / control_period) * substeps:.3g} physics steps; "
+                             f"at most {SimConfig.MAX_PHYSICS_STEPS:,} (MAX_PHYSICS_STEPS) per run")
 
     def __post_init__(self):
         for name in ("horizon", "control_period", "max_joint_angle", "max_joint_speed"):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value) or value <= 0:
                 raise InputError(f"sim.{name}: must be a finite number > 0, got {value!r}")
-        self.check_steps(self.horizon, self.control_period)
         if isinstance(self.physics_substeps, bool) or not isinstance(self.physics_substeps, int) or self.physics_substeps < 1:
             raise InputError(f"sim.physics_substeps: must be an integer >= 1, got {self.physics_substeps!r}")
+        self.check_steps(self.horizon, self.control_period, substeps=self.physics_substeps)
         if not isinstance(self.integrator, str) or self.integrator not in physics.INTEGRATORS:
             raise InputError(f"sim.integrator: must be one of {sorted(physics.INTEGRATORS)}, got {self.integrator!r}")
         if not isinstance(self.friction, str) or self.friction not in physics.FRICTION_MODES:

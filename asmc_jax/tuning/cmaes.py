@@ -25,6 +25,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 import json
+import math
 import pickle
 import time
 from pathlib import Path
@@ -35,13 +36,18 @@ import jax.numpy as jnp
 import numpy as np
 
 from asmc_jax import tuning as tn
+from asmc_jax.errors import InputError
 from asmc_jax.io import git_commit, write_json_atomic
-from asmc_jax.run_folder import CHECKPOINT, Run, sigterm_as_interrupt
+from asmc_jax.model.robot import model_digest
+from asmc_jax.run_folder import CHECKPOINT, Run, stop_on_signals
 from asmc_jax.progress import progress
 from asmc_jax.tuning import gradient as tune
 
 #: The run's name in its checkpoint (which it must match to be resumed) and in its errors.
 RUN_NAME = "tune-cmaes"
+#: The largest initial step size, in log-gain units: a factor e^10 (about 2e4) on every gain, already beyond
+#: any gain's search range.
+SIGMA0_MAX = 10.0
 
 
 def _population_losses(thetas, data, spec):
@@ -71,11 +77,21 @@ class _Done:
     n_generations: int
 
 
-def folder(out_dir, cfg: tn.TuneConfig, generations: int, popsize: int | None, sigma0: float) -> Run:
-    """The run folder of a CMA-ES run: what a ``--resume`` must match is the tuning config (its comment aside)
-    and the strategy's settings."""
-    return Run(out_dir, RUN_NAME, {**cfg.to_json(), "generations": generations, "popsize": popsize, "sigma0": sigma0},
-               ignore=("comment",))
+def check_settings(generations: int, popsize: int | None, sigma0: float) -> None:
+    """The strategy's settings, or a one-line InputError naming the one out of range."""
+    if isinstance(generations, bool) or not isinstance(generations, int) or generations < 1:
+        raise InputError(f"tune-cmaes.generations: must be an integer >= 1, got {generations}")
+    if popsize is not None and (isinstance(popsize, bool) or not isinstance(popsize, int) or popsize < 2):
+        raise InputError(f"tune-cmaes.popsize: must be an integer >= 2, got {popsize}")
+    if not (isinstance(sigma0, (int, float)) and math.isfinite(sigma0) and 0 < sigma0 <= SIGMA0_MAX):
+        raise InputError(f"tune-cmaes.sigma0: must be a number in (0, {SIGMA0_MAX:g}] (log-gain units), got {sigma0}")
+
+
+def folder(out_dir, cfg: tn.TuneConfig, mj_model, generations: int, popsize: int | None, sigma0: float) -> Run:
+    """The run folder of a CMA-ES run: what a ``--resume`` must match is the tuning run's fingerprint (the
+    config, its comment aside, and the robot: ``gradient.fingerprint``) and the strategy's settings."""
+    return Run(out_dir, RUN_NAME, {**tune.fingerprint(cfg, mj_model), "generations": generations, "popsize": popsize,
+                                   "sigma0": sigma0}, ignore=("comment",))
 
 
 def run(cfg: tn.TuneConfig, mj_model, out_dir, generations: int = 60, popsize: int | None = None,
@@ -91,8 +107,11 @@ def run(cfg: tn.TuneConfig, mj_model, out_dir, generations: int = 60, popsize: i
     """
     out_dir = Path(out_dir)
     t_start = time.perf_counter()
-    run_folder = folder(out_dir, cfg, generations, popsize, sigma0)
+    check_settings(generations, popsize, sigma0)
+    run_folder = folder(out_dir, cfg, mj_model, generations, popsize, sigma0)
     saved = run_folder.checkpointed("cmaes.json", resume)
+    # read now: a comparison that cannot be made fails before the run, not after it
+    grad = None if compare is None else tune.read_history(compare, "tune-cmaes: --compare")
     run_folder.clean(log=log)
     if saved is not None and saved["state"]["outcome"] == "finished":
         try:
@@ -106,7 +125,7 @@ def run(cfg: tn.TuneConfig, mj_model, out_dir, generations: int = 60, popsize: i
     dtype, spec = prob.dtype, prob.spec
     x0 = np.clip(prob.theta0, prob.space.lo, prob.space.hi).ravel()
     device = jax.devices()[0]  # for the record
-    record = {"config": cfg.to_json(), "command": command, "commit": git_commit(),
+    record = {"config": cfg.to_json(), "model_sha256": model_digest(mj_model), "command": command, "commit": git_commit(),
               "device": f"{device.platform}: {device.device_kind}", "sigma0": sigma0,
               "rollout_cost_note": "rollouts = candidates x training scenarios per generation (forward only)",
               "resumed_at_generations": []}
@@ -164,7 +183,7 @@ def run(cfg: tn.TuneConfig, mj_model, out_dir, generations: int = 60, popsize: i
     record["initial_val_loss"] = validate(x0) if saved is None else saved["state"].get("initial_val_loss")
 
     try:
-        with sigterm_as_interrupt():
+        with stop_on_signals():
             with progress(generations, "cma-es", "gen", initial=done.next_generation) as bar:
                 for g in range(done.next_generation, generations):
                     xs = es.ask()
@@ -203,9 +222,7 @@ def run(cfg: tn.TuneConfig, mj_model, out_dir, generations: int = 60, popsize: i
             f"cmaes.json, gains.json, {CHECKPOINT}; continue with --resume")
         raise
     extra = {"final_val_loss": val_loss}
-    grad = None
-    if compare is not None:
-        grad = json.loads((Path(compare) / "history.json").read_text())
+    if grad is not None:
         extra["comparison"] = compare_runs({"final_best_loss": done.best, "generations": gens, "config": record["config"]},
                                            grad)
     record = save("finished", extra)

@@ -15,7 +15,7 @@ from asmc_jax.control import gains as gm
 from asmc_jax.drivers.mjx import DTYPES
 from asmc_jax.errors import InputError
 from asmc_jax.io import read_json_input
-from asmc_jax.scenario.scenarios import SamplingConfig, ScenarioError, check_seed
+from asmc_jax.scenario.scenarios import SamplingConfig, ScenarioError, check_fault_times, check_seed
 from asmc_jax.sim.step import SimConfig
 from asmc_jax.tuning.space import DEFAULT_RANGES, TUNED_FIELDS, GainSpace
 
@@ -195,7 +195,7 @@ class TuneConfig:
         if not isinstance(self.profile, str) or self.profile not in PROFILES:
             raise InputError(f"{w}.profile: must be one of {list(PROFILES)}, got {self.profile!r}")
         _number(f"{w}.horizon", self.horizon, 0.0, lo_open=True)
-        SimConfig.check_steps(self.horizon, SimConfig.control_period, w)
+        SimConfig.check_steps(self.horizon, SimConfig.control_period, w, self.physics_substeps)
         if not isinstance(self.method, str) or self.method not in METHODS:
             raise InputError(f"{w}.method: must be one of {list(METHODS)}, got {self.method!r}")
         self.trust_region()
@@ -244,6 +244,13 @@ class TuneConfig:
                                      physics_substeps=self.physics_substeps)
         except InputError as exc:
             raise InputError(f"tune: {exc}") from None
+
+    def check_fault_times(self) -> None:
+        """Refuse a sampling.fault_time_range that reaches the horizon where faults start in the run
+        (``fault_fraction`` > 0): those scenarios would tune for a fault that never acts. (A benchmark of the
+        step's speed on a shorter horizon does not call this.)"""
+        if self.fault_fraction > 0:
+            check_fault_times(self.horizon, fault_time_range=self.sampling.fault_time_range, where="tune.sampling.fault_time_range")
 
     def trust_region(self) -> TrustRegion:
         return TrustRegion(self.tr_radius, self.tr_radius_max, self.tr_radius_min, self.tr_max_tries, self.tr_steps)

@@ -42,9 +42,10 @@ from asmc_jax import tuning as tn
 from asmc_jax.tuning import trust_region as tr
 from asmc_jax.control.gains import paper_gains
 from asmc_jax.errors import InputError
-from asmc_jax.io import git_commit, write_json_atomic
+from asmc_jax.io import git_commit, read_json_input, write_json_atomic
+from asmc_jax.model.robot import model_digest
 from asmc_jax.progress import progress
-from asmc_jax.run_folder import CHECKPOINT, Run, sigterm_as_interrupt
+from asmc_jax.run_folder import CHECKPOINT, Run, stop_on_signals
 
 #: Relative tolerance of "the validation loss does not rise over the last fifth".
 VAL_RISE_TOL = 1e-3
@@ -157,6 +158,7 @@ class Problem:
 
 def prepare(cfg: tn.TuneConfig, mj_model, log=lambda msg: None) -> Problem:
     """Sample and profile the batches, build the data, normalise at the paper's gains (one forward run)."""
+    cfg.check_fault_times()
     spec = tn.LossSpec.from_config(cfg)
     dtype = tn.DTYPES[cfg.dtype]
     train_sc = tn.profiled_batch(cfg, "train", cfg.n_train)
@@ -231,10 +233,16 @@ def best_entry(history: list[dict]) -> tuple[dict | None, str | None]:
     return best, key if best is not None else None
 
 
-def folder(out_dir, cfg: tn.TuneConfig) -> Run:
-    """The run folder of a tuning run: its checkpoint must hold the same config (its comment aside) to be
-    resumed; the optimiser's state (``CHECKPOINT``) is saved as the run goes, what ``--resume`` continues from."""
-    return Run(out_dir, RUN_NAME, cfg.to_json(), ignore=("comment",))
+def folder(out_dir, cfg: tn.TuneConfig, mj_model) -> Run:
+    """The run folder of a tuning run: its checkpoint must hold the same config (its comment aside) and robot
+    (``robot.model_digest`` of ``mj_model``) to be resumed; the optimiser's state (``CHECKPOINT``) is saved as
+    the run goes, what ``--resume`` continues from."""
+    return Run(out_dir, RUN_NAME, fingerprint(cfg, mj_model), ignore=("comment",))
+
+
+def fingerprint(cfg: tn.TuneConfig, mj_model) -> dict:
+    """What a tuning run's results depend on: its config and the robot it runs on (its content hash)."""
+    return {**cfg.to_json(), "model_sha256": model_digest(mj_model)}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -266,7 +274,7 @@ def run(cfg: tn.TuneConfig, mj_model, out_dir, log=lambda msg: None, problem: Pr
     """
     out_dir = Path(out_dir)
     t_start = time.perf_counter()
-    run_folder = folder(out_dir, cfg)
+    run_folder = folder(out_dir, cfg, mj_model)
     saved = run_folder.checkpointed("history.json", resume)
     run_folder.clean(log=log)
     if saved is not None and saved["state"]["outcome"] in COMPLETE:
@@ -286,7 +294,7 @@ def run(cfg: tn.TuneConfig, mj_model, out_dir, log=lambda msg: None, problem: Pr
     trust = cfg.method == "trust-region"
     opt_state = init_state(cfg, theta, prob)
     record = {
-        "config": cfg.to_json(), "command": command, "commit": git_commit(),
+        "config": cfg.to_json(), "model_sha256": model_digest(mj_model), "command": command, "commit": git_commit(),
         "device": f"{device.platform}: {device.device_kind}", "n_train": cfg.n_train, "n_val": cfg.n_val,
         "transform": cfg.transform,
         "norm": {"ise_p_m2s": float(prob.norm[0]), "tau_sq_N2m2s": float(prob.norm[1]), "tau_tv_Nm": float(prob.norm[2])},
@@ -353,7 +361,7 @@ def run(cfg: tn.TuneConfig, mj_model, out_dir, log=lambda msg: None, problem: Pr
     t_loop = time.perf_counter()
     first_step_s = None
     try:
-        with sigterm_as_interrupt():
+        with stop_on_signals():
             val_loss = float(eval_fn(theta, prob.val, spec)["loss"]) if start == 0 else None
             with progress(cfg.iterations, "tune", "it", initial=start) as bar:
                 for it in range(start, cfg.iterations):
@@ -446,6 +454,42 @@ def run(cfg: tn.TuneConfig, mj_model, out_dir, log=lambda msg: None, problem: Pr
     record = save(outcome, stopped_at=stopped if stopped is not None else budget_stop or converged, final_entry=final_entry,
                   final_theta=final_theta, n_iter=n_done, timing=timing)
     return record
+
+
+def read_history(folder, where: str) -> dict:
+    """The history.json record of an ``asmc tune`` folder, with what a comparison or a figure reads from it: a
+    "config" object, "n_train" (an integer >= 1) and a "history" list of iterations, each with an integer
+    "iteration" and a "loss" (a number, or null where it was not finite). Anything else is a one-line
+    InputError naming ``where``, the file and the field, before a run that compares with it starts."""
+    path = Path(folder) / "history.json"
+    if not path.is_file():
+        raise InputError(f"{where}: {folder}: no history.json there (an asmc tune output folder)")
+    rec = read_json_input(path, where)
+
+    def bad(field, want):
+        return InputError(f"{where}: {path}: field {field!r} must be {want} (an asmc tune history.json)")
+
+    if not isinstance(rec, dict):
+        raise bad("(top level)", "an object")
+    if not isinstance(rec.get("config"), dict):
+        raise bad("config", "an object")
+    n_train = rec.get("n_train")
+    if isinstance(n_train, bool) or not isinstance(n_train, int) or n_train < 1:
+        raise bad("n_train", "an integer >= 1")
+    history = rec.get("history")
+    if not isinstance(history, list):
+        raise bad("history", "a list of iterations")
+    for i, entry in enumerate(history):
+        if not isinstance(entry, dict):
+            raise bad(f"history[{i}]", "an object")
+        it, loss = entry.get("iteration"), entry.get("loss")
+        if isinstance(it, bool) or not isinstance(it, int) or it < 0:
+            raise bad(f"history[{i}].iteration", "an integer >= 0")
+        if loss is not None and (isinstance(loss, bool) or not isinstance(loss, (int, float))):
+            raise bad(f"history[{i}].loss", "a number or null")
+        if rec.get("method") == "trust-region" and not isinstance(entry.get("rollouts"), (int, float)):
+            raise bad(f"history[{i}].rollouts", "a number (a trust-region run counts its rollouts)")
+    return rec
 
 
 def _restore(saved: np.ndarray, like) -> np.ndarray:
