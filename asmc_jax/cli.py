@@ -35,6 +35,7 @@ from asmc_jax.commands import (
     convergence,
     envelope,
     figures,
+    identify,
     plot,
     reproduce,
     scenarios,
@@ -50,7 +51,7 @@ from asmc_jax.run_folder import exit_code, stop_on_signals
 
 #: The commands, in the order ``asmc --help`` lists them.
 COMMAND_MODULES = (reproduce, validate, plot, animate, figures, sweep, envelope, bench, convergence, accuracy, scenarios,
-                   worst_case, tune, tune_cmaes, tune_report)
+                   worst_case, identify, tune, tune_cmaes, tune_report)
 
 
 #: Seconds a command has, after Ctrl-C or SIGTERM, to stop by itself (a tuner writes its checkpoint) before

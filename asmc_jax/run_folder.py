@@ -52,7 +52,7 @@ RECORD = "run.json"
 MARKERS = {"sweep.json": "sweep", "chunks": "sweep", "history.json": "tune", "cmaes.json": "tune-cmaes",
            "accuracy.json": "accuracy", "parts": "accuracy", "bench.json": "bench",
            "convergence.json": "convergence", "worst_case.json": "worst-case", "report.json": "tune-report",
-           "manifest.json": "figures"}
+           "manifest.json": "figures", "identify.json": "identify"}
 #: Files that more than one command writes (validate's and reproduce's metrics.json), and ``RECORD``: the
 #: command that wrote one is its field "command".
 NAMED = (RECORD, "metrics.json")

@@ -175,7 +175,7 @@ def test_envelope_end_to_end(tmp_path):
 ROOT = Path(__file__).resolve().parents[1]
 #: The commands of the target CLI (docs' list), an independent reference for the registry.
 COMMANDS = ("reproduce", "validate", "plot", "animate", "figures", "sweep", "envelope", "bench", "convergence", "accuracy",
-            "scenarios", "worst-case", "tune", "tune-cmaes", "tune-report")
+            "scenarios", "worst-case", "identify", "tune", "tune-cmaes", "tune-report")
 
 
 def test_version_is_the_pyproject_version():

@@ -1,0 +1,613 @@
+"""How much torque has each drive lost, and since when? Fault identification from a logged run
+(``asmc identify``).
+
+A log holds what a real cell records: the control sample times t_k, the measured joint angles q_k (encoder
+readings) and the controller's torque commands tau_c,k; the cell declares its interface profile (delay, servo
+limit, current-loop lag: ``asmc_jax.scenario.interface``). Nothing else is read, even where a saved run carries
+the true torque, the fault or the plant's scales.
+
+Model. The plant is the simulator's own (``asmc_jax.sim.step.substep``: the lag of the held command, the fault
+of eq. (2), the Table 2 friction, the engine's physics step), driven by the logged commands after the
+declared delay and limit (both plant-independent, so computed once from the log, as is the lag's state at
+each sample). Its unknowns are
+
+  theta = (lambda_1..3, the friction scale[, the mass scales of the three links]) and the fault's onset t_f
+
+(lambda applies from t_f on, 1 before; the centre-of-mass and inertia scales stay nominal).
+
+Windows. The log is cut into windows of ``window`` s; each restarts the simulation from its own initial
+angles and speeds x0_w (6 nuisance values, started from the measured angles and a local fit of their rate
+and fitted with theta), so an error in theta does not integrate over the whole run. The fit minimises
+
+  sum_w sum_k |q_sim,w(t_k; theta, x0_w) - q_meas(t_k)|^2
+
+by Levenberg-Marquardt; the Jacobian is forward mode, one tangent per unknown of a window (theta's and its
+own six), vmapped over windows; the normal equations are solved on the host in float64.
+
+Onset and starting point. A step at a control sample is not a smooth parameter, and Levenberg-Marquardt needs
+a start near the answer, so both come first from the torque balance, a linear least-squares problem on the
+log alone: lambda(t) tau_app = tau_rb + s tau_f1 at every sample, tau_rb the nominal plant's inverse dynamics at
+the measured angles and their differences (smoothed where the encoder quantises: ``rates``), tau_f1 the Table 2
+friction, tau_app the drive's torque (``balance_inputs``, ``torque_balance``). Every window boundary is tried
+as the onset, healthy drives before it (lambda = 1) and one fitted lambda after; the best (``onset_window``)
+is refined to the control sample by a scan of the samples of the windows on either side (``onset_scan``); a
+boundary that does not beat "healthy throughout" by a BIC-like margin means no fault in the log. The balance
+with the onset found (masses free with ``masses``: the healthy samples pin them) starts the window fit.
+
+Uncertainty. cov(theta) = s^2 (J^T J)^-1 (the theta block, nuisances included in J), with s^2 = SSR / (n - p),
+the residuals treated as white; the interval is the estimate +- z sd (z of ``confidence``). A value whose
+half-width exceeds ``max_half_width`` (or whose column of J vanishes: a drive the log never exercised) is
+reported as not identifiable. The onset's interval is the set of candidate samples whose cost lies within
+z^2 s^2 of the best in the torque balance (a profile interval).
+
+What the method cannot see is documented in docs/identify.md: with the fault present from the start and the
+masses free, lambda and the links' inertia trade against each other (the same torque balance scaled), so
+they are told apart only by the friction and the links' own inertia.
+"""
+
+from __future__ import annotations
+
+import copy
+import csv
+import dataclasses
+import math
+import statistics
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+
+from asmc_jax.errors import InputError
+from asmc_jax.model import friction as fr
+from asmc_jax.model.robot import body_ids, quiet_import
+from asmc_jax.scenario import interface as itf
+from asmc_jax.scenario import plants
+from asmc_jax.scenario.scenarios import Scenario, ScenarioError
+from asmc_jax.sim import step
+from asmc_jax.sim.demand import inverse_dynamics
+from asmc_jax.sim.step import SimConfig
+
+with quiet_import():
+    from mujoco import mjx
+
+
+class LogError(InputError):
+    """A log file is malformed; the message names the file and the field."""
+
+
+#: The columns of a CSV log, in order (units: s, rad, N m).
+CSV_COLUMNS = ("t", "q1", "q2", "q3", "tau1", "tau2", "tau3")
+#: The unknowns of theta, in order; ``mass`` only with ``IdentifySpec.masses``.
+THETA = ("lambda1", "lambda2", "lambda3", "friction_scale", "mass_scale1", "mass_scale2", "mass_scale3")
+
+
+@dataclasses.dataclass(frozen=True)
+class Log:
+    """What a cell records: ``t`` (n,) s, uniformly sampled; ``q`` (n, 3) measured joint angles, rad; ``tau``
+    (n, 3) the controller's torque commands, N m (before the interface's delay and limit); ``profile``: the
+    declared interface profile, a ``Scenario`` holding only it (its name is the log's)."""
+
+    t: np.ndarray
+    q: np.ndarray
+    tau: np.ndarray
+    profile: Scenario
+
+    @property
+    def period(self) -> float:
+        return float(self.t[1] - self.t[0])
+
+    def cut(self, start: float | None = None, end: float | None = None) -> "Log":
+        """The samples with start <= t <= end (s); an error where fewer than two remain."""
+        keep = np.ones(len(self.t), bool)
+        if start is not None:
+            keep &= self.t >= start - 1e-9
+        if end is not None:
+            keep &= self.t <= end + 1e-9
+        if keep.sum() < 2:
+            raise LogError(f"log {self.profile.name!r}: no samples between {start} and {end} s")
+        return dataclasses.replace(self, t=self.t[keep], q=self.q[keep], tau=self.tau[keep])
+
+
+def check_log(t, q, tau, profile: Scenario, where: str) -> Log:
+    """A ``Log`` of the arrays, or a one-line ``LogError`` naming the field: finite numbers of the right shapes,
+    times increasing with one spacing (the control period)."""
+    t, q, tau = (np.asarray(x, np.float64) for x in (t, q, tau))
+    if t.ndim != 1 or len(t) < 2:
+        raise LogError(f"{where}: field 't' must be a 1-D series of at least 2 samples, got shape {t.shape}")
+    n = len(t)
+    for name, x in (("q", q), ("tau", tau)):
+        if x.shape != (n, 3):
+            raise LogError(f"{where}: field {name!r} must have shape ({n}, 3) (one column per joint), got {x.shape}")
+    for name, x in (("t", t), ("q", q), ("tau", tau)):
+        bad = ~np.isfinite(x)
+        if bad.any():
+            raise LogError(f"{where}: field {name!r} must be finite; sample {int(np.argwhere(bad)[0][0])} is not")
+    dt = np.diff(t)
+    period = float(np.median(dt))
+    if not period > 0 or np.max(np.abs(dt - period)) > 1e-6 * period + 1e-12:
+        k = int(np.argmax(np.abs(dt - period)))
+        raise LogError(f"{where}: field 't' must increase with one spacing (the control period); step {k} is "
+                       f"{dt[k]:.6g} s, the median {period:.6g} s")
+    return Log(t=t, q=q, tau=tau, profile=profile)
+
+
+def read_log(path: str | Path, profile: Scenario | None = None) -> Log:
+    """The log in ``path``: a run saved by ``asmc validate --save-series`` or ``asmc reproduce`` (its ``t``,
+    ``q_meas`` (``q`` where it has none: an ideal plant measures exactly) and ``tau_c``), any .npz with arrays
+    ``t``, ``q`` and ``tau``, or a CSV with the header ``t,q1,q2,q3,tau1,tau2,tau3``. ``profile``: the declared
+    interface; by default the .npz's ``profile`` entry, else ideal."""
+    path = Path(path)
+    where = f"log {str(path)!r}"
+    if not path.is_file():
+        raise LogError(f"{where}: no such file")
+    if path.suffix.lower() == ".csv":
+        t, q, tau, declared = *_read_csv(path, where), None
+    else:
+        try:
+            with np.load(path, allow_pickle=False) as z:
+                raw = {k: z[k] for k in z.files}
+        except Exception as exc:  # BadZipFile, OSError, ValueError (pickled objects)
+            raise LogError(f"{where}: not a readable .npz of arrays or a .csv ({type(exc).__name__}: {exc})") from None
+        if "tau_c" in raw:  # a saved run: what its controller saw and commanded
+            q_key, tau_key = ("q_meas" if "q_meas" in raw else "q"), "tau_c"
+        else:
+            q_key, tau_key = "q", "tau"
+        missing = [k for k in ("t", q_key, tau_key) if k not in raw]
+        if missing:
+            raise LogError(f"{where}: missing field(s) {missing}; a log holds t (s), q (n, 3) rad and tau (n, 3) N m "
+                           "(or a saved run's t, q_meas and tau_c)")
+        t, q, tau = raw["t"], raw[q_key], raw[tau_key]
+        declared = str(raw["profile"]) if "profile" in raw else None
+    if profile is None:
+        try:
+            profile = Scenario(name=path.stem, profile=declared or "ideal")
+        except ScenarioError as exc:
+            raise LogError(f"{where}: field 'profile': {exc}") from None
+    return check_log(t, q, tau, profile, where)
+
+
+def _read_csv(path: Path, where: str):
+    try:
+        with open(path, newline="", encoding="utf-8") as f:
+            rows = list(csv.reader(f))
+    except (OSError, UnicodeDecodeError) as exc:
+        raise LogError(f"{where}: cannot read ({type(exc).__name__}: {exc})") from None
+    rows = [r for r in rows if r and not r[0].lstrip().startswith("#")]
+    if not rows or tuple(c.strip() for c in rows[0]) != CSV_COLUMNS:
+        got = ",".join(rows[0]) if rows else "nothing"
+        raise LogError(f"{where}: the header must be {','.join(CSV_COLUMNS)}, got {got!r}")
+    data = []
+    for i, r in enumerate(rows[1:], start=2):
+        if len(r) != len(CSV_COLUMNS):
+            raise LogError(f"{where}: row {i} has {len(r)} values, expected {len(CSV_COLUMNS)}")
+        try:
+            data.append([float(x) for x in r])
+        except ValueError:
+            raise LogError(f"{where}: row {i} holds a value that is not a number: {r!r}") from None
+    if not data:
+        raise LogError(f"{where}: no samples after the header")
+    a = np.asarray(data)
+    return a[:, 0], a[:, 1:4], a[:, 4:7]
+
+
+@dataclasses.dataclass(frozen=True)
+class IdentifySpec:
+    """The fit (module doc). ``window``: window length, s; ``masses``: fit the three links' mass scales too;
+    ``onset``: "search", or a fixed onset time (s) from the log's start; ``iterations``: most LM steps per fit;
+    ``confidence``: of the intervals; ``max_half_width``: above it a value is not identifiable."""
+
+    window: float = 0.1
+    masses: bool = False
+    onset: str | float = "search"
+    iterations: int = 30
+    confidence: float = 0.95
+    max_half_width: float = 0.1
+
+    def __post_init__(self):
+        if not (isinstance(self.window, (int, float)) and math.isfinite(self.window) and self.window > 0):
+            raise InputError(f"identify.window: must be a finite number > 0 s, got {self.window!r}")
+        if self.onset != "search" and not (isinstance(self.onset, (int, float)) and not isinstance(self.onset, bool)
+                                           and math.isfinite(self.onset) and self.onset >= 0):
+            raise InputError(f"identify.onset: must be 'search' or a time >= 0 s, got {self.onset!r}")
+        if isinstance(self.iterations, bool) or not isinstance(self.iterations, int) or self.iterations < 1:
+            raise InputError(f"identify.iterations: must be an integer >= 1, got {self.iterations!r}")
+        if not (isinstance(self.confidence, float) and 0.5 <= self.confidence < 1):
+            raise InputError(f"identify.confidence: must lie in [0.5, 1), got {self.confidence!r}")
+        for name in ("max_half_width",):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
+                raise InputError(f"identify.{name}: must be a finite number > 0, got {v!r}")
+
+    @property
+    def n_theta(self) -> int:
+        return 7 if self.masses else 4
+
+    @property
+    def z(self) -> float:
+        return statistics.NormalDist().inv_cdf(0.5 + self.confidence / 2)
+
+
+def drive_inputs(log: Log, sim: SimConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(tau_cmd, tau_m, mean), each (n, 3) N m: the command each period holds (the logged torque after the declared
+    delay and servo limit, ``interface.command``'s rule), the current loop's lag state at each sample and the
+    lag's mean output over each period (the torque a healthy drive applies). The lag is the drive's, not the
+    plant's (``interface.lag_substep`` under the held commands from rest), so all three come from the log alone."""
+    values = log.profile.interface_values()
+    d = values["delay_steps"]
+    delayed = np.concatenate([np.zeros((d, 3)), log.tau[:len(log.tau) - d]]) if d else log.tau.copy()
+    limit = np.inf if values["torque_limit"] is None else np.asarray(values["torque_limit"], np.float64)
+    cmd = np.clip(delayed, -limit, limit)
+    if values["actuator_time_constant"] is None:
+        return cmd, np.zeros_like(cmd), cmd
+    tau_m, mean = np.zeros_like(cmd), np.zeros_like(cmd)
+    beta, gamma = itf.lag_coefficients(np.float64(values["actuator_time_constant"]), sim.physics_timestep, xp=np)
+    m = np.zeros(3)
+    for k in range(len(cmd)):  # host side, once per log: the lag state does not depend on theta
+        tau_m[k] = m
+        for _ in range(sim.physics_substeps):
+            applied, m = itf.lag_substep(m, cmd[k], beta, gamma)
+            mean[k] += applied / sim.physics_substeps
+    return cmd, tau_m, mean
+
+
+def initial_rate(log: Log, starts: np.ndarray, span: int) -> np.ndarray:
+    """(len(starts), 3) the joint speeds at the samples ``starts``: the slope at the start of a quadratic fit to
+    the next ``span`` measured angles, rad/s (encoder steps average out over the fit)."""
+    k = np.arange(span) * log.period
+    basis = np.stack([np.ones(span), k, k**2], axis=1)
+    pinv = np.linalg.pinv(basis)  # (3, span)
+    return np.stack([pinv[1] @ log.q[s:s + span] for s in starts])
+
+
+#: A fit whose residual RMS exceeds this many times the encoder's rounding RMS has stalled short of the
+#: log's own noise: its values and intervals are not to be trusted (docs/identify.md).
+STALLED = 3.0
+#: Windows per compiled batch: a log's windows are padded to a multiple of it.
+BATCH = 8
+
+
+class Windows:
+    """The log's windows and the compiled residual and Jacobian of a batch of them (module doc)."""
+
+    def __init__(self, mj_model: mujoco.MjModel, log: Log, spec: IdentifySpec, sim: SimConfig):
+        self.log, self.spec = log, spec
+        self.length = int(round(spec.window / log.period))
+        if self.length < 5:
+            raise InputError(f"identify.window: must hold at least 5 control periods of {log.period:g} s, got "
+                             f"{spec.window:g} s")
+        count = len(log.t) // self.length
+        if count < 2:
+            raise InputError(f"identify: the log ({len(log.t)} samples, {log.t[-1] - log.t[0]:g} s) must hold at "
+                             f"least two windows of {spec.window:g} s")
+        self.starts = np.arange(count) * self.length
+        self.sim = dataclasses.replace(sim, control_period=log.period, horizon=self.length * log.period)
+        cmd, tau_m, _ = drive_inputs(log, self.sim)
+        idx = self.starts[:, None] + np.arange(self.length)[None]
+        self.q_meas, self.cmd, self.times = log.q[idx], cmd[idx], log.t[idx]
+        self.tau_m0 = tau_m[self.starts]
+        self.x0 = np.concatenate([log.q[self.starts], initial_rate(log, self.starts, min(self.length, 20))], axis=1)
+        self.n_theta = spec.n_theta
+        ids = body_ids(mj_model)
+        model = step.put_configured(mj_model, self.sim)
+        base = plants.plant_batch(mj_model, [dataclasses.replace(log.profile, fault_time=0.0)], np.float64)
+        base = jax.tree_util.tree_map(lambda x: x[0], base)
+        with quiet_import():
+            data0 = mjx.make_data(model, impl="jax")
+        sim_w, masses = self.sim, spec.masses
+
+        def simulate(theta, x0, cmd_w, t_w, tau_m0, onset):
+            """q_sim (L, 3) of one window: its initial angles, then each period's end under the held command."""
+            dtype = x0.dtype
+            base_t = plants.cast_floats(base, dtype)
+            ones = jnp.ones(3, dtype)
+            mass_scale = theta[4:7] if masses else ones
+            mass, ipos, inertia = plants.inertial(base_t.body_mass, base_t.body_ipos, base_t.body_inertia, ids,
+                                                  mass_scale, ones, ones)
+            plant = dataclasses.replace(base_t, body_mass=mass, body_ipos=ipos, body_inertia=inertia,
+                                        lam=theta[:3], fault_time=onset,
+                                        friction=plants.scaled_friction(base_t.friction, theta[3]))
+            params = step.Params(model=plants.perturb(model, plant), plant=plant, gains=None, nominal=None)
+            data = data0.replace(qpos=x0[:3].astype(dtype), qvel=x0[3:].astype(dtype))
+
+            def period(c, xs):
+                d, tm = c
+                tk, ck = xs
+                d, tm, _ = step.substep(params, sim_w, tk, ck, d, tm)
+                return (d, tm), d.qpos
+
+            _, qs = jax.lax.scan(period, (data, tau_m0), (t_w[:-1], cmd_w[:-1]))
+            return jnp.concatenate([x0[None, :3], qs], axis=0)
+
+        def residual(theta, x0, q_w, cmd_w, t_w, tau_m0, onset):
+            return (simulate(theta, x0, cmd_w, t_w, tau_m0, onset) - q_w).reshape(-1)
+
+        def with_jacobian(theta, x0, q_w, cmd_w, t_w, tau_m0, onset):
+            r = residual(theta, x0, q_w, cmd_w, t_w, tau_m0, onset)
+            jt, jx = jax.jacfwd(residual, argnums=(0, 1))(theta, x0, q_w, cmd_w, t_w, tau_m0, onset)
+            return r, jt, jx
+
+        self._jacobian = jax.jit(jax.vmap(with_jacobian))  # every input per window (a shared theta is broadcast)
+
+    def _batch(self, rows):
+        rows = np.asarray(rows)
+        f = lambda a: jnp.asarray(a[rows])  # noqa: E731
+        return f(self.q_meas), f(self.cmd), f(self.times), f(self.tau_m0)
+
+    def jacobians(self, theta, x0, onsets, rows):
+        """(residuals (rows, 3 L), d/dtheta (rows, 3 L, n_theta), d/dx0 (rows, 3 L, 6)), rad. The batch is padded to
+        a multiple of ``BATCH`` windows (repeats of the last, dropped again), so that logs of similar length share
+        one compiled program."""
+        n = len(rows)
+        pad = -n % BATCH
+        take = np.concatenate([np.arange(n), np.full(pad, n - 1)])
+        theta, x0, onsets = (np.asarray(v)[take] for v in (theta, x0, onsets))
+        out = self._jacobian(jnp.asarray(theta), jnp.asarray(x0), *self._batch(np.asarray(rows)[take]),
+                             jnp.asarray(onsets))
+        return tuple(np.array(a[:n], np.float64) for a in out)
+
+    def theta0(self) -> np.ndarray:
+        return np.array([1.0, 1.0, 1.0, 1.0] + ([1.0] * 3 if self.spec.masses else []))
+
+
+#: A window whose theta-Jacobian is this many times the windows' median is left out of the fit: a joint
+#: sticking at the breakaway friction makes the discretised response almost discontinuous in the friction and
+#: the masses (derivatives of 1e10 and more beside residuals of 1e-5 rad), and one such window would freeze
+#: every value it touches.
+OUTLIER_JACOBIAN = 1e3
+
+
+def _lm_shared(win: Windows, theta, x0, onset, rows, iterations, log_fn=lambda msg: None):
+    """Levenberg-Marquardt on theta (shared by the windows ``rows``) and each window's x0, over the windows whose
+    Jacobian is not an outlier (``OUTLIER_JACOBIAN``, judged at the start).
+
+    Returns (theta, x0, cost, J (dense: theta's columns, then 6 per window), residuals (windows, 3 L), the kept
+    windows (bool), LM steps taken)."""
+    rows = np.asarray(rows)
+    nw, nt = len(rows), len(theta)
+    onsets = np.full(nw, onset)
+    keep = None
+
+    def evaluate(th, x):
+        nonlocal keep
+        r, jt, jx = win.jacobians(np.broadcast_to(th, (nw, nt)), x, onsets, rows)
+        if keep is None:
+            norm = np.linalg.norm(jt.reshape(nw, -1), axis=1)
+            keep = np.isfinite(norm) & (norm <= OUTLIER_JACOBIAN * np.median(norm[np.isfinite(norm)]))
+        r, jt, jx = r * keep[:, None], jt * keep[:, None, None], jx * keep[:, None, None]
+        m = r.shape[1]
+        jac = np.zeros((nw * m, nt + 6 * nw))
+        jac[:, :nt] = jt.reshape(nw * m, nt)
+        for w in range(nw):
+            jac[w * m:(w + 1) * m, nt + 6 * w:nt + 6 * (w + 1)] = jx[w]
+        return r, jac
+
+    r, jac = evaluate(theta, x0)
+    cost, mu, taken = float((r * r).sum()), 1e-3, 0
+    for taken in range(1, iterations + 1):
+        rv = r.reshape(-1)
+        g, h = jac.T @ rv, jac.T @ jac
+        diag = np.maximum(np.diag(h), 1e-12 * max(np.diag(h).max(), 1e-300))
+        improved = False
+        for _ in range(12):
+            delta = -np.linalg.solve(h + mu * np.diag(diag), g)
+            th, x = theta + delta[:nt], x0 + delta[nt:].reshape(nw, 6)
+            r_new, jac_new = evaluate(th, x)
+            c_new = float((r_new * r_new).sum())
+            if np.isfinite(c_new) and c_new < cost:
+                rel = (cost - c_new) / max(cost, 1e-300)
+                moved = float(np.max(np.abs(delta[:nt])))
+                theta, x0, r, jac = th, x, r_new, jac_new
+                cost, mu, improved = c_new, max(mu / 10, 1e-12), True
+                log_fn(f"identify: step {taken}: residual RMS {math.sqrt(cost / max(r[keep].size, 1)):.3g} rad, "
+                       "theta " + " ".join(f"{v:.4f}" for v in theta))
+                break
+            mu *= 10
+        if not improved or rel < 1e-6 or moved < 1e-7:
+            break
+    return theta, x0, cost, jac, r, keep, taken
+
+
+def onset_window(inputs: dict, nw: int, length: int) -> tuple[int | None, list[float], dict | None]:
+    """The window in which the fault began, from the torque balance (``torque_balance``, masses nominal): for every
+    window boundary c (0: the fault from the log's start), the healthy drives (lambda = 1) before it and one
+    fitted lambda from it on; the boundary of least squared error wins, None where it does not beat "healthy
+    throughout" by 3 ln(n) residual variances (a BIC-like margin for the three extra values). Returns (c, the
+    squared error of every boundary, the last one healthy throughout, and the balance fitted at c)."""
+    window = np.repeat(np.arange(nw), length)
+    fits = [torque_balance(inputs, np.where(window >= c, 0, -1), masses=False) for c in range(nw)]
+    healthy = torque_balance(inputs, np.full(nw * length, -1), masses=False)
+    sse = [f["sse"] for f in fits] + [healthy["sse"]]
+    best = int(np.argmin(sse[:-1]))
+    margin = 3 * math.log(max(fits[best]["rows"], 2)) * fits[best]["s2"]
+    if healthy["sse"] - sse[best] <= margin:
+        return None, sse, None
+    return best, sse, fits[best]
+
+
+#: Joint speed below which the torque balance leaves a joint's sample out, rad/s: the Coulomb term's slope
+#: there (up to 29 N m s/rad) turns any error of the differenced speed into a torque error.
+SLOW = 0.05
+#: Half-width (samples) of the fit ``rates`` makes for the torque balance on quantised or noisy angles; exact
+#: angles take the three-point differences (the smallest bias).
+SMOOTHING = 5
+
+
+def rates(log: Log, half: int = SMOOTHING) -> tuple[np.ndarray, np.ndarray]:
+    """(qd (n, 3) rad/s, qdd (n, 3) rad/s^2) at every sample: the derivatives at the centre of a quadratic fitted
+    to the 2 ``half`` + 1 measured angles around it (a Savitzky-Golay filter: encoder steps average out); the
+    first and last ``half`` samples take the nearest full fit's values."""
+    n = len(log.t)
+    half = max(1, min(half, (n - 1) // 2))
+    k = np.arange(-half, half + 1) * log.period
+    pinv = np.linalg.pinv(np.stack([np.ones_like(k), k, k**2], axis=1))  # rows: value, slope, half the curvature
+    idx = np.clip(np.arange(n), half, n - 1 - half)[:, None] + np.arange(-half, half + 1)[None]
+    window = log.q[idx]  # (n, 2 half + 1, 3)
+    return np.einsum("j,njc->nc", pinv[1], window), 2 * np.einsum("j,njc->nc", pinv[2], window)
+
+
+def balance_inputs(mj_model: mujoco.MjModel, log: Log, win: "Windows") -> dict:
+    """What the torque balance (``torque_balance``) reads at the windows' samples: tau_0, the nominal plant's
+    inverse dynamics at the measured (q, qd, qdd) (``rates``); B (3, n, 3), what doubling each link's mass adds to
+    it (inverse dynamics are linear in a link's mass at a fixed centre of mass and inertia, so a mass scale s_i
+    adds (s_i - 1) B_i exactly); tau_f1, the Table 2 friction at qd (scale 1); tau_app, the drive's torque."""
+    rows = (win.starts[:, None] + np.arange(win.length)[None]).reshape(-1)
+    values = log.profile.interface_values()
+    exact = values["encoder_counts"] is None and values["noise_std"] == 0
+    qd, qdd = rates(log, 1 if exact else SMOOTHING)
+    q, qd, qdd = log.q[rows], qd[rows], qdd[rows]
+    tau0 = inverse_dynamics(mj_model, q, qd, qdd)
+    basis = []
+    for body in body_ids(mj_model):
+        heavy = copy.deepcopy(mj_model)
+        heavy.body_mass[body] *= 2.0
+        basis.append(inverse_dynamics(heavy, q, qd, qdd) - tau0)
+    _, _, mean = drive_inputs(log, win.sim)
+    tau_app = 0.5 * (mean + np.concatenate([mean[:1], mean[:-1]]))  # the periods on either side of a sample
+    return {"tau0": tau0, "basis": np.stack(basis), "tau_f1": fr.friction_torque(fr.TABLE2, qd, xp=np), "qd": qd,
+            "slow": SLOW,
+            "tau_app": tau_app[rows], "times": log.t[rows]}
+
+
+def torque_balance(inputs: dict, groups: np.ndarray, masses: bool) -> dict:
+    """Linear least squares of the torque balance lambda_g(k) tau_app(k) = tau_0 + sum_i (s_i - 1) B_i + s tau_f1 at
+    every sample k (per joint), in each group's lambda (3 each; ``groups`` (n,) the group of a sample, -1 where
+    the drives are healthy, lambda = 1), the friction scale s and, with ``masses``, the mass scales s_i. Returns
+    {"lam": (G, 3), "var": (G, 3) their variances, "friction_scale", "mass_scale": (3,), "s2": residual variance}."""
+    n = len(groups)
+    ng = int(groups.max()) + 1 if n else 0
+    # rows of a joint moving slower than ``SLOW`` are left out (``SLOW``)
+    use = (np.abs(inputs["qd"]) >= inputs["slow"]).reshape(-1)
+    cols = 3 * ng + 1 + (3 if masses else 0)
+    a = np.zeros((n, 3, cols))
+    rhs = inputs["tau0"] - inputs["basis"].sum(0) if masses else inputs["tau0"].copy()
+    faulty = groups >= 0
+    k = np.arange(n)
+    for j in range(3):
+        a[k[faulty], j, 3 * groups[faulty] + j] = inputs["tau_app"][faulty, j]
+        a[:, j, 3 * ng] = -inputs["tau_f1"][:, j]
+        if masses:
+            a[:, j, 3 * ng + 1:] = -inputs["basis"][:, :, j].T
+    rhs[~faulty] -= inputs["tau_app"][~faulty]
+    a, rhs = a.reshape(3 * n, cols)[use], rhs.reshape(-1)[use]
+    x, *_ = np.linalg.lstsq(a, rhs, rcond=None)
+    res = rhs - a @ x
+    s2 = float(res @ res) / max(len(rhs) - cols, 1)
+    var = np.diag(np.linalg.pinv(a.T @ a)) * s2
+    return {"lam": x[:3 * ng].reshape(ng, 3), "var": var[:3 * ng].reshape(ng, 3), "friction_scale": float(x[3 * ng]),
+            "mass_scale": x[3 * ng + 1:] if masses else np.ones(3), "s2": s2, "sse": float(res @ res),
+            "rows": len(rhs)}
+
+
+def onset_scan(inputs: dict, fit: dict, win: "Windows", c: int, before: np.ndarray, after: np.ndarray, z: float) -> dict:
+    """The onset to the control sample: every sample of windows c-1 and c as the first faulty one, scored by the
+    torque balance's squared error (``fit``'s friction and masses) with lambda ``before`` (3,) up to it and
+    ``after`` from it on; returns the best sample's time (s), the candidates' costs and the profile interval (the
+    candidates whose cost lies within z^2 s2 of the best)."""
+    span = np.arange((c - 1) * win.length, (c + 1) * win.length)
+    need = (inputs["tau0"][span] + np.einsum("i,isj->sj", fit["mass_scale"] - 1.0, inputs["basis"][:, span])
+            + fit["friction_scale"] * inputs["tau_f1"][span])
+    use = np.abs(inputs["qd"][span]) >= inputs["slow"]
+    e_before = (use * (need - before * inputs["tau_app"][span]) ** 2).sum(1)
+    e_after = (use * (need - after * inputs["tau_app"][span]) ** 2).sum(1)
+    cost = np.concatenate([[0.0], np.cumsum(e_before)])[:-1] + np.cumsum(e_after[::-1])[::-1]
+    times = inputs["times"][span]
+    best = int(np.argmin(cost))
+    inside = times[cost <= cost[best] + z**2 * fit["s2"]]
+    return {"onset": float(times[best]), "candidates": times, "cost": cost,
+            "interval": (float(inside.min()), float(inside.max()))}
+
+
+def standard_deviations(jac: np.ndarray, s2: float) -> np.ndarray:
+    """sqrt(diag(s2 (J^T J)^-1)), computed on J's columns scaled to unit norm (the friction's and the masses'
+    columns can be 1e10 times the lambdas', which a plain pseudo-inverse would truncate to a variance of 0);
+    a column of zeros, or a direction the data leave undetermined, gets a standard deviation of inf or of
+    the order of 1e7 (not identifiable)."""
+    norm = np.linalg.norm(jac, axis=0)
+    live = norm > 0
+    scaled = jac[:, live] / norm[live]
+    h = scaled.T @ scaled
+    cov = np.linalg.inv(h + 1e-14 * np.eye(len(h)))
+    sd = np.full(jac.shape[1], np.inf)
+    sd[live] = np.sqrt(np.maximum(np.diag(cov), 0.0) * s2) / norm[live]
+    return sd
+
+
+def identify(mj_model: mujoco.MjModel, log: Log, spec: IdentifySpec = IdentifySpec(), sim: SimConfig = SimConfig(),
+             log_fn=lambda msg: None) -> dict:
+    """Fit theta and the onset to the log (module doc). Returns a dict with the estimates, their intervals and
+    identifiability, the onset, the fit's residual RMS (rad) and the re-simulated angles of every window."""
+    win = Windows(mj_model, log, spec, sim)
+    nw, nt = len(win.starts), win.n_theta
+    t0 = float(log.t[0])
+    inputs = balance_inputs(mj_model, log, win)
+    onset_sse, scan, c = None, None, None
+    if spec.onset == "search":
+        c, onset_sse, after = onset_window(inputs, nw, win.length)
+        if c is None or c == 0:
+            onset = t0
+        else:
+            scan = onset_scan(inputs, after, win, c, np.ones(3), after["lam"][0], spec.z)
+            onset = scan["onset"]
+    else:
+        onset = t0 + float(spec.onset)
+    # the start of the fit: the balance with healthy drives before the onset (which pins the masses) and one
+    # lambda after it
+    start = torque_balance(inputs, np.where(inputs["times"] >= onset - 1e-9, 0, -1), masses=spec.masses)
+    lam0 = start["lam"][0] if len(start["lam"]) else np.ones(3)
+    if spec.onset == "search":
+        where = {None: "the drives look healthy throughout", 0: "the fault is there from the start"}.get(
+            c, f"onset near {onset - t0:.3f} s")
+        log_fn(f"identify: torque balance: {where}; lambda ~ " + " ".join(f"{v:.3f}" for v in lam0))
+    # the balance's values start the fit where they are physical, else the nominal plant and healthy drives do
+    theta0 = win.theta0()
+    plausible = lambda v, lo, hi: np.where((v >= lo) & (v <= hi), v, 1.0)  # noqa: E731
+    theta0[:3] = plausible(np.asarray(lam0), 0.05, 1.2)
+    theta0[3] = plausible(np.asarray(start["friction_scale"]), 0.0, 5.0)
+    if spec.masses:
+        theta0[4:7] = plausible(np.asarray(start["mass_scale"]), 0.5, 2.0)
+    log_fn(f"identify: {nw} windows of {win.length} samples ({spec.window:g} s), {nt} parameters + 6 per window; "
+           "compiling the windows' Jacobian...")
+    theta, x0, cost, jac, r, keep, iters = _lm_shared(win, theta0, win.x0, onset, np.arange(nw), spec.iterations,
+                                                      log_fn=log_fn)
+    kept_rows = np.repeat(keep, r.shape[1])
+    jac = jac[kept_rows][:, np.concatenate([np.ones(nt, bool), np.repeat(keep, 6)])]
+    n, p = int(kept_rows.sum()), jac.shape[1]
+    s2 = cost / max(n - p, 1)
+    sd = standard_deviations(jac, s2)[:nt]
+    estimates = {}
+    for i, name in enumerate(THETA[:nt]):
+        half = spec.z * sd[i]
+        ok = bool(half <= spec.max_half_width)
+        estimates[name] = {"value": float(theta[i]), "sd": float(sd[i]),
+                           "interval": [float(theta[i] - half), float(theta[i] + half)], "identifiable": ok}
+    # a fit that stalls above the encoder's own resolution (the RMS of rounding to a count, Delta / sqrt(12))
+    values = log.profile.interface_values()
+    floor = None if values["encoder_counts"] is None else 2 * math.pi / values["encoder_counts"] / math.sqrt(12)
+    q_sim = r.reshape(nw, win.length, 3) + win.q_meas
+    q_sim[~keep] = np.nan  # windows left out of the fit: not re-simulated
+    return {
+        "estimates": estimates,
+        "onset": {"value_s": onset - t0, "searched": spec.onset == "search",
+                  "from_start": spec.onset == "search" and not c,
+                  "interval_s": None if scan is None else [scan["interval"][0] - t0, scan["interval"][1] - t0]},
+        "onset_s": onset - t0, "residual_rms_rad": math.sqrt(cost / n), "encoder_rms_rad": floor,
+        "stalled": floor is not None and math.sqrt(cost / n) > STALLED * floor, "samples": n, "parameters": p,
+        "windows": nw, "windows_left_out": int((~keep).sum()), "window_s": spec.window,
+        "confidence": spec.confidence, "iterations": iters,
+        "torque_balance": {"onset_window": c, "sse_per_boundary": onset_sse, "start": theta0.tolist()},
+        "series": {"t": win.times.reshape(-1), "q_meas": win.q_meas.reshape(-1, 3), "q_sim": q_sim.reshape(-1, 3)},
+    }
+
+
+def identified_scenario(result: dict, log: Log, name: str | None = None) -> Scenario:
+    """The identified plant as a scenario of the ``asmc validate`` format: the log's profile, lambda clipped to
+    (0, 1] and the friction scale to >= 0 (the scenario's ranges), the onset as its fault time."""
+    e = result["estimates"]
+    lam = tuple(float(np.clip(e[f"lambda{i}"]["value"], 1e-6, 1.0)) for i in (1, 2, 3))
+    mass = tuple(float(e[f"mass_scale{i}"]["value"]) for i in (1, 2, 3)) if "mass_scale1" in e else (1.0, 1.0, 1.0)
+    return dataclasses.replace(log.profile, name=name or f"{log.profile.name}_identified", lam=lam,
+                               mass_scale=tuple(max(m, 1e-6) for m in mass),
+                               friction_scale=max(float(e["friction_scale"]["value"]), 0.0),
+                               fault_time=float(result["onset_s"]))

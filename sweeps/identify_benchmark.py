@@ -1,0 +1,90 @@
+"""Benchmark of ``asmc identify``: logs from C MuJoCo under the realistic profile, each identified from what a
+real controller records, scored against the truth the log never shows the fit.
+
+  python sweeps/identify_benchmark.py --n 64 --out runs/identify_bench
+
+Plants are drawn as the sweep draws them (lambda_i in [0.3, 1], mass, centre-of-mass and inertia scales in
+[0.8, 1.2], friction scale in [0, 2]); every other run has an abrupt fault at a time drawn in [0.5, 1.5] s, the
+rest a fault from the start; each log holds 2 s of data after the onset. Targets: |lambda_i error| <= 0.03 on
+every joint in >= 95% of runs, the onset within 20 ms, the friction scale within 10%, the 95% intervals covering
+the truth in >= 90% of cases, one run in under 30 s on 2 CPU cores. Writes benchmark.json (per run and the
+figures) atomically and prints the figures.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import time
+from pathlib import Path
+
+import jax
+import numpy as np
+
+from asmc_jax import compile_cache
+from asmc_jax.control.gains import paper_gains
+from asmc_jax.drivers import engines
+from asmc_jax.experiments import identify as idn
+from asmc_jax.io import write_json_atomic
+from asmc_jax.model import robot
+from asmc_jax.scenario import scenarios as scn
+from asmc_jax.sim.step import SimConfig
+
+
+def main() -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--n", type=int, default=64, help="runs")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--masses", action="store_true", help="fit the mass scales too")
+    p.add_argument("--out", default="runs/identify_bench")
+    args = p.parse_args()
+    compile_cache.enable()  # as the command line does: logs of one padded length share the windows' program
+    model = robot.load_model()
+    drawn = scn.sample(jax.random.key(args.seed), args.n, scn.SamplingConfig(), prefix="id", profile="realistic")
+    rng = np.random.default_rng(args.seed)
+    cases = [s if i % 2 else dataclasses.replace(s, fault_time=float(rng.uniform(0.5, 1.5)))
+             for i, s in enumerate(drawn)]
+    horizon = 3.5
+    _, series, _ = engines.run_engine("mujoco", model, cases, paper_gains(), SimConfig(horizon=horizon), record=True)
+    runs = []
+    for i, sc in enumerate(cases):
+        log = idn.check_log(series["t"][i], series["q_meas"][i], series["tau_c"][i],
+                            scn.Scenario(name=sc.name, profile="realistic"), sc.name)
+        log = log.cut(0.0, sc.fault_time + 2.0)
+        start = time.perf_counter()
+        with jax.enable_x64(True):
+            got = idn.identify(model, log, idn.IdentifySpec(masses=args.masses))
+        wall = time.perf_counter() - start
+        est = got["estimates"]
+        lam = np.array([est[f"lambda{j}"]["value"] for j in (1, 2, 3)])
+        cover = [est[f"lambda{j}"]["interval"][0] <= sc.lam[j - 1] <= est[f"lambda{j}"]["interval"][1] for j in (1, 2, 3)]
+        fs = est["friction_scale"]
+        runs.append({"name": sc.name, "truth": sc.to_json(), "lambda": lam.tolist(),
+                     "lambda_error": (lam - np.array(sc.lam)).tolist(), "onset_s": got["onset_s"],
+                     "onset_error_s": got["onset_s"] - sc.fault_time, "friction_scale": fs["value"],
+                     "friction_error_rel": (fs["value"] - sc.friction_scale) / max(sc.friction_scale, 1e-9),
+                     "friction_covered": fs["interval"][0] <= sc.friction_scale <= fs["interval"][1],
+                     "lambda_covered": cover, "wall_s": wall, "residual_rms_rad": got["residual_rms_rad"]})
+        r = runs[-1]
+        print(f"{sc.name}: lambda error {np.round(r['lambda_error'], 3).tolist()}, onset error "
+              f"{r['onset_error_s'] * 1e3:.0f} ms, friction {r['friction_error_rel'] * 100:+.0f}%, {wall:.0f} s", flush=True)
+    err = np.abs([r["lambda_error"] for r in runs])
+    figures = {
+        "runs": len(runs),
+        "all_lambda_within_0.03": float(np.mean(np.all(err <= 0.03, axis=1))),
+        "lambda_error_p50_p90_max": [float(np.percentile(err, 50)), float(np.percentile(err, 90)), float(err.max())],
+        "onset_within_20ms": float(np.mean([abs(r["onset_error_s"]) <= 0.02 for r in runs])),
+        "friction_within_10pct": float(np.mean([abs(r["friction_error_rel"]) <= 0.1 for r in runs])),
+        "interval_coverage": float(np.mean([c for r in runs for c in r["lambda_covered"] + [r["friction_covered"]]])),
+        "wall_s_median": float(np.median([r["wall_s"] for r in runs])),
+    }
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    write_json_atomic(out / "benchmark.json", {"figures": figures, "runs": runs, "masses": args.masses})
+    print(json.dumps(figures, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,107 @@
+"""asmc identify: the fault, its onset and the friction fitted to logs from the C engine (an independent
+simulator of the same plant), recovered exactly where the log is exact; a drive the log never exercised reported
+as such; malformed logs refused in one line."""
+
+from __future__ import annotations
+
+import json
+
+import jax
+import mujoco
+import numpy as np
+import pytest
+
+from asmc_jax import cli
+from asmc_jax.control.gains import paper_gains
+from asmc_jax.drivers import engines
+from asmc_jax.experiments import identify as idn
+from asmc_jax.scenario import plants
+from asmc_jax.scenario.scenarios import Scenario
+from asmc_jax.sim import physics
+from asmc_jax.sim import series as sr
+from asmc_jax.sim.step import SimConfig
+
+FAULT = dict(lam=(0.6, 0.8, 0.5), friction_scale=1.5)
+
+
+@pytest.fixture(scope="module")
+def closed_loop_log(mj_model, tmp_path_factory):
+    """A C MuJoCo run of the paper's controller, ideal profile (exact angles), the fault from 0.3 s on, saved as
+    ``asmc validate --save-series`` saves it."""
+    sc = Scenario("abrupt", fault_time=0.3, **FAULT)
+    _, series, _ = engines.run_engine("mujoco", mj_model, [sc], paper_gains(), SimConfig(horizon=0.8), record=True)
+    path = tmp_path_factory.mktemp("log") / "abrupt_mujoco.npz"
+    sr.save(path, sr.run_of(series, 0), {"profile": np.array("ideal")})
+    return path
+
+
+def test_exact_recovery_and_the_onset_from_a_noise_free_log(closed_loop_log, tmp_path, capsys):
+    out = tmp_path / "id"
+    assert cli.main(["identify", str(closed_loop_log), "--out", str(out)]) == 0
+    got = json.loads((out / "identify.json").read_text())
+    est = {k: v["value"] for k, v in got["estimates"].items()}
+    np.testing.assert_allclose([est["lambda1"], est["lambda2"], est["lambda3"]], FAULT["lam"], atol=1e-6)
+    assert est["friction_scale"] == pytest.approx(FAULT["friction_scale"], abs=1e-6)
+    assert got["onset"]["value_s"] == pytest.approx(0.3, abs=1e-9)  # the control sample the C engine switched at
+    assert got["residual_rms_rad"] < 1e-9
+    found = json.loads((out / "identified.json").read_text())[0]
+    assert found["fault_time"] == pytest.approx(0.3) and found["lambda"] == pytest.approx(list(FAULT["lam"]), abs=1e-6)
+    assert (out / "identify.png").stat().st_size > 0 and "lambda1" in (out / "report.md").read_text()
+    assert "lambda3: 0.500 +- 0.000" in capsys.readouterr().err
+
+
+def open_loop_log(mj_model, scenario: Scenario, tau: np.ndarray, sim: SimConfig) -> idn.Log:
+    """Exact angles of the C engine's plant under held commands ``tau`` (n, 3), ideal drives (no interface)."""
+    plant = plants.plant_params(mj_model, scenario, np.float64)
+    model = plants.perturb_mujoco(physics.configure(mj_model, sim.physics_timestep, sim.integrator), plant)
+    data = mujoco.MjData(model)
+    friction = jax.tree_util.tree_map(lambda x: np.asarray(x)[None], plant.friction)
+    t = np.arange(len(tau)) * sim.control_period
+    q = np.zeros((len(tau), 3))
+    for k in range(len(tau)):
+        q[k] = data.qpos
+        data.ctrl[:] = physics.actuator_torque(plant.lam, plant.fault_time, tau[k], t[k], xp=np)
+        for _ in range(sim.physics_substeps):
+            physics.mujoco_split_step([model], [data], friction, np.array([True]))
+    return idn.check_log(t, q, tau, Scenario(name="open"), "open")
+
+
+def test_a_drive_never_commanded_is_not_identifiable(mj_model):
+    """Joint 3 gets no command (only dragged by the others): its lambda has no effect on the log and is
+    reported as not identifiable; the other two are still recovered exactly."""
+    sim = SimConfig()
+    t = np.arange(800) * sim.control_period
+    tau = np.stack([0.6 * np.sin(2 * np.pi * t), 0.15 * np.sin(3 * np.pi * t + 0.5), np.zeros_like(t)], axis=1)
+    log = open_loop_log(mj_model, Scenario("held", lam=(0.7, 0.9, 0.4), friction_scale=0.5), tau, sim)
+    with jax.enable_x64(True):
+        got = idn.identify(mj_model, log, idn.IdentifySpec(onset=0.0))["estimates"]
+    assert not got["lambda3"]["identifiable"]
+    assert got["lambda1"]["identifiable"] and got["lambda2"]["identifiable"]
+    np.testing.assert_allclose([got["lambda1"]["value"], got["lambda2"]["value"]], [0.7, 0.9], atol=1e-6)
+
+
+@pytest.mark.parametrize("arrays, message", [
+    (dict(q=np.zeros((10, 3)), tau=np.zeros((10, 3))), "missing field(s) ['t']"),
+    (dict(t=np.arange(10) * 1e-3, q=np.zeros((10, 2)), tau=np.zeros((10, 3))), "field 'q' must have shape (10, 3)"),
+    (dict(t=np.r_[0, 1, 2, 4, 5] * 1e-3, q=np.zeros((5, 3)), tau=np.zeros((5, 3))), "field 't' must increase with one spacing"),
+    (dict(t=np.arange(5) * 1e-3, q=np.zeros((5, 3)), tau=np.full((5, 3), np.nan)), "field 'tau' must be finite"),
+])
+def test_a_malformed_log_is_a_one_line_error_naming_the_field(tmp_path, arrays, message, capsys):
+    path = tmp_path / "log.npz"
+    np.savez(path, **arrays)
+    assert cli.main(["identify", str(path), "--out", str(tmp_path / "o")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert message in err and len(err.splitlines()) == 1
+    assert not (tmp_path / "o").exists()
+
+
+def test_a_csv_log_reads_like_the_npz(tmp_path):
+    t = np.arange(4) * 1e-3
+    rows = ["t,q1,q2,q3,tau1,tau2,tau3"] + [f"{x},{x},0,0,1,2,3" for x in t]
+    (tmp_path / "log.csv").write_text("\n".join(rows) + "\n")
+    log = idn.read_log(tmp_path / "log.csv")
+    np.testing.assert_allclose(log.q[:, 0], t)
+    np.testing.assert_allclose(log.tau[1], [1, 2, 3])
+    (tmp_path / "bad.csv").write_text("time,a\n0,1\n")
+    with pytest.raises(idn.LogError, match="the header must be t,q1,q2,q3,tau1,tau2,tau3"):
+        idn.read_log(tmp_path / "bad.csv")
