@@ -234,11 +234,31 @@ def test_cli_refuses_folders_before_compiling(tmp_path, capsys):
 # --------------------------------------------------------------------------- compiled: a tiny MJX problem
 
 
+def test_cmaes_whose_samples_are_all_worse_keeps_the_start(mj_model, tmp_path):
+    # one generation of two samples drawn at the largest step size, far from the start: both are worse, and
+    # gains.json is the start, not the better of two bad samples
+    cfg = _config()
+    rec = cmaes.run(cfg, mj_model, tmp_path / "c", generations=1, popsize=2, sigma0=cmaes.SIGMA0_MAX,
+                    log=lambda m: None)
+    g = rec["generations"][0]
+    assert g["best_loss"] > rec["initial_loss"], "precondition: the samples are worse than the start"
+    assert g["best_so_far"] == rec["initial_loss"] and g["best_val_loss"] == rec["initial_val_loss"]
+    start = tune.prepare(cfg, mj_model, lambda m: None)
+    assert _read(tmp_path / "c" / "gains.json") == start.space.gains_json(
+        np.clip(start.theta0, start.space.lo, start.space.hi))
+
+
 def test_mjx_cmaes_interrupted_and_resumed_is_bitwise_the_uninterrupted_run(mj_model, tmp_path):
     cfg = _config()
     kw = dict(generations=4, popsize=4, log=lambda m: None)
     ref = cmaes.run(cfg, mj_model, tmp_path / "ref", **kw)
     assert ref["outcome"] == "finished" and len(ref["generations"]) == 4
+    # the start is scored (as the gradient tuner's own evaluation scores it) and the best so far never exceeds it
+    prob = tune.prepare(cfg, mj_model, lambda m: None)
+    theta0 = tune.replicate(jnp.asarray(prob.theta0, prob.dtype), prob.train)
+    assert ref["initial_loss"] == pytest.approx(float(tune.eval_fn(theta0, prob.train, prob.spec)["loss"]), rel=1e-5)
+    assert all(g["best_so_far"] <= ref["initial_loss"] for g in ref["generations"])
+    assert ref["generations"][-1]["rollouts"] == (4 * 4 + 1) * cfg.n_train
     out = tmp_path / "cut"
     with pytest.raises(KeyboardInterrupt):
         cmaes.run(cfg, mj_model, out, on_generation=_interrupt_after(1), **kw)

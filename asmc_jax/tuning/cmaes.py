@@ -5,11 +5,12 @@ Same config, same training scenarios, same normalisation and the same box (``cma
 theta = log gains) as ``asmc tune``. Each generation evaluates the whole population in ONE compiled
 forward call, ``vmap`` over candidates of the batch's ``vmap`` over scenarios.
 
-Rollouts spent: candidates x scenarios per generation. For the gradient method one value-and-gradient
+Rollouts spent: candidates x scenarios per generation, and the start's scenarios once (the best so far starts
+at the start, so a run never keeps gains worse than those it began from). For the gradient method one value-and-gradient
 rollout of a scenario counts as one rollout (its wall time is a few forward rollouts; both records carry
 ``elapsed_s`` per iteration / generation, so the wall-clock comparison is drawn too).
 
-Writes ``cmaes.json`` (per generation: rollouts, best and mean loss of the generation, best so far and its
+Writes ``cmaes.json`` (the start's training and validation loss; per generation: rollouts, best and mean loss of the generation, best so far and its
 validation loss (evaluated whenever the best changes), the best gains, the wall time so far; the outcome),
 ``gains.json`` (of the best-so-far candidates, the one with the lowest validation loss: ``selected`` in
 cmaes.json, beside ``final_gains``, the best by training loss), ``checkpoint.npz`` (the pickled strategy, with its own random
@@ -127,7 +128,7 @@ def run(cfg: tn.TuneConfig, mj_model, out_dir, generations: int = 60, popsize: i
     device = jax.devices()[0]  # for the record
     record = {"config": cfg.to_json(), "model_sha256": model_digest(mj_model), "command": command, "commit": git_commit(),
               "device": f"{device.platform}: {device.device_kind}", "sigma0": sigma0,
-              "rollout_cost_note": "rollouts = candidates x training scenarios per generation (forward only)",
+              "rollout_cost_note": "rollouts = (candidates per generation + the start once) x training scenarios (forward only)",
               "resumed_at_generations": []}
     if saved is None:
         # the strategy's own random stream (seeded as cma seeds the global one, so the same samples): it
@@ -157,6 +158,7 @@ def run(cfg: tn.TuneConfig, mj_model, out_dir, generations: int = 60, popsize: i
         hist = gens[:done.n_generations]
         run_folder.write_checkpoint({"outcome": outcome, "next_generation": done.next_generation, "generations": hist,
                                      "best": done.best, "device": record["device"],
+                                     "initial_loss": record["initial_loss"],
                                      "initial_val_loss": record["initial_val_loss"],
                                      "resumed_at_generations": record["resumed_at_generations"]},
                                     es=np.frombuffer(done.es, np.uint8), best_x=done.best_x)
@@ -179,8 +181,22 @@ def run(cfg: tn.TuneConfig, mj_model, out_dir, generations: int = 60, popsize: i
         theta = tune.replicate(jnp.asarray(np.reshape(x, shape), dtype), prob.val)
         return float(tune.eval_fn(theta, prob.val, spec)["loss"])
 
-    # the starting point's validation loss, for the summary (the population is scored, the mean is not)
-    record["initial_val_loss"] = validate(x0) if saved is None else saved["state"].get("initial_val_loss")
+    # The starting point is scored too (cma scores only its samples): the best so far starts there, so a
+    # short run whose samples are all worse than the start keeps the start. It is scored as a population of
+    # copies, the program the generations run, not a new one to compile (a generation's time, once).
+    if saved is None:
+        xs0 = np.repeat(x0[None], es.popsize, axis=0)
+        losses0, _ = population_losses(tune.replicate(jnp.asarray(np.reshape(xs0, (-1,) + shape), dtype), prob.train),
+                                       prob.train, spec)
+        loss0 = float(np.asarray(losses0)[0])
+        record["initial_loss"], record["initial_val_loss"] = loss0, validate(x0)
+        if math.isfinite(loss0):
+            done = dataclasses.replace(done, best=loss0)
+    else:
+        record["initial_loss"] = saved["state"].get("initial_loss")
+        record["initial_val_loss"] = saved["state"].get("initial_val_loss")
+    if done.n_generations == 0:
+        best_val = record["initial_val_loss"]
 
     try:
         with stop_on_signals():
@@ -200,7 +216,7 @@ def run(cfg: tn.TuneConfig, mj_model, out_dir, generations: int = 60, popsize: i
                         # validated when it changes, so the curve can be read against the gradient run's
                         best_val = validate(best_x)
                     gens[done.n_generations:] = [{
-                        "generation": g, "rollouts": (g + 1) * len(xs) * cfg.n_train, "popsize": len(xs),
+                        "generation": g, "rollouts": ((g + 1) * len(xs) + 1) * cfg.n_train, "popsize": len(xs),
                         "best_loss": float(fit[i]),
                         "mean_loss": float(np.mean(fit[np.isfinite(fit)])) if np.isfinite(fit).any() else None,
                         "best_so_far": best, "best_val_loss": best_val, "n_diverged_best": int(np.asarray(n_bad)[i]),
