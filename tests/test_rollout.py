@@ -1,6 +1,7 @@
 """Closed-loop rollouts in MJX: bounds, batching, metrics against an independent NumPy reduction."""
 
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -12,6 +13,7 @@ from asmc_jax.scenario import plants, scenarios
 from asmc_jax.scenario.scenarios import Scenario
 from asmc_jax.sim import metrics
 from asmc_jax.sim import step as rollout
+from asmc_jax.sim.scan import tangent_from_start
 
 SHORT = rollout.SimConfig(horizon=0.5)
 
@@ -168,3 +170,25 @@ def test_short_run_reports_missing_hold(short_batch):
     np.testing.assert_array_equal(res["recovered"], res["ep_end"] <= metrics.RECOVERY_TOL)
     np.testing.assert_array_equal(res["lost"], (res["ep_max_after_1s"] > metrics.LOST_TOL) & ~res["diverged"])
     assert (res["sat_frac"] == 0).all()
+
+
+def test_tangent_from_start_changes_neither_the_carry_nor_the_jacobian():
+    # the carry's values (an infinite x too: no 0 * inf) and its integer parts are what they were
+    carry = (jnp.array([1.0, 2.5, -3.0]), jnp.array([3, 4], jnp.int32))
+    out = tangent_from_start(carry, jnp.array([jnp.inf, 1.0]))
+    np.testing.assert_array_equal(out[0], carry[0])
+    assert out[1].dtype == jnp.int32 and np.array_equal(out[1], carry[1])
+
+    # a scan's forward-mode Jacobian is the same with the dependence and without, and both are the closed form
+    def final(x, tie):
+        c0 = jnp.array([1.0, 0.0])
+        c0 = tangent_from_start(c0, x) if tie else c0
+        c, _ = jax.lax.scan(lambda c, _: (c * x[0] + x[1], None), c0, None, length=3)
+        return c
+    x = jnp.array([0.5, 2.0])
+    a, b = jax.jacfwd(final)(x, True), jax.jacfwd(final)(x, False)
+    np.testing.assert_array_equal(a, b)
+    # c3 = c0 x0^3 + x1 (x0^2 + x0 + 1): d/dx0 = 3 c0 x0^2 + x1 (2 x0 + 1), d/dx1 = x0^2 + x0 + 1
+    c0 = np.array([1.0, 0.0])
+    expect = np.stack([3 * c0 * 0.25 + 2.0 * 2.0, np.full(2, 0.25 + 0.5 + 1)], axis=1)
+    np.testing.assert_allclose(a, expect, rtol=1e-6)

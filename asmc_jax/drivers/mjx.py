@@ -92,7 +92,12 @@ def batched_rollout(params: Params, sim: SimConfig, carry, ref: RefSample, *, re
             carry, out = checkpointed_rollout(params, sim, carry, ref, chunk_steps, remat), None
         return (metrics.finalize(carry.acc, sim) if finalize else carry), out
 
-    axes = (None, 0, 0 if batched_gains else None, 0 if batched_carry else None, None)
+    if not batched_carry:
+        # Every scenario's own copy from the start: scan's batching rule then finds its carry batched on the
+        # first pass, instead of tracing the step a second time once the scenario axis reaches it.
+        n = jax.tree_util.tree_leaves(params.plant)[0].shape[0]
+        carry = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (n,) + jnp.shape(x)), carry)
+    axes = (None, 0, 0 if batched_gains else None, 0, None)
     return jax.vmap(one, in_axes=axes)(dataclasses.replace(params, plant=None, gains=None), params.plant,
                                        params.gains, carry, ref)
 

@@ -66,6 +66,7 @@ from asmc_jax.scenario import interface as itf
 from asmc_jax.scenario import plants
 from asmc_jax.scenario.scenarios import Scenario, ScenarioError
 from asmc_jax.sim import step
+from asmc_jax.sim.scan import tangent_from_start
 from asmc_jax.sim.demand import inverse_dynamics
 from asmc_jax.sim.step import SimConfig
 
@@ -317,7 +318,8 @@ class Windows:
                 d, tm, _ = step.substep(params, sim_w, tk, ck, d, tm)
                 return (d, tm), d.qpos
 
-            _, qs = jax.lax.scan(period, (data, tau_m0), (t_w[:-1], cmd_w[:-1]))
+            carry = tangent_from_start((data, tau_m0), (theta, x0))  # one trace of the step (its docstring)
+            _, qs = jax.lax.scan(period, carry, (t_w[:-1], cmd_w[:-1]))
             return jnp.concatenate([x0[None, :3], qs], axis=0)
 
         def residual(theta, x0, q_w, cmd_w, t_w, tau_m0, onset):

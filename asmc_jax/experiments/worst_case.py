@@ -40,6 +40,7 @@ from asmc_jax.scenario import interface as itf
 from asmc_jax.scenario import plants
 from asmc_jax.scenario.scenarios import Scenario, check_seed
 from asmc_jax.sim import demand
+from asmc_jax.sim.scan import tangent_from_start
 from asmc_jax.sim.step import Params, SimConfig
 
 #: The scenario values that can vary and their lengths (the ``Scenario`` fields of the same names).
@@ -163,7 +164,7 @@ class Problem:
             """(J, (ep_max_after_1s, demand ratio)) at the unit-cube point ``u`` (d,)."""
             v = spec.values(lo + span * u)
             params = Params(model=model, plant=plant_of(v), gains=g, nominal=nom)
-            m, _ = batched_rollout(params, sim, carry0, ref, finalize=True)
+            m, _ = batched_rollout(params, sim, tangent_from_start(carry0, u), ref, finalize=True)
             ep = m["ep_max_after_1s"][0]
             ratio = ratio_of(v)
             j = jnp.log(ep) - spec.penalty * jax.nn.relu(ratio - spec.margin)

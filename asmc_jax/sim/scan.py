@@ -10,6 +10,7 @@ from __future__ import annotations
 import dataclasses
 
 import jax
+import jax.numpy as jnp
 
 from asmc_jax.scenario import plants
 from asmc_jax.sim.step import Carry, Params, RefSample, SimConfig, control_step
@@ -50,6 +51,21 @@ def checkpointed_rollout(params: Params, sim: SimConfig, carry: Carry, ref: RefS
 
     carry, _ = jax.lax.scan(lambda c, r: (chunk(params, c, r), None), carry, rows)
     return carry
+
+
+def tangent_from_start(carry, x):
+    """``carry``, unchanged in value, made to depend on ``x`` (a pytree of floats, differentiated in forward mode).
+
+    A scan differentiated by ``jvp`` (and vmapped over tangents, as a forward-mode Jacobian is) finds by fixed
+    point which parts of its carry have a tangent and which are batched: from an initial carry that does not
+    depend on ``x`` it traces the step once to learn that the tangent becomes nonzero, and again to learn that
+    it becomes batched. With the dependence there from the start it traces the step once, which halves the
+    time to trace a Jacobian of the rollout. The dependence is a select on a constant false predicate: its
+    value is exactly zero whatever ``x`` holds (no 0 * inf)."""
+    total = sum(jnp.sum(leaf) for leaf in jax.tree_util.tree_leaves(x))
+    zero = jnp.where(False, total, jnp.zeros_like(total))
+    return jax.tree_util.tree_map(
+        lambda c: c + zero.astype(c.dtype) if jnp.issubdtype(jnp.result_type(c), jnp.inexact) else c, carry)
 
 
 def chunk_length(n_steps: int, target: int) -> int:

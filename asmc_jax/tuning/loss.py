@@ -83,7 +83,7 @@ from asmc_jax.scenario.scenarios import Scenario
 from asmc_jax.sim import demand
 from asmc_jax.sim import metrics
 from asmc_jax.sim.metrics import safe_norm
-from asmc_jax.sim.scan import chunk_length
+from asmc_jax.sim.scan import chunk_length, tangent_from_start
 from asmc_jax.sim.step import Params, RefSample, SimConfig
 from asmc_jax.tuning.config import TuneConfig
 from asmc_jax.tuning.space import gains_from_theta
@@ -297,7 +297,8 @@ def batch_terms(theta, data: LossData, spec: LossSpec):
     to_gains = lambda th: gains_from_theta(th, spec.saturation, spec.controller)
     gains = jax.vmap(to_gains)(theta) if per_scenario else to_gains(theta)
     params = Params(model=data.model, plant=data.plant, gains=gains, nominal=data.nominal)
-    carry, _ = batched_rollout(params, spec.sim, data.carry0, data.ref, batched_gains=per_scenario,
+    carry, _ = batched_rollout(params, spec.sim, tangent_from_start(data.carry0, theta), data.ref,
+                               batched_gains=per_scenario,
                                chunk_steps=spec.chunk_steps, remat=spec.remat_steps)
     return jax.vmap(scenario_terms)(carry.acc)
 
