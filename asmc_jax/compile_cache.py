@@ -20,6 +20,7 @@ every rollout it compiles).
 
 from __future__ import annotations
 
+import concurrent.futures
 import contextlib
 import functools
 import hashlib
@@ -123,6 +124,38 @@ def compile_clock():
         yield totals
     finally:
         jax.monitoring.unregister_event_duration_listener(listener)
+
+
+def compile_together(calls) -> None:
+    """Compile the programs of ``calls`` (a list of (jit-compiled function, its positional arguments)) at once.
+
+    Each is traced and lowered here, one after another (tracing holds the interpreter), and handed to a thread
+    that compiles it: XLA compiles a program on one core, so on a machine of several the compilations overlap
+    each other and the traces that follow them (as many at once as the process has cores: each compilation
+    holds its own working memory). A later call of the function with arguments of the same
+    shapes, dtypes, placement and static values runs the program compiled here (jit keeps it). Calls of one
+    function with the same signature are compiled once."""
+    seen, todo = set(), []
+    for fn, args in calls:
+        leaves, treedef = jax.tree_util.tree_flatten(args)
+        key = (id(fn), treedef, tuple((x.shape, x.dtype, getattr(x, "sharding", None)) if hasattr(x, "shape")
+                                      else x for x in leaves))
+        try:
+            fresh = key not in seen
+            seen.add(key)
+        except TypeError:  # an unhashable static value: compiled as its own
+            fresh = True
+        if fresh:
+            todo.append((fn, args))
+    if len(todo) < 2:
+        for fn, args in todo:
+            fn.trace(*args).lower().compile()
+        return
+    workers = min(len(todo), len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1)
+    with concurrent.futures.ThreadPoolExecutor(max_workers=workers, thread_name_prefix="asmc-compile") as pool:
+        futures = [pool.submit(fn.trace(*args).lower().compile) for fn, args in todo]
+        for f in futures:
+            f.result()
 
 
 # ------------------------------------------------------------------------------- traced programs

@@ -234,6 +234,25 @@ def test_cli_refuses_folders_before_compiling(tmp_path, capsys):
 # --------------------------------------------------------------------------- compiled: a tiny MJX problem
 
 
+def test_prepare_compiles_every_program_the_loop_runs(mj_model, tmp_path, method="trust-region"):
+    # prepare compiles the loop's programs with the normalisation's (at once, on several cores): the loop then
+    # traces none of them again (a rollout program takes seconds to trace; the small helpers far less)
+    cfg = _config(method=method, n_train=3, n_val=3, iterations=2)
+    prob = tune.prepare(cfg, mj_model, programs=tune.loop_programs)
+    slow = []
+
+    def listener(event, duration, **_):
+        if event == "/jax/core/compile/jaxpr_trace_duration" and duration > 1.0:
+            slow.append(duration)
+
+    jax.monitoring.register_event_duration_secs_listener(listener)
+    try:
+        rec = tune.run(cfg, mj_model, tmp_path / "t", problem=prob, log=lambda m: None)
+    finally:
+        jax.monitoring.unregister_event_duration_listener(listener)
+    assert rec["outcome"] in ("finished", "converged") and slow == []
+
+
 def test_cmaes_whose_samples_are_all_worse_keeps_the_start(mj_model, tmp_path):
     # one generation of two samples drawn at the largest step size, far from the start: both are worse, and
     # gains.json is the start, not the better of two bad samples

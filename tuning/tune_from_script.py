@@ -4,7 +4,7 @@ The same loop as ``asmc tune`` (``asmc_jax.tuning.gradient.run``), driven from P
 change the config programmatically (here: the seed, the horizon and the iterations) and use the result
 directly. Run from anywhere once the package is installed:
 
-    python tuning/tune_from_script.py                          # the 'smoke' config: about 35 s on 2 CPU cores
+    python tuning/tune_from_script.py                          # the 'smoke' config: under a minute on 2 CPU cores
     python tuning/tune_from_script.py --config cpu_realistic_budget_cap --out runs/my_tune
 
 Writes gains.json and history.json into --out (as ``asmc tune`` does) and prints the tuned gains beside

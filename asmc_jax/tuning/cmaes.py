@@ -78,6 +78,11 @@ class _Done:
     n_generations: int
 
 
+def default_popsize(n: int) -> int:
+    """cma's default population for ``n`` parameters, 4 + floor(3 ln n)."""
+    return 4 + int(3 * math.log(n))
+
+
 def check_settings(generations: int, popsize: int | None, sigma0: float) -> None:
     """The strategy's settings, or a one-line InputError naming the one out of range."""
     if isinstance(generations, bool) or not isinstance(generations, int) or generations < 1:
@@ -122,7 +127,16 @@ def run(cfg: tn.TuneConfig, mj_model, out_dir, generations: int = 60, popsize: i
         if isinstance(previous, dict) and previous.get("outcome") == "finished":
             run_folder.finished("outcome finished", log)
             return previous
-    prob = tune.prepare(cfg, mj_model, log)
+
+    def programs(prob) -> list:
+        """The generations' population program and the validation's, compiled with the normalisation's."""
+        theta = prob.space.project(jnp.asarray(prob.theta0, prob.dtype))
+        n = default_popsize(theta.size) if popsize is None else popsize
+        thetas = tune.replicate(jnp.broadcast_to(theta, (n,) + theta.shape), prob.train)
+        return [(_compiled_population(), (thetas, prob.train, prob.spec)),
+                (tune.compiled("eval"), (tune.replicate(theta, prob.val), prob.val, prob.spec))]
+
+    prob = tune.prepare(cfg, mj_model, log, programs=programs)
     dtype, spec = prob.dtype, prob.spec
     x0 = np.clip(prob.theta0, prob.space.lo, prob.space.hi).ravel()
     device = jax.devices()[0]  # for the record

@@ -40,6 +40,7 @@ import optax
 
 from asmc_jax import tuning as tn
 from asmc_jax.tuning import trust_region as tr
+from asmc_jax.compile_cache import compile_together
 from asmc_jax.control.gains import paper_gains
 from asmc_jax.errors import InputError
 from asmc_jax.io import git_commit, read_json_input, write_json_atomic
@@ -139,6 +140,19 @@ def trust_step(theta, state: dict, prob: "Problem", lo, hi):
     return theta_next, state, loss, optax.global_norm(grad), aux, extra
 
 
+def loop_programs(prob: "Problem") -> list:
+    """The calls ``run``'s loop makes, as ``prepare``'s ``programs``: the evaluations (validation, the trust
+    region's candidates) and the trust region's Jacobian pass or Adam's step, at the initial gains."""
+    cfg, spec = prob.cfg, prob.spec
+    lo, hi = replicate((jnp.asarray(prob.space.lo, prob.dtype), jnp.asarray(prob.space.hi, prob.dtype)), prob.train)
+    theta = replicate(prob.space.project(jnp.asarray(prob.theta0, prob.dtype)), prob.train)
+    calls = [(compiled("eval"), (theta, prob.val, spec)), (compiled("eval"), (theta, prob.train, spec))]
+    if cfg.method == "trust-region":
+        return calls + [(compiled("grad"), (theta, prob.train, spec))]
+    step = (theta, init_state(cfg, theta, prob), prob.train, lo, hi, spec, cfg.lr, cfg.clip)
+    return calls + [(compiled("train"), step)]
+
+
 @dataclasses.dataclass
 class Problem:
     """A prepared tuning problem: spec, training and validation data (normalised), theta0, box; ``norm``
@@ -156,8 +170,12 @@ class Problem:
     val_names: list
 
 
-def prepare(cfg: tn.TuneConfig, mj_model, log=lambda msg: None) -> Problem:
-    """Sample and profile the batches, build the data, normalise at the paper's gains (one forward run)."""
+def prepare(cfg: tn.TuneConfig, mj_model, log=lambda msg: None, programs=None) -> Problem:
+    """Sample and profile the batches, build the data, normalise at the paper's gains (one forward run).
+
+    ``programs``: a function of the problem (its data not yet normalised: the same shapes) to the calls the
+    caller will make, [(jit-compiled function, arguments)], compiled together with the normalisation's
+    (``compile_cache.compile_together``: on several cores the compilations overlap)."""
     cfg.check_fault_times()
     spec = tn.LossSpec.from_config(cfg)
     dtype = tn.DTYPES[cfg.dtype]
@@ -171,8 +189,18 @@ def prepare(cfg: tn.TuneConfig, mj_model, log=lambda msg: None) -> Problem:
     # the reference is the paper's ASMC gains under either controller (a basmc run is measured against it)
     theta_paper = replicate(jnp.asarray(tn.theta_from_gains(paper_gains("tanh")), dtype), train)
     spec_paper = dataclasses.replace(spec, controller="asmc")
-    log(f"tune: normalising at the paper's gains on {cfg.n_train} training scenarios x {cfg.horizon:g} s "
-        f"(compiling the forward rollout)...")
+    theta0 = tn.theta_from_gains(cfg.initial_gains, cfg.controller)
+    names = [s.name for s in train_sc], [s.name for s in val_sc]
+    calls = [(compiled("eval"), (theta_paper, train, spec_paper))]
+    if cfg.transform == "log":
+        calls.append((compiled("eval"), (theta_paper, val, spec_paper)))
+    if programs is not None:
+        norm0 = np.zeros(3)
+        calls += programs(Problem(cfg, spec, dtype, train, val, theta0, cfg.space(), norm0, *names))
+    log(f"tune: compiling {len(calls)} program(s) of the rollout"
+        + (" at once" if len(calls) > 1 else "") + f", then normalising at the paper's gains on {cfg.n_train} "
+        f"training scenarios x {cfg.horizon:g} s...")
+    compile_together(calls)
     ref = eval_fn(theta_paper, train, spec_paper)
     try:
         norm_train = tn.normalisation(ref["terms"], ref["bad"], cfg.transform)
@@ -187,9 +215,7 @@ def prepare(cfg: tn.TuneConfig, mj_model, log=lambda msg: None) -> Problem:
         norm_val = np.broadcast_to(norm_train[0], (cfg.n_val, 3))
     train, val = train.with_norm(norm_train), val.with_norm(norm_val)
     norm = norm_train.mean(axis=0)
-    theta0 = tn.theta_from_gains(cfg.initial_gains, cfg.controller)
-    return Problem(cfg, spec, dtype, train, val, theta0, cfg.space(), norm, [s.name for s in train_sc],
-                   [s.name for s in val_sc])
+    return Problem(cfg, spec, dtype, train, val, theta0, cfg.space(), norm, *names)
 
 
 def replicate(x, data: tn.LossData | None):
@@ -286,7 +312,7 @@ def run(cfg: tn.TuneConfig, mj_model, out_dir, log=lambda msg: None, problem: Pr
         if isinstance(previous, dict) and previous.get("outcome") == saved["state"]["outcome"]:
             run_folder.finished(f"outcome {previous['outcome']}", log)
             return previous
-    prob = problem or prepare(cfg, mj_model, log)
+    prob = problem or prepare(cfg, mj_model, log, programs=loop_programs)
     spec, dtype = prob.spec, prob.dtype
     device = jax.devices()[0]
     lo, hi = replicate((jnp.asarray(prob.space.lo, dtype), jnp.asarray(prob.space.hi, dtype)), prob.train)
