@@ -329,7 +329,7 @@ def test_bench_writes_bench_json_in_its_folder(tmp_path, monkeypatch):
     assert on_disk["bare_mjx_step_steps_per_s"] == 1000.0 and on_disk["closed_over_bare"] == 0.4  # at batch 4
 
 
-def test_tune_report_takes_several_gains(tmp_path, monkeypatch):
+def test_tune_report_takes_several_gains(tmp_path, monkeypatch, capsys):
     """--gains A B (space-separated, each [LABEL=]FILE|NAME), on a stand-in engine (no simulation)."""
     from asmc_jax.sim.metrics import ALL_METRICS
     from asmc_jax.tuning import report
@@ -350,6 +350,10 @@ def test_tune_report_takes_several_gains(tmp_path, monkeypatch):
                      "--out", str(out)]) == 0
     table = json.loads((out / "report.json").read_text())["table"]
     assert [r["gains"] for r in table if r["saturation"] == "tanh"] == ["paper", "smc", "tuned", "run1", "mine"]
+    # the terminal says what it found: a row per set and saturation, the ratio to the paper's gains (b 30 / 15)
+    err = capsys.readouterr().err
+    rows = [line.split() for line in err.splitlines() if line.startswith("  mine ")]
+    assert [r[1] for r in rows] == ["tanh", "sat"] and all(r[2] == "2.000" for r in rows), err
     tuned_b = json.loads((ROOT / "tuning" / "gains" / "tuned.json").read_text())["b"]
     assert [r["gain_values"]["b"][0] for r in table if r["saturation"] == "tanh"] == [15.0, 15.0, tuned_b[0], 30.0, 30.0]
 

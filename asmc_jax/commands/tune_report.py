@@ -56,5 +56,7 @@ def main(args) -> int:
     from asmc_jax.plots import tuning as tuning_plots  # deferred: matplotlib loads in ~1 s, only when a figure is drawn
 
     tuning_plots.heldout_figure(content, out / "heldout.png")
-    a.log(f"wrote {out}/report.md, report.json, heldout.png")
+    for line in report.summary_lines(content):
+        a.log(line)
+    a.log(f"wrote {out}/report.md (the targets each set missed), report.json, heldout.png")
     return 0

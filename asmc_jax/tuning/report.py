@@ -194,6 +194,32 @@ def markdown(content: dict) -> str:
     return "\n".join(lines) + "\n"
 
 
+def summary_lines(content: dict) -> list[str]:
+    """What ``asmc tune-report`` prints: a row per gains set and saturation (the ratios of the medians to the
+    paper's gains, the tail, the counts, whether the targets are met), the detail in report.md."""
+    rows = content["table"]
+    width = max(len("gains"), *(len(r["gains"]) for r in rows))
+    f = lambda x, spec: "-" if x is None else format(x, spec)  # noqa: E731
+
+    def p90_mm(r):
+        x = r.get("p90", {}).get("ep_max_after_1s", 0)
+        return "diverged" if x is None else "missing" if math.isnan(x) else f"{x * 1e3:.3g}"
+
+    lines = [f"tune-report: {content['n']} held-out scenarios x {content['horizon_s']:g} s, C MuJoCo, "
+             f"{content['profile']} profile; ratios of the medians to the paper's gains under the same saturation",
+             f"  {'gains':{width}s}  sat   iae_p  tau_rms  tau_tv  p90 ep_max after 1 s (mm)  lost  not recov.  "
+             f"diverged  oscillating  targets"]
+    for r in rows:
+        q = r["ratio_to_paper"]
+        met = ("-" if r["meets_targets"] is None else "met" if r["meets_targets"]
+               else f"missed {len(r.get('missed_targets', []))}")
+        lines.append(f"  {r['gains']:{width}s}  {r['saturation']:4s}  {f(q['iae_p'], '.3f'):>5s}  "
+                     f"{f(q['tau_rms'], '.3f'):>7s}  {f(q['tau_tv'], '.3f'):>6s}  {p90_mm(r):>25s}  "
+                     f"{r.get('n_lost', '-')!s:>4s}  {f(r.get('n_not_recovered'), 'd'):>10s}  {r['n_diverged']!s:>8s}  "
+                     f"{r.get('n_oscillating', '-')!s:>11s}  {met}")
+    return lines
+
+
 #: the tuning targets as ratios to the paper's gains' median (report.md): iae_p <= 0.5, torque and chattering <= 1
 TARGETS = {"iae_p": 0.5, "tau_rms": 1.0, "tau_tv": 1.0}
 
