@@ -34,8 +34,8 @@ def _isatty(stream) -> bool:
 
 
 class PlainProgress:
-    """Plain-text progress: a line every ``interval`` seconds at most, and one at ``close`` (with
-    ``leave=False``, as tqdm leaves no bar, only where a line was written before)."""
+    """Plain-text progress: a line every ``interval`` seconds at most, and one at ``close`` unless the last line
+    already said it (with ``leave=False``, as tqdm leaves no bar, only where a line was written before)."""
 
     def __init__(self, total: int, desc: str, unit: str = "it", initial: int = 0, interval: float = INTERVAL,
                  stream=None, leave: bool = True):
@@ -45,6 +45,7 @@ class PlainProgress:
         self.postfix: dict = {}
         self._start = self._last = time.monotonic()
         self._closed = self._written = False
+        self._said = None  # the count and postfix of the last line written
 
     def update(self, n: int = 1) -> None:
         self.n += int(n)
@@ -59,7 +60,7 @@ class PlainProgress:
     def close(self) -> None:
         if not self._closed:
             self._closed = True
-            if self.leave or self._written:
+            if (self.leave or self._written) and self._said != (self.n, self.postfix):
                 self._write(time.monotonic())
 
     def line(self, now: float | None = None) -> str:
@@ -71,7 +72,7 @@ class PlainProgress:
         return text
 
     def _write(self, now: float) -> None:
-        self._written = True
+        self._written, self._said = True, (self.n, dict(self.postfix))
         print(self.line(now), file=self.stream, flush=True)
 
     def __enter__(self):

@@ -375,9 +375,14 @@ def test_plain_progress_off_a_terminal(monkeypatch):
     with progress.progress(4, "step", "step", interval=0.0) as bar:
         for _ in range(4):
             bar.update(1)
+    # the last update said it all: close adds no second 4/4 line; a postfix set after it gets its line
     assert [line.split(",")[0] for line in err.getvalue().splitlines()] == [
-        "step: 1/4 step (25%)", "step: 2/4 step (50%)", "step: 3/4 step (75%)", "step: 4/4 step (100%)",
-        "step: 4/4 step (100%)"]
+        "step: 1/4 step (25%)", "step: 2/4 step (50%)", "step: 3/4 step (75%)", "step: 4/4 step (100%)"]
+    err.truncate(0), err.seek(0)
+    with progress.progress(2, "gen", "gen", interval=0.0) as bar:
+        bar.update(2)
+        bar.set_postfix(best="-1")
+    assert [line.split(" s elapsed")[-1] for line in err.getvalue().splitlines()] == ["", ", best=-1"]
 
 
 def test_tqdm_bar_on_a_terminal(monkeypatch):
