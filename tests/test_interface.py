@@ -303,3 +303,12 @@ def test_batched_noise_keys_equal_each_seeds_own_key():
     for a, b in zip(jax.tree_util.tree_leaves(batch), jax.tree_util.tree_leaves(listed)):
         np.testing.assert_array_equal(a, b)
     assert batch.torque_limit.shape == (len(seeds), 3) and batch.delay_steps.shape == (len(seeds),)
+
+
+def test_encoder_step_is_one_count_of_the_profile():
+    from asmc_jax.scenario import interface as itf
+
+    real = itf.resolve("realistic", {})
+    assert itf.encoder_step(real) == 2 * math.pi / real["encoder_counts"]
+    assert itf.encoder_step(itf.resolve("realistic", {"encoder_counts": 4096})) == 2 * math.pi / 4096
+    assert itf.encoder_step(itf.resolve("ideal", {})) == 0.0

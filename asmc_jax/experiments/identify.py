@@ -586,7 +586,7 @@ def identify(mj_model: mujoco.MjModel, log: Log, spec: IdentifySpec = IdentifySp
                            "interval": [float(theta[i] - half), float(theta[i] + half)], "identifiable": ok}
     # a fit that stalls above the encoder's own resolution (the RMS of rounding to a count, Delta / sqrt(12))
     values = log.profile.interface_values()
-    floor = None if values["encoder_counts"] is None else 2 * math.pi / values["encoder_counts"] / math.sqrt(12)
+    floor = None if values["encoder_counts"] is None else itf.encoder_step(values) / math.sqrt(12)
     q_sim = r.reshape(nw, win.length, 3) + win.q_meas
     q_sim[~keep] = np.nan  # windows left out of the fit: not re-simulated
     return {

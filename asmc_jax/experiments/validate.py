@@ -18,6 +18,7 @@ from asmc_jax.control.gains import Gains
 from asmc_jax.drivers.engines import ENGINES, run_engine
 from asmc_jax.io import write_json_atomic, write_text_atomic
 from asmc_jax.run_folder import refuse_foreign
+from asmc_jax.scenario import interface as itf
 from asmc_jax.scenario.scenarios import Scenario
 from asmc_jax.sim import metrics as mt
 from asmc_jax.sim import oscillation as osc
@@ -123,8 +124,7 @@ def cross_engine(names, mjx_result, mjx_series, c_result, c_series, encoder_step
 
 def encoder_steps(scenarios: list[Scenario]) -> np.ndarray:
     """(N,) each scenario's encoder count, rad (0: exact positions)."""
-    counts = [s.interface_values()["encoder_counts"] for s in scenarios]
-    return np.array([0.0 if c is None else 2 * np.pi / c for c in counts])
+    return np.array([itf.encoder_step(s.interface_values()) for s in scenarios])
 
 
 def evaluate(mj_model, scenarios, gains, sim, engines, precision="float64", keep_series=False, log=lambda msg: None):

@@ -147,6 +147,11 @@ def resolve(profile: str, overrides: dict) -> dict:
     return out
 
 
+def encoder_step(values: dict) -> float:
+    """The encoder's count of resolved profile ``values``, rad (2 pi / encoder_counts; 0: exact positions)."""
+    return 0.0 if values["encoder_counts"] is None else 2 * math.pi / values["encoder_counts"]
+
+
 def is_ideal(values: dict) -> bool:
     """Every stage the identity (the control period does not count: it is the simulation's grid)."""
     return (values["delay_steps"] == 0 and values["encoder_counts"] is None and values["noise_std"] == 0.0
@@ -190,7 +195,7 @@ def params_batch(values: list[dict] | dict, seeds, dtype=np.float32) -> Interfac
     with jax.enable_x64(False):  # the key of jax.random.key(seed) for each seed, drawn in one call
         keys = np.asarray(jax.random.key_data(jax.vmap(jax.random.key)(seeds.astype(np.uint32))), np.uint32)
     return InterfaceParams(
-        encoder_step=f([0.0 if v["encoder_counts"] is None else 2 * math.pi / v["encoder_counts"] for v in rows]),
+        encoder_step=f([encoder_step(v) for v in rows]),
         noise_std=f([v["noise_std"] for v in rows]),
         cutoff_hz=f([off0(v["velocity_cutoff_hz"]) for v in rows]),
         torque_limit=f([(math.inf,) * 3 if v["torque_limit"] is None else v["torque_limit"] for v in rows]),
