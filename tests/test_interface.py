@@ -306,9 +306,7 @@ def test_batched_noise_keys_equal_each_seeds_own_key():
 
 
 def test_encoder_step_is_one_count_of_the_profile():
-    from asmc_jax.scenario import interface as itf
-
-    real = itf.resolve("realistic", {})
-    assert itf.encoder_step(real) == 2 * math.pi / real["encoder_counts"]
-    assert itf.encoder_step(itf.resolve("realistic", {"encoder_counts": 4096})) == 2 * math.pi / 4096
-    assert itf.encoder_step(itf.resolve("ideal", {})) == 0.0
+    real = interface.resolve("realistic", {})
+    assert interface.encoder_step(real) == 2 * math.pi / real["encoder_counts"]
+    assert interface.encoder_step(interface.resolve("realistic", {"encoder_counts": 4096})) == 2 * math.pi / 4096
+    assert interface.encoder_step(interface.resolve("ideal", {})) == 0.0
