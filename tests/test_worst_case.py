@@ -13,7 +13,7 @@ from asmc_jax import cli
 from asmc_jax.control import gains as gm
 from asmc_jax.drivers import mjx
 from asmc_jax.errors import InputError
-from asmc_jax.experiments import worst_case as wc
+from asmc_jax.tuning import worst_case as wc
 from asmc_jax.scenario import plants, scenarios
 from asmc_jax.sim import demand
 from asmc_jax.sim.step import SimConfig
@@ -22,6 +22,7 @@ from asmc_jax.sim.step import SimConfig
 #: (6 values), the paper's gains, 1.2 s of semi-implicit Euler (the window of ep_max_after_1s is 1 to 1.2 s),
 #: ideal profile.
 SIM = SimConfig(horizon=1.2, integrator="euler")
+PAPER = gm.paper_gains("sat")
 ARGS = ["--gains", "paper", "--starts", "2", "--steps", "2", "--vary", "lam", "mass_scale", "--horizon", "1.2", "--integrator",
         "euler", "--profile", "ideal", "--precision", "float64", "--seed", "3", "--step-size", "0.2"]
 
@@ -47,14 +48,14 @@ def test_bad_search_is_a_one_line_error(over, message):
 
 def test_a_horizon_without_the_window_is_refused_before_compiling(mj_model):
     with pytest.raises(InputError, match="the horizon must exceed 1 s"):
-        wc.Problem(mj_model, gm.paper_gains("sat"), SimConfig(horizon=0.5), wc.WorstCaseSpec())
+        wc.Problem(mj_model, SimConfig(horizon=0.5), wc.WorstCaseSpec())
 
 
 @pytest.fixture(scope="module")
 def problem(mj_model):
     with jax.enable_x64(True):
         spec = wc.WorstCaseSpec(starts=2, steps=2, vary=("lam", "mass_scale"), profile="ideal", seed=3, step_size=0.2)
-        yield wc.Problem(mj_model, gm.paper_gains("sat"), SIM, spec, jnp.float64)
+        yield wc.Problem(mj_model, SIM, spec, jnp.float64)
 
 
 def test_gradient_matches_central_differences_float64(problem):
@@ -62,13 +63,13 @@ def test_gradient_matches_central_differences_float64(problem):
     interior points."""
     with jax.enable_x64(True):
         u = jnp.asarray([[0.3, 0.6, 0.5, 0.2, 0.7, 0.5], [0.8, 0.2, 0.4, 0.6, 0.3, 0.9]])
-        j, dj, _ = problem.value_and_grad(u)
+        j, dj, _ = problem.value_and_grad(u, PAPER)
         eps = 1e-5
         fd = np.zeros_like(np.asarray(dj))
         for k in range(6):
             e = jnp.zeros(6).at[k].set(eps)
-            fd[:, k] = (np.asarray(problem.value(u + e)[0]) - np.asarray(problem.value(u - e)[0])) / (2 * eps)
-    np.testing.assert_allclose(np.asarray(j), np.asarray(problem.value(u)[0]), rtol=1e-12)
+            fd[:, k] = (np.asarray(problem.value(u + e, PAPER)[0]) - np.asarray(problem.value(u - e, PAPER)[0])) / (2 * eps)
+    np.testing.assert_allclose(np.asarray(j), np.asarray(problem.value(u, PAPER)[0]), rtol=1e-12)
     assert np.abs(np.asarray(dj) - fd).max() <= 1e-3 * np.abs(fd).max(), (np.asarray(dj), fd)
 
 

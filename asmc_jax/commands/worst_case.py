@@ -1,5 +1,5 @@
 """``asmc worst-case``: the faults and plant errors inside a box that hurt a gains set most, found by gradient
-ascent through the MJX rollout (``experiments.worst_case``), then re-run in MJX and C MuJoCo."""
+ascent through the MJX rollout (``tuning.worst_case``), then re-run in MJX and C MuJoCo."""
 
 from __future__ import annotations
 
@@ -13,7 +13,7 @@ from asmc_jax.commands import arguments as a
 from asmc_jax.drivers.mjx import DTYPES
 from asmc_jax.errors import InputError
 from asmc_jax.experiments import validate
-from asmc_jax.experiments import worst_case as wc
+from asmc_jax.tuning import worst_case as wc
 from asmc_jax.io import write_json_atomic, write_text_atomic
 from asmc_jax.model import robot
 from asmc_jax.scenario import scenarios
@@ -85,8 +85,8 @@ def main(args) -> int:
     start = time.perf_counter()
     dtype = DTYPES[args.precision]
     with jax.enable_x64(args.precision == "float64"):
-        problem = wc.Problem(model, gains, sim, spec, dtype)
-        result = wc.search(problem, log=a.log)
+        problem = wc.Problem(model, sim, spec, dtype)
+        result = wc.search(problem, gains, log=a.log)
     result["wall_s"] = time.perf_counter() - start
     worst = wc.worst_scenarios(result, spec)
     if not worst:

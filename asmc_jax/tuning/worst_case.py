@@ -1,5 +1,6 @@
 """Which fault and plant error, inside the box a user must tolerate, hurts a set of gains most?
-(``asmc worst-case``.)
+(``asmc worst-case``, and the inner maximisation of min-max tuning: ``gradient.run`` with
+``worst_case_every``.)
 
 Monte Carlo finds a 1e-3 tail with 1e5 rollouts; the rollout is differentiable in the scenario too, so the
 worst case can be climbed to. Projected gradient ascent over the scenario's values, from ``starts`` points
@@ -18,6 +19,8 @@ mode (one tangent per varied value: about one rollout each), the ratio's exactly
 plant's inertial parameters and friction). The fault time is fixed (``fault_time``; 0: a constant fault),
 not searched: a step in time is not a smooth parameter of the rollout.
 
+``Problem`` compiles the objective once for a simulation and a search, with the gains an argument, so one
+program serves every gains set of a law (a tuning run searches its current gains every few iterations).
 ``search`` returns every start's trace and its worst feasible iterate; ``worst_scenarios`` turns those into
 scenarios of the ``asmc validate`` file format, which the command re-runs in both engines.
 """
@@ -122,16 +125,18 @@ class WorstCaseSpec:
 
 
 class Problem:
-    """The compiled objective of one gains set on one simulation: J, its gradient in the unit cube and what it
-    reads (ep_max_after_1s, m; the demand ratio), for a batch of points."""
+    """The compiled objective of one simulation and search: J, its gradient in the unit cube and what it reads
+    (ep_max_after_1s, m; the demand ratio), for a batch of points and one gains set (an argument: every set
+    of one law runs the same program)."""
 
-    def __init__(self, mj_model, gains: Gains, sim: SimConfig, spec: WorstCaseSpec, dtype=jnp.float32):
+    def __init__(self, mj_model, sim: SimConfig, spec: WorstCaseSpec, dtype=jnp.float32):
         if sim.horizon <= sim.settle_time:
             raise InputError(f"worst-case: the horizon must exceed {sim.settle_time:g} s, the start of the window "
                              f"of ep_max_after_1s, got {sim.horizon:g} s")
         self.spec, self.sim, self.dtype = spec, sim, dtype
         self.lo, self.hi = spec.bounds()
         driver = MJXDriver(mj_model, sim, dtype=dtype, devices=jax.devices()[:1])
+        self._driver = driver
         nominal = Scenario(name="worst", fault_time=spec.fault_time, profile=spec.profile, seed=0)
         host = driver.host_plants(plants.plant_batch(mj_model, [nominal], jnp.dtype(dtype)), 1)
         basis = demand.InverseBasis.build(mj_model, sim.times())
@@ -144,7 +149,6 @@ class Problem:
         ids = np.asarray(body_ids(mj_model))
         base = jax.tree_util.tree_map(jnp.asarray, host)
         carry0, ref, model, nom = driver.initial_carry(host), driver.ref, driver.model, driver.nominal
-        g = driver.gains(gains)
         span = f(self.hi - self.lo)
         lo = f(self.lo)
 
@@ -160,8 +164,8 @@ class Problem:
             coef = demand.coefficients(v["mass_scale"][None], v["com_scale"][None], v["inertia_scale"][None], xp=jnp)
             return demand.ratios(coef, v["friction_scale"], v["lam"][None], f(spec.fault_time)[None], limit, *shared)[1][0]
 
-        def one(u):
-            """(J, (ep_max_after_1s, demand ratio)) at the unit-cube point ``u`` (d,)."""
+        def one(u, g):
+            """(J, (ep_max_after_1s, demand ratio)) at the unit-cube point ``u`` (d,) under gains ``g``."""
             v = spec.values(lo + span * u)
             params = Params(model=model, plant=plant_of(v), gains=g, nominal=nom)
             m, _ = batched_rollout(params, sim, tangent_from_start(carry0, u), ref, finalize=True)
@@ -170,16 +174,30 @@ class Problem:
             j = jnp.log(ep) - spec.penalty * jax.nn.relu(ratio - spec.margin)
             return j, (ep, ratio)
 
-        def value_and_grad(u):
+        def value_and_grad(u, g):
             """J and dJ/du in forward mode: one tangent per varied value, vmapped (no stored trajectory)."""
-            push = lambda t: jax.jvp(one, (u,), (t,), has_aux=True)  # noqa: E731
+            push = lambda t: jax.jvp(lambda x: one(x, g), (u,), (t,), has_aux=True)  # noqa: E731
             j, dj, aux = jax.vmap(push, out_axes=(None, 0, None))(jnp.eye(u.size, dtype=u.dtype))
             return j, dj, aux
 
-        self.value = jax.jit(jax.vmap(one))
-        self.value_and_grad = jax.jit(jax.vmap(value_and_grad))
-
+        self._value = jax.jit(jax.vmap(one, in_axes=(0, None)))
+        self._value_and_grad = jax.jit(jax.vmap(value_and_grad, in_axes=(0, None)))
         self.ratio = jax.jit(jax.vmap(lambda u: ratio_of(spec.values(lo + span * u))))
+
+    def value(self, u, gains: Gains):
+        """(J, (ep_max_after_1s, demand ratio)) at the unit-cube points ``u`` (n, d) under ``gains``."""
+        return self._value(u, self._driver.gains(gains))
+
+    def value_and_grad(self, u, gains: Gains):
+        """(J, dJ/du, (ep_max_after_1s, demand ratio)) at the points ``u`` (n, d) under ``gains``."""
+        return self._value_and_grad(u, self._driver.gains(gains))
+
+    def programs(self, gains: Gains) -> list:
+        """The calls ``search`` makes, [(jit-compiled function, arguments)] (``compile_cache.compile_together``)."""
+        d = self.lo.size
+        g = self._driver.gains(gains)
+        return [(self._value_and_grad, (jnp.zeros((self.spec.starts, d), self.dtype), g)),
+                (self.ratio, (jnp.zeros((4 * self.spec.starts, d), self.dtype),))]
 
     def point(self, u) -> np.ndarray:
         """The box point (d,) of a unit-cube point."""
@@ -201,18 +219,20 @@ def feasible_starts(problem: Problem, key, n: int, tries: int = 64) -> np.ndarra
                      f"{problem.spec.margin:g} in {tries * 4 * n} draws: widen the box or raise --margin")
 
 
-def search(problem: Problem, log=lambda msg: None) -> dict:
-    """Projected Adam ascent from feasible random starts (module doc). Returns {"trace": per step, per start
-    J, ep_max_after_1s (m), the demand ratio and the point; "best": per start the step and point of its
-    highest J among its feasible iterates; "rollout_equivalents": one per varied value, per start and step}."""
+def search(problem: Problem, gains: Gains, log=lambda msg: None, key=None) -> dict:
+    """Projected Adam ascent on ``gains`` from feasible random starts (module doc; ``key``: the starts' PRNG
+    key, by default the spec's seed). Returns {"trace": per step, per start J, ep_max_after_1s (m), the
+    demand ratio and the point; "best": per start the step and point of its highest J among its feasible
+    iterates; "rollout_equivalents": one per varied value, per start and step}."""
     spec = problem.spec
-    u = jnp.asarray(feasible_starts(problem, jax.random.key(spec.seed), spec.starts), problem.dtype)
+    key = jax.random.key(spec.seed) if key is None else key
+    u = jnp.asarray(feasible_starts(problem, key, spec.starts), problem.dtype)
     opt = optax.adam(spec.step_size)
     state = opt.init(u)
     trace = []
     best = [None] * spec.starts
     for step in range(spec.steps + 1):
-        j, dj, (ep, ratio) = problem.value_and_grad(u)
+        j, dj, (ep, ratio) = problem.value_and_grad(u, gains)
         j, dj, ep, ratio = (np.asarray(a, np.float64) for a in (j, dj, ep, ratio))
         dj = np.where(np.isfinite(dj), dj, 0.0)  # a diverged start: no direction from it
         pts = np.asarray(u, np.float64)
