@@ -249,8 +249,8 @@ def with_profile(cases, profile):
 
 
 def tune_config(args, command: str):
-    """The tuning config of ``--config NAME|FILE``, with ``--seed`` and ``--iterations`` (where the
-    command has them) overriding the config's on purpose."""
+    """The tuning config of ``--config NAME|FILE``, with ``--seed``, ``--iterations``, ``--method``,
+    ``--worst-case-every`` and ``--init`` (where the command has them) overriding the config's on purpose."""
     if args.config is None:
         raise InputError(f"{command}: --config is required: a config file, or one of {', '.join(data.config_names())}")
     cfg = tuning.load_config(args.config, f"{command}: --config")
@@ -261,6 +261,8 @@ def tune_config(args, command: str):
         over["iterations"] = args.iterations
     if getattr(args, "method", None) is not None:
         over["method"] = args.method
+    if getattr(args, "worst_case_every", None) is not None:
+        over["worst_case_every"] = args.worst_case_every
     if getattr(args, "init", None) is not None:
         # a run folder (of tune or tune-cmaes) starts from the gains it kept
         source = Path(args.init)

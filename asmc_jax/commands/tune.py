@@ -28,7 +28,15 @@ region its radius and every candidate tried; the outcome and checks),
 last_gains.json, checkpoint.npz and loss.png. gains.json holds the gains of
 the iteration with the lowest validation loss, last_gains.json the last ones. The files are written as the
 run goes and on Ctrl-C; --resume continues a stopped run bitwise. --seed,
---iterations, --method and --init override the config's values on purpose."""
+--iterations, --method, --worst-case-every and --init override the config's
+values on purpose.
+
+Min-max tuning (--worst-case-every N): before every N iterations, a search of
+the current gains' worst feasible plants in the sampling box (as asmc
+worst-case does: worst_case_starts x worst_case_steps ascent steps, constant
+faults) replaces the first worst_case_count training scenarios, so the gains
+are tuned against what breaks them; each search's rollouts are counted in the
+history, which records what it found."""
 EXAMPLE = "asmc tune --config smoke --out runs/tune"
 
 
@@ -38,6 +46,9 @@ def add_arguments(parser) -> None:
     parser.add_argument("--seed", type=int, default=None, metavar="N", help="override the config's seed")
     parser.add_argument("--iterations", type=int, default=None, metavar="N", help="override the config's iterations")
     parser.add_argument("--method", default=None, choices=("trust-region", "adam"), help="override the config's method")
+    parser.add_argument("--worst-case-every", type=int, default=None, metavar="N",
+                        help="min-max tuning: search the current gains' worst cases before every N iterations and "
+                             "train on them (0: off; overrides the config's worst_case_every)")
     a.add_init(parser)
     parser.add_argument("--max-minutes", type=float, default=None, metavar="MIN",
                         help="wall-clock budget: stop after the iteration that spends it, keeping the gains; "

@@ -62,3 +62,13 @@ def apply_profile(scenarios: list[Scenario], profile: str, seeds: list[int]) -> 
         raise ValueError("one noise seed per scenario")
     return [dataclasses.replace(s, profile=profile, seed=int(k)) for s, k in zip(scenarios, seeds)]
 
+
+
+def with_worst_cases(batch: list[Scenario], worst: list[Scenario]) -> list[Scenario]:
+    """The training batch of min-max tuning: its first len(worst) scenarios (those of constant faults:
+    ``sample_batch`` draws them first) replaced by ``worst``, each under the replaced one's profile and noise
+    seed, so that only the plant changes."""
+    if len(worst) > len(batch):
+        raise ValueError("more worst cases than training scenarios")
+    kept = [dataclasses.replace(w, profile=s.profile, seed=s.seed) for w, s in zip(worst, batch)]
+    return kept + batch[len(worst):]

@@ -18,6 +18,7 @@ from asmc_jax.io import read_json_input
 from asmc_jax.scenario.scenarios import SamplingConfig, ScenarioError, check_fault_times, check_seed
 from asmc_jax.sim.step import SimConfig
 from asmc_jax.tuning.space import DEFAULT_RANGES, TUNED_FIELDS, GainSpace
+from asmc_jax.tuning.worst_case import WorstCaseSpec
 
 PROFILES = ("ideal", "realistic")
 REDUCTIONS = ("mean", "cvar", "budget")
@@ -139,6 +140,12 @@ class TuneConfig:
         fields must be the law's defaults); default the law's defaults (``gains.LAWS``). Stored as the dict.
       ranges: {"b": [lo, hi], ...} search ranges of the controller's tuned fields (default ``DEFAULT_RANGES``).
       dtype: "float32" (default) or "float64".
+      worst_case_every: min-max tuning (0, the default: off): before every this many iterations (the first
+        included), a worst-case search of the current gains (``worst_case``: ``worst_case_starts`` starts x
+        ``worst_case_steps`` steps of projected ascent over the faults, masses and friction of the
+        sampling box, constant faults, among plants the drives can track) replaces the first
+        ``worst_case_count`` training scenarios (constant faults all) with the worst it found, each under
+        the replaced one's profile and noise seed; the validation batch stays as drawn.
     """
 
     seed: int = 0
@@ -183,6 +190,10 @@ class TuneConfig:
     ranges: dict | None = None
     dtype: str = "float32"
     controller: str = "asmc"
+    worst_case_every: int = 0
+    worst_case_count: int = 4
+    worst_case_starts: int = 4
+    worst_case_steps: int = 4
 
     def __post_init__(self):
         w = "tune"
@@ -237,6 +248,7 @@ class TuneConfig:
         object.__setattr__(self, "ranges", _ranges(self.ranges, self.controller))
         object.__setattr__(self, "initial_gains", _initial(self.initial_gains, self.ranges, self.controller))
         self.sim()  # the horizon must be a whole number of control periods
+        self.check_worst_case()
 
     def sim(self) -> SimConfig:
         try:
@@ -252,6 +264,37 @@ class TuneConfig:
         if self.fault_fraction > 0:
             check_fault_times(self.horizon, fault_time_range=self.sampling.fault_time_range, where="tune.sampling.fault_time_range")
 
+    def check_worst_case(self) -> None:
+        """The min-max settings (``worst_case_every``): a one-line error naming the field."""
+        w = "tune"
+        _number(f"{w}.worst_case_every", self.worst_case_every, 0, integer=True)
+        for name in ("worst_case_count", "worst_case_starts", "worst_case_steps"):
+            _number(f"{w}.{name}", getattr(self, name), 1, integer=True)
+        if not self.worst_case_every:
+            return
+        constant = self.n_train - int(round(self.fault_fraction * self.n_train))
+        if self.worst_case_count > constant:
+            raise InputError(f"{w}.worst_case_count: must be at most the {constant} training scenarios with "
+                             f"constant faults (n_train x (1 - fault_fraction)), got {self.worst_case_count}")
+        if self.worst_case_count > self.worst_case_starts:
+            raise InputError(f"{w}.worst_case_count: must be at most worst_case_starts = {self.worst_case_starts} "
+                             f"(one worst scenario per start), got {self.worst_case_count}")
+        if self.horizon <= SimConfig.settle_time:
+            raise InputError(f"{w}.horizon: must exceed {SimConfig.settle_time:g} s for the worst-case search "
+                             f"(it maximises ep_max after 1 s), got {self.horizon:g}")
+        try:
+            self.worst_case_spec()
+        except InputError as exc:
+            raise InputError(f"{w}.sampling: the box of the worst-case search: {exc}") from None
+
+    def worst_case_spec(self):
+        """The search of min-max tuning (``worst_case.WorstCaseSpec``): the sampling box, constant faults."""
+        s = self.sampling
+        box = (("lam", (s.lam_lo, 1.0)), ("mass_scale", tuple(s.scale_range)), ("com_scale", tuple(s.scale_range)),
+               ("inertia_scale", tuple(s.scale_range)), ("friction_scale", tuple(s.friction_range)))
+        return WorstCaseSpec(starts=self.worst_case_starts, steps=self.worst_case_steps, seed=self.seed, box=box,
+                             profile=self.profile)
+
     def trust_region(self) -> TrustRegion:
         return TrustRegion(self.tr_radius, self.tr_radius_max, self.tr_radius_min, self.tr_max_tries, self.tr_steps)
 
@@ -261,6 +304,8 @@ class TuneConfig:
     def to_json(self) -> dict:
         d = dataclasses.asdict(self)
         d["sampling"] = dataclasses.asdict(self.sampling)
+        if not self.worst_case_every:  # off: the file (and the fingerprint) of an ordinary run as it always was
+            d = {k: v for k, v in d.items() if not k.startswith("worst_case_")}
         return d
 
     @classmethod

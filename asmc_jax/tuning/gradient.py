@@ -40,6 +40,8 @@ import optax
 
 from asmc_jax import tuning as tn
 from asmc_jax.tuning import trust_region as tr
+from asmc_jax.tuning import worst_case as wc
+from asmc_jax.tuning.batches import with_worst_cases
 from asmc_jax.compile_cache import compile_together
 from asmc_jax.control.gains import paper_gains
 from asmc_jax.errors import InputError
@@ -47,6 +49,7 @@ from asmc_jax.io import git_commit, read_json_input, write_json_atomic
 from asmc_jax.model.robot import model_digest
 from asmc_jax.progress import progress
 from asmc_jax.run_folder import CHECKPOINT, Run, stop_on_signals
+from asmc_jax.scenario.scenarios import Scenario
 
 #: Relative tolerance of "the validation loss does not rise over the last fifth".
 VAL_RISE_TOL = 1e-3
@@ -147,6 +150,8 @@ def loop_programs(prob: "Problem") -> list:
     lo, hi = replicate((jnp.asarray(prob.space.lo, prob.dtype), jnp.asarray(prob.space.hi, prob.dtype)), prob.train)
     theta = replicate(prob.space.project(jnp.asarray(prob.theta0, prob.dtype)), prob.train)
     calls = [(compiled("eval"), (theta, prob.val, spec)), (compiled("eval"), (theta, prob.train, spec))]
+    if prob.adversary is not None:
+        calls += prob.adversary.programs(prob.space.gains(np.asarray(prob.theta0)))
     if cfg.method == "trust-region":
         return calls + [(compiled("grad"), (theta, prob.train, spec))]
     step = (theta, init_state(cfg, theta, prob), prob.train, lo, hi, spec, cfg.lr, cfg.clip)
@@ -168,6 +173,17 @@ class Problem:
     norm: np.ndarray
     train_names: list
     val_names: list
+    #: the training batch as drawn (min-max tuning replaces its first scenarios, ``face_worst``)
+    train_scenarios: list = dataclasses.field(default_factory=list)
+    #: the worst-case search of min-max tuning (``cfg.worst_case_every``), compiled with the loop's programs
+    adversary: wc.Problem | None = None
+
+
+def paper_reference(spec: tn.LossSpec, dtype, data: tn.LossData):
+    """(theta, spec) of the reference every loss is normalised at: the paper's ASMC gains, under either
+    controller (a basmc run is measured against it), placed with ``data``."""
+    theta = replicate(jnp.asarray(tn.theta_from_gains(paper_gains("tanh")), dtype), data)
+    return theta, dataclasses.replace(spec, controller="asmc")
 
 
 def prepare(cfg: tn.TuneConfig, mj_model, log=lambda msg: None, programs=None) -> Problem:
@@ -186,17 +202,16 @@ def prepare(cfg: tn.TuneConfig, mj_model, log=lambda msg: None, programs=None) -
     # alongside it, as the outputs are: otherwise a second call, fed outputs of the first, compiles again.
     train = tn.make_loss_data(mj_model, train_sc, spec, dtype, weights)
     val = tn.make_loss_data(mj_model, val_sc, spec, dtype, weights)
-    # the reference is the paper's ASMC gains under either controller (a basmc run is measured against it)
-    theta_paper = replicate(jnp.asarray(tn.theta_from_gains(paper_gains("tanh")), dtype), train)
-    spec_paper = dataclasses.replace(spec, controller="asmc")
+    theta_paper, spec_paper = paper_reference(spec, dtype, train)
     theta0 = tn.theta_from_gains(cfg.initial_gains, cfg.controller)
     names = [s.name for s in train_sc], [s.name for s in val_sc]
+    adversary = wc.Problem(mj_model, cfg.sim(), cfg.worst_case_spec(), dtype) if cfg.worst_case_every else None
     calls = [(compiled("eval"), (theta_paper, train, spec_paper))]
     if cfg.transform == "log":
         calls.append((compiled("eval"), (theta_paper, val, spec_paper)))
     if programs is not None:
         norm0 = np.zeros(3)
-        calls += programs(Problem(cfg, spec, dtype, train, val, theta0, cfg.space(), norm0, *names))
+        calls += programs(Problem(cfg, spec, dtype, train, val, theta0, cfg.space(), norm0, *names, train_sc, adversary))
     log(f"tune: compiling {len(calls)} program(s) of the rollout"
         + (" at once" if len(calls) > 1 else "") + f", then normalising at the paper's gains on {cfg.n_train} "
         f"training scenarios x {cfg.horizon:g} s...")
@@ -215,7 +230,46 @@ def prepare(cfg: tn.TuneConfig, mj_model, log=lambda msg: None, programs=None) -
         norm_val = np.broadcast_to(norm_train[0], (cfg.n_val, 3))
     train, val = train.with_norm(norm_train), val.with_norm(norm_val)
     norm = norm_train.mean(axis=0)
-    return Problem(cfg, spec, dtype, train, val, theta0, cfg.space(), norm, *names)
+    return Problem(cfg, spec, dtype, train, val, theta0, cfg.space(), norm, *names, train_sc, adversary)
+
+
+#: The PRNG stream of min-max tuning's searches (beside the batches' ``batches.STREAMS``).
+WORST_CASE_STREAM = 3
+
+
+def face_worst(prob: Problem, mj_model, theta, iteration: int, worst: list[Scenario] | None = None,
+               log=lambda msg: None) -> tuple[Problem, dict]:
+    """Min-max tuning's inner step: the worst feasible scenarios of the gains ``theta`` (``worst_case.search``
+    from starts of ``fold_in(key(seed), 3, iteration)``) replace the first ``worst_case_count`` training
+    scenarios (``batches.with_worst_cases``); the returned problem trains on that batch, each new scenario
+    normalised at the paper's gains as the others were (its own terms under "log"; the batch's units,
+    unchanged, under "linear"). ``worst``: the scenarios to put in without searching (a resumed run's).
+    Returns the problem and the record of the search (empty where none ran)."""
+    cfg = prob.cfg
+    record = {}
+    if worst is None:
+        key = jax.random.fold_in(jax.random.fold_in(jax.random.key(cfg.seed), WORST_CASE_STREAM), iteration)
+        found = wc.search(prob.adversary, prob.space.gains(np.asarray(theta, np.float64)), key=key)
+        worst = wc.worst_scenarios(found, prob.adversary.spec, cfg.worst_case_count)
+        if not worst:
+            log(f"tune: the worst-case search at iteration {iteration} kept no feasible plant; the batch stays")
+        best = sorted((b for b in found["best"] if b is not None), key=lambda b: -b["ep_max_after_1s"])
+        record = {"rollouts": found["rollout_equivalents"], "scenarios": [w.to_json() for w in worst],
+                  "ep_max_after_1s": [b["ep_max_after_1s"] for b in best[:len(worst)]],
+                  "ep_max_after_1s_at_start": [found["trace"][0]["ep_max_after_1s"][b["start"]] for b in best[:len(worst)]]}
+        log(f"tune: iteration {iteration}: the worst-case search found ep_max_after_1s "
+            + ", ".join(f"{e * 1e3:.3g}" for e in record["ep_max_after_1s"]) + " mm; training on them")
+    if not worst:
+        return prob, record
+    batch = with_worst_cases(prob.train_scenarios, worst)
+    data = tn.make_loss_data(mj_model, batch, prob.spec, prob.dtype, (cfg.w_e, cfg.w_tau, cfg.w_c))
+    if cfg.transform == "log":
+        theta_paper, spec_paper = paper_reference(prob.spec, prob.dtype, data)
+        ref = eval_fn(theta_paper, data, spec_paper)
+        data = data.with_norm(tn.normalisation(ref["terms"], ref["bad"], "log"))
+    else:
+        data = data.with_norm(prob.train.norm)
+    return dataclasses.replace(prob, train=data, train_names=[s.name for s in batch]), record
 
 
 def replicate(x, data: tn.LossData | None):
@@ -281,6 +335,7 @@ class _Done:
     opt_state: object
     good_theta: np.ndarray
     n_history: int
+    worst_cases: tuple = ()  # min-max tuning: the scenarios (JSON) in the training batch at next_iteration
 
 
 def run(cfg: tn.TuneConfig, mj_model, out_dir, log=lambda msg: None, problem: Problem | None = None, command=None,
@@ -345,10 +400,17 @@ def run(cfg: tn.TuneConfig, mj_model, out_dir, log=lambda msg: None, problem: Pr
         if len(template) != sum(k.startswith("opt_") for k in arr):
             raise InputError(f"tune --resume: {out_dir / CHECKPOINT} holds another optimiser state; "
                              "start afresh in a new --out")
-        leaves = [jnp.asarray(_restore(arr[f"opt_{i}"], t)) for i, t in enumerate(template)]
+        # the trust region's state is host float64 (a device array would be float32 without x64)
+        leaves = [_restore(arr[f"opt_{i}"], t) if trust else jnp.asarray(_restore(arr[f"opt_{i}"], t))
+                  for i, t in enumerate(template)]
         opt_state = jax.tree_util.tree_unflatten(treedef, leaves)
         opt_state = opt_state if trust else replicate(opt_state, prob.train)
-        done = _Done(st["next_iteration"], theta, opt_state, np.asarray(arr["good_theta"], np.float64), len(history))
+        worst_cases = tuple(st.get("worst_cases", ()))
+        if worst_cases:
+            prob, _ = face_worst(prob, mj_model, theta, st["next_iteration"],
+                                 worst=[Scenario.from_json(w, i) for i, w in enumerate(worst_cases)])
+        done = _Done(st["next_iteration"], theta, opt_state, np.asarray(arr["good_theta"], np.float64), len(history),
+                     worst_cases)
         log(f"tune: resuming {out_dir} at iteration {done.next_iteration} of {cfg.iterations}")
     start = done.next_iteration
     last_save = time.perf_counter()
@@ -362,7 +424,8 @@ def run(cfg: tn.TuneConfig, mj_model, out_dir, log=lambda msg: None, problem: Pr
         (``final_theta`` where the final evaluation was good, else ``done``'s last good gains)."""
         hist = history[:done.n_history]
         run_folder.write_checkpoint({"outcome": outcome, "next_iteration": done.next_iteration, "history": hist,
-                                     "device": record["device"], "resumed_at_iterations": record["resumed_at_iterations"]},
+                                     "device": record["device"], "resumed_at_iterations": record["resumed_at_iterations"],
+                                     "worst_cases": list(done.worst_cases)},
                                     theta=np.asarray(done.theta), good_theta=done.good_theta,
                                     **{f"opt_{i}": np.asarray(x) for i, x in enumerate(jax.tree_util.tree_leaves(done.opt_state))})
         hist = hist + ([final_entry] if final_entry else [])
@@ -383,6 +446,9 @@ def run(cfg: tn.TuneConfig, mj_model, out_dir, log=lambda msg: None, problem: Pr
 
     stopped = None
     budget_stop = converged = None
+    worst_cases = done.worst_cases
+    # rollouts of min-max tuning's searches so far, counted in every entry's "rollouts"
+    searched = sum(h.get("worst_case", {}).get("rollouts", 0) for h in history[:done.n_history])
     final_entry = final_theta = None
     t_loop = time.perf_counter()
     first_step_s = None
@@ -392,6 +458,10 @@ def run(cfg: tn.TuneConfig, mj_model, out_dir, log=lambda msg: None, problem: Pr
             with progress(cfg.iterations, "tune", "it", initial=start) as bar:
                 for it in range(start, cfg.iterations):
                     t0 = time.perf_counter()
+                    faced = {}
+                    if cfg.worst_case_every and it % cfg.worst_case_every == 0:
+                        prob, faced = face_worst(prob, mj_model, theta, it, log=log)
+                        worst_cases = tuple(faced["scenarios"]) or worst_cases
                     if trust:
                         theta_next, opt_next, loss, gnorm, aux, extra = trust_step(theta, opt_state, prob, lo, hi)
                         spent = extra.pop("rollouts")
@@ -399,6 +469,8 @@ def run(cfg: tn.TuneConfig, mj_model, out_dir, log=lambda msg: None, problem: Pr
                         theta_next, opt_next, loss, gnorm, aux = train_step(theta, opt_state, prob.train, lo, hi, spec,
                                                                             cfg.lr, cfg.clip)
                         extra, spent = {}, it * cfg.n_train
+                    searched += faced.get("rollouts", 0)
+                    spent += searched
                     loss, gnorm = float(loss), float(gnorm)
                     if first_step_s is None:
                         first_step_s = time.perf_counter() - t0
@@ -412,6 +484,8 @@ def run(cfg: tn.TuneConfig, mj_model, out_dir, log=lambda msg: None, problem: Pr
                         entry["worst_scenario"] = {"name": prob.train_names[worst], "loss": float(losses_i[worst]),
                                                    "median_loss": float(np.median(losses_i))}
                     entry.update(extra)
+                    if faced:
+                        entry["worst_case"] = faced
                     if it % cfg.val_every == 0:
                         entry["val_loss"] = val_loss if it == 0 else float(eval_fn(theta, prob.val, spec)["loss"])
                     entry["elapsed_s"] = elapsed()
@@ -423,7 +497,7 @@ def run(cfg: tn.TuneConfig, mj_model, out_dir, log=lambda msg: None, problem: Pr
                             + (f"the last good gains (iteration {it - 1})" if it else "the initial gains"))
                         break
                     history[done.n_history:] = [entry]
-                    done = _Done(it + 1, theta_next, opt_next, np.asarray(theta, np.float64), len(history))
+                    done = _Done(it + 1, theta_next, opt_next, np.asarray(theta, np.float64), len(history), worst_cases)
                     theta, opt_state = theta_next, opt_next
                     if trust:
                         bar.set_postfix(loss=f"{loss:.4g}", radius=f"{entry['radius']:.3g}",
@@ -456,7 +530,8 @@ def run(cfg: tn.TuneConfig, mj_model, out_dir, log=lambda msg: None, problem: Pr
                     # the final gains (theta after the last update) are the last good ones
                     final_theta = np.asarray(theta, np.float64)
                     final_entry = {"iteration": n_done,
-                                   "rollouts": float(done.opt_state["rollouts"]) if trust else n_done * cfg.n_train,
+                                   "rollouts": (float(done.opt_state["rollouts"]) if trust else n_done * cfg.n_train)
+                                   + searched,
                                    "loss": final_loss,
                                    "grad_norm": None, "n_diverged": int(np.asarray(final["bad"]).sum()),
                                    "gains": prob.space.gains_json(final_theta),

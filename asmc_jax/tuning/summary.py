@@ -53,6 +53,14 @@ def tune_summary(record: dict) -> tuple[list[str], str]:
         ok = sum(t["accepted"] for t in tries)
         facts.append(f"{sum('tries' in h for h in record['history'])} Jacobian passes, {ok} steps accepted, "
                      f"{len(tries) - ok} candidates refused")
+    searches = [h for h in record["history"] if h.get("worst_case", {}).get("ep_max_after_1s")]
+    if searches:
+        worst = [max(h["worst_case"]["ep_max_after_1s"]) * 1e3 for h in searches]
+        facts.append(f"min-max: {len(searches)} worst-case searches "
+                     f"({sum(h['worst_case']['rollouts'] for h in searches):,} rollouts), the worst plant found at "
+                     "iterations " + ", ".join(f"{h['iteration']}: {w:.3g} mm" for h, w in zip(searches, worst))
+                     + " (ep_max after 1 s); the training batch changes at each, so its losses compare within a "
+                     "search's span only")
     if best:
         kept = (f"gains.json holds iteration {best['iteration']}'s gains ({rule.get(best['by'], best['by'])}): "
                 f"training {_arrow(first.get('loss'), best.get('loss'))}, validation "
