@@ -1,6 +1,7 @@
 """asmc worst-case: bad input before compiling; the search's gradient against central differences (float64);
 the ascent stays in the box and among feasible plants and finds worse plants than it started from;
-the worst scenarios written, re-run in both engines, and found again by an independent run of the driver."""
+the worst scenarios written, re-run in both engines, and found again by an independent run of the driver; the
+Monte Carlo rival's worst confirmed by C MuJoCo."""
 
 import json
 
@@ -24,7 +25,7 @@ from asmc_jax.sim.step import SimConfig
 SIM = SimConfig(horizon=1.2, integrator="euler")
 PAPER = gm.paper_gains("sat")
 ARGS = ["--gains", "paper", "--starts", "2", "--steps", "2", "--vary", "lam", "mass_scale", "--horizon", "1.2", "--integrator",
-        "euler", "--profile", "ideal", "--precision", "float64", "--seed", "3", "--step-size", "0.2"]
+        "euler", "--profile", "ideal", "--precision", "float64", "--seed", "3", "--step-size", "0.2", "--monte-carlo", "8"]
 
 
 @pytest.mark.parametrize("over, message", [
@@ -96,8 +97,9 @@ def test_command_finds_worse_feasible_plants_and_both_engines_confirm_them(tmp_p
     # the ascent found worse plants than it started from (two steps of 0.2 box widths)
     assert max(b["ep_max_after_1s"] / start_ep[b["start"]] for b in content["best"]) > 1.05
     assert content["rollout_equivalents"] == 3 * 2 * 6  # (steps + 1) x starts x varied values
-    worst = scenarios.load_scenarios(str(out / "scenarios.json"))
-    assert [s.name for s in worst] == ["worst0", "worst1"] and all(s.profile == "ideal" for s in worst)
+    written = scenarios.load_scenarios(str(out / "scenarios.json"))
+    assert [s.name for s in written] == ["worst0", "worst1", "mc_worst"] and all(s.profile == "ideal" for s in written)
+    worst = written[:2]
     # an independent run of the driver on the written scenario finds what the search found
     found = sorted(content["best"], key=lambda b: -b["ep_max_after_1s"])
     with jax.enable_x64(True):
@@ -107,6 +109,15 @@ def test_command_finds_worse_feasible_plants_and_both_engines_confirm_them(tmp_p
     # re-run in both engines, which agree, and the findings said
     checked = json.loads((out / "validate" / "metrics.json").read_text())
     assert {r["engine"] for r in checked["runs"]} == {"mjx", "mujoco"} and checked["agreement"]["all_agree"]
+    # the Monte Carlo rival: its worst is the largest of its feasible draws, and C MuJoCo, re-running that
+    # plant, finds it (float64 both)
+    mc = content["monte_carlo"]
+    assert mc["n"] == 8 and len(mc["ep_max_after_1s"]) == 8
+    feasible = [e for e, r in zip(mc["ep_max_after_1s"], mc["demand_ratio"]) if r <= 1.0]
+    assert mc["n_feasible"] == len(feasible) and mc["worst"]["ep_max_after_1s"] == max(feasible)
+    c_runs = {r["name"]: r for r in checked["runs"] if r["engine"] == "mujoco"}
+    assert c_runs["mc_worst"]["ep_max_after_1s"] == pytest.approx(mc["worst"]["ep_max_after_1s"], rel=1e-6)
     err = capsys.readouterr().err
-    assert "  worst0 (start " in err and "re-run (mujoco)" in err
+    assert "  worst0 (start " in err and "re-run (mujoco)" in err and "  Monte Carlo: 8 rollouts" in err
     assert "| worst0 |" in (out / "report.md").read_text()
+    assert (out / "worst_case.png").stat().st_size > 10_000

@@ -30,9 +30,17 @@ can physically track count (demand ratio <= --margin): the search says where
 these gains fail, not where any controller must. The worst point of each
 start is written to scenarios.json (the format of --scenarios) and to
 worst_case.json with the search's trace, then re-run in MJX and in C MuJoCo
-(validate/: metrics.json and report.md, both engines) and reported in
-report.md. Each step
-costs about one rollout per varied value and start."""
+(validate/: metrics.json, report.md and the series, both engines) and
+reported in report.md and worst_case.png (each start's ep_max after 1 s per
+step, the worst start's path through the box, the worst run's error and
+torques in both engines). Each step costs about one rollout per varied value
+and start.
+
+--monte-carlo N draws N plants uniformly from the same box and runs each once
+(one rollout each): the search's rival at equal cost when N is the search's
+rollout-equivalents (printed at the start). Its worst feasible draw is re-run
+in both engines beside the search's, and written to scenarios.json with them,
+as mc_worst."""
 EXAMPLE = "asmc worst-case --gains basmc_cmaes_tv09 --starts 8 --steps 10 --horizon 10"
 
 
@@ -59,6 +67,10 @@ def add_arguments(parser) -> None:
     parser.add_argument("--fault-time", type=float, default=d.fault_time, metavar="S",
                         help="when the fault starts, s (0: a constant fault); not searched")
     a.add_profile(parser, "searched scenario")
+    parser.add_argument("--monte-carlo", type=int, default=0, metavar="N",
+                        help="also draw N plants uniformly from the box, one rollout each, and compare their worst "
+                             "feasible one with the search's (0: off)")
+    parser.add_argument("--no-figures", action="store_true", help="skip worst_case.png")
     parser.add_argument("--engine", choices=("both", "mjx"), default="both",
                         help="re-run the worst scenarios in both engines, or in MJX only")
     a.add_precision(parser, "float32", "the search and the MJX re-run (C MuJoCo is always float64)")
@@ -73,6 +85,8 @@ def main(args) -> int:
     spec = wc.WorstCaseSpec(starts=args.starts, steps=args.steps, step_size=args.step_size, seed=args.seed,
                             vary=tuple(args.vary), box=box, margin=args.margin, fault_time=args.fault_time,
                             profile=args.profile or wc.WorstCaseSpec.profile)
+    if isinstance(args.monte_carlo, bool) or args.monte_carlo < 0:
+        raise InputError(f"worst-case.monte_carlo: must be an integer >= 0, got {args.monte_carlo}")
     if args.fault_time >= sim.horizon:
         raise InputError(f"worst-case.fault_time: must be before the horizon {sim.horizon:g} s, got {args.fault_time:g}")
     gains = a.gains_from_args(args)
@@ -87,27 +101,42 @@ def main(args) -> int:
     with jax.enable_x64(args.precision == "float64"):
         problem = wc.Problem(model, sim, spec, dtype)
         result = wc.search(problem, gains, log=a.log)
-    result["wall_s"] = time.perf_counter() - start
+        result["wall_s"] = time.perf_counter() - start
+        mc = None
+        if args.monte_carlo:
+            a.log(f"worst-case: Monte Carlo: {args.monte_carlo:,} plants drawn uniformly from the box, one rollout each")
+            t_mc = time.perf_counter()
+            mc = wc.monte_carlo(problem, gains, args.monte_carlo, jax.random.fold_in(jax.random.key(spec.seed), 1),
+                                log=a.log)
+            mc["wall_s"] = time.perf_counter() - t_mc
     worst = wc.worst_scenarios(result, spec)
     if not worst:
         raise InputError("worst-case: no start kept a feasible iterate (every one left the margin)")
+    rerun = worst + ([wc.scenario_at(spec, mc["worst"]["point"], "mc_worst")] if mc and mc["worst"] else [])
     out.mkdir(parents=True, exist_ok=True)
-    scenarios.save_scenarios(worst, out / "scenarios.json")
+    scenarios.save_scenarios(rerun, out / "scenarios.json")
     content = {"spec": spec.to_json(), "sim": sim.to_json(), "gains": gains.to_json(), "command": a.command_line(),
-               "precision": args.precision, **result, "worst": [s.to_json() for s in worst], "rerun": []}
+               "precision": args.precision, **result, "worst": [s.to_json() for s in worst], "monte_carlo": mc,
+               "rerun": []}
     write_json_atomic(out / "worst_case.json", content)  # the search kept, whatever becomes of the re-run
     a.log(f"worst-case: searched in {result['wall_s']:.0f} s; re-running the {len(worst)} worst in "
           + ("MJX and C MuJoCo" if args.engine == "both" else "MJX"))
     # MJX at the search's precision: a process that traced MJX's RK4 step in one precision cannot lower it in
     # the other (its cached tril), and the re-run is to confirm what the search saw
-    checked = validate.validate(out / "validate", model, worst, gains, sim, engine=args.engine, precision=args.precision,
-                                log=a.log)
+    checked = validate.validate(out / "validate", model, rerun, gains, sim, engine=args.engine, precision=args.precision,
+                                save_series=True, log=a.log)
     content["rerun"] = checked["runs"]
     write_json_atomic(out / "worst_case.json", content)
     write_text_atomic(out / "report.md", report(content))
+    wrote = ["worst_case.json", "scenarios.json", "report.md", "validate/"]
+    if not args.no_figures:
+        from asmc_jax.plots import worst_case as wc_plots  # deferred: matplotlib loads only when a figure is drawn
+
+        wc_plots.worst_case_figure(content, out / "validate", out / "worst_case.png")
+        wrote.append("worst_case.png")
     for line in findings(content):
         a.log(line)
-    a.log(f"wrote {out}/worst_case.json, scenarios.json, report.md, validate/")
+    a.log(f"wrote {out}/" + ", ".join(wrote))
     return 0
 
 
@@ -128,7 +157,27 @@ def findings(content: dict) -> list[str]:
                      f"{b['ep_max_after_1s'] * 1e3:.3g} mm in the search, {again['ep_max_after_1s'] * 1e3:.3g} mm "
                      f"re-run ({again['engine']}), demand ratio {b['demand_ratio']:.2f}"
                      + (", lost" if again["lost"] else ""))
+    lines += monte_carlo_lines(content)
     return lines
+
+
+def monte_carlo_lines(content: dict) -> list[str]:
+    """The Monte Carlo rival against the search: cost and the worst feasible plant of each."""
+    mc = content.get("monte_carlo")
+    if not mc:
+        return []
+    found = max((b["ep_max_after_1s"] for b in content["best"] if b is not None), default=float("nan"))
+    eps = np.asarray(mc["ep_max_after_1s"])
+    feasible = np.asarray(mc["demand_ratio"]) <= content["spec"]["margin"]
+    ok = eps[feasible & np.isfinite(eps)]
+    if mc["worst"] is None:
+        return [f"  Monte Carlo: none of {mc['n']:,} draws feasible and finite"]
+    again = _rerun(content, "mujoco").get("mc_worst") or _rerun(content, "mjx").get("mc_worst")
+    rerun = f", {again['ep_max_after_1s'] * 1e3:.3g} mm re-run ({again['engine']})" if again else ""
+    return [f"  Monte Carlo: {mc['n']:,} rollouts ({mc['n_feasible']:,} feasible, {mc['n_diverged']} diverged): worst "
+            f"{mc['worst']['ep_max_after_1s'] * 1e3:.3g} mm{rerun}, p99 {np.percentile(ok, 99) * 1e3:.3g} mm, median "
+            f"{np.median(ok) * 1e3:.3g} mm; the search: {found * 1e3:.3g} mm in {content['rollout_equivalents']:,} "
+            "rollout-equivalents"]
 
 
 def report(content: dict) -> str:
@@ -156,4 +205,10 @@ def report(content: dict) -> str:
               "| step | " + " | ".join(f"start {i}" for i in range(eps.shape[1])) + " |",
               "|---|" + "---|" * eps.shape[1]]
     lines += [f"| {t['step']} | " + " | ".join(f"{x:.3g}" for x in row) + " |" for t, row in zip(trace, eps)]
+    mc = monte_carlo_lines(content)
+    if mc:
+        lines += ["", "## Against Monte Carlo in the same box", "", mc[0].strip(), ""]
+        if content["monte_carlo"]["worst"] is not None:
+            lines.append(f"The Monte Carlo worst (`mc_worst`, demand ratio "
+                         f"{content['monte_carlo']['worst']['demand_ratio']:.2f}) is re-run in validate/ beside the search's.")
     return "\n".join(lines) + "\n"

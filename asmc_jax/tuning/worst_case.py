@@ -252,17 +252,51 @@ def search(problem: Problem, gains: Gains, log=lambda msg: None, key=None) -> di
     return {"trace": trace, "best": best, "rollout_equivalents": (spec.steps + 1) * spec.starts * d}
 
 
+def scenario_at(spec: WorstCaseSpec, point, name: str) -> Scenario:
+    """The scenario of a box point (d,) under the search's profile and fault time."""
+    v = spec.values(np.asarray(point, np.float64))
+    return Scenario(name=name, lam=tuple(float(x) for x in v["lam"]), mass_scale=tuple(float(x) for x in v["mass_scale"]),
+                    com_scale=tuple(float(x) for x in v["com_scale"]),
+                    inertia_scale=tuple(float(x) for x in v["inertia_scale"]),
+                    friction_scale=float(v["friction_scale"][0]), fault_time=spec.fault_time, profile=spec.profile,
+                    seed=0)
+
+
 def worst_scenarios(result: dict, spec: WorstCaseSpec, count: int | None = None) -> list[Scenario]:
     """The starts' worst feasible points, worst first (by ep_max_after_1s), as scenarios named worst0, worst1,
     ... under the search's profile and fault time (``count``: the first so many)."""
     found = sorted((b for b in result["best"] if b is not None), key=lambda b: -b["ep_max_after_1s"])
-    out = []
-    for k, b in enumerate(found[:count]):
-        v = spec.values(np.asarray(b["point"], np.float64))
-        out.append(Scenario(name=f"worst{k}", lam=tuple(float(x) for x in v["lam"]),
-                            mass_scale=tuple(float(x) for x in v["mass_scale"]),
-                            com_scale=tuple(float(x) for x in v["com_scale"]),
-                            inertia_scale=tuple(float(x) for x in v["inertia_scale"]),
-                            friction_scale=float(v["friction_scale"][0]), fault_time=spec.fault_time,
-                            profile=spec.profile, seed=0))
-    return out
+    return [scenario_at(spec, b["point"], f"worst{k}") for k, b in enumerate(found[:count])]
+
+
+#: Points per forward call of ``monte_carlo`` at most (one compiled batch shape; the last call is padded).
+MONTE_CARLO_CHUNK = 1024
+
+
+def monte_carlo(problem: Problem, gains: Gains, n: int, key, log=lambda msg: None) -> dict:
+    """The search's rival at the same box: ``n`` points drawn uniformly from it (``key``), each one forward
+    rollout (``Problem.value``, in chunks of at most ``MONTE_CARLO_CHUNK``). Returns {"n", "ep_max_after_1s" (m) and
+    "demand_ratio" per draw, "n_feasible" (ratio within the margin), "n_diverged" (feasible draws whose run
+    diverged), "worst": the feasible finite draw of the largest ep_max_after_1s (its index, value, ratio and
+    box point; None where there is none)}."""
+    if isinstance(n, bool) or not isinstance(n, int) or n < 1:
+        raise InputError(f"worst-case.monte_carlo: must be an integer >= 1, got {n!r}")
+    d = problem.lo.size
+    u = np.asarray(jax.random.uniform(key, (n, d)), np.float64)
+    ep, ratio = np.empty(n), np.empty(n)
+    chunk = min(n, MONTE_CARLO_CHUNK)
+    for i in range(0, n, chunk):
+        part = u[i:i + chunk]
+        pad = np.concatenate([part, np.repeat(part[-1:], chunk - len(part), 0)])
+        _, (e, r) = problem.value(jnp.asarray(pad, problem.dtype), gains)
+        ep[i:i + len(part)], ratio[i:i + len(part)] = np.asarray(e)[:len(part)], np.asarray(r)[:len(part)]
+        log(f"worst-case: Monte Carlo {min(i + chunk, n):,}/{n:,}")
+    feasible = ratio <= problem.spec.margin
+    ok = feasible & np.isfinite(ep)
+    worst = None
+    if ok.any():
+        k = int(np.argmax(np.where(ok, ep, -np.inf)))
+        worst = {"index": k, "ep_max_after_1s": float(ep[k]), "demand_ratio": float(ratio[k]),
+                 "point": problem.point(u[k]).tolist()}
+    return {"n": n, "ep_max_after_1s": ep.tolist(), "demand_ratio": ratio.tolist(), "n_feasible": int(feasible.sum()),
+            "n_diverged": int((feasible & ~np.isfinite(ep)).sum()), "worst": worst}
