@@ -15,7 +15,7 @@ nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader > 
 for g in $GAINS; do
   t0=$(date +%s.%N)
   # shellcheck disable=SC2086
-  timeout -s INT "$LIMIT_S" python3 -m asmc_jax.cli worst-case --gains "$g" --monte-carlo "$N" --engine mjx \
+  timeout -s INT "$LIMIT_S" python3 -m asmc_jax.cli worst-case --gains "$g" --monte-carlo "$N" --chunk "$N" --engine mjx \
     --no-figures --out "$OUT/wc_$g" $WC_ARGS > "$OUT/wc_$g.log" 2>&1
   rc=$?
   echo "wc_$g rc=$rc wall_s=$(awk "BEGIN {print $(date +%s.%N) - $t0}")" | tee -a "$OUT/timings.txt"

@@ -96,7 +96,9 @@ def test_command_finds_worse_feasible_plants_and_both_engines_confirm_them(tmp_p
     assert all(b["demand_ratio"] <= 1.0 for b in content["best"])  # the worst feasible iterate of each start
     # the ascent found worse plants than it started from (two steps of 0.2 box widths)
     assert max(b["ep_max_after_1s"] / start_ep[b["start"]] for b in content["best"]) > 1.05
-    assert content["rollout_equivalents"] == 3 * 2 * 6  # (steps + 1) x starts x varied values
+    # (steps + 1) x starts x varied values, and 2 x starts x values at each step that took differences
+    rough_steps = sum("differences" in t["gradient"] for t in content["trace"])
+    assert content["rollout_equivalents"] == 3 * 2 * 6 + rough_steps * 2 * 2 * 6
     written = scenarios.load_scenarios(str(out / "scenarios.json"))
     assert [s.name for s in written] == ["worst0", "worst1", "mc_worst"] and all(s.profile == "ideal" for s in written)
     worst = written[:2]

@@ -34,7 +34,9 @@ worst_case.json with the search's trace, then re-run in MJX and in C MuJoCo
 reported in report.md and worst_case.png (each start's ep_max after 1 s per
 step, the worst start's path through the box, the worst run's error and
 torques in both engines). Each step costs about one rollout per varied value
-and start.
+and start. Where a start's tangent is rough (non-finite, or steeper than a
+slope of 1000 per box width: a chattering loop's chaotic sensitivity), central
+differences at --smoothing replace it, at two rollouts per value.
 
 --monte-carlo N draws N plants uniformly from the same box and runs each once
 (one rollout each): the search's rival at equal cost when N is the search's
@@ -70,6 +72,11 @@ def add_arguments(parser) -> None:
     parser.add_argument("--monte-carlo", type=int, default=0, metavar="N",
                         help="also draw N plants uniformly from the box, one rollout each, and compare their worst "
                              "feasible one with the search's (0: off)")
+    parser.add_argument("--chunk", type=int, default=wc.MONTE_CARLO_CHUNK, metavar="N",
+                        help="Monte Carlo draws per compiled call (on a GPU: as many as fit, it is latency-bound)")
+    parser.add_argument("--smoothing", type=float, default=d.smoothing, metavar="X",
+                        help="half-step of the central differences that replace a rough start's tangent, as a "
+                             "fraction of each value's box width")
     parser.add_argument("--no-figures", action="store_true", help="skip worst_case.png")
     parser.add_argument("--engine", choices=("both", "mjx"), default="both",
                         help="re-run the worst scenarios in both engines, or in MJX only")
@@ -83,7 +90,7 @@ def main(args) -> int:
            ("com_scale", tuple(args.scale_range)), ("inertia_scale", tuple(args.scale_range)),
            ("friction_scale", tuple(args.friction_range)))
     spec = wc.WorstCaseSpec(starts=args.starts, steps=args.steps, step_size=args.step_size, seed=args.seed,
-                            vary=tuple(args.vary), box=box, margin=args.margin, fault_time=args.fault_time,
+                            vary=tuple(args.vary), box=box, margin=args.margin, fault_time=args.fault_time, smoothing=args.smoothing,
                             profile=args.profile or wc.WorstCaseSpec.profile)
     if isinstance(args.monte_carlo, bool) or args.monte_carlo < 0:
         raise InputError(f"worst-case.monte_carlo: must be an integer >= 0, got {args.monte_carlo}")
@@ -107,7 +114,7 @@ def main(args) -> int:
             a.log(f"worst-case: Monte Carlo: {args.monte_carlo:,} plants drawn uniformly from the box, one rollout each")
             t_mc = time.perf_counter()
             mc = wc.monte_carlo(problem, gains, args.monte_carlo, jax.random.fold_in(jax.random.key(spec.seed), 1),
-                                log=a.log)
+                                log=a.log, chunk=args.chunk)
             mc["wall_s"] = time.perf_counter() - t_mc
     worst = wc.worst_scenarios(result, spec)
     if not worst:

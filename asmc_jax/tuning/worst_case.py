@@ -60,7 +60,9 @@ DEFAULT_VARY = ("lam", "mass_scale", "friction_scale")
 class WorstCaseSpec:
     """The search (module doc). ``step_size``: Adam's step, in units of each value's box width; ``box``:
     (lo, hi) per varied value (the others stay at 1); ``margin``: the demand ratio above which a plant counts
-    as one no controller could track; ``penalty``: the weight of the ratio's excess in J."""
+    as one no controller could track; ``penalty``: the weight of the ratio's excess in J; ``smoothing``: the
+    half-step of the central differences that replace a start's tangent where it is rough (``search``), in
+    box widths."""
 
     starts: int = 8
     steps: int = 10
@@ -72,13 +74,14 @@ class WorstCaseSpec:
     penalty: float = 10.0
     fault_time: float = 0.0
     profile: str = "realistic"
+    smoothing: float = 0.02
 
     def __post_init__(self):
         for name, lo in (("starts", 1), ("steps", 1)):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int) or v < lo:
                 raise InputError(f"worst-case.{name}: must be an integer >= {lo}, got {v!r}")
-        for name in ("step_size", "margin", "penalty"):
+        for name in ("step_size", "margin", "penalty", "smoothing"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
                 raise InputError(f"worst-case.{name}: must be a finite number > 0, got {v!r}")
@@ -196,8 +199,10 @@ class Problem:
         """The calls ``search`` makes, [(jit-compiled function, arguments)] (``compile_cache.compile_together``)."""
         d = self.lo.size
         g = self._driver.gains(gains)
-        return [(self._value_and_grad, (jnp.zeros((self.spec.starts, d), self.dtype), g)),
-                (self.ratio, (jnp.zeros((4 * self.spec.starts, d), self.dtype),))]
+        n = self.spec.starts
+        return [(self._value_and_grad, (jnp.zeros((n, d), self.dtype), g)),
+                (self._value, (jnp.zeros((n * 2 * d, d), self.dtype), g)),  # differences at rough starts
+                (self.ratio, (jnp.zeros((4 * n, d), self.dtype),))]
 
     def point(self, u) -> np.ndarray:
         """The box point (d,) of a unit-cube point."""
@@ -219,11 +224,36 @@ def feasible_starts(problem: Problem, key, n: int, tries: int = 64) -> np.ndarra
                      f"{problem.spec.margin:g} in {tries * 4 * n} draws: widen the box or raise --margin")
 
 
+#: The slope of J per box width beyond which a start's tangent is taken as rough (the loop's chaotic
+#: sensitivity: a chattering loop under encoder quantisation, its tangent grown by 1e11 in 1.2 s, overflowing
+#: float32 over 10 s), not as the trend over a step; central differences replace it.
+ROUGH_SLOPE = 1e3
+
+
+def differences(problem: Problem, u, gains: Gains) -> np.ndarray:
+    """(n, d) central differences of J at the unit-cube points ``u`` (n, d), each value moved by the spec's
+    ``smoothing`` both ways (clipped to the cube: one-sided at an edge): the slope at that scale, whatever
+    the tangent does below it. 2 d rollouts per point, in one call."""
+    n, d = u.shape
+    h = problem.spec.smoothing
+    eye = np.eye(d)
+    up = np.clip(u[:, None, :] + h * eye, 0.0, 1.0)
+    down = np.clip(u[:, None, :] - h * eye, 0.0, 1.0)
+    j, _ = problem.value(jnp.asarray(np.concatenate([up, down], 1).reshape(-1, d), problem.dtype), gains)
+    j = np.asarray(j, np.float64).reshape(n, 2, d)
+    width = (up - down)[:, np.arange(d), np.arange(d)]
+    return (j[:, 0] - j[:, 1]) / width
+
+
 def search(problem: Problem, gains: Gains, log=lambda msg: None, key=None) -> dict:
     """Projected Adam ascent on ``gains`` from feasible random starts (module doc; ``key``: the starts' PRNG
-    key, by default the spec's seed). Returns {"trace": per step, per start J, ep_max_after_1s (m), the
-    demand ratio and the point; "best": per start the step and point of its highest J among its feasible
-    iterates; "rollout_equivalents": one per varied value, per start and step}."""
+    key, by default the spec's seed). A start whose tangent is non-finite or steeper than ``ROUGH_SLOPE``
+    ascends along central differences instead (``differences``; Suh et al., ICML 2022: first-order estimates
+    are biased where the dynamics are stiff or discontinuous). Returns {"trace": per step, per start J,
+    ep_max_after_1s (m), the demand ratio, the point and the gradient used ("forward" or "differences");
+    "best": per start the step and point of its highest J among its feasible iterates;
+    "rollout_equivalents": one per varied value, per start and step, and 2 per varied value and start at
+    each step that took differences}."""
     spec = problem.spec
     key = jax.random.key(spec.seed) if key is None else key
     u = jnp.asarray(feasible_starts(problem, key, spec.starts), problem.dtype)
@@ -231,25 +261,34 @@ def search(problem: Problem, gains: Gains, log=lambda msg: None, key=None) -> di
     state = opt.init(u)
     trace = []
     best = [None] * spec.starts
+    d = problem.lo.size
+    spent = 0
     for step in range(spec.steps + 1):
         j, dj, (ep, ratio) = problem.value_and_grad(u, gains)
         j, dj, ep, ratio = (np.asarray(a, np.float64) for a in (j, dj, ep, ratio))
-        dj = np.where(np.isfinite(dj), dj, 0.0)  # a diverged start: no direction from it
+        spent += spec.starts * d
         pts = np.asarray(u, np.float64)
+        rough = ~np.isfinite(dj).all(axis=1) | (np.abs(np.nan_to_num(dj)).max(axis=1) > ROUGH_SLOPE)
+        rough &= np.isfinite(j)  # a diverged start: no direction from it
+        if rough.any() and step < spec.steps:
+            dj[rough] = differences(problem, pts, gains)[rough]
+            spent += spec.starts * 2 * d  # every start's differences run in the one call
+        dj = np.where(np.isfinite(dj), dj, 0.0)
         trace.append({"step": step, "J": j.tolist(), "ep_max_after_1s": ep.tolist(), "demand_ratio": ratio.tolist(),
-                      "point": [problem.point(p).tolist() for p in pts]})
+                      "point": [problem.point(p).tolist() for p in pts],
+                      "gradient": ["differences" if r and step < spec.steps else "forward" for r in rough]})
         for i in range(spec.starts):
             if ratio[i] <= spec.margin and np.isfinite(j[i]) and (best[i] is None or j[i] > best[i]["J"]):
                 best[i] = {"start": i, "step": step, "J": float(j[i]), "ep_max_after_1s": float(ep[i]),
                            "demand_ratio": float(ratio[i]), "point": problem.point(pts[i]).tolist()}
         log(f"worst-case: step {step}/{spec.steps}: worst ep_max_after_1s {np.nanmax(ep) * 1e3:.3g} mm "
-            f"(start {int(np.nanargmax(ep))}), median {np.nanmedian(ep) * 1e3:.3g} mm")
+            f"(start {int(np.nanargmax(ep))}), median {np.nanmedian(ep) * 1e3:.3g} mm"
+            + (f"; {int(rough.sum())} rough start(s) by differences" if rough.any() and step < spec.steps else ""))
         if step == spec.steps:
             break
         updates, state = opt.update(jnp.asarray(-dj, problem.dtype), state, u)  # ascent: Adam minimises -J
         u = jnp.clip(optax.apply_updates(u, updates), 0.0, 1.0)  # projected back onto the box
-    d = problem.lo.size
-    return {"trace": trace, "best": best, "rollout_equivalents": (spec.steps + 1) * spec.starts * d}
+    return {"trace": trace, "best": best, "rollout_equivalents": spent}
 
 
 def scenario_at(spec: WorstCaseSpec, point, name: str) -> Scenario:
@@ -273,9 +312,11 @@ def worst_scenarios(result: dict, spec: WorstCaseSpec, count: int | None = None)
 MONTE_CARLO_CHUNK = 1024
 
 
-def monte_carlo(problem: Problem, gains: Gains, n: int, key, log=lambda msg: None) -> dict:
+def monte_carlo(problem: Problem, gains: Gains, n: int, key, log=lambda msg: None,
+                chunk: int = MONTE_CARLO_CHUNK) -> dict:
     """The search's rival at the same box: ``n`` points drawn uniformly from it (``key``), each one forward
-    rollout (``Problem.value``, in chunks of at most ``MONTE_CARLO_CHUNK``). Returns {"n", "ep_max_after_1s" (m) and
+    rollout (``Problem.value``, in chunks of at most ``chunk``: on a GPU, which is latency-bound, as large as memory
+    allows). Returns {"n", "ep_max_after_1s" (m) and
     "demand_ratio" per draw, "n_feasible" (ratio within the margin), "n_diverged" (feasible draws whose run
     diverged), "worst": the feasible finite draw of the largest ep_max_after_1s (its index, value, ratio and
     box point; None where there is none)}."""
@@ -284,7 +325,9 @@ def monte_carlo(problem: Problem, gains: Gains, n: int, key, log=lambda msg: Non
     d = problem.lo.size
     u = np.asarray(jax.random.uniform(key, (n, d)), np.float64)
     ep, ratio = np.empty(n), np.empty(n)
-    chunk = min(n, MONTE_CARLO_CHUNK)
+    if isinstance(chunk, bool) or not isinstance(chunk, int) or chunk < 1:
+        raise InputError(f"worst-case.chunk: must be an integer >= 1, got {chunk!r}")
+    chunk = min(n, chunk)
     for i in range(0, n, chunk):
         part = u[i:i + chunk]
         pad = np.concatenate([part, np.repeat(part[-1:], chunk - len(part), 0)])
