@@ -14,6 +14,7 @@ from asmc_jax import cli
 from asmc_jax.control import gains as gm
 from asmc_jax.drivers import mjx
 from asmc_jax.errors import InputError
+from asmc_jax.plots import docs_figures
 from asmc_jax.tuning import worst_case as wc
 from asmc_jax.scenario import plants, scenarios
 from asmc_jax.sim import demand
@@ -123,3 +124,8 @@ def test_command_finds_worse_feasible_plants_and_both_engines_confirm_them(tmp_p
     assert "  worst0 (start " in err and "re-run (mujoco)" in err and "  Monte Carlo: 8 rollouts" in err
     assert "| worst0 |" in (out / "report.md").read_text()
     assert (out / "worst_case.png").stat().st_size > 10_000
+    # asmc figures redraws it from the folder, with its manifest entry
+    manifest = docs_figures.figures(tmp_path / "figs", worst_case=out)
+    entry = manifest["files"]["worst_case_wc.png"]
+    assert entry["inputs"]["worst_case.json"] == docs_figures.sha256(out / "worst_case.json")
+    assert (tmp_path / "figs" / "worst_case_wc.png").stat().st_size > 10_000

@@ -22,8 +22,9 @@ clip case3.gif too) from an asmc reproduce --realistic folder (--from DIR;
 with no folder at all the reproduction runs first, about two minutes on 2 CPU
 cores), the sweep's envelope and distribution (--sweep), the three
 controllers' envelope (--envelope), the held-out tuning figure
-(--tune-report), the tuning loss (--tune) and tuners side by side on one
-config (--compare: tune and tune-cmaes folders). Writes manifest.json beside them: per file the command
+(--tune-report), the tuning loss (--tune), tuners side by side on one
+config (--compare: tune and tune-cmaes folders) and a worst-case search
+(--worst-case: worst_case_<folder>.png). Writes manifest.json beside them: per file the command
 behind its inputs, the commit and the sha256 of its inputs."""
 EXAMPLE = "asmc figures --out docs/figures --from runs/reproduce --sweep runs/sweep --envelope runs/envelope"
 
@@ -43,6 +44,8 @@ def add_arguments(parser) -> None:
                         help="an asmc envelope folder: also draw envelope_controllers.png")
     parser.add_argument("--tune", default=None, metavar="DIR",
                         help="an asmc tune folder: also draw tuning_loss.png (training and validation loss)")
+    parser.add_argument("--worst-case", default=None, metavar="DIR",
+                        help="an asmc worst-case folder: also draw worst_case_<its name>.png")
     parser.add_argument("--compare", default=None, nargs="+", metavar="DIR",
                         help="asmc tune and tune-cmaes folders of one config: also draw tuning_cmaes_vs_gradient.png "
                              "(their training and validation loss against rollouts and wall time)")
@@ -51,7 +54,7 @@ def add_arguments(parser) -> None:
 def main(args) -> int:
     source = args.source
     others = {"sweep": args.sweep, "envelope": args.envelope, "tune_report": args.tune_report, "tune": args.tune,
-              "compare": args.compare}
+              "compare": args.compare, "worst_case": args.worst_case}
     if source is None and all(v is None for v in others.values()):
         a.log(f"figures: no --from; running asmc reproduce --realistic into {args.work}")
         content = reproduce.reproduce(Path(args.work), robot.load_model(), scenarios.load_scenarios("paper"),

@@ -30,6 +30,7 @@ from asmc_jax.io import git_commit, write_json_atomic
 from asmc_jax.plots import animate, reproduce
 from asmc_jax.plots import sweep as sweep_plots
 from asmc_jax.plots import tuning as tuning_plots
+from asmc_jax.plots import worst_case as worst_case_plots
 from asmc_jax.tuning import gradient
 
 #: figures copied from the reproduce folder's figures/ (drawn by reproduce.draw_figures)
@@ -111,15 +112,16 @@ def _sweep_figures(out_dir: Path, results: Path, manifest: dict) -> dict:
 
 
 def figures(out_dir, run_dir=None, tune_report=None, log=lambda msg: None, sweep=None, envelope=None, tune=None,
-            compare=None) -> dict:
+            compare=None, worst_case=None) -> dict:
     """Draw the figures into ``out_dir`` from the folders given, without simulating, and update the manifest
     (figures drawn earlier from other folders stay listed); returns it. ``run_dir``: a reproduce --realistic
     folder; ``sweep``: a finished sweep; ``envelope``: an envelope folder; ``tune_report``: a tune-report
     folder; ``tune``: an asmc tune folder (its loss history); ``compare``: asmc tune and tune-cmaes folders of
-    one config, drawn side by side. ValueError (one line) for a folder that lacks what a figure needs, before drawing."""
+    one config, drawn side by side; ``worst_case``: an asmc worst-case folder (worst_case.json and the re-run's
+    series in validate/), drawn as worst_case_<its folder's name>.png. ValueError (one line) for a folder that lacks what a figure needs, before drawing."""
     out_dir = Path(out_dir)
     sources = {"run_dir": run_dir, "sweep": sweep, "envelope": envelope, "tune_report": tune_report, "tune": tune,
-               "compare": compare}
+               "compare": compare, "worst_case": worst_case}
     if all(v is None for v in sources.values()):
         raise ValueError("nothing to draw: give a reproduce folder or at least one of the other folders")
     records = {}  # every folder checked before anything is drawn (or the output folder made)
@@ -133,6 +135,11 @@ def figures(out_dir, run_dir=None, tune_report=None, log=lambda msg: None, sweep
                               else gradient.read_history(d, "--compare") for d, n in zip(compare, names)]
     if tune_report is not None:
         records["tune_report"] = _record(Path(tune_report), "report.json", "asmc tune-report")
+    if worst_case is not None:
+        records["worst_case"] = _record(Path(worst_case), "worst_case.json", "asmc worst-case")
+        if not any(Path(worst_case, "validate").glob("worst0_*.npz")):
+            raise ValueError(f"{str(worst_case)!r}: no validate/worst0_*.npz (the re-run's series: a finished "
+                             "asmc worst-case folder)")
     if sweep is not None:
         tables = [Path(sweep) / f"results.{fmt}" for fmt in sw.FORMATS if (Path(sweep) / f"results.{fmt}").is_file()]
         if not tables:
@@ -167,6 +174,11 @@ def figures(out_dir, run_dir=None, tune_report=None, log=lambda msg: None, sweep
         entries["tuning_cmaes_vs_gradient.png"] = {
             "from": "; ".join(str(r.get("command")) for r in records["compare"]) + "; then plots.tuning.curve_figure",
             "inputs": {f"{d}/{n}": sha256(Path(d) / n) for d, n in zip(compare, names)}}
+    if worst_case is not None:
+        name = f"worst_case_{Path(worst_case).resolve().name}.png"
+        worst_case_plots.worst_case_figure(records["worst_case"], Path(worst_case) / "validate", out_dir / name)
+        entries[name] = {"from": f"{records['worst_case'].get('command')}, then plots.worst_case.worst_case_figure",
+                         "inputs": {"worst_case.json": sha256(Path(worst_case) / "worst_case.json")}}
     for name, e in entries.items():
         e["sha256"] = sha256(out_dir / name)
     previous = {}

@@ -15,7 +15,7 @@ import numpy as np
 from matplotlib.ticker import MaxNLocator
 
 from asmc_jax import style
-from asmc_jax.plots.common import save_figure, time_axis
+from asmc_jax.plots.common import log_limits, save_figure, time_axis
 from asmc_jax.sim import series as sr
 from asmc_jax.sim.metrics import LOST_TOL
 from asmc_jax.tuning.worst_case import SIZES
@@ -89,6 +89,7 @@ def worst_case_figure(content: dict, validate_dir: Path, path: Path) -> Path:
         t = next(iter(runs.values()))["t"]
         ax.axhline(LOST_TOL * 1e3, **style.LIMIT, label="10 mm")
         ax.set_yscale("log")
+        log_limits(ax, *(np.linalg.norm(r["p"] - r["p_des"], axis=1) * 1e3 for r in runs.values()))
         time_axis(ax, t, "e_p (mm)")
         ax.set_xlabel("t (s)")
         ax.legend(fontsize=8)
