@@ -15,7 +15,7 @@ from asmc_jax.drivers import mjx
 from asmc_jax.errors import InputError
 from asmc_jax.scenario import plants
 from asmc_jax.scenario.scenarios import Scenario
-from asmc_jax.tuning import gradient
+from asmc_jax.tuning import cmaes, gradient
 from asmc_jax.tuning.batches import with_worst_cases
 
 #: 4 training scenarios (2 with constant faults) x 1.2 s of semi-implicit Euler (the window of ep_max after
@@ -47,6 +47,12 @@ def test_an_ordinary_config_is_written_as_before():
     assert not any(k.startswith("worst_case") for k in tn.TuneConfig.from_json(BASE).to_json())
     cfg = tn.TuneConfig.from_json({**BASE, **MINMAX})
     assert tn.TuneConfig.from_json(cfg.to_json()) == cfg
+
+
+def test_cmaes_refuses_a_minmax_config_before_anything(mj_model, tmp_path):
+    with pytest.raises(InputError, match="tune-cmaes: worst_case_every: min-max tuning is asmc tune's"):
+        cmaes.run(tn.TuneConfig.from_json({**BASE, **MINMAX}), mj_model, tmp_path / "c")
+    assert not (tmp_path / "c").exists()
 
 
 def test_worst_cases_replace_the_first_scenarios_under_their_seeds():

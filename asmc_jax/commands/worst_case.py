@@ -102,7 +102,8 @@ def main(args) -> int:
     d = spec.bounds()[0].size
     a.log(f"worst-case: {spec.starts} starts x {spec.steps} steps over {d} values ({', '.join(spec.vary)}), "
           f"{sim.horizon:g} s each, {spec.profile} profile: about {(spec.steps + 1) * spec.starts * d:,} "
-          "rollout-equivalents; compiling the forward-mode rollout...")
+          f"rollout-equivalents, up to {spec.steps * spec.starts * 2 * d:,} more where tangents are rough; "
+          "compiling the forward-mode rollout...")
     start = time.perf_counter()
     dtype = DTYPES[args.precision]
     with jax.enable_x64(args.precision == "float64"):

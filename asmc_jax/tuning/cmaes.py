@@ -114,6 +114,9 @@ def run(cfg: tn.TuneConfig, mj_model, out_dir, generations: int = 60, popsize: i
     out_dir = Path(out_dir)
     t_start = time.perf_counter()
     check_settings(generations, popsize, sigma0)
+    if cfg.worst_case_every:
+        raise InputError(f"tune-cmaes: worst_case_every: min-max tuning is asmc tune's; must be 0 for CMA-ES, "
+                         f"got {cfg.worst_case_every}")
     run_folder = folder(out_dir, cfg, mj_model, generations, popsize, sigma0)
     saved = run_folder.checkpointed("cmaes.json", resume)
     # read now: a comparison that cannot be made fails before the run, not after it
