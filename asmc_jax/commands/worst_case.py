@@ -156,7 +156,7 @@ def findings(content: dict) -> list[str]:
     """Per worst scenario: where the search started and what it reached, and the re-run's ep_max_after_1s."""
     trace, lines = content["trace"], []
     c, m = _rerun(content, "mujoco"), _rerun(content, "mjx")
-    order = sorted((b for b in content["best"] if b is not None), key=lambda b: -b["ep_max_after_1s"])
+    order = wc.ranked(content)
     for k, b in enumerate(order):
         name = f"worst{k}"
         first = trace[0]["ep_max_after_1s"][b["start"]]
@@ -200,7 +200,7 @@ def report(content: dict) -> str:
              f"{content['wall_s']:.0f} s.", "",
              "| scenario | start | step | ep_max after 1 s at the start (mm) | found (mm) | MJX re-run (mm) | C MuJoCo (mm) | "
              "lost (C) | demand ratio | lambda | friction scale |", "|---|---|---|---|---|---|---|---|---|---|---|"]
-    order = sorted((b for b in content["best"] if b is not None), key=lambda b: -b["ep_max_after_1s"])
+    order = wc.ranked(content)
     cell = lambda r: "–" if r is None else f"{r['ep_max_after_1s'] * 1e3:.3g}"  # noqa: E731
     for k, (b, s) in enumerate(zip(order, content["worst"])):
         name = f"worst{k}"

@@ -18,7 +18,7 @@ from asmc_jax import style
 from asmc_jax.plots.common import log_limits, save_figure, time_axis
 from asmc_jax.sim import series as sr
 from asmc_jax.sim.metrics import LOST_TOL
-from asmc_jax.tuning.worst_case import SIZES
+from asmc_jax.tuning.worst_case import SIZES, ranked
 
 #: How each varied value is labelled in panel (b), one per entry.
 _LABELS = {"lam": "lambda", "mass_scale": "mass", "com_scale": "com", "inertia_scale": "inertia",
@@ -34,7 +34,7 @@ def worst_case_figure(content: dict, validate_dir: Path, path: Path) -> Path:
     spec, trace = content["spec"], content["trace"]
     eps = np.array([t["ep_max_after_1s"] for t in trace], np.float64) * 1e3  # (steps + 1, starts), mm
     steps = [t["step"] for t in trace]
-    order = sorted((b for b in content["best"] if b is not None), key=lambda b: -b["ep_max_after_1s"])
+    order = ranked(content)
     worst = order[0]
     fig, axes = plt.subplots(2, 2, figsize=(12, 8), constrained_layout=True)
     ax = axes[0, 0]

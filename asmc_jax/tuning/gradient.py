@@ -253,7 +253,7 @@ def face_worst(prob: Problem, mj_model, theta, iteration: int, worst: list[Scena
         worst = wc.worst_scenarios(found, prob.adversary.spec, cfg.worst_case_count)
         if not worst:
             log(f"tune: the worst-case search at iteration {iteration} kept no feasible plant; the batch stays")
-        best = sorted((b for b in found["best"] if b is not None), key=lambda b: -b["ep_max_after_1s"])
+        best = wc.ranked(found)
         record = {"rollouts": found["rollout_equivalents"], "scenarios": [w.to_json() for w in worst],
                   "ep_max_after_1s": [b["ep_max_after_1s"] for b in best[:len(worst)]],
                   "ep_max_after_1s_at_start": [found["trace"][0]["ep_max_after_1s"][b["start"]] for b in best[:len(worst)]]}

@@ -301,10 +301,16 @@ def scenario_at(spec: WorstCaseSpec, point, name: str) -> Scenario:
                     seed=0)
 
 
+def ranked(result: dict) -> list[dict]:
+    """The starts' worst feasible iterates (``search``'s "best", a start without one left out), worst first by
+    ep_max_after_1s: the order of worst0, worst1, ..."""
+    return sorted((b for b in result["best"] if b is not None), key=lambda b: -b["ep_max_after_1s"])
+
+
 def worst_scenarios(result: dict, spec: WorstCaseSpec, count: int | None = None) -> list[Scenario]:
-    """The starts' worst feasible points, worst first (by ep_max_after_1s), as scenarios named worst0, worst1,
-    ... under the search's profile and fault time (``count``: the first so many)."""
-    found = sorted((b for b in result["best"] if b is not None), key=lambda b: -b["ep_max_after_1s"])
+    """The starts' worst feasible points, worst first (``ranked``), as scenarios named worst0, worst1, ...
+    under the search's profile and fault time (``count``: the first so many)."""
+    found = ranked(result)
     return [scenario_at(spec, b["point"], f"worst{k}") for k, b in enumerate(found[:count])]
 
 
