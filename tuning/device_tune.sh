@@ -5,6 +5,8 @@
 #               1024 x 10 s each, forward mode), and CMA-ES on the paper's law with the same config, all four side by
 #               side on the one GPU for the same wall time (MINUTES, default 7): the GPU is latency-bound at
 #               these batch sizes, so the four share it. --resume continues runs already in OUT.
+#   STEP=hybrid basmc_cmaes_tv09 (CMA-ES) refined by the trust region, plain and min-max
+#               (tuning/studies/gpu_tail64_basmc_tv09_tr{,_minmax}.json: 64 x 10 s), side by side for MINUTES.
 #   STEP=bench  asmc bench --tuning: one iteration by gradient mode and batch, alone on the GPU (comparable
 #               timings), then the same again to measure what the persistent compilation cache saves.
 #
@@ -34,6 +36,16 @@ if [ "$STEP" = tune ]; then
     --popsize 16 --generations 1000 --out "$OUT/cmaes_asmc" "${RESUME[@]}" > "$OUT/cmaes_asmc.log" 2>&1 &
   wait
   for f in "$OUT"/*.log; do echo "== $f"; tail -4 "$f"; done
+elif [ "$STEP" = hybrid ]; then
+  export XLA_PYTHON_CLIENT_PREALLOCATE=false
+  for run in tr tr_minmax; do
+    RESUME=()
+    [ -e "$OUT/hybrid_$run/history.json" ] && RESUME=(--resume)
+    asmc tune --config "tuning/studies/gpu_tail64_basmc_tv09_$run.json" --out "$OUT/hybrid_$run" \
+      --max-minutes "$MINUTES" --no-figures "${RESUME[@]}" > "$OUT/hybrid_$run.log" 2>&1 &
+  done
+  wait
+  for f in "$OUT"/hybrid_*.log; do echo "== $f"; tail -6 "$f"; done
 elif [ "$STEP" = bench ]; then
   export ASMC_COMPILE_CACHE="$OUT/xla_cache"
   asmc bench --tuning --config "$CONFIGS/gpu_tail_asmc.json" --gradient forward --tune-batch $BENCH_BATCHES --tune-horizon "$BENCH_HORIZON" \
@@ -46,6 +58,6 @@ elif [ "$STEP" = bench ]; then
   du -sh "$OUT/xla_cache" > "$OUT/xla_cache_size.txt"
   rm -rf "$OUT/xla_cache"
 else
-  echo "STEP must be tune or bench, got $STEP" >&2
+  echo "STEP must be tune, hybrid or bench, got $STEP" >&2
   exit 2
 fi
