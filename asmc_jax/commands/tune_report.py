@@ -24,7 +24,7 @@ iae_p, tau_rms, tau_tv, ratios to the paper's gains, lost / not recovered /
 infeasible / diverged counts, the tuning targets) and heldout.png. Each --gains value is
 [LABEL=]FILE|NAME; the label defaults to the file's folder (for
 .../gains.json), its stem, or the name."""
-EXAMPLE = "asmc tune-report --gains basmc_cmaes_tv09 mine=runs/tune/gains.json --n 64"
+EXAMPLE = "asmc tune-report --gains basmc_hybrid mine=runs/tune/gains.json --n 64"
 
 
 def add_arguments(parser) -> None:

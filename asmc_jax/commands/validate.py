@@ -20,7 +20,7 @@ lost / recovered / diverged) and, with both engines, their agreement: q_maxdiff,
 the worst metric's relative difference and, where they part, when and why (an
 encoder count flip, chattering, round-off growth, divergence). metrics.json
 holds every record (the schema of asmc reproduce)."""
-EXAMPLE = "asmc validate --gains basmc_cmaes_tv09 --scenarios paper --engine both --profile realistic"
+EXAMPLE = "asmc validate --gains basmc_hybrid --scenarios paper --engine both --profile realistic"
 
 
 def add_arguments(parser) -> None:

@@ -43,7 +43,7 @@ differences at --smoothing replace it, at two rollouts per value.
 rollout-equivalents (printed at the start). Its worst feasible draw is re-run
 in both engines beside the search's, and written to scenarios.json with them,
 as mc_worst."""
-EXAMPLE = "asmc worst-case --gains basmc_cmaes_tv09 --starts 8 --steps 10 --horizon 10"
+EXAMPLE = "asmc worst-case --gains basmc_hybrid --starts 8 --steps 10 --horizon 10"
 
 
 def add_arguments(parser) -> None:
