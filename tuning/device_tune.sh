@@ -7,6 +7,8 @@
 #               these batch sizes, so the four share it. --resume continues runs already in OUT.
 #   STEP=hybrid basmc_cmaes_tv09 (CMA-ES) refined by the trust region, plain and min-max
 #               (tuning/studies/gpu_tail64_basmc_tv09_tr{,_minmax}.json: 64 x 10 s), side by side for MINUTES.
+#   STEP=hybrid-laws  asmc_cmaes and smc_cmaes refined by the min-max trust region, the same way
+#               (tuning/studies/gpu_tail64_{asmc,smc}_tr_minmax.json), side by side for MINUTES.
 #   STEP=bench  asmc bench --tuning: one iteration by gradient mode and batch, alone on the GPU (comparable
 #               timings), then the same again to measure what the persistent compilation cache saves.
 #
@@ -46,6 +48,16 @@ elif [ "$STEP" = hybrid ]; then
   done
   wait
   for f in "$OUT"/hybrid_*.log; do echo "== $f"; tail -6 "$f"; done
+elif [ "$STEP" = hybrid-laws ]; then
+  export XLA_PYTHON_CLIENT_PREALLOCATE=false
+  for law in asmc smc; do
+    RESUME=()
+    [ -e "$OUT/hybrid_$law/history.json" ] && RESUME=(--resume)
+    asmc tune --config "tuning/studies/gpu_tail64_${law}_tr_minmax.json" --out "$OUT/hybrid_$law" \
+      --max-minutes "$MINUTES" --no-figures "${RESUME[@]}" > "$OUT/hybrid_$law.log" 2>&1 &
+  done
+  wait
+  for f in "$OUT"/hybrid_*.log; do echo "== $f"; tail -6 "$f"; done
 elif [ "$STEP" = bench ]; then
   export ASMC_COMPILE_CACHE="$OUT/xla_cache"
   asmc bench --tuning --config "$CONFIGS/gpu_tail_asmc.json" --gradient forward --tune-batch $BENCH_BATCHES --tune-horizon "$BENCH_HORIZON" \
@@ -58,6 +70,6 @@ elif [ "$STEP" = bench ]; then
   du -sh "$OUT/xla_cache" > "$OUT/xla_cache_size.txt"
   rm -rf "$OUT/xla_cache"
 else
-  echo "STEP must be tune, hybrid or bench, got $STEP" >&2
+  echo "STEP must be tune, hybrid, hybrid-laws or bench, got $STEP" >&2
   exit 2
 fi
