@@ -8,7 +8,8 @@
 #   STEP=hybrid basmc_cmaes_tv09 (CMA-ES) refined by the trust region, plain and min-max
 #               (tuning/studies/gpu_tail64_basmc_tv09_tr{,_minmax}.json: 64 x 10 s), side by side for MINUTES.
 #   STEP=hybrid-laws  asmc_cmaes and smc_cmaes refined by the min-max trust region, the same way
-#               (tuning/studies/gpu_tail64_{asmc,smc}_tr_minmax.json), side by side for MINUTES.
+#               (tuning/studies/gpu_tail64_{asmc,smc}_tr_minmax.json), side by side for MINUTES. Both hybrid
+#               steps write OUT/hybrid_<config suffix>/.
 #   STEP=bench  asmc bench --tuning: one iteration by gradient mode and batch, alone on the GPU (comparable
 #               timings), then the same again to measure what the persistent compilation cache saves.
 #
@@ -38,23 +39,15 @@ if [ "$STEP" = tune ]; then
     --popsize 16 --generations 1000 --out "$OUT/cmaes_asmc" "${RESUME[@]}" > "$OUT/cmaes_asmc.log" 2>&1 &
   wait
   for f in "$OUT"/*.log; do echo "== $f"; tail -4 "$f"; done
-elif [ "$STEP" = hybrid ]; then
+elif [ "$STEP" = hybrid ] || [ "$STEP" = hybrid-laws ]; then
   export XLA_PYTHON_CLIENT_PREALLOCATE=false
-  for run in tr tr_minmax; do
+  RUNS="basmc_tv09_tr basmc_tv09_tr_minmax"
+  [ "$STEP" = hybrid-laws ] && RUNS="asmc_tr_minmax smc_tr_minmax"
+  for run in $RUNS; do
     RESUME=()
     [ -e "$OUT/hybrid_$run/history.json" ] && RESUME=(--resume)
-    asmc tune --config "tuning/studies/gpu_tail64_basmc_tv09_$run.json" --out "$OUT/hybrid_$run" \
+    asmc tune --config "tuning/studies/gpu_tail64_$run.json" --out "$OUT/hybrid_$run" \
       --max-minutes "$MINUTES" --no-figures "${RESUME[@]}" > "$OUT/hybrid_$run.log" 2>&1 &
-  done
-  wait
-  for f in "$OUT"/hybrid_*.log; do echo "== $f"; tail -6 "$f"; done
-elif [ "$STEP" = hybrid-laws ]; then
-  export XLA_PYTHON_CLIENT_PREALLOCATE=false
-  for law in asmc smc; do
-    RESUME=()
-    [ -e "$OUT/hybrid_$law/history.json" ] && RESUME=(--resume)
-    asmc tune --config "tuning/studies/gpu_tail64_${law}_tr_minmax.json" --out "$OUT/hybrid_$law" \
-      --max-minutes "$MINUTES" --no-figures "${RESUME[@]}" > "$OUT/hybrid_$law.log" 2>&1 &
   done
   wait
   for f in "$OUT"/hybrid_*.log; do echo "== $f"; tail -6 "$f"; done
