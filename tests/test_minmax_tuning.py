@@ -18,10 +18,9 @@ from asmc_jax.scenario.scenarios import Scenario
 from asmc_jax.tuning import cmaes, gradient
 from asmc_jax.tuning.batches import with_worst_cases
 
-#: 4 training scenarios (2 with constant faults) and 4 validation scenarios (the same shape: one compiled
-#: evaluation) x 1.2 s of semi-implicit Euler (the window of ep_max after 1 s is 1 to 1.2 s), ideal profile,
-#: the paper's law; a search of 2 starts x 2 steps before iterations 0 and 2.
-BASE = dict(seed=0, n_train=4, n_val=4, horizon=1.2, integrator="euler", iterations=3, profile="ideal",
+#: 4 training scenarios (2 with constant faults) x 1.2 s of semi-implicit Euler (the window of ep_max after
+#: 1 s is 1 to 1.2 s), ideal profile, the paper's law; a search of 2 starts x 2 steps before iterations 0 and 2.
+BASE = dict(seed=0, n_train=4, n_val=2, horizon=1.2, integrator="euler", iterations=3, profile="ideal",
             transform="log", val_every=1, time_chunk_steps=60, method="trust-region",
             sampling={"fault_time_range": [0.2, 0.8]})
 MINMAX = dict(worst_case_every=2, worst_case_count=2, worst_case_starts=2, worst_case_steps=2)
@@ -73,10 +72,8 @@ def _strip(record):
 
 def test_minmax_trains_on_the_worst_cases_found_and_resumes_bitwise(mj_model, tmp_path):
     cfg = tn.TuneConfig.from_json({**BASE, **MINMAX})
-    # one prepared problem for the three runs, each program compiled when first called (the differences of
-    # rough tangents, which the ideal profile over 1.2 s may never need, not at all); test_tune_resume checks
-    # that prepare compiles every program the loop runs
-    quiet = dict(log=lambda m: None, problem=gradient.prepare(cfg, mj_model))
+    # one prepared problem (its programs and the search's compiled once) for the three runs
+    quiet = dict(log=lambda m: None, problem=gradient.prepare(cfg, mj_model, programs=gradient.loop_programs))
     rec = gradient.run(cfg, mj_model, tmp_path / "a", **quiet)
     hist = rec["history"]
     assert ["worst_case" in h for h in hist[:3]] == [True, False, True]
