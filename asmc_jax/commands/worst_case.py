@@ -100,9 +100,10 @@ def main(args) -> int:
     model = robot.load_model(args.model)
     out = Path(args.out)
     d = spec.bounds()[0].size
+    forward, differenced = spec.step_cost()
     a.log(f"worst-case: {spec.starts} starts x {spec.steps} steps over {d} values ({', '.join(spec.vary)}), "
-          f"{sim.horizon:g} s each, {spec.profile} profile: about {(spec.steps + 1) * spec.starts * d:,} "
-          f"rollout-equivalents, up to {spec.steps * spec.starts * 2 * d:,} more where tangents are rough; "
+          f"{sim.horizon:g} s each, {spec.profile} profile: about {(spec.steps + 1) * forward:,} "
+          f"rollout-equivalents, up to {spec.steps * differenced:,} more where tangents are rough; "
           "compiling the forward-mode rollout...")
     start = time.perf_counter()
     dtype = DTYPES[args.precision]

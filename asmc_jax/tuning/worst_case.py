@@ -110,6 +110,13 @@ class WorstCaseSpec:
         hi = np.concatenate([np.full(SIZES[v], box.get(v, DEFAULT_BOX[v])[1], np.float64) for v in self.vary])
         return lo, hi
 
+    def step_cost(self) -> tuple[int, int]:
+        """Rollout-equivalents of one search step: the forward-mode pass (one per varied value and start) and,
+        at a step where some start's tangent is rough, the central differences (every start's, two per varied
+        value, in one call)."""
+        d = sum(SIZES[v] for v in self.vary)
+        return self.starts * d, self.starts * 2 * d
+
     def values(self, x) -> dict:
         """The scenario values of one point ``x`` (d,) of the box (traced or NumPy): every field of ``SIZES``,
         the unvaried ones at 1."""
@@ -261,18 +268,18 @@ def search(problem: Problem, gains: Gains, log=lambda msg: None, key=None) -> di
     state = opt.init(u)
     trace = []
     best = [None] * spec.starts
-    d = problem.lo.size
+    forward, differenced = spec.step_cost()
     spent = 0
     for step in range(spec.steps + 1):
         j, dj, (ep, ratio) = problem.value_and_grad(u, gains)
         j, dj, ep, ratio = (np.asarray(a, np.float64) for a in (j, dj, ep, ratio))
-        spent += spec.starts * d
+        spent += forward
         pts = np.asarray(u, np.float64)
         rough = ~np.isfinite(dj).all(axis=1) | (np.abs(np.nan_to_num(dj)).max(axis=1) > ROUGH_SLOPE)
         rough &= np.isfinite(j)  # a diverged start: no direction from it
         if rough.any() and step < spec.steps:
             dj[rough] = differences(problem, pts, gains)[rough]
-            spent += spec.starts * 2 * d  # every start's differences run in the one call
+            spent += differenced
         dj = np.where(np.isfinite(dj), dj, 0.0)
         trace.append({"step": step, "J": j.tolist(), "ep_max_after_1s": ep.tolist(), "demand_ratio": ratio.tolist(),
                       "point": [problem.point(p).tolist() for p in pts],
