@@ -325,9 +325,14 @@ class Windows:
         def residual(theta, x0, q_w, cmd_w, t_w, tau_m0, onset):
             return (simulate(theta, x0, cmd_w, t_w, tau_m0, onset) - q_w).reshape(-1)
 
+        def residual_twice(*args):
+            r = residual(*args)
+            return r, r
+
         def with_jacobian(theta, x0, q_w, cmd_w, t_w, tau_m0, onset):
-            r = residual(theta, x0, q_w, cmd_w, t_w, tau_m0, onset)
-            jt, jx = jax.jacfwd(residual, argnums=(0, 1))(theta, x0, q_w, cmd_w, t_w, tau_m0, onset)
+            # The residual rides along as jacfwd's aux, so each window is simulated once, not once more for r.
+            (jt, jx), r = jax.jacfwd(residual_twice, argnums=(0, 1), has_aux=True)(theta, x0, q_w, cmd_w, t_w,
+                                                                                   tau_m0, onset)
             return r, jt, jx
 
         self._jacobian = jax.jit(jax.vmap(with_jacobian))  # every input per window (a shared theta is broadcast)
