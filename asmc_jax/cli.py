@@ -26,7 +26,7 @@ import argparse
 import os
 import sys
 
-from asmc_jax import __version__, compile_cache, xla_flags
+from asmc_jax import __version__, compile_cache
 from asmc_jax.commands import arguments
 from asmc_jax.commands import (
     accuracy,
@@ -117,8 +117,6 @@ def _typed_flags(argv) -> frozenset[str]:
 
 def main(argv=None) -> int:
     owns_process = argv is None  # the command line: an interrupt ends the process (module doc)
-    if owns_process:  # before JAX starts its backend; a Python caller's process keeps its own XLA_FLAGS
-        xla_flags.set_cpu_defaults()
     argv = sys.argv[1:] if argv is None else list(argv)
     parser = build_parser()
     try:

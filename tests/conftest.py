@@ -2,12 +2,8 @@ import os
 
 import pytest
 
-from asmc_jax import xla_flags
-
 # Tests run on the CPU; keep XLA from grabbing every core's worth of threads per process.
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
-# The XLA options the command starts with (asmc_jax.xla_flags), so in-process calls compile what it does.
-xla_flags.set_cpu_defaults()
 # Nothing is written to the user's ~/.cache: until the session's own cache folder is set (below), the
 # persistent compilation cache is off.
 os.environ["ASMC_COMPILE_CACHE"] = "off"
