@@ -107,6 +107,9 @@ def test_a_csv_log_reads_like_the_npz(tmp_path):
         idn.read_log(tmp_path / "bad.csv")
 
 
+NAMES = ("lambda1", "lambda2", "lambda3", "friction_scale")
+
+
 def test_the_interval_shrinks_with_more_data(mj_model):
     """The same drive under measurement noise (2e-5 rad, seeded), logged for 0.4 s and for 0.8 s: the estimates
     lie within three half-widths of the truth, and every interval of the longer log is narrower (twice the
@@ -119,7 +122,7 @@ def test_the_interval_shrinks_with_more_data(mj_model):
     exact = open_loop_log(mj_model, truth, tau, sim)
     noisy = idn.check_log(exact.t, exact.q + np.random.default_rng(0).normal(0.0, 2e-5, exact.q.shape), tau,
                           exact.profile, "noisy")
-    half = {}
+    width = {}
     with jax.enable_x64(True):
         for n in (400, 800):  # 4 and 8 windows: one compiled program (padded to idn.BATCH)
             got = idn.identify(mj_model, noisy.cut(end=float(t[n - 1])), idn.IdentifySpec(onset=0.0))["estimates"]
@@ -127,9 +130,6 @@ def test_the_interval_shrinks_with_more_data(mj_model):
             for name, value in zip(NAMES, (*truth.lam, truth.friction_scale)):
                 lo, hi = got[name]["interval"]
                 assert lo - (hi - lo) < value < hi + (hi - lo), (n, name, got[name])  # within 3 half-widths
-            half[n] = np.array([got[k]["interval"][1] - got[k]["interval"][0] for k in NAMES])
-    ratio = half[800] / half[400]
+            width[n] = np.array([got[k]["interval"][1] - got[k]["interval"][0] for k in NAMES])
+    ratio = width[800] / width[400]
     assert np.all(ratio < 1.0), ratio
-
-
-NAMES = ("lambda1", "lambda2", "lambda3", "friction_scale")

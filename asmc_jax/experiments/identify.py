@@ -323,16 +323,14 @@ class Windows:
             return jnp.concatenate([x0[None, :3], qs], axis=0)
 
         def residual(theta, x0, q_w, cmd_w, t_w, tau_m0, onset):
-            return (simulate(theta, x0, cmd_w, t_w, tau_m0, onset) - q_w).reshape(-1)
-
-        def residual_twice(*args):
-            r = residual(*args)
+            """The window's residual, twice: jacfwd differentiates the first and carries the second as its aux,
+            so each window is simulated once for both."""
+            r = (simulate(theta, x0, cmd_w, t_w, tau_m0, onset) - q_w).reshape(-1)
             return r, r
 
         def with_jacobian(theta, x0, q_w, cmd_w, t_w, tau_m0, onset):
-            # The residual rides along as jacfwd's aux, so each window is simulated once, not once more for r.
-            (jt, jx), r = jax.jacfwd(residual_twice, argnums=(0, 1), has_aux=True)(theta, x0, q_w, cmd_w, t_w,
-                                                                                   tau_m0, onset)
+            (jt, jx), r = jax.jacfwd(residual, argnums=(0, 1), has_aux=True)(theta, x0, q_w, cmd_w, t_w, tau_m0,
+                                                                             onset)
             return r, jt, jx
 
         self._jacobian = jax.jit(jax.vmap(with_jacobian))  # every input per window (a shared theta is broadcast)
