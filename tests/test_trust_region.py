@@ -180,3 +180,50 @@ def test_trust_region_run_never_raises_the_training_loss_and_resumes_bitwise(mj_
         for t in h["tries"]:
             if t["accepted"]:
                 assert t["actual"] >= tr.ETA * t["predicted"] > 0
+
+
+def test_resampled_batches_are_trained_on_in_turn_and_resume_bitwise(mj_model, tmp_path, monkeypatch):
+    """Scenario resampling (``resample_every`` 1): iteration i trains on draw i (``batches.training_batch``,
+    draw 0 the ordinary batch): the loss it records is that of its gains on that batch built afresh and
+    normalised at the paper's gains as the first batch was; the draws are fresh scenarios; a run interrupted
+    after iteration 0 and resumed (at draw 1) is the uninterrupted run (timings aside)."""
+    from asmc_jax.tuning import gradient as tune
+    from asmc_jax.tuning.batches import training_batch
+    from test_tune_resume import _interrupt_after, _strip
+
+    steps = []  # (theta, the batch's names) of every trust-region iteration of the first run
+    step = tune.trust_step
+    monkeypatch.setattr(tune, "trust_step", lambda theta, state, prob, lo, hi: (
+        steps.append((np.asarray(theta), list(prob.train_names))), step(theta, state, prob, lo, hi))[1])
+    with jax.enable_x64(True):
+        cfg = _tiny_config(**TAIL, resample_every=1)
+        full = tune.run(cfg, mj_model, tmp_path / "full")
+        monkeypatch.setattr(tune, "trust_step", step)
+        with pytest.raises(KeyboardInterrupt):
+            tune.run(cfg, mj_model, tmp_path / "part", on_iteration=_interrupt_after(0))
+        resumed = tune.run(cfg, mj_model, tmp_path / "part", resume=True)
+        assert _strip(full) == _strip(resumed) and resumed["resumed_at_iterations"] == [1]
+        entries = [h for h in full["history"] if h["iteration"] < cfg.iterations]
+        assert [h["batch_draw"] for h in entries] == [h["iteration"] for h in entries] == list(range(len(steps)))
+        assert len(steps) >= 2
+        prob = tune.prepare(cfg, mj_model)
+        for h, (theta, names) in zip(entries, steps):
+            batch = training_batch(cfg, h["batch_draw"])
+            assert names == [s.name for s in batch] and h["worst_scenario"]["name"] in names
+            # the exact theta: the loss of stick-slip friction moves at the last bit of the gains
+            data = tune.with_batch(prob, mj_model, batch).train
+            loss = tune.eval_fn(tune.replicate(jnp.asarray(theta), data), data, prob.spec)["loss"]
+            assert h["loss"] == pytest.approx(float(loss), rel=1e-12, abs=1e-14)
+    draws = [training_batch(cfg, d) for d in range(3)]
+    assert draws[0] == tn.profiled_batch(cfg, "train", cfg.n_train)
+    assert [s.name for s in draws[2]] == [f"train{2 * cfg.n_train + i}" for i in range(cfg.n_train)]
+    assert len({tuple(np.ravel([s.lam for s in b])) for b in draws}) == 3  # every draw its own plants
+    assert training_batch(cfg, 2) == draws[2]  # deterministic
+
+
+def test_resampling_is_refused_with_min_max_tuning_and_by_cmaes():
+    with pytest.raises(InputError, match="resample_every: must be 0 with min-max tuning"):
+        _tiny_config(resample_every=2, worst_case_every=1, horizon=1.5, worst_case_count=1, worst_case_starts=1)
+    with pytest.raises(InputError, match="resample_every: must be an integer >= 0"):
+        _tiny_config(resample_every=-1)
+    assert "resample_every" not in _tiny_config().to_json()  # off: the fingerprint of an ordinary run

@@ -117,6 +117,9 @@ def run(cfg: tn.TuneConfig, mj_model, out_dir, generations: int = 60, popsize: i
     if cfg.worst_case_every:
         raise InputError(f"tune-cmaes: worst_case_every: min-max tuning is asmc tune's; must be 0 for CMA-ES, "
                          f"got {cfg.worst_case_every}")
+    if cfg.resample_every:
+        raise InputError(f"tune-cmaes: resample_every: scenario resampling is asmc tune's; must be 0 for CMA-ES, "
+                         f"got {cfg.resample_every}")
     run_folder = folder(out_dir, cfg, mj_model, generations, popsize, sigma0)
     saved = run_folder.checkpointed("cmaes.json", resume)
     # read now: a comparison that cannot be made fails before the run, not after it

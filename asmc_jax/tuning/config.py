@@ -146,6 +146,12 @@ class TuneConfig:
         sampling box, constant faults, among plants the drives can track) replaces the first
         ``worst_case_count`` training scenarios (constant faults all) with the worst it found, each under
         the replaced one's profile and noise seed; the validation batch stays as drawn.
+      resample_every: scenario resampling (0, the default: off): every this many iterations a fresh training
+        batch of n_train scenarios is drawn from the sampling box (``batches.training_batch``: draw
+        iteration // resample_every, its own stream of the seed; draw 0 is the usual batch), each normalised
+        at the paper's gains as the first batch was, so that the run sees more scenarios for the same
+        programs (same shapes: nothing recompiles). Every draw runs the whole horizon; the validation batch
+        stays as drawn. Not with min-max tuning (worst_case_every), which trains on a batch of its own.
     """
 
     seed: int = 0
@@ -194,6 +200,7 @@ class TuneConfig:
     worst_case_count: int = 4
     worst_case_starts: int = 4
     worst_case_steps: int = 4
+    resample_every: int = 0
 
     def __post_init__(self):
         w = "tune"
@@ -249,6 +256,10 @@ class TuneConfig:
         object.__setattr__(self, "initial_gains", _initial(self.initial_gains, self.ranges, self.controller))
         self.sim()  # the horizon must be a whole number of control periods
         self.check_worst_case()
+        _number(f"{w}.resample_every", self.resample_every, 0, integer=True)
+        if self.resample_every and self.worst_case_every:
+            raise InputError(f"{w}.resample_every: must be 0 with min-max tuning (worst_case_every "
+                             f"{self.worst_case_every}), which trains on a batch of its own; got {self.resample_every}")
 
     def sim(self) -> SimConfig:
         try:
@@ -306,6 +317,8 @@ class TuneConfig:
         d["sampling"] = dataclasses.asdict(self.sampling)
         if not self.worst_case_every:  # off: the file (and the fingerprint) of an ordinary run as it always was
             d = {k: v for k, v in d.items() if not k.startswith("worst_case_")}
+        if not self.resample_every:  # likewise
+            del d["resample_every"]
         return d
 
     @classmethod

@@ -41,7 +41,7 @@ import optax
 from asmc_jax import tuning as tn
 from asmc_jax.tuning import trust_region as tr
 from asmc_jax.tuning import worst_case as wc
-from asmc_jax.tuning.batches import with_worst_cases
+from asmc_jax.tuning.batches import training_batch, with_worst_cases
 from asmc_jax.compile_cache import compile_together
 from asmc_jax.control.gains import paper_gains
 from asmc_jax.errors import InputError
@@ -261,15 +261,40 @@ def face_worst(prob: Problem, mj_model, theta, iteration: int, worst: list[Scena
             + ", ".join(f"{e * 1e3:.3g}" for e in record["ep_max_after_1s"]) + " mm; training on them")
     if not worst:
         return prob, record
-    batch = with_worst_cases(prob.train_scenarios, worst)
+    return with_batch(prob, mj_model, with_worst_cases(prob.train_scenarios, worst)), record
+
+
+def with_batch(prob: Problem, mj_model, batch: list[Scenario]) -> Problem:
+    """``prob`` training on ``batch`` (as many scenarios as its batch: the compiled programs are reused), each
+    scenario normalised at the paper's gains as the first batch's were: by its own terms there under "log",
+    in the training batch's units, unchanged, under "linear"."""
+    cfg = prob.cfg
     data = tn.make_loss_data(mj_model, batch, prob.spec, prob.dtype, (cfg.w_e, cfg.w_tau, cfg.w_c))
     if cfg.transform == "log":
         theta_paper, spec_paper = paper_reference(prob.spec, prob.dtype, data)
         ref = eval_fn(theta_paper, data, spec_paper)
-        data = data.with_norm(tn.normalisation(ref["terms"], ref["bad"], "log"))
+        try:
+            data = data.with_norm(tn.normalisation(ref["terms"], ref["bad"], "log"))
+        except RuntimeError:
+            raise RuntimeError(f"tune: every scenario of the training batch {batch[0].name}..{batch[-1].name} diverges "
+                               "under the paper's gains; cannot normalise") from None
     else:
         data = data.with_norm(prob.train.norm)
-    return dataclasses.replace(prob, train=data, train_names=[s.name for s in batch]), record
+    return dataclasses.replace(prob, train=data, train_names=[s.name for s in batch])
+
+
+def resampled(prob: Problem, mj_model, draw: int) -> Problem:
+    """``prob`` training on the batch of ``draw`` (``batches.training_batch``; scenario resampling)."""
+    batch = training_batch(prob.cfg, draw)
+    return dataclasses.replace(with_batch(prob, mj_model, batch), train_scenarios=batch)
+
+
+def draw_rollouts(cfg: tn.TuneConfig, iteration: int) -> int:
+    """Rollouts spent normalising the resampled batches drawn up to ``iteration`` (included): n_train per
+    draw under "log" (each scenario at the paper's gains), none under "linear"."""
+    if not cfg.resample_every or cfg.transform != "log":
+        return 0
+    return (iteration // cfg.resample_every) * cfg.n_train
 
 
 def replicate(x, data: tn.LossData | None):
@@ -405,6 +430,8 @@ def run(cfg: tn.TuneConfig, mj_model, out_dir, log=lambda msg: None, problem: Pr
                   for i, t in enumerate(template)]
         opt_state = jax.tree_util.tree_unflatten(treedef, leaves)
         opt_state = opt_state if trust else replicate(opt_state, prob.train)
+        if cfg.resample_every and st["next_iteration"] // cfg.resample_every:
+            prob = resampled(prob, mj_model, st["next_iteration"] // cfg.resample_every)
         worst_cases = tuple(st.get("worst_cases", ()))
         if worst_cases:
             prob, _ = face_worst(prob, mj_model, theta, st["next_iteration"],
@@ -459,6 +486,8 @@ def run(cfg: tn.TuneConfig, mj_model, out_dir, log=lambda msg: None, problem: Pr
                 for it in range(start, cfg.iterations):
                     t0 = time.perf_counter()
                     faced = {}
+                    if cfg.resample_every and it > start and it % cfg.resample_every == 0:
+                        prob = resampled(prob, mj_model, it // cfg.resample_every)
                     if cfg.worst_case_every and it % cfg.worst_case_every == 0:
                         prob, faced = face_worst(prob, mj_model, theta, it, log=log)
                         worst_cases = tuple(faced["scenarios"]) or worst_cases
@@ -470,7 +499,7 @@ def run(cfg: tn.TuneConfig, mj_model, out_dir, log=lambda msg: None, problem: Pr
                                                                             cfg.lr, cfg.clip)
                         extra, spent = {}, it * cfg.n_train
                     searched += faced.get("rollouts", 0)
-                    spent += searched
+                    spent += searched + draw_rollouts(cfg, it)
                     loss, gnorm = float(loss), float(gnorm)
                     if first_step_s is None:
                         first_step_s = time.perf_counter() - t0
@@ -486,6 +515,8 @@ def run(cfg: tn.TuneConfig, mj_model, out_dir, log=lambda msg: None, problem: Pr
                     entry.update(extra)
                     if faced:
                         entry["worst_case"] = faced
+                    if cfg.resample_every:
+                        entry["batch_draw"] = it // cfg.resample_every
                     if it % cfg.val_every == 0:
                         entry["val_loss"] = val_loss if it == 0 else float(eval_fn(theta, prob.val, spec)["loss"])
                     entry["elapsed_s"] = elapsed()
@@ -531,7 +562,7 @@ def run(cfg: tn.TuneConfig, mj_model, out_dir, log=lambda msg: None, problem: Pr
                     final_theta = np.asarray(theta, np.float64)
                     final_entry = {"iteration": n_done,
                                    "rollouts": (float(done.opt_state["rollouts"]) if trust else n_done * cfg.n_train)
-                                   + searched,
+                                   + searched + draw_rollouts(cfg, n_done - 1),
                                    "loss": final_loss,
                                    "grad_norm": None, "n_diverged": int(np.asarray(final["bad"]).sum()),
                                    "gains": prob.space.gains_json(final_theta),
