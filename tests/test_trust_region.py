@@ -188,6 +188,7 @@ def test_resampled_batches_are_trained_on_in_turn_and_resume_bitwise(mj_model, t
     normalised at the paper's gains as the first batch was; the draws are fresh scenarios; a run interrupted
     after iteration 0 and resumed (at draw 1) is the uninterrupted run (timings aside)."""
     from asmc_jax.tuning import gradient as tune
+    from asmc_jax.tuning import summary
     from asmc_jax.tuning.batches import training_batch
     from test_tune_resume import _interrupt_after, _strip
 
@@ -203,6 +204,8 @@ def test_resampled_batches_are_trained_on_in_turn_and_resume_bitwise(mj_model, t
             tune.run(cfg, mj_model, tmp_path / "part", on_iteration=_interrupt_after(0))
         resumed = tune.run(cfg, mj_model, tmp_path / "part", resume=True)
         assert _strip(full) == _strip(resumed) and resumed["resumed_at_iterations"] == [1]
+        assert any(f.startswith("scenario resampling: a fresh training batch every 1 iteration(s), 3 drawn")
+                   for f in summary.tune_summary(full)[0])
         entries = [h for h in full["history"] if h["iteration"] < cfg.iterations]
         assert [h["batch_draw"] for h in entries] == [h["iteration"] for h in entries] == list(range(len(steps)))
         assert len(steps) >= 2

@@ -61,6 +61,11 @@ def tune_summary(record: dict) -> tuple[list[str], str]:
                      "iterations " + ", ".join(f"{h['iteration']}: {w:.3g} mm" for h, w in zip(searches, worst))
                      + " (ep_max after 1 s); the training batch changes at each, so its losses compare within a "
                      "search's span only")
+    every = (record.get("config") or {}).get("resample_every")
+    if every:
+        draws = len({h["batch_draw"] for h in record["history"] if "batch_draw" in h})
+        facts.append(f"scenario resampling: a fresh training batch every {every} iteration(s), {draws} drawn; "
+                     "training losses compare within a draw only, the validation batch is the same throughout")
     if best:
         kept = (f"gains.json holds iteration {best['iteration']}'s gains ({rule.get(best['by'], best['by'])}): "
                 f"training {_arrow(first.get('loss'), best.get('loss'))}, validation "
