@@ -378,11 +378,11 @@ def test_heldout_report_tables_and_figure(tmp_path, monkeypatch):
                                                          "1 oscillating > paper's 0"]
     assert rows[("stiff", "tanh")]["n_oscillating"] == 1 and rows[("soft", "tanh")]["n_oscillating"] == 0
     # half the gains: half the torque, twice the error, and every tail target missed
-    assert rows[("soft", "tanh")]["missed_targets"] == ["iae_p 2.00x > 0.5x"] + [
+    assert rows[("soft", "tanh")]["missed_targets"] == ["iae_p 2.00x > 0.6x"] + [
         m for m in rows[("soft", "tanh")]["missed_targets"] if m.startswith("p90 iae_p")]
-    # the bounded law has its own targets: the paper's median (1x > 0.3x), run 2 (feasible) lost, runs 1 and
+    # the bounded law has its own targets: the paper's median (1x > 0.45x), run 2 (feasible) lost, runs 1 and
     # 2 not recovered; its p90 ep_max_after_1s equals SMC's here (same b), so that one is met
-    assert rows[("bounded", "tanh")]["missed_targets"] == ["iae_p 1.00x > 0.3x", "1 feasible lost or diverged > 0",
+    assert rows[("bounded", "tanh")]["missed_targets"] == ["iae_p 1.00x > 0.45x", "1 feasible lost or diverged > 0",
                                                            "2 not recovered > 0"]
     assert rows[("soft", "sat")]["ratio_to_paper"]["tau_tv"] == pytest.approx(0.5) and rows[("soft", "sat")]["n_diverged"] == 1
     md = (tmp_path / "report.md").read_text()

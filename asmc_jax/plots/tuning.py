@@ -109,14 +109,24 @@ def curve_figure(records: list, path, labels: list | None = None) -> Path:
         return save_figure(fig, Path(path))
 
 
+def _target_label(metric: str) -> str:
+    """The legend entry of a metric's target lines (``report.TARGETS``: one ratio per law)."""
+    paper_law, bounded = report.TARGETS["asmc"][metric], report.TARGETS["basmc"][metric]
+    if paper_law == bounded:
+        return f"target: {paper_law:g} x the paper's median"
+    return f"target: {paper_law:g} x the paper's median ({bounded:g} x for the bounded law)"
+
+
 def heldout_figure(content: dict, path) -> Path:
     """``heldout.png`` of an ``asmc tune-report`` (its report.json content): box plots of ``report.METRICS``
     per gains x saturation over the non-diverged runs, each box with its count of diverged runs under it
     (they cannot be drawn: no finite metric), the paper's gains' median under the same saturation (dotted)
-    and the target (``report.TARGETS`` x that median, dashed)."""
+    and, for the tuned sets, the target of their law (``report.TARGETS`` x that median, dashed)."""
     keys = [(r["gains"], r["saturation"]) for r in content["table"]]
     n_div = {(r["gains"], r["saturation"]): r["n_diverged"] for r in content["table"]}
     paper = {r["saturation"]: r["median"] for r in content["table"] if r["gains"] == "paper"}
+    gains = {r["gains"]: r.get("gain_values", {}) for r in content["table"]}
+    labelled = set()
     with style.context():
         # one metric a row, the gains sets along a shared x axis: room for a dozen labelled boxes
         fig, axes = plt.subplots(3, 1, figsize=(max(9.0, 1.25 * len(keys) + 2.5), 10.5), layout="constrained",
@@ -132,8 +142,12 @@ def heldout_figure(content: dict, path) -> Path:
                 if ref:
                     ax.plot([x - 0.42, x + 0.42], [ref, ref], **style.LIMIT,
                             label="paper's gains, median (same saturation)" if x == 1 else None)
-                    ax.plot([x - 0.42, x + 0.42], [report.TARGETS[k] * ref] * 2, color=style.BLUE, linestyle="--",
-                            linewidth=1.3, label=f"target: {report.TARGETS[k]:g} x the paper's median" if x == 1 else None)
+                    if g in ("paper",) + tuple(report.baselines()):
+                        continue  # the baselines have no targets
+                    law = "basmc" if gains[g].get("controller") == "basmc" else "asmc"
+                    ax.plot([x - 0.42, x + 0.42], [report.TARGETS[law][k] * ref] * 2, color=style.BLUE, linestyle="--",
+                            linewidth=1.3, label=None if k in labelled else _target_label(k))
+                    labelled.add(k)
             ax.set_yscale("log")
             ax.set_ylabel(f"{k} ({report.UNITS[k]})")
             ax.grid(True, which="both", axis="y", alpha=0.3)

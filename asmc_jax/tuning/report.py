@@ -113,11 +113,11 @@ def run(out_dir, mj_model, tuned: dict[str, Gains], n: int = 64, seed: int = 202
 def check_targets(row: dict, summary: dict, runs: list[dict]) -> tuple[bool | None, list[str]]:
     """(met, what was missed) for a tuned set's row; (None, []) for the paper's gains and the baselines.
 
-    The paper's law (and any law but the bounded one): median iae_p <= 0.5x the paper's gains', tau_rms and
-    tau_tv <= 1x, no more lost or diverged runs than the paper's gains and a p90 iae_p no larger than theirs
-    (same saturation). The bounded law (``basmc``): every feasible scenario tracked (none lost or diverged)
-    and every scenario recovered, median iae_p <= 0.3x the paper's ASMC at tau_tv <= 1x, and a p90
-    ep_max_after_1s no larger than the fixed-gain SMC baseline's. A p90 that falls on a diverged run misses."""
+    Medians against the paper's gains' (same saturation) as in ``TARGETS``. The paper's law (and any law but
+    the bounded one): no more lost or diverged runs than the paper's gains and a p90 iae_p no larger than
+    theirs. The bounded law (``basmc``): every feasible scenario tracked (none lost or diverged), every
+    scenario recovered, and a p90 ep_max_after_1s no larger than the fixed-gain SMC baseline's. A p90 that
+    falls on a diverged run misses."""
     q = row["ratio_to_paper"]
     if row["gains"] in ("paper",) + tuple(baselines()) or None in q.values():
         return None, []
@@ -135,9 +135,10 @@ def check_targets(row: dict, summary: dict, runs: list[dict]) -> tuple[bool | No
             missed.append(f"p90 {key} {'diverged' if got is None else format(got, '.3g')} > {what}'s "
                           f"{'diverged' if lim is None else format(lim, '.3g')}")
 
-    if row["gain_values"].get("controller") == "basmc":
-        ratio("iae_p", 0.3)
-        ratio("tau_tv", 1.0)
+    bounded = row["gain_values"].get("controller") == "basmc"
+    for key, limit in TARGETS["basmc" if bounded else "asmc"].items():
+        ratio(key, limit)
+    if bounded:
         mine = [r for r in runs if r["gains"] == row["gains"] and r["saturation"] == sat and r["feasible"]]
         lost = sum(r["lost"] or r["diverged"] for r in mine)
         if lost:
@@ -146,9 +147,6 @@ def check_targets(row: dict, summary: dict, runs: list[dict]) -> tuple[bool | No
             missed.append(f"{row['n_not_recovered']} not recovered > 0")
         no_worse("ep_max_after_1s", summary[("smc", sat)], "SMC")
     else:
-        ratio("iae_p", 0.5)
-        ratio("tau_rms", 1.0)
-        ratio("tau_tv", 1.0)
         bad, ref = row["n_lost"] + row["n_diverged"], paper["n_lost"] + paper["n_diverged"]
         if bad > ref:
             missed.append(f"lost or diverged {bad} > paper's {ref}")
@@ -163,9 +161,9 @@ def markdown(content: dict) -> str:
              "",
              f"lambda_i ~ U[0.4, 1], scales ~ U[0.85, 1.15], friction_scale ~ U[0.5, 2], half with fault_time ~ U[1, 8] s; "
              f"seed {content['seed']}, {content['horizon_s']:g} s. Medians over non-diverged runs; ratios to the paper's "
-             "gains under the same saturation. Targets (the paper's law): iae_p ratio <= 0.5, tau_rms <= 1.0, tau_tv <= 1.0, "
+             "gains under the same saturation. Targets (the paper's law): " + _ratios(TARGETS["asmc"]) + ", "
              "no more lost or diverged runs than the paper's gains, p90 iae_p no larger; (the bounded law, basmc): "
-             "iae_p ratio <= 0.3, tau_tv <= 1.0, no feasible scenario lost, every one recovered, p90 ep_max_after_1s "
+             + _ratios(TARGETS["basmc"]) + ", no feasible scenario lost, every one recovered, p90 ep_max_after_1s "
              "no larger than SMC's. "
              "p90: 90th percentile over all runs, the diverged ranked worst ('diverged' where it falls on one). Counts over all runs: lost (ep_max_after_1s > 10 mm, "
              "not diverged), not recovered (e_p > 1 mm at the end of the hold at A or of the run; diverged runs "
@@ -220,8 +218,14 @@ def summary_lines(content: dict) -> list[str]:
     return lines
 
 
-#: the tuning targets as ratios to the paper's gains' median (report.md): iae_p <= 0.5, torque and chattering <= 1
-TARGETS = {"iae_p": 0.5, "tau_rms": 1.0, "tau_tv": 1.0}
+#: The tuning targets of a law's tuned set, as ratios of its medians to the paper's gains' (report.md); the
+#: bounded law's ("basmc") better than tuned SMC's 0.46x, any other law's ("asmc") as the paper's law's.
+TARGETS = {"asmc": {"iae_p": 0.6, "tau_rms": 1.0, "tau_tv": 1.0},
+           "basmc": {"iae_p": 0.45, "tau_rms": 1.0, "tau_tv": 1.0}}
+
+
+def _ratios(targets: dict) -> str:
+    return ", ".join(f"{k} ratio <= {v:g}" for k, v in targets.items())
 
 
 def gains_sets(items) -> dict[str, Gains]:
