@@ -126,15 +126,9 @@ def compile_clock():
         jax.monitoring.unregister_event_duration_listener(listener)
 
 
-def compile_together(calls) -> None:
-    """Compile the programs of ``calls`` (a list of (jit-compiled function, its positional arguments)) at once.
-
-    Each is traced and lowered here, one after another (tracing holds the interpreter), and handed to a thread
-    that compiles it: XLA compiles a program on one core, so on a machine of several the compilations overlap
-    each other and the traces that follow them (as many at once as the process has cores: each compilation
-    holds its own working memory). A later call of the function with arguments of the same
-    shapes, dtypes, placement and static values runs the program compiled here (jit keeps it). Calls of one
-    function with the same signature are compiled once."""
+def distinct_calls(calls) -> list:
+    """``calls`` (a list of (jit-compiled function, its positional arguments)) less those of a function already
+    called with the same signature (shapes, dtypes, placement and static values): one per program."""
     seen, todo = set(), []
     for fn, args in calls:
         leaves, treedef = jax.tree_util.tree_flatten(args)
@@ -147,6 +141,19 @@ def compile_together(calls) -> None:
             fresh = True
         if fresh:
             todo.append((fn, args))
+    return todo
+
+
+def compile_together(calls) -> None:
+    """Compile the programs of ``calls`` (a list of (jit-compiled function, its positional arguments)) at once.
+
+    Each is traced and lowered here, one after another (tracing holds the interpreter), and handed to a thread
+    that compiles it: XLA compiles a program on one core, so on a machine of several the compilations overlap
+    each other and the traces that follow them (as many at once as the process has cores: each compilation
+    holds its own working memory). A later call of the function with arguments of the same
+    shapes, dtypes, placement and static values runs the program compiled here (jit keeps it). Calls of one
+    function with the same signature are compiled once (``distinct_calls``)."""
+    todo = distinct_calls(calls)
     if len(todo) < 2:
         for fn, args in todo:
             fn.trace(*args).lower().compile()

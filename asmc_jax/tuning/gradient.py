@@ -42,7 +42,7 @@ from asmc_jax import tuning as tn
 from asmc_jax.tuning import trust_region as tr
 from asmc_jax.tuning import worst_case as wc
 from asmc_jax.tuning.batches import training_batch, with_worst_cases
-from asmc_jax.compile_cache import compile_together
+from asmc_jax.compile_cache import compile_together, distinct_calls
 from asmc_jax.control.gains import paper_gains
 from asmc_jax.errors import InputError
 from asmc_jax.io import git_commit, read_json_input, write_json_atomic
@@ -212,6 +212,7 @@ def prepare(cfg: tn.TuneConfig, mj_model, log=lambda msg: None, programs=None) -
     if programs is not None:
         norm0 = np.zeros(3)
         calls += programs(Problem(cfg, spec, dtype, train, val, theta0, cfg.space(), norm0, *names, train_sc, adversary))
+    calls = distinct_calls(calls)
     log(f"tune: compiling {len(calls)} program(s) of the rollout"
         + (" at once" if len(calls) > 1 else "") + f", then normalising at the paper's gains on {cfg.n_train} "
         f"training scenarios x {cfg.horizon:g} s...")
