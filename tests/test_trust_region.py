@@ -204,7 +204,7 @@ def test_resampled_batches_are_trained_on_in_turn_and_resume_bitwise(mj_model, t
             tune.run(cfg, mj_model, tmp_path / "part", on_iteration=_interrupt_after(0))
         resumed = tune.run(cfg, mj_model, tmp_path / "part", resume=True)
         assert _strip(full) == _strip(resumed) and resumed["resumed_at_iterations"] == [1]
-        assert any(f.startswith("scenario resampling: a fresh training batch every 1 iteration(s), 3 drawn")
+        assert any("scenario resampling: a fresh training batch every 1 iteration(s), 3 drawn" in f
                    for f in summary.tune_summary(full)[0])
         entries = [h for h in full["history"] if h["iteration"] < cfg.iterations]
         assert [h["batch_draw"] for h in entries] == [h["iteration"] for h in entries] == list(range(len(steps)))
