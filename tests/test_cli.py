@@ -229,7 +229,7 @@ def test_bad_choice_names_the_flag(tmp_path):
     (["tune"], ["asmc: error: tune: --config is required: a config file, or one of", "smoke", "realistic"]),
     (["tune-cmaes"], ["tune-cmaes: --config is required", "smoke"]),
     (["tune", "--config", "nosuch"], ["--config 'nosuch' is neither a file nor one of", "smoke"]),
-    (["validate", "--gains", "nosuch"], ["gains: 'nosuch' is neither a file nor a gains name", "paper, asmc_cmaes, asmc_hybrid, basmc_cmaes, basmc_cmaes_tr48, basmc_cmaes_tv09, basmc_hybrid, smc_cmaes, smc_hybrid, tail_cpu, tuned"]),
+    (["validate", "--gains", "nosuch"], ["gains: 'nosuch' is neither a file nor a gains name", "paper, asmc_cmaes, asmc_hybrid, basmc_cmaes, basmc_cmaes_tr48, basmc_cmaes_tv09, basmc_hybrid, basmc_tr_rs, smc_cmaes, smc_hybrid, tail_cpu, tuned"]),
     (["tune-report", "--gains", "tuned", "tuned"], ["label 'tuned' given twice"]),
     (["tune-report", "--gains", "paper"], ["'paper' is a baseline"]),
 ])
