@@ -119,7 +119,8 @@ def check_targets(row: dict, summary: dict, runs: list[dict]) -> tuple[bool | No
     scenario recovered, and a p90 ep_max_after_1s no larger than the fixed-gain SMC baseline's. A p90 that
     falls on a diverged run misses."""
     q = row["ratio_to_paper"]
-    if row["gains"] in ("paper",) + tuple(baselines()) or None in q.values():
+    targets = targets_of(row)
+    if targets is None or None in q.values():
         return None, []
     sat = row["saturation"]
     paper = summary[("paper", sat)]
@@ -135,10 +136,9 @@ def check_targets(row: dict, summary: dict, runs: list[dict]) -> tuple[bool | No
             missed.append(f"p90 {key} {'diverged' if got is None else format(got, '.3g')} > {what}'s "
                           f"{'diverged' if lim is None else format(lim, '.3g')}")
 
-    bounded = row["gain_values"].get("controller") == "basmc"
-    for key, limit in TARGETS["basmc" if bounded else "asmc"].items():
+    for key, limit in targets.items():
         ratio(key, limit)
-    if bounded:
+    if targets is TARGETS["basmc"]:
         mine = [r for r in runs if r["gains"] == row["gains"] and r["saturation"] == sat and r["feasible"]]
         lost = sum(r["lost"] or r["diverged"] for r in mine)
         if lost:
@@ -222,6 +222,14 @@ def summary_lines(content: dict) -> list[str]:
 #: bounded law's ("basmc") better than tuned SMC's 0.46x, any other law's ("asmc") as the paper's law's.
 TARGETS = {"asmc": {"iae_p": 0.6, "tau_rms": 1.0, "tau_tv": 1.0},
            "basmc": {"iae_p": 0.45, "tau_rms": 1.0, "tau_tv": 1.0}}
+
+
+def targets_of(row: dict) -> dict | None:
+    """The median targets (``TARGETS``) of a report table row's gains set: its law's, None for the paper's
+    gains and the baselines."""
+    if row["gains"] in ("paper",) + tuple(baselines()):
+        return None
+    return TARGETS["basmc" if row.get("gain_values", {}).get("controller") == "basmc" else "asmc"]
 
 
 def _ratios(targets: dict) -> str:
