@@ -98,6 +98,30 @@ def test_spd_solve_matches_lapack_in_both_engines():
     np.testing.assert_allclose(got, want, rtol=1e-9, atol=1e-12)
 
 
+def test_engine_step_is_mujocos_rk4_step(mj_model):
+    """``physics.engine_step`` (MuJoCo's RK4 evaluated in a loop of four) against C MuJoCo's ``mj_step``
+    with the RK4 integrator, float64, from states away from rest and under torques: two steps agree to
+    round-off in qpos, qvel and time."""
+    model = physics.configure(mj_model, 5e-4, "rk4")
+    rng = np.random.default_rng(3)
+    step = jax.jit(physics.engine_step)
+    for _ in range(3):
+        d = mujoco.MjData(model)
+        d.qpos[:] = rng.uniform(-2.0, 2.0, 3)
+        d.qvel[:] = rng.uniform(-3.0, 3.0, 3)
+        d.ctrl[:] = rng.uniform(-5.0, 5.0, 3)
+        with jax.enable_x64(True):
+            mx = physics.put_model(model)  # float64 arrays under x64
+            dx = mjx.make_data(mx, impl="jax").replace(qpos=d.qpos.copy(), qvel=d.qvel.copy(), ctrl=d.ctrl.copy())
+            for _ in range(2):
+                dx = step(mx, dx)
+            got = jax.device_get((dx.qpos, dx.qvel, dx.time))
+        for _ in range(2):
+            mujoco.mj_step(model, d)
+        for name, x, want in zip(("qpos", "qvel", "time"), got, (d.qpos, d.qvel, d.time)):
+            np.testing.assert_allclose(x, want, rtol=1e-12, atol=1e-13, err_msg=name)
+
+
 def test_closed_loop_calls_no_library_kernel(mj_model):
     """The MJX closed loop lowers to no custom call (no batched LAPACK / cuSOLVER factorisation or solve):
     on the CPU, jaxlib's batched LAPACK kernels split a large batch over the thread pool that the calling

@@ -163,6 +163,47 @@ def spd_solve(a, b, xp=jnp):
     return xp.stack(x, axis=-1)
 
 
+#: MuJoCo's RK4 tableau (mj_RungeKutta) as four evaluations: each one's a_{i,i-1} (the tableau has nothing
+#: else below its diagonal; the first evaluation is at the step's start), weight b_i and time c_i (in
+#: timesteps).
+RK4_A = np.array([0.0, 0.5, 0.5, 1.0])
+RK4_B = np.array([1.0 / 6.0, 1.0 / 3.0, 1.0 / 3.0, 1.0 / 6.0])
+RK4_C = np.array([0.0, 0.5, 0.5, 1.0])
+
+
+def engine_step(model: mjx.Model, data: mjx.Data) -> mjx.Data:
+    """``mjx.step``, with MuJoCo's RK4 step evaluated in a loop of four.
+
+    ``mjx.step`` runs the first evaluation (``mjx.forward``) and then unrolls the other three, so a program
+    holds four copies of the forward pass per physics step; here one copy runs four times. Compiling a
+    rollout then takes about half as long. The arithmetic is MuJoCo's: the stage state x0 + a dt k_{i-1},
+    the weighted sums of the stages' velocities and accelerations, then qvel = qvel0 + dt sum b_i qacc_i
+    and qpos = qpos0 + dt sum b_i qvel_i (hinge and slide joints). XLA fuses the two programs differently,
+    so float64 results move by round-off (a few 1e-17 rad in q over 1 s); float32 ones did not move in the
+    cases checked. Other integrators, and models with free or ball joints or activations, go to
+    ``mjx.step``.
+    """
+    if (model.opt.integrator != mujoco.mjtIntegrator.mjINT_RK4 or model.na
+            or not np.all(np.isin(np.asarray(model.jnt_type), (mujoco.mjtJoint.mjJNT_HINGE, mujoco.mjtJoint.mjJNT_SLIDE)))):
+        return mjx.step(model, data)
+    dt = model.opt.timestep
+    d0 = data
+    stages = jnp.vstack([RK4_A, RK4_B, d0.time + RK4_C * dt]).T
+
+    def evaluation(carry, stage):
+        qvel_sum, qacc_sum, kqvel, kqacc, d = carry
+        a, b, t = stage
+        kqpos = d0.qpos + dt * (a * kqvel)
+        kqvel = d0.qvel + (a * kqacc) * dt
+        d = mjx.forward(model, d.replace(qpos=kqpos, qvel=kqvel, time=t))
+        return (qvel_sum + b * kqvel, qacc_sum + b * d.qacc, kqvel, d.qacc, d), None
+
+    zero = jnp.zeros_like(d0.qvel)  # the first evaluation's a is 0: it starts from (qpos0, qvel0) exactly
+    (qvel_sum, qacc_sum, _, _, d1), _ = jax.lax.scan(evaluation, (zero, zero, d0.qvel, zero, d0), stages)
+    return d1.replace(qpos=d0.qpos + dt * qvel_sum, qvel=d0.qvel + qacc_sum * dt, time=d0.time + dt,
+                      qacc_warmstart=d1.qacc)
+
+
 def mjx_substep(model: mjx.Model, friction: fr.FrictionParams, data: mjx.Data, tau_a, mode: str) -> mjx.Data:
     """One MJX physics step under actuator torque ``tau_a`` (N m) and joint friction.
 
@@ -170,7 +211,7 @@ def mjx_substep(model: mjx.Model, friction: fr.FrictionParams, data: mjx.Data, t
     mass matrix at the new configuration; the velocity change also moves q by dt dv (first-order splitting).
     """
     if mode == "split":
-        data = mjx.step(model, data.replace(ctrl=tau_a, qfrc_applied=jnp.zeros_like(data.qvel)))
+        data = engine_step(model, data.replace(ctrl=tau_a, qfrc_applied=jnp.zeros_like(data.qvel)))
         pos = mjx.crb(model, mjx.com_pos(model, mjx.kinematics(model, data)))
         dt = model.opt.timestep
         dv = friction_velocity_step(mjx.full_m(model, pos), friction, data.qvel, dt)
@@ -181,7 +222,7 @@ def mjx_substep(model: mjx.Model, friction: fr.FrictionParams, data: mjx.Data, t
         opt = opt.replace(disableflags=type(opt.disableflags)(int(opt.disableflags) & ~PASSIVE_FLAGS))
     model = model.replace(dof_damping=damping, opt=opt)
     data = data.replace(ctrl=tau_a, qfrc_applied=qfrc)
-    return mjx.step(model, data)
+    return engine_step(model, data)
 
 
 def mujoco_split_step(models, datas, friction: fr.FrictionParams, active) -> None:
