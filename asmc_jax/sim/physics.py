@@ -179,16 +179,21 @@ def engine_step(model: mjx.Model, data: mjx.Data) -> mjx.Data:
     rollout then takes about half as long. The arithmetic is MuJoCo's: the stage state x0 + a dt k_{i-1},
     the weighted sums of the stages' velocities and accelerations, then qvel = qvel0 + dt sum b_i qacc_i
     and qpos = qpos0 + dt sum b_i qvel_i (hinge and slide joints). XLA fuses the two programs differently,
-    so float64 results move by round-off (a few 1e-17 rad in q over 1 s); float32 ones did not move in the
-    cases checked. Other integrators, and models with free or ball joints or activations, go to
-    ``mjx.step``.
+    so results move by round-off: 9e-17 rad in q over 1 s of the paper's cases in float64 (their float32
+    series over 0.05 s did not move), amplified where the sampled sliding mode chatters. Other integrators,
+    and models with free or ball joints or activations, go to ``mjx.step``.
     """
     if (model.opt.integrator != mujoco.mjtIntegrator.mjINT_RK4 or model.na
             or not np.all(np.isin(np.asarray(model.jnt_type), (mujoco.mjtJoint.mjJNT_HINGE, mujoco.mjtJoint.mjJNT_SLIDE)))):
         return mjx.step(model, data)
-    dt = model.opt.timestep
     d0 = data
-    stages = jnp.vstack([RK4_A, RK4_B, d0.time + RK4_C * dt]).T
+    # Everything in the state's dtype: no constant may promote a float32 state (a process that has traced
+    # under jax.enable_x64 otherwise gets float64 stage times); in float32 or float64 alone, these are the
+    # values mjx.step computes with.
+    dtype = d0.qvel.dtype
+    dt = jnp.asarray(model.opt.timestep, dtype)
+    stages = jnp.stack([jnp.asarray(RK4_A, dtype), jnp.asarray(RK4_B, dtype),
+                        d0.time + jnp.asarray(RK4_C, dtype) * dt], axis=1)
 
     def evaluation(carry, stage):
         qvel_sum, qacc_sum, kqvel, kqacc, d = carry
