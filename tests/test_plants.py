@@ -122,6 +122,17 @@ def test_engine_step_is_mujocos_rk4_step(mj_model):
             np.testing.assert_allclose(x, want, rtol=1e-12, atol=1e-13, err_msg=name)
 
 
+def test_engine_step_holds_one_forward_pass(mj_model):
+    """The point of ``engine_step``: its jaxpr holds the forward pass once (the body of a loop of four),
+    ``mjx.step``'s twice (the first evaluation, then its loop's body, which lowering unrolls three times);
+    traced, not compiled: the jaxprs' sizes (281k and 511k characters when written)."""
+    model = physics.configure(mj_model, 5e-4, "rk4")
+    mx = physics.put_model(model)
+    d = mjx.make_data(mx, impl="jax")
+    size = lambda f: len(str(jax.make_jaxpr(f)(mx, d)))
+    assert size(physics.engine_step) < 0.6 * size(mjx.step)
+
+
 def test_closed_loop_calls_no_library_kernel(mj_model):
     """The MJX closed loop lowers to no custom call (no batched LAPACK / cuSOLVER factorisation or solve):
     on the CPU, jaxlib's batched LAPACK kernels split a large batch over the thread pool that the calling
