@@ -125,7 +125,7 @@ def heldout_figure(content: dict, path) -> Path:
     keys = [(r["gains"], r["saturation"]) for r in content["table"]]
     n_div = {(r["gains"], r["saturation"]): r["n_diverged"] for r in content["table"]}
     paper = {r["saturation"]: r["median"] for r in content["table"] if r["gains"] == "paper"}
-    targets = {r["gains"]: report.targets_of(r) for r in content["table"]}
+    laws = {r["gains"]: report.law_of(r) for r in content["table"]}
     labelled = set()
     with style.context():
         # one metric a row, the gains sets along a shared x axis: room for a dozen labelled boxes
@@ -142,9 +142,9 @@ def heldout_figure(content: dict, path) -> Path:
                 if ref:
                     ax.plot([x - 0.42, x + 0.42], [ref, ref], **style.LIMIT,
                             label="paper's gains, median (same saturation)" if x == 1 else None)
-                    if targets[g] is None:
+                    if laws[g] is None:
                         continue  # the baselines have no targets
-                    ax.plot([x - 0.42, x + 0.42], [targets[g][k] * ref] * 2, color=style.BLUE, linestyle="--",
+                    ax.plot([x - 0.42, x + 0.42], [report.TARGETS[laws[g]][k] * ref] * 2, color=style.BLUE, linestyle="--",
                             linewidth=1.3, label=None if k in labelled else _target_label(k))
                     labelled.add(k)
             ax.set_yscale("log")

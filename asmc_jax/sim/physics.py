@@ -164,11 +164,10 @@ def spd_solve(a, b, xp=jnp):
 
 
 #: MuJoCo's RK4 tableau (mj_RungeKutta) as four evaluations: each one's a_{i,i-1} (the tableau has nothing
-#: else below its diagonal; the first evaluation is at the step's start), weight b_i and time c_i (in
-#: timesteps).
+#: else below its diagonal; the first evaluation is at the step's start), so also its time c_i = sum_j a_ij
+#: (in timesteps), and its weight b_i.
 RK4_A = np.array([0.0, 0.5, 0.5, 1.0])
 RK4_B = np.array([1.0 / 6.0, 1.0 / 3.0, 1.0 / 3.0, 1.0 / 6.0])
-RK4_C = np.array([0.0, 0.5, 0.5, 1.0])
 
 
 def engine_step(model: mjx.Model, data: mjx.Data) -> mjx.Data:
@@ -192,15 +191,14 @@ def engine_step(model: mjx.Model, data: mjx.Data) -> mjx.Data:
     # values mjx.step computes with.
     dtype = d0.qvel.dtype
     dt = jnp.asarray(model.opt.timestep, dtype)
-    stages = jnp.stack([jnp.asarray(RK4_A, dtype), jnp.asarray(RK4_B, dtype),
-                        d0.time + jnp.asarray(RK4_C, dtype) * dt], axis=1)
+    stages = jnp.stack([jnp.asarray(RK4_A, dtype), jnp.asarray(RK4_B, dtype)], axis=1)
 
     def evaluation(carry, stage):
         qvel_sum, qacc_sum, kqvel, kqacc, d = carry
-        a, b, t = stage
+        a, b = stage
         kqpos = d0.qpos + dt * (a * kqvel)
         kqvel = d0.qvel + (a * kqacc) * dt
-        d = mjx.forward(model, d.replace(qpos=kqpos, qvel=kqvel, time=t))
+        d = mjx.forward(model, d.replace(qpos=kqpos, qvel=kqvel, time=d0.time + a * dt))
         return (qvel_sum + b * kqvel, qacc_sum + b * d.qacc, kqvel, d.qacc, d), None
 
     zero = jnp.zeros_like(d0.qvel)  # the first evaluation's a is 0: it starts from (qpos0, qvel0) exactly

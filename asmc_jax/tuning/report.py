@@ -119,8 +119,8 @@ def check_targets(row: dict, summary: dict, runs: list[dict]) -> tuple[bool | No
     scenario recovered, and a p90 ep_max_after_1s no larger than the fixed-gain SMC baseline's. A p90 that
     falls on a diverged run misses."""
     q = row["ratio_to_paper"]
-    targets = targets_of(row)
-    if targets is None or None in q.values():
+    law = law_of(row)
+    if law is None or None in q.values():
         return None, []
     sat = row["saturation"]
     paper = summary[("paper", sat)]
@@ -136,9 +136,9 @@ def check_targets(row: dict, summary: dict, runs: list[dict]) -> tuple[bool | No
             missed.append(f"p90 {key} {'diverged' if got is None else format(got, '.3g')} > {what}'s "
                           f"{'diverged' if lim is None else format(lim, '.3g')}")
 
-    for key, limit in targets.items():
+    for key, limit in TARGETS[law].items():
         ratio(key, limit)
-    if targets is TARGETS["basmc"]:
+    if law == "basmc":
         mine = [r for r in runs if r["gains"] == row["gains"] and r["saturation"] == sat and r["feasible"]]
         lost = sum(r["lost"] or r["diverged"] for r in mine)
         if lost:
@@ -224,12 +224,12 @@ TARGETS = {"asmc": {"iae_p": 0.6, "tau_rms": 1.0, "tau_tv": 1.0},
            "basmc": {"iae_p": 0.45, "tau_rms": 1.0, "tau_tv": 1.0}}
 
 
-def targets_of(row: dict) -> dict | None:
-    """The median targets (``TARGETS``) of a report table row's gains set: its law's, None for the paper's
-    gains and the baselines."""
+def law_of(row: dict) -> str | None:
+    """The law whose targets (``TARGETS``) a report table row's gains set is held to: "basmc" or "asmc";
+    None for the paper's gains and the baselines, which have none."""
     if row["gains"] in ("paper",) + tuple(baselines()):
         return None
-    return TARGETS["basmc" if row.get("gain_values", {}).get("controller") == "basmc" else "asmc"]
+    return "basmc" if row.get("gain_values", {}).get("controller") == "basmc" else "asmc"
 
 
 def _ratios(targets: dict) -> str:
