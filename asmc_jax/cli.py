@@ -126,6 +126,7 @@ def main(argv=None) -> int:
     except SystemExit as exc:  # --help and --version (0), usage errors (2, their line already written)
         return exc.code if isinstance(exc.code, int) else 2
     args.given_flags = _typed_flags(argv)
+    compile_cache.set_cpu_flags()  # before anything compiles
     if args.compile_cache:  # before the command compiles anything; a folder it cannot write only warns
         compile_cache.enable()
     commands = {module.COMMAND: module for module in COMMAND_MODULES}

@@ -47,6 +47,26 @@ OFF = ("", "off")
 MIN_COMPILE_SECONDS = 0.1
 
 
+#: XLA options for the CPU that every ``asmc`` command (and the test suite) sets (``set_cpu_flags``): fusions
+#: compiled by XLA's elemental emitters instead of its MLIR fusion emitters. On this model's rollouts on 2
+#: CPU cores, compiling takes about 40% less time and the compiled loop runs 1.6-2x faster; results move by
+#: round-off. A library user sets them in ``XLA_FLAGS`` before the first compilation, or calls
+#: ``set_cpu_flags()`` first.
+CPU_XLA_FLAGS = ("--xla_cpu_use_fusion_emitters=false",)
+
+
+def set_cpu_flags(environ=None) -> None:
+    """Append ``CPU_XLA_FLAGS`` to ``XLA_FLAGS`` in ``environ`` (default ``os.environ``), each unless that
+    option is set there already (the user's value wins). XLA reads the variable when it first compiles, so
+    this acts only before the process's first compilation."""
+    environ = os.environ if environ is None else environ
+    flags = environ.get("XLA_FLAGS", "")
+    for flag in CPU_XLA_FLAGS:
+        if flag.split("=")[0] not in flags:
+            flags = f"{flags} {flag}".strip()
+    environ["XLA_FLAGS"] = flags
+
+
 def default_dir() -> Path:
     """``$XDG_CACHE_HOME/asmc-jax/xla``, ``~/.cache/asmc-jax/xla`` when XDG_CACHE_HOME is unset."""
     base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")

@@ -7,6 +7,10 @@ os.environ.setdefault("JAX_PLATFORMS", "cpu")
 # Nothing is written to the user's ~/.cache: until the session's own cache folder is set (below), the
 # persistent compilation cache is off.
 os.environ["ASMC_COMPILE_CACHE"] = "off"
+# The XLA options the commands set, for the tests and their subprocesses (before anything compiles).
+from asmc_jax import compile_cache  # noqa: E402
+
+compile_cache.set_cpu_flags()
 
 
 @pytest.fixture(scope="session", autouse=True)

@@ -314,3 +314,15 @@ def test_a_kept_program_leaves_the_other_precision_traceable(tmp_path):
                           timeout=600, env={**os.environ, "ASMC_COMPILE_CACHE": "off"})
     assert proc.returncode == 0, proc.stderr[-2000:]
     assert proc.stdout.split() == ["True", "True"] and len(list(tmp_path.glob("*.jaxexport"))) == 1
+
+
+def test_cpu_flags_are_appended_unless_the_user_set_them():
+    env = {}
+    compile_cache.set_cpu_flags(env)
+    assert env["XLA_FLAGS"] == " ".join(compile_cache.CPU_XLA_FLAGS)
+    env = {"XLA_FLAGS": "--xla_force_host_platform_device_count=4"}
+    compile_cache.set_cpu_flags(env)
+    assert env["XLA_FLAGS"] == "--xla_force_host_platform_device_count=4 --xla_cpu_use_fusion_emitters=false"
+    env = {"XLA_FLAGS": "--xla_cpu_use_fusion_emitters=true"}
+    compile_cache.set_cpu_flags(env)
+    assert env["XLA_FLAGS"] == "--xla_cpu_use_fusion_emitters=true"

@@ -361,18 +361,23 @@ class Windows:
 #: the masses (derivatives of 1e10 and more beside residuals of 1e-5 rad), and one such window would freeze
 #: every value it touches.
 OUTLIER_JACOBIAN = 1e3
+#: After the fit, a kept window whose residual RMS is this many times the kept windows' median is left out and
+#: the fit resumed without it: a window that starts with a joint in the Coulomb term's steep band (|w| of a few
+#: w_brk / 10) has an initial speed the angles barely determine, and its start can settle in a local minimum
+#: whose residual (1e-7 rad in a noise-free log) then biases theta for every window.
+OUTLIER_RESIDUAL = 10.0
 
 
-def _lm_shared(win: Windows, theta, x0, onset, rows, iterations, log_fn=lambda msg: None):
+def _lm_shared(win: Windows, theta, x0, onset, rows, iterations, log_fn=lambda msg: None, keep=None):
     """Levenberg-Marquardt on theta (shared by the windows ``rows``) and each window's x0, over the windows whose
-    Jacobian is not an outlier (``OUTLIER_JACOBIAN``, judged at the start).
+    Jacobian is not an outlier (``OUTLIER_JACOBIAN``, judged at the start) or, where ``keep`` is given, over
+    the windows it marks.
 
     Returns (theta, x0, cost, J (dense: theta's columns, then 6 per window), residuals (windows, 3 L), the kept
     windows (bool), LM steps taken)."""
     rows = np.asarray(rows)
     nw, nt = len(rows), len(theta)
     onsets = np.full(nw, onset)
-    keep = None
 
     def evaluate(th, x):
         nonlocal keep
@@ -576,6 +581,14 @@ def identify(mj_model: mujoco.MjModel, log: Log, spec: IdentifySpec = IdentifySp
            "compiling the windows' Jacobian...")
     theta, x0, cost, jac, r, keep, iters = _lm_shared(win, theta0, win.x0, onset, np.arange(nw), spec.iterations,
                                                       log_fn=log_fn)
+    rms = np.sqrt((r * r).mean(axis=1))
+    stalled = keep & (rms > OUTLIER_RESIDUAL * np.median(rms[keep]))
+    if stalled.any() and (keep & ~stalled).sum() >= 2:
+        log_fn(f"identify: window(s) {np.flatnonzero(stalled).tolist()} stalled at "
+               + ", ".join(f"{v:.2g}" for v in rms[stalled]) + " rad RMS; fitting again without them")
+        theta, x0, cost, jac, r, keep, more = _lm_shared(win, theta, x0, onset, np.arange(nw), spec.iterations,
+                                                         log_fn=log_fn, keep=keep & ~stalled)
+        iters += more
     kept_rows = np.repeat(keep, r.shape[1])
     jac = jac[kept_rows][:, np.concatenate([np.ones(nt, bool), np.repeat(keep, 6)])]
     n, p = int(kept_rows.sum()), jac.shape[1]
