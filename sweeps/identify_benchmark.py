@@ -39,6 +39,7 @@ def main() -> int:
     p.add_argument("--masses", action="store_true", help="fit the mass scales too")
     p.add_argument("--out", default="runs/identify_bench")
     args = p.parse_args()
+    compile_cache.set_cpu_flags()  # as the command line does, before anything compiles
     compile_cache.enable()  # as the command line does: logs of one padded length share the windows' program
     model = robot.load_model()
     drawn = scn.sample(jax.random.key(args.seed), args.n, scn.SamplingConfig(), prefix="id", profile="realistic")
