@@ -329,9 +329,14 @@ class Windows:
             return r, r
 
         def with_jacobian(theta, x0, q_w, cmd_w, t_w, tau_m0, onset):
-            (jt, jx), r = jax.jacfwd(residual, argnums=(0, 1), has_aux=True)(theta, x0, q_w, cmd_w, t_w, tau_m0,
-                                                                             onset)
-            return r, jt, jx
+            """jacfwd's columns, from a basis tied to the window's unknowns: under the vmap over windows its
+            tangents are then batched from the start, and the scans trace their steps once (``tangent_from_start``)."""
+            nt = theta.size
+            basis = tangent_from_start(jnp.eye(nt + 6, dtype=theta.dtype), (theta, x0))
+            push = lambda b: jax.jvp(lambda th, x: residual(th, x, q_w, cmd_w, t_w, tau_m0, onset),  # noqa: E731
+                                     (theta, x0), (b[:nt], b[nt:]), has_aux=True)
+            _, dr, r = jax.vmap(push, out_axes=(None, 0, None))(basis)
+            return r, dr[:nt].T, dr[nt:].T
 
         self._jacobian = jax.jit(jax.vmap(with_jacobian))  # every input per window (a shared theta is broadcast)
 

@@ -170,6 +170,14 @@ RK4_A = np.array([0.0, 0.5, 0.5, 1.0])
 RK4_B = np.array([1.0 / 6.0, 1.0 / 3.0, 1.0 / 3.0, 1.0 / 6.0])
 
 
+def zero_like(x):
+    """Zeros of ``x``'s shape and dtype that depend on ``x`` (a select on a constant false predicate, exactly
+    zero whatever ``x`` holds). A scan's carry started from a constant zero is unbatched under ``vmap``; when the
+    step makes it batched, the scan's batching rule traces the step again, once more per ``vmap`` level (the
+    RK4 stages' sums, the substeps' applied torque). Started from this zero, it is batched wherever ``x`` is."""
+    return jnp.where(False, x, jnp.zeros_like(x))
+
+
 def engine_step(model: mjx.Model, data: mjx.Data) -> mjx.Data:
     """``mjx.step``, with MuJoCo's RK4 step evaluated in a loop of four.
 
@@ -201,7 +209,7 @@ def engine_step(model: mjx.Model, data: mjx.Data) -> mjx.Data:
         d = mjx.forward(model, d.replace(qpos=kqpos, qvel=kqvel, time=d0.time + a * dt))
         return (qvel_sum + b * kqvel, qacc_sum + b * d.qacc, kqvel, d.qacc, d), None
 
-    zero = jnp.zeros_like(d0.qvel)  # the first evaluation's a is 0: it starts from (qpos0, qvel0) exactly
+    zero = zero_like(d0.qvel)  # the first evaluation's a is 0: it starts from (qpos0, qvel0) exactly
     (qvel_sum, qacc_sum, _, _, d1), _ = jax.lax.scan(evaluation, (zero, zero, d0.qvel, zero, d0), stages)
     return d1.replace(qpos=d0.qpos + dt * qvel_sum, qvel=d0.qvel + qacc_sum * dt, time=d0.time + dt,
                       qacc_warmstart=d1.qacc)

@@ -13,6 +13,7 @@ import jax
 import jax.numpy as jnp
 
 from asmc_jax.scenario import plants
+from asmc_jax.sim import physics
 from asmc_jax.sim.step import Carry, Params, RefSample, SimConfig, control_step
 
 
@@ -63,9 +64,17 @@ def tangent_from_start(carry, x):
     time to trace a Jacobian of the rollout. The dependence is a select on a constant false predicate: its
     value is exactly zero whatever ``x`` holds (no 0 * inf)."""
     total = sum(jnp.sum(leaf) for leaf in jax.tree_util.tree_leaves(x))
-    zero = jnp.where(False, total, jnp.zeros_like(total))
-    return jax.tree_util.tree_map(
-        lambda c: c + zero.astype(c.dtype) if jnp.issubdtype(jnp.result_type(c), jnp.inexact) else c, carry)
+    zero = physics.zero_like(total)
+
+    def tied(c):
+        kind = jnp.result_type(c)
+        if jnp.issubdtype(kind, jnp.inexact):
+            return c + zero.astype(kind)
+        if kind == jnp.bool_:
+            return c | (zero != 0)
+        return c + zero.astype(kind)
+
+    return jax.tree_util.tree_map(tied, carry)
 
 
 def chunk_length(n_steps: int, target: int) -> int:

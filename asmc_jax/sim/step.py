@@ -275,7 +275,7 @@ def substep(params: Params, sim: SimConfig, t, tau_cmd, data, tau_m):
         d = physics.mjx_substep(params.model, params.plant.friction, d, applied, sim.friction)
         return (d, tm, total + applied), applied
 
-    (data, tau_m, total), applied = jax.lax.scan(one, (data, tau_m, jnp.zeros_like(tau_cmd)), None,
+    (data, tau_m, total), applied = jax.lax.scan(one, (data, tau_m, physics.zero_like(tau_m)), None,
                                                  length=sim.physics_substeps)
     return data, tau_m, applied[-1] if lag is None else total / sim.physics_substeps
 
@@ -310,7 +310,7 @@ def control_step(params: Params, sim: SimConfig, carry: Carry, x: RefSample, kee
     ref = Reference(q=x.q, qd=x.qd, qdd=x.qdd)
     tau_c, tau_cmd, saturated, ctrl, istate, q_meas, qd_seen = controller_sample(
         params.gains, params.nominal, iface, istate, carry.ctrl, q, qd, ref, sim.control_period)
-    tau_m = jnp.zeros_like(tau_c) if istate is None else istate.tau_m
+    tau_m = physics.zero_like(tau_c) if istate is None else istate.tau_m  # no lag: unused (zero_like: why)
     data, tau_m, tau_a = substep(params, sim, x.t, tau_cmd, carry.data, tau_m)
     if istate is not None:
         istate = dataclasses.replace(istate, tau_m=tau_m)

@@ -187,7 +187,10 @@ class Problem:
         def value_and_grad(u, g):
             """J and dJ/du in forward mode: one tangent per varied value, vmapped (no stored trajectory)."""
             push = lambda t: jax.jvp(lambda x: one(x, g), (u,), (t,), has_aux=True)  # noqa: E731
-            j, dj, aux = jax.vmap(push, out_axes=(None, 0, None))(jnp.eye(u.size, dtype=u.dtype))
+            # the basis tied to u, so that under the vmap over starts the tangents are batched from the start
+            # and the rollout's scan traces its step once (``tangent_from_start``)
+            basis = tangent_from_start(jnp.eye(u.size, dtype=u.dtype), u)
+            j, dj, aux = jax.vmap(push, out_axes=(None, 0, None))(basis)
             return j, dj, aux
 
         self._value = jax.jit(jax.vmap(one, in_axes=(0, None)))
