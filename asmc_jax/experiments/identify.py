@@ -323,7 +323,7 @@ class Windows:
             return jnp.concatenate([x0[None, :3], qs], axis=0)
 
         def residual(theta, x0, q_w, cmd_w, t_w, tau_m0, onset):
-            """The window's residual, twice: jacfwd differentiates the first and carries the second as its aux,
+            """The window's residual, twice: the jvp differentiates the first and carries the second as its aux,
             so each window is simulated once for both."""
             r = (simulate(theta, x0, cmd_w, t_w, tau_m0, onset) - q_w).reshape(-1)
             return r, r
