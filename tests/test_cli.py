@@ -118,6 +118,8 @@ def test_validate_end_to_end(tmp_path, capsys):
     lost = {e: sum(r["lost"] for r in content["runs"] if r["engine"] == e) for e in ("mjx", "mujoco")}
     assert f"validate: mujoco: {lost['mujoco']} lost," in err and "validate: engines agree on 2/2 scenarios" in err
     assert [line.split()[0] for line in err.splitlines() if line.endswith("rad)") and "agree (" in line] == ["weak2", "late"]
+    assert err.splitlines()[-1] == f"wrote {out}/metrics.json (4 records), report.md"  # only what it wrote
+    assert sorted(p.name for p in out.iterdir()) == ["metrics.json", "report.md"]
     report = (out / "report.md").read_text()
     for r in content["runs"]:  # the 1 s window is beyond 0.3 s: a dash, not nan
         assert f"| {r['name']} | {r['engine']} | {r['ep_max'] * 1e3:.3g} | – |" in report

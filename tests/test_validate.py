@@ -1,11 +1,16 @@
 """asmc validate's findings: why two engines part (``parting``) on hand-built series whose cause is known, and
-the report's rows and counts on a hand-built metrics file (no simulation)."""
+the report's rows and counts on a hand-built metrics file (no simulation); the files a run with saved series
+writes are the ones its log names."""
 
 import numpy as np
 import pytest
 
+from asmc_jax.control.gains import paper_gains
 from asmc_jax.experiments import validate as va
+from asmc_jax.scenario.scenarios import Scenario
 from asmc_jax.sim import metrics as mt
+from asmc_jax.sim import series as sr
+from asmc_jax.sim.step import SimConfig
 
 STEP = 2 * np.pi / 2**17  # one count of the realistic profile's encoders, rad
 T = np.arange(1000) * 1e-3
@@ -83,3 +88,14 @@ def test_report_lists_every_run_and_counts_lost_and_not_recovered():
     lines = va.summary_lines(content)
     assert lines[0] == "validate: mjx: 1 lost, 1 not recovered, 0 diverged, 0 oscillating of 3"
     assert any(line.split()[:2] == ["b", "50"] and line.endswith("lost") for line in lines)
+
+
+def test_saved_series_are_the_files_the_log_names(mj_model, tmp_path):
+    """With save_series, the last line names the series beside metrics.json, and they are the files written."""
+    lines = []
+    scen = [Scenario(name="a", lam=(0.6, 0.8, 0.5)), Scenario(name="b")]
+    va.validate(tmp_path, mj_model, scen, paper_gains(), SimConfig(horizon=0.05), engine="mujoco", save_series=True,
+                log=lines.append)
+    assert lines[-1] == f"wrote {tmp_path}/metrics.json (2 records), report.md, 2 time series (a_mujoco.npz, ...)"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["a_mujoco.npz", "b_mujoco.npz", "metrics.json", "report.md"]
+    assert sr.load(tmp_path / "b_mujoco.npz")["q"].shape == (50, 3)

@@ -185,7 +185,9 @@ def validate(out_dir: Path, mj_model, scenarios: list[Scenario], gains: Gains, s
     write_text_atomic(out_dir / "report.md", markdown(content))
     for line in summary_lines(content):
         log(line)
-    log(f"wrote {out_dir}/metrics.json ({len(records)} records), report.md")
+    saved = (f", {len(scenarios) * len(engines)} time series ({scenarios[0].name}_{engines[0]}.npz, ...)"
+             if save_series and scenarios else "")
+    log(f"wrote {out_dir}/metrics.json ({len(records)} records), report.md{saved}")
     return content
 
 
