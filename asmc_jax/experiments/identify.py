@@ -66,7 +66,7 @@ from asmc_jax.scenario import interface as itf
 from asmc_jax.scenario import plants
 from asmc_jax.scenario.scenarios import Scenario, ScenarioError
 from asmc_jax.sim import step
-from asmc_jax.sim.scan import tangent_from_start
+from asmc_jax.sim.scan import forward_columns, tangent_from_start
 from asmc_jax.sim.demand import inverse_dynamics
 from asmc_jax.sim.step import SimConfig
 
@@ -329,14 +329,9 @@ class Windows:
             return r, r
 
         def with_jacobian(theta, x0, q_w, cmd_w, t_w, tau_m0, onset):
-            """jacfwd's columns, from a basis tied to the window's unknowns: under the vmap over windows its
-            tangents are then batched from the start, and the scans trace their steps once (``tangent_from_start``)."""
-            nt = theta.size
-            basis = tangent_from_start(jnp.eye(nt + 6, dtype=theta.dtype), (theta, x0))
-            push = lambda b: jax.jvp(lambda th, x: residual(th, x, q_w, cmd_w, t_w, tau_m0, onset),  # noqa: E731
-                                     (theta, x0), (b[:nt], b[nt:]), has_aux=True)
-            _, dr, r = jax.vmap(push, out_axes=(None, 0, None))(basis)
-            return r, dr[:nt].T, dr[nt:].T
+            """(residual, d/dtheta, d/dx0) of one window (``forward_columns``: batched under the vmap over windows)."""
+            _, dr, r = forward_columns(lambda th, x: residual(th, x, q_w, cmd_w, t_w, tau_m0, onset), (theta, x0))
+            return r, dr[:theta.size].T, dr[theta.size:].T
 
         self._jacobian = jax.jit(jax.vmap(with_jacobian))  # every input per window (a shared theta is broadcast)
 

@@ -11,6 +11,7 @@ import dataclasses
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from asmc_jax.scenario import plants
 from asmc_jax.sim import physics
@@ -62,19 +63,28 @@ def tangent_from_start(carry, x):
     depend on ``x`` it traces the step once to learn that the tangent becomes nonzero, and again to learn that
     it becomes batched. With the dependence there from the start it traces the step once, which halves the
     time to trace a Jacobian of the rollout. The dependence is a select on a constant false predicate: its
-    value is exactly zero whatever ``x`` holds (no 0 * inf)."""
-    total = sum(jnp.sum(leaf) for leaf in jax.tree_util.tree_leaves(x))
-    zero = physics.zero_like(total)
+    value is exactly zero whatever ``x`` holds (no 0 * inf). Integer and boolean leaves depend on ``x`` too, so
+    that under a ``vmap`` over ``x`` every leaf is batched from the start."""
+    zero = physics.zero_like(sum(jnp.sum(leaf) for leaf in jax.tree_util.tree_leaves(x)))
 
     def tied(c):
         kind = jnp.result_type(c)
-        if jnp.issubdtype(kind, jnp.inexact):
-            return c + zero.astype(kind)
-        if kind == jnp.bool_:
-            return c | (zero != 0)
-        return c + zero.astype(kind)
+        return c | (zero != 0) if kind == jnp.bool_ else c + zero.astype(kind)
 
     return jax.tree_util.tree_map(tied, carry)
+
+
+def forward_columns(f, primals: tuple):
+    """``f(*primals)`` (which returns (out, aux)) and its derivative along every entry of ``primals`` (a tuple of
+    1-D arrays, their entries in order): one ``jvp`` per entry, vmapped. The basis is tied to the primals
+    (``tangent_from_start``), so that under a ``vmap`` over the primals (starts, windows) the tangents are
+    batched from the start and the rollout's scans trace their steps once. Returns (out, columns (entries,
+    ...) of d out, aux)."""
+    sizes = [p.size for p in primals]
+    basis = tangent_from_start(jnp.eye(sum(sizes), dtype=primals[0].dtype), primals)
+    cuts = np.cumsum(sizes)[:-1].tolist()
+    push = lambda b: jax.jvp(f, primals, tuple(jnp.split(b, cuts)), has_aux=True)  # noqa: E731
+    return jax.vmap(push, out_axes=(None, 0, None))(basis)
 
 
 def chunk_length(n_steps: int, target: int) -> int:

@@ -43,7 +43,7 @@ from asmc_jax.scenario import interface as itf
 from asmc_jax.scenario import plants
 from asmc_jax.scenario.scenarios import Scenario, check_seed
 from asmc_jax.sim import demand
-from asmc_jax.sim.scan import tangent_from_start
+from asmc_jax.sim.scan import forward_columns, tangent_from_start
 from asmc_jax.sim.step import Params, SimConfig
 
 #: The scenario values that can vary and their lengths (the ``Scenario`` fields of the same names).
@@ -186,12 +186,7 @@ class Problem:
 
         def value_and_grad(u, g):
             """J and dJ/du in forward mode: one tangent per varied value, vmapped (no stored trajectory)."""
-            push = lambda t: jax.jvp(lambda x: one(x, g), (u,), (t,), has_aux=True)  # noqa: E731
-            # the basis tied to u, so that under the vmap over starts the tangents are batched from the start
-            # and the rollout's scan traces its step once (``tangent_from_start``)
-            basis = tangent_from_start(jnp.eye(u.size, dtype=u.dtype), u)
-            j, dj, aux = jax.vmap(push, out_axes=(None, 0, None))(basis)
-            return j, dj, aux
+            return forward_columns(lambda x: one(x, g), (u,))
 
         self._value = jax.jit(jax.vmap(one, in_axes=(0, None)))
         self._value_and_grad = jax.jit(jax.vmap(value_and_grad, in_axes=(0, None)))
