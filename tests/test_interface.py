@@ -224,8 +224,8 @@ def test_ideal_profile_reproduces_earlier_results_bitwise(mj_model, closed_loop)
     """float64 metrics of the paper's cases (0.3 s) of the ideal profile's plain pipeline (tests/data, CPU XLA
     with the commands' flags, compile_cache.CPU_XLA_FLAGS, float.hex): the ideal batch, which traces no
     interface stage, reproduces them bitwise. A change of the engine's arithmetic (the mass matrix's
-    factorisation, the RK4 step's evaluation, XLA's emitters) moves them by round-off (1.6e-12 relative at
-    most so far) and the file is recomputed. Ideal rows inside a batch that has interface parameters
+    factorisation, the RK4 step's evaluation, XLA's emitters) moves them by round-off (up to 1.6e-12
+    relative) and the file is recomputed. Ideal rows inside a batch that has interface parameters
     (identity stages, another batch size) agree to round-off (a few ulp: XLA vectorises the batch
     differently)."""
     base = json.loads((Path(__file__).parent / "data" / "ideal_paper_0p3s_float64.json").read_text())

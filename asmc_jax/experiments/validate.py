@@ -158,9 +158,10 @@ def run_meta(scenarios: list[Scenario], gains: Gains) -> list[dict]:
     return out
 
 
-def write_series(out_dir: Path, names, engine: str, series: dict, meta: list[dict] | None = None) -> None:
-    """``<name>_<engine>.npz`` per run (``asmc_jax.sim.series``): its series and ``meta[i]`` (``run_meta``)."""
-    sr.save_batch(out_dir, names, engine, series, meta)
+def write_series(out_dir: Path, names, engine: str, series: dict, meta: list[dict] | None = None) -> list[Path]:
+    """``<name>_<engine>.npz`` per run (``asmc_jax.sim.series``): its series and ``meta[i]`` (``run_meta``); the
+    paths."""
+    return sr.save_batch(out_dir, names, engine, series, meta)
 
 
 def validate(out_dir: Path, mj_model, scenarios: list[Scenario], gains: Gains, sim: SimConfig,
@@ -178,16 +179,16 @@ def validate(out_dir: Path, mj_model, scenarios: list[Scenario], gains: Gains, s
         content["agreement"] = {"q_maxdiff_tol_rad": Q_MAXDIFF_TOL, "metric_rel_tol": METRIC_REL_TOL,
                                 "all_agree": all(c["agrees"] for c in cross),
                                 "worst_q_maxdiff": max(c["q_maxdiff"] for c in cross)}
+    saved = []
     if save_series:
         for eng in engines:
-            write_series(out_dir, [s.name for s in scenarios], eng, series[eng], run_meta(scenarios, gains))
+            saved += write_series(out_dir, [s.name for s in scenarios], eng, series[eng], run_meta(scenarios, gains))
     write_json_atomic(out_dir / "metrics.json", content)
     write_text_atomic(out_dir / "report.md", markdown(content))
     for line in summary_lines(content):
         log(line)
-    saved = (f", {len(scenarios) * len(engines)} time series ({scenarios[0].name}_{engines[0]}.npz, ...)"
-             if save_series and scenarios else "")
-    log(f"wrote {out_dir}/metrics.json ({len(records)} records), report.md{saved}")
+    series_note = f", {len(saved)} time series ({saved[0].name}, ...)" if saved else ""
+    log(f"wrote {out_dir}/metrics.json ({len(records)} records), report.md{series_note}")
     return content
 
 

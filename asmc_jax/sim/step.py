@@ -310,7 +310,8 @@ def control_step(params: Params, sim: SimConfig, carry: Carry, x: RefSample, kee
     ref = Reference(q=x.q, qd=x.qd, qdd=x.qdd)
     tau_c, tau_cmd, saturated, ctrl, istate, q_meas, qd_seen = controller_sample(
         params.gains, params.nominal, iface, istate, carry.ctrl, q, qd, ref, sim.control_period)
-    tau_m = physics.zero_like(tau_c) if istate is None else istate.tau_m  # no lag: unused (zero_like: why)
+    # an ideal plant has no lag state: a zero batched like tau_c (physics.zero_like says why)
+    tau_m = physics.zero_like(tau_c) if istate is None else istate.tau_m
     data, tau_m, tau_a = substep(params, sim, x.t, tau_cmd, carry.data, tau_m)
     if istate is not None:
         istate = dataclasses.replace(istate, tau_m=tau_m)
