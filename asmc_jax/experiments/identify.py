@@ -440,16 +440,42 @@ def onset_window(inputs: dict, nw: int, length: int) -> tuple[int | None, list[f
 #: there (up to 29 N m s/rad) turns any error of the differenced speed into a torque error.
 SLOW = 0.05
 #: Half-width (samples) of the fit ``rates`` makes for the torque balance on quantised or noisy angles; exact
-#: angles take the three-point differences (the smallest bias).
-SMOOTHING = 5
+#: angles take the three-point differences (the smallest bias). The balance filters the applied torque with the
+#: same kernel (``matched_kernel``), so the width costs no bias. Measured on two realistic-profile logs with the
+#: true plant's inverse dynamics: lambda within 0.09 of the truth at 20 samples, several times too large at 5
+#: (the controller's command follows the encoder's steps, so their noise is correlated with the torque).
+SMOOTHING = 20
+
+
+def matched_kernel(half: int) -> np.ndarray:
+    """(2 half - 1,) the weights w with qdd_SG(k) = sum_m w_m (q_{k+m+1} - 2 q_{k+m} + q_{k+m-1}) / h^2: the
+    acceleration ``rates`` estimates (over 2 ``half`` + 1 samples) as a weighted mean of the second differences,
+    each of which is the mean acceleration of the two periods around its sample. Filtering the applied torque
+    with w states the balance at the same weighting (for ``half`` = 1, w = [1]). Sums to 1, symmetric."""
+    k = np.arange(-half, half + 1.0)
+    c = 2 * np.linalg.pinv(np.stack([np.ones_like(k), k, k**2], axis=1))[2]  # qdd_SG's weights on q, h = 1
+    second = np.zeros((2 * half + 1, 2 * half - 1))
+    for m in range(2 * half - 1):
+        second[m:m + 3, m] = (1.0, -2.0, 1.0)
+    return np.linalg.lstsq(second, c, rcond=None)[0]
+
+
+def smoothed(x: np.ndarray, kernel: np.ndarray) -> np.ndarray:
+    """``x`` (n, 3) filtered along its samples by the symmetric ``kernel`` (zero outside the series)."""
+    return np.stack([np.convolve(x[:, j], kernel, mode="same") for j in range(x.shape[1])], axis=1)
+
+
+def half_width(log: Log, half: int) -> int:
+    """The half-width ``rates`` fits with: ``half``, at least 1, at most what the log's length holds."""
+    return max(1, min(half, (len(log.t) - 1) // 2))
 
 
 def rates(log: Log, half: int = SMOOTHING) -> tuple[np.ndarray, np.ndarray]:
     """(qd (n, 3) rad/s, qdd (n, 3) rad/s^2) at every sample: the derivatives at the centre of a quadratic fitted
-    to the 2 ``half`` + 1 measured angles around it (a Savitzky-Golay filter: encoder steps average out); the
-    first and last ``half`` samples take the nearest full fit's values."""
+    to the 2 ``half`` + 1 measured angles around it (a Savitzky-Golay filter: encoder steps average out; ``half``
+    bounded by ``half_width``); the first and last ``half`` samples take the nearest full fit's values."""
     n = len(log.t)
-    half = max(1, min(half, (n - 1) // 2))
+    half = half_width(log, half)
     k = np.arange(-half, half + 1) * log.period
     pinv = np.linalg.pinv(np.stack([np.ones_like(k), k, k**2], axis=1))  # rows: value, slope, half the curvature
     idx = np.clip(np.arange(n), half, n - 1 - half)[:, None] + np.arange(-half, half + 1)[None]
@@ -461,11 +487,15 @@ def balance_inputs(mj_model: mujoco.MjModel, log: Log, win: "Windows") -> dict:
     """What the torque balance (``torque_balance``) reads at the windows' samples: tau_0, the nominal plant's
     inverse dynamics at the measured (q, qd, qdd) (``rates``); B (3, n, 3), what doubling each link's mass adds to
     it (inverse dynamics are linear in a link's mass at a fixed centre of mass and inertia, so a mass scale s_i
-    adds (s_i - 1) B_i exactly); tau_f1, the Table 2 friction at qd (scale 1); tau_app, the drive's torque."""
+    adds (s_i - 1) B_i exactly); tau_f1, the Table 2 friction at qd (scale 1); tau_app, the drive's torque (the
+    mean of the two periods around a sample), with the kernel that filters it (``matched_kernel``); ``edge``,
+    the samples within a smoothing wider than three points of the log's ends (their rates come from a shifted
+    fit)."""
     rows = (win.starts[:, None] + np.arange(win.length)[None]).reshape(-1)
     values = log.profile.interface_values()
     exact = values["encoder_counts"] is None and values["noise_std"] == 0
-    qd, qdd = rates(log, 1 if exact else SMOOTHING)
+    half = half_width(log, 1 if exact else SMOOTHING)
+    qd, qdd = rates(log, half)
     q, qd, qdd = log.q[rows], qd[rows], qdd[rows]
     tau0 = inverse_dynamics(mj_model, q, qd, qdd)
     basis = []
@@ -476,30 +506,32 @@ def balance_inputs(mj_model: mujoco.MjModel, log: Log, win: "Windows") -> dict:
     _, _, mean = drive_inputs(log, win.sim)
     tau_app = 0.5 * (mean + np.concatenate([mean[:1], mean[:-1]]))  # the periods on either side of a sample
     return {"tau0": tau0, "basis": np.stack(basis), "tau_f1": fr.friction_torque(fr.TABLE2, qd, xp=np), "qd": qd,
-            "slow": SLOW,
+            "slow": SLOW, "kernel": matched_kernel(half),
+            "edge": ((rows < half) | (rows >= len(log.t) - half)) & (half > 1),
             "tau_app": tau_app[rows], "times": log.t[rows]}
 
 
 def torque_balance(inputs: dict, groups: np.ndarray, masses: bool) -> dict:
-    """Linear least squares of the torque balance lambda_g(k) tau_app(k) = tau_0 + sum_i (s_i - 1) B_i + s tau_f1 at
-    every sample k (per joint), in each group's lambda (3 each; ``groups`` (n,) the group of a sample, -1 where
-    the drives are healthy, lambda = 1), the friction scale s and, with ``masses``, the mass scales s_i. Returns
-    {"lam": (G, 3), "var": (G, 3) their variances, "friction_scale", "mass_scale": (3,), "s2": residual variance}."""
+    """Linear least squares of the torque balance W[lambda_g tau_app](k) = tau_0 + sum_i (s_i - 1) B_i + s tau_f1 at
+    every sample k (per joint; W the matched filter, ``matched_kernel``), in each group's lambda (3 each;
+    ``groups`` (n,) the group of a sample, -1 where the drives are healthy, lambda = 1), the friction scale s
+    and, with ``masses``, the mass scales s_i. Returns {"lam": (G, 3), "var": (G, 3) their variances,
+    "friction_scale", "mass_scale": (3,), "s2": residual variance}."""
     n = len(groups)
     ng = int(groups.max()) + 1 if n else 0
-    # rows of a joint moving slower than ``SLOW`` are left out (``SLOW``)
-    use = (np.abs(inputs["qd"]) >= inputs["slow"]).reshape(-1)
+    # rows of a joint moving slower than ``SLOW`` are left out (``SLOW``), and the log's ends
+    use = ((np.abs(inputs["qd"]) >= inputs["slow"]) & ~inputs["edge"][:, None]).reshape(-1)
     cols = 3 * ng + 1 + (3 if masses else 0)
     a = np.zeros((n, 3, cols))
     rhs = inputs["tau0"] - inputs["basis"].sum(0) if masses else inputs["tau0"].copy()
-    faulty = groups >= 0
-    k = np.arange(n)
+    tau, w = inputs["tau_app"], inputs["kernel"]
+    for g in range(ng):  # a sample near a group's edge mixes both groups' torques through the filter
+        a[:, np.arange(3), 3 * g + np.arange(3)] = smoothed(tau * (groups == g)[:, None], w)
     for j in range(3):
-        a[k[faulty], j, 3 * groups[faulty] + j] = inputs["tau_app"][faulty, j]
         a[:, j, 3 * ng] = -inputs["tau_f1"][:, j]
         if masses:
             a[:, j, 3 * ng + 1:] = -inputs["basis"][:, :, j].T
-    rhs[~faulty] -= inputs["tau_app"][~faulty]
+    rhs -= smoothed(tau * (groups < 0)[:, None], w)
     a, rhs = a.reshape(3 * n, cols)[use], rhs.reshape(-1)[use]
     x, *_ = np.linalg.lstsq(a, rhs, rcond=None)
     res = rhs - a @ x
@@ -518,10 +550,17 @@ def onset_scan(inputs: dict, fit: dict, win: "Windows", c: int, before: np.ndarr
     span = np.arange((c - 1) * win.length, (c + 1) * win.length)
     need = (inputs["tau0"][span] + np.einsum("i,isj->sj", fit["mass_scale"] - 1.0, inputs["basis"][:, span])
             + fit["friction_scale"] * inputs["tau_f1"][span])
-    use = np.abs(inputs["qd"][span]) >= inputs["slow"]
-    e_before = (use * (need - before * inputs["tau_app"][span]) ** 2).sum(1)
-    e_after = (use * (need - after * inputs["tau_app"][span]) ** 2).sum(1)
-    cost = np.concatenate([[0.0], np.cumsum(e_before)])[:-1] + np.cumsum(e_after[::-1])[::-1]
+    use = (np.abs(inputs["qd"][span]) >= inputs["slow"]) & ~inputs["edge"][span, None]
+    w = inputs["kernel"]
+    half = len(w) // 2
+    n = len(inputs["tau_app"])
+    ext = np.arange(span[0] - half, span[-1] + half + 1)  # the samples the filter reads for the span
+    tau = inputs["tau_app"][np.clip(ext, 0, n - 1)] * ((ext >= 0) & (ext < n))[:, None]
+    cost = np.empty(len(span))
+    for i, first in enumerate(span):  # the filtered torque with the fault from sample ``first`` on
+        lam = np.where((ext >= first)[:, None], after, before)
+        got = smoothed(tau * lam, w)[half:len(ext) - half]
+        cost[i] = (use * (need - got) ** 2).sum()
     times = inputs["times"][span]
     best = int(np.argmin(cost))
     inside = times[cost <= cost[best] + z**2 * fit["s2"]]
