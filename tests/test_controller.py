@@ -208,24 +208,28 @@ def test_basmc_bounded_under_persistent_error():
         nominal = robot.NOMINAL.astype(jnp.float64)
         m = np.abs(np.asarray(dynamics.mass_matrix(nominal, jnp.zeros(3))))
 
+        @jax.jit
         def run(g):
-            z, taus, zs = np.zeros(3), [], []
-            for _ in range(n):
-                tau, nxt = _at_s(s, z, g)
-                z = np.asarray(nxt.z_hat)
-                taus.append(np.asarray(tau))
-                zs.append(z)
-            return np.array(taus), np.array(zs)
+            """n controller steps at the sample of ``_at_s``, scanned: (tau_c (n, 3), z_hat (n, 3))."""
+            zero = jnp.zeros(3, jnp.float64)
+            ref = ct.Reference(q=jnp.asarray(s) / jnp.asarray(g.b), qd=zero, qdd=zero)
 
-        _, z_paper = run(gm.paper_gains())
+            def one(state, _):
+                tau, nxt = ct.step(g, nominal, state, zero, zero, ref, 1e-3)
+                return nxt, (tau, nxt.z_hat)
+
+            _, out = jax.lax.scan(one, ct.ControllerState(z_hat=zero), None, length=n)
+            return out
+
+        _, z_paper = map(np.asarray, run(gm.paper_gains()))
         np.testing.assert_allclose(z_paper[-1], 1e-3 * n * 60 * np.abs(s), rtol=1e-9)  # linear growth, no bound
         leak = np.array([2.0, 1.0, 4.0])
-        _, z_leak = run(gm.make_bounded_gains(15.0, 0.1, 60.0, 1.0, leak, 0.5, 0.0, None))
+        _, z_leak = map(np.asarray, run(gm.make_bounded_gains(15.0, 0.1, 60.0, 1.0, leak, 0.5, 0.0, None)))
         bound = 0.5 + 60 * np.abs(s) / leak
         assert np.all(z_leak <= bound + 1e-12)
         np.testing.assert_allclose(z_leak[-1], bound - bound * (1 - 1e-3 * leak) ** n, rtol=1e-9)  # from 0 to it
         tau_max = np.array([0.5, 0.2, 0.05])
-        taus, z_frz = run(gm.make_bounded_gains(15.0, 0.1, 60.0, 1.0, 0.0, 0.0, 0.0, tau_max))
+        taus, z_frz = map(np.asarray, run(gm.make_bounded_gains(15.0, 0.1, 60.0, 1.0, 0.0, 0.0, 0.0, tau_max)))
         np.testing.assert_array_equal(z_frz[-1], z_frz[n // 2])  # stalled
         assert np.all(np.abs(taus) < tau_max + m @ (1e-3 * 60 * np.abs(s)))
         assert np.any(np.abs(taus[-1]) >= tau_max)
@@ -264,6 +268,26 @@ def test_basmc_projection_caps_z_hat():
     np.testing.assert_array_equal(nxt.z_hat, [z0[0], cap[1], grown[2]])
 
 
+def _mechanism_loss(fields, q0, refs):
+    """sum z_hat + sum tau_c over the steps of ``refs`` from (q0, at rest), under tanh basmc gains with the
+    bounded mechanisms' ``fields`` (a dict of them)."""
+    nominal = robot.NOMINAL.astype(jnp.float64)
+    g = gm.BoundedGains(b=jnp.full(3, 15.0), h=jnp.full(3, 0.1), psi=jnp.full(3, 60.0), sigma=jnp.ones(3), **fields,
+                        saturation="tanh")
+
+    def step(st, r):
+        tau, st = ct.step(g, nominal, st, q0, jnp.zeros(3), r, 1e-3)
+        return st, jnp.sum(st.z_hat) + jnp.sum(tau)
+
+    _, terms = jax.lax.scan(step, ct.ControllerState(z_hat=jnp.array([1.0, 2.0, 0.5])), refs)
+    return jnp.sum(terms)
+
+
+# One compiled loss and one compiled gradient (with respect to every field at once) for all six fields.
+_mechanism_value = jax.jit(_mechanism_loss)
+_mechanism_grad = jax.jit(jax.grad(_mechanism_loss))
+
+
 @pytest.mark.parametrize("field", ["leak", "z_floor", "dead_zone", "tau_max", "backcalc", "z_max"])
 def test_basmc_gradients_match_finite_differences(field):
     """tanh: d(sum z_hat + sum tau_c over 30 steps)/d(field) against central differences, float64, with
@@ -273,28 +297,19 @@ def test_basmc_gradients_match_finite_differences(field):
                 backcalc=np.array([0.5, 1.0, 2.0]), z_max=np.array([0.9, 1.5, 50.0]))
     rng = np.random.default_rng(3)
     with jax.enable_x64(True):
-        nominal = robot.NOMINAL.astype(jnp.float64)
         q0 = jnp.asarray(rng.uniform(-1, 1, 3))
         k = np.arange(30)
         refs = ct.Reference(q=q0 + 0.004 * (k[:, None] % 7 - 3) * jnp.array([1.0, -1.0, 0.5]),
                             qd=jnp.asarray(0.1 * np.sin(k)[:, None] * np.ones(3)), qdd=jnp.zeros((30, 3)))
+        fields = {name: jnp.asarray(v) for name, v in base.items()}
+        x0 = fields[field]
 
-        def loss(x):
-            g = gm.BoundedGains(b=jnp.full(3, 15.0), h=jnp.full(3, 0.1), psi=jnp.full(3, 60.0), sigma=jnp.ones(3),
-                                **{**{k: jnp.asarray(v) for k, v in base.items()}, field: x}, saturation="tanh")
+        def value(x):
+            return _mechanism_value({**fields, field: x}, q0, refs)
 
-            def step(st, r):
-                tau, st = ct.step(g, nominal, st, q0, jnp.zeros(3), r, 1e-3)
-                return st, jnp.sum(st.z_hat) + jnp.sum(tau)
-
-            _, terms = jax.lax.scan(step, ct.ControllerState(z_hat=jnp.array([1.0, 2.0, 0.5])), refs)
-            return jnp.sum(terms)
-
-        x0 = jnp.asarray(base[field])
-        grad = np.asarray(jax.jit(jax.grad(loss))(x0))
+        grad = np.asarray(_mechanism_grad(fields, q0, refs)[field])
         assert np.all(np.isfinite(grad))
         eps = 1e-6 * np.maximum(np.abs(np.asarray(x0)), 1e-3)
-        value = jax.jit(loss)  # one compilation for the six evaluations
         fd = np.array([(value(x0.at[i].add(eps[i])) - value(x0.at[i].add(-eps[i]))) / (2 * eps[i]) for i in range(3)])
         np.testing.assert_allclose(grad, fd, rtol=1e-5, atol=1e-8)
         assert np.any(np.abs(grad) > 1e-6)

@@ -163,8 +163,8 @@ def test_scenario_json_round_trip_and_seeds():
     assert Scenario.from_json(plain.to_json()) == plain and interface.is_ideal(plain.interface_values())
     assert plain.noise_seed == Scenario("x").noise_seed != Scenario("y").noise_seed
     drawn = scenarios.sample(jax.random.key(3), 4, profile="realistic")
-    again = scenarios.sample(jax.random.key(3), 2, start=2, profile="realistic")
-    assert len({d.seed for d in drawn}) == 4 and [d.seed for d in drawn[2:]] == [a.seed for a in again]
+    again = scenarios.sample(jax.random.key(3), 4, start=2, profile="realistic")  # the first draw's shapes
+    assert len({d.seed for d in drawn}) == 4 and [d.seed for d in drawn[2:]] == [a.seed for a in again[:2]]
     assert all(d.profile == "realistic" for d in drawn)
 
 

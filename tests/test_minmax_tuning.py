@@ -20,7 +20,8 @@ from asmc_jax.tuning.batches import with_worst_cases
 
 #: 4 training scenarios (2 with constant faults) x 1.2 s of semi-implicit Euler (the window of ep_max after
 #: 1 s is 1 to 1.2 s), ideal profile, the paper's law; a search of 2 starts x 2 steps before iterations 0 and 2.
-BASE = dict(seed=0, n_train=4, n_val=2, horizon=1.2, integrator="euler", iterations=3, profile="ideal",
+#: 4 validation scenarios too: one batch shape, so validation runs the training batch's compiled evaluation.
+BASE = dict(seed=0, n_train=4, n_val=4, horizon=1.2, integrator="euler", iterations=3, profile="ideal",
             transform="log", val_every=1, time_chunk_steps=60, method="trust-region",
             sampling={"fault_time_range": [0.2, 0.8]})
 MINMAX = dict(worst_case_every=2, worst_case_count=2, worst_case_starts=2, worst_case_steps=2)

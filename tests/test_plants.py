@@ -51,8 +51,8 @@ def test_perturbed_mjx_mass_matrix_matches_scaled_analytic(mj_model):
         with quiet_import():
             d = mjx.make_data(mx, impl="jax")
         q = jnp.array([0.3, -1.1, 2.0])
-        d = mjx.forward(mx, d.replace(qpos=q))
-        full = np.asarray(mjx.full_m(mx, d))
+        # one compiled program for the forward pass and the mass matrix (eagerly, each operation compiles alone)
+        full = np.asarray(jax.jit(lambda mx, d: mjx.full_m(mx, mjx.forward(mx, d)))(mx, d.replace(qpos=q)))
         np.testing.assert_allclose(np.asarray(dynamics.mass_matrix(scaled_nominal(SCEN), q)), full, rtol=1e-9)
 
 
@@ -113,6 +113,8 @@ def test_engine_step_is_mujocos_rk4_step(mj_model):
         with jax.enable_x64(True):
             mx = physics.put_model(model)  # float64 arrays under x64
             dx = mjx.make_data(mx, impl="jax").replace(qpos=d.qpos.copy(), qvel=d.qvel.copy(), ctrl=d.ctrl.copy())
+            # on the device, as the step's outputs are: both steps call one compiled program
+            dx = jax.device_put(dx, jax.devices()[0])
             for _ in range(2):
                 dx = step(mx, dx)
             got = jax.device_get((dx.qpos, dx.qvel, dx.time))

@@ -15,7 +15,13 @@ from asmc_jax.sim import metrics
 from asmc_jax.sim import step as rollout
 from asmc_jax.sim.scan import tangent_from_start
 
-SHORT = rollout.SimConfig(horizon=0.5)
+SHORT = rollout.SimConfig(horizon=0.4)
+#: The time chunk of the float32 rollouts below (100 steps): the short batch, the single run and the 10 s run
+#: compile one chunk program per batch size and record flag, which the on-disk cache shares with runs of the
+#: same shapes and settings in other files: the short batch's (four ideal plants, recorded) with
+#: tests/test_mujoco_c.py's float32 run and tests/test_series.py's ideal run, the single run's (one plant)
+#: with tests/test_sweep.py's single run.
+CHUNK_SECONDS = 0.1
 
 
 @pytest.fixture(scope="module")
@@ -24,14 +30,14 @@ def short_batch(mj_model):
     late = Scenario("late", lam=(0.6, 0.6, 0.6), fault_time=0.2)
     batch = [c1, c2, c3, late]
     pb = plants.plant_batch(mj_model, batch)
-    res, series = mjx.simulate(mj_model, pb, gm.paper_gains(), SHORT, record=True, chunk_seconds=0.2)
+    res, series = mjx.simulate(mj_model, pb, gm.paper_gains(), SHORT, record=True, chunk_seconds=CHUNK_SECONDS)
     return batch, res, series
 
 
 def test_case1_closed_loop_bound(mj_model):
     """Case 1 over the full 10 s stays below the paper's own errors (1.1e-5 m, 4.1e-5 rad)."""
     pb = plants.plant_batch(mj_model, scenarios.paper_cases()[:1])
-    res, _ = mjx.simulate(mj_model, pb, gm.paper_gains(), rollout.SimConfig())
+    res, _ = mjx.simulate(mj_model, pb, gm.paper_gains(), rollout.SimConfig(), chunk_seconds=CHUNK_SECONDS)
     assert not res["diverged"][0]
     assert res["ep_max"][0] < 1.1e-5
     assert res["en_max"][0] < 4.1e-5
@@ -64,7 +70,7 @@ def test_records(short_batch):
 def test_batched_run_matches_single(mj_model, short_batch):
     batch, res, _ = short_batch
     pb = plants.plant_batch(mj_model, [batch[2]])
-    single, _ = mjx.simulate(mj_model, pb, gm.paper_gains(), SHORT, chunk_seconds=0.2)
+    single, _ = mjx.simulate(mj_model, pb, gm.paper_gains(), SHORT, chunk_seconds=CHUNK_SECONDS)
     for k in metrics.METRICS:
         assert single[k][0] == pytest.approx(res[k][2], rel=1e-5, abs=1e-12, nan_ok=True), k
 
@@ -132,15 +138,17 @@ def test_wrap_angle():
 
 def test_tail_metrics_match_numpy_reduction(mj_model):
     """sat_frac, z_max, ep_end_hold, ep_end, recovered, lost: on the fly = NumPy from the series, past the
-    hold's end (4.2 s), with a torque limit that clips; a 0.5 s run reports ep_end_hold as missing."""
+    hold's end (4.2 s), with a torque limit that clips; a 0.4 s run reports ep_end_hold as missing."""
     sim = rollout.SimConfig(horizon=4.2, integrator="euler")
     tight = Scenario("tight", lam=(0.6, 0.6, 0.6), profile="realistic", overrides={"torque_limit": [0.6, 0.3, 0.1]})
     batch = [scenarios.paper_cases()[2], tight]
     pb = plants.plant_batch(mj_model, batch, np.float64)
     import jax
 
+    # chunks of 300 steps: the program of tests/test_mujoco_c.py's 0.3 s run of the same batch
     with jax.enable_x64(True):
-        res, series = mjx.simulate(mj_model, pb, gm.paper_gains(), sim, record=True, dtype=jnp.float64)
+        res, series = mjx.simulate(mj_model, pb, gm.paper_gains(), sim, record=True, chunk_seconds=0.3,
+                                   dtype=jnp.float64)
     limits = [None, np.array([0.6, 0.3, 0.1])]
     for i in range(len(batch)):
         one = {k: v[i] for k, v in series.items()}

@@ -6,22 +6,27 @@ import pytest
 from asmc_jax.control import gains as gm
 from asmc_jax.drivers import mjx, mujoco_c
 from asmc_jax.scenario import plants, scenarios
+from asmc_jax.scenario.scenarios import Scenario
 from asmc_jax.sim import series
 from asmc_jax.sim.step import SimConfig
 
-SIM = SimConfig(horizon=0.01)
+#: Four plants over 100 control steps (one time chunk): the ideal batch's MJX program is the one of
+#: tests/test_rollout.py's short batch (four ideal plants, chunks of 100 steps), shared through the on-disk
+#: compilation cache.
+SIM = SimConfig(horizon=0.1)
+CASES = scenarios.paper_cases() + [Scenario("late", lam=(0.6, 0.6, 0.6), fault_time=0.05)]
 
 
 @pytest.mark.parametrize("profile", ["ideal", "realistic"])
 @pytest.mark.parametrize("engine", ["mjx", "mujoco"])
 def test_engines_record_the_declared_names(mj_model, engine, profile):
-    cases = [c.with_interface(profile) for c in scenarios.paper_cases()[:2]]
+    cases = [c.with_interface(profile) for c in CASES]
     pb = plants.plant_batch(mj_model, cases, np.float64)
     simulate = mjx.simulate if engine == "mjx" else mujoco_c.simulate
     _, rec = simulate(mj_model, pb, gm.paper_gains(), SIM, record=True)
     assert set(rec) == set(series.NAMES)
     for k in series.NAMES:
-        assert np.shape(rec[k]) == (2,) + series.shape(k, SIM.n_steps), k
+        assert np.shape(rec[k]) == (len(cases),) + series.shape(k, SIM.n_steps), k
 
 
 def test_round_trip(tmp_path):

@@ -77,9 +77,12 @@ def test_batched_scenario_matches_its_single_run(uninterrupted, mj_model):
     import jax
 
     cols = _results(uninterrupted)
-    s = scenarios.sample(jax.random.key(5), 1, scenarios.SamplingConfig(fault_time_range=(0.0, 0.2)), start=13)[0]
+    # drawn as the sweep draws its second chunk (8 from scenario 8 on: its sampling programs)
+    s = scenarios.sample(jax.random.key(5), 8, scenarios.SamplingConfig(fault_time_range=(0.0, 0.2)), start=8)[5]
+    assert s.name == "s13"
+    # in chunks of 0.1 s: the program of tests/test_rollout.py's single runs (one ideal plant, 100 steps)
     single, _ = mjx.simulate(mj_model, plants.plant_batch(mj_model, [s]), gm.paper_gains(),
-                                 rollout.SimConfig(horizon=0.3))
+                             rollout.SimConfig(horizon=0.3), chunk_seconds=0.1)
     for k in ("ep_max", "iae_p", "tau_tv", "en_max"):
         assert cols[k][13] == pytest.approx(float(single[k][0]), rel=1e-5), k
 

@@ -138,9 +138,11 @@ def test_bad_trust_region_config_is_a_one_line_error(over, message):
         _tiny_config(**over)
 
 
-#: The tail-safe loss's terms on the tiny batch (2 scenarios x 0.1 s, float64), tuned by the trust region.
-TAIL = dict(transform="log", reduce="budget", log_cap=2.0, lost_weight=1.0, tail_weight=1.0, cvar_alpha=0.5,
-            scenario_clip=1e9, method="trust-region", iterations=3)
+#: The tail-safe loss's terms on the tiny batch (2 scenarios x 0.1 s, float64), tuned by the trust region. The
+#: loss is test_tuning_gradients' forward-mode one (lost_tol 10 um: the lost-path term live in 0.1 s), so the
+#: two files run one compiled loss and gradient.
+TAIL = dict(transform="log", reduce="budget", log_cap=2.0, lost_weight=1.0, lost_tol=1e-5, tail_weight=1.0,
+            cvar_alpha=0.5, scenario_clip=1e9, method="trust-region", iterations=3)
 
 
 def test_model_slope_at_zero_is_the_loss_gradient(mj_model):

@@ -4,8 +4,8 @@ config, are refused with one line before anything is compiled.
 
 Cost: the ``asmc tune`` tests run a small compiled stand-in for the MJX train step (whose compilation
 alone takes about a minute on 2 CPU cores; the MJX step's own determinism is tested in test_tuning). The
-CMA-ES test runs MJX on a tiny float32 problem (2 scenarios x 0.1 s, semi-implicit Euler): one forward
-and one population compilation.
+CMA-ES tests run MJX on a tiny float32 problem (2 scenarios x 0.1 s, semi-implicit Euler, population 2):
+one forward and one population compilation between them.
 """
 
 import dataclasses
@@ -269,7 +269,7 @@ def test_cmaes_whose_samples_are_all_worse_keeps_the_start(mj_model, tmp_path):
 
 def test_mjx_cmaes_interrupted_and_resumed_is_bitwise_the_uninterrupted_run(mj_model, tmp_path):
     cfg = _config()
-    kw = dict(generations=4, popsize=4, log=lambda m: None)
+    kw = dict(generations=4, popsize=2, log=lambda m: None)  # the population program of the test above
     ref = cmaes.run(cfg, mj_model, tmp_path / "ref", **kw)
     assert ref["outcome"] == "finished" and len(ref["generations"]) == 4
     # the start is scored (as the gradient tuner's own evaluation scores it) and the best so far never exceeds it
@@ -277,7 +277,7 @@ def test_mjx_cmaes_interrupted_and_resumed_is_bitwise_the_uninterrupted_run(mj_m
     theta0 = tune.replicate(jnp.asarray(prob.theta0, prob.dtype), prob.train)
     assert ref["initial_loss"] == pytest.approx(float(tune.eval_fn(theta0, prob.train, prob.spec)["loss"]), rel=1e-5)
     assert all(g["best_so_far"] <= ref["initial_loss"] for g in ref["generations"])
-    assert ref["generations"][-1]["rollouts"] == (4 * 4 + 1) * cfg.n_train
+    assert ref["generations"][-1]["rollouts"] == (4 * 2 + 1) * cfg.n_train
     out = tmp_path / "cut"
     with pytest.raises(KeyboardInterrupt):
         cmaes.run(cfg, mj_model, out, on_generation=_interrupt_after(1), **kw)

@@ -51,7 +51,8 @@ def test_forward_mode_gradient_with_tail_terms_matches_central_differences(mj_mo
     from asmc_jax.tuning import gradient as tune
 
     with jax.enable_x64(True):
-        # no per-scenario clip: the tail terms make the scenario gradients larger than the default's 10
+        # no per-scenario clip: the tail terms make the scenario gradients larger than the default's 10 (the
+        # loss of test_trust_region's TAIL, whose trust region runs forward mode too: one compiled program)
         cfg = _tiny_config(transform="log", reduce="budget", log_cap=2.0, lost_weight=1.0, lost_tol=1e-5,
                            tail_weight=1.0, cvar_alpha=0.5, gradient="forward", scenario_clip=1e9)
         prob = tune.prepare(cfg, mj_model, log=lambda m: None)

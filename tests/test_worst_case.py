@@ -22,11 +22,15 @@ from asmc_jax.sim.step import SimConfig
 
 #: One small problem for every compiled test here (one program, compiled once): the fault and the link masses
 #: (6 values), the paper's gains, 1.2 s of semi-implicit Euler (the window of ep_max_after_1s is 1 to 1.2 s),
-#: ideal profile.
+#: ideal profile. Its forward rollouts run in batches of 24 points (the search's differences at its 2 starts:
+#: 2 x 2 x 6), the demand ratio in batches of 8 (the search's draws of starts: 4 x 2), each one program, so the
+#: tests' own calls and the Monte Carlo draws (24) run the programs the command compiles.
 SIM = SimConfig(horizon=1.2, integrator="euler")
 PAPER = gm.paper_gains("sat")
 ARGS = ["--gains", "paper", "--starts", "2", "--steps", "2", "--vary", "lam", "mass_scale", "--horizon", "1.2", "--integrator",
-        "euler", "--profile", "ideal", "--precision", "float64", "--seed", "3", "--step-size", "0.2", "--monte-carlo", "8"]
+        "euler", "--profile", "ideal", "--precision", "float64", "--seed", "3", "--step-size", "0.2", "--monte-carlo", "24"]
+#: The batch of the search's forward rollouts (``Problem.programs``): 2 starts x 2 directions x 6 values.
+BATCH = 24
 
 
 @pytest.mark.parametrize("over, message", [
@@ -62,16 +66,18 @@ def problem(mj_model):
 
 def test_gradient_matches_central_differences_float64(problem):
     """dJ/du of the forward-mode pass (the fault and the masses) against central differences of J, at two
-    interior points."""
+    interior points (the 24 moved points in one batch of forward rollouts)."""
     with jax.enable_x64(True):
         u = jnp.asarray([[0.3, 0.6, 0.5, 0.2, 0.7, 0.5], [0.8, 0.2, 0.4, 0.6, 0.3, 0.9]])
         j, dj, _ = problem.value_and_grad(u, PAPER)
         eps = 1e-5
-        fd = np.zeros_like(np.asarray(dj))
-        for k in range(6):
-            e = jnp.zeros(6).at[k].set(eps)
-            fd[:, k] = (np.asarray(problem.value(u + e, PAPER)[0]) - np.asarray(problem.value(u - e, PAPER)[0])) / (2 * eps)
-    np.testing.assert_allclose(np.asarray(j), np.asarray(problem.value(u, PAPER)[0]), rtol=1e-12)
+        moved = np.asarray(u)[:, None, None, :] + np.array([eps, -eps])[None, :, None, None] * np.eye(6)
+        assert moved.size // 6 == BATCH
+        jm = np.asarray(problem.value(jnp.asarray(moved.reshape(BATCH, 6)), PAPER)[0]).reshape(2, 2, 6)
+        fd = (jm[:, 0] - jm[:, 1]) / (2 * eps)
+        # J at u itself from the forward pass (u, padded to the batch with its last point)
+        at = np.asarray(problem.value(jnp.concatenate([u, jnp.repeat(u[-1:], BATCH - 2, 0)]), PAPER)[0])[:2]
+    np.testing.assert_allclose(np.asarray(j), at, rtol=1e-12)
     assert np.abs(np.asarray(dj) - fd).max() <= 1e-3 * np.abs(fd).max(), (np.asarray(dj), fd)
 
 
@@ -79,7 +85,7 @@ def test_demand_ratio_is_the_sweeps(problem, mj_model):
     """The search's traced demand ratio at a point equals sim.demand's for that point as a scenario."""
     with jax.enable_x64(True):
         u = np.array([[0.1, 0.9, 0.3, 0.0, 1.0, 0.6]])
-        got = float(problem.ratio(jnp.asarray(u))[0])
+        got = float(problem.ratio(jnp.asarray(np.repeat(u, 8, 0)))[0])  # the batch of the search's draws
     x = problem.point(u[0])
     s = scenarios.Scenario(name="p", lam=tuple(x[:3]), mass_scale=tuple(x[3:]), profile="ideal")
     assert got == pytest.approx(float(demand.demand(mj_model, [s], SIM)["demand_ratio"][0]), rel=1e-9)
@@ -103,25 +109,26 @@ def test_command_finds_worse_feasible_plants_and_both_engines_confirm_them(tmp_p
     written = scenarios.load_scenarios(str(out / "scenarios.json"))
     assert [s.name for s in written] == ["worst0", "worst1", "mc_worst"] and all(s.profile == "ideal" for s in written)
     worst = written[:2]
-    # an independent run of the driver on the written scenario finds what the search found
+    # an independent run of the driver on the written scenarios finds what the search found (recorded, on all
+    # three: the program of validate's MJX re-run)
     found = sorted(content["best"], key=lambda b: -b["ep_max_after_1s"])
     with jax.enable_x64(True):
-        again, _ = mjx.simulate(mj_model, plants.plant_batch(mj_model, worst, np.float64), gm.paper_gains("sat"), SIM,
-                                dtype=jnp.float64)
-    np.testing.assert_allclose(again["ep_max_after_1s"], [b["ep_max_after_1s"] for b in found], rtol=1e-6)
+        again, _ = mjx.simulate(mj_model, plants.plant_batch(mj_model, written, np.float64), gm.paper_gains("sat"), SIM,
+                                record=True, dtype=jnp.float64)
+    np.testing.assert_allclose(again["ep_max_after_1s"][:2], [b["ep_max_after_1s"] for b in found], rtol=1e-6)
     # re-run in both engines, which agree, and the findings said
     checked = json.loads((out / "validate" / "metrics.json").read_text())
     assert {r["engine"] for r in checked["runs"]} == {"mjx", "mujoco"} and checked["agreement"]["all_agree"]
     # the Monte Carlo rival: its worst is the largest of its feasible draws, and C MuJoCo, re-running that
     # plant, finds it (float64 both)
     mc = content["monte_carlo"]
-    assert mc["n"] == 8 and len(mc["ep_max_after_1s"]) == 8
+    assert mc["n"] == 24 and len(mc["ep_max_after_1s"]) == 24
     feasible = [e for e, r in zip(mc["ep_max_after_1s"], mc["demand_ratio"]) if r <= 1.0]
     assert mc["n_feasible"] == len(feasible) and mc["worst"]["ep_max_after_1s"] == max(feasible)
     c_runs = {r["name"]: r for r in checked["runs"] if r["engine"] == "mujoco"}
     assert c_runs["mc_worst"]["ep_max_after_1s"] == pytest.approx(mc["worst"]["ep_max_after_1s"], rel=1e-6)
     err = capsys.readouterr().err
-    assert "  worst0 (start " in err and "re-run (mujoco)" in err and "  Monte Carlo: 8 rollouts" in err
+    assert "  worst0 (start " in err and "re-run (mujoco)" in err and "  Monte Carlo: 24 rollouts" in err
     assert "| worst0 |" in (out / "report.md").read_text()
     assert (out / "worst_case.png").stat().st_size > 10_000
     # asmc figures redraws it from the folder, with its manifest entry
