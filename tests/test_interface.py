@@ -220,14 +220,14 @@ def closed_loop(mj_model):
     return x_res, x_ser, c_res, c_ser
 
 
-def test_ideal_profile_reproduces_earlier_results_bitwise(mj_model, closed_loop):
+def test_ideal_profile_reproduces_earlier_results(mj_model, closed_loop):
     """float64 metrics of the paper's cases (0.3 s) of the ideal profile's plain pipeline (tests/data, CPU XLA
     with the commands' flags, compile_cache.CPU_XLA_FLAGS, float.hex): the ideal batch, which traces no
-    interface stage, reproduces them bitwise. A change of the engine's arithmetic (the mass matrix's
-    factorisation, the RK4 step's evaluation, XLA's emitters) moves them by round-off (up to 1.6e-12
-    relative) and the file is recomputed. Ideal rows inside a batch that has interface parameters
-    (identity stages, another batch size) agree to round-off (a few ulp: XLA vectorises the batch
-    differently)."""
+    interface stage, reproduces them to 1e-12 relative. Not bitwise: XLA vectorises for the host's CPU, and
+    two machines (AVX2, AVX-512) differ in the last bit. A change of the engine's arithmetic (the mass
+    matrix's factorisation, the RK4 step's evaluation, XLA's emitters) moves them by round-off (up to
+    1.6e-12 relative) and the file is recomputed. Ideal rows inside a batch that has interface parameters
+    (identity stages, another batch size) agree to the same tolerance."""
     base = json.loads((Path(__file__).parent / "data" / "ideal_paper_0p3s_float64.json").read_text())
     pb = plants.plant_batch(mj_model, [C1, C2, C3], np.float64)
     assert pb.interface is None
@@ -240,7 +240,7 @@ def test_ideal_profile_reproduces_earlier_results_bitwise(mj_model, closed_loop)
             assert want == [(0.0).hex()] * 3 and np.isnan(res[k]).all() and np.isnan(x_res[k][:3]).all(), k
             continue
         got = ser["q"][:, -1].ravel() if k == "q_last" else res[k]
-        assert [float(x).hex() for x in got] == want, k
+        np.testing.assert_allclose(got, [float.fromhex(x) for x in want], rtol=1e-12, atol=1e-15, err_msg=k)
         mixed = x_ser["q"][:3, -1].ravel() if k == "q_last" else x_res[k][:3]
         np.testing.assert_allclose(mixed, [float.fromhex(x) for x in want], rtol=1e-12, atol=1e-15, err_msg=k)
 
