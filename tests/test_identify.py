@@ -133,3 +133,35 @@ def test_the_interval_shrinks_with_more_data(mj_model):
             width[n] = np.array([got[k]["interval"][1] - got[k]["interval"][0] for k in NAMES])
     ratio = width[800] / width[400]
     assert np.all(ratio < 1.0), ratio
+
+
+def test_window_robust_deviations_are_the_full_problems_sandwich():
+    """A linear problem of 12 windows, each with its own 6 nuisance columns, smooth sensitivities and
+    AR(1)-correlated errors: the projected sandwich equals the theta block of the full problem's cluster-robust
+    covariance, (J^T J)^-1 (G / (G - 1) sum_w J_w^T r_w r_w^T J_w) (J^T J)^-1 at the least-squares residuals
+    (Frisch-Waugh-Lovell), and with errors this correlated it is wider than the white-noise deviations."""
+    rng = np.random.default_rng(1)
+    g, m, nt = 12, 60, 4
+    # smooth sensitivities, as a simulated response's are, on columns of very different scales
+    jt = np.cumsum(rng.normal(size=(g, m, nt)), axis=1) * np.array([1.0, 1e-3, 1e4, 1.0])
+    jx = rng.normal(size=(g, m, 6))
+    jac = np.zeros((g * m, nt + 6 * g))
+    jac[:, :nt] = jt.reshape(-1, nt)
+    for w in range(g):
+        jac[w * m:(w + 1) * m, nt + 6 * w:nt + 6 * (w + 1)] = jx[w]
+    e = np.zeros((g, m))
+    for k in range(1, m):  # errors correlated along each window
+        e[:, k] = 0.95 * e[:, k - 1] + rng.normal(size=g)
+    y = jac @ rng.normal(size=jac.shape[1]) + e.reshape(-1)
+    x, *_ = np.linalg.lstsq(jac, y, rcond=None)
+    r = (y - jac @ x).reshape(g, m)
+    h_inv = np.linalg.inv(jac.T @ jac)
+    scores = np.stack([jac[w * m:(w + 1) * m].T @ r[w] for w in range(g)])
+    full = h_inv @ (scores.T @ scores * g / (g - 1)) @ h_inv
+    got = idn.window_robust_deviations(jt, jx, r)
+    np.testing.assert_allclose(got, np.sqrt(np.diag(full)[:nt]), rtol=1e-6)
+    white = idn.standard_deviations(jac, float((r * r).sum()) / (g * m - jac.shape[1]))[:nt]
+    assert np.all(got > 2 * white), got / white
+    # a column the windows never move is infinitely uncertain
+    jt[..., 2] = 0.0
+    assert np.isinf(idn.window_robust_deviations(jt, jx, r)[2])

@@ -157,6 +157,6 @@ def report(content: dict) -> str:
         lines.append(f"| {name} | {e['value']:.4f} | {e['interval'][0]:.4f} to {e['interval'][1]:.4f} | "
                      f"{'yes' if e['identifiable'] else '**no**'} |")
     lines += ["", *[line.strip() for line in findings(content)[len(content["estimates"]):]], "",
-              "Intervals treat the residuals as white: quantisation and model error are correlated over a window, "
-              "so they are optimistic (docs/identify.md).", ""]
+              "Each interval is the wider of the white-noise and the window-robust (sandwich) one; neither sees a "
+              "bias every window shares, such as an unmodelled centre of mass or inertia (docs/identify.md).", ""]
     return "\n".join(lines)

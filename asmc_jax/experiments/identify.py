@@ -34,8 +34,10 @@ is refined to the control sample by a scan of the samples of the windows on eith
 boundary that does not beat "healthy throughout" by a BIC-like margin means no fault in the log. The balance
 with the onset found (masses free with ``masses``: the healthy samples pin them) starts the window fit.
 
-Uncertainty. cov(theta) = s^2 (J^T J)^-1 (the theta block, nuisances included in J), with s^2 = SSR / (n - p),
-the residuals treated as white; the interval is the estimate +- z sd (z of ``confidence``). A value whose
+Uncertainty. Two covariances of theta: s^2 (J^T J)^-1 (the theta block, nuisances included in J, s^2 = SSR /
+(n - p)), which treats the residuals as white, and the cluster-robust (sandwich) one with the windows as clusters
+(``window_robust_deviations``), which holds where they are not. Each standard deviation is the larger of the
+two; the interval is the estimate +- t sd (Student's t of ``confidence`` on the kept windows less one). A value whose
 half-width exceeds ``max_half_width`` (or whose column of J vanishes: a drive the log never exercised) is
 reported as not identifiable. The onset's interval is the set of candidate samples whose cost lies within
 z^2 s^2 of the best in the torque balance (a profile interval).
@@ -58,6 +60,7 @@ import jax
 import jax.numpy as jnp
 import mujoco
 import numpy as np
+from scipy import stats
 
 from asmc_jax.errors import InputError
 from asmc_jax.model import friction as fr
@@ -583,6 +586,27 @@ def standard_deviations(jac: np.ndarray, s2: float) -> np.ndarray:
     return sd
 
 
+def window_robust_deviations(jt: np.ndarray, jx: np.ndarray, r: np.ndarray) -> np.ndarray:
+    """(n_theta,) theta's standard deviations from the cluster-robust (sandwich) covariance with the windows as
+    clusters: H^-1 (G / (G - 1) sum_w g_w g_w^T) H^-1, with A_w the window's theta-Jacobian (3 L, n_theta) less its
+    projection on the window's own start (jx_w), H = sum_w A_w^T A_w and g_w = A_w^T r_w. Unlike s^2 (J^T J)^-1 it
+    holds where a window's residuals are correlated (they are: an encoder's rounding and a model error follow the
+    smooth response) and where the windows disagree, as an unmodelled plant makes them. ``jt`` (G, 3 L, n_theta),
+    ``jx`` (G, 3 L, 6), ``r`` (G, 3 L): the kept windows only. Columns of zeros get inf."""
+    g = len(r)
+    proj = np.stack([a - b @ np.linalg.lstsq(b, a, rcond=None)[0] for a, b in zip(jt, jx)])
+    norm = np.linalg.norm(proj.reshape(-1, proj.shape[-1]), axis=0)
+    live = norm > 0
+    proj = proj[..., live] / norm[live]
+    h = np.einsum("gki,gkj->ij", proj, proj)
+    h_inv = np.linalg.inv(h + 1e-14 * np.eye(len(h)))
+    score = np.einsum("gki,gk->gi", proj, r)
+    cov = h_inv @ (score.T @ score * g / max(g - 1, 1)) @ h_inv
+    sd = np.full(jt.shape[-1], np.inf)
+    sd[live] = np.sqrt(np.maximum(np.diag(cov), 0.0)) / norm[live]
+    return sd
+
+
 def identify(mj_model: mujoco.MjModel, log: Log, spec: IdentifySpec = IdentifySpec(), sim: SimConfig = SimConfig(),
              log_fn=lambda msg: None) -> dict:
     """Fit theta and the onset to the log (module doc). Returns a dict with the estimates, their intervals and
@@ -628,14 +652,20 @@ def identify(mj_model: mujoco.MjModel, log: Log, spec: IdentifySpec = IdentifySp
         theta, x0, cost, jac, r, keep, more = _lm_shared(win, theta, x0, onset, np.arange(nw), spec.iterations,
                                                          log_fn=log_fn, keep=keep & ~stalled)
         iters += more
-    kept_rows = np.repeat(keep, r.shape[1])
+    m = r.shape[1]
+    kept = np.flatnonzero(keep)
+    jt = jac.reshape(nw, m, -1)[kept, :, :nt]
+    jx = np.stack([jac[w * m:(w + 1) * m, nt + 6 * w:nt + 6 * (w + 1)] for w in kept])
+    kept_rows = np.repeat(keep, m)
     jac = jac[kept_rows][:, np.concatenate([np.ones(nt, bool), np.repeat(keep, 6)])]
     n, p = int(kept_rows.sum()), jac.shape[1]
     s2 = cost / max(n - p, 1)
-    sd = standard_deviations(jac, s2)[:nt]
+    # the wider of the white-noise and the window-robust deviations, with Student's t on the windows' count
+    sd = np.maximum(standard_deviations(jac, s2)[:nt], window_robust_deviations(jt, jx, r[kept]))
+    quantile = float(stats.t.ppf(0.5 + spec.confidence / 2, max(len(kept) - 1, 1)))
     estimates = {}
     for i, name in enumerate(THETA[:nt]):
-        half = spec.z * sd[i]
+        half = quantile * sd[i]
         ok = bool(half <= spec.max_half_width)
         estimates[name] = {"value": float(theta[i]), "sd": float(sd[i]),
                            "interval": [float(theta[i] - half), float(theta[i] + half)], "identifiable": ok}
