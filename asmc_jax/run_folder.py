@@ -338,7 +338,8 @@ def stop_on_signals(exit_after: float | None = None, last_words=lambda signum: N
     temporary files of killed writes removed by ``Run.clean``), so the folder is left as a kill leaves it:
     its last complete files, resumable.
 
-    Nested, the outermost is in charge; outside the main thread nothing is installed."""
+    A signal ignored on entry (SIG_IGN: under nohup, or in a script's background job) stays ignored. Nested,
+    the outermost is in charge; outside the main thread nothing is installed."""
     if threading.current_thread() is not threading.main_thread() or _active:
         yield
         return
@@ -369,7 +370,8 @@ def stop_on_signals(exit_after: float | None = None, last_words=lambda signum: N
             return
         previous_hook(info)
 
-    old = {s: signal.signal(s, handler) for s in STOP_SIGNALS}
+    # a signal the process was started ignoring (nohup, a background job of a script) stays ignored
+    old = {s: signal.signal(s, handler) for s in STOP_SIGNALS if signal.getsignal(s) is not signal.SIG_IGN}
     sys.unraisablehook = unraisable
     wake_w = old_fd = None
     if exit_after is not None:

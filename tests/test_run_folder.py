@@ -161,17 +161,36 @@ def test_an_interrupt_that_python_swallows_is_raised_again():
             ran.append(phase)
             signal.raise_signal(signal.SIGINT)  # the handler runs here, inside the callback
 
-    with pytest.raises(KeyboardInterrupt) as caught:
+    previous = signal.signal(signal.SIGINT, signal.default_int_handler)  # as Python starts, whoever started us
+    try:
+        with pytest.raises(KeyboardInterrupt) as caught:
+            with rf.stop_on_signals():
+                gc.callbacks.append(callback)
+                try:
+                    gc.collect()
+                    for _ in range(10_000):  # lines where it can be raised again
+                        pass
+                finally:
+                    gc.callbacks.remove(callback)
+        assert ran and rf.exit_code(caught.value) == 130
+        assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
+    finally:
+        signal.signal(signal.SIGINT, previous)
+
+
+def test_an_ignored_interrupt_stays_ignored():
+    """A process started with SIGINT ignored (nohup, a script's background job) keeps ignoring it inside
+    stop_on_signals, and the block runs to its end."""
+    previous = signal.signal(signal.SIGINT, signal.SIG_IGN)
+    try:
         with rf.stop_on_signals():
-            gc.callbacks.append(callback)
-            try:
-                gc.collect()
-                for _ in range(10_000):  # lines where it can be raised again
-                    pass
-            finally:
-                gc.callbacks.remove(callback)
-    assert ran and rf.exit_code(caught.value) == 130
-    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
+            signal.raise_signal(signal.SIGINT)
+            for _ in range(10_000):  # lines where an interrupt would be raised
+                pass
+            ended = True
+        assert ended and signal.getsignal(signal.SIGINT) is signal.SIG_IGN
+    finally:
+        signal.signal(signal.SIGINT, previous)
 
 
 @pytest.mark.parametrize("second", [False, True])
@@ -181,8 +200,9 @@ def test_a_process_that_keeps_running_after_a_signal_is_ended(tmp_path, second):
     its last words; a second signal ends it at once."""
     script = tmp_path / "stubborn.py"
     script.write_text(
-        "import time\n"
+        "import signal, time\n"
         "from asmc_jax.run_folder import stop_on_signals\n"
+        "signal.signal(signal.SIGINT, signal.default_int_handler)\n"  # as from a terminal, whoever started us
         "with stop_on_signals(%s, lambda s: print('last words', s, flush=True)):\n"
         "    ready = False\n"
         "    while True:\n"
