@@ -450,7 +450,10 @@ def test_a_signal_while_compiling_stops_the_command_at_once(tmp_path, sig, code)
     scen = tmp_path / "s1.json"
     scen.write_text(json.dumps([{"name": "one", "lambda": [1, 0.5, 1]}]))
     out = tmp_path / "v"
-    proc = subprocess.Popen([sys.executable, "-m", "asmc_jax.cli", "--no-compile-cache", "validate", "--engine", "mjx",
+    # the command with Python's default SIGINT handler, as from a terminal (a background job starts ignoring it)
+    asmc = "import signal, sys; signal.signal(signal.SIGINT, signal.default_int_handler); " \
+           "from asmc_jax import cli; sys.exit(cli.main())"
+    proc = subprocess.Popen([sys.executable, "-c", asmc, "--no-compile-cache", "validate", "--engine", "mjx",
                              "--horizon", "0.1", "--scenarios", str(scen), "--out", str(out)],
                             stderr=subprocess.PIPE, text=True, env={**os.environ, "PYTHONFAULTHANDLER": "1"})
     try:
