@@ -13,6 +13,22 @@ from asmc_jax import compile_cache  # noqa: E402
 compile_cache.set_cpu_flags()
 
 
+#: The slowest test files, slowest first (about 100 s down to 14 s each on 2 cores). xdist hands whole files to
+#: its two workers in collection order (--no-loadscope-reorder), so the long ones start first, the short ones
+#: fill in at the end and the workers finish together (in xdist's default order, by count of tests, one
+#: finished 70 s after the other). It changes the order only: a file left out runs after these.
+SLOWEST_FIRST = ("test_tuning.py", "test_minmax_tuning.py", "test_cli.py", "test_rollout.py", "test_worst_case.py",
+                 "test_compile_cache.py", "test_identify.py", "test_sweep.py", "test_tune_resume.py", "test_plots.py",
+                 "test_tuning_gradients.py", "test_mujoco_c.py", "test_install.py", "test_trust_region.py",
+                 "test_interface.py", "test_controller.py", "test_plants.py", "test_accuracy.py", "test_series.py",
+                 "test_scenarios.py", "test_examples.py")
+
+
+def pytest_collection_modifyitems(config, items):
+    rank = {name: i for i, name in enumerate(SLOWEST_FIRST)}
+    items.sort(key=lambda item: rank.get(item.path.name, len(rank)))  # stable: a file's tests stay together
+
+
 @pytest.fixture(scope="session", autouse=True)
 def compile_cache_of_the_session(tmp_path_factory):
     """One compilation cache for the whole test session, in its tmp folder, shared by the xdist workers,
