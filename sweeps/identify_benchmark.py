@@ -7,8 +7,8 @@ Plants are drawn as the sweep draws them (lambda_i in [0.3, 1], mass, centre-of-
 [0.8, 1.2], friction scale in [0, 2]); every other run has an abrupt fault at a time drawn in [0.5, 1.5] s, the
 rest a fault from the start; each log holds 2 s of data after the onset. Targets: |lambda_i error| <= 0.03 on
 every joint in >= 95% of runs, the onset within 20 ms, the friction scale within 10%, the 95% intervals covering
-the truth in >= 90% of cases, one run in under 30 s on 2 CPU cores. Writes benchmark.json (per run and the
-figures) atomically and prints the figures.
+the truth in >= 90% of cases, one run in under 30 s on 2 CPU cores. Writes benchmark.json (per run, and the
+figures over every run and over each half) atomically and prints the figures.
 """
 
 from __future__ import annotations
@@ -30,6 +30,22 @@ from asmc_jax.io import write_json_atomic
 from asmc_jax.model import robot
 from asmc_jax.scenario import scenarios as scn
 from asmc_jax.sim.step import SimConfig
+
+
+def scores(runs: list[dict]) -> dict:
+    """The targets' figures over ``runs`` (shares of runs; lambda errors over every joint of every run)."""
+    if not runs:
+        return {"runs": 0}
+    err = np.abs([r["lambda_error"] for r in runs])
+    return {
+        "runs": len(runs),
+        "all_lambda_within_0.03": float(np.mean(np.all(err <= 0.03, axis=1))),
+        "lambda_error_p50_p90_max": [float(np.percentile(err, 50)), float(np.percentile(err, 90)), float(err.max())],
+        "onset_within_20ms": float(np.mean([abs(r["onset_error_s"]) <= 0.02 for r in runs])),
+        "friction_within_10pct": float(np.mean([abs(r["friction_error_rel"]) <= 0.1 for r in runs])),
+        "interval_coverage": float(np.mean([c for r in runs for c in r["lambda_covered"] + [r["friction_covered"]]])),
+        "wall_s_median": float(np.median([r["wall_s"] for r in runs])),
+    }
 
 
 def main() -> int:
@@ -70,16 +86,11 @@ def main() -> int:
         r = runs[-1]
         print(f"{sc.name}: lambda error {np.round(r['lambda_error'], 3).tolist()}, onset error "
               f"{r['onset_error_s'] * 1e3:.0f} ms, friction {r['friction_error_rel'] * 100:+.0f}%, {wall:.0f} s", flush=True)
-    err = np.abs([r["lambda_error"] for r in runs])
-    figures = {
-        "runs": len(runs),
-        "all_lambda_within_0.03": float(np.mean(np.all(err <= 0.03, axis=1))),
-        "lambda_error_p50_p90_max": [float(np.percentile(err, 50)), float(np.percentile(err, 90)), float(err.max())],
-        "onset_within_20ms": float(np.mean([abs(r["onset_error_s"]) <= 0.02 for r in runs])),
-        "friction_within_10pct": float(np.mean([abs(r["friction_error_rel"]) <= 0.1 for r in runs])),
-        "interval_coverage": float(np.mean([c for r in runs for c in r["lambda_covered"] + [r["friction_covered"]]])),
-        "wall_s_median": float(np.median([r["wall_s"] for r in runs])),
-    }
+    figures = scores(runs)
+    # the two halves fail differently (docs/identify.md): abrupt faults through their onset, faults from the
+    # start through the plant errors the model does not fit
+    figures["abrupt"] = scores([r for r in runs if r["truth"].get("fault_time", 0.0) > 0])
+    figures["from_start"] = scores([r for r in runs if not r["truth"].get("fault_time", 0.0) > 0])
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     write_json_atomic(out / "benchmark.json", {"figures": figures, "runs": runs, "masses": args.masses})
