@@ -68,13 +68,15 @@ def open_loop_log(mj_model, scenario: Scenario, tau: np.ndarray, sim: SimConfig)
 
 def test_a_drive_never_commanded_is_not_identifiable(mj_model):
     """Joint 3 gets no command (only dragged by the others): its lambda has no effect on the log and is
-    reported as not identifiable; the other two are still recovered exactly."""
+    reported as not identifiable; the other two are still recovered exactly. The plant is known here: with it
+    uncertain and the fault there from the start, no lambda is pinned within +-0.1
+    (``test_an_uncertain_plant_widens_the_intervals_to_cover_it``)."""
     sim = SimConfig()
     t = np.arange(800) * sim.control_period
     tau = np.stack([0.6 * np.sin(2 * np.pi * t), 0.15 * np.sin(3 * np.pi * t + 0.5), np.zeros_like(t)], axis=1)
     log = open_loop_log(mj_model, Scenario("held", lam=(0.7, 0.9, 0.4), friction_scale=0.5), tau, sim)
     with jax.enable_x64(True):
-        got = idn.identify(mj_model, log, idn.IdentifySpec(onset=0.0))["estimates"]
+        got = idn.identify(mj_model, log, idn.IdentifySpec(onset=0.0, plant_tolerance=0.0))["estimates"]
     assert not got["lambda3"]["identifiable"]
     assert got["lambda1"]["identifiable"] and got["lambda2"]["identifiable"]
     np.testing.assert_allclose([got["lambda1"]["value"], got["lambda2"]["value"]], [0.7, 0.9], atol=1e-6)
@@ -113,7 +115,8 @@ NAMES = ("lambda1", "lambda2", "lambda3", "friction_scale")
 def test_the_interval_shrinks_with_more_data(mj_model):
     """The same drive under measurement noise (2e-5 rad, seeded), logged for 0.4 s and for 0.8 s: the estimates
     lie within three half-widths of the truth, and every interval of the longer log is narrower (twice the
-    windows; by sqrt(2) where each window is as informative as the first ones)."""
+    windows; by sqrt(2) where each window is as informative as the first ones). The plant is known: with it
+    uncertain, lambda's interval stops shrinking at the plant's own uncertainty."""
     sim = SimConfig()
     t = np.arange(800) * sim.control_period
     tau = np.stack([0.6 * np.sin(2 * np.pi * t), 0.3 * np.sin(3 * np.pi * t + 0.5), 0.05 * np.sin(5 * np.pi * t)],
@@ -125,7 +128,8 @@ def test_the_interval_shrinks_with_more_data(mj_model):
     width = {}
     with jax.enable_x64(True):
         for n in (400, 800):  # 4 and 8 windows: one compiled program (padded to idn.BATCH)
-            got = idn.identify(mj_model, noisy.cut(end=float(t[n - 1])), idn.IdentifySpec(onset=0.0))["estimates"]
+            got = idn.identify(mj_model, noisy.cut(end=float(t[n - 1])),
+                               idn.IdentifySpec(onset=0.0, plant_tolerance=0.0))["estimates"]
             assert got["lambda1"]["identifiable"] and got["friction_scale"]["identifiable"]
             for name, value in zip(NAMES, (*truth.lam, truth.friction_scale)):
                 lo, hi = got[name]["interval"]
@@ -133,6 +137,30 @@ def test_the_interval_shrinks_with_more_data(mj_model):
             width[n] = np.array([got[k]["interval"][1] - got[k]["interval"][0] for k in NAMES])
     ratio = width[800] / width[400]
     assert np.all(ratio < 1.0), ratio
+
+
+def test_an_uncertain_plant_widens_the_intervals_to_cover_it(mj_model):
+    """A plant 10% heavier than the nominal model in every link's mass and inertia, the fault there from the start,
+    noisy angles (2e-5 rad, seeded): taking the nominal plant as exact, lambda comes out biased (the torque
+    balance scaled) with an interval that misses the truth on some joint; with the plant's tolerance declared
+    (+-20%), every lambda's interval covers the truth and stays finite."""
+    sim = SimConfig()
+    t = np.arange(800) * sim.control_period
+    tau = np.stack([0.6 * np.sin(2 * np.pi * t), 0.3 * np.sin(3 * np.pi * t + 0.5), 0.05 * np.sin(5 * np.pi * t)],
+                   axis=1)
+    truth = Scenario("heavy", lam=(0.7, 0.9, 0.6), friction_scale=1.2, mass_scale=(1.1,) * 3, inertia_scale=(1.1,) * 3)
+    exact = open_loop_log(mj_model, truth, tau, sim)
+    log = idn.check_log(exact.t, exact.q + np.random.default_rng(1).normal(0.0, 2e-5, exact.q.shape), tau,
+                        exact.profile, "heavy")
+    covered = {}
+    with jax.enable_x64(True):
+        for tolerance in (0.0, 0.2):
+            got = idn.identify(mj_model, log, idn.IdentifySpec(onset=0.0, plant_tolerance=tolerance))["estimates"]
+            lo, hi = np.array([got[f"lambda{j}"]["interval"] for j in (1, 2, 3)]).T
+            covered[tolerance] = (lo <= np.array(truth.lam)) & (np.array(truth.lam) <= hi)
+            assert np.all(hi - lo < 0.6), (tolerance, lo, hi)
+    assert not covered[0.0].all(), covered
+    assert covered[0.2].all(), covered
 
 
 def test_window_robust_deviations_are_the_full_problems_sandwich():

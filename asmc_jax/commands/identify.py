@@ -21,9 +21,10 @@ COMMAND = "identify"
 HELP = "the torque each drive has lost (lambda), the fault's onset and the friction, fitted to a logged run"
 DESCRIPTION = """\
 Fits the fault lambda_i of each drive, the time the fault began, the friction
-scale and (with --masses) the links' mass scales so that the simulated plant,
-driven by the logged torque commands through the declared interface profile,
-reproduces the logged joint angles. Reads only what a real controller logs:
+scale and the links' mass, centre-of-mass and inertia scales (within the
+nominal model's declared tolerance, --plant-tolerance) so that the simulated
+plant, driven by the logged torque commands through the declared interface
+profile, reproduces the logged joint angles. Reads only what a real controller logs:
 the sample times, the measured joint angles and the commanded torques.
 
 LOG is a run saved by 'asmc validate --save-series' or 'asmc reproduce' (its
@@ -39,7 +40,7 @@ the fit), report.md and identify.png (measured against re-simulated angles).
 A log to try it on: asmc validate --scenarios my_fault.json --engine mujoco
 --profile realistic --save-series --out runs/log. See docs/identify.md for the
 method and what it cannot see."""
-EXAMPLE = "asmc identify runs/log/my_fault_mujoco.npz --masses --out runs/identify"
+EXAMPLE = "asmc identify runs/log/my_fault_mujoco.npz --out runs/identify"
 
 
 def add_arguments(parser) -> None:
@@ -55,7 +56,9 @@ def add_arguments(parser) -> None:
     parser.add_argument("--end", type=float, default=None, metavar="S", help="use the log up to this time, s")
     parser.add_argument("--window", type=float, default=d.window, metavar="S",
                         help="window length, s: each window restarts the simulation from its own fitted state")
-    parser.add_argument("--masses", action="store_true", help="fit the three links' mass scales too")
+    parser.add_argument("--plant-tolerance", type=float, default=d.plant_tolerance, metavar="F",
+                        help="how far each link's mass, centre-of-mass and inertia scale may be from the nominal "
+                             "model, relative (a prior of uniform 1 +- F); 0 takes the nominal plant as exact")
     parser.add_argument("--onset", default="search", metavar="search|S",
                         help="the fault's onset: searched, or a time in s from the start of the (cut) log")
     parser.add_argument("--iterations", type=int, default=d.iterations, metavar="N",
@@ -86,7 +89,8 @@ def main(args) -> int:
             onset = float(onset)
         except ValueError:
             raise InputError(f"identify --onset: must be 'search' or a time in s, got {args.onset!r}") from None
-    spec = idn.IdentifySpec(window=args.window, masses=args.masses, onset=onset, iterations=args.iterations)
+    spec = idn.IdentifySpec(window=args.window, plant_tolerance=args.plant_tolerance, onset=onset,
+                            iterations=args.iterations)
     sim = a.sim_from_args(args)
     log = idn.read_log(args.log, declared_profile(args, Path(args.log).stem))
     if args.start is not None or args.end is not None:
@@ -104,7 +108,7 @@ def main(args) -> int:
     out.mkdir(parents=True, exist_ok=True)
     scenarios.save_scenarios([found], out / "identified.json")
     content = {"command": a.command_line(), "log": str(args.log), "profile": log.profile.to_json(),
-               "spec": {"window": spec.window, "masses": spec.masses, "onset": spec.onset,
+               "spec": {"window": spec.window, "plant_tolerance": spec.plant_tolerance, "onset": spec.onset,
                         "iterations": spec.iterations, "confidence": spec.confidence},
                "sim": {k: v for k, v in sim.to_json().items() if k != "horizon"}, "precision": args.precision,
                **result, "identified": found.to_json()}
@@ -140,10 +144,16 @@ def findings(content: dict) -> list[str]:
                      f"{content['residual_rms_rad'] / content['encoder_rms_rad']:.0f}x the encoder's rounding: the "
                      "values and intervals are not to be trusted (a joint sticking at the breakaway friction makes "
                      "the fit rough; docs/identify.md)")
-    weak = [n for n, e in content["estimates"].items() if not e["identifiable"]]
+    weak = [n for n, e in content["estimates"].items() if not e["identifiable"] and n not in idn.PLANT]
     if weak:
         lines.append(f"  warning: {', '.join(weak)} not identifiable from this log (interval wider than "
                      "+-0.1, or the log never exercised it); identified.json holds the fit's value")
+    plant = [n for n in idn.PLANT if n in content["estimates"]]
+    if plant:
+        pinned = [n for n in plant if content["estimates"][n]["identifiable"]]
+        lines.append(f"  plant: the log pins {', '.join(pinned) if pinned else 'none of its scales'} within +-0.1; "
+                     f"the rest stay within the declared tolerance (+-{content['plant_tolerance']:g}), which "
+                     "their intervals and lambda's carry")
     return lines
 
 
@@ -157,6 +167,7 @@ def report(content: dict) -> str:
         lines.append(f"| {name} | {e['value']:.4f} | {e['interval'][0]:.4f} to {e['interval'][1]:.4f} | "
                      f"{'yes' if e['identifiable'] else '**no**'} |")
     lines += ["", *[line.strip() for line in findings(content)[len(content["estimates"]):]], "",
-              "Each interval is the wider of the white-noise and the window-robust (sandwich) one; neither sees a "
-              "bias every window shares, such as an unmodelled centre of mass or inertia (docs/identify.md).", ""]
+              "Each interval is the wider of the white-noise and the window-robust (sandwich) one, with the plant's "
+              "declared tolerance as a prior on its scales; neither sees a bias every window shares, such as a plant "
+              "further from the nominal model than declared (docs/identify.md).", ""]
     return "\n".join(lines)

@@ -11,9 +11,13 @@ of eq. (2), the Table 2 friction, the engine's physics step), driven by the logg
 declared delay and limit (both plant-independent, so computed once from the log, as is the lag's state at
 each sample). Its unknowns are
 
-  theta = (lambda_1..3, the friction scale[, the mass scales of the three links]) and the fault's onset t_f
+  theta = (lambda_1..3, the friction scale[, each link's mass, centre-of-mass and inertia scale]) and the
+          fault's onset t_f
 
-(lambda applies from t_f on, 1 before; the centre-of-mass and inertia scales stay nominal).
+(lambda applies from t_f on, 1 before). The plant's nine scales (``PLANT``) are fitted under a Gaussian prior
+around the nominal model, of the standard deviation of a uniform within 1 +- ``plant_tolerance``: scaling
+lambda, the friction and every mass and inertia together leaves the response unchanged, so without a healthy
+stretch of log (lambda = 1) only the prior settles that common scale, and the intervals then carry it.
 
 Windows. The log is cut into windows of ``window`` s; each restarts the simulation from its own initial
 angles and speeds x0_w (6 nuisance values, started from the measured angles and a local fit of their rate
@@ -21,7 +25,8 @@ and fitted with theta), so an error in theta does not integrate over the whole r
 
   sum_w sum_k |q_sim,w(t_k; theta, x0_w) - q_meas(t_k)|^2
 
-by Levenberg-Marquardt; the Jacobian is forward mode, one tangent per unknown of a window (theta's and its
+(plus the prior's sum_i P_i (theta_i - 1)^2, P_i = s^2 / sd^2, s^2 the residual variance) by
+Levenberg-Marquardt; the Jacobian is forward mode, one tangent per unknown of a window (theta's and its
 own six), vmapped over windows; the normal equations are solved on the host in float64.
 
 Onset and starting point. A step at a control sample is not a smooth parameter, and Levenberg-Marquardt needs
@@ -32,24 +37,24 @@ friction, tau_app the drive's torque (``balance_inputs``, ``torque_balance``). E
 as the onset, healthy drives before it (lambda = 1) and one fitted lambda after; the best (``onset_window``)
 is refined to the control sample by a scan of the samples of the windows on either side (``onset_scan``); a
 boundary that does not beat "healthy throughout" by a BIC-like margin means no fault in the log. The balance
-with the onset found (masses free with ``masses``: the healthy samples pin them) starts the window fit.
+with the onset found, the plant nominal, starts the window fit (``torque_balance`` says why the balance does
+not fit the plant).
 
-Uncertainty. Two covariances of theta: s^2 (J^T J)^-1 (the theta block, nuisances included in J, s^2 = SSR /
-(n - p)), which treats the residuals as white, and the cluster-robust (sandwich) one with the windows as clusters
-(``window_robust_deviations``), which holds where they are not. Each standard deviation is the larger of the
+Uncertainty. Two covariances of theta: s^2 (J^T J + P)^-1 (the theta block, nuisances included in J, s^2 =
+SSR / (n - p), P the prior's precision), which treats the residuals as white, and the cluster-robust (sandwich)
+one with the windows as clusters (``window_robust_deviations``), which holds where they are not. Each standard deviation is the larger of the
 two; the interval is the estimate +- t sd (Student's t of ``confidence`` on the kept windows less one). A value whose
 half-width exceeds ``max_half_width`` (or whose column of J vanishes: a drive the log never exercised) is
 reported as not identifiable. The onset's interval is the set of candidate samples whose cost lies within
 z^2 s^2 of the best in the torque balance (a profile interval).
 
-What the method cannot see is documented in docs/identify.md: with the fault present from the start and the
-masses free, lambda and the links' inertia trade against each other (the same torque balance scaled), so
-they are told apart only by the friction and the links' own inertia.
+What the method cannot see is documented in docs/identify.md: with the fault present from the start, lambda
+is known only as well as the plant's common scale, that is to the declared tolerance; a plant further from
+the nominal model than declared biases lambda with intervals too narrow to show it.
 """
 
 from __future__ import annotations
 
-import copy
 import csv
 import dataclasses
 import math
@@ -83,8 +88,11 @@ class LogError(InputError):
 
 #: The columns of a CSV log, in order (units: s, rad, N m).
 CSV_COLUMNS = ("t", "q1", "q2", "q3", "tau1", "tau2", "tau3")
-#: The unknowns of theta, in order; ``mass`` only with ``IdentifySpec.masses``.
-THETA = ("lambda1", "lambda2", "lambda3", "friction_scale", "mass_scale1", "mass_scale2", "mass_scale3")
+#: The plant's scales, in theta's order after the fault and the friction: each link's mass, centre of mass and
+#: inertia (the scenario format's ``mass_scale``, ``com_scale``, ``inertia_scale``).
+PLANT = tuple(f"{kind}_scale{i}" for kind in ("mass", "com", "inertia") for i in (1, 2, 3))
+#: The unknowns of theta, in order; the plant's scales only where ``IdentifySpec.plant_tolerance`` > 0.
+THETA = ("lambda1", "lambda2", "lambda3", "friction_scale", *PLANT)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -198,12 +206,14 @@ def _read_csv(path: Path, where: str):
 
 @dataclasses.dataclass(frozen=True)
 class IdentifySpec:
-    """The fit (module doc). ``window``: window length, s; ``masses``: fit the three links' mass scales too;
-    ``onset``: "search", or a fixed onset time (s) from the log's start; ``iterations``: most LM steps per fit;
+    """The fit (module doc). ``window``: window length, s; ``plant_tolerance``: how far the plant may be from the
+    nominal model, relative: each link's mass, centre-of-mass and inertia scale is taken as uniform within
+    1 +- ``plant_tolerance`` (a Gaussian prior of that standard deviation, tolerance / sqrt(3), is fitted with
+    them), 0 for the nominal plant itself (the scales not fitted); ``onset``: "search", or a fixed onset time (s) from the log's start; ``iterations``: most LM steps per fit;
     ``confidence``: of the intervals; ``max_half_width``: above it a value is not identifiable."""
 
     window: float = 0.1
-    masses: bool = False
+    plant_tolerance: float = 0.2
     onset: str | float = "search"
     iterations: int = 30
     confidence: float = 0.95
@@ -219,6 +229,9 @@ class IdentifySpec:
             raise InputError(f"identify.iterations: must be an integer >= 1, got {self.iterations!r}")
         if not (isinstance(self.confidence, float) and 0.5 <= self.confidence < 1):
             raise InputError(f"identify.confidence: must lie in [0.5, 1), got {self.confidence!r}")
+        t = self.plant_tolerance
+        if isinstance(t, bool) or not (isinstance(t, (int, float)) and math.isfinite(t) and 0 <= t < 1):
+            raise InputError(f"identify.plant_tolerance: must lie in [0, 1) (relative), got {t!r}")
         for name in ("max_half_width",):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
@@ -226,7 +239,12 @@ class IdentifySpec:
 
     @property
     def n_theta(self) -> int:
-        return 7 if self.masses else 4
+        return 4 + len(PLANT) if self.plant_tolerance > 0 else 4
+
+    @property
+    def plant_sd(self) -> float:
+        """The prior's standard deviation of each plant scale: that of a uniform within 1 +- the tolerance."""
+        return self.plant_tolerance / math.sqrt(3)
 
     @property
     def z(self) -> float:
@@ -268,6 +286,10 @@ def initial_rate(log: Log, starts: np.ndarray, span: int) -> np.ndarray:
 #: A fit whose residual RMS exceeds this many times the encoder's rounding RMS has stalled short of the
 #: log's own noise: its values and intervals are not to be trusted (docs/identify.md).
 STALLED = 3.0
+#: The least residual variance the plant's prior is weighted with, rad^2 (1 microrad RMS, below a count of any
+#: encoder in the profiles): an exact log's own (round-off) would leave the scales the log barely sees with
+#: almost no prior, and Levenberg-Marquardt crawling along them.
+S2_FLOOR = 1e-12
 #: Windows per compiled batch: a log's windows are padded to a multiple of it.
 BATCH = 8
 
@@ -299,16 +321,16 @@ class Windows:
         base = jax.tree_util.tree_map(lambda x: x[0], base)
         with quiet_import():
             data0 = mjx.make_data(model, impl="jax")
-        sim_w, masses = self.sim, spec.masses
+        sim_w, plant_free = self.sim, spec.plant_tolerance > 0
 
         def simulate(theta, x0, cmd_w, t_w, tau_m0, onset):
             """q_sim (L, 3) of one window: its initial angles, then each period's end under the held command."""
             dtype = x0.dtype
             base_t = plants.cast_floats(base, dtype)
             ones = jnp.ones(3, dtype)
-            mass_scale = theta[4:7] if masses else ones
+            scales = (theta[4:7], theta[7:10], theta[10:13]) if plant_free else (ones, ones, ones)
             mass, ipos, inertia = plants.inertial(base_t.body_mass, base_t.body_ipos, base_t.body_inertia, ids,
-                                                  mass_scale, ones, ones)
+                                                  *scales)
             plant = dataclasses.replace(base_t, body_mass=mass, body_ipos=ipos, body_inertia=inertia,
                                         lam=theta[:3], fault_time=onset,
                                         friction=plants.scaled_friction(base_t.friction, theta[3]))
@@ -356,7 +378,7 @@ class Windows:
         return tuple(np.array(a[:n], np.float64) for a in out)
 
     def theta0(self) -> np.ndarray:
-        return np.array([1.0, 1.0, 1.0, 1.0] + ([1.0] * 3 if self.spec.masses else []))
+        return np.ones(self.n_theta)
 
 
 #: A window whose theta-Jacobian is this many times the windows' median is left out of the fit: a joint
@@ -371,16 +393,26 @@ OUTLIER_JACOBIAN = 1e3
 OUTLIER_RESIDUAL = 10.0
 
 
-def _lm_shared(win: Windows, theta, x0, onset, rows, iterations, log_fn=lambda msg: None, keep=None):
+#: A step that moves every value of theta by less than this fraction of its standard deviation ends the fit:
+#: in a valley the log barely determines (the plant's scales trading against each other under their prior),
+#: Levenberg-Marquardt crawls on for tens of steps, each moving the estimates far less than their uncertainty.
+STEP_TOLERANCE = 0.05
+
+
+def _lm_shared(win: Windows, theta, x0, onset, rows, iterations, log_fn=lambda msg: None, keep=None, prior=None):
     """Levenberg-Marquardt on theta (shared by the windows ``rows``) and each window's x0, over the windows whose
     Jacobian is not an outlier (``OUTLIER_JACOBIAN``, judged at the start) or, where ``keep`` is given, over
-    the windows it marks.
+    the windows it marks. ``prior`` (n_theta,): the precision of a Gaussian prior around 1 on each value, in the
+    residuals' units (rad^2 per unit^2; 0 where there is none): the cost is the squared residuals plus
+    sum_i prior_i (theta_i - 1)^2.
 
-    Returns (theta, x0, cost, J (dense: theta's columns, then 6 per window), residuals (windows, 3 L), the kept
-    windows (bool), LM steps taken)."""
+    Returns (theta, x0, cost (the residuals' alone), J (dense: theta's columns, then 6 per window), residuals
+    (windows, 3 L), the kept windows (bool), LM steps taken)."""
     rows = np.asarray(rows)
     nw, nt = len(rows), len(theta)
     onsets = np.full(nw, onset)
+    prior = np.zeros(nt) if prior is None else np.asarray(prior, np.float64)
+    penalty = lambda th: float(prior @ (th - 1.0) ** 2)  # noqa: E731
 
     def evaluate(th, x):
         nonlocal keep
@@ -397,40 +429,46 @@ def _lm_shared(win: Windows, theta, x0, onset, rows, iterations, log_fn=lambda m
         return r, jac
 
     r, jac = evaluate(theta, x0)
-    cost, mu, taken = float((r * r).sum()), 1e-3, 0
+    cost, mu, taken = float((r * r).sum()) + penalty(theta), 1e-3, 0
     for taken in range(1, iterations + 1):
         rv = r.reshape(-1)
         g, h = jac.T @ rv, jac.T @ jac
+        g[:nt] += prior * (theta - 1.0)
+        h[np.arange(nt), np.arange(nt)] += prior
         diag = np.maximum(np.diag(h), 1e-12 * max(np.diag(h).max(), 1e-300))
         improved = False
+        # theta's standard deviations at this point (s^2 H^-1), the scale a step is judged on
+        dof = max(int(keep.sum()) * r.shape[1] - nt - 6 * int(keep.sum()), 1)
+        sd_now = np.sqrt(np.maximum(np.diag(np.linalg.pinv(h))[:nt], 0.0) * float(rv @ rv) / dof)
         for _ in range(12):
             delta = -np.linalg.solve(h + mu * np.diag(diag), g)
             th, x = theta + delta[:nt], x0 + delta[nt:].reshape(nw, 6)
             r_new, jac_new = evaluate(th, x)
-            c_new = float((r_new * r_new).sum())
+            c_new = float((r_new * r_new).sum()) + penalty(th)
             if np.isfinite(c_new) and c_new < cost:
                 rel = (cost - c_new) / max(cost, 1e-300)
                 moved = float(np.max(np.abs(delta[:nt])))
+                small = bool(np.all(np.abs(delta[:nt]) <= STEP_TOLERANCE * sd_now))
                 theta, x0, r, jac = th, x, r_new, jac_new
                 cost, mu, improved = c_new, max(mu / 10, 1e-12), True
-                log_fn(f"identify: step {taken}: residual RMS {math.sqrt(cost / max(r[keep].size, 1)):.3g} rad, "
-                       "theta " + " ".join(f"{v:.4f}" for v in theta))
+                log_fn(f"identify: step {taken}: residual RMS {math.sqrt((r * r).sum() / max(r[keep].size, 1)):.3g} "
+                       "rad, theta " + " ".join(f"{v:.4f}" for v in theta))
                 break
             mu *= 10
-        if not improved or rel < 1e-6 or moved < 1e-7:
+        if not improved or rel < 1e-6 or moved < 1e-7 or small:
             break
-    return theta, x0, cost, jac, r, keep, taken
+    return theta, x0, float((r * r).sum()), jac, r, keep, taken
 
 
 def onset_window(inputs: dict, nw: int, length: int) -> tuple[int | None, list[float], dict | None]:
-    """The window in which the fault began, from the torque balance (``torque_balance``, masses nominal): for every
+    """The window in which the fault began, from the torque balance (``torque_balance``, the plant nominal): for every
     window boundary c (0: the fault from the log's start), the healthy drives (lambda = 1) before it and one
     fitted lambda from it on; the boundary of least squared error wins, None where it does not beat "healthy
     throughout" by 3 ln(n) residual variances (a BIC-like margin for the three extra values). Returns (c, the
     squared error of every boundary, the last one healthy throughout, and the balance fitted at c)."""
     window = np.repeat(np.arange(nw), length)
-    fits = [torque_balance(inputs, np.where(window >= c, 0, -1), masses=False) for c in range(nw)]
-    healthy = torque_balance(inputs, np.full(nw * length, -1), masses=False)
+    fits = [torque_balance(inputs, np.where(window >= c, 0, -1)) for c in range(nw)]
+    healthy = torque_balance(inputs, np.full(nw * length, -1))
     sse = [f["sse"] for f in fits] + [healthy["sse"]]
     best = int(np.argmin(sse[:-1]))
     margin = 3 * math.log(max(fits[best]["rows"], 2)) * fits[best]["s2"]
@@ -488,9 +526,7 @@ def rates(log: Log, half: int = SMOOTHING) -> tuple[np.ndarray, np.ndarray]:
 
 def balance_inputs(mj_model: mujoco.MjModel, log: Log, win: "Windows") -> dict:
     """What the torque balance (``torque_balance``) reads at the windows' samples: tau_0, the nominal plant's
-    inverse dynamics at the measured (q, qd, qdd) (``rates``); B (3, n, 3), what doubling each link's mass adds to
-    it (inverse dynamics are linear in a link's mass at a fixed centre of mass and inertia, so a mass scale s_i
-    adds (s_i - 1) B_i exactly); tau_f1, the Table 2 friction at qd (scale 1); tau_app, the drive's torque (the
+    inverse dynamics at the measured (q, qd, qdd) (``rates``); tau_f1, the Table 2 friction at qd (scale 1); tau_app, the drive's torque (the
     mean of the two periods around a sample), with the kernel that filters it (``matched_kernel``); ``edge``,
     the samples within a smoothing wider than three points of the log's ends (their rates come from a shifted
     fit)."""
@@ -501,39 +537,35 @@ def balance_inputs(mj_model: mujoco.MjModel, log: Log, win: "Windows") -> dict:
     qd, qdd = rates(log, half)
     q, qd, qdd = log.q[rows], qd[rows], qdd[rows]
     tau0 = inverse_dynamics(mj_model, q, qd, qdd)
-    basis = []
-    for body in body_ids(mj_model):
-        heavy = copy.deepcopy(mj_model)
-        heavy.body_mass[body] *= 2.0
-        basis.append(inverse_dynamics(heavy, q, qd, qdd) - tau0)
     _, _, mean = drive_inputs(log, win.sim)
     tau_app = 0.5 * (mean + np.concatenate([mean[:1], mean[:-1]]))  # the periods on either side of a sample
-    return {"tau0": tau0, "basis": np.stack(basis), "tau_f1": fr.friction_torque(fr.TABLE2, qd, xp=np), "qd": qd,
+    return {"tau0": tau0, "tau_f1": fr.friction_torque(fr.TABLE2, qd, xp=np), "qd": qd,
             "slow": SLOW, "kernel": matched_kernel(half),
             "edge": ((rows < half) | (rows >= len(log.t) - half)) & (half > 1),
             "tau_app": tau_app[rows], "times": log.t[rows]}
 
 
-def torque_balance(inputs: dict, groups: np.ndarray, masses: bool) -> dict:
-    """Linear least squares of the torque balance W[lambda_g tau_app](k) = tau_0 + sum_i (s_i - 1) B_i + s tau_f1 at
-    every sample k (per joint; W the matched filter, ``matched_kernel``), in each group's lambda (3 each;
-    ``groups`` (n,) the group of a sample, -1 where the drives are healthy, lambda = 1), the friction scale s
-    and, with ``masses``, the mass scales s_i. Returns {"lam": (G, 3), "var": (G, 3) their variances,
-    "friction_scale", "mass_scale": (3,), "s2": residual variance}."""
+def torque_balance(inputs: dict, groups: np.ndarray) -> dict:
+    """Linear least squares of the torque balance W[lambda_g tau_app](k) = tau_0 + s tau_f1 at every sample k (per
+    joint; W the matched filter, ``matched_kernel``), in each group's lambda (3 each; ``groups`` (n,) the group of
+    a sample, -1 where the drives are healthy, lambda = 1) and the friction scale s, the plant nominal. Returns
+    {"lam": (G, 3), "var": (G, 3) their variances, "friction_scale", "s2": residual variance}.
+
+    The plant's scales are left to the window fit: tau_0's responses to them come from the differenced,
+    noisy angles, so fitted here they would be attenuated towards 0 (errors in the variables), and with them
+    lambda and the friction, all scaled down together."""
     n = len(groups)
     ng = int(groups.max()) + 1 if n else 0
     # rows of a joint moving slower than ``SLOW`` are left out (``SLOW``), and the log's ends
     use = ((np.abs(inputs["qd"]) >= inputs["slow"]) & ~inputs["edge"][:, None]).reshape(-1)
-    cols = 3 * ng + 1 + (3 if masses else 0)
+    cols = 3 * ng + 1
     a = np.zeros((n, 3, cols))
-    rhs = inputs["tau0"] - inputs["basis"].sum(0) if masses else inputs["tau0"].copy()
+    rhs = inputs["tau0"].copy()
     tau, w = inputs["tau_app"], inputs["kernel"]
     for g in range(ng):  # a sample near a group's edge mixes both groups' torques through the filter
         a[:, np.arange(3), 3 * g + np.arange(3)] = smoothed(tau * (groups == g)[:, None], w)
     for j in range(3):
         a[:, j, 3 * ng] = -inputs["tau_f1"][:, j]
-        if masses:
-            a[:, j, 3 * ng + 1:] = -inputs["basis"][:, :, j].T
     rhs -= smoothed(tau * (groups < 0)[:, None], w)
     a, rhs = a.reshape(3 * n, cols)[use], rhs.reshape(-1)[use]
     x, *_ = np.linalg.lstsq(a, rhs, rcond=None)
@@ -541,18 +573,17 @@ def torque_balance(inputs: dict, groups: np.ndarray, masses: bool) -> dict:
     s2 = float(res @ res) / max(len(rhs) - cols, 1)
     var = np.diag(np.linalg.pinv(a.T @ a)) * s2
     return {"lam": x[:3 * ng].reshape(ng, 3), "var": var[:3 * ng].reshape(ng, 3), "friction_scale": float(x[3 * ng]),
-            "mass_scale": x[3 * ng + 1:] if masses else np.ones(3), "s2": s2, "sse": float(res @ res),
+            "s2": s2, "sse": float(res @ res),
             "rows": len(rhs)}
 
 
 def onset_scan(inputs: dict, fit: dict, win: "Windows", c: int, before: np.ndarray, after: np.ndarray, z: float) -> dict:
     """The onset to the control sample: every sample of windows c-1 and c as the first faulty one, scored by the
-    torque balance's squared error (``fit``'s friction and masses) with lambda ``before`` (3,) up to it and
+    torque balance's squared error (``fit``'s friction) with lambda ``before`` (3,) up to it and
     ``after`` from it on; returns the best sample's time (s), the candidates' costs and the profile interval (the
     candidates whose cost lies within z^2 s2 of the best)."""
     span = np.arange((c - 1) * win.length, (c + 1) * win.length)
-    need = (inputs["tau0"][span] + np.einsum("i,isj->sj", fit["mass_scale"] - 1.0, inputs["basis"][:, span])
-            + fit["friction_scale"] * inputs["tau_f1"][span])
+    need = inputs["tau0"][span] + fit["friction_scale"] * inputs["tau_f1"][span]
     use = (np.abs(inputs["qd"][span]) >= inputs["slow"]) & ~inputs["edge"][span, None]
     w = inputs["kernel"]
     half = len(w) // 2
@@ -571,37 +602,45 @@ def onset_scan(inputs: dict, fit: dict, win: "Windows", c: int, before: np.ndarr
             "interval": (float(inside.min()), float(inside.max()))}
 
 
-def standard_deviations(jac: np.ndarray, s2: float) -> np.ndarray:
-    """sqrt(diag(s2 (J^T J)^-1)), computed on J's columns scaled to unit norm (the friction's and the masses'
-    columns can be 1e10 times the lambdas', which a plain pseudo-inverse would truncate to a variance of 0);
-    a column of zeros, or a direction the data leave undetermined, gets a standard deviation of inf or of
-    the order of 1e7 (not identifiable)."""
-    norm = np.linalg.norm(jac, axis=0)
+def standard_deviations(jac: np.ndarray, s2: float, prior: np.ndarray | None = None) -> np.ndarray:
+    """sqrt(diag(s2 (J^T J + P)^-1)), P the diagonal precision ``prior`` of the first columns (``_lm_shared``;
+    none by default), computed on columns scaled to unit norm (the friction's and the plant's columns can be
+    1e10 times the lambdas', which a plain pseudo-inverse would truncate to a variance of 0); a column of zeros
+    without a prior, or a direction the data leave undetermined, gets a standard deviation of inf or of the
+    order of 1e7 (not identifiable)."""
+    p = np.zeros(jac.shape[1])
+    if prior is not None:
+        p[:len(prior)] = prior
+    norm = np.sqrt(np.einsum("ki,ki->i", jac, jac) + p)
     live = norm > 0
     scaled = jac[:, live] / norm[live]
-    h = scaled.T @ scaled
+    h = scaled.T @ scaled + np.diag(p[live] / norm[live] ** 2)
     cov = np.linalg.inv(h + 1e-14 * np.eye(len(h)))
     sd = np.full(jac.shape[1], np.inf)
     sd[live] = np.sqrt(np.maximum(np.diag(cov), 0.0) * s2) / norm[live]
     return sd
 
 
-def window_robust_deviations(jt: np.ndarray, jx: np.ndarray, r: np.ndarray) -> np.ndarray:
+def window_robust_deviations(jt: np.ndarray, jx: np.ndarray, r: np.ndarray, prior: np.ndarray | None = None,
+                             s2: float = 0.0) -> np.ndarray:
     """(n_theta,) theta's standard deviations from the cluster-robust (sandwich) covariance with the windows as
-    clusters: H^-1 (G / (G - 1) sum_w g_w g_w^T) H^-1, with A_w the window's theta-Jacobian (3 L, n_theta) less its
-    projection on the window's own start (jx_w), H = sum_w A_w^T A_w and g_w = A_w^T r_w. Unlike s^2 (J^T J)^-1 it
+    clusters: H^-1 (G / (G - 1) sum_w g_w g_w^T + s2 P) H^-1, with A_w the window's theta-Jacobian (3 L, n_theta)
+    less its projection on the window's own start (jx_w), H = sum_w A_w^T A_w + P and g_w = A_w^T r_w; P the
+    diagonal precision ``prior`` (``_lm_shared``; none by default), whose own term is the spread of a value drawn
+    from the prior, so that where the log says nothing of a value its deviation is the prior's. Unlike s^2 (J^T J)^-1 it
     holds where a window's residuals are correlated (they are: an encoder's rounding and a model error follow the
     smooth response) and where the windows disagree, as an unmodelled plant makes them. ``jt`` (G, 3 L, n_theta),
     ``jx`` (G, 3 L, 6), ``r`` (G, 3 L): the kept windows only. Columns of zeros get inf."""
     g = len(r)
+    p = np.zeros(jt.shape[-1]) if prior is None else np.asarray(prior, np.float64)
     proj = np.stack([a - b @ np.linalg.lstsq(b, a, rcond=None)[0] for a, b in zip(jt, jx)])
-    norm = np.linalg.norm(proj.reshape(-1, proj.shape[-1]), axis=0)
+    norm = np.sqrt(np.einsum("gki,gki->i", proj, proj) + p)
     live = norm > 0
-    proj = proj[..., live] / norm[live]
-    h = np.einsum("gki,gkj->ij", proj, proj)
+    proj, p = proj[..., live] / norm[live], p[live] / norm[live] ** 2
+    h = np.einsum("gki,gkj->ij", proj, proj) + np.diag(p)
     h_inv = np.linalg.inv(h + 1e-14 * np.eye(len(h)))
     score = np.einsum("gki,gk->gi", proj, r)
-    cov = h_inv @ (score.T @ score * g / max(g - 1, 1)) @ h_inv
+    cov = h_inv @ (score.T @ score * g / max(g - 1, 1) + s2 * np.diag(p)) @ h_inv
     sd = np.full(jt.shape[-1], np.inf)
     sd[live] = np.sqrt(np.maximum(np.diag(cov), 0.0)) / norm[live]
     return sd
@@ -625,9 +664,8 @@ def identify(mj_model: mujoco.MjModel, log: Log, spec: IdentifySpec = IdentifySp
             onset = scan["onset"]
     else:
         onset = t0 + float(spec.onset)
-    # the start of the fit: the balance with healthy drives before the onset (which pins the masses) and one
-    # lambda after it
-    start = torque_balance(inputs, np.where(inputs["times"] >= onset - 1e-9, 0, -1), masses=spec.masses)
+    # the start of the fit: the balance with healthy drives before the onset and one lambda after it
+    start = torque_balance(inputs, np.where(inputs["times"] >= onset - 1e-9, 0, -1))
     lam0 = start["lam"][0] if len(start["lam"]) else np.ones(3)
     if spec.onset == "search":
         where = {None: "the drives look healthy throughout", 0: "the fault is there from the start"}.get(
@@ -638,19 +676,38 @@ def identify(mj_model: mujoco.MjModel, log: Log, spec: IdentifySpec = IdentifySp
     plausible = lambda v, lo, hi: np.where((v >= lo) & (v <= hi), v, 1.0)  # noqa: E731
     theta0[:3] = plausible(np.asarray(lam0), 0.05, 1.2)
     theta0[3] = plausible(np.asarray(start["friction_scale"]), 0.0, 5.0)
-    if spec.masses:
-        theta0[4:7] = plausible(np.asarray(start["mass_scale"]), 0.5, 2.0)
+    # the plant's prior, in the residuals' units: precision s2 / plant_sd^2, s2 the residual variance, first
+    # guessed from the encoder's rounding and the declared noise, then taken from the fit
+    values = log.profile.interface_values()
+    floor = None if values["encoder_counts"] is None else itf.encoder_step(values) / math.sqrt(12)
+    s2_prior = max((floor or 0.0) ** 2 + float(values["noise_std"]) ** 2, S2_FLOOR)
+
+    def prior_of(s2):
+        p = np.zeros(nt)
+        p[4:] = s2 / spec.plant_sd**2 if nt > 4 else 0.0
+        return p
+
+    def variance(cost, keep):
+        return cost / max(int(keep.sum()) * win.length * 3 - nt - 6 * int(keep.sum()), 1)
+
     log_fn(f"identify: {nw} windows of {win.length} samples ({spec.window:g} s), {nt} parameters + 6 per window; "
            "compiling the windows' Jacobian...")
     theta, x0, cost, jac, r, keep, iters = _lm_shared(win, theta0, win.x0, onset, np.arange(nw), spec.iterations,
-                                                      log_fn=log_fn)
+                                                      log_fn=log_fn, prior=prior_of(s2_prior))
     rms = np.sqrt((r * r).mean(axis=1))
     stalled = keep & (rms > OUTLIER_RESIDUAL * np.median(rms[keep]))
     if stalled.any() and (keep & ~stalled).sum() >= 2:
         log_fn(f"identify: window(s) {np.flatnonzero(stalled).tolist()} stalled at "
                + ", ".join(f"{v:.2g}" for v in rms[stalled]) + " rad RMS; fitting again without them")
         theta, x0, cost, jac, r, keep, more = _lm_shared(win, theta, x0, onset, np.arange(nw), spec.iterations,
-                                                         log_fn=log_fn, keep=keep & ~stalled)
+                                                         log_fn=log_fn, keep=keep & ~stalled,
+                                                         prior=prior_of(s2_prior))
+        iters += more
+    if nt > 4 and not s2_prior / 4 <= variance(cost, keep) <= 4 * s2_prior:
+        s2_prior = max(variance(cost, keep), S2_FLOOR)
+        log_fn(f"identify: the plant's prior weighted again for a residual RMS of {math.sqrt(s2_prior):.3g} rad")
+        theta, x0, cost, jac, r, keep, more = _lm_shared(win, theta, x0, onset, np.arange(nw), spec.iterations,
+                                                         log_fn=log_fn, keep=keep, prior=prior_of(s2_prior))
         iters += more
     m = r.shape[1]
     kept = np.flatnonzero(keep)
@@ -661,7 +718,8 @@ def identify(mj_model: mujoco.MjModel, log: Log, spec: IdentifySpec = IdentifySp
     n, p = int(kept_rows.sum()), jac.shape[1]
     s2 = cost / max(n - p, 1)
     # the wider of the white-noise and the window-robust deviations, with Student's t on the windows' count
-    sd = np.maximum(standard_deviations(jac, s2)[:nt], window_robust_deviations(jt, jx, r[kept]))
+    prior = prior_of(s2_prior)
+    sd = np.maximum(standard_deviations(jac, s2, prior)[:nt], window_robust_deviations(jt, jx, r[kept], prior, s2_prior))
     quantile = float(stats.t.ppf(0.5 + spec.confidence / 2, max(len(kept) - 1, 1)))
     estimates = {}
     for i, name in enumerate(THETA[:nt]):
@@ -669,9 +727,6 @@ def identify(mj_model: mujoco.MjModel, log: Log, spec: IdentifySpec = IdentifySp
         ok = bool(half <= spec.max_half_width)
         estimates[name] = {"value": float(theta[i]), "sd": float(sd[i]),
                            "interval": [float(theta[i] - half), float(theta[i] + half)], "identifiable": ok}
-    # a fit that stalls above the encoder's own resolution (the RMS of rounding to a count, Delta / sqrt(12))
-    values = log.profile.interface_values()
-    floor = None if values["encoder_counts"] is None else itf.encoder_step(values) / math.sqrt(12)
     q_sim = r.reshape(nw, win.length, 3) + win.q_meas
     q_sim[~keep] = np.nan  # windows left out of the fit: not re-simulated
     return {
@@ -680,9 +735,10 @@ def identify(mj_model: mujoco.MjModel, log: Log, spec: IdentifySpec = IdentifySp
                   "from_start": spec.onset == "search" and not c,
                   "interval_s": None if scan is None else [scan["interval"][0] - t0, scan["interval"][1] - t0]},
         "onset_s": onset - t0, "residual_rms_rad": math.sqrt(cost / n), "encoder_rms_rad": floor,
+        # a fit that stalls above the encoder's own resolution (the RMS of rounding to a count, Delta / sqrt(12))
         "stalled": floor is not None and math.sqrt(cost / n) > STALLED * floor, "samples": n, "parameters": p,
         "windows": nw, "windows_left_out": int((~keep).sum()), "window_s": spec.window,
-        "confidence": spec.confidence, "iterations": iters,
+        "confidence": spec.confidence, "iterations": iters, "plant_tolerance": spec.plant_tolerance,
         "torque_balance": {"onset_window": c, "sse_per_boundary": onset_sse, "start": theta0.tolist()},
         "series": {"t": win.times.reshape(-1), "q_meas": win.q_meas.reshape(-1, 3), "q_sim": q_sim.reshape(-1, 3)},
     }
@@ -693,8 +749,9 @@ def identified_scenario(result: dict, log: Log, name: str | None = None) -> Scen
     (0, 1] and the friction scale to >= 0 (the scenario's ranges), the onset as its fault time."""
     e = result["estimates"]
     lam = tuple(float(np.clip(e[f"lambda{i}"]["value"], 1e-6, 1.0)) for i in (1, 2, 3))
-    mass = tuple(float(e[f"mass_scale{i}"]["value"]) for i in (1, 2, 3)) if "mass_scale1" in e else (1.0, 1.0, 1.0)
+    scale = lambda kind: tuple(max(float(e[f"{kind}_scale{i}"]["value"]), 1e-6) if f"{kind}_scale{i}" in e  # noqa: E731
+                               else 1.0 for i in (1, 2, 3))
     return dataclasses.replace(log.profile, name=name or f"{log.profile.name}_identified", lam=lam,
-                               mass_scale=tuple(max(m, 1e-6) for m in mass),
+                               mass_scale=scale("mass"), com_scale=scale("com"), inertia_scale=scale("inertia"),
                                friction_scale=max(float(e["friction_scale"]["value"]), 0.0),
                                fault_time=float(result["onset_s"]))
