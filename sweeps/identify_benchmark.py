@@ -96,7 +96,8 @@ def main() -> int:
                      "onset_error_s": got["onset_s"] - sc.fault_time, "friction_scale": fs["value"],
                      "friction_error_rel": (fs["value"] - sc.friction_scale) / max(sc.friction_scale, 1e-9),
                      "friction_covered": fs["interval"][0] <= sc.friction_scale <= fs["interval"][1],
-                     "lambda_covered": cover, "lambda_half_width": half, "wall_s": wall, "residual_rms_rad": got["residual_rms_rad"]})
+                     "lambda_covered": cover, "lambda_half_width": half, "wall_s": wall,
+                     "residual_rms_rad": got["residual_rms_rad"]})
         r = runs[-1]
         write_json_atomic(out / "benchmark.json", {"runs": runs, "plant_tolerance": args.plant_tolerance})  # so far
         print(f"{sc.name}: lambda error {np.round(r['lambda_error'], 3).tolist()}, onset error "

@@ -42,11 +42,11 @@ not fit the plant).
 
 Uncertainty. Two covariances of theta: s^2 (J^T J + P)^-1 (the theta block, nuisances included in J, s^2 =
 SSR / (n - p), P the prior's precision), which treats the residuals as white, and the cluster-robust (sandwich)
-one with the windows as clusters (``window_robust_deviations``), which holds where they are not. Each standard deviation is the larger of the
-two; the interval is the estimate +- t sd (Student's t of ``confidence`` on the kept windows less one). A value whose
-half-width exceeds ``max_half_width`` (or whose column of J vanishes: a drive the log never exercised) is
-reported as not identifiable. The onset's interval is the set of candidate samples whose cost lies within
-z^2 s^2 of the best in the torque balance (a profile interval).
+one with the windows as clusters (``window_robust_deviations``), which holds where they are not. Each standard
+deviation is the larger of the two; the interval is the estimate +- t sd (Student's t of ``confidence`` on the
+kept windows less one). A value whose half-width exceeds ``max_half_width`` (or whose column of J vanishes: a
+drive the log never exercised) is reported as not identifiable. The onset's interval is the set of candidate
+samples whose cost lies within z^2 s^2 of the best in the torque balance (a profile interval).
 
 What the method cannot see is documented in docs/identify.md: with the fault present from the start, lambda
 is known only as well as the plant's common scale, that is to the declared tolerance; a plant further from
@@ -209,8 +209,9 @@ class IdentifySpec:
     """The fit (module doc). ``window``: window length, s; ``plant_tolerance``: how far the plant may be from the
     nominal model, relative: each link's mass, centre-of-mass and inertia scale is taken as uniform within
     1 +- ``plant_tolerance`` (a Gaussian prior of that standard deviation, tolerance / sqrt(3), is fitted with
-    them), 0 for the nominal plant itself (the scales not fitted); ``onset``: "search", or a fixed onset time (s) from the log's start; ``iterations``: most LM steps per fit;
-    ``confidence``: of the intervals; ``max_half_width``: above it a value is not identifiable."""
+    them), 0 for the nominal plant itself (the scales not fitted); ``onset``: "search", or a fixed onset time
+    (s) from the log's start; ``iterations``: most LM steps per fit; ``confidence``: of the intervals;
+    ``max_half_width``: above it a value is not identifiable."""
 
     window: float = 0.1
     plant_tolerance: float = 0.2
@@ -526,10 +527,10 @@ def rates(log: Log, half: int = SMOOTHING) -> tuple[np.ndarray, np.ndarray]:
 
 def balance_inputs(mj_model: mujoco.MjModel, log: Log, win: "Windows") -> dict:
     """What the torque balance (``torque_balance``) reads at the windows' samples: tau_0, the nominal plant's
-    inverse dynamics at the measured (q, qd, qdd) (``rates``); tau_f1, the Table 2 friction at qd (scale 1); tau_app, the drive's torque (the
-    mean of the two periods around a sample), with the kernel that filters it (``matched_kernel``); ``edge``,
-    the samples within a smoothing wider than three points of the log's ends (their rates come from a shifted
-    fit)."""
+    inverse dynamics at the measured (q, qd, qdd) (``rates``); tau_f1, the Table 2 friction at qd (scale 1);
+    tau_app, the drive's torque (the mean of the two periods around a sample), with the kernel that filters it
+    (``matched_kernel``); ``edge``, the samples within a smoothing wider than three points of the log's ends
+    (their rates come from a shifted fit)."""
     rows = (win.starts[:, None] + np.arange(win.length)[None]).reshape(-1)
     values = log.profile.interface_values()
     exact = values["encoder_counts"] is None and values["noise_std"] == 0
@@ -719,7 +720,8 @@ def identify(mj_model: mujoco.MjModel, log: Log, spec: IdentifySpec = IdentifySp
     s2 = cost / max(n - p, 1)
     # the wider of the white-noise and the window-robust deviations, with Student's t on the windows' count
     prior = prior_of(s2_prior)
-    sd = np.maximum(standard_deviations(jac, s2, prior)[:nt], window_robust_deviations(jt, jx, r[kept], prior, s2_prior))
+    sd = np.maximum(standard_deviations(jac, s2, prior)[:nt],
+                    window_robust_deviations(jt, jx, r[kept], prior, s2_prior))
     quantile = float(stats.t.ppf(0.5 + spec.confidence / 2, max(len(kept) - 1, 1)))
     estimates = {}
     for i, name in enumerate(THETA[:nt]):
