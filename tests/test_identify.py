@@ -97,6 +97,16 @@ def test_a_malformed_log_is_a_one_line_error_naming_the_field(tmp_path, arrays, 
     assert not (tmp_path / "o").exists()
 
 
+@pytest.mark.parametrize("value", ["-0.1", "1", "nan"])
+def test_a_bad_plant_tolerance_is_a_one_line_error_naming_it(tmp_path, value, capsys):
+    path = tmp_path / "log.npz"
+    np.savez(path, t=np.arange(10) * 1e-3, q=np.zeros((10, 3)), tau=np.zeros((10, 3)))
+    assert cli.main(["identify", str(path), "--plant-tolerance", value, "--out", str(tmp_path / "o")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "identify.plant_tolerance: must lie in [0, 1)" in err and len(err.splitlines()) == 1
+    assert not (tmp_path / "o").exists()
+
+
 def test_a_csv_log_reads_like_the_npz(tmp_path):
     t = np.arange(4) * 1e-3
     rows = ["t,q1,q2,q3,tau1,tau2,tau3"] + [f"{x},{x},0,0,1,2,3" for x in t]
