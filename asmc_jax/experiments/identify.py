@@ -69,7 +69,7 @@ from scipy import stats
 
 from asmc_jax.errors import InputError
 from asmc_jax.model import friction as fr
-from asmc_jax.model.robot import body_ids, quiet_import
+from asmc_jax.model.robot import body_ids, model_digest, quiet_import
 from asmc_jax.scenario import interface as itf
 from asmc_jax.scenario import plants
 from asmc_jax.scenario.scenarios import Scenario, ScenarioError
@@ -295,6 +295,72 @@ S2_FLOOR = 1e-12
 BATCH = 8
 
 
+#: The windows' compiled programs by (robot, interface profile, window SimConfig, plant fitted): built once per
+#: process, so that the logs identified one after another (a benchmark, the tests) trace them once.
+_PROGRAMS: dict = {}
+
+
+def window_programs(mj_model: mujoco.MjModel, profile: Scenario, sim_w: SimConfig, plant_free: bool):
+    """(jacobian, residual): the jitted, window-vmapped programs of ``Windows`` for this robot, interface profile
+    (its fault and name ignored), window (``sim_w``: the control period, the window's length as horizon) and
+    choice of unknowns; cached (the last few kept)."""
+    profile = dataclasses.replace(profile, name="profile", fault_time=0.0)
+    key = (model_digest(mj_model), profile, sim_w, plant_free)
+    if key not in _PROGRAMS:
+        while len(_PROGRAMS) >= 4:
+            _PROGRAMS.pop(next(iter(_PROGRAMS)))
+        _PROGRAMS[key] = _build_programs(mj_model, profile, sim_w, plant_free)
+    return _PROGRAMS[key]
+
+
+def _build_programs(mj_model: mujoco.MjModel, profile: Scenario, sim_w: SimConfig, plant_free: bool):
+    """The programs ``window_programs`` caches: theta = (lambda, friction scale[, the plant's scales])."""
+    ids = body_ids(mj_model)
+    model = step.put_configured(mj_model, sim_w)
+    base = plants.plant_batch(mj_model, [profile], np.float64)
+    base = jax.tree_util.tree_map(lambda x: x[0], base)
+    with quiet_import():
+        data0 = mjx.make_data(model, impl="jax")
+
+    def simulate(theta, x0, cmd_w, t_w, tau_m0, onset):
+        """q_sim (L, 3) of one window: its initial angles, then each period's end under the held command."""
+        dtype = x0.dtype
+        base_t = plants.cast_floats(base, dtype)
+        ones = jnp.ones(3, dtype)
+        scales = (theta[4:7], theta[7:10], theta[10:13]) if plant_free else (ones, ones, ones)
+        mass, ipos, inertia = plants.inertial(base_t.body_mass, base_t.body_ipos, base_t.body_inertia, ids,
+                                              *scales)
+        plant = dataclasses.replace(base_t, body_mass=mass, body_ipos=ipos, body_inertia=inertia,
+                                    lam=theta[:3], fault_time=onset,
+                                    friction=plants.scaled_friction(base_t.friction, theta[3]))
+        params = step.Params(model=plants.perturb(model, plant), plant=plant, gains=None, nominal=None)
+        data = data0.replace(qpos=x0[:3].astype(dtype), qvel=x0[3:].astype(dtype))
+
+        def period(c, xs):
+            d, tm = c
+            tk, ck = xs
+            d, tm, _ = step.substep(params, sim_w, tk, ck, d, tm)
+            return (d, tm), d.qpos
+
+        carry = tangent_from_start((data, tau_m0), (theta, x0))  # one trace of the step (its docstring)
+        _, qs = jax.lax.scan(period, carry, (t_w[:-1], cmd_w[:-1]))
+        return jnp.concatenate([x0[None, :3], qs], axis=0)
+
+    def residual(theta, x0, q_w, cmd_w, t_w, tau_m0, onset):
+        """The window's residual, twice: the jvp differentiates the first and carries the second as its aux,
+        so each window is simulated once for both."""
+        r = (simulate(theta, x0, cmd_w, t_w, tau_m0, onset) - q_w).reshape(-1)
+        return r, r
+
+    def with_jacobian(theta, x0, q_w, cmd_w, t_w, tau_m0, onset):
+        """(residual, d/dtheta, d/dx0) of one window (``forward_columns``: batched under the vmap over windows)."""
+        _, dr, r = forward_columns(lambda th, x: residual(th, x, q_w, cmd_w, t_w, tau_m0, onset), (theta, x0))
+        return r, dr[:theta.size].T, dr[theta.size:].T
+
+    # every input per window (a shared theta is broadcast); the residual alone for a trial step, without tangents
+    return jax.jit(jax.vmap(with_jacobian)), jax.jit(jax.vmap(lambda *a: residual(*a)[0]))
+
+
 class Windows:
     """The log's windows and the compiled residual and Jacobian of a batch of them (module doc)."""
 
@@ -316,67 +382,26 @@ class Windows:
         self.tau_m0 = tau_m[self.starts]
         self.x0 = np.concatenate([log.q[self.starts], initial_rate(log, self.starts, min(self.length, 20))], axis=1)
         self.n_theta = spec.n_theta
-        ids = body_ids(mj_model)
-        model = step.put_configured(mj_model, self.sim)
-        base = plants.plant_batch(mj_model, [dataclasses.replace(log.profile, fault_time=0.0)], np.float64)
-        base = jax.tree_util.tree_map(lambda x: x[0], base)
-        with quiet_import():
-            data0 = mjx.make_data(model, impl="jax")
-        sim_w, plant_free = self.sim, spec.plant_tolerance > 0
-
-        def simulate(theta, x0, cmd_w, t_w, tau_m0, onset):
-            """q_sim (L, 3) of one window: its initial angles, then each period's end under the held command."""
-            dtype = x0.dtype
-            base_t = plants.cast_floats(base, dtype)
-            ones = jnp.ones(3, dtype)
-            scales = (theta[4:7], theta[7:10], theta[10:13]) if plant_free else (ones, ones, ones)
-            mass, ipos, inertia = plants.inertial(base_t.body_mass, base_t.body_ipos, base_t.body_inertia, ids,
-                                                  *scales)
-            plant = dataclasses.replace(base_t, body_mass=mass, body_ipos=ipos, body_inertia=inertia,
-                                        lam=theta[:3], fault_time=onset,
-                                        friction=plants.scaled_friction(base_t.friction, theta[3]))
-            params = step.Params(model=plants.perturb(model, plant), plant=plant, gains=None, nominal=None)
-            data = data0.replace(qpos=x0[:3].astype(dtype), qvel=x0[3:].astype(dtype))
-
-            def period(c, xs):
-                d, tm = c
-                tk, ck = xs
-                d, tm, _ = step.substep(params, sim_w, tk, ck, d, tm)
-                return (d, tm), d.qpos
-
-            carry = tangent_from_start((data, tau_m0), (theta, x0))  # one trace of the step (its docstring)
-            _, qs = jax.lax.scan(period, carry, (t_w[:-1], cmd_w[:-1]))
-            return jnp.concatenate([x0[None, :3], qs], axis=0)
-
-        def residual(theta, x0, q_w, cmd_w, t_w, tau_m0, onset):
-            """The window's residual, twice: the jvp differentiates the first and carries the second as its aux,
-            so each window is simulated once for both."""
-            r = (simulate(theta, x0, cmd_w, t_w, tau_m0, onset) - q_w).reshape(-1)
-            return r, r
-
-        def with_jacobian(theta, x0, q_w, cmd_w, t_w, tau_m0, onset):
-            """(residual, d/dtheta, d/dx0) of one window (``forward_columns``: batched under the vmap over windows)."""
-            _, dr, r = forward_columns(lambda th, x: residual(th, x, q_w, cmd_w, t_w, tau_m0, onset), (theta, x0))
-            return r, dr[:theta.size].T, dr[theta.size:].T
-
-        self._jacobian = jax.jit(jax.vmap(with_jacobian))  # every input per window (a shared theta is broadcast)
+        self._jacobian, self._residual = window_programs(mj_model, log.profile, self.sim, spec.plant_tolerance > 0)
 
     def _batch(self, rows):
         rows = np.asarray(rows)
         f = lambda a: jnp.asarray(a[rows])  # noqa: E731
         return f(self.q_meas), f(self.cmd), f(self.times), f(self.tau_m0)
 
-    def jacobians(self, theta, x0, onsets, rows):
-        """(residuals (rows, 3 L), d/dtheta (rows, 3 L, n_theta), d/dx0 (rows, 3 L, 6)), rad. The batch is padded to
-        a multiple of ``BATCH`` windows (repeats of the last, dropped again), so that logs of similar length share
-        one compiled program."""
+    def jacobians(self, theta, x0, onsets, rows, derivatives: bool = True):
+        """(residuals (rows, 3 L), d/dtheta (rows, 3 L, n_theta), d/dx0 (rows, 3 L, 6)), rad; the residuals alone
+        without ``derivatives`` (a fraction of the cost: no tangents). The batch is padded to a multiple of
+        ``BATCH`` windows (repeats of the last, dropped again), so that logs of similar length share one compiled
+        program."""
         n = len(rows)
         pad = -n % BATCH
         take = np.concatenate([np.arange(n), np.full(pad, n - 1)])
         theta, x0, onsets = (np.asarray(v)[take] for v in (theta, x0, onsets))
-        out = self._jacobian(jnp.asarray(theta), jnp.asarray(x0), *self._batch(np.asarray(rows)[take]),
-                             jnp.asarray(onsets))
-        return tuple(np.array(a[:n], np.float64) for a in out)
+        args = (jnp.asarray(theta), jnp.asarray(x0), *self._batch(np.asarray(rows)[take]), jnp.asarray(onsets))
+        if not derivatives:
+            return np.array(self._residual(*args)[:n], np.float64)
+        return tuple(np.array(a[:n], np.float64) for a in self._jacobian(*args))
 
     def theta0(self) -> np.ndarray:
         return np.ones(self.n_theta)
@@ -415,6 +440,9 @@ def _lm_shared(win: Windows, theta, x0, onset, rows, iterations, log_fn=lambda m
     prior = np.zeros(nt) if prior is None else np.asarray(prior, np.float64)
     penalty = lambda th: float(prior @ (th - 1.0) ** 2)  # noqa: E731
 
+    def residuals(th, x):
+        return win.jacobians(np.broadcast_to(th, (nw, nt)), x, onsets, rows, derivatives=False) * keep[:, None]
+
     def evaluate(th, x):
         nonlocal keep
         r, jt, jx = win.jacobians(np.broadcast_to(th, (nw, nt)), x, onsets, rows)
@@ -444,9 +472,11 @@ def _lm_shared(win: Windows, theta, x0, onset, rows, iterations, log_fn=lambda m
         for _ in range(12):
             delta = -np.linalg.solve(h + mu * np.diag(diag), g)
             th, x = theta + delta[:nt], x0 + delta[nt:].reshape(nw, 6)
-            r_new, jac_new = evaluate(th, x)
+            r_new = residuals(th, x)  # the tangents only where the step is taken
             c_new = float((r_new * r_new).sum()) + penalty(th)
             if np.isfinite(c_new) and c_new < cost:
+                r_new, jac_new = evaluate(th, x)
+                c_new = float((r_new * r_new).sum()) + penalty(th)
                 rel = (cost - c_new) / max(cost, 1e-300)
                 moved = float(np.max(np.abs(delta[:nt])))
                 small = bool(np.all(np.abs(delta[:nt]) <= STEP_TOLERANCE * sd_now))
