@@ -419,6 +419,13 @@ OUTLIER_JACOBIAN = 1e3
 OUTLIER_RESIDUAL = 10.0
 
 
+def residual_variance(cost: float, keep: np.ndarray, rows_per_window: int, n_theta: int) -> float:
+    """s^2 = SSR / (n - p) of the window fit (rad^2): n the residuals of the kept windows, p theta's values and
+    each kept window's six starting values."""
+    kept = int(np.sum(keep))
+    return cost / max(kept * rows_per_window - n_theta - 6 * kept, 1)
+
+
 #: A step that moves every value of theta by less than this fraction of its standard deviation ends the fit:
 #: in a valley the log barely determines (the plant's scales trading against each other under their prior),
 #: Levenberg-Marquardt crawls on for tens of steps, each moving the estimates far less than their uncertainty.
@@ -467,8 +474,8 @@ def _lm_shared(win: Windows, theta, x0, onset, rows, iterations, log_fn=lambda m
         diag = np.maximum(np.diag(h), 1e-12 * max(np.diag(h).max(), 1e-300))
         improved = False
         # theta's standard deviations at this point (s^2 H^-1), the scale a step is judged on
-        dof = max(int(keep.sum()) * r.shape[1] - nt - 6 * int(keep.sum()), 1)
-        sd_now = np.sqrt(np.maximum(np.diag(np.linalg.pinv(h))[:nt], 0.0) * float(rv @ rv) / dof)
+        s2_now = residual_variance(float(rv @ rv), keep, r.shape[1], nt)
+        sd_now = np.sqrt(np.maximum(np.diag(np.linalg.pinv(h))[:nt], 0.0) * s2_now)
         for _ in range(12):
             delta = -np.linalg.solve(h + mu * np.diag(diag), g)
             th, x = theta + delta[:nt], x0 + delta[nt:].reshape(nw, 6)
@@ -719,7 +726,7 @@ def identify(mj_model: mujoco.MjModel, log: Log, spec: IdentifySpec = IdentifySp
         return p
 
     def variance(cost, keep):
-        return cost / max(int(keep.sum()) * win.length * 3 - nt - 6 * int(keep.sum()), 1)
+        return residual_variance(cost, keep, 3 * win.length, nt)
 
     log_fn(f"identify: {nw} windows of {win.length} samples ({spec.window:g} s), {nt} parameters + 6 per window; "
            "compiling the windows' Jacobian...")
@@ -747,7 +754,7 @@ def identify(mj_model: mujoco.MjModel, log: Log, spec: IdentifySpec = IdentifySp
     kept_rows = np.repeat(keep, m)
     jac = jac[kept_rows][:, np.concatenate([np.ones(nt, bool), np.repeat(keep, 6)])]
     n, p = int(kept_rows.sum()), jac.shape[1]
-    s2 = cost / max(n - p, 1)
+    s2 = variance(cost, keep)
     # the wider of the white-noise and the window-robust deviations, with Student's t on the windows' count
     prior = prior_of(s2_prior)
     sd = np.maximum(standard_deviations(jac, s2, prior)[:nt],
