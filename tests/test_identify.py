@@ -203,3 +203,20 @@ def test_window_robust_deviations_are_the_full_problems_sandwich():
     # a column the windows never move is infinitely uncertain
     jt[..., 2] = 0.0
     assert np.isinf(idn.window_robust_deviations(jt, jx, r)[2])
+
+
+def test_the_windows_lambdas_split_where_the_drives_changed_despite_stuck_windows():
+    """Windows' own lambdas (``window_lambdas``) of a fault from window 9 on: near 1 before, near (0.5, 0.7, 0.9)
+    after, with small scatter, a blended window at the change and three windows a sticking joint threw far off
+    (as the logs show: lambdas of -2 to 3). The least-absolute-deviation split is the change itself; a least
+    squares split on the same sequence is pulled to the wild windows, which is why the medians are used."""
+    rng = np.random.default_rng(3)
+    lam = np.concatenate([np.ones((9, 3)), np.tile([0.5, 0.7, 0.9], (14, 1))]) + rng.normal(0, 0.01, (23, 3))
+    lam[9] = (0.8, 0.9, 1.0)  # the window the onset falls in: partly healthy
+    lam[[3, 19, 21]] = ((-2.0, 3.0, 0.2), (2.7, -1.5, 2.8), (3.0, 2.5, -2.0))
+    assert idn.window_change(lam) in (9, 10)
+    squares = [((lam[:c] - lam[:c].mean(0)) ** 2).sum() + ((lam[c:] - lam[c:].mean(0)) ** 2).sum()
+               for c in range(1, len(lam))]
+    assert int(np.argmin(squares)) + 1 not in (9, 10)
+    # no change at all: every split is as good as any, and the fit at the proposal decides (identify)
+    assert 1 <= idn.window_change(np.ones((5, 3))) <= 4

@@ -30,15 +30,21 @@ Levenberg-Marquardt; the Jacobian is forward mode, one tangent per unknown of a 
 own six), vmapped over windows; the normal equations are solved on the host in float64.
 
 Onset and starting point. A step at a control sample is not a smooth parameter, and Levenberg-Marquardt needs
-a start near the answer, so both come first from the torque balance, a linear least-squares problem on the
-log alone: lambda(t) tau_app = tau_rb + s tau_f1 at every sample, tau_rb the nominal plant's inverse dynamics at
-the measured angles and their differences (smoothed where the encoder quantises: ``rates``), tau_f1 the Table 2
-friction, tau_app the drive's torque (``balance_inputs``, ``torque_balance``). Every window boundary is tried
-as the onset, healthy drives before it (lambda = 1) and one fitted lambda after; the best (``onset_window``)
-is refined to the control sample by a scan of the samples of the windows on either side (``onset_scan``); a
-boundary that does not beat "healthy throughout" by a BIC-like margin means no fault in the log. The balance
-with the onset found, the plant nominal, starts the window fit (``torque_balance`` says why the balance does
-not fit the plant).
+a start near the answer. The torque balance, a linear least-squares problem on the log alone, proposes onsets
+and starts each fit: lambda(t) tau_app = tau_rb + s tau_f1 at every sample, tau_rb the nominal plant's inverse
+dynamics at the measured angles and their differences (smoothed where the encoder quantises: ``rates``),
+tau_f1 the Table 2 friction, tau_app the drive's torque (``balance_inputs``, ``torque_balance``). Every window
+boundary is tried as the onset, healthy drives before it (lambda = 1) and one fitted lambda after
+(``onset_window``; a boundary that does not beat "healthy throughout" by a BIC-like margin means the fault, if
+any, is there from the start), and the boundary where a free lambda on either side changes most
+(``change_point``); both are refined to the control sample (``onset_scan``). The balance keeps the plant
+nominal (``torque_balance`` says why), so a plant error of 20% can read as a fault: the window fit judges.
+It fits the balance's onset first; where that fit does not reach the log's noise (a misplaced onset leaves
+residuals of many times it in the windows it mislabels), it fits the boundary at which each window's own
+lambda changes (``window_lambdas``, ``window_change``), then the balance's other proposals, up to
+``CANDIDATES`` fits, and the least residual variance wins. Its onset is refined to the control sample by the
+window fit itself (``onset_profile``, each window's start refitted for every candidate sample) and the fit
+resumed there.
 
 Uncertainty. Two covariances of theta: s^2 (J^T J + P)^-1 (the theta block, nuisances included in J, s^2 =
 SSR / (n - p), P the prior's precision), which treats the residuals as white, and the cluster-robust (sandwich)
@@ -46,7 +52,7 @@ one with the windows as clusters (``window_robust_deviations``), which holds whe
 deviation is the larger of the two; the interval is the estimate +- t sd (Student's t of ``confidence`` on the
 kept windows less one). A value whose half-width exceeds ``max_half_width`` (or whose column of J vanishes: a
 drive the log never exercised) is reported as not identifiable. The onset's interval is the set of candidate
-samples whose cost lies within z^2 s^2 of the best in the torque balance (a profile interval).
+samples whose score lies within z^2 s^2 of the best in ``onset_profile`` (a profile interval).
 
 What the method cannot see is documented in docs/identify.md: with the fault present from the start, lambda
 is known only as well as the plant's common scale, that is to the declared tolerance; a plant further from
@@ -515,6 +521,36 @@ def onset_window(inputs: dict, nw: int, length: int) -> tuple[int | None, list[f
     return best, sse, fits[best]
 
 
+def change_point(inputs: dict, nw: int, length: int) -> tuple[int, dict]:
+    """The window boundary c >= 1 at which the drives' torque ratio changes most, from the torque balance with a
+    free lambda on either side of it (six values): unlike ``onset_window``'s healthy drives before the onset, it
+    does not read the nominal plant's error as a fault, but it finds a change in every log (a plant error that
+    varies with the motion looks like one), so it only proposes an onset for the window fit to judge. Returns
+    (c, the balance fitted at c: lambda before it, then after it)."""
+    window = np.repeat(np.arange(nw), length)
+    fits = [torque_balance(inputs, (window >= c).astype(int)) for c in range(1, nw)]
+    best = int(np.argmin([f["sse"] for f in fits]))
+    return best + 1, fits[best]
+
+
+def onset_candidates(inputs: dict, win: "Windows", z: float) -> tuple[list[dict], dict]:
+    """The onsets the window fit tries, in order (``identify``): the torque balance's (``onset_window``, refined to the
+    control sample by ``onset_scan``), the log's start and the balance's change point (``change_point``, refined
+    alike), each at most once (two within a window of each other count as one). Each is {"onset": s, "source": str}; the second
+    value is what the balance found ({"onset_window": c or None, "sse_per_boundary": [...]})."""
+    nw, t0 = len(win.starts), float(win.log.t[0])
+    c, sse, after = onset_window(inputs, nw, win.length)
+    found = [] if not c else [(onset_scan(inputs, after, win, c, np.ones(3), after["lam"][0], z)["onset"], "balance")]
+    found.append((t0, "start"))
+    cp, fit = change_point(inputs, nw, win.length)
+    found.append((onset_scan(inputs, fit, win, cp, fit["lam"][0], fit["lam"][1], z)["onset"], "change point"))
+    out = []
+    for onset, source in found:
+        if all(abs(onset - o["onset"]) >= win.length * win.log.period for o in out):
+            out.append({"onset": float(onset), "source": source})
+    return out, {"onset_window": c, "sse_per_boundary": sse}
+
+
 #: Joint speed below which the torque balance leaves a joint's sample out, rad/s: the Coulomb term's slope
 #: there (up to 29 N m s/rad) turns any error of the differenced speed into a torque error.
 SLOW = 0.05
@@ -684,6 +720,170 @@ def window_robust_deviations(jt: np.ndarray, jx: np.ndarray, r: np.ndarray, prio
     return sd
 
 
+def _fit_at(win: Windows, inputs: dict, onset: float, spec: IdentifySpec, s2_prior: float, log_fn,
+            start: tuple | None = None, screen: int | None = None) -> dict:
+    """The window fit with the onset held at ``onset`` (s): Levenberg-Marquardt from the torque balance's values
+    at that onset (or from ``start``, (theta, x0) of an earlier fit), then again without the windows that stalled
+    (``OUTLIER_RESIDUAL``) and, where the fit's residual variance is more than 4x from the one the plant's prior
+    was weighted with (``s2_prior``), again with the prior weighted by the fit's. ``screen``: at most that many
+    steps and the first stage alone (to compare onsets). Returns theta, x0, cost, jac, r, keep, iters, s2
+    (``residual_variance``), s2_core (the same without the windows that stalled, for comparing onsets),
+    s2_prior, prior, the onset and theta0 (the start)."""
+    nw, nt = len(win.starts), win.n_theta
+    if start is None:
+        balance = torque_balance(inputs, np.where(inputs["times"] >= onset - 1e-9, 0, -1))
+        lam0 = balance["lam"][0] if len(balance["lam"]) else np.ones(3)
+        # the balance's values start the fit where they are physical, else the nominal plant and healthy drives do
+        theta0 = win.theta0()
+        plausible = lambda v, lo, hi: np.where((v >= lo) & (v <= hi), v, 1.0)  # noqa: E731
+        theta0[:3] = plausible(np.asarray(lam0), 0.05, 1.2)
+        theta0[3] = plausible(np.asarray(balance["friction_scale"]), 0.0, 5.0)
+        x_start = win.x0
+    else:
+        theta0, x_start = (np.array(v, np.float64) for v in start)
+
+    def prior_of(s2):  # the plant's prior in the residuals' units: precision s2 / plant_sd^2
+        p = np.zeros(nt)
+        p[4:] = s2 / spec.plant_sd**2 if nt > 4 else 0.0
+        return p
+
+    def variance(cost, keep):
+        return residual_variance(cost, keep, 3 * win.length, nt)
+
+    theta, x0, cost, jac, r, keep, iters = _lm_shared(win, theta0, x_start, onset, np.arange(nw),
+                                                      screen or spec.iterations, log_fn=log_fn,
+                                                      prior=prior_of(s2_prior))
+    rms = np.sqrt((r * r).mean(axis=1))
+    stalled = keep & (rms > OUTLIER_RESIDUAL * np.median(rms[keep]))
+    if not screen and stalled.any() and (keep & ~stalled).sum() >= 2:
+        log_fn(f"identify: window(s) {np.flatnonzero(stalled).tolist()} stalled at "
+               + ", ".join(f"{v:.2g}" for v in rms[stalled]) + " rad RMS; fitting again without them")
+        theta, x0, cost, jac, r, keep, more = _lm_shared(win, theta, x0, onset, np.arange(nw), spec.iterations,
+                                                         log_fn=log_fn, keep=keep & ~stalled,
+                                                         prior=prior_of(s2_prior))
+        iters += more
+    if not screen and nt > 4 and not s2_prior / 4 <= variance(cost, keep) <= 4 * s2_prior:
+        s2_prior = max(variance(cost, keep), S2_FLOOR)
+        log_fn(f"identify: the plant's prior weighted again for a residual RMS of {math.sqrt(s2_prior):.3g} rad")
+        theta, x0, cost, jac, r, keep, more = _lm_shared(win, theta, x0, onset, np.arange(nw), spec.iterations,
+                                                         log_fn=log_fn, keep=keep, prior=prior_of(s2_prior))
+        iters += more
+    rms = np.sqrt((r * r).mean(axis=1))
+    core = keep & (rms <= OUTLIER_RESIDUAL * np.median(rms[keep]))
+    return {"theta": theta, "x0": x0, "cost": cost, "jac": jac, "r": r, "keep": keep, "iters": iters,
+            "s2": variance(cost, keep), "s2_core": variance(float((r[core] ** 2).sum()), core),
+            "s2_prior": s2_prior, "prior": prior_of(s2_prior), "theta0": theta0, "onset": onset}
+
+
+def _residuals(win: Windows, theta: np.ndarray, x0: np.ndarray, onsets: np.ndarray, rows: np.ndarray) -> np.ndarray:
+    """(N, 3 L) the residuals of N (start, onset, window) triples at one theta, in batches of the fit's own size
+    (its compiled program serves: no new trace)."""
+    chunk, out = len(win.starts), []
+    for i in range(0, len(rows), chunk):
+        take = np.arange(i, min(i + chunk, len(rows)))
+        pad = np.concatenate([take, np.full(chunk - len(take), take[-1])])
+        r = win.jacobians(np.broadcast_to(theta, (chunk, len(theta))), x0[pad], onsets[pad], rows[pad],
+                          derivatives=False)
+        out.append(r[:len(take)])
+    return np.concatenate(out)
+
+
+#: The forward-difference steps of a window's start in ``_refit_starts``: rad for the angles, rad/s for the speeds.
+START_STEPS = np.array([1e-7, 1e-7, 1e-7, 1e-5, 1e-5, 1e-5])
+
+
+def _refit_starts(win: Windows, theta, x0, onsets, rows, steps: int = 2) -> tuple[np.ndarray, np.ndarray]:
+    """Each (start, onset, window) triple's start refitted to its own window, theta held: Gauss-Newton on the six
+    values, the Jacobian by forward differences of the residuals alone (a seventh of the tangents' cost), a step
+    kept only where it lowers that window's squared residual. Returns (x0 (N, 6), squared residual (N,))."""
+    n = len(rows)
+    r = _residuals(win, theta, x0, onsets, rows)
+    for _ in range(steps):
+        shifted = np.concatenate([x0 + START_STEPS[k] * np.eye(6)[k] for k in range(6)])
+        jac = (_residuals(win, theta, shifted, np.tile(onsets, 6), np.tile(rows, 6)).reshape(6, n, -1) - r) \
+            / START_STEPS[:, None, None]
+        h = np.einsum("knm,lnm->nkl", jac, jac)
+        h += 1e-12 * np.einsum("nkk->nk", h).max(axis=1)[:, None, None] * np.eye(6)
+        trial = x0 - np.linalg.solve(h, np.einsum("knm,nm->nk", jac, r)[..., None])[..., 0]
+        r_trial = _residuals(win, theta, trial, onsets, rows)
+        better = (r_trial ** 2).sum(axis=1) < (r ** 2).sum(axis=1)
+        x0, r = np.where(better[:, None], trial, x0), np.where(better[:, None], r_trial, r)
+    return x0, (r ** 2).sum(axis=1)
+
+
+def onset_profile(win: Windows, fit: dict, z: float, coarse: int = 10) -> dict:
+    """The onset to the control sample by the window fit itself: the samples of the windows on either side of
+    ``fit``'s onset and its own, as the onset, each scored by the squared residuals of those three windows with
+    theta held and each window's start refitted to it (``_refit_starts``: a start fitted under another onset would
+    favour that one); every ``coarse``-th sample first, then every sample around the best. A window the fit left
+    out is scored too, since a misplaced onset is what makes it an outlier; the other windows do not see the
+    change. Returns the best sample's time (s), or the fit's own onset where that lies within the profile
+    interval, and the interval (the candidates of the fine pass whose score lies within z^2 s^2 of the best, s^2
+    the fit's residual variance)."""
+    nw, t0, span = len(win.starts), float(win.log.t[0]), win.length * win.log.period
+    c = int(np.clip((fit["onset"] - t0) // span, 0, nw - 1))
+    rows = np.arange(max(c - 1, 0), min(c + 2, nw))
+    # a window's last sample starts a period no window simulates: as the onset it equals the next window's first
+    times = win.times[rows][:, :-1].reshape(-1)
+    # the starts at the fit's own onset first: a window the fit left out still has its first guess
+    x_rows, _ = _refit_starts(win, fit["theta"], fit["x0"][rows], np.full(len(rows), fit["onset"]), rows, steps=4)
+
+    def score(pick):
+        cand = times[pick]
+        _, sse = _refit_starts(win, fit["theta"], np.tile(x_rows, (len(cand), 1)), np.repeat(cand, len(rows)),
+                               np.tile(rows, len(cand)))
+        return sse.reshape(len(cand), len(rows)).sum(axis=1)
+
+    picks = np.arange(0, len(times), coarse)
+    first = int(picks[np.argmin(score(picks))])
+    now = int(np.argmin(np.abs(times - fit["onset"])))  # the fit's own onset, scored alike
+    picks = np.union1d(np.arange(max(first - coarse, 0), min(first + coarse + 1, len(times))), [now])
+    cost = score(picks)
+    best = int(np.argmin(cost))
+    inside = times[picks][cost <= cost[best] + z**2 * fit["s2"]]
+    # the onset moves only where the data say so: beyond the profile interval of the best sample
+    moved = cost[picks == now][0] > cost[best] + z**2 * fit["s2"]
+    return {"onset": float(times[picks][best]) if moved else float(fit["onset"]),
+            "interval": (float(inside.min()), float(inside.max()))}
+
+
+def window_lambdas(win: Windows, fit: dict, steps: int = 3) -> np.ndarray:
+    """(windows, 3) each window's own lambda: the fault taken to hold over the whole window, the friction and the
+    plant held at ``fit``'s, lambda and the window's start fitted to that window alone (Gauss-Newton, ``steps``
+    steps from ``fit``'s lambda after its onset and 1 before). A window sees a lambda only through its own
+    samples, so a misplaced onset cannot bend it as it bends the shared one."""
+    nw = len(win.starts)
+    theta = np.tile(fit["theta"], (nw, 1))
+    theta[win.times[:, 0] < fit["onset"] - 1e-9, :3] = 1.0
+    x0, rows, everywhere = fit["x0"].copy(), np.arange(nw), np.full(nw, float(win.log.t[0]) - 1.0)
+    for _ in range(steps):
+        r, jt, jx = win.jacobians(theta, x0, everywhere, rows)
+        a = np.concatenate([jt[..., :3], jx], axis=2)  # (windows, 3 L, 9)
+        h = np.einsum("wki,wkj->wij", a, a)
+        h += 1e-9 * np.einsum("wii->wi", h).max(axis=1)[:, None, None] * np.eye(9)  # a joint at rest: no lambda
+        step_ = -np.linalg.solve(h, np.einsum("wki,wk->wi", a, r)[..., None])[..., 0]
+        theta[:, :3] += step_[:, :3]
+        x0 = x0 + step_[:, 3:]
+    return theta[:, :3]
+
+
+def window_change(lam: np.ndarray) -> int:
+    """The boundary c >= 1 that splits the windows' lambdas (``window_lambdas``) into the two runs of least absolute
+    deviation from their own medians, summed over the joints (medians and absolute deviations: a window whose
+    lambda its data barely fix, a joint at rest or sticking, is far off and must not pull the split)."""
+    cost = [sum(np.abs(part - np.median(part, axis=0)).sum() for part in (lam[:c], lam[c:]))
+            for c in range(1, len(lam))]
+    return int(np.argmin(cost)) + 1
+
+
+#: Most onsets the window fit tries (``identify``), the most LM steps of each fit after the first (the winner's
+#: is then carried on to the end), and how many times the onset is then refined to the sample (``onset_profile``) and
+#: the fit resumed there.
+CANDIDATES = 3
+SCREEN = 8
+REFINEMENTS = 2
+
+
 def identify(mj_model: mujoco.MjModel, log: Log, spec: IdentifySpec = IdentifySpec(), sim: SimConfig = SimConfig(),
              log_fn=lambda msg: None) -> dict:
     """Fit theta and the onset to the log (module doc). Returns a dict with the estimates, their intervals and
@@ -692,61 +892,59 @@ def identify(mj_model: mujoco.MjModel, log: Log, spec: IdentifySpec = IdentifySp
     nw, nt = len(win.starts), win.n_theta
     t0 = float(log.t[0])
     inputs = balance_inputs(mj_model, log, win)
-    onset_sse, scan, c = None, None, None
-    if spec.onset == "search":
-        c, onset_sse, after = onset_window(inputs, nw, win.length)
-        if c is None or c == 0:
-            onset = t0
-        else:
-            scan = onset_scan(inputs, after, win, c, np.ones(3), after["lam"][0], spec.z)
-            onset = scan["onset"]
-    else:
-        onset = t0 + float(spec.onset)
-    # the start of the fit: the balance with healthy drives before the onset and one lambda after it
-    start = torque_balance(inputs, np.where(inputs["times"] >= onset - 1e-9, 0, -1))
-    lam0 = start["lam"][0] if len(start["lam"]) else np.ones(3)
-    if spec.onset == "search":
+    searched = spec.onset == "search"
+    if searched:
+        candidates, balance = onset_candidates(inputs, win, spec.z)
+        c = balance["onset_window"]
         where = {None: "the drives look healthy throughout", 0: "the fault is there from the start"}.get(
-            c, f"onset near {onset - t0:.3f} s")
-        log_fn(f"identify: torque balance: {where}; lambda ~ " + " ".join(f"{v:.3f}" for v in lam0))
-    # the balance's values start the fit where they are physical, else the nominal plant and healthy drives do
-    theta0 = win.theta0()
-    plausible = lambda v, lo, hi: np.where((v >= lo) & (v <= hi), v, 1.0)  # noqa: E731
-    theta0[:3] = plausible(np.asarray(lam0), 0.05, 1.2)
-    theta0[3] = plausible(np.asarray(start["friction_scale"]), 0.0, 5.0)
-    # the plant's prior, in the residuals' units: precision s2 / plant_sd^2, s2 the residual variance, first
-    # guessed from the encoder's rounding and the declared noise, then taken from the fit
+            c, f"onset near {candidates[0]['onset'] - t0:.3f} s")
+        log_fn(f"identify: torque balance: {where}")
+    else:
+        candidates, balance = [{"onset": t0 + float(spec.onset), "source": "given"}], {}
+    # the residual variance the plant's prior is first weighted with: the encoder's rounding and the declared noise
     values = log.profile.interface_values()
     floor = None if values["encoder_counts"] is None else itf.encoder_step(values) / math.sqrt(12)
-    s2_prior = max((floor or 0.0) ** 2 + float(values["noise_std"]) ** 2, S2_FLOOR)
-
-    def prior_of(s2):
-        p = np.zeros(nt)
-        p[4:] = s2 / spec.plant_sd**2 if nt > 4 else 0.0
-        return p
-
-    def variance(cost, keep):
-        return residual_variance(cost, keep, 3 * win.length, nt)
-
+    s2_noise = max((floor or 0.0) ** 2 + float(values["noise_std"]) ** 2, S2_FLOOR)
     log_fn(f"identify: {nw} windows of {win.length} samples ({spec.window:g} s), {nt} parameters + 6 per window; "
            "compiling the windows' Jacobian...")
-    theta, x0, cost, jac, r, keep, iters = _lm_shared(win, theta0, win.x0, onset, np.arange(nw), spec.iterations,
-                                                      log_fn=log_fn, prior=prior_of(s2_prior))
-    rms = np.sqrt((r * r).mean(axis=1))
-    stalled = keep & (rms > OUTLIER_RESIDUAL * np.median(rms[keep]))
-    if stalled.any() and (keep & ~stalled).sum() >= 2:
-        log_fn(f"identify: window(s) {np.flatnonzero(stalled).tolist()} stalled at "
-               + ", ".join(f"{v:.2g}" for v in rms[stalled]) + " rad RMS; fitting again without them")
-        theta, x0, cost, jac, r, keep, more = _lm_shared(win, theta, x0, onset, np.arange(nw), spec.iterations,
-                                                         log_fn=log_fn, keep=keep & ~stalled,
-                                                         prior=prior_of(s2_prior))
-        iters += more
-    if nt > 4 and not s2_prior / 4 <= variance(cost, keep) <= 4 * s2_prior:
-        s2_prior = max(variance(cost, keep), S2_FLOOR)
-        log_fn(f"identify: the plant's prior weighted again for a residual RMS of {math.sqrt(s2_prior):.3g} rad")
-        theta, x0, cost, jac, r, keep, more = _lm_shared(win, theta, x0, onset, np.arange(nw), spec.iterations,
-                                                         log_fn=log_fn, keep=keep, prior=prior_of(s2_prior))
-        iters += more
+    # each candidate onset is fitted in turn until one reaches the log's noise (a wrong onset leaves residuals
+    # of many times it in the windows it mislabels); after the first, the windows' own lambdas propose where
+    # they change; the least residual variance wins
+    span = win.length * log.period
+    fits, sources, queue = [], [], list(candidates)
+    while queue and len(fits) < CANDIDATES:
+        cand = queue.pop(0)
+        if any(abs(cand["onset"] - f["onset"]) < span for f in fits):
+            continue
+        fit = _fit_at(win, inputs, cand["onset"], spec, s2_noise, log_fn, screen=SCREEN if fits else None)
+        fit["screened"] = bool(fits)
+        fits.append(fit)
+        sources.append(cand["source"])
+        rms = math.sqrt(fit["s2_core"])
+        log_fn(f"identify: onset {cand['onset'] - t0:.3f} s ({cand['source']}): residual RMS {rms:.3g} rad")
+        if rms <= STALLED * math.sqrt(s2_noise):
+            break
+        if searched and len(fits) == 1:
+            change = window_change(window_lambdas(win, fit))
+            queue.insert(0, {"onset": float(win.times[change, 0]), "source": "the windows' lambdas"})
+    best = min(range(len(fits)), key=lambda i: fits[i]["s2_core"])
+    fit, scan = fits[best], None
+    iters = sum(f["iters"] for f in fits)  # every LM step taken, the candidates' included
+    if fit["screened"]:  # carried on to the end
+        fit = _fit_at(win, inputs, fit["onset"], spec, s2_noise, log_fn, start=(fit["theta"], fit["x0"]))
+        iters += fit["iters"]
+        log_fn(f"identify: fitted at onset {fit['onset'] - t0:.3f} s: residual RMS {math.sqrt(fit['s2']):.3g} rad")
+    if searched:
+        for _ in range(REFINEMENTS):
+            scan = onset_profile(win, fit, spec.z)
+            if abs(scan["onset"] - fit["onset"]) < 0.5 * log.period:
+                break
+            log_fn(f"identify: onset refined to {scan['onset'] - t0:.3f} s")
+            fit = _fit_at(win, inputs, scan["onset"], spec, fit["s2_prior"], log_fn, start=(fit["theta"], fit["x0"]))
+            iters += fit["iters"]
+    theta, x0, cost, jac, r, keep, onset, s2, prior = (fit[k] for k in ("theta", "x0", "cost", "jac", "r", "keep",
+                                                                          "onset", "s2", "prior"))
+    from_start = searched and onset - t0 < 0.5 * log.period
     m = r.shape[1]
     kept = np.flatnonzero(keep)
     jt = jac.reshape(nw, m, -1)[kept, :, :nt]
@@ -754,11 +952,9 @@ def identify(mj_model: mujoco.MjModel, log: Log, spec: IdentifySpec = IdentifySp
     kept_rows = np.repeat(keep, m)
     jac = jac[kept_rows][:, np.concatenate([np.ones(nt, bool), np.repeat(keep, 6)])]
     n, p = int(kept_rows.sum()), jac.shape[1]
-    s2 = variance(cost, keep)
     # the wider of the white-noise and the window-robust deviations, with Student's t on the windows' count
-    prior = prior_of(s2_prior)
     sd = np.maximum(standard_deviations(jac, s2, prior)[:nt],
-                    window_robust_deviations(jt, jx, r[kept], prior, s2_prior))
+                    window_robust_deviations(jt, jx, r[kept], prior, fit["s2_prior"]))
     quantile = float(stats.t.ppf(0.5 + spec.confidence / 2, max(len(kept) - 1, 1)))
     estimates = {}
     for i, name in enumerate(THETA[:nt]):
@@ -770,15 +966,18 @@ def identify(mj_model: mujoco.MjModel, log: Log, spec: IdentifySpec = IdentifySp
     q_sim[~keep] = np.nan  # windows left out of the fit: not re-simulated
     return {
         "estimates": estimates,
-        "onset": {"value_s": onset - t0, "searched": spec.onset == "search",
-                  "from_start": spec.onset == "search" and not c,
-                  "interval_s": None if scan is None else [scan["interval"][0] - t0, scan["interval"][1] - t0]},
+        "onset": {"value_s": onset - t0, "searched": searched, "from_start": from_start,
+                  "interval_s": None if scan is None or from_start else [scan["interval"][0] - t0,
+                                                                         scan["interval"][1] - t0]},
         "onset_s": onset - t0, "residual_rms_rad": math.sqrt(cost / n), "encoder_rms_rad": floor,
         # a fit that stalls above the encoder's own resolution (the RMS of rounding to a count, Delta / sqrt(12))
         "stalled": floor is not None and math.sqrt(cost / n) > STALLED * floor, "samples": n, "parameters": p,
         "windows": nw, "windows_left_out": int((~keep).sum()), "window_s": spec.window,
         "confidence": spec.confidence, "iterations": iters, "plant_tolerance": spec.plant_tolerance,
-        "torque_balance": {"onset_window": c, "sse_per_boundary": onset_sse, "start": theta0.tolist()},
+        "torque_balance": {**balance, "start": fits[best]["theta0"].tolist(),
+                           "candidates": [{"onset_s": f["onset"] - t0, "source": source,
+                                           "residual_rms_rad": math.sqrt(f["s2_core"])}
+                                          for f, source in zip(fits, sources)]},
         "series": {"t": win.times.reshape(-1), "q_meas": win.q_meas.reshape(-1, 3), "q_sim": q_sim.reshape(-1, 3)},
     }
 
