@@ -534,21 +534,17 @@ def change_point(inputs: dict, nw: int, length: int) -> tuple[int, dict]:
 
 
 def onset_candidates(inputs: dict, win: "Windows", z: float) -> tuple[list[dict], dict]:
-    """The onsets the window fit tries, in order (``identify``): the torque balance's (``onset_window``, refined to the
-    control sample by ``onset_scan``), the log's start and the balance's change point (``change_point``, refined
-    alike), each at most once (two within a window of each other count as one). Each is {"onset": s, "source": str}; the second
-    value is what the balance found ({"onset_window": c or None, "sse_per_boundary": [...]})."""
+    """The onsets the window fit tries, in order (``identify``): the torque balance's (``onset_window``, refined to
+    the control sample by ``onset_scan``; none where it finds the fault there from the start or no fault), the
+    log's start and the balance's change point (``change_point``, refined alike). Each is {"onset": s, "source":
+    str}; the second value is what the balance found ({"onset_window": c or None, "sse_per_boundary": [...]})."""
     nw, t0 = len(win.starts), float(win.log.t[0])
     c, sse, after = onset_window(inputs, nw, win.length)
     found = [] if not c else [(onset_scan(inputs, after, win, c, np.ones(3), after["lam"][0], z)["onset"], "balance")]
     found.append((t0, "start"))
     cp, fit = change_point(inputs, nw, win.length)
     found.append((onset_scan(inputs, fit, win, cp, fit["lam"][0], fit["lam"][1], z)["onset"], "change point"))
-    out = []
-    for onset, source in found:
-        if all(abs(onset - o["onset"]) >= win.length * win.log.period for o in out):
-            out.append({"onset": float(onset), "source": source})
-    return out, {"onset_window": c, "sse_per_boundary": sse}
+    return [{"onset": float(t), "source": source} for t, source in found], {"onset_window": c, "sse_per_boundary": sse}
 
 
 #: Joint speed below which the torque balance leaves a joint's sample out, rad/s: the Coulomb term's slope
