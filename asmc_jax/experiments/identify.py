@@ -396,18 +396,24 @@ class Windows:
         return f(self.q_meas), f(self.cmd), f(self.times), f(self.tau_m0)
 
     def jacobians(self, theta, x0, onsets, rows, derivatives: bool = True):
-        """(residuals (rows, 3 L), d/dtheta (rows, 3 L, n_theta), d/dx0 (rows, 3 L, 6)), rad; the residuals alone
-        without ``derivatives`` (a fraction of the cost: no tangents). The batch is padded to a multiple of
-        ``BATCH`` windows (repeats of the last, dropped again), so that logs of similar length share one compiled
-        program."""
-        n = len(rows)
-        pad = -n % BATCH
-        take = np.concatenate([np.arange(n), np.full(pad, n - 1)])
-        theta, x0, onsets = (np.asarray(v)[take] for v in (theta, x0, onsets))
-        args = (jnp.asarray(theta), jnp.asarray(x0), *self._batch(np.asarray(rows)[take]), jnp.asarray(onsets))
-        if not derivatives:
-            return np.array(self._residual(*args)[:n], np.float64)
-        return tuple(np.array(a[:n], np.float64) for a in self._jacobian(*args))
+        """(residuals (rows, 3 L), d/dtheta (rows, 3 L, n_theta), d/dx0 (rows, 3 L, 6)), rad, for any number of rows
+        (theta, x0 and onsets one per row); the residuals alone without ``derivatives`` (a fraction of the cost: no
+        tangents). The rows run in batches of the log's window count padded to a multiple of ``BATCH`` windows
+        (repeats of the last, dropped again), so that every call runs one compiled program and logs of similar
+        length share it."""
+        rows = np.asarray(rows)
+        n, size = len(rows), len(self.starts) + (-len(self.starts) % BATCH)
+        theta, x0, onsets = (np.asarray(v) for v in (theta, x0, onsets))
+        parts = []
+        for i in range(0, n, size):
+            real = np.arange(i, min(i + size, n))
+            take = np.concatenate([real, np.full(size - len(real), real[-1])])
+            args = (jnp.asarray(theta[take]), jnp.asarray(x0[take]), *self._batch(rows[take]),
+                    jnp.asarray(onsets[take]))
+            got = self._jacobian(*args) if derivatives else (self._residual(*args),)
+            parts.append([np.array(a[:len(real)], np.float64) for a in got])
+        out = tuple(np.concatenate(a) for a in zip(*parts))
+        return out if derivatives else out[0]
 
     def theta0(self) -> np.ndarray:
         return np.ones(self.n_theta)
@@ -423,6 +429,13 @@ OUTLIER_JACOBIAN = 1e3
 #: w_brk / 10) has an initial speed the angles barely determine, and its start can settle in a local minimum
 #: whose residual (1e-7 rad in a noise-free log) then biases theta for every window.
 OUTLIER_RESIDUAL = 10.0
+
+
+def stalled_windows(r: np.ndarray, keep: np.ndarray) -> np.ndarray:
+    """(windows,) bool: the kept windows whose residual RMS exceeds ``OUTLIER_RESIDUAL`` times the kept windows'
+    median (``r`` (windows, 3 L), rad)."""
+    rms = np.sqrt((r * r).mean(axis=1))
+    return keep & (rms > OUTLIER_RESIDUAL * np.median(rms[keep]))
 
 
 def residual_variance(cost: float, keep: np.ndarray, rows_per_window: int, n_theta: int) -> float:
@@ -749,11 +762,11 @@ def _fit_at(win: Windows, inputs: dict, onset: float, spec: IdentifySpec, s2_pri
     theta, x0, cost, jac, r, keep, iters = _lm_shared(win, theta0, x_start, onset, np.arange(nw),
                                                       screen or spec.iterations, log_fn=log_fn,
                                                       prior=prior_of(s2_prior))
-    rms = np.sqrt((r * r).mean(axis=1))
-    stalled = keep & (rms > OUTLIER_RESIDUAL * np.median(rms[keep]))
+    stalled = stalled_windows(r, keep)
     if not screen and stalled.any() and (keep & ~stalled).sum() >= 2:
+        rms = np.sqrt((r[stalled] ** 2).mean(axis=1))
         log_fn(f"identify: window(s) {np.flatnonzero(stalled).tolist()} stalled at "
-               + ", ".join(f"{v:.2g}" for v in rms[stalled]) + " rad RMS; fitting again without them")
+               + ", ".join(f"{v:.2g}" for v in rms) + " rad RMS; fitting again without them")
         theta, x0, cost, jac, r, keep, more = _lm_shared(win, theta, x0, onset, np.arange(nw), spec.iterations,
                                                          log_fn=log_fn, keep=keep & ~stalled,
                                                          prior=prior_of(s2_prior))
@@ -764,24 +777,10 @@ def _fit_at(win: Windows, inputs: dict, onset: float, spec: IdentifySpec, s2_pri
         theta, x0, cost, jac, r, keep, more = _lm_shared(win, theta, x0, onset, np.arange(nw), spec.iterations,
                                                          log_fn=log_fn, keep=keep, prior=prior_of(s2_prior))
         iters += more
-    rms = np.sqrt((r * r).mean(axis=1))
-    core = keep & (rms <= OUTLIER_RESIDUAL * np.median(rms[keep]))
+    core = keep & ~stalled_windows(r, keep)
     return {"theta": theta, "x0": x0, "cost": cost, "jac": jac, "r": r, "keep": keep, "iters": iters,
             "s2": variance(cost, keep), "s2_core": variance(float((r[core] ** 2).sum()), core),
             "s2_prior": s2_prior, "prior": prior_of(s2_prior), "theta0": theta0, "onset": onset}
-
-
-def _residuals(win: Windows, theta: np.ndarray, x0: np.ndarray, onsets: np.ndarray, rows: np.ndarray) -> np.ndarray:
-    """(N, 3 L) the residuals of N (start, onset, window) triples at one theta, in batches of the fit's own size
-    (its compiled program serves: no new trace)."""
-    chunk, out = len(win.starts), []
-    for i in range(0, len(rows), chunk):
-        take = np.arange(i, min(i + chunk, len(rows)))
-        pad = np.concatenate([take, np.full(chunk - len(take), take[-1])])
-        r = win.jacobians(np.broadcast_to(theta, (chunk, len(theta))), x0[pad], onsets[pad], rows[pad],
-                          derivatives=False)
-        out.append(r[:len(take)])
-    return np.concatenate(out)
 
 
 #: The forward-difference steps of a window's start in ``_refit_starts``: rad for the angles, rad/s for the speeds.
@@ -793,15 +792,15 @@ def _refit_starts(win: Windows, theta, x0, onsets, rows, steps: int = 2) -> tupl
     values, the Jacobian by forward differences of the residuals alone (a seventh of the tangents' cost), a step
     kept only where it lowers that window's squared residual. Returns (x0 (N, 6), squared residual (N,))."""
     n = len(rows)
-    r = _residuals(win, theta, x0, onsets, rows)
+    r = win.jacobians(np.broadcast_to(theta, (n, len(theta))), x0, onsets, rows, derivatives=False)
     for _ in range(steps):
         shifted = np.concatenate([x0 + START_STEPS[k] * np.eye(6)[k] for k in range(6)])
-        jac = (_residuals(win, theta, shifted, np.tile(onsets, 6), np.tile(rows, 6)).reshape(6, n, -1) - r) \
-            / START_STEPS[:, None, None]
+        jac = (win.jacobians(np.broadcast_to(theta, (6 * n, len(theta))), shifted, np.tile(onsets, 6),
+                             np.tile(rows, 6), derivatives=False).reshape(6, n, -1) - r) / START_STEPS[:, None, None]
         h = np.einsum("knm,lnm->nkl", jac, jac)
         h += 1e-12 * np.einsum("nkk->nk", h).max(axis=1)[:, None, None] * np.eye(6)
         trial = x0 - np.linalg.solve(h, np.einsum("knm,nm->nk", jac, r)[..., None])[..., 0]
-        r_trial = _residuals(win, theta, trial, onsets, rows)
+        r_trial = win.jacobians(np.broadcast_to(theta, (n, len(theta))), trial, onsets, rows, derivatives=False)
         better = (r_trial ** 2).sum(axis=1) < (r ** 2).sum(axis=1)
         x0, r = np.where(better[:, None], trial, x0), np.where(better[:, None], r_trial, r)
     return x0, (r ** 2).sum(axis=1)
@@ -913,7 +912,6 @@ def identify(mj_model: mujoco.MjModel, log: Log, spec: IdentifySpec = IdentifySp
         if any(abs(cand["onset"] - f["onset"]) < span for f in fits):
             continue
         fit = _fit_at(win, inputs, cand["onset"], spec, s2_noise, log_fn, screen=SCREEN if fits else None)
-        fit["screened"] = bool(fits)
         fits.append(fit)
         sources.append(cand["source"])
         rms = math.sqrt(fit["s2_core"])
@@ -926,7 +924,7 @@ def identify(mj_model: mujoco.MjModel, log: Log, spec: IdentifySpec = IdentifySp
     best = min(range(len(fits)), key=lambda i: fits[i]["s2_core"])
     fit, scan = fits[best], None
     iters = sum(f["iters"] for f in fits)  # every LM step taken, the candidates' included
-    if fit["screened"]:  # carried on to the end
+    if best > 0:  # a screened fit (every one after the first), carried on to the end
         fit = _fit_at(win, inputs, fit["onset"], spec, s2_noise, log_fn, start=(fit["theta"], fit["x0"]))
         iters += fit["iters"]
         log_fn(f"identify: fitted at onset {fit['onset'] - t0:.3f} s: residual RMS {math.sqrt(fit['s2']):.3g} rad")
@@ -938,8 +936,8 @@ def identify(mj_model: mujoco.MjModel, log: Log, spec: IdentifySpec = IdentifySp
             log_fn(f"identify: onset refined to {scan['onset'] - t0:.3f} s")
             fit = _fit_at(win, inputs, scan["onset"], spec, fit["s2_prior"], log_fn, start=(fit["theta"], fit["x0"]))
             iters += fit["iters"]
-    theta, x0, cost, jac, r, keep, onset, s2, prior = (fit[k] for k in ("theta", "x0", "cost", "jac", "r", "keep",
-                                                                          "onset", "s2", "prior"))
+    theta, cost, jac, r, keep, onset, s2, prior = (fit[k] for k in ("theta", "cost", "jac", "r", "keep", "onset",
+                                                                      "s2", "prior"))
     from_start = searched and onset - t0 < 0.5 * log.period
     m = r.shape[1]
     kept = np.flatnonzero(keep)
