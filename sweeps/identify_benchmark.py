@@ -89,7 +89,7 @@ def main() -> int:
         est = got["estimates"]
         lam = np.array([est[f"lambda{j}"]["value"] for j in (1, 2, 3)])
         cover = [est[f"lambda{j}"]["interval"][0] <= sc.lam[j - 1] <= est[f"lambda{j}"]["interval"][1] for j in (1, 2, 3)]
-        half = [(est[f"lambda{j}"]["interval"][1] - est[f"lambda{j}"]["interval"][0]) / 2 for j in (1, 2, 3)]
+        half = [est[f"lambda{j}"]["half_width"] for j in (1, 2, 3)]
         fs = est["friction_scale"]
         runs.append({"name": sc.name, "truth": sc.to_json(), "lambda": lam.tolist(),
                      "lambda_error": (lam - np.array(sc.lam)).tolist(), "onset_s": got["onset_s"],

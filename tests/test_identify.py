@@ -173,11 +173,12 @@ def test_an_uncertain_plant_widens_the_intervals_to_cover_it(mj_model):
     assert covered[0.2].all(), covered
 
 
-def test_window_robust_deviations_are_the_full_problems_sandwich():
+def test_window_robust_deviations_are_the_full_problems_jackknife_and_wider_than_its_sandwich():
     """A linear problem of 12 windows, each with its own 6 nuisance columns, smooth sensitivities and
-    AR(1)-correlated errors: the projected sandwich equals the theta block of the full problem's cluster-robust
-    covariance, (J^T J)^-1 (G / (G - 1) sum_w J_w^T r_w r_w^T J_w) (J^T J)^-1 at the least-squares residuals
-    (Frisch-Waugh-Lovell), and with errors this correlated it is wider than the white-noise deviations."""
+    AR(1)-correlated errors: the window-robust deviations equal the jackknife of the full problem, refitted by
+    least squares without each window (its rows and its nuisance columns) in turn. With errors this correlated
+    they are wider than the cluster-robust sandwich (J^T J)^-1 (sum_w J_w^T r_w r_w^T J_w) (J^T J)^-1, which is
+    in turn wider than the white-noise deviations."""
     rng = np.random.default_rng(1)
     g, m, nt = 12, 60, 4
     # smooth sensitivities, as a simulated response's are, on columns of very different scales
@@ -193,13 +194,20 @@ def test_window_robust_deviations_are_the_full_problems_sandwich():
     y = jac @ rng.normal(size=jac.shape[1]) + e.reshape(-1)
     x, *_ = np.linalg.lstsq(jac, y, rcond=None)
     r = (y - jac @ x).reshape(g, m)
+    dropped = []
+    for w in range(g):
+        rows = np.repeat(np.arange(g) != w, m)
+        cols = np.concatenate([np.ones(nt, bool), np.repeat(np.arange(g) != w, 6)])
+        dropped.append(np.linalg.lstsq(jac[rows][:, cols], y[rows], rcond=None)[0][:nt])
+    dropped = np.array(dropped)
+    jackknife = np.sqrt((g - 1) / g * ((dropped - dropped.mean(axis=0)) ** 2).sum(axis=0))
+    got = idn.window_robust_deviations(jt, jx, r)
+    np.testing.assert_allclose(got, jackknife, rtol=1e-6)
     h_inv = np.linalg.inv(jac.T @ jac)
     scores = np.stack([jac[w * m:(w + 1) * m].T @ r[w] for w in range(g)])
-    full = h_inv @ (scores.T @ scores * g / (g - 1)) @ h_inv
-    got = idn.window_robust_deviations(jt, jx, r)
-    np.testing.assert_allclose(got, np.sqrt(np.diag(full)[:nt]), rtol=1e-6)
+    sandwich = np.sqrt(np.diag(h_inv @ (scores.T @ scores) @ h_inv)[:nt])
     white = idn.standard_deviations(jac, float((r * r).sum()) / (g * m - jac.shape[1]))[:nt]
-    assert np.all(got > 2 * white), got / white
+    assert np.all(got > sandwich) and np.all(sandwich > 2 * white), (got / sandwich, sandwich / white)
     # a column the windows never move is infinitely uncertain
     jt[..., 2] = 0.0
     assert np.isinf(idn.window_robust_deviations(jt, jx, r)[2])

@@ -122,8 +122,8 @@ def main(args) -> int:
 
 
 def _value(e: dict) -> str:
-    half = (e["interval"][1] - e["interval"][0]) / 2
-    return f"{e['value']:.3f} +- {half:.3f}" + ("" if e["identifiable"] else " (not identifiable from this log)")
+    tail = "" if e["identifiable"] else " (not identifiable from this log)"
+    return f"{e['value']:.3f} +- {e['half_width']:.3f}{tail}"
 
 
 def findings(content: dict) -> list[str]:

@@ -26,8 +26,10 @@ and fitted with theta), so an error in theta does not integrate over the whole r
   sum_w sum_k |q_sim,w(t_k; theta, x0_w) - q_meas(t_k)|^2
 
 (plus the prior's sum_i P_i (theta_i - 1)^2, P_i = s^2 / sd^2, s^2 the residual variance) by
-Levenberg-Marquardt; the Jacobian is forward mode, one tangent per unknown of a window (theta's and its
-own six), vmapped over windows; the normal equations are solved on the host in float64.
+Levenberg-Marquardt, theta held within its physical range (``theta_bounds``: lambda in [0, 1], no scale
+negative); the Jacobian is forward mode, one tangent per unknown of a window (theta's and its own six),
+vmapped over windows; the normal equations are solved on the host in float64. Windows where the fit stalls
+(a joint sticking) are left out in three stages (``OUTLIER_JACOBIAN``, ``OUTLIER_RESIDUAL``, ``TRIM``).
 
 Onset and starting point. A step at a control sample is not a smooth parameter, and Levenberg-Marquardt needs
 a start near the answer. The torque balance, a linear least-squares problem on the log alone, proposes onsets
@@ -47,8 +49,8 @@ window fit itself (``onset_profile``, each window's start refitted for every can
 resumed there.
 
 Uncertainty. Two covariances of theta: s^2 (J^T J + P)^-1 (the theta block, nuisances included in J, s^2 =
-SSR / (n - p), P the prior's precision), which treats the residuals as white, and the cluster-robust (sandwich)
-one with the windows as clusters (``window_robust_deviations``), which holds where they are not. Each standard
+SSR / (n - p), P the prior's precision), which treats the residuals as white, and the jackknife over the
+windows (``window_robust_deviations``), which holds where they are not. Each standard
 deviation is the larger of the two; the interval is the estimate +- t sd (Student's t of ``confidence`` on the
 kept windows less one). A value whose half-width exceeds ``max_half_width`` (or whose column of J vanishes: a
 drive the log never exercised) is reported as not identifiable. The onset's interval is the set of candidate
@@ -431,6 +433,14 @@ OUTLIER_JACOBIAN = 1e3
 OUTLIER_RESIDUAL = 10.0
 
 
+#: After that, a kept window whose squared residual exceeds this many times both the kept windows' median and
+#: the one the noise alone would leave is left out too, and the fit resumed once more, keeping at least half the
+#: windows: where a joint crawls near the breakaway speed, whether it sticks within the window hangs on its
+#: start to a few micro-rad/s, so even the true plant and a refitted start can leave 10x the noise there. Such
+#: windows pulled lambda off by 0.02 on a log whose other windows fit to the encoder's rounding.
+TRIM = 2.0
+
+
 def stalled_windows(r: np.ndarray, keep: np.ndarray) -> np.ndarray:
     """(windows,) bool: the kept windows whose residual RMS exceeds ``OUTLIER_RESIDUAL`` times the kept windows'
     median (``r`` (windows, 3 L), rad)."""
@@ -451,17 +461,30 @@ def residual_variance(cost: float, keep: np.ndarray, rows_per_window: int, n_the
 STEP_TOLERANCE = 0.05
 
 
+def theta_bounds(n_theta: int) -> tuple[np.ndarray, np.ndarray]:
+    """theta's physical range (lower, upper): a drive delivers a fraction lambda in [0, 1] of its command (eq. 2),
+    and neither the friction scale nor a plant scale is negative. The bound matters where the fault is there
+    from the start: scaling lambda, the friction and every mass and inertia together leaves the motion unchanged,
+    and unbounded fits drifted along that valley to lambda of 1.1 to 1.9."""
+    upper = np.full(n_theta, np.inf)
+    upper[:3] = 1.0
+    return np.zeros(n_theta), upper
+
+
 def _lm_shared(win: Windows, theta, x0, onset, rows, iterations, log_fn=lambda msg: None, keep=None, prior=None):
-    """Levenberg-Marquardt on theta (shared by the windows ``rows``) and each window's x0, over the windows whose
-    Jacobian is not an outlier (``OUTLIER_JACOBIAN``, judged at the start) or, where ``keep`` is given, over
-    the windows it marks. ``prior`` (n_theta,): the precision of a Gaussian prior around 1 on each value, in the
-    residuals' units (rad^2 per unit^2; 0 where there is none): the cost is the squared residuals plus
-    sum_i prior_i (theta_i - 1)^2.
+    """Levenberg-Marquardt on theta (shared by the windows ``rows``) and each window's x0, over the windows (of
+    ``keep`` where given) whose Jacobian is not an outlier (``OUTLIER_JACOBIAN``, judged at the start and at every
+    step taken; a window once left out stays out). ``prior`` (n_theta,): the precision of a Gaussian prior around 1
+    on each value, in the residuals' units (rad^2 per unit^2; 0 where there is none): the cost is the squared
+    residuals plus sum_i prior_i (theta_i - 1)^2. theta stays within ``theta_bounds``: a value at a bound that the
+    gradient pushes beyond it is held for that step, and every step is clipped to the bounds.
 
     Returns (theta, x0, cost (the residuals' alone), J (dense: theta's columns, then 6 per window), residuals
     (windows, 3 L), the kept windows (bool), LM steps taken)."""
     rows = np.asarray(rows)
     nw, nt = len(rows), len(theta)
+    lower, upper = theta_bounds(nt)
+    theta = np.clip(theta, lower, upper)
     onsets = np.full(nw, onset)
     prior = np.zeros(nt) if prior is None else np.asarray(prior, np.float64)
     penalty = lambda th: float(prior @ (th - 1.0) ** 2)  # noqa: E731
@@ -472,9 +495,10 @@ def _lm_shared(win: Windows, theta, x0, onset, rows, iterations, log_fn=lambda m
     def evaluate(th, x):
         nonlocal keep
         r, jt, jx = win.jacobians(np.broadcast_to(th, (nw, nt)), x, onsets, rows)
-        if keep is None:
-            norm = np.linalg.norm(jt.reshape(nw, -1), axis=1)
-            keep = np.isfinite(norm) & (norm <= OUTLIER_JACOBIAN * np.median(norm[np.isfinite(norm)]))
+        # judged at every accepted step, not only at the start: a window's start can move a joint into sticking
+        norm = np.linalg.norm(jt.reshape(nw, -1), axis=1)
+        keep = np.isfinite(norm) & (keep if keep is not None else True)
+        keep &= norm <= OUTLIER_JACOBIAN * np.median(norm[keep])
         r, jt, jx = r * keep[:, None], jt * keep[:, None, None], jx * keep[:, None, None]
         m = r.shape[1]
         jac = np.zeros((nw * m, nt + 6 * nw))
@@ -491,13 +515,17 @@ def _lm_shared(win: Windows, theta, x0, onset, rows, iterations, log_fn=lambda m
         g[:nt] += prior * (theta - 1.0)
         h[np.arange(nt), np.arange(nt)] += prior
         diag = np.maximum(np.diag(h), 1e-12 * max(np.diag(h).max(), 1e-300))
+        held = np.flatnonzero(((theta <= lower) & (g[:nt] > 0)) | ((theta >= upper) & (g[:nt] < 0)))
+        g[held], h[held, :], h[:, held] = 0.0, 0.0, 0.0
+        h[held, held] = 1.0
         improved = False
         # theta's standard deviations at this point (s^2 H^-1), the scale a step is judged on
         s2_now = residual_variance(float(rv @ rv), keep, r.shape[1], nt)
         sd_now = np.sqrt(np.maximum(np.diag(np.linalg.pinv(h))[:nt], 0.0) * s2_now)
         for _ in range(12):
             delta = -np.linalg.solve(h + mu * np.diag(diag), g)
-            th, x = theta + delta[:nt], x0 + delta[nt:].reshape(nw, 6)
+            th, x = np.clip(theta + delta[:nt], lower, upper), x0 + delta[nt:].reshape(nw, 6)
+            delta[:nt] = th - theta
             r_new = residuals(th, x)  # the tangents only where the step is taken
             c_new = float((r_new * r_new).sum()) + penalty(th)
             if np.isfinite(c_new) and c_new < cost:
@@ -706,13 +734,16 @@ def standard_deviations(jac: np.ndarray, s2: float, prior: np.ndarray | None = N
 
 def window_robust_deviations(jt: np.ndarray, jx: np.ndarray, r: np.ndarray, prior: np.ndarray | None = None,
                              s2: float = 0.0) -> np.ndarray:
-    """(n_theta,) theta's standard deviations from the cluster-robust (sandwich) covariance with the windows as
-    clusters: H^-1 (G / (G - 1) sum_w g_w g_w^T + s2 P) H^-1, with A_w the window's theta-Jacobian (3 L, n_theta)
-    less its projection on the window's own start (jx_w), H = sum_w A_w^T A_w + P and g_w = A_w^T r_w; P the
-    diagonal precision ``prior`` (``_lm_shared``; none by default), whose own term is the spread of a value drawn
-    from the prior, so that where the log says nothing of a value its deviation is the prior's. Unlike s^2 (J^T J)^-1 it
-    holds where a window's residuals are correlated (they are: an encoder's rounding and a model error follow the
-    smooth response) and where the windows disagree, as an unmodelled plant makes them. ``jt`` (G, 3 L, n_theta),
+    """(n_theta,) theta's standard deviations from the jackknife over the windows: the spread of theta refitted
+    without each window in turn, (G - 1) / G sum_w (d_w - mean d)(d_w - mean d)^T, plus H^-1 s2 P H^-1. Here
+    d_w = (H - A_w^T A_w)^-1 g_w is the change that leaving window w out makes (one Newton step from the fit, exact
+    where the problem is linear), A_w the window's theta-Jacobian less its projection on the window's own start
+    (jx_w), H = sum_w A_w^T A_w + P and g_w = A_w^T r_w; P the diagonal precision ``prior`` (``_lm_shared``; none
+    by default), whose own term is the spread of a value drawn from the prior, so that where the log says nothing
+    of a value its deviation is the prior's. Unlike s^2 (J^T J)^-1 it holds where a window's residuals are
+    correlated (they are: an encoder's rounding and a model error follow the smooth response) and where the windows
+    disagree, as an unmodelled plant makes them. Unlike the cluster-robust sandwich H^-1 (sum_w g_w g_w^T) H^-1,
+    it is not too narrow where a few dozen windows fit 13 values (docs/identify.md). ``jt`` (G, 3 L, n_theta),
     ``jx`` (G, 3 L, 6), ``r`` (G, 3 L): the kept windows only. Columns of zeros get inf."""
     g = len(r)
     p = np.zeros(jt.shape[-1]) if prior is None else np.asarray(prior, np.float64)
@@ -720,10 +751,14 @@ def window_robust_deviations(jt: np.ndarray, jx: np.ndarray, r: np.ndarray, prio
     norm = np.sqrt(np.einsum("gki,gki->i", proj, proj) + p)
     live = norm > 0
     proj, p = proj[..., live] / norm[live], p[live] / norm[live] ** 2
-    h = np.einsum("gki,gkj->ij", proj, proj) + np.diag(p)
-    h_inv = np.linalg.inv(h + 1e-14 * np.eye(len(h)))
+    each = np.einsum("gki,gkj->gij", proj, proj)
+    eye = 1e-14 * np.eye(len(p))
+    h = each.sum(axis=0) + np.diag(p)
+    h_inv = np.linalg.inv(h + eye)
     score = np.einsum("gki,gk->gi", proj, r)
-    cov = h_inv @ (score.T @ score * g / max(g - 1, 1) + s2 * np.diag(p)) @ h_inv
+    shift = np.linalg.solve(h - each + eye, score[..., None])[..., 0]
+    spread = shift - shift.mean(axis=0)
+    cov = spread.T @ spread * (g - 1) / max(g, 1) + h_inv @ (s2 * np.diag(p)) @ h_inv
     sd = np.full(jt.shape[-1], np.inf)
     sd[live] = np.sqrt(np.maximum(np.diag(cov), 0.0)) / norm[live]
     return sd
@@ -745,7 +780,7 @@ def _fit_at(win: Windows, inputs: dict, onset: float, spec: IdentifySpec, s2_pri
         # the balance's values start the fit where they are physical, else the nominal plant and healthy drives do
         theta0 = win.theta0()
         plausible = lambda v, lo, hi: np.where((v >= lo) & (v <= hi), v, 1.0)  # noqa: E731
-        theta0[:3] = plausible(np.asarray(lam0), 0.05, 1.2)
+        theta0[:3] = np.minimum(plausible(np.asarray(lam0), 0.05, 1.2), 1.0)
         theta0[3] = plausible(np.asarray(balance["friction_scale"]), 0.0, 5.0)
         x_start = win.x0
     else:
@@ -771,15 +806,27 @@ def _fit_at(win: Windows, inputs: dict, onset: float, spec: IdentifySpec, s2_pri
                                                          log_fn=log_fn, keep=keep & ~stalled,
                                                          prior=prior_of(s2_prior))
         iters += more
+    # onsets are compared before the trim, as the screened fits (which never trim) are
+    core = keep & ~stalled_windows(r, keep)
+    s2_core = variance(float((r[core] ** 2).sum()), core)
+    if not screen:
+        sse = (r * r).sum(axis=1)
+        trimmed = keep & (sse > TRIM * max(float(np.median(sse[keep])), r.shape[1] * s2_prior))
+        if trimmed.any() and 2 * (keep & ~trimmed).sum() >= keep.sum():
+            log_fn(f"identify: window(s) {np.flatnonzero(trimmed).tolist()} above {TRIM:g}x the median squared "
+                   "residual; fitting again without them")
+            theta, x0, cost, jac, r, keep, more = _lm_shared(win, theta, x0, onset, np.arange(nw), spec.iterations,
+                                                             log_fn=log_fn, keep=keep & ~trimmed,
+                                                             prior=prior_of(s2_prior))
+            iters += more
     if not screen and nt > 4 and not s2_prior / 4 <= variance(cost, keep) <= 4 * s2_prior:
         s2_prior = max(variance(cost, keep), S2_FLOOR)
         log_fn(f"identify: the plant's prior weighted again for a residual RMS of {math.sqrt(s2_prior):.3g} rad")
         theta, x0, cost, jac, r, keep, more = _lm_shared(win, theta, x0, onset, np.arange(nw), spec.iterations,
                                                          log_fn=log_fn, keep=keep, prior=prior_of(s2_prior))
         iters += more
-    core = keep & ~stalled_windows(r, keep)
     return {"theta": theta, "x0": x0, "cost": cost, "jac": jac, "r": r, "keep": keep, "iters": iters,
-            "s2": variance(cost, keep), "s2_core": variance(float((r[core] ** 2).sum()), core),
+            "s2": variance(cost, keep), "s2_core": s2_core,
             "s2_prior": s2_prior, "prior": prior_of(s2_prior), "theta0": theta0, "onset": onset}
 
 
@@ -951,11 +998,14 @@ def identify(mj_model: mujoco.MjModel, log: Log, spec: IdentifySpec = IdentifySp
                     window_robust_deviations(jt, jx, r[kept], prior, fit["s2_prior"]))
     quantile = float(stats.t.ppf(0.5 + spec.confidence / 2, max(len(kept) - 1, 1)))
     estimates = {}
+    lower, upper = theta_bounds(nt)
     for i, name in enumerate(THETA[:nt]):
         half = quantile * sd[i]
         ok = bool(half <= spec.max_half_width)
-        estimates[name] = {"value": float(theta[i]), "sd": float(sd[i]),
-                           "interval": [float(theta[i] - half), float(theta[i] + half)], "identifiable": ok}
+        # the interval within the value's physical range (a lambda at 1 reads [1 - half, 1])
+        estimates[name] = {"value": float(theta[i]), "sd": float(sd[i]), "half_width": float(half),
+                           "interval": [float(max(theta[i] - half, lower[i])), float(min(theta[i] + half, upper[i]))],
+                           "identifiable": ok}
     q_sim = r.reshape(nw, win.length, 3) + win.q_meas
     q_sim[~keep] = np.nan  # windows left out of the fit: not re-simulated
     return {

@@ -30,8 +30,7 @@ def identify_figure(series: dict, result: dict, path: Path) -> Path:
         gap[breaks] = np.nan
         bottom.plot(t, gap, "-", lw=0.8, color=style.VERMILLION)
         est = result["estimates"][f"lambda{j + 1}"]
-        half = (est["interval"][1] - est["interval"][0]) / 2
-        top.set_title(f"joint {j + 1}: lambda = {est['value']:.3f} +- {half:.3f}"
+        top.set_title(f"joint {j + 1}: lambda = {est['value']:.3f} +- {est['half_width']:.3f}"
                       + ("" if est["identifiable"] else " (not identifiable)"), fontsize=10)
         top.set_ylabel("q (rad)")
         bottom.set_ylabel("re-simulated - measured (mrad)")
