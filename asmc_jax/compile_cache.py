@@ -164,6 +164,11 @@ def distinct_calls(calls) -> list:
     return todo
 
 
+def host_cores() -> int:
+    """The CPU cores this process may run on (its affinity where the OS reports one)."""
+    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
+
+
 def compile_together(calls) -> None:
     """Compile the programs of ``calls`` (a list of (jit-compiled function, its positional arguments)) at once.
 
@@ -178,7 +183,7 @@ def compile_together(calls) -> None:
         for fn, args in todo:
             fn.trace(*args).lower().compile()
         return
-    workers = min(len(todo), len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1)
+    workers = min(len(todo), host_cores())
     with concurrent.futures.ThreadPoolExecutor(max_workers=workers, thread_name_prefix="asmc-compile") as pool:
         futures = [pool.submit(fn.trace(*args).lower().compile) for fn, args in todo]
         for f in futures:

@@ -228,3 +228,28 @@ def test_the_windows_lambdas_split_where_the_drives_changed_despite_stuck_window
     assert int(np.argmin(squares)) + 1 not in (9, 10)
     # no change at all: every split is as good as any, and the fit at the proposal decides (identify)
     assert 1 <= idn.window_change(np.ones((5, 3))) <= 4
+
+
+def test_windows_run_on_several_threads_as_they_do_one_at_a_time(mj_model):
+    """``Windows.jacobians`` shares its rows among the CPU's cores in chunks of ``BATCH``, padded: each row's
+    residual and derivatives equal those of the row simulated alone, on one thread, to round-off (the chunks and
+    their padding do not mix rows; a row's place in the batch can move its last bit)."""
+    sim = SimConfig()
+    t = np.arange(400) * sim.control_period
+    tau = np.stack([0.5 * np.sin(2 * np.pi * t), 0.2 * np.cos(3 * np.pi * t), 0.05 * np.sin(4 * np.pi * t)], axis=1)
+    log = open_loop_log(mj_model, Scenario("open", lam=(0.7, 0.9, 0.6)), tau, sim)
+    with jax.enable_x64(True):
+        win = idn.Windows(mj_model, log, idn.IdentifySpec(plant_tolerance=0.1), sim)
+        rng = np.random.default_rng(0)
+        rows = rng.integers(0, len(win.starts), 2 * idn.BATCH + 3)  # three chunks, the last padded
+        theta = 1.0 + 0.1 * rng.standard_normal((len(rows), win.n_theta))
+        x0, onsets = win.x0[rows] + 1e-4 * rng.standard_normal((len(rows), 6)), rng.uniform(0.0, 0.4, len(rows))
+        win.workers = 2
+        together = win.jacobians(theta, x0, onsets, rows)
+        win.workers = 1
+        for k in range(len(rows)):
+            alone = win.jacobians(theta[k:k + 1], x0[k:k + 1], onsets[k:k + 1], rows[k:k + 1])
+            for a, b in zip(together, alone):
+                np.testing.assert_allclose(a[k], b[0], rtol=1e-12, atol=1e-12 * np.abs(b).max())
+        residuals = win.jacobians(theta, x0, onsets, rows, derivatives=False)
+    np.testing.assert_allclose(residuals, together[0], rtol=1e-12, atol=1e-12 * np.abs(residuals).max())

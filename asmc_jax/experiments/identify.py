@@ -63,6 +63,7 @@ the nominal model than declared biases lambda with intervals too narrow to show 
 
 from __future__ import annotations
 
+import concurrent.futures
 import csv
 import dataclasses
 import math
@@ -75,6 +76,7 @@ import mujoco
 import numpy as np
 from scipy import stats
 
+from asmc_jax.compile_cache import cached_program, host_cores, programs_dir
 from asmc_jax.errors import InputError
 from asmc_jax.model import friction as fr
 from asmc_jax.model.robot import body_ids, model_digest, quiet_import
@@ -299,25 +301,30 @@ STALLED = 3.0
 #: encoder in the profiles): an exact log's own (round-off) would leave the scales the log barely sees with
 #: almost no prior, and Levenberg-Marquardt crawling along them.
 S2_FLOOR = 1e-12
-#: Windows per compiled batch: a log's windows are padded to a multiple of it.
+#: Windows per compiled program on the CPU (``Windows.jacobians``); on an accelerator a log's windows are padded
+#: to a multiple of it.
 BATCH = 8
 
 
-#: The windows' compiled programs by (robot, interface profile, window SimConfig, plant fitted): built once per
-#: process, so that the logs identified one after another (a benchmark, the tests) trace them once.
+#: The windows' programs by (robot, interface profile, window SimConfig, plant fitted): built once per process,
+#: so that the logs identified one after another (a benchmark, the tests) trace them once.
 _PROGRAMS: dict = {}
 
 
-def window_programs(mj_model: mujoco.MjModel, profile: Scenario, sim_w: SimConfig, plant_free: bool):
-    """(jacobian, residual): the jitted, window-vmapped programs of ``Windows`` for this robot, interface profile
-    (its fault and name ignored), window (``sim_w``: the control period, the window's length as horizon) and
-    choice of unknowns; cached (the last few kept)."""
+def window_programs(mj_model: mujoco.MjModel, profile: Scenario, sim_w: SimConfig, plant_free: bool) -> dict:
+    """The jitted, window-vmapped programs of ``Windows`` for this robot, interface profile (its fault and name
+    ignored), window (``sim_w``: the control period, the window's length as horizon) and choice of unknowns:
+    {"programs": (jacobian, residual), "identity": what they are traced from (``compile_cache.cached_program``'s
+    key), "kept": the programs as called, by (derivatives, precision, shapes)}; cached (the last few kept)."""
     profile = dataclasses.replace(profile, name="profile", fault_time=0.0)
     key = (model_digest(mj_model), profile, sim_w, plant_free)
     if key not in _PROGRAMS:
         while len(_PROGRAMS) >= 4:
             _PROGRAMS.pop(next(iter(_PROGRAMS)))
-        _PROGRAMS[key] = _build_programs(mj_model, profile, sim_w, plant_free)
+        identity = {"program": "identify windows", "model": key[0], "profile": profile.to_json(),
+                    "sim": sim_w.to_json(), "plant_free": plant_free}
+        _PROGRAMS[key] = {"programs": _build_programs(mj_model, profile, sim_w, plant_free), "identity": identity,
+                          "kept": {}}
     return _PROGRAMS[key]
 
 
@@ -390,7 +397,12 @@ class Windows:
         self.tau_m0 = tau_m[self.starts]
         self.x0 = np.concatenate([log.q[self.starts], initial_rate(log, self.starts, min(self.length, 20))], axis=1)
         self.n_theta = spec.n_theta
-        self._jacobian, self._residual = window_programs(mj_model, log.profile, self.sim, spec.plant_tolerance > 0)
+        # on the CPU, chunks of BATCH windows shared among its cores (one program for logs of any length); on an
+        # accelerator, every window at once, padded to a multiple of BATCH
+        cpu = jax.default_backend() == "cpu"
+        self.workers = host_cores() if cpu else 1
+        self.chunk = BATCH if cpu else len(self.starts) + (-len(self.starts) % BATCH)
+        self._programs = window_programs(mj_model, log.profile, self.sim, spec.plant_tolerance > 0)
 
     def _batch(self, rows):
         rows = np.asarray(rows)
@@ -400,20 +412,38 @@ class Windows:
     def jacobians(self, theta, x0, onsets, rows, derivatives: bool = True):
         """(residuals (rows, 3 L), d/dtheta (rows, 3 L, n_theta), d/dx0 (rows, 3 L, 6)), rad, for any number of rows
         (theta, x0 and onsets one per row); the residuals alone without ``derivatives`` (a fraction of the cost: no
-        tangents). The rows run in batches of the log's window count padded to a multiple of ``BATCH`` windows
-        (repeats of the last, dropped again), so that every call runs one compiled program and logs of similar
-        length share it."""
+        tangents). The rows run in chunks of ``chunk`` windows (the last padded with repeats of its last row,
+        dropped again), so that every call runs one compiled program and logs of similar length share it; on the
+        CPU, as many chunks at once as there are cores (``workers``), each from its own thread (XLA runs one
+        program on one core: a window's tangents, 19 of them, cost 40 times its residual)."""
         rows = np.asarray(rows)
-        n, size = len(rows), len(self.starts) + (-len(self.starts) % BATCH)
+        n, size = len(rows), self.chunk
         theta, x0, onsets = (np.asarray(v) for v in (theta, x0, onsets))
-        parts = []
-        for i in range(0, n, size):
+        x64 = jax.config.jax_enable_x64  # thread-local: carried into the workers
+        kept, which = self._programs["kept"], (derivatives, x64, size)
+
+        def run(i):
             real = np.arange(i, min(i + size, n))
             take = np.concatenate([real, np.full(size - len(real), real[-1])])
-            args = (jnp.asarray(theta[take]), jnp.asarray(x0[take]), *self._batch(rows[take]),
-                    jnp.asarray(onsets[take]))
-            got = self._jacobian(*args) if derivatives else (self._residual(*args),)
-            parts.append([np.array(a[:len(real)], np.float64) for a in got])
+            with jax.enable_x64(x64):
+                args = (jnp.asarray(theta[take]), jnp.asarray(x0[take]), *self._batch(rows[take]),
+                        jnp.asarray(onsets[take]))
+                if which not in kept:  # traced once, or read back from the cache folder (``cached_program``)
+                    fn = self._programs["programs"][0 if derivatives else 1]
+                    kept[which] = cached_program(fn, args, {**self._programs["identity"], "derivatives": derivatives},
+                                                 programs_dir())
+                got = kept[which](*args)
+            return [np.array(a[:len(real)], np.float64) for a in (got if derivatives else (got,))]
+
+        starts = list(range(0, n, size))
+        parts = []
+        if which not in kept:  # the first chunk compiles the program, once, before the others run
+            parts.append(run(starts.pop(0)))
+        if len(starts) > 1 and self.workers > 1:
+            with concurrent.futures.ThreadPoolExecutor(min(self.workers, len(starts))) as pool:
+                parts += list(pool.map(run, starts))
+        else:
+            parts += [run(i) for i in starts]
         out = tuple(np.concatenate(a) for a in zip(*parts))
         return out if derivatives else out[0]
 
@@ -471,43 +501,52 @@ def theta_bounds(n_theta: int) -> tuple[np.ndarray, np.ndarray]:
     return np.zeros(n_theta), upper
 
 
-def _lm_shared(win: Windows, theta, x0, onset, rows, iterations, log_fn=lambda msg: None, keep=None, prior=None):
-    """Levenberg-Marquardt on theta (shared by the windows ``rows``) and each window's x0, over the windows (of
-    ``keep`` where given) whose Jacobian is not an outlier (``OUTLIER_JACOBIAN``, judged at the start and at every
-    step taken; a window once left out stays out). ``prior`` (n_theta,): the precision of a Gaussian prior around 1
-    on each value, in the residuals' units (rad^2 per unit^2; 0 where there is none): the cost is the squared
-    residuals plus sum_i prior_i (theta_i - 1)^2. theta stays within ``theta_bounds``: a value at a bound that the
-    gradient pushes beyond it is held for that step, and every step is clipped to the bounds.
+def _lm_shared(win: Windows, theta, x0, onset, iterations, log_fn=lambda msg: None, keep=None, prior=None, at=None):
+    """Levenberg-Marquardt on theta (shared by the windows) and each window's x0, over the windows (of ``keep``
+    where given) whose Jacobian is not an outlier (``OUTLIER_JACOBIAN``, judged at the start and at every step
+    taken; a window once left out stays out, and is no longer simulated). ``prior`` (n_theta,): the precision of a
+    Gaussian prior around 1 on each value, in the residuals' units (rad^2 per unit^2; 0 where there is none): the
+    cost is the squared residuals plus sum_i prior_i (theta_i - 1)^2. theta stays within ``theta_bounds``: a value
+    at a bound that the gradient pushes beyond it is held for that step, and every step is clipped to the bounds.
+    ``at``: the last return's (theta, x0, windows), reused where this call starts at its theta and x0 (a stage
+    that resumes where the one before ended, with fewer windows) instead of simulating them again.
 
     Returns (theta, x0, cost (the residuals' alone), J (dense: theta's columns, then 6 per window), residuals
-    (windows, 3 L), the kept windows (bool), LM steps taken)."""
-    rows = np.asarray(rows)
-    nw, nt = len(rows), len(theta)
+    (windows, 3 L), the kept windows (bool), LM steps taken, (theta, x0, the windows' residuals and Jacobians
+    before the outlier rule) for ``at``)."""
+    nw, nt, m = len(win.starts), len(theta), 3 * win.length
     lower, upper = theta_bounds(nt)
     theta = np.clip(theta, lower, upper)
     onsets = np.full(nw, onset)
     prior = np.zeros(nt) if prior is None else np.asarray(prior, np.float64)
     penalty = lambda th: float(prior @ (th - 1.0) ** 2)  # noqa: E731
 
-    def residuals(th, x):
-        return win.jacobians(np.broadcast_to(th, (nw, nt)), x, onsets, rows, derivatives=False) * keep[:, None]
+    def simulated(th, x, derivatives):
+        """The windows still kept, simulated; zeros for the others (which the fit no longer sees)."""
+        rows = np.flatnonzero(np.ones(nw, bool) if keep is None else keep)
+        got = win.jacobians(np.broadcast_to(th, (len(rows), nt)), x[rows], onsets[rows], rows, derivatives)
+        out = [np.zeros((nw, m)), np.zeros((nw, m, nt)), np.zeros((nw, m, 6))][:3 if derivatives else 1]
+        for full, part in zip(out, got if derivatives else (got,)):
+            full[rows] = part
+        return out if derivatives else out[0]
 
-    def evaluate(th, x):
+    def evaluate(th, x, raw=None):
         nonlocal keep
-        r, jt, jx = win.jacobians(np.broadcast_to(th, (nw, nt)), x, onsets, rows)
+        raw = simulated(th, x, True) if raw is None else raw
+        r, jt, jx = raw
         # judged at every accepted step, not only at the start: a window's start can move a joint into sticking
         norm = np.linalg.norm(jt.reshape(nw, -1), axis=1)
         keep = np.isfinite(norm) & (keep if keep is not None else True)
         keep &= norm <= OUTLIER_JACOBIAN * np.median(norm[keep])
         r, jt, jx = r * keep[:, None], jt * keep[:, None, None], jx * keep[:, None, None]
-        m = r.shape[1]
         jac = np.zeros((nw * m, nt + 6 * nw))
         jac[:, :nt] = jt.reshape(nw * m, nt)
         for w in range(nw):
             jac[w * m:(w + 1) * m, nt + 6 * w:nt + 6 * (w + 1)] = jx[w]
-        return r, jac
+        return r, jac, raw
 
-    r, jac = evaluate(theta, x0)
+    reuse = at is not None and np.array_equal(at[0], theta) and np.array_equal(at[1], x0)
+    r, jac, raw = evaluate(theta, x0, at[2] if reuse else None)
     cost, mu, taken = float((r * r).sum()) + penalty(theta), 1e-3, 0
     for taken in range(1, iterations + 1):
         rv = r.reshape(-1)
@@ -526,10 +565,10 @@ def _lm_shared(win: Windows, theta, x0, onset, rows, iterations, log_fn=lambda m
             delta = -np.linalg.solve(h + mu * np.diag(diag), g)
             th, x = np.clip(theta + delta[:nt], lower, upper), x0 + delta[nt:].reshape(nw, 6)
             delta[:nt] = th - theta
-            r_new = residuals(th, x)  # the tangents only where the step is taken
+            r_new = simulated(th, x, False) * keep[:, None]  # the tangents only where the step is taken
             c_new = float((r_new * r_new).sum()) + penalty(th)
             if np.isfinite(c_new) and c_new < cost:
-                r_new, jac_new = evaluate(th, x)
+                r_new, jac_new, raw = evaluate(th, x)
                 c_new = float((r_new * r_new).sum()) + penalty(th)
                 rel = (cost - c_new) / max(cost, 1e-300)
                 moved = float(np.max(np.abs(delta[:nt])))
@@ -542,7 +581,7 @@ def _lm_shared(win: Windows, theta, x0, onset, rows, iterations, log_fn=lambda m
             mu *= 10
         if not improved or rel < 1e-6 or moved < 1e-7 or small:
             break
-    return theta, x0, float((r * r).sum()), jac, r, keep, taken
+    return theta, x0, float((r * r).sum()), jac, r, keep, taken, (theta, x0, raw)
 
 
 def onset_window(inputs: dict, nw: int, length: int) -> tuple[int | None, list[float], dict | None]:
@@ -794,37 +833,49 @@ def _fit_at(win: Windows, inputs: dict, onset: float, spec: IdentifySpec, s2_pri
     def variance(cost, keep):
         return residual_variance(cost, keep, 3 * win.length, nt)
 
-    theta, x0, cost, jac, r, keep, iters = _lm_shared(win, theta0, x_start, onset, np.arange(nw),
-                                                      screen or spec.iterations, log_fn=log_fn,
-                                                      prior=prior_of(s2_prior))
+    # every stage but the last ends after SCREEN steps: the windows it leaves out change the optimum, and before
+    # they are out Levenberg-Marquardt crawls (on a benchmark log, 29 steps where the stage after took 5)
+    cap = min(screen or SCREEN, spec.iterations)
+    state = {"iters": 0, "capped": False, "at": None}
+
+    def stage(theta, x0, keep, prior, steps=cap):
+        theta, x0, cost, jac, r, keep, taken, state["at"] = _lm_shared(win, theta, x0, onset, steps, log_fn=log_fn,
+                                                                       keep=keep, prior=prior, at=state["at"])
+        state["iters"] += taken
+        state["capped"] = taken >= steps
+        return theta, x0, cost, jac, r, keep
+
+    theta, x0, cost, jac, r, keep = stage(theta0, x_start, None, prior_of(s2_prior))
     stalled = stalled_windows(r, keep)
     if not screen and stalled.any() and (keep & ~stalled).sum() >= 2:
         rms = np.sqrt((r[stalled] ** 2).mean(axis=1))
         log_fn(f"identify: window(s) {np.flatnonzero(stalled).tolist()} stalled at "
                + ", ".join(f"{v:.2g}" for v in rms) + " rad RMS; fitting again without them")
-        theta, x0, cost, jac, r, keep, more = _lm_shared(win, theta, x0, onset, np.arange(nw), spec.iterations,
-                                                         log_fn=log_fn, keep=keep & ~stalled,
-                                                         prior=prior_of(s2_prior))
-        iters += more
+        theta, x0, cost, jac, r, keep = stage(theta, x0, keep & ~stalled, prior_of(s2_prior))
     # onsets are compared before the trim, as the screened fits (which never trim) are
     core = keep & ~stalled_windows(r, keep)
     s2_core = variance(float((r[core] ** 2).sum()), core)
     if not screen:
-        sse = (r * r).sum(axis=1)
-        trimmed = keep & (sse > TRIM * max(float(np.median(sse[keep])), r.shape[1] * s2_prior))
+        sse, noise = (r * r).sum(axis=1), r.shape[1] * s2_prior
+        if state["capped"] and np.median(sse[keep]) > 4 * noise:
+            theta, x0, cost, jac, r, keep = stage(theta, x0, keep, prior_of(s2_prior), spec.iterations)
+            sse = (r * r).sum(axis=1)
+        # only where the median window is at the noise: a fit short of it misfits every window, and which ones
+        # most says little
+        median = float(np.median(sse[keep]))
+        trimmed = keep & (sse > TRIM * max(median, noise)) & (median <= 4 * noise)
         if trimmed.any() and 2 * (keep & ~trimmed).sum() >= keep.sum():
             log_fn(f"identify: window(s) {np.flatnonzero(trimmed).tolist()} above {TRIM:g}x the median squared "
                    "residual; fitting again without them")
-            theta, x0, cost, jac, r, keep, more = _lm_shared(win, theta, x0, onset, np.arange(nw), spec.iterations,
-                                                             log_fn=log_fn, keep=keep & ~trimmed,
-                                                             prior=prior_of(s2_prior))
-            iters += more
-    if not screen and nt > 4 and not s2_prior / 4 <= variance(cost, keep) <= 4 * s2_prior:
+            theta, x0, cost, jac, r, keep = stage(theta, x0, keep & ~trimmed, prior_of(s2_prior))
+    if (not screen and nt > 4 and not s2_prior / 4 <= variance(cost, keep) <= 4 * s2_prior
+            and max(variance(cost, keep), S2_FLOOR) != s2_prior):
         s2_prior = max(variance(cost, keep), S2_FLOOR)
         log_fn(f"identify: the plant's prior weighted again for a residual RMS of {math.sqrt(s2_prior):.3g} rad")
-        theta, x0, cost, jac, r, keep, more = _lm_shared(win, theta, x0, onset, np.arange(nw), spec.iterations,
-                                                         log_fn=log_fn, keep=keep, prior=prior_of(s2_prior))
-        iters += more
+        theta, x0, cost, jac, r, keep = stage(theta, x0, keep, prior_of(s2_prior))
+    if not screen and state["capped"]:  # the last stage, carried on to the end
+        theta, x0, cost, jac, r, keep = stage(theta, x0, keep, prior_of(s2_prior), spec.iterations)
+    iters = state["iters"]
     return {"theta": theta, "x0": x0, "cost": cost, "jac": jac, "r": r, "keep": keep, "iters": iters,
             "s2": variance(cost, keep), "s2_core": s2_core,
             "s2_prior": s2_prior, "prior": prior_of(s2_prior), "theta0": theta0, "onset": onset}
@@ -837,7 +888,7 @@ START_STEPS = np.array([1e-7, 1e-7, 1e-7, 1e-5, 1e-5, 1e-5])
 def _refit_starts(win: Windows, theta, x0, onsets, rows, steps: int = 2) -> tuple[np.ndarray, np.ndarray]:
     """Each (start, onset, window) triple's start refitted to its own window, theta held: Gauss-Newton on the six
     values, the Jacobian by forward differences of the residuals alone (a seventh of the tangents' cost), a step
-    kept only where it lowers that window's squared residual. Returns (x0 (N, 6), squared residual (N,))."""
+    kept only where it lowers that window's squared residual; at most ``steps`` steps, fewer where none does. Returns (x0 (N, 6), squared residual (N,))."""
     n = len(rows)
     r = win.jacobians(np.broadcast_to(theta, (n, len(theta))), x0, onsets, rows, derivatives=False)
     for _ in range(steps):
@@ -849,6 +900,8 @@ def _refit_starts(win: Windows, theta, x0, onsets, rows, steps: int = 2) -> tupl
         trial = x0 - np.linalg.solve(h, np.einsum("knm,nm->nk", jac, r)[..., None])[..., 0]
         r_trial = win.jacobians(np.broadcast_to(theta, (n, len(theta))), trial, onsets, rows, derivatives=False)
         better = (r_trial ** 2).sum(axis=1) < (r ** 2).sum(axis=1)
+        if not better.any():
+            break
         x0, r = np.where(better[:, None], trial, x0), np.where(better[:, None], r_trial, r)
     return x0, (r ** 2).sum(axis=1)
 
@@ -867,8 +920,9 @@ def onset_profile(win: Windows, fit: dict, z: float, coarse: int = 10) -> dict:
     rows = np.arange(max(c - 1, 0), min(c + 2, nw))
     # a window's last sample starts a period no window simulates: as the onset it equals the next window's first
     times = win.times[rows][:, :-1].reshape(-1)
-    # the starts at the fit's own onset first: a window the fit left out still has its first guess
-    x_rows, _ = _refit_starts(win, fit["theta"], fit["x0"][rows], np.full(len(rows), fit["onset"]), rows, steps=4)
+    # the starts at the fit's own onset first, in as many steps as they improve: a window the fit left out still
+    # has the start it was left out with
+    x_rows, _ = _refit_starts(win, fit["theta"], fit["x0"][rows], np.full(len(rows), fit["onset"]), rows, steps=12)
 
     def score(pick):
         cand = times[pick]
