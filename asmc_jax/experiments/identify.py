@@ -888,7 +888,8 @@ START_STEPS = np.array([1e-7, 1e-7, 1e-7, 1e-5, 1e-5, 1e-5])
 def _refit_starts(win: Windows, theta, x0, onsets, rows, steps: int = 2) -> tuple[np.ndarray, np.ndarray]:
     """Each (start, onset, window) triple's start refitted to its own window, theta held: Gauss-Newton on the six
     values, the Jacobian by forward differences of the residuals alone (a seventh of the tangents' cost), a step
-    kept only where it lowers that window's squared residual; at most ``steps`` steps, fewer where none does. Returns (x0 (N, 6), squared residual (N,))."""
+    kept only where it lowers that window's squared residual; at most ``steps`` steps, fewer where none does.
+    Returns (x0 (N, 6), squared residual (N,))."""
     n = len(rows)
     r = win.jacobians(np.broadcast_to(theta, (n, len(theta))), x0, onsets, rows, derivatives=False)
     for _ in range(steps):
