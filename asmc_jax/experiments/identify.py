@@ -297,6 +297,10 @@ def initial_rate(log: Log, starts: np.ndarray, span: int) -> np.ndarray:
 #: A fit whose residual RMS exceeds this many times the encoder's rounding RMS has stalled short of the
 #: log's own noise: its values and intervals are not to be trusted (docs/identify.md).
 STALLED = 3.0
+#: A candidate onset's fit whose residual RMS (the windows that stalled left out) is within this many times the
+#: log's noise has reached it, and no further onset is tried: a fit at the true onset comes to 1.0-1.1x the
+#: encoder's rounding, and on a benchmark log an abrupt fault fitted as one from the start came to 2.6x.
+REACHED = 1.5
 #: The least residual variance the plant's prior is weighted with, rad^2 (1 microrad RMS, below a count of any
 #: encoder in the profiles): an exact log's own (round-off) would leave the scales the log barely sees with
 #: almost no prior, and Levenberg-Marquardt crawling along them.
@@ -1018,7 +1022,7 @@ def identify(mj_model: mujoco.MjModel, log: Log, spec: IdentifySpec = IdentifySp
         sources.append(cand["source"])
         rms = math.sqrt(fit["s2_core"])
         log_fn(f"identify: onset {cand['onset'] - t0:.3f} s ({cand['source']}): residual RMS {rms:.3g} rad")
-        if rms <= STALLED * math.sqrt(s2_noise):
+        if rms <= REACHED * math.sqrt(s2_noise):
             break
         if searched and len(fits) == 1:
             change = window_change(window_lambdas(win, fit))
