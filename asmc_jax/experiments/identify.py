@@ -41,8 +41,8 @@ boundary is tried as the onset, healthy drives before it (lambda = 1) and one fi
 any, is there from the start), and the boundary where a free lambda on either side changes most
 (``change_point``); both are refined to the control sample (``onset_scan``). The balance keeps the plant
 nominal (``torque_balance`` says why), so a plant error of 20% can read as a fault: the window fit judges.
-It fits the balance's onset first; where that fit does not reach the log's noise (a misplaced onset leaves
-residuals of many times it in the windows it mislabels), it fits the boundary at which each window's own
+It fits the balance's onset first; where that fit does not reach the log's noise (``REACHED``; a misplaced onset
+leaves residuals of many times it in the windows it mislabels), it fits the boundary at which each window's own
 lambda changes (``window_lambdas``, ``window_change``), then the balance's other proposals, up to
 ``CANDIDATES`` fits, and the least residual variance wins. Its onset is refined to the control sample by the
 window fit itself (``onset_profile``, each window's start refitted for every candidate sample) and the fit
