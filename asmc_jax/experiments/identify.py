@@ -872,9 +872,9 @@ def _fit_at(win: Windows, inputs: dict, onset: float, spec: IdentifySpec, s2_pri
             log_fn(f"identify: window(s) {np.flatnonzero(trimmed).tolist()} above {TRIM:g}x the median squared "
                    "residual; fitting again without them")
             theta, x0, cost, jac, r, keep = stage(theta, x0, keep & ~trimmed, prior_of(s2_prior))
-    if (not screen and nt > 4 and not s2_prior / 4 <= variance(cost, keep) <= 4 * s2_prior
-            and max(variance(cost, keep), S2_FLOOR) != s2_prior):
-        s2_prior = max(variance(cost, keep), S2_FLOOR)
+    s2_fit = variance(cost, keep)
+    if not screen and nt > 4 and not s2_prior / 4 <= s2_fit <= 4 * s2_prior and max(s2_fit, S2_FLOOR) != s2_prior:
+        s2_prior = max(s2_fit, S2_FLOOR)
         log_fn(f"identify: the plant's prior weighted again for a residual RMS of {math.sqrt(s2_prior):.3g} rad")
         theta, x0, cost, jac, r, keep = stage(theta, x0, keep, prior_of(s2_prior))
     if not screen and state["capped"]:  # the last stage, carried on to the end
