@@ -619,15 +619,17 @@ def change_point(inputs: dict, nw: int, length: int) -> tuple[int, dict]:
 
 def onset_candidates(inputs: dict, win: "Windows", z: float) -> tuple[list[dict], dict]:
     """The onsets the window fit tries, in order (``identify``): the torque balance's (``onset_window``, refined to
-    the control sample by ``onset_scan``; none where it finds the fault there from the start or no fault), the
-    log's start and the balance's change point (``change_point``, refined alike). Each is {"onset": s, "source":
-    str}; the second value is what the balance found ({"onset_window": c or None, "sse_per_boundary": [...]})."""
+    the control sample by ``onset_scan``; none where it finds the fault there from the start or no fault), then
+    the log's start and the balance's change point (``change_point``, refined alike), the change point first where
+    the balance found an onset (a fault it finds after the start is more often misplaced than there from the
+    start). Each is {"onset": s, "source": str}; the second value is what the balance found ({"onset_window": c or
+    None, "sse_per_boundary": [...]})."""
     nw, t0 = len(win.starts), float(win.log.t[0])
     c, sse, after = onset_window(inputs, nw, win.length)
     found = [] if not c else [(onset_scan(inputs, after, win, c, np.ones(3), after["lam"][0], z)["onset"], "balance")]
-    found.append((t0, "start"))
     cp, fit = change_point(inputs, nw, win.length)
-    found.append((onset_scan(inputs, fit, win, cp, fit["lam"][0], fit["lam"][1], z)["onset"], "change point"))
+    changed = (onset_scan(inputs, fit, win, cp, fit["lam"][0], fit["lam"][1], z)["onset"], "change point")
+    found += [changed, (t0, "start")] if c else [(t0, "start"), changed]
     return [{"onset": float(t), "source": source} for t, source in found], {"onset_window": c, "sse_per_boundary": sse}
 
 
@@ -917,35 +919,41 @@ def onset_profile(win: Windows, fit: dict, z: float, coarse: int = 10) -> dict:
     theta held and each window's start refitted to it (``_refit_starts``: a start fitted under another onset would
     favour that one); every ``coarse``-th sample first, then every sample around the best. A window the fit left
     out is scored too, since a misplaced onset is what makes it an outlier; the other windows do not see the
-    change. Returns the best sample's time (s), or the fit's own onset where that lies within the profile
-    interval, and the interval (the candidates of the fine pass whose score lies within z^2 s^2 of the best, s^2
-    the fit's residual variance)."""
+    change. Where the best lies in a neighbouring window, the scan moves there and scores again, up to ``WALK``
+    times (a fit at an onset many windows off scores best at the edge nearest the truth). Returns the best
+    sample's time (s), or the fit's own onset where that lies within the profile interval, and the interval (the
+    candidates of the fine pass whose score lies within z^2 s^2 of the best, s^2 the fit's residual variance)."""
     nw, t0, span = len(win.starts), float(win.log.t[0]), win.length * win.log.period
-    c = int(np.clip((fit["onset"] - t0) // span, 0, nw - 1))
-    rows = np.arange(max(c - 1, 0), min(c + 2, nw))
-    # a window's last sample starts a period no window simulates: as the onset it equals the next window's first
-    times = win.times[rows][:, :-1].reshape(-1)
-    # the starts at the fit's own onset first, in as many steps as they improve: a window the fit left out still
-    # has the start it was left out with
-    x_rows, _ = _refit_starts(win, fit["theta"], fit["x0"][rows], np.full(len(rows), fit["onset"]), rows, steps=12)
+    onset = float(fit["onset"])
+    for _ in range(WALK + 1):
+        c = int(np.clip((onset - t0) // span, 0, nw - 1))
+        rows = np.arange(max(c - 1, 0), min(c + 2, nw))
+        # a window's last sample starts a period no window simulates: as the onset it equals the next window's first
+        times = win.times[rows][:, :-1].reshape(-1)
+        # the starts at the onset scored from first, in as many steps as they improve: a window the fit left out
+        # still has the start it was left out with
+        x_rows, _ = _refit_starts(win, fit["theta"], fit["x0"][rows], np.full(len(rows), onset), rows, steps=12)
 
-    def score(pick):
-        cand = times[pick]
-        _, sse = _refit_starts(win, fit["theta"], np.tile(x_rows, (len(cand), 1)), np.repeat(cand, len(rows)),
-                               np.tile(rows, len(cand)))
-        return sse.reshape(len(cand), len(rows)).sum(axis=1)
+        def score(pick):
+            cand = times[pick]
+            _, sse = _refit_starts(win, fit["theta"], np.tile(x_rows, (len(cand), 1)), np.repeat(cand, len(rows)),
+                                   np.tile(rows, len(cand)))
+            return sse.reshape(len(cand), len(rows)).sum(axis=1)
 
-    picks = np.arange(0, len(times), coarse)
-    first = int(picks[np.argmin(score(picks))])
-    now = int(np.argmin(np.abs(times - fit["onset"])))  # the fit's own onset, scored alike
-    picks = np.union1d(np.arange(max(first - coarse, 0), min(first + coarse + 1, len(times))), [now])
-    cost = score(picks)
-    best = int(np.argmin(cost))
-    inside = times[picks][cost <= cost[best] + z**2 * fit["s2"]]
-    # the onset moves only where the data say so: beyond the profile interval of the best sample
-    moved = cost[picks == now][0] > cost[best] + z**2 * fit["s2"]
-    return {"onset": float(times[picks][best]) if moved else float(fit["onset"]),
-            "interval": (float(inside.min()), float(inside.max()))}
+        picks = np.arange(0, len(times), coarse)
+        first = int(picks[np.argmin(score(picks))])
+        now = int(np.argmin(np.abs(times - onset)))  # the onset scored from, scored alike
+        picks = np.union1d(np.arange(max(first - coarse, 0), min(first + coarse + 1, len(times))), [now])
+        cost = score(picks)
+        best = int(np.argmin(cost))
+        inside = times[picks][cost <= cost[best] + z**2 * fit["s2"]]
+        # the onset moves only where the data say so: beyond the profile interval of the best sample
+        if cost[picks == now][0] <= cost[best] + z**2 * fit["s2"]:
+            break
+        onset = float(times[picks][best])
+        if int(np.clip((onset - t0) // span, 0, nw - 1)) == c:
+            break
+    return {"onset": onset, "interval": (float(inside.min()), float(inside.max()))}
 
 
 def window_lambdas(win: Windows, fit: dict, steps: int = 3) -> np.ndarray:
@@ -978,11 +986,12 @@ def window_change(lam: np.ndarray) -> int:
 
 
 #: Most onsets the window fit tries (``identify``), the most LM steps of each fit after the first (the winner's
-#: is then carried on to the end), and how many times the onset is then refined to the sample (``onset_profile``) and
-#: the fit resumed there.
-CANDIDATES = 3
+#: is then carried on to the end), how many times the onset is then refined to the sample (``onset_profile``) and
+#: the fit resumed there, and how many windows one refinement's scan may move.
+CANDIDATES = 4
 SCREEN = 8
 REFINEMENTS = 2
+WALK = 10
 
 
 def identify(mj_model: mujoco.MjModel, log: Log, spec: IdentifySpec = IdentifySpec(), sim: SimConfig = SimConfig(),
