@@ -43,10 +43,10 @@ any, is there from the start), and the boundary where a free lambda on either si
 nominal (``torque_balance`` says why), so a plant error of 20% can read as a fault: the window fit judges.
 It fits the balance's onset first; where that fit does not reach the log's noise (``REACHED``; a misplaced onset
 leaves residuals of many times it in the windows it mislabels), it fits the boundary at which each window's own
-lambda changes (``window_lambdas``, ``window_change``), then the balance's other proposals, up to
-``CANDIDATES`` fits, and the least residual variance wins. Its onset is refined to the control sample by the
-window fit itself (``onset_profile``, each window's start refitted for every candidate sample) and the fit
-resumed there.
+lambda changes (``window_lambdas``, ``window_change``), then the balance's other proposals (``onset_candidates``),
+up to ``CANDIDATES`` fits, and the least residual variance wins. Its onset is refined to the control sample by the
+window fit itself (``onset_profile``, each window's start refitted for every candidate sample, the scan moving
+on while the best sample lies in a neighbouring window) and the fit resumed there.
 
 Uncertainty. Two covariances of theta: s^2 (J^T J + P)^-1 (the theta block, nuisances included in J, s^2 =
 SSR / (n - p), P the prior's precision), which treats the residuals as white, and the jackknife over the
