@@ -253,3 +253,23 @@ def test_windows_run_on_several_threads_as_they_do_one_at_a_time(mj_model):
                 np.testing.assert_allclose(a[k], b[0], rtol=1e-12, atol=1e-12 * np.abs(b).max())
         residuals = win.jacobians(theta, x0, onsets, rows, derivatives=False)
     np.testing.assert_allclose(residuals, together[0], rtol=1e-12, atol=1e-12 * np.abs(residuals).max())
+
+
+@pytest.mark.parametrize("walk", [idn.WALK, 0])
+def test_the_onset_profile_moves_its_scan_to_an_onset_windows_away(closed_loop_log, mj_model, monkeypatch, walk):
+    """``onset_profile`` of a fit at the true values with the onset held 0.3 s (three windows) late, on the exact
+    log: its scan moves window by window to within 20 ms (the onset target) of the C engine's switch at 0.3 s (the
+    fit resumed there takes it the rest of the way). Scoring only the fit's own window and its two neighbours (no
+    moves), it stops a window short of the truth."""
+    monkeypatch.setattr(idn, "WALK", walk)
+    log = idn.read_log(closed_loop_log)
+    with jax.enable_x64(True):
+        win = idn.Windows(mj_model, log, idn.IdentifySpec(), SimConfig())
+        theta = np.concatenate([FAULT["lam"], [FAULT["friction_scale"]], np.ones(win.n_theta - 4)])
+        t0 = float(log.t[0])
+        fit = {"theta": theta, "x0": win.x0, "onset": t0 + 0.6, "s2": 1e-20}
+        got = idn.onset_profile(win, fit, z=2.0)["onset"] - t0
+    if walk:
+        assert got == pytest.approx(0.3, abs=0.02)
+    else:
+        assert got >= 0.4 - 1e-9
