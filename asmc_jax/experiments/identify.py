@@ -858,7 +858,7 @@ def _fit_at(win: Windows, inputs: dict, onset: float, spec: IdentifySpec, s2_pri
         log_fn(f"identify: window(s) {np.flatnonzero(stalled).tolist()} stalled at "
                + ", ".join(f"{v:.2g}" for v in rms) + " rad RMS; fitting again without them")
         theta, x0, cost, jac, r, keep = stage(theta, x0, keep & ~stalled, prior_of(s2_prior))
-    # onsets are compared before the trim, as the screened fits (which never trim) are
+    # onsets are compared on the windows kept before the trim, as the screened fits (which never trim) are
     core = keep & ~stalled_windows(r, keep)
     s2_core = variance(float((r[core] ** 2).sum()), core)
     if not screen:
@@ -881,6 +881,11 @@ def _fit_at(win: Windows, inputs: dict, onset: float, spec: IdentifySpec, s2_pri
         theta, x0, cost, jac, r, keep = stage(theta, x0, keep, prior_of(s2_prior))
     if not screen and state["capped"]:  # the last stage, carried on to the end
         theta, x0, cost, jac, r, keep = stage(theta, x0, keep, prior_of(s2_prior), spec.iterations)
+    if not screen:  # scored where it ended, on the windows it was scored on before the trim, where that is less
+        rows = np.flatnonzero(core)
+        ended = win.jacobians(np.broadcast_to(theta, (len(rows), nt)), x0[rows], np.full(len(rows), onset), rows,
+                              derivatives=False)
+        s2_core = min(s2_core, variance(float((ended ** 2).sum()), core))
     iters = state["iters"]
     return {"theta": theta, "x0": x0, "cost": cost, "jac": jac, "r": r, "keep": keep, "iters": iters,
             "s2": variance(cost, keep), "s2_core": s2_core,
