@@ -816,8 +816,9 @@ def _fit_at(win: Windows, inputs: dict, onset: float, spec: IdentifySpec, s2_pri
     (``OUTLIER_RESIDUAL``) and, where the fit's residual variance is more than 4x from the one the plant's prior
     was weighted with (``s2_prior``), again with the prior weighted by the fit's. ``screen``: at most that many
     steps and the first stage alone (to compare onsets). Returns theta, x0, cost, jac, r, keep, iters, s2
-    (``residual_variance``), s2_core (the same without the windows that stalled, for comparing onsets),
-    s2_prior, prior, the onset and theta0 (the start)."""
+    (``residual_variance``), s2_core (the same without the windows that stalled, for comparing onsets: on the
+    windows kept before the trim, at the fit's end where that is less), s2_prior, prior, the onset and theta0
+    (the start)."""
     nw, nt = len(win.starts), win.n_theta
     if start is None:
         balance = torque_balance(inputs, np.where(inputs["times"] >= onset - 1e-9, 0, -1))
