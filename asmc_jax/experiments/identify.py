@@ -927,12 +927,14 @@ def onset_profile(win: Windows, fit: dict, z: float, coarse: int = 10) -> dict:
     out is scored too, since a misplaced onset is what makes it an outlier; the other windows do not see the
     change. Where the best lies in a neighbouring window, the scan moves there and scores again, up to ``WALK``
     times (a fit at an onset many windows off scores best at the edge nearest the truth). Returns the best
-    sample's time (s), or the fit's own onset where that lies within the profile interval, and the interval (the
-    candidates of the fine pass whose score lies within z^2 s^2 of the best, s^2 the fit's residual variance)."""
+    sample's time (s), or the onset the last scan started from (the fit's own, unless the scan moved) where that
+    lies within the profile interval, and the interval of the last scan (the candidates of its fine pass whose
+    score lies within z^2 s^2 of the best, s^2 the fit's residual variance)."""
     nw, t0, span = len(win.starts), float(win.log.t[0]), win.length * win.log.period
+    window_of = lambda t: int(np.clip((t - t0) // span, 0, nw - 1))  # noqa: E731
     onset = float(fit["onset"])
     for _ in range(WALK + 1):
-        c = int(np.clip((onset - t0) // span, 0, nw - 1))
+        c = window_of(onset)
         rows = np.arange(max(c - 1, 0), min(c + 2, nw))
         # a window's last sample starts a period no window simulates: as the onset it equals the next window's first
         times = win.times[rows][:, :-1].reshape(-1)
@@ -957,7 +959,7 @@ def onset_profile(win: Windows, fit: dict, z: float, coarse: int = 10) -> dict:
         if cost[picks == now][0] <= cost[best] + z**2 * fit["s2"]:
             break
         onset = float(times[picks][best])
-        if int(np.clip((onset - t0) // span, 0, nw - 1)) == c:
+        if window_of(onset) == c:
             break
     return {"onset": onset, "interval": (float(inside.min()), float(inside.max()))}
 
