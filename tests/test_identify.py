@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 
 from asmc_jax import cli
+from asmc_jax.commands.identify import findings
 from asmc_jax.control.gains import paper_gains
 from asmc_jax.drivers import engines
 from asmc_jax.experiments import identify as idn
@@ -47,7 +48,9 @@ def test_exact_recovery_and_the_onset_from_a_noise_free_log(closed_loop_log, tmp
     found = json.loads((out / "identified.json").read_text())[0]
     assert found["fault_time"] == pytest.approx(0.3) and found["lambda"] == pytest.approx(list(FAULT["lam"]), abs=1e-6)
     assert (out / "identify.png").stat().st_size > 0 and "lambda1" in (out / "report.md").read_text()
-    assert "lambda3: 0.500 +- 0.000" in capsys.readouterr().err
+    err = capsys.readouterr().err
+    assert "lambda3: 0.500 +- 0.000" in err
+    assert "common scale" not in err  # the healthy samples before the onset pin it
 
 
 def open_loop_log(mj_model, scenario: Scenario, tau: np.ndarray, sim: SimConfig) -> idn.Log:
@@ -153,7 +156,8 @@ def test_an_uncertain_plant_widens_the_intervals_to_cover_it(mj_model):
     """A plant 10% heavier than the nominal model in every link's mass and inertia, the fault there from the start,
     noisy angles (2e-5 rad, seeded): taking the nominal plant as exact, lambda comes out biased (the torque
     balance scaled) with an interval that misses the truth on some joint; with the plant's tolerance declared
-    (+-20%), every lambda's interval covers the truth and stays finite."""
+    (+-20%), every lambda's interval covers the truth and stays finite, and the findings say that the tolerance
+    alone sets lambda's common scale."""
     sim = SimConfig()
     t = np.arange(800) * sim.control_period
     tau = np.stack([0.6 * np.sin(2 * np.pi * t), 0.3 * np.sin(3 * np.pi * t + 0.5), 0.05 * np.sin(5 * np.pi * t)],
@@ -162,15 +166,19 @@ def test_an_uncertain_plant_widens_the_intervals_to_cover_it(mj_model):
     exact = open_loop_log(mj_model, truth, tau, sim)
     log = idn.check_log(exact.t, exact.q + np.random.default_rng(1).normal(0.0, 2e-5, exact.q.shape), tau,
                         exact.profile, "heavy")
-    covered = {}
+    covered, noted = {}, {}
     with jax.enable_x64(True):
         for tolerance in (0.0, 0.2):
-            got = idn.identify(mj_model, log, idn.IdentifySpec(onset=0.0, plant_tolerance=tolerance))["estimates"]
+            result = idn.identify(mj_model, log, idn.IdentifySpec(onset=0.0, plant_tolerance=tolerance))
+            got = result["estimates"]
             lo, hi = np.array([got[f"lambda{j}"]["interval"] for j in (1, 2, 3)]).T
             covered[tolerance] = (lo <= np.array(truth.lam)) & (np.array(truth.lam) <= hi)
             assert np.all(hi - lo < 0.6), (tolerance, lo, hi)
+            noted[tolerance] = any("common scale" in line for line in findings({**result, "wall_s": 0.0}))
     assert not covered[0.0].all(), covered
     assert covered[0.2].all(), covered
+    # the report says why: no healthy sample, so only the declared tolerance sets lambda's common scale
+    assert noted == {0.0: False, 0.2: True}
 
 
 def test_window_robust_deviations_are_the_full_problems_jackknife_and_wider_than_its_sandwich():

@@ -136,6 +136,11 @@ def findings(content: dict) -> list[str]:
     else:
         tail = "" if o["interval_s"] is None else f" (interval {o['interval_s'][0]:.3f} to {o['interval_s'][1]:.3f} s)"
         lines.append(f"  onset: {o['value_s']:.3f} s from the log's start" + ("" if o["searched"] else ", given") + tail)
+    if o["value_s"] < 1e-9 and content["plant_tolerance"] > 0:  # no healthy sample: the common scale is the prior's
+        lines.append("  note: with the fault there from the log's start, lambda, the friction and the links' masses "
+                     "and inertias are told apart only up to one common scale, which the declared plant tolerance "
+                     f"(+-{content['plant_tolerance']:g}) alone sets: lambda's intervals carry it, and a log that "
+                     "begins before the fault pins it (docs/identify.md)")
     lines.append(f"  fit: residual RMS {content['residual_rms_rad']:.3g} rad over {content['windows']} windows of "
                  f"{content['window_s']:g} s ({content['windows_left_out']} left out), {content['iterations']} LM steps, "
                  f"{content['wall_s']:.0f} s")
@@ -167,7 +172,7 @@ def report(content: dict) -> str:
         lines.append(f"| {name} | {e['value']:.4f} | {e['interval'][0]:.4f} to {e['interval'][1]:.4f} | "
                      f"{'yes' if e['identifiable'] else '**no**'} |")
     lines += ["", *[line.strip() for line in findings(content)[len(content["estimates"]):]], "",
-              "Each interval is the wider of the white-noise and the window-robust (sandwich) one, with the plant's "
+              "Each interval is the wider of the white-noise and the window-robust (jackknife) one, with the plant's "
               "declared tolerance as a prior on its scales; neither sees a bias every window shares, such as a plant "
               "further from the nominal model than declared (docs/identify.md).", ""]
     return "\n".join(lines)
