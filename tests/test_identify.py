@@ -281,3 +281,19 @@ def test_the_onset_profile_moves_its_scan_to_an_onset_windows_away(closed_loop_l
         assert got == pytest.approx(0.3, abs=0.02)
     else:
         assert got >= 0.4 - 1e-9
+
+
+def test_a_log_cut_from_a_longer_one_drives_the_plant_as_the_whole_log_does(closed_loop_log):
+    """The realistic profile delays each command a period and lags it through the current loop: cut at 0.25 s, a
+    log's drive inputs (the held command, the lag's state and its mean output) equal the whole log's from that
+    sample on, since the commands before the cut are kept; the same samples as a log of their own (the drive
+    taken from rest) differ at the start."""
+    whole = idn.read_log(closed_loop_log, Scenario(name="log", profile="realistic"))
+    cut = whole.cut(0.25)
+    k = int(np.argmax(whole.t >= 0.25 - 1e-9))
+    sim = SimConfig()
+    expected = idn.drive_inputs(whole, sim)
+    for got, want in zip(idn.drive_inputs(cut, sim), expected):
+        np.testing.assert_array_equal(got, want[k:])
+    alone = idn.drive_inputs(idn.check_log(cut.t, cut.q, cut.tau, cut.profile, "alone"), sim)
+    assert np.abs(alone[0][0] - expected[0][k]).max() > 1e-3  # the delayed command of the first period

@@ -136,7 +136,7 @@ def findings(content: dict) -> list[str]:
     else:
         tail = "" if o["interval_s"] is None else f" (interval {o['interval_s'][0]:.3f} to {o['interval_s'][1]:.3f} s)"
         lines.append(f"  onset: {o['value_s']:.3f} s from the log's start" + ("" if o["searched"] else ", given") + tail)
-    if o["value_s"] < 1e-9 and content["plant_tolerance"] > 0:  # no healthy sample: the common scale is the prior's
+    if o["value_s"] < content["window_s"] and content["plant_tolerance"] > 0:  # too few healthy samples to fix it
         lines.append("  note: with the fault there from the log's start, lambda, the friction and the links' masses "
                      "and inertias are told apart only up to one common scale, which the declared plant tolerance "
                      f"(+-{content['plant_tolerance']:g}) alone sets: lambda's intervals carry it, and a log that "

@@ -109,12 +109,15 @@ THETA = ("lambda1", "lambda2", "lambda3", "friction_scale", *PLANT)
 class Log:
     """What a cell records: ``t`` (n,) s, uniformly sampled; ``q`` (n, 3) measured joint angles, rad; ``tau``
     (n, 3) the controller's torque commands, N m (before the interface's delay and limit); ``profile``: the
-    declared interface profile, a ``Scenario`` holding only it (its name is the log's)."""
+    declared interface profile, a ``Scenario`` holding only it (its name is the log's); ``history`` (h, 3): the
+    commands logged before t[0], N m, where the log was cut from a longer one (``cut``), so that the drive's
+    delayed command and current-loop state at t[0] are known (``drive_inputs``); none for a log as recorded."""
 
     t: np.ndarray
     q: np.ndarray
     tau: np.ndarray
     profile: Scenario
+    history: np.ndarray | None = None
 
     @property
     def period(self) -> float:
@@ -129,7 +132,9 @@ class Log:
             keep &= self.t <= end + 1e-9
         if keep.sum() < 2:
             raise LogError(f"log {self.profile.name!r}: no samples between {start} and {end} s")
-        return dataclasses.replace(self, t=self.t[keep], q=self.q[keep], tau=self.tau[keep])
+        before = self.tau[:int(np.argmax(keep))]
+        history = before if self.history is None else np.concatenate([self.history, before])
+        return dataclasses.replace(self, t=self.t[keep], q=self.q[keep], tau=self.tau[keep], history=history)
 
 
 def check_log(t, q, tau, profile: Scenario, where: str) -> Log:
@@ -266,14 +271,18 @@ def drive_inputs(log: Log, sim: SimConfig) -> tuple[np.ndarray, np.ndarray, np.n
     """(tau_cmd, tau_m, mean), each (n, 3) N m: the command each period holds (the logged torque after the declared
     delay and servo limit, ``interface.command``'s rule), the current loop's lag state at each sample and the
     lag's mean output over each period (the torque a healthy drive applies). The lag is the drive's, not the
-    plant's (``interface.lag_substep`` under the held commands from rest), so all three come from the log alone."""
+    plant's (``interface.lag_substep`` under the held commands from rest), so all three come from the log alone:
+    from rest before its first sample, or where it was cut from a longer log, from the commands before the cut
+    (``Log.history``)."""
     values = log.profile.interface_values()
     d = values["delay_steps"]
-    delayed = np.concatenate([np.zeros((d, 3)), log.tau[:len(log.tau) - d]]) if d else log.tau.copy()
+    h = 0 if log.history is None else len(log.history)
+    tau = log.tau if not h else np.concatenate([log.history, log.tau])
+    delayed = np.concatenate([np.zeros((d, 3)), tau[:len(tau) - d]]) if d else tau.copy()
     limit = np.inf if values["torque_limit"] is None else np.asarray(values["torque_limit"], np.float64)
     cmd = np.clip(delayed, -limit, limit)
     if values["actuator_time_constant"] is None:
-        return cmd, np.zeros_like(cmd), cmd
+        return cmd[h:], np.zeros_like(cmd[h:]), cmd[h:]
     tau_m, mean = np.zeros_like(cmd), np.zeros_like(cmd)
     beta, gamma = itf.lag_coefficients(np.float64(values["actuator_time_constant"]), sim.physics_timestep, xp=np)
     m = np.zeros(3)
@@ -282,7 +291,7 @@ def drive_inputs(log: Log, sim: SimConfig) -> tuple[np.ndarray, np.ndarray, np.n
         for _ in range(sim.physics_substeps):
             applied, m = itf.lag_substep(m, cmd[k], beta, gamma)
             mean[k] += applied / sim.physics_substeps
-    return cmd, tau_m, mean
+    return cmd[h:], tau_m[h:], mean[h:]
 
 
 def initial_rate(log: Log, starts: np.ndarray, span: int) -> np.ndarray:
