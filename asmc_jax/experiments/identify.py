@@ -819,15 +819,17 @@ def window_robust_deviations(jt: np.ndarray, jx: np.ndarray, r: np.ndarray, prio
 
 
 def _fit_at(win: Windows, inputs: dict, onset: float, spec: IdentifySpec, s2_prior: float, log_fn,
-            start: tuple | None = None, screen: int | None = None) -> dict:
+            start: tuple | None = None, screen: int | None = None, tentative: bool = False) -> dict:
     """The window fit with the onset held at ``onset`` (s): Levenberg-Marquardt from the torque balance's values
     at that onset (or from ``start``, (theta, x0) of an earlier fit), then again without the windows that stalled
     (``OUTLIER_RESIDUAL``) and, where the fit's residual variance is more than 4x from the one the plant's prior
     was weighted with (``s2_prior``), again with the prior weighted by the fit's. ``screen``: at most that many
-    steps and the first stage alone (to compare onsets). Returns theta, x0, cost, jac, r, keep, iters, s2
-    (``residual_variance``), s2_core (the same without the windows that stalled, for comparing onsets: on the
-    windows kept before the trim, at the fit's end where that is less), s2_prior, prior, the onset and theta0
-    (the start)."""
+    steps and the first stage alone (to compare onsets). ``tentative``: other onsets may still be tried, so a fit
+    that crawls above the noise (``CRAWL``) returns where it is, marked unfinished, instead of carrying on.
+    Returns theta, x0, cost, jac, r, keep, iters, s2 (``residual_variance``), s2_core (the same without the
+    windows that stalled, for comparing onsets: on the windows kept before the trim, at the fit's end where that
+    is less), s2_prior, prior, the onset, theta0 (the start) and unfinished (a screened fit, or a tentative one
+    cut short)."""
     nw, nt = len(win.starts), win.n_theta
     if start is None:
         balance = torque_balance(inputs, np.where(inputs["times"] >= onset - 1e-9, 0, -1))
@@ -852,14 +854,47 @@ def _fit_at(win: Windows, inputs: dict, onset: float, spec: IdentifySpec, s2_pri
     # every stage but the last ends after SCREEN steps: the windows it leaves out change the optimum, and before
     # they are out Levenberg-Marquardt crawls (on a benchmark log, 29 steps where the stage after took 5)
     cap = min(screen or SCREEN, spec.iterations)
-    state = {"iters": 0, "capped": False, "at": None}
+    # entry, cost: the squared residuals before and after the last stage
+    state = {"iters": 0, "capped": False, "at": None, "entry": np.inf, "cost": np.inf}
 
     def stage(theta, x0, keep, prior, steps=cap):
         theta, x0, cost, jac, r, keep, taken, state["at"] = _lm_shared(win, theta, x0, onset, steps, log_fn=log_fn,
                                                                        keep=keep, prior=prior, at=state["at"])
         state["iters"] += taken
         state["capped"] = taken >= steps
+        state["entry"], state["cost"] = state["cost"], cost
         return theta, x0, cost, jac, r, keep
+
+    def finish(theta, x0, cost, jac, r, keep, core, s2_core, s2_prior, unfinished):
+        if not screen:  # scored where it ended, on the windows it was scored on before the trim, where that is less
+            rows = np.flatnonzero(core)
+            ended = win.jacobians(np.broadcast_to(theta, (len(rows), nt)), x0[rows], np.full(len(rows), onset),
+                                  rows, derivatives=False)
+            s2_core = min(s2_core, variance(float((ended ** 2).sum()), core))
+        return {"theta": theta, "x0": x0, "cost": cost, "jac": jac, "r": r, "keep": keep, "iters": state["iters"],
+                "s2": variance(cost, keep), "s2_core": s2_core, "s2_prior": s2_prior, "prior": prior_of(s2_prior),
+                "theta0": theta0, "onset": onset, "unfinished": unfinished}
+
+    s2_log = s2_prior  # the log's noise, as the fit starts
+
+    def crawls(cost, keep):
+        return state["capped"] and cost > (1 - CRAWL) * state["entry"] and variance(cost, keep) > REACHED**2 * s2_log
+
+    def carry_on(theta, x0, jac, r, keep, s2_prior):
+        """The last stage (capped) carried on to spec.iterations steps; a tentative fit SCREEN steps at a time, and
+        no further once SCREEN steps took off less than CRAWL of the cost above REACHED times the log's noise (the
+        last flag: crawled)."""
+        if not tentative:
+            return *stage(theta, x0, keep, prior_of(s2_prior), spec.iterations), False
+        cost = state["cost"]
+        for _ in range(max(spec.iterations // cap, 1)):
+            if crawls(cost, keep):
+                log_fn("identify: the fit crawls above the noise; other onsets first")
+                return theta, x0, cost, jac, r, keep, True
+            if not state["capped"]:
+                break
+            theta, x0, cost, jac, r, keep = stage(theta, x0, keep, prior_of(s2_prior))
+        return theta, x0, cost, jac, r, keep, False
 
     theta, x0, cost, jac, r, keep = stage(theta0, x_start, None, prior_of(s2_prior))
     stalled = stalled_windows(r, keep)
@@ -874,7 +909,9 @@ def _fit_at(win: Windows, inputs: dict, onset: float, spec: IdentifySpec, s2_pri
     if not screen:
         sse, noise = (r * r).sum(axis=1), r.shape[1] * s2_prior
         if state["capped"] and np.median(sse[keep]) > 4 * noise:
-            theta, x0, cost, jac, r, keep = stage(theta, x0, keep, prior_of(s2_prior), spec.iterations)
+            theta, x0, cost, jac, r, keep, crawled = carry_on(theta, x0, jac, r, keep, s2_prior)
+            if crawled:
+                return finish(theta, x0, cost, jac, r, keep, core, s2_core, s2_prior, unfinished=True)
             sse = (r * r).sum(axis=1)
         # only where the median window is at the noise: a fit short of it misfits every window, and which ones
         # most says little
@@ -889,18 +926,16 @@ def _fit_at(win: Windows, inputs: dict, onset: float, spec: IdentifySpec, s2_pri
         s2_prior = max(s2_fit, S2_FLOOR)
         log_fn(f"identify: the plant's prior weighted again for a residual RMS of {math.sqrt(s2_prior):.3g} rad")
         theta, x0, cost, jac, r, keep = stage(theta, x0, keep, prior_of(s2_prior))
+    crawled = False
     if not screen and state["capped"]:  # the last stage, carried on to the end
-        theta, x0, cost, jac, r, keep = stage(theta, x0, keep, prior_of(s2_prior), spec.iterations)
-    if not screen:  # scored where it ended, on the windows it was scored on before the trim, where that is less
-        rows = np.flatnonzero(core)
-        ended = win.jacobians(np.broadcast_to(theta, (len(rows), nt)), x0[rows], np.full(len(rows), onset), rows,
-                              derivatives=False)
-        s2_core = min(s2_core, variance(float((ended ** 2).sum()), core))
-    iters = state["iters"]
-    return {"theta": theta, "x0": x0, "cost": cost, "jac": jac, "r": r, "keep": keep, "iters": iters,
-            "s2": variance(cost, keep), "s2_core": s2_core,
-            "s2_prior": s2_prior, "prior": prior_of(s2_prior), "theta0": theta0, "onset": onset}
+        theta, x0, cost, jac, r, keep, crawled = carry_on(theta, x0, jac, r, keep, s2_prior)
+    return finish(theta, x0, cost, jac, r, keep, core, s2_core, s2_prior, unfinished=bool(screen) or crawled)
 
+
+#: A tentative fit (``_fit_at``) carried on above the noise stops where SCREEN steps took off less than this fraction
+#: of its squared residuals: at a wrong onset a fit crawls along a valley (on a benchmark log 30 steps at
+#: 3.5e-5 rad RMS, 2.5x the noise), where the right onset's fit, once tried, reaches the noise in a few.
+CRAWL = 0.1
 
 #: The forward-difference steps of a window's start in ``_refit_starts``: rad for the angles, rad/s for the speeds.
 START_STEPS = np.array([1e-7, 1e-7, 1e-7, 1e-5, 1e-5, 1e-5])
@@ -1043,12 +1078,13 @@ def identify(mj_model: mujoco.MjModel, log: Log, spec: IdentifySpec = IdentifySp
         cand = queue.pop(0)
         if any(abs(cand["onset"] - f["onset"]) < span for f in fits):
             continue
-        fit = _fit_at(win, inputs, cand["onset"], spec, s2_noise, log_fn, screen=SCREEN if fits else None)
+        fit = _fit_at(win, inputs, cand["onset"], spec, s2_noise, log_fn, screen=SCREEN if fits else None,
+                      tentative=searched and not fits)
         fits.append(fit)
         sources.append(cand["source"])
         rms = math.sqrt(fit["s2_core"])
         log_fn(f"identify: onset {cand['onset'] - t0:.3f} s ({cand['source']}): residual RMS {rms:.3g} rad")
-        if rms <= REACHED * math.sqrt(s2_noise):
+        if rms <= REACHED * math.sqrt(s2_noise) and not fit["unfinished"]:
             break
         if searched and len(fits) == 1:
             change = window_change(window_lambdas(win, fit))
@@ -1056,7 +1092,7 @@ def identify(mj_model: mujoco.MjModel, log: Log, spec: IdentifySpec = IdentifySp
     best = min(range(len(fits)), key=lambda i: fits[i]["s2_core"])
     fit, scan = fits[best], None
     iters = sum(f["iters"] for f in fits)  # every LM step taken, the candidates' included
-    if best > 0:  # a screened fit (every one after the first), carried on to the end
+    if fit["unfinished"]:  # a screened fit (every one after the first) or one cut short, carried on to the end
         fit = _fit_at(win, inputs, fit["onset"], spec, s2_noise, log_fn, start=(fit["theta"], fit["x0"]))
         iters += fit["iters"]
         log_fn(f"identify: fitted at onset {fit['onset'] - t0:.3f} s: residual RMS {math.sqrt(fit['s2']):.3g} rad")
