@@ -881,9 +881,9 @@ def _fit_at(win: Windows, inputs: dict, onset: float, spec: IdentifySpec, s2_pri
         return state["capped"] and cost > (1 - CRAWL) * state["entry"] and variance(cost, keep) > REACHED**2 * s2_log
 
     def carry_on(theta, x0, jac, r, keep, s2_prior):
-        """The last stage (capped) carried on to spec.iterations steps; a tentative fit SCREEN steps at a time, and
-        no further once SCREEN steps took off less than CRAWL of the cost above REACHED times the log's noise (the
-        last flag: crawled)."""
+        """The last stage (capped) carried on for spec.iterations steps; a tentative fit in whole stages of SCREEN
+        steps instead (spec.iterations // SCREEN of them, at least one), and no further once a stage took off
+        less than CRAWL of the cost above REACHED times the log's noise (the last flag: crawled)."""
         if not tentative:
             return *stage(theta, x0, keep, prior_of(s2_prior), spec.iterations), False
         cost = state["cost"]
